@@ -1,0 +1,877 @@
+"""Spatiotemporal tubes (paper, Definition 3.1): representation, certificate and synthesis.
+
+Representation
+--------------
+Each bound gamma_lower_i, gamma_upper_i is a clamped cubic B-spline on uniform knots over
+[0, t_c] (C^2, as the relative-degree-2 shield needs). Its control points are the LP variables.
+
+Certificate (sound for all t, not only at samples)
+--------------------------------------------------
+On every knot span a B-spline lies in the convex hull of its four active control points, and
+its derivatives are B-splines whose control points are linear in the original ones. Hence the
+following per-span tests imply the constraint for *every* t of the span:
+
+* inside X: every control point of gamma_lower >= X.lower, of gamma_upper <= X.upper;
+* width: gamma_upper - gamma_lower is a B-spline with coefficients ``c_U - c_L``;
+* unsafe set U_j on span [tau_s, tau_{s+1}]: some dimension i separates the tube from the box
+  swept by U_j over the span (exact for linear motion): all four active control points of
+  gamma_upper_i are <= its lower face, or all of gamma_lower_i are >= its upper face;
+* reach window on [a, b]: point windows (a = b) use the exact spline value at a; interval
+  windows use the convex hull of every span overlapping [a, b];
+* rate limits: control points of the first (second) derivative bound |gamma_dot| (|gamma_ddot|).
+
+:class:`TubeCertificate` returns the margin of each constraint (>= 0 means certified).
+
+Synthesis (:func:`synthesize_tube`)
+-----------------------------------
+Which side of which obstacle the tube passes is a disjunction. It is resolved by a corridor
+search, then the tube is optimized by one linear program (scipy's HiGHS):
+
+1. Corridor search. The faces of X, of the reach windows and of the (inflated) unsafe boxes cut
+   X into a rectilinear grid of cells (long intervals are subdivided so a cell can be crossed
+   at the rate bound). A time-expanded graph has a node per (control point, cell, motion state);
+   a node exists if the cell is free of every unsafe box swept over the control point's spans
+   and inside every reach window the control point is tied to. Moves go to face-adjacent
+   cells; a turn is allowed only after the cell was held for three control points, so that any
+   four consecutive control points (one span) lie in a free box: two adjacent cells, or a
+   straight row. The shortest path (scipy.sparse.csgraph.dijkstra, cost = centre-to-centre
+   distance) fixes, for each span and unsafe set, the separating dimension and side with the
+   largest gap.
+2. Linear program, decoupled per dimension once the sides are fixed. Variables: the control
+   points of gamma_lower and gamma_upper. Constraints: all of the certificate above (with the
+   sides from step 1), width >= ``min_width``, the rate limits, and x0-awareness
+   |e_i(0, x0)| <= rho_0 where rho_0 is chosen so that b(0, x0) >= ``initial_barrier``.
+   Objective (minimized), per dimension i with extent E_i of X:
+
+       ( -mean_k w_ik - beta * min_k w_ik + lambda * sum_k (|D2 c_L|_k + |D2 c_U|_k) ) / E_i
+
+   i.e. wide tubes (mean width: room for the policy; minimum width: robustness margin) that
+   are smooth (second differences of the control points, an L1 curvature proxy).
+   beta = 0.5 and lambda = 0.25 by default.
+
+Failure raises :class:`InfeasibleSpecError` naming what could not be met.
+"""
+
+from __future__ import annotations
+
+import math
+from bisect import bisect_right
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+import scipy.sparse as sp
+from numpy.typing import ArrayLike, NDArray
+from scipy.interpolate import BSpline
+from scipy.optimize import linprog
+from scipy.sparse.csgraph import dijkstra
+
+from sttcbf_gym.barrier import inner_box_radius, validate_parameters
+from sttcbf_gym.spec import Box, Spec, SpecError
+
+__all__ = [
+    "InfeasibleSpecError",
+    "Tube",
+    "TubeCertificate",
+    "synthesize_tube",
+]
+
+FloatArray = NDArray[np.float64]
+DEGREE = 3
+
+
+class InfeasibleSpecError(SpecError):
+    """No certified tube exists for the spec under the requested options (or none was found)."""
+
+
+# --------------------------------------------------------------------------------------------
+# B-spline helpers
+# --------------------------------------------------------------------------------------------
+def _knots(t_c: float, n_spans: int) -> FloatArray:
+    inner = np.linspace(0.0, t_c, n_spans + 1)
+    return np.concatenate([[0.0] * DEGREE, inner, [t_c] * DEGREE])
+
+
+def _derivative_matrix(knots: FloatArray, degree: int, n_coef: int) -> sp.csr_matrix:
+    """Map control points of a degree-p spline to those of its derivative (degree p - 1)."""
+    rows, cols, vals = [], [], []
+    for k in range(n_coef - 1):
+        denom = knots[k + degree + 1] - knots[k + 1]
+        s = degree / denom
+        rows += [k, k]
+        cols += [k, k + 1]
+        vals += [-s, s]
+    return sp.csr_matrix((vals, (rows, cols)), shape=(n_coef - 1, n_coef))
+
+
+def _greville(knots: FloatArray, n_coef: int) -> FloatArray:
+    return np.array([knots[k + 1 : k + DEGREE + 1].mean() for k in range(n_coef)])
+
+
+@dataclass(frozen=True)
+class TubeCertificate:
+    """Per-constraint margins of a tube; every value >= 0 certifies the constraint for all t.
+
+    Margins are in the units of the state (rates: units per second, per second^2).
+    """
+
+    inside_X: float
+    min_width: float
+    unsafe: tuple[float, ...]
+    windows: tuple[float, ...]
+    rate: float | None
+    accel: float | None
+    declared_min_width: float
+
+    @property
+    def certified(self) -> bool:
+        vals = [self.inside_X, self.min_width - self.declared_min_width, *self.unsafe, *self.windows]
+        vals += [v for v in (self.rate, self.accel) if v is not None]
+        return all(v >= 0.0 for v in vals)
+
+    def as_dict(self) -> dict[str, Any]:
+        return {
+            "inside_X": self.inside_X,
+            "min_width": self.min_width,
+            "declared_min_width": self.declared_min_width,
+            "unsafe": list(self.unsafe),
+            "windows": list(self.windows),
+            "rate": self.rate,
+            "accel": self.accel,
+            "certified": self.certified,
+        }
+
+
+@dataclass
+class Tube:
+    """gamma_lower, gamma_upper: clamped cubic B-splines on uniform knots over [0, t_c].
+
+    ``coef`` has shape (M, 2n): columns 0..n-1 are gamma_lower, n..2n-1 gamma_upper.
+    Outside [0, t_c] the tube is held at its end value with zero derivatives (not certified).
+    """
+
+    spec: Spec
+    knots: FloatArray
+    coef: FloatArray
+    max_rate: float | None = None
+    max_accel: float | None = None
+    min_width: float = 0.0
+    info: dict[str, Any] = field(default_factory=dict)
+
+    def __post_init__(self) -> None:
+        self.n = self.spec.n
+        self.t_c = float(self.knots[-1])
+        self.n_spans = len(self.knots) - 2 * DEGREE - 1
+        self._spline = BSpline(self.knots, self.coef, DEGREE, extrapolate=False)
+        # Taylor coefficients of each span at its left end: y, y', y''/2, y'''/6 (from scipy).
+        starts = self.knots[DEGREE : DEGREE + self.n_spans]
+        mids = starts + 0.5 * np.diff(self.knots[DEGREE : DEGREE + self.n_spans + 1])
+        taylor = np.stack(
+            [
+                self._spline(starts),
+                self._spline(starts, nu=1),
+                self._spline(starts, nu=2) / 2.0,
+                self._spline(mids, nu=3) / 6.0,
+            ]
+        )  # (4, K, 2n)
+        self._taylor = np.ascontiguousarray(taylor.transpose(1, 0, 2))  # (K, 4, 2n)
+        self._starts = starts
+        self._starts_list = starts.tolist()
+        self._cert: TubeCertificate | None = None
+
+    # -- evaluation ---------------------------------------------------------------------------
+    def evaluate(self, t: ArrayLike, order: int = 2) -> tuple[FloatArray, ...]:
+        """(gamma, gamma_dot, gamma_ddot)[: order + 1], each of shape ``t.shape + (2n,)``.
+
+        Columns 0..n-1 belong to gamma_lower, n..2n-1 to gamma_upper.
+        """
+        tt = np.asarray(t, dtype=np.float64)
+        inside = (tt >= 0.0) & (tt <= self.t_c)
+        tc = np.clip(tt, 0.0, self.t_c)
+        s = np.clip(np.searchsorted(self._starts, tc, side="right") - 1, 0, self.n_spans - 1)
+        u = (tc - self._starts[s])[..., None]
+        a = self._taylor[s]  # (..., 4, 2n)
+        y = a[..., 0, :] + u * (a[..., 1, :] + u * (a[..., 2, :] + u * a[..., 3, :]))
+        out = [y]
+        if order >= 1:
+            d = a[..., 1, :] + u * (2.0 * a[..., 2, :] + 3.0 * u * a[..., 3, :])
+            out.append(np.where(inside[..., None], d, 0.0))
+        if order >= 2:
+            dd = 2.0 * a[..., 2, :] + 6.0 * u * a[..., 3, :]
+            out.append(np.where(inside[..., None], dd, 0.0))
+        return tuple(out)
+
+    def evaluate_scalar(self, t: float) -> tuple[FloatArray, FloatArray, FloatArray]:
+        """Fast path of :meth:`evaluate` for one instant (used every control step)."""
+        if t <= 0.0:
+            s, u, inside = 0, 0.0, t == 0.0
+        elif t >= self.t_c:
+            s, u, inside = self.n_spans - 1, self.t_c - self._starts_list[-1], t == self.t_c
+        else:
+            s = bisect_right(self._starts_list, t) - 1
+            u, inside = t - self._starts_list[s], True
+        a0, a1, a2, a3 = self._taylor[s]
+        y = a0 + u * (a1 + u * (a2 + u * a3))
+        if not inside:
+            z = np.zeros_like(y)
+            return y, z, z
+        return y, a1 + u * (2.0 * a2 + 3.0 * u * a3), 2.0 * a2 + 6.0 * u * a3
+
+    def gamma(self, t: ArrayLike) -> tuple[FloatArray, FloatArray]:
+        """(gamma_lower, gamma_upper) at t, each of shape ``t.shape + (n,)``."""
+        y = self.evaluate(t, order=0)[0]
+        return y[..., : self.n], y[..., self.n :]
+
+    def center_radius(self, t: ArrayLike, order: int = 2) -> tuple[Any, ...]:
+        """(c, r, c_dot, r_dot, c_ddot, r_ddot) with c = (gU + gL)/2, r = (gU - gL)/2.
+
+        Entries above the requested order are ``None``.
+        """
+        vals = self.evaluate(t, order=order)
+        n = self.n
+        out: list[Any] = []
+        for v in vals:
+            out += [0.5 * (v[..., n:] + v[..., :n]), 0.5 * (v[..., n:] - v[..., :n])]
+        out += [None] * (6 - len(out))
+        return tuple(out)
+
+    def span_bounds(self) -> dict[str, FloatArray]:
+        """Per span, per column, sup of |gamma_dot| and |gamma_ddot| (convex-hull bounds)."""
+        d1 = _derivative_matrix(self.knots, DEGREE, self.coef.shape[0]) @ self.coef
+        k1 = self.knots[1:-1]
+        d2 = _derivative_matrix(k1, DEGREE - 1, d1.shape[0]) @ d1
+        K = self.n_spans
+        rate = np.stack([np.abs(d1[s : s + DEGREE]).max(axis=0) for s in range(K)])
+        accel = np.stack([np.abs(d2[s : s + DEGREE - 1]).max(axis=0) for s in range(K)])
+        return {"rate": rate, "accel": accel}
+
+    # -- certificate --------------------------------------------------------------------------
+    @property
+    def certificate(self) -> TubeCertificate:
+        if self._cert is None:
+            self._cert = certify(self)
+        return self._cert
+
+    # -- serialization ------------------------------------------------------------------------
+    def to_dict(self) -> dict[str, Any]:
+        return {
+            "spec": self.spec.to_dict(),
+            "knots": self.knots.tolist(),
+            "coef": self.coef.tolist(),
+            "max_rate": self.max_rate,
+            "max_accel": self.max_accel,
+            "min_width": self.min_width,
+        }
+
+    @classmethod
+    def from_dict(cls, d: dict[str, Any]) -> Tube:
+        return cls(
+            Spec.from_dict(d["spec"]),
+            np.asarray(d["knots"], dtype=np.float64),
+            np.asarray(d["coef"], dtype=np.float64),
+            d.get("max_rate"),
+            d.get("max_accel"),
+            float(d.get("min_width", 0.0)),
+        )
+
+
+# --------------------------------------------------------------------------------------------
+# certificate
+# --------------------------------------------------------------------------------------------
+def _span_times(knots: FloatArray, K: int) -> FloatArray:
+    return knots[DEGREE : DEGREE + K + 1]
+
+
+def _window_spans(a: float, b: float, taus: FloatArray) -> range:
+    K = len(taus) - 1
+    first = max(0, int(np.searchsorted(taus, a, side="right")) - 1)
+    last = min(K - 1, int(np.searchsorted(taus, b, side="left")) - 1)
+    return range(first, max(first, last) + 1)
+
+
+def certify(tube: Tube) -> TubeCertificate:
+    """Compute the sound per-constraint margins of ``tube`` (see the module docstring)."""
+    spec, n, coef = tube.spec, tube.n, tube.coef
+    K = tube.n_spans
+    taus = _span_times(tube.knots, K)
+    cL, cU = coef[:, :n], coef[:, n:]
+    inside_X = float(min((cL - spec.X.lower).min(), (spec.X.upper - cU).min()))
+    min_width = float((cU - cL).min())
+    unsafe: list[float] = []
+    for u in spec.unsafe:
+        worst = math.inf
+        for s in range(K):
+            lo, hi = u.swept(float(taus[s]), float(taus[s + 1]))
+            # separation margin of this span: best dimension and side
+            below = lo - cU[s : s + DEGREE + 1].max(axis=0)
+            above = cL[s : s + DEGREE + 1].min(axis=0) - hi
+            worst = min(worst, float(max(below.max(), above.max())))
+        unsafe.append(worst)
+    windows: list[float] = []
+    for w in spec.windows:
+        if w.t_start == w.t_end:
+            y = tube._spline(np.array([w.t_start]))[0]
+            m = min((y[:n] - w.box.lower).min(), (w.box.upper - y[n:]).min())
+        else:
+            m = math.inf
+            for s in _window_spans(w.t_start, w.t_end, taus):
+                blk = slice(s, s + DEGREE + 1)
+                m = min(m, (cL[blk] - w.box.lower).min(), (w.box.upper - cU[blk]).min())
+        windows.append(float(m))
+    bounds = tube.span_bounds()
+    rate = None if tube.max_rate is None else float(tube.max_rate - bounds["rate"].max())
+    accel = None if tube.max_accel is None else float(tube.max_accel - bounds["accel"].max())
+    return TubeCertificate(
+        inside_X=inside_X,
+        min_width=min_width,
+        unsafe=tuple(unsafe),
+        windows=tuple(windows),
+        rate=rate,
+        accel=accel,
+        declared_min_width=tube.min_width,
+    )
+
+
+# --------------------------------------------------------------------------------------------
+# synthesis
+# --------------------------------------------------------------------------------------------
+@dataclass
+class _Problem:
+    spec: Spec
+    K: int
+    knots: FloatArray
+    taus: FloatArray
+    M: int
+    min_width: float
+    max_rate: float | None
+    max_accel: float | None
+    clearance: float
+    x0: FloatArray | None
+    rho0: float
+    cell_size: float
+
+
+def _grid(prob: _Problem) -> tuple[list[FloatArray], FloatArray, FloatArray]:
+    """Rectilinear cells cut by the faces of X, the windows and the inflated unsafe boxes."""
+    spec, n, d = prob.spec, prob.spec.n, prob.clearance
+    coords: list[FloatArray] = []
+    for i in range(n):
+        lo, hi = spec.X.lower[i], spec.X.upper[i]
+        pts = {lo, hi}
+        for w in spec.windows:
+            pts.update((w.box.lower[i], w.box.upper[i]))
+        for u in spec.unsafe:
+            for t in (0.0, spec.t_c):
+                b = u.at(t)
+                pts.update((b.lower[i] - d, b.upper[i] + d))
+        arr = np.array(sorted(p for p in pts if lo <= p <= hi))
+        arr = arr[np.concatenate([[True], np.diff(arr) > 1e-9])]
+        fine = [arr[0]]
+        for a, b in zip(arr[:-1], arr[1:]):  # noqa: B905 - python 3.10 support
+            m = max(1, math.ceil((b - a) / prob.cell_size - 1e-9))
+            fine += list(np.linspace(a, b, m + 1)[1:])
+        coords.append(np.array(fine))
+    mesh_lo = np.meshgrid(*[c[:-1] for c in coords], indexing="ij")
+    mesh_hi = np.meshgrid(*[c[1:] for c in coords], indexing="ij")
+    cell_lo = np.stack([m.ravel() for m in mesh_lo], axis=-1)
+    cell_hi = np.stack([m.ravel() for m in mesh_hi], axis=-1)
+    return coords, cell_lo, cell_hi
+
+
+def _tied_windows(prob: _Problem) -> list[list[int]]:
+    """For each control point, the reach windows that constrain it (conservatively)."""
+    tied: list[list[int]] = [[] for _ in range(prob.M)]
+    for m, w in enumerate(prob.spec.windows):
+        if w.t_start == w.t_end:
+            dm = BSpline.design_matrix(np.array([w.t_start]), prob.knots, DEGREE).toarray()[0]
+            ks = [int(k) for k in np.flatnonzero(dm > 1e-12)]
+        else:
+            ks = sorted(
+                {k for s in _window_spans(w.t_start, w.t_end, prob.taus) for k in range(s, s + 4)}
+            )
+        for k in ks:
+            tied[k].append(m)
+    return tied
+
+
+HOLD = DEGREE  # control points a corridor cell is held, so one span sees at most two cells
+
+
+def _search(prob: _Problem) -> tuple[FloatArray, FloatArray] | str:
+    """Corridor search; returns per-control-point cell boxes (lo, hi) or a failure reason.
+
+    Graph nodes are (control point k, cell c). A move c -> c' (face- or corner-adjacent, the
+    whole block of cells between them free) occupies c for tau >= 3 control points, with tau
+    large enough to cross at the rate bound; so any four consecutive control points lie in at
+    most two neighbouring cells whose bounding box is free of every swept unsafe box.
+    """
+    spec, n, M, K = prob.spec, prob.spec.n, prob.M, prob.K
+    coords, cell_lo, cell_hi = _grid(prob)
+    C = cell_lo.shape[0]
+    shape = tuple(len(c) - 1 for c in coords)
+    eps = 1e-9
+    blocked_span = np.zeros((K, C), dtype=bool)
+    for u in spec.unsafe:
+        for s in range(K):
+            lo, hi = u.swept(float(prob.taus[s]), float(prob.taus[s + 1]))
+            lo, hi = lo - prob.clearance, hi + prob.clearance
+            hit = np.all(cell_lo < hi - eps, axis=1) & np.all(lo + eps < cell_hi, axis=1)
+            if u.is_static:
+                blocked_span |= hit
+                break
+            blocked_span[s] |= hit
+    # free[k, c]: no unsafe box meets cell c on any span of control point k
+    win = np.lib.stride_tricks.sliding_window_view(
+        np.concatenate([np.zeros((DEGREE, C), dtype=bool), blocked_span,
+                        np.zeros((DEGREE, C), dtype=bool)]), DEGREE + 1, axis=0
+    )  # (K + 3, C, 4): spans k-3 .. k for control point k
+    free = ~win.any(axis=-1)
+    allowed = free.copy()
+    for k, ms in enumerate(_tied_windows(prob)):
+        for m in ms:
+            box = spec.windows[m].box
+            allowed[k] &= np.all(cell_lo >= box.lower - eps, axis=1) & np.all(
+                cell_hi <= box.upper + eps, axis=1
+            )
+    # run[k, c]: consecutive allowed control points starting at k
+    run = np.zeros((M + 1, C), dtype=np.int64)
+    for k in range(M - 1, -1, -1):
+        run[k] = np.where(allowed[k], run[k + 1] + 1, 0)
+    centers = 0.5 * (cell_lo + cell_hi)
+    sizes = cell_hi - cell_lo
+    # moves to every cell of the 3^n neighbourhood
+    grid_idx = np.arange(C).reshape(shape)
+    pos = np.stack(np.unravel_index(np.arange(C), shape), axis=-1)
+    move_src, move_dst, move_block = [], [], []
+    offsets = np.stack(np.meshgrid(*[[-1, 0, 1]] * n, indexing="ij"), -1).reshape(-1, n)
+    offsets = offsets[np.any(offsets != 0, axis=1)]
+    for off in offsets:
+        tgt = pos + off
+        ok = np.all((tgt >= 0) & (tgt < np.array(shape)), axis=1)
+        src_c = np.flatnonzero(ok)
+        dst_c = grid_idx[tuple(tgt[ok].T)]
+        # the other cells of the block spanned by src and dst
+        corners = []
+        for sub in np.stack(np.meshgrid(*[[0, 1]] * n, indexing="ij"), -1).reshape(-1, n):
+            if np.any(sub * (off != 0) != sub):
+                continue
+            if not np.any(sub) or np.array_equal(sub, (off != 0).astype(int)):
+                continue
+            corners.append(grid_idx[tuple((pos[ok] + sub * off).T)])
+        move_src.append(src_c)
+        move_dst.append(dst_c)
+        move_block.append(np.stack(corners, axis=1) if corners else np.zeros((src_c.size, 0), int))
+    vmax = prob.max_rate if prob.max_rate is not None else math.inf
+    h = spec.t_c / K
+    rows: list[NDArray[np.int64]] = []
+    cols: list[NDArray[np.int64]] = []
+    wts: list[FloatArray] = []
+    tiny = 1e-6
+    ks = np.arange(M)
+    for src_c, dst_c, blk in zip(move_src, move_dst, move_block):  # noqa: B905
+        delta = np.abs(centers[dst_c] - centers[src_c]).max(axis=1)
+        # half of each cell is crossed at the rate bound
+        crossing = 0.5 * (sizes[src_c] + sizes[dst_c]).max(axis=1)
+        tau = np.maximum(HOLD, np.ceil(np.minimum(delta, crossing) / (vmax * h) - 1e-9)).astype(int)
+        dist = np.linalg.norm(centers[dst_c] - centers[src_c], axis=1)
+        for t_val in np.unique(tau):
+            sel = tau == t_val
+            s_c, d_c, b_c = src_c[sel], dst_c[sel], blk[sel]
+            kk = ks[: max(0, M - t_val)]
+            if not kk.size:
+                continue
+            ok = run[kk][:, s_c] >= t_val  # (k, moves)
+            ok &= allowed[kk + t_val][:, d_c]
+            if b_c.shape[1]:
+                ok &= free[kk + t_val - 1][:, b_c].all(axis=-1)
+            ki, mi = np.nonzero(ok)
+            rows.append(ki * C + s_c[mi])
+            cols.append((ki + t_val) * C + d_c[mi])
+            wts.append(dist[sel][mi] + tiny)
+    ki, ci = np.nonzero(allowed[:-1] & allowed[1:])
+    rows.append(ki * C + ci)
+    cols.append((ki + 1) * C + ci)
+    wts.append(np.full(ki.size, tiny))
+    N = M * C + 1
+    src = N - 1
+    start_cells = np.flatnonzero(allowed[0])
+    if prob.x0 is not None:
+        inside = np.all(cell_lo[start_cells] <= prob.x0 + eps, axis=1) & np.all(
+            cell_hi[start_cells] >= prob.x0 - eps, axis=1
+        )
+        if np.any(inside):
+            start_cells = start_cells[inside]
+    if not start_cells.size:
+        return "no free cell of the initial set at t = 0"
+    rows.append(np.full(start_cells.size, src))
+    cols.append(start_cells)
+    wts.append(np.full(start_cells.size, tiny))
+    graph = sp.csr_matrix(
+        (np.concatenate(wts), (np.concatenate(rows), np.concatenate(cols))), shape=(N, N)
+    )
+    dist, pred = dijkstra(graph, indices=src, return_predecessors=True)
+    last = np.arange((M - 1) * C, M * C)
+    best = int(last[np.argmin(dist[last])])
+    if not math.isfinite(dist[best]):
+        reach = np.isfinite(dist[: M * C].reshape(M, C)).any(axis=1)
+        kmax = int(np.flatnonzero(reach).max())
+        return f"corridor search reached control point {kmax} of {M - 1}"
+    cell_of = np.empty(M, dtype=np.int64)
+    v = best
+    nxt_k = M
+    while v != src:
+        k, c = divmod(v, C)
+        cell_of[k:nxt_k] = c
+        nxt_k = k
+        v = int(pred[v])
+    cell_of = _retime(cell_of, centers, allowed, free, pos, shape)
+    return cell_lo[cell_of], cell_hi[cell_of]
+
+
+def _retime(
+    cell_of: NDArray[np.int64],
+    centers: FloatArray,
+    allowed: NDArray[np.bool_],
+    free: NDArray[np.bool_],
+    pos: NDArray[np.int64],
+    shape: tuple[int, ...],
+) -> NDArray[np.int64]:
+    """Spread the path's control points over its cells in proportion to the distance covered.
+
+    Dijkstra fixes the cell sequence but not its timing (stays cost nothing), and a path that
+    idles early must rush later, which the rate bound forbids. The retimed path is kept only
+    if every node is still allowed and every corner block still free; otherwise the original.
+    """
+    M = cell_of.size
+    change = np.flatnonzero(np.diff(cell_of)) + 1
+    starts = np.concatenate([[0], change])
+    cells = cell_of[starts]
+    m = cells.size
+    if m < 3:
+        return cell_of
+    d = np.abs(np.diff(centers[cells], axis=0)).max(axis=1)  # Chebyshev: per-axis rate bound
+    weight = np.zeros(m)
+    weight[:-1] += 0.5 * d
+    weight[1:] += 0.5 * d
+    least = np.full(m, HOLD)
+    least[0] = least[-1] = 1
+    extra = M - int(least.sum())
+    if extra < 0 or weight.sum() <= 0:
+        return cell_of
+    share = extra * weight / weight.sum()
+    lengths = least + np.floor(share).astype(np.int64)
+    rem = M - int(lengths.sum())
+    lengths[np.argsort(-(share - np.floor(share)))[:rem]] += 1
+    new = np.repeat(cells, lengths)
+    if not allowed[np.arange(M), new].all():
+        return cell_of
+    for k in np.flatnonzero(np.diff(new)) + 1:
+        a, b = pos[new[k - 1]], pos[new[k]]
+        off = b - a
+        if np.count_nonzero(off) > 1:
+            for sub in np.stack(np.meshgrid(*[[0, 1]] * len(shape), indexing="ij"), -1).reshape(
+                -1, len(shape)
+            ):
+                corner = a + sub * off
+                c = int(np.ravel_multi_index(tuple(corner), shape))
+                if not free[k - 1, c]:
+                    return cell_of
+    return new
+
+
+def _sides(prob: _Problem, cp_lo: FloatArray, cp_hi: FloatArray) -> tuple[FloatArray, FloatArray]:
+    """Per control point: lower bound for gamma_lower and upper bound for gamma_upper."""
+    spec, n, M = prob.spec, prob.spec.n, prob.M
+    lbL = np.tile(spec.X.lower, (M, 1))
+    ubU = np.tile(spec.X.upper, (M, 1))
+    for u in spec.unsafe:
+        for s in range(prob.K):
+            lo, hi = u.swept(float(prob.taus[s]), float(prob.taus[s + 1]))
+            lo, hi = lo - prob.clearance, hi + prob.clearance
+            blk = slice(s, s + DEGREE + 1)
+            box_lo, box_hi = cp_lo[blk].min(axis=0), cp_hi[blk].max(axis=0)
+            gaps = np.concatenate([lo - box_hi, box_lo - hi])  # below (dims), above (dims)
+            j = int(np.argmax(gaps))
+            if j < n:
+                ubU[blk, j] = np.minimum(ubU[blk, j], lo[j])
+            else:
+                lbL[blk, j - n] = np.maximum(lbL[blk, j - n], hi[j - n])
+    for k, ms in enumerate(_tied_windows(prob)):
+        for m in ms:
+            w = spec.windows[m]
+            if w.t_start != w.t_end:
+                lbL[k] = np.maximum(lbL[k], w.box.lower)
+                ubU[k] = np.minimum(ubU[k], w.box.upper)
+    return lbL, ubU
+
+
+@dataclass
+class _LPOptions:
+    rates: bool = True
+    width: bool = True
+    x0: bool = True
+
+
+def _lp_structure(prob: _Problem) -> tuple[sp.csr_matrix, list[tuple[str, int]]]:
+    """Constraint matrix of one dimension's LP (identical for every dimension).
+
+    Variable layout: [L (M), U (M), sL (M-2), sU (M-2), m]. Returns the matrix and the row
+    groups (name, count) in order, so right-hand sides can be filled per dimension.
+    """
+    M = prob.M
+    nq = M - 2
+    D1 = _derivative_matrix(prob.knots, DEGREE, M)
+    D2 = _derivative_matrix(prob.knots[1:-1], DEGREE - 1, M - 1) @ D1
+    I_M = sp.identity(M, format="csr")
+    Q = sp.diags([1.0, -2.0, 1.0], [0, 1, 2], shape=(nq, M), format="csr")
+    Iq = sp.identity(nq, format="csr")
+
+    def blk(aL: Any, aU: Any, asL: Any = None, asU: Any = None, am: Any = None) -> Any:
+        r = aL.shape[0]
+        z = sp.csr_matrix((r, nq))
+        return sp.hstack(
+            [aL, aU, z if asL is None else asL, z if asU is None else asU,
+             sp.csr_matrix((r, 1)) if am is None else am],
+            format="csr",
+        )
+
+    zM = sp.csr_matrix((M, M))
+    zq = sp.csr_matrix((nq, M))
+    rows: list[Any] = []
+    groups: list[tuple[str, int]] = []
+    rows.append(blk(I_M, -I_M))  # L - U <= -w_min
+    groups.append(("width", M))
+    rows.append(blk(I_M, -I_M, am=sp.csr_matrix(np.ones((M, 1)))))  # m <= U - L
+    groups.append(("zero", M))
+    rows += [blk(Q, zq, asL=-Iq), blk(-Q, zq, asL=-Iq), blk(zq, Q, asU=-Iq), blk(zq, -Q, asU=-Iq)]
+    groups.append(("zero", 4 * nq))
+    if prob.max_rate is not None:
+        z1 = sp.csr_matrix(D1.shape)
+        rows += [blk(D1, z1), blk(-D1, z1), blk(z1, D1), blk(z1, -D1)]
+        groups.append(("rate", 4 * D1.shape[0]))
+    if prob.max_accel is not None:
+        z2 = sp.csr_matrix(D2.shape)
+        rows += [blk(D2, z2), blk(-D2, z2), blk(z2, D2), blk(z2, -D2)]
+        groups.append(("accel", 4 * D2.shape[0]))
+    for m, w in enumerate(prob.spec.windows):
+        if w.t_start == w.t_end:
+            r = BSpline.design_matrix(np.array([w.t_start]), prob.knots, DEGREE).tocsr()
+            z = sp.csr_matrix((1, M))
+            rows += [blk(-r, z), blk(z, r)]
+            groups += [(f"win_lo{m}", 1), (f"win_hi{m}", 1)]
+    if prob.x0 is not None:
+        e0 = sp.csr_matrix(([1.0], ([0], [0])), shape=(1, M))
+        rho = prob.rho0
+        rows += [blk(-(1 - rho) * e0, -(1 + rho) * e0), blk((1 + rho) * e0, (1 - rho) * e0)]
+        groups += [("x0_lo", 1), ("x0_hi", 1)]
+    del zM
+    return sp.vstack(rows, format="csr"), groups
+
+
+def _solve_lp(
+    prob: _Problem, lbL: FloatArray, ubU: FloatArray, opts: _LPOptions
+) -> FloatArray | None:
+    spec, n, M = prob.spec, prob.spec.n, prob.M
+    guard = 1e-7  # keep the LP's tolerance on the safe side of every certified constraint
+    nq = M - 2
+    beta, lam = 0.5, 0.25
+    A1, groups = _lp_structure(prob)
+    nv = A1.shape[1]
+    keep = np.ones(A1.shape[0], dtype=bool)
+    b_all, bounds, cost = [], [], []
+    for i in range(n):
+        E = spec.X.upper[i] - spec.X.lower[i]
+        rhs: list[FloatArray] = []
+        row0 = 0
+        for name, cnt in groups:
+            sl = slice(row0, row0 + cnt)
+            if name == "width":
+                wmin = np.full(M, prob.min_width if opts.width else 1e-6)
+                if prob.x0 is not None:
+                    S0 = spec.initial_set
+                    room = float(min(prob.x0[i] - S0.lower[i], S0.upper[i] - prob.x0[i]))
+                    wmin[0] = min(wmin[0], 2.0 * room)
+                rhs.append(-(wmin + guard))
+            elif name == "zero":
+                rhs.append(np.zeros(cnt))
+            elif name == "rate":
+                rhs.append(np.full(cnt, (prob.max_rate or 0.0) - guard))
+                keep[sl] = opts.rates
+            elif name == "accel":
+                rhs.append(np.full(cnt, (prob.max_accel or 0.0) - guard))
+                keep[sl] = opts.rates
+            elif name.startswith("win_lo"):
+                rhs.append(np.array([-(spec.windows[int(name[6:])].box.lower[i] + guard)]))
+            elif name.startswith("win_hi"):
+                rhs.append(np.array([spec.windows[int(name[6:])].box.upper[i] - guard]))
+            elif name in ("x0_lo", "x0_hi"):
+                assert prob.x0 is not None
+                rhs.append(np.array([(-2.0 if name == "x0_lo" else 2.0) * prob.x0[i]]))
+                keep[sl] = opts.x0
+            row0 += cnt
+        b_all.append(np.concatenate(rhs))
+        lo_L = lbL[:, i] + guard
+        hi_U = ubU[:, i] - guard
+        bounds += list(zip(lo_L, np.full(M, spec.X.upper[i])))  # noqa: B905
+        bounds += list(zip(np.full(M, spec.X.lower[i]), hi_U))  # noqa: B905
+        bounds += [(0.0, None)] * (2 * nq) + [(None, None)]
+        c = np.zeros(nv)
+        c[:M] = 1.0 / M / E
+        c[M : 2 * M] = -1.0 / M / E
+        c[2 * M : 2 * M + 2 * nq] = lam / E
+        c[-1] = -beta / E
+        cost.append(c)
+    A = sp.block_diag([A1[keep]] * n, format="csr")
+    b = np.concatenate([bi[keep] for bi in b_all])
+    res = linprog(np.concatenate(cost), A_ub=A, b_ub=b, bounds=bounds, method="highs")
+    if res.status != 0:
+        return None
+    z = res.x.reshape(n, nv)
+    return np.concatenate([z[:, :M].T, z[:, M : 2 * M].T], axis=1)
+
+
+def synthesize_tube(
+    spec: Spec,
+    x0: ArrayLike | None = None,
+    *,
+    min_width: float | None = None,
+    max_rate: float | None = None,
+    max_accel: float | None = None,
+    clearance: float = 0.0,
+    a1: float = 2.0,
+    a2: float = 2.0,
+    initial_barrier: float = 0.25,
+    spans_per_second: float | None = None,
+    n_spans: int | None = None,
+) -> Tube:
+    """Synthesize a certified STT for ``spec`` (see the module docstring for the method).
+
+    Parameters
+    ----------
+    x0:
+        Initial state, strictly inside the initial set; the tube then satisfies
+        b(0, x0) >= ``initial_barrier`` * max b (REFERENCE.md 1b: the guarantee needs
+        x(0) in C(0)).
+    min_width:
+        Declared minimum of gamma_upper - gamma_lower for all t (default: a fifth of the
+        smallest side of any reach window). With x0 near the edge of S the tube may start
+        narrower (twice x0's distance to that edge); the certificate reports the true minimum.
+    max_rate, max_accel:
+        Bounds on |gamma_dot| (relative degree 1) and |gamma_ddot| (relative degree 2).
+    clearance:
+        Extra distance kept from every unsafe box.
+    a1, a2:
+        Barrier parameters, used for the x0 condition.
+    spans_per_second, n_spans:
+        Knot density (default: 6 spans per second, at least 12).
+    """
+    if not isinstance(spec, Spec):
+        raise TypeError(f"spec must be a Spec, got {type(spec).__name__}")
+    n = spec.n
+    validate_parameters(a1, a2, n)
+    for name, val in (("max_rate", max_rate), ("max_accel", max_accel)):
+        if val is not None and not (math.isfinite(val) and val > 0):
+            raise ValueError(f"{name} must be a finite positive number or None, got {val!r}")
+    if not (math.isfinite(clearance) and clearance >= 0):
+        raise ValueError(f"clearance must be a finite non-negative number, got {clearance!r}")
+    if min_width is None:
+        min_width = 0.2 * min(float(w.box.size.min()) for w in spec.windows)
+    if not (math.isfinite(min_width) and min_width > 0):
+        raise ValueError(f"min_width must be a finite positive number, got {min_width!r}")
+    if not 0.0 < initial_barrier < 1.0:
+        raise ValueError(f"initial_barrier must be in (0, 1), got {initial_barrier!r}")
+    x0_arr: FloatArray | None = None
+    if x0 is not None:
+        x0_arr = np.asarray(x0, dtype=np.float64).reshape(-1)
+        if x0_arr.size != n or not np.all(np.isfinite(x0_arr)):
+            raise ValueError(f"x0 must be a finite vector of length {n}, got {x0!r}")
+        S0 = spec.initial_set
+        if not (np.all(x0_arr > S0.lower) and np.all(x0_arr < S0.upper)):
+            raise InfeasibleSpecError(
+                f"x0 = {x0_arr.tolist()} is not strictly inside the initial set {S0!r}"
+            )
+    for m, w in enumerate(spec.windows):
+        if float(w.box.size.min()) < min_width:
+            raise InfeasibleSpecError(
+                f"window {m} {w.box!r} is narrower than min_width = {min_width}"
+            )
+    bmax = 1.0 - math.log(n) / a1
+    rho0 = inner_box_radius(a1, a2, n, level=initial_barrier * bmax)
+    if n_spans is None:
+        sps = 6.0 if spans_per_second is None else float(spans_per_second)
+        n_spans = max(12, math.ceil(sps * spec.t_c))
+    extent = float(spec.X.size.max())
+    reasons: list[str] = []
+    for attempt in range(3):
+        K = int(n_spans) * (2**attempt)
+        knots = _knots(spec.t_c, K)
+        h = spec.t_c / K
+        cell = extent / 4.0
+        prob = _Problem(
+            spec, K, knots, _span_times(knots, K), K + DEGREE, min_width, max_rate,
+            max_accel, clearance, x0_arr, rho0, max(cell, 1e-6)
+        )
+        found = _search(prob)
+        if isinstance(found, str):
+            reasons.append(found)
+            continue
+        lbL, ubU = _sides(prob, *found)
+        coef = _solve_lp(prob, lbL, ubU, _LPOptions())
+        if coef is None:
+            reasons.append(_diagnose_lp(prob, lbL, ubU))
+            continue
+        tube = Tube(spec, knots, coef, max_rate, max_accel, min_width)
+        tube.info = {"n_spans": K, "attempt": attempt, "cells_path": found[0].shape[0]}
+        cert = tube.certificate
+        if not cert.certified and not _x0_only_narrow(cert, x0_arr):
+            raise AssertionError(f"internal error: synthesized tube is not certified: {cert}")
+        return tube
+    raise InfeasibleSpecError(_explain(spec, reasons, max_rate, max_accel, min_width))
+
+
+def _x0_only_narrow(cert: TubeCertificate, x0: FloatArray | None) -> bool:
+    others = [cert.inside_X, *cert.unsafe, *cert.windows]
+    others += [v for v in (cert.rate, cert.accel) if v is not None]
+    return x0 is not None and all(v >= 0 for v in others)
+
+
+def _diagnose_lp(prob: _Problem, lbL: FloatArray, ubU: FloatArray) -> str:
+    if _solve_lp(prob, lbL, ubU, _LPOptions(rates=False)) is not None:
+        parts = []
+        if prob.max_rate is not None:
+            parts.append(f"|gamma_dot| <= {prob.max_rate}")
+        if prob.max_accel is not None:
+            parts.append(f"|gamma_ddot| <= {prob.max_accel}")
+        return "the rate bound " + " and ".join(parts) + " cannot be met along the corridor"
+    if _solve_lp(prob, lbL, ubU, _LPOptions(rates=False, width=False)) is not None:
+        return f"the corridor is narrower than min_width = {prob.min_width}"
+    if _solve_lp(prob, lbL, ubU, _LPOptions(rates=False, width=False, x0=False)) is not None:
+        return "x0 is too close to the edge of the initial set for b(0, x0) > 0"
+    return "the corridor constraints are contradictory"
+
+
+def _explain(
+    spec: Spec,
+    reasons: list[str],
+    max_rate: float | None,
+    max_accel: float | None,
+    min_width: float,
+) -> str:
+    last = reasons[-1] if reasons else "unknown"
+    if last.startswith("corridor search reached control point"):
+        windows = ", ".join(
+            f"window {m} {w.box!r} on [{w.t_start}, {w.t_end}]"
+            for m, w in enumerate(spec.windows)
+        )
+        rates = []
+        if max_rate is not None:
+            rates.append(f"|gamma_dot| <= {max_rate}")
+        if max_accel is not None:
+            rates.append(f"|gamma_ddot| <= {max_accel}")
+        rate_txt = (" under the rate bound " + " and ".join(rates)) if rates else ""
+        return (
+            "no certified tube: no collision-free corridor of cells connects the reach windows "
+            f"in time{rate_txt} ({last}); windows: {windows}; "
+            f"unsafe sets: {len(spec.unsafe)}; min_width = {min_width}"
+        )
+    return f"no certified tube: {last}"
