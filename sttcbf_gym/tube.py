@@ -201,6 +201,15 @@ class Tube:
             out.append(np.where(inside[..., None], dd, 0.0))
         return tuple(out)
 
+    def values(self, t: FloatArray) -> FloatArray:
+        """gamma at a 1-D array of instants, shape (len(t), 2n) (lean path of :meth:`evaluate`)."""
+        tc = np.clip(t, 0.0, self.t_c)
+        s = np.searchsorted(self._starts, tc, side="right") - 1
+        np.clip(s, 0, self.n_spans - 1, out=s)
+        u = (tc - self._starts[s])[:, None]
+        a = self._taylor[s]
+        return a[:, 0] + u * (a[:, 1] + u * (a[:, 2] + u * a[:, 3]))
+
     def evaluate_scalar(self, t: float) -> tuple[FloatArray, FloatArray, FloatArray]:
         """Fast path of :meth:`evaluate` for one instant (used every control step)."""
         if t <= 0.0:
@@ -690,7 +699,20 @@ def _solve_lp(
                 if prob.x0 is not None:
                     S0 = spec.initial_set
                     room = float(min(prob.x0[i] - S0.lower[i], S0.upper[i] - prob.x0[i]))
-                    wmin[0] = min(wmin[0], 2.0 * room)
+                    w0 = min(wmin[0], 2.0 * room)
+                    wmin[0] = w0
+                    # The width can grow only as fast as the rate/acceleration bounds allow:
+                    # relax min_width while it grows from 2*room (generously: twice the time
+                    # each bound needs at half its rate, or with bang-bang acceleration).
+                    dw = float(wmin[1:].max(initial=w0)) - w0
+                    if dw > 0.0 and (prob.max_rate is not None or prob.max_accel is not None):
+                        t_grow = 0.0
+                        if prob.max_rate is not None:
+                            t_grow += dw / prob.max_rate
+                        if prob.max_accel is not None:
+                            t_grow += 2.0 * math.sqrt(dw / prob.max_accel)
+                        early = _greville(prob.knots, M) <= 2.0 * t_grow
+                        wmin[early] = np.minimum(wmin[early], w0)
                 rhs.append(-(wmin + guard))
             elif name == "zero":
                 rhs.append(np.zeros(cnt))

@@ -1,0 +1,503 @@
+"""Multi-UAV payload model: parameters, URDF generation and the inner control stack.
+
+The vehicle (REFERENCE.md 3; Rao and Sundaram 2022) is one kinematic tree:
+
+* base link ``payload``: a rigid box with ``n_uavs`` vertical rigid rods standing on its top
+  face (rods are extra visual/collision elements of the same link, so the payload frame is
+  one rigid body); its inertial frame (the base position pybullet reports) is the centre of
+  mass of box + rods, which is what this module calls *the payload position*;
+* per UAV ``i``: a passive 2-DOF gimbal at the top of rod ``i``: revolute joint ``roll_i``
+  (payload x axis) -> tiny link ``gimbal_i`` -> revolute joint ``pitch_i`` (y axis) ->
+  link ``uav_i``, a quadrotor whose centre of mass sits on the pivot. The UAV rolls and
+  pitches freely; its yaw is locked to the payload.
+
+The control stack (:class:`PayloadController`) runs at the physics rate:
+
+1. desired payload acceleration ``a_des`` (the commanded v plus an in-period correction),
+2. feedback linearization of the whole vehicle: F = M (a_des + g e3 + alpha x r_c +
+   w x (w x r_c)) with the composite centre of mass at r_c from the payload position,
+   and a PD moment that keeps the payload level at its initial yaw,
+3. wrench allocation: per-UAV force vectors f = A^+ [F; tau] with the constant 6 x 3N wrench
+   map A of the pivots in the payload frame (minimum-norm, no internal forces),
+4. thrust vectoring: each UAV's attitude PD rotates its body z onto f_i / |f_i|; its collective
+   thrust is f_i . z_body; a mixer turns (collective, roll and pitch torque, zero yaw torque)
+   into four rotor thrusts, saturated to [0, t_max].
+
+Rotor model (per rotor j of a UAV): thrust t_j = kf w_j^2 along the UAV body z at the rotor
+position, drag torque s_j km w_j^2 = s_j (km / kf) t_j about body z (s_j = +-1 alternating).
+Rotor speed dynamics are not modelled (thrust changes instantly); there is no air drag.
+"""
+
+from __future__ import annotations
+
+import math
+import os
+import tempfile
+from dataclasses import dataclass, field
+
+import numpy as np
+from numpy.typing import NDArray
+
+__all__ = [
+    "GRAVITY",
+    "ControllerGains",
+    "PayloadController",
+    "UAVPayloadParams",
+    "quat_to_rot",
+    "urdf_text",
+    "write_urdf",
+]
+
+FloatArray = NDArray[np.float64]
+GRAVITY = 9.81
+
+
+@dataclass(frozen=True)
+class UAVPayloadParams:
+    """Physical parameters of the payload, rods, gimbals and quadrotors (SI units).
+
+    Defaults (``n_uavs = 4``): payload 1.0 kg box 0.57 x 0.57 x 0.06 m, four 0.3 m rods of
+    0.03 kg, gimbal links 5 g, quadrotors 0.45 kg with 0.12 m arms (a Crazyflie cf2x scaled by
+    mass and arm length: J = diag(2.1, 2.1, 3.7) 1e-3 kg m^2), rotors kf = 1.25e-6 N s^2,
+    km = 2.0e-8 N m s^2, w_max = 2000 rad/s, i.e. t_max = 5 N per rotor and 20 N per UAV.
+    Total mass M = 2.94 kg, weight share 7.2 N per UAV: thrust-to-weight 2.77 including the
+    payload share.
+    """
+
+    n_uavs: int = 4
+    payload_mass: float = 1.0
+    payload_height: float = 0.06
+    pivot_radius: float | None = None  # default: 0.33 m, wider for many UAVs
+    rod_length: float = 0.3
+    rod_mass: float = 0.03
+    rod_radius: float = 0.012
+    gimbal_mass: float = 0.005
+    uav_mass: float = 0.45
+    uav_arm: float = 0.12
+    uav_inertia: tuple[float, float, float] = (2.1e-3, 2.1e-3, 3.7e-3)
+    uav_body_height: float = 0.04
+    prop_radius: float = 0.06
+    kf: float = 1.25e-6
+    km: float = 2.0e-8
+    max_rotor_speed: float = 2000.0
+    gimbal_damping: float = 2.0e-3
+    gimbal_limit: float = 1.75
+
+    def __post_init__(self) -> None:
+        if not (isinstance(self.n_uavs, int) and self.n_uavs >= 3):
+            raise ValueError(f"n_uavs must be an integer >= 3, got {self.n_uavs!r}")
+        for name in (
+            "payload_mass",
+            "payload_height",
+            "rod_length",
+            "rod_mass",
+            "rod_radius",
+            "gimbal_mass",
+            "uav_mass",
+            "uav_arm",
+            "uav_body_height",
+            "prop_radius",
+            "kf",
+            "km",
+            "max_rotor_speed",
+            "gimbal_limit",
+        ):
+            v = getattr(self, name)
+            if not (isinstance(v, int | float) and math.isfinite(v) and v > 0):
+                raise ValueError(f"{name} must be a finite positive number, got {v!r}")
+        if not (math.isfinite(self.gimbal_damping) and self.gimbal_damping >= 0):
+            raise ValueError(f"gimbal_damping must be finite and >= 0, got {self.gimbal_damping}")
+        if len(self.uav_inertia) != 3 or not all(
+            math.isfinite(j) and j > 0 for j in self.uav_inertia
+        ):
+            raise ValueError(f"uav_inertia must be 3 positive numbers, got {self.uav_inertia!r}")
+        if self.pivot_radius is not None and not (
+            math.isfinite(self.pivot_radius) and self.pivot_radius > 0
+        ):
+            raise ValueError(f"pivot_radius must be positive, got {self.pivot_radius!r}")
+        if self.thrust_to_weight < 1.5:
+            raise ValueError(
+                f"thrust-to-weight {self.thrust_to_weight:.2f} < 1.5: the UAVs cannot carry the "
+                "payload with any control authority left"
+            )
+
+    # -- derived geometry ---------------------------------------------------------------------
+    @property
+    def rho(self) -> float:
+        """Pivot radius: UAV rotor disks (radius arm + prop) must not overlap."""
+        if self.pivot_radius is not None:
+            return float(self.pivot_radius)
+        disk = self.uav_arm + self.prop_radius
+        return max(0.33, 1.05 * disk / math.sin(math.pi / self.n_uavs))
+
+    @property
+    def pivot_angles(self) -> FloatArray:
+        n = self.n_uavs
+        return np.pi / n * (2 * np.arange(n) + 1) if n % 2 == 0 else (
+            np.pi / 2 + 2 * np.pi * np.arange(n) / n
+        )
+
+    @property
+    def payload_half_side(self) -> float:
+        """Half side of the square payload box (the pivots lie 5 cm inside its top face)."""
+        th = self.pivot_angles
+        return float(self.rho * np.max(np.maximum(np.abs(np.cos(th)), np.abs(np.sin(th))))) + 0.05
+
+    @property
+    def payload_com_offset(self) -> float:
+        """Height of the payload-frame centre of mass (box + rods) above the box centre."""
+        h = self.payload_height
+        m_r = self.n_uavs * self.rod_mass
+        return m_r * (0.5 * h + 0.5 * self.rod_length) / (self.payload_mass + m_r)
+
+    def pivots(self) -> FloatArray:
+        """Pivot (UAV centre of mass) positions in the payload frame, relative to the payload
+        position (centre of mass of box + rods), shape (N, 3)."""
+        th = self.pivot_angles
+        z = 0.5 * self.payload_height + self.rod_length - self.payload_com_offset
+        return np.stack(
+            [self.rho * np.cos(th), self.rho * np.sin(th), np.full(self.n_uavs, z)], axis=1
+        )
+
+    @property
+    def rotor_thrust_max(self) -> float:
+        return self.kf * self.max_rotor_speed**2
+
+    @property
+    def uav_thrust_max(self) -> float:
+        return 4.0 * self.rotor_thrust_max
+
+    @property
+    def frame_mass(self) -> float:
+        """Payload box + rods."""
+        return self.payload_mass + self.n_uavs * self.rod_mass
+
+    @property
+    def total_mass(self) -> float:
+        return self.frame_mass + self.n_uavs * (self.gimbal_mass + self.uav_mass)
+
+    @property
+    def thrust_to_weight(self) -> float:
+        """Per UAV: maximum thrust over its share of the total weight."""
+        return self.uav_thrust_max * self.n_uavs / (self.total_mass * GRAVITY)
+
+    def composite(self) -> tuple[FloatArray, FloatArray]:
+        """(c, J): composite centre of mass (payload frame, relative to the payload position)
+        and the composite inertia about it of the vehicle with all UAVs level and rigid."""
+        p = self.params_box_inertia()
+        piv = self.pivots()
+        m_pt = self.gimbal_mass + self.uav_mass
+        M = self.total_mass
+        c = m_pt * piv.sum(axis=0) / M
+        J = p - self.frame_mass * _skew2(c)
+        for q in piv:
+            J = J + m_pt * -_skew2(q - c)
+            J = J + np.diag(self.uav_inertia)
+        return c, J
+
+    def params_box_inertia(self) -> FloatArray:
+        """Inertia of box + rods about the payload position (payload frame)."""
+        a = 2.0 * self.payload_half_side
+        h = self.payload_height
+        m = self.payload_mass
+        zc = self.payload_com_offset
+        J = np.diag(
+            [m * (a * a + h * h) / 12.0, m * (a * a + h * h) / 12.0, m * (2 * a * a) / 12.0]
+        )
+        J = J + m * -_skew2(np.array([0.0, 0.0, -zc]))
+        L, rr = self.rod_length, self.rod_radius
+        jr = np.diag(
+            [
+                self.rod_mass * (3 * rr * rr + L * L) / 12.0,
+                self.rod_mass * (3 * rr * rr + L * L) / 12.0,
+                0.5 * self.rod_mass * rr * rr,
+            ]
+        )
+        th = self.pivot_angles
+        for k in range(self.n_uavs):
+            q = np.array(
+                [self.rho * math.cos(th[k]), self.rho * math.sin(th[k]), 0.5 * h + 0.5 * L - zc]
+            )
+            J = J + jr + self.rod_mass * -_skew2(q)
+        return J
+
+    def extents(self) -> tuple[FloatArray, FloatArray]:
+        """(below, above): how far the level vehicle reaches from the payload position, per
+        axis, towards -x/-y/-z and +x/+y/+z (rotor disks included)."""
+        piv = self.pivots()
+        disk = self.uav_arm + self.prop_radius
+        half = self.payload_half_side
+        xy = max(half, float(np.max(np.abs(piv[:, :2]))) + disk)
+        top = float(piv[0, 2]) + 0.5 * self.uav_body_height
+        bottom = 0.5 * self.payload_height + self.payload_com_offset
+        return np.array([xy, xy, bottom]), np.array([xy, xy, top])
+
+
+def _skew(v: FloatArray) -> FloatArray:
+    return np.array([[0.0, -v[2], v[1]], [v[2], 0.0, -v[0]], [-v[1], v[0], 0.0]])
+
+
+def _skew2(v: FloatArray) -> FloatArray:
+    """[v]x [v]x (so that m * -[v]x^2 is the parallel-axis term)."""
+    s = _skew(v)
+    return s @ s
+
+
+# --------------------------------------------------------------------------------------------
+# URDF
+# --------------------------------------------------------------------------------------------
+def _inertia_xml(ixx: float, iyy: float, izz: float, ixy: float = 0, ixz: float = 0,
+                 iyz: float = 0) -> str:
+    return (
+        f'<inertia ixx="{ixx:.9g}" ixy="{ixy:.9g}" ixz="{ixz:.9g}" iyy="{iyy:.9g}" '
+        f'iyz="{iyz:.9g}" izz="{izz:.9g}"/>'
+    )
+
+
+def urdf_text(params: UAVPayloadParams) -> str:
+    """The URDF of the whole vehicle as one kinematic tree (see the module docstring)."""
+    P = params
+    a = 2.0 * P.payload_half_side
+    h = P.payload_height
+    zc = P.payload_com_offset
+    Jp = P.params_box_inertia()
+    th = P.pivot_angles
+    parts = ['<?xml version="1.0"?>', '<robot name="multi_uav_payload">']
+    parts += [
+        '<material name="payload"><color rgba="0.85 0.55 0.2 1"/></material>',
+        '<material name="rod"><color rgba="0.3 0.3 0.3 1"/></material>',
+        '<material name="uav"><color rgba="0.15 0.35 0.8 1"/></material>',
+        '<material name="prop"><color rgba="0.7 0.7 0.7 0.8"/></material>',
+    ]
+    links = ['<link name="payload">']
+    links.append(
+        f'<inertial><origin xyz="0 0 {zc:.9g}"/><mass value="{P.frame_mass:.9g}"/>'
+        + _inertia_xml(Jp[0, 0], Jp[1, 1], Jp[2, 2], Jp[0, 1], Jp[0, 2], Jp[1, 2])
+        + "</inertial>"
+    )
+    box = f'<geometry><box size="{a:.9g} {a:.9g} {h:.9g}"/></geometry>'
+    links.append(f'<visual>{box}<material name="payload"/></visual>')
+    links.append(f"<collision>{box}</collision>")
+    for k in range(P.n_uavs):
+        x, y = P.rho * math.cos(th[k]), P.rho * math.sin(th[k])
+        z = 0.5 * h + 0.5 * P.rod_length
+        cyl = (
+            f'<origin xyz="{x:.9g} {y:.9g} {z:.9g}"/><geometry><cylinder '
+            f'radius="{P.rod_radius:.9g}" length="{P.rod_length:.9g}"/></geometry>'
+        )
+        links.append(f'<visual>{cyl}<material name="rod"/></visual>')
+        links.append(f"<collision>{cyl}</collision>")
+    links.append("</link>")
+    parts += links
+    Jg = 1e-6
+    Ju = P.uav_inertia
+    d = P.uav_arm / math.sqrt(2.0)
+    for k in range(P.n_uavs):
+        x, y = P.rho * math.cos(th[k]), P.rho * math.sin(th[k])
+        z = 0.5 * h + P.rod_length
+        lim = (
+            f'<limit lower="{-P.gimbal_limit:.9g}" upper="{P.gimbal_limit:.9g}" '
+            'effort="0" velocity="100"/>'
+        )
+        parts.append(
+            f'<joint name="roll_{k}" type="revolute"><parent link="payload"/>'
+            f'<child link="gimbal_{k}"/><origin xyz="{x:.9g} {y:.9g} {z:.9g}"/>'
+            f'<axis xyz="1 0 0"/>{lim}<dynamics damping="{P.gimbal_damping:.9g}"/></joint>'
+        )
+        parts.append(
+            f'<link name="gimbal_{k}"><inertial><origin xyz="0 0 0"/>'
+            f'<mass value="{P.gimbal_mass:.9g}"/>{_inertia_xml(Jg, Jg, Jg)}</inertial></link>'
+        )
+        parts.append(
+            f'<joint name="pitch_{k}" type="revolute"><parent link="gimbal_{k}"/>'
+            f'<child link="uav_{k}"/><origin xyz="0 0 0"/><axis xyz="0 1 0"/>{lim}'
+            f'<dynamics damping="{P.gimbal_damping:.9g}"/></joint>'
+        )
+        bh = P.uav_body_height
+        vis = [
+            f'<visual><geometry><box size="0.08 0.08 {bh:.9g}"/></geometry>'
+            '<material name="uav"/></visual>'
+        ]
+        for sx, sy in ((1, 1), (-1, 1), (-1, -1), (1, -1)):
+            yaw = math.atan2(sy, sx)
+            vis.append(
+                f'<visual><origin xyz="{0.5 * sx * d:.9g} {0.5 * sy * d:.9g} 0" '
+                f'rpy="0 0 {yaw:.9g}"/><geometry><box size="{P.uav_arm:.9g} 0.015 0.01"/>'
+                '</geometry><material name="uav"/></visual>'
+            )
+            vis.append(
+                f'<visual><origin xyz="{sx * d:.9g} {sy * d:.9g} {0.5 * bh:.9g}"/><geometry>'
+                f'<cylinder radius="{P.prop_radius:.9g}" length="0.005"/></geometry>'
+                '<material name="prop"/></visual>'
+            )
+        col = (
+            f'<collision><geometry><cylinder radius="{P.uav_arm + P.prop_radius:.9g}" '
+            f'length="{bh:.9g}"/></geometry></collision>'
+        )
+        parts.append(
+            f'<link name="uav_{k}"><inertial><origin xyz="0 0 0"/>'
+            f'<mass value="{P.uav_mass:.9g}"/>{_inertia_xml(*Ju)}</inertial>'
+            + "".join(vis)
+            + col
+            + "</link>"
+        )
+    parts.append("</robot>")
+    return "\n".join(parts) + "\n"
+
+
+_URDF_CACHE: dict[str, str] = {}
+
+
+def write_urdf(params: UAVPayloadParams, directory: str | None = None) -> str:
+    """Write the URDF once per parameter set (content-addressed file name) and return its path.
+
+    The default directory is the system temp directory (the package may be read-only).
+    """
+    text = urdf_text(params)
+    key = f"{hash(text) & 0xFFFFFFFFFFFF:012x}"
+    cached = _URDF_CACHE.get(key)
+    if cached is not None and os.path.exists(cached):
+        return cached
+    d = directory or os.path.join(tempfile.gettempdir(), "sttcbf_gym_urdf")
+    os.makedirs(d, exist_ok=True)
+    path = os.path.join(d, f"multi_uav_payload_{params.n_uavs}_{key}.urdf")
+    if not os.path.exists(path):
+        tmp = f"{path}.{os.getpid()}.tmp"
+        with open(tmp, "w", encoding="utf-8") as fh:
+            fh.write(text)
+        os.replace(tmp, path)
+    _URDF_CACHE[key] = path
+    return path
+
+
+# --------------------------------------------------------------------------------------------
+# control stack
+# --------------------------------------------------------------------------------------------
+def quat_to_rot(q: FloatArray) -> FloatArray:
+    """Rotation matrices of quaternions (x, y, z, w), shape (..., 4) -> (..., 3, 3)."""
+    q = np.asarray(q, dtype=np.float64)
+    x, y, z, w = q[..., 0], q[..., 1], q[..., 2], q[..., 3]
+    xx, yy, zz = x * x, y * y, z * z
+    xy, xz, yz = x * y, x * z, y * z
+    wx, wy, wz = w * x, w * y, w * z
+    R = np.empty((*q.shape[:-1], 3, 3))
+    R[..., 0, 0] = 1 - 2 * (yy + zz)
+    R[..., 0, 1] = 2 * (xy - wz)
+    R[..., 0, 2] = 2 * (xz + wy)
+    R[..., 1, 0] = 2 * (xy + wz)
+    R[..., 1, 1] = 1 - 2 * (xx + zz)
+    R[..., 1, 2] = 2 * (yz - wx)
+    R[..., 2, 0] = 2 * (xz - wy)
+    R[..., 2, 1] = 2 * (yz + wx)
+    R[..., 2, 2] = 1 - 2 * (xx + yy)
+    return R
+
+
+@dataclass(frozen=True)
+class ControllerGains:
+    """Gains of the inner loops (all run at the physics rate).
+
+    * ``k_pos``, ``k_vel``: in-period correction a_des = v + k_pos (p_ref - p) + k_vel
+      (v_ref - v) towards the nominal double-integrator reference of the current hold
+      (p_ref, v_ref restart from the measured state at every control instant);
+    * ``k_att``, ``k_rate``: payload attitude PD, alpha_des = -k_att e_R - k_rate omega
+      (1/s^2, 1/s; natural frequency 6 rad/s, damping 0.9);
+    * ``k_uav``, ``k_uav_rate``: UAV thrust-direction PD, angular acceleration
+      k_uav (z x z_des) - k_uav_rate omega_perp (natural frequency 45 rad/s, damping 0.75).
+    """
+
+    k_pos: float = 30.0
+    k_vel: float = 10.0
+    k_att: float = 36.0
+    k_rate: float = 10.8
+    k_uav: float = 2025.0
+    k_uav_rate: float = 67.5
+
+    def __post_init__(self) -> None:
+        for name in ("k_pos", "k_vel", "k_att", "k_rate", "k_uav", "k_uav_rate"):
+            v = getattr(self, name)
+            if not (math.isfinite(v) and v >= 0):
+                raise ValueError(f"{name} must be finite and >= 0, got {v!r}")
+
+
+@dataclass
+class PayloadController:
+    """Feedback linearization, wrench allocation and thrust vectoring (module docstring)."""
+
+    params: UAVPayloadParams
+    gains: ControllerGains = field(default_factory=ControllerGains)
+
+    def __post_init__(self) -> None:
+        P = self.params
+        n = P.n_uavs
+        self.n = n
+        self.M = P.total_mass
+        self.c_b, self.J_b = P.composite()
+        self.J_b_inv = np.linalg.inv(self.J_b)
+        piv = P.pivots()
+        A = np.zeros((6, 3 * n))
+        for i in range(n):
+            A[:3, 3 * i : 3 * i + 3] = np.eye(3)
+            A[3:, 3 * i : 3 * i + 3] = _skew(piv[i] - self.c_b)
+        if np.linalg.matrix_rank(A) < 6:
+            raise ValueError("wrench map is rank deficient: pivots must not be collinear")
+        self.A = A
+        self.A_pinv = np.linalg.pinv(A)
+        d = P.uav_arm / math.sqrt(2.0)
+        # rotors: (x, y, spin) in the UAV body frame; spin +1 = drag torque +z
+        self.rotors = np.array([[d, d, -1.0], [-d, d, 1.0], [-d, -d, -1.0], [d, -d, 1.0]])
+        kappa = P.km / P.kf
+        mix = np.stack(
+            [np.ones(4), self.rotors[:, 1], -self.rotors[:, 0], kappa * self.rotors[:, 2]]
+        )  # (T, tau_x, tau_y, tau_z) = mix @ t
+        self.mix = mix
+        self.mix_inv = np.linalg.inv(mix)
+        self.kappa = kappa
+        self.t_max = P.rotor_thrust_max
+        self.J_u = np.array(P.uav_inertia)
+        self.yaw0 = 0.0
+
+    def wrench(
+        self, a_des: FloatArray, R: FloatArray, omega: FloatArray
+    ) -> tuple[FloatArray, FloatArray]:
+        """Per-UAV world force vectors (N, 3) and the body-frame moment for a_des (world)."""
+        g = self.gains
+        Rt = R.T
+        w_b = Rt @ omega
+        # attitude error to level at yaw0: R_d = Rz(yaw0)
+        cy, sy = math.cos(self.yaw0), math.sin(self.yaw0)
+        Rd = np.array([[cy, -sy, 0.0], [sy, cy, 0.0], [0.0, 0.0, 1.0]])
+        E = Rd.T @ R
+        Em = 0.5 * (E - E.T)
+        e_R = np.array([Em[2, 1], Em[0, 2], Em[1, 0]])
+        alpha_b = -g.k_att * e_R - g.k_rate * w_b
+        Jw = self.J_b @ w_b
+        tau_b = self.J_b @ alpha_b + np.cross(w_b, Jw)
+        r_c = R @ self.c_b
+        alpha_w = R @ alpha_b
+        acc_com = a_des + np.cross(alpha_w, r_c) + np.cross(omega, np.cross(omega, r_c))
+        F = self.M * (acc_com + np.array([0.0, 0.0, GRAVITY]))
+        wb = np.concatenate([Rt @ F, tau_b])
+        f_b = (self.A_pinv @ wb).reshape(self.n, 3)
+        return f_b @ Rt, tau_b
+
+    def rotor_thrusts(
+        self, f_w: FloatArray, R_u: FloatArray, omega_u: FloatArray
+    ) -> FloatArray:
+        """Thrust vectoring: rotor thrusts (N, 4) for allocated forces f_w (N, 3) given the UAV
+        rotations R_u (N, 3, 3) and angular velocities omega_u (N, 3), world frame."""
+        g = self.gains
+        zb = R_u[:, :, 2]
+        fn = np.linalg.norm(f_w, axis=1, keepdims=True)
+        zd = np.where(fn > 1e-9, f_w / np.maximum(fn, 1e-9), np.array([0.0, 0.0, 1.0]))
+        T = np.maximum(np.sum(f_w * zb, axis=1), 0.0)
+        err = np.cross(zb, zd)
+        w_par = np.sum(omega_u * zb, axis=1, keepdims=True) * zb
+        w_perp = omega_u - w_par
+        acc_w = g.k_uav * err - g.k_uav_rate * w_perp
+        acc_b = np.einsum("nji,nj->ni", R_u, acc_w)
+        w_b = np.einsum("nji,nj->ni", R_u, omega_u)
+        tau_b = self.J_u * acc_b + np.cross(w_b, self.J_u * w_b)
+        cmd = np.stack([T, tau_b[:, 0], tau_b[:, 1], np.zeros(self.n)], axis=1)
+        t = cmd @ self.mix_inv.T
+        return np.clip(t, 0.0, self.t_max)

@@ -1,0 +1,1070 @@
+r"""The one-row-plus-box QP that the STT-CBF shield solves at every control step.
+
+The paper's controller (eq. (7), ``\label{eq:QP}`` of the STT-CBF paper) is
+
+.. math::
+
+    \min_u\; u^T K u \quad\text{s.t.}\quad
+    -\mathcal{L}_g b(t,x)\, u \le \mathcal{L}_f b(t,x) + \partial_t b(t,x) + \alpha(b(t,x)).
+
+The shield uses it as a *filter* around a reference input ``u_ref`` (the policy's action), adds the
+physical input bounds, and, so that it always has an answer, a quadratically penalised slack.
+With ``a = L_g b`` (the row) and ``beta = -(L_f b + b_t + alpha(b))`` the problem solved here is,
+for ``u`` in ``R^m``,
+
+.. math::
+
+    \min_{u, s}\; \tfrac12 (u - u_{ref})^T K (u - u_{ref}) + \tfrac12 \rho s^2
+    \quad\text{s.t.}\quad a^T u + s \ge \beta,\; s \ge 0,\; lo \le u \le hi,
+
+with ``K`` symmetric positive definite. ``rho = inf`` is the *hard* problem (``s = 0``); with
+``u_ref = 0`` it is exactly eq. (7) plus the box.
+
+Policy ("hard first"): hard feasibility is decided exactly,
+``max_{lo<=u<=hi} a^T u = sum_j max(a_j lo_j, a_j hi_j) >= beta`` (:func:`hard_feasible`).
+If the hard row is feasible the hard QP is solved (``status="optimal"``, ``slack=0``);
+otherwise the slack QP with finite ``rho`` is solved (``status="relaxed"``, ``slack>0``).
+``status="failed"`` is only reported by the iterative back-ends when the solver did not converge.
+
+Back-ends, all with the :class:`RowBoxSolver` interface::
+
+    solver = make_backend("fast", K, 1e6, lo=u_min, hi=u_max)       # built once per shield
+    res = solver.solve(u_ref, a, beta)                               # every control step
+    res = solver.solve(u_ref, a, beta, lo, hi)                       # or with per-call bounds
+
+* ``"fast"`` (:class:`FastRowBoxQP`, :func:`solve_row_box`): exact, for diagonal ``K`` only.
+  With ``lam`` the multiplier of the row, the KKT conditions give
+  ``u(lam) = clip(u_ref + lam a / k, lo, hi)`` and ``s = lam / rho``; the map
+  ``g(lam) = a^T u(lam) + lam / rho`` is piecewise linear and nondecreasing, so the root of
+  ``g(lam) = beta`` is found exactly from the breakpoints (where a component reaches a bound) and
+  a single linear interpolation, with no tolerance loop. Pure-Python floats for small ``m``
+  (a few microseconds), numpy for large ``m``; :func:`solve_row_box_batch` is the
+  ``(N, m)`` vectorised version.
+* ``"proxsuite"`` (:class:`ProxsuiteRowBoxQP`): persistent ``proxsuite.proxqp.dense.QP`` objects
+  (hard: ``m`` variables; slack: ``m + 1``), warm-started. Any symmetric PD ``K``.
+  Configured with ``check_duality_gap=True`` and tight tolerances
+  (:data:`PROXSUITE_EXACT_SETTINGS`): with proxsuite's defaults it reports ``SOLVED`` while
+  missing the optimum on a sizeable fraction of these problems.
+* ``"qpsolvers:<solver>"`` (:class:`QpsolversRowBoxQP`): any solver installed for
+  ``qpsolvers`` (``daqp``, ``proxqp``, ...), through ``qpsolvers.solve_problem``.
+
+``K`` and ``rho`` are fixed at construction (the shield's weight matrix does not change), which
+lets the fast back-end extract the diagonal once and the proxsuite back-end keep its Hessian
+factorisation. ``lo``/``hi`` may be fixed at construction (validated once) or passed per call.
+Construction validates everything (:func:`validate_qp_inputs`); the per-call path only checks
+sizes and, for the fast back-end, finiteness (a NaN anywhere raises ``ValueError``).
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass
+from typing import Any, Literal, Protocol, runtime_checkable
+
+import numpy as np
+from numpy.typing import ArrayLike, NDArray
+
+__all__ = [
+    "DEFAULT_RHO",
+    "PROXSUITE_EXACT_SETTINGS",
+    "FastRowBoxQP",
+    "ProxsuiteRowBoxQP",
+    "QPResult",
+    "QpsolversRowBoxQP",
+    "RowBoxSolver",
+    "Status",
+    "hard_feasible",
+    "make_backend",
+    "max_row_value",
+    "row_box_objective",
+    "row_map",
+    "solve_row_box",
+    "solve_row_box_batch",
+    "u_of_multiplier",
+    "validate_qp_inputs",
+]
+
+FloatArray = NDArray[np.float64]
+Status = Literal["optimal", "relaxed", "failed"]
+
+DEFAULT_RHO: float = 1e6
+"""Default slack penalty of the relaxed problem."""
+
+PROXSUITE_EXACT_SETTINGS: Mapping[str, Any] = {
+    "eps_abs": 1e-9,
+    "eps_rel": 0.0,
+    "check_duality_gap": True,
+    "eps_duality_gap_abs": 1e-9,
+    "eps_duality_gap_rel": 0.0,
+    "max_iter": 10_000,
+}
+"""proxsuite settings under which the dense solver returns the optimum of these QPs."""
+
+#: Largest m for which the pure-Python fast path is used (numpy above; measured crossover).
+_PY_MAX_M = 12
+
+
+@dataclass(frozen=True, slots=True)
+class QPResult:
+    """Solution of the row-plus-box QP.
+
+    Attributes:
+        u: the input, shape ``(m,)``, always inside ``[lo, hi]``.
+        slack: ``s >= 0``; ``0.0`` unless ``status == "relaxed"``.
+        status: ``"optimal"`` (hard QP solved), ``"relaxed"`` (hard row infeasible over the box,
+            slack QP solved) or ``"failed"`` (an iterative solver did not converge; ``u`` is its
+            last iterate clipped to the box, or ``u_ref`` clipped if it returned nothing).
+        active: whether the row is active (its multiplier is positive).
+        iterations: solver iterations, ``None`` for the exact fast path or when unknown.
+        backend: name of the back-end that produced the result.
+        multiplier: the row's Lagrange multiplier ``lam >= 0`` (convention
+            ``K (u - u_ref) = lam a + box terms``; ``nan`` if unavailable).
+    """
+
+    u: FloatArray
+    slack: float
+    status: Status
+    active: bool
+    iterations: int | None
+    backend: str
+    multiplier: float = math.nan
+
+
+@runtime_checkable
+class RowBoxSolver(Protocol):
+    """Common interface of the back-ends (see :func:`make_backend`)."""
+
+    name: str
+    m: int
+    rho: float
+
+    def solve(
+        self,
+        u_ref: ArrayLike,
+        a: ArrayLike,
+        beta: float,
+        lo: ArrayLike | None = None,
+        hi: ArrayLike | None = None,
+    ) -> QPResult:
+        """Solve the QP (hard first, slack QP if the hard row is infeasible)."""
+        ...
+
+
+# --------------------------------------------------------------------------------------------
+# validation and small helpers
+
+
+def _vector(x: ArrayLike, name: str, m: int | None = None) -> FloatArray:
+    arr = np.asarray(x, dtype=np.float64)
+    if arr.ndim != 1:
+        raise ValueError(f"{name} must be a 1-D vector, got shape {arr.shape}")
+    if m is not None and arr.shape[0] != m:
+        raise ValueError(f"{name} must have length {m}, got {arr.shape[0]}")
+    if not np.all(np.isfinite(arr)):
+        raise ValueError(f"{name} must be finite, got {arr}")
+    return arr
+
+
+def _weight_matrix(K: ArrayLike) -> FloatArray:
+    """K as an (m, m) matrix; a 1-D K is read as the diagonal."""
+    Km = np.asarray(K, dtype=np.float64)
+    if Km.ndim == 1:
+        Km = np.diag(Km)
+    if Km.ndim != 2 or Km.shape[0] != Km.shape[1] or Km.shape[0] == 0:
+        raise ValueError(f"K must be a square (m, m) matrix or a diagonal vector, got {Km.shape}")
+    return Km
+
+
+def validate_qp_inputs(
+    K: ArrayLike,
+    lo: ArrayLike | None = None,
+    hi: ArrayLike | None = None,
+    rho: float = DEFAULT_RHO,
+    *,
+    u_ref: ArrayLike | None = None,
+    a: ArrayLike | None = None,
+    beta: float | None = None,
+) -> tuple[FloatArray, FloatArray | None, FloatArray | None]:
+    """Validate the data of the QP (eq. (7) of the paper, plus box and slack); raise ValueError.
+
+    Checks that ``K`` (an ``(m, m)`` matrix, or a vector read as its diagonal) is finite,
+    symmetric and positive definite; that ``lo`` and ``hi`` are finite with ``lo < hi``
+    component-wise; that ``rho > 0`` (``inf`` allowed); and, if given, that ``u_ref``, ``a``
+    and ``beta`` are finite and of length ``m``.
+
+    Returns:
+        ``(K, lo, hi)`` as float arrays (``K`` as a full matrix; ``lo``/``hi`` ``None`` if not
+        given).
+    """
+    Km = _weight_matrix(K)
+    m = Km.shape[0]
+    if not np.all(np.isfinite(Km)):
+        raise ValueError("K must be finite")
+    if not np.allclose(Km, Km.T, rtol=1e-12, atol=1e-12 * float(np.max(np.abs(Km)))):
+        raise ValueError("K must be symmetric")
+    try:
+        np.linalg.cholesky(Km)
+    except np.linalg.LinAlgError:
+        eig = float(np.min(np.linalg.eigvalsh(Km)))
+        raise ValueError(f"K must be positive definite (smallest eigenvalue {eig:.3g})") from None
+    lo_a = None if lo is None else _vector(lo, "lo", m)
+    hi_a = None if hi is None else _vector(hi, "hi", m)
+    if lo_a is not None and hi_a is not None and not np.all(lo_a < hi_a):
+        bad = np.flatnonzero(~(lo_a < hi_a))
+        raise ValueError(f"lo < hi required component-wise; violated at indices {bad.tolist()}")
+    if not (isinstance(rho, int | float) and rho > 0) or math.isnan(rho):
+        raise ValueError(f"rho must be > 0 (math.inf for the hard problem), got {rho!r}")
+    if u_ref is not None:
+        _vector(u_ref, "u_ref", m)
+    if a is not None:
+        _vector(a, "a", m)
+    if beta is not None and not math.isfinite(beta):
+        raise ValueError(f"beta must be finite, got {beta!r}")
+    return Km, lo_a, hi_a
+
+
+def _diagonal_of(K: ArrayLike) -> FloatArray:
+    """The diagonal of a validated K, or ValueError if K is not diagonal."""
+    Km, _, _ = validate_qp_inputs(K)
+    d = np.diag(Km).copy()
+    if np.any(Km - np.diag(d) != 0.0):
+        raise ValueError(
+            "the 'fast' QP back-end requires a diagonal K (got off-diagonal entries); "
+            "use the 'proxsuite' or 'qpsolvers:<solver>' back-end for a full K"
+        )
+    return d
+
+
+def max_row_value(a: ArrayLike, lo: ArrayLike, hi: ArrayLike) -> float:
+    """``max_{lo <= u <= hi} a^T u = sum_j max(a_j lo_j, a_j hi_j)``."""
+    total = 0.0  # same summation order as the solvers' own feasibility decision
+    for aj, lj, hj in zip(_as_list(a), _as_list(lo), _as_list(hi), strict=True):
+        total += aj * hj if aj > 0.0 else aj * lj
+    return total
+
+
+def hard_feasible(a: ArrayLike, beta: float, lo: ArrayLike, hi: ArrayLike) -> bool:
+    """Whether the hard row ``a^T u >= beta`` has a solution in the box (decided exactly)."""
+    return max_row_value(a, lo, hi) >= beta
+
+
+def u_of_multiplier(
+    lam: float, u_ref: ArrayLike, a: ArrayLike, lo: ArrayLike, hi: ArrayLike, k_diag: ArrayLike
+) -> FloatArray:
+    """KKT primal for diagonal K: ``u(lam) = clip(u_ref + lam a / k, lo, hi)``."""
+    ur, av, kd = (np.asarray(x, dtype=np.float64) for x in (u_ref, a, k_diag))
+    return np.clip(ur + lam * av / kd, lo, hi)
+
+
+def row_map(
+    lam: float,
+    u_ref: ArrayLike,
+    a: ArrayLike,
+    lo: ArrayLike,
+    hi: ArrayLike,
+    k_diag: ArrayLike,
+    rho: float = math.inf,
+) -> float:
+    """``g(lam) = a^T u(lam) + lam / rho``: piecewise linear and nondecreasing in ``lam >= 0``."""
+    u = u_of_multiplier(lam, u_ref, a, lo, hi, k_diag)
+    return float(np.dot(np.asarray(a, dtype=np.float64), u)) + lam / rho
+
+
+def row_box_objective(
+    u: ArrayLike, slack: float, u_ref: ArrayLike, K: ArrayLike, rho: float = math.inf
+) -> float:
+    """``1/2 (u - u_ref)^T K (u - u_ref) + 1/2 rho s^2`` (the slack term is 0 when ``s == 0``)."""
+    d = np.asarray(u, dtype=np.float64) - np.asarray(u_ref, dtype=np.float64)
+    Km = _weight_matrix(K)
+    val = 0.5 * float(d @ Km @ d)
+    if slack != 0.0:
+        val += 0.5 * rho * slack * slack
+    return val
+
+
+def _as_list(x: ArrayLike) -> list[float]:
+    if isinstance(x, np.ndarray):
+        return x.tolist()  # type: ignore[no-any-return]
+    if isinstance(x, list):
+        return x
+    return np.asarray(x, dtype=np.float64).tolist()  # type: ignore[no-any-return]
+
+
+# --------------------------------------------------------------------------------------------
+# exact fast path (diagonal K)
+
+
+def _row_box_py(
+    ur: list[float],
+    a: list[float],
+    beta: float,
+    lo: list[float],
+    hi: list[float],
+    k: list[float],
+    rho: float,
+    hard_first: bool,
+) -> tuple[list[float], float, bool, float]:
+    """Pure-Python exact solve. Returns ``(u, lam, relaxed, inv_rho)``."""
+    m = len(k)
+    if len(ur) != m or len(a) != m or len(lo) != m or len(hi) != m:
+        raise ValueError(
+            f"u_ref, a, lo, hi must all have length m = {m}; got "
+            f"{len(ur)}, {len(a)}, {len(lo)}, {len(hi)}"
+        )
+    u0 = [0.0] * m
+    g0 = 0.0
+    gmax = 0.0
+    for j in range(m):
+        aj = a[j]
+        x = ur[j]
+        lj = lo[j]
+        hj = hi[j]
+        if x < lj:
+            x = lj
+        elif x > hj:
+            x = hj
+        u0[j] = x
+        g0 += aj * x
+        gmax += aj * hj if aj > 0.0 else aj * lj
+    if not (math.isfinite(g0) and math.isfinite(gmax) and math.isfinite(beta)):
+        raise ValueError(
+            f"QP data must be finite (NaN/inf in u_ref, a or beta): u_ref={ur}, a={a}, beta={beta}"
+        )
+    # exact hard-feasibility decision (same sum order as the breakpoint walk below)
+    feasible = gmax >= beta
+    if feasible and (hard_first or rho == math.inf):
+        inv_rho = 0.0
+        relaxed = False
+    elif rho == math.inf:
+        raise ValueError(
+            f"hard row infeasible over the box: max a^T u = {gmax!r} < beta = {beta!r}; "
+            "solve the slack-relaxed QP (finite rho)"
+        )
+    else:
+        inv_rho = 1.0 / rho
+        relaxed = True
+    if g0 >= beta:
+        return u0, 0.0, relaxed, inv_rho
+
+    # breakpoints lam > 0 at which a component of u(lam) reaches a bound
+    d = [0.0] * m
+    bps: list[float] = []
+    for j in range(m):
+        aj = a[j]
+        if aj != 0.0:
+            dj = aj / k[j]
+            d[j] = dj
+            x = ur[j]
+            t = (lo[j] - x) / dj
+            if t > 0.0:
+                bps.append(t)
+            t = (hi[j] - x) / dj
+            if t > 0.0:
+                bps.append(t)
+    bps.sort()
+    t_prev = 0.0
+    g_prev = g0
+    for t in bps:
+        g = t * inv_rho
+        for j in range(m):
+            x = ur[j] + t * d[j]
+            if x < lo[j]:
+                x = lo[j]
+            elif x > hi[j]:
+                x = hi[j]
+            g += a[j] * x
+        if g >= beta:
+            lam = t_prev + (beta - g_prev) * ((t - t_prev) / (g - g_prev))
+            break
+        t_prev = t
+        g_prev = g
+    else:
+        if inv_rho == 0.0:
+            # hard feasible with the root at the last breakpoint (rounding): the box corner
+            # maximising a^T u, exactly
+            u = [(hi[j] if a[j] > 0.0 else lo[j]) if a[j] != 0.0 else u0[j] for j in range(m)]
+            return u, t_prev, relaxed, inv_rho
+        lam = t_prev + (beta - g_prev) / inv_rho  # only the slack moves beyond the last breakpoint
+    u = u0
+    for j in range(m):
+        x = ur[j] + lam * d[j]
+        if x < lo[j]:
+            x = lo[j]
+        elif x > hi[j]:
+            x = hi[j]
+        u[j] = x
+    return u, lam, relaxed, inv_rho
+
+
+def _result_from(
+    u: list[float] | FloatArray, lam: float, relaxed: bool, inv_rho: float, backend: str
+) -> QPResult:
+    return QPResult(
+        np.array(u, dtype=np.float64),
+        lam * inv_rho if relaxed else 0.0,
+        "relaxed" if relaxed else "optimal",
+        lam > 0.0,
+        None,
+        backend,
+        lam,
+    )
+
+
+def solve_row_box(
+    u_ref: ArrayLike,
+    a: ArrayLike,
+    beta: float,
+    lo: ArrayLike,
+    hi: ArrayLike,
+    k_diag: ArrayLike,
+    rho: float = math.inf,
+    *,
+    hard_first: bool = True,
+) -> QPResult:
+    """Exact solution of the row-plus-box QP (eq. (7) of the paper) for diagonal ``K``.
+
+    Solves ``min 1/2 sum_j k_j (u_j - u_ref_j)^2 + 1/2 rho s^2`` s.t. ``a^T u + s >= beta``,
+    ``s >= 0``, ``lo <= u <= hi`` through the multiplier ``lam`` of the row:
+    ``u(lam) = clip(u_ref + lam a / k, lo, hi)``, ``s = lam / rho`` and
+    ``g(lam) = a^T u(lam) + lam / rho`` is piecewise linear nondecreasing; ``lam = 0`` if
+    ``g(0) >= beta``, otherwise the root of ``g(lam) = beta`` is located between consecutive
+    sorted breakpoints and obtained by one linear interpolation (exact up to rounding).
+
+    Args:
+        u_ref, a: reference input and row, shape ``(m,)``.
+        beta: right-hand side of ``a^T u >= beta``.
+        lo, hi: box, ``lo < hi``.
+        k_diag: diagonal of ``K`` (all > 0).
+        rho: slack penalty; ``math.inf`` for the hard problem.
+        hard_first: if True (default), solve the hard problem whenever the hard row is feasible
+            over the box, and the slack QP only otherwise (``status="relaxed"`` exactly when the
+            hard row is infeasible). If False, solve the slack QP as posed with finite ``rho``
+            (``status="relaxed"`` iff the optimal slack is positive).
+
+    Raises:
+        ValueError: on NaN/inf data, mismatched sizes, or ``rho = inf`` with an infeasible row.
+
+    This function does not check ``lo < hi`` or ``k > 0`` (see :func:`validate_qp_inputs`, or
+    build a :class:`FastRowBoxQP` which validates once).
+    """
+    ur = _as_list(u_ref)
+    av = _as_list(a)
+    lov = _as_list(lo)
+    hiv = _as_list(hi)
+    kv = _as_list(k_diag)
+    m = len(kv)
+    if m > _PY_MAX_M:
+        return _solve_np_single(ur, av, beta, lov, hiv, kv, rho, hard_first)
+    u, lam, relaxed, inv_rho = _row_box_py(ur, av, float(beta), lov, hiv, kv, rho, hard_first)
+    if relaxed and not hard_first:
+        relaxed = lam > 0.0
+    return _result_from(u, lam, relaxed, inv_rho, "fast")
+
+
+def _solve_np_single(
+    ur: Sequence[float],
+    a: Sequence[float],
+    beta: float,
+    lo: Sequence[float],
+    hi: Sequence[float],
+    k: Sequence[float],
+    rho: float,
+    hard_first: bool,
+) -> QPResult:
+    m = len(k)
+    if len(ur) != m or len(a) != m or len(lo) != m or len(hi) != m:
+        raise ValueError(
+            f"u_ref, a, lo, hi must all have length m = {m}; got "
+            f"{len(ur)}, {len(a)}, {len(lo)}, {len(hi)}"
+        )
+    if not (np.all(np.isfinite(ur)) and np.all(np.isfinite(a)) and math.isfinite(beta)):
+        raise ValueError(
+            f"QP data must be finite (NaN/inf in u_ref, a or beta): u_ref={ur}, a={a}, beta={beta}"
+        )
+    u, slack, relaxed, lam = _batch_core(
+        np.asarray(ur, dtype=np.float64)[None, :],
+        np.asarray(a, dtype=np.float64)[None, :],
+        np.array([beta], dtype=np.float64),
+        np.asarray(lo, dtype=np.float64),
+        np.asarray(hi, dtype=np.float64),
+        np.asarray(k, dtype=np.float64),
+        rho,
+        hard_first,
+    )
+    lam0 = float(lam[0])
+    rel = bool(relaxed[0])
+    if rel and not hard_first:
+        rel = lam0 > 0.0
+    return QPResult(
+        u[0].copy(),
+        float(slack[0]) if rel else 0.0,
+        "relaxed" if rel else "optimal",
+        lam0 > 0.0,
+        None,
+        "fast",
+        lam0,
+    )
+
+
+def _batch_core(
+    ur: FloatArray,
+    a: FloatArray,
+    beta: FloatArray,
+    lo: FloatArray,
+    hi: FloatArray,
+    k: FloatArray,
+    rho: float,
+    hard_first: bool,
+) -> tuple[FloatArray, FloatArray, NDArray[np.bool_], FloatArray]:
+    """Vectorised exact solve; returns ``(u, slack, relaxed, lam)``."""
+    lo = np.broadcast_to(lo, ur.shape)
+    hi = np.broadcast_to(hi, ur.shape)
+    u0 = np.clip(ur, lo, hi)
+    g0 = np.einsum("ij,ij->i", a, u0)
+    gmax = np.einsum("ij,ij->i", a, np.where(a > 0.0, hi, lo))
+    feasible = gmax >= beta
+    if rho == math.inf:
+        if not np.all(feasible):
+            bad = np.flatnonzero(~feasible)
+            raise ValueError(
+                f"hard row infeasible over the box for rows {bad[:10].tolist()}"
+                f"{' ...' if bad.size > 10 else ''}; solve the slack-relaxed QP (finite rho)"
+            )
+        inv_rho = np.zeros_like(beta)
+        relaxed = np.zeros(beta.shape, dtype=bool)
+    elif hard_first:
+        relaxed = ~feasible
+        inv_rho = np.where(relaxed, 1.0 / rho, 0.0)
+    else:
+        relaxed = np.ones(beta.shape, dtype=bool)
+        inv_rho = np.full_like(beta, 1.0 / rho)
+
+    nz = a != 0.0
+    d = a / k  # du/dlam
+    with np.errstate(divide="ignore", invalid="ignore"):
+        t = np.concatenate(((lo - ur) / d, (hi - ur) / d), axis=1)  # (N, 2m) breakpoints
+    t = np.where(np.concatenate((nz, nz), axis=1) & (t > 0.0), t, 0.0)
+    # g at every breakpoint: (N, 2m, m) work; no sort is needed since g is nondecreasing
+    ub = np.clip(ur[:, None, :] + t[:, :, None] * d[:, None, :], lo[:, None, :], hi[:, None, :])
+    G = np.einsum("ikj,ij->ik", ub, a) + t * inv_rho[:, None]
+    below = beta[:, None] > G
+    t_prev = np.max(np.where(below, t, 0.0), axis=1)
+    g_prev = np.max(np.where(below, G, -np.inf), axis=1)
+    g_prev = np.maximum(g_prev, g0)
+    above = ~below
+    has_next = np.any(above, axis=1)
+    t_next = np.min(np.where(above, t, np.inf), axis=1)
+    g_next = np.min(np.where(above, G, np.inf), axis=1)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        lam_interp = t_prev + (beta - g_prev) * ((t_next - t_prev) / (g_next - g_prev))
+        lam_tail = np.where(inv_rho > 0.0, t_prev + (beta - g_prev) / inv_rho, t_prev)
+    lam = np.where(has_next, lam_interp, lam_tail)
+    lam = np.where(g0 >= beta, 0.0, lam)
+    u = np.clip(ur + lam[:, None] * d, lo, hi)
+    # hard-feasible rows whose root is the last breakpoint up to rounding: the exact corner
+    corner_rows = ~has_next & (inv_rho == 0.0) & (g0 < beta)
+    if np.any(corner_rows):
+        corner = np.where(a > 0.0, hi, np.where(a < 0.0, lo, u0))
+        u = np.where(corner_rows[:, None], corner, u)
+    slack = lam * inv_rho
+    return u, slack, relaxed, lam
+
+
+def solve_row_box_batch(
+    u_ref: ArrayLike,
+    a: ArrayLike,
+    beta: ArrayLike,
+    lo: ArrayLike,
+    hi: ArrayLike,
+    k_diag: ArrayLike,
+    rho: float = DEFAULT_RHO,
+    *,
+    hard_first: bool = True,
+) -> tuple[FloatArray, FloatArray, NDArray[np.bool_]]:
+    """Vectorised :func:`solve_row_box` over N independent problems (same diagonal K).
+
+    Args:
+        u_ref, a: shape ``(N, m)``.
+        beta: shape ``(N,)``.
+        lo, hi: shape ``(m,)`` or ``(N, m)``.
+        k_diag: shape ``(m,)``, all > 0.
+        rho: slack penalty for the rows whose hard row is infeasible (``math.inf``: every row
+            must be hard feasible).
+        hard_first: as in :func:`solve_row_box`.
+
+    Returns:
+        ``(u (N, m), slack (N,), relaxed (N,) bool)``.
+
+    Raises:
+        ValueError: on shape mismatch, NaN/inf data, or ``rho = inf`` with infeasible rows.
+    """
+    ur = np.asarray(u_ref, dtype=np.float64)
+    av = np.asarray(a, dtype=np.float64)
+    bv = np.asarray(beta, dtype=np.float64)
+    lov = np.asarray(lo, dtype=np.float64)
+    hiv = np.asarray(hi, dtype=np.float64)
+    kv = np.asarray(k_diag, dtype=np.float64)
+    if ur.ndim != 2 or av.shape != ur.shape or bv.shape != ur.shape[:1]:
+        raise ValueError(
+            "solve_row_box_batch expects u_ref (N, m), a (N, m), beta (N,); got "
+            f"{ur.shape}, {av.shape}, {bv.shape}"
+        )
+    m = ur.shape[1]
+    if kv.shape != (m,):
+        raise ValueError(f"k_diag must have shape ({m},), got {kv.shape}")
+    for name, arr in (("lo", lov), ("hi", hiv)):
+        if arr.shape not in ((m,), ur.shape):
+            raise ValueError(f"{name} must have shape ({m},) or {ur.shape}, got {arr.shape}")
+    if not (np.all(np.isfinite(ur)) and np.all(np.isfinite(av)) and np.all(np.isfinite(bv))):
+        raise ValueError("QP data must be finite (NaN/inf in u_ref, a or beta)")
+    u, slack, relaxed, lam = _batch_core(ur, av, bv, lov, hiv, kv, rho, hard_first)
+    if not hard_first and rho != math.inf:
+        relaxed = lam > 0.0
+    slack = np.where(relaxed, slack, 0.0)
+    return u, slack, relaxed
+
+
+class FastRowBoxQP:
+    """Exact back-end for diagonal K (see :func:`solve_row_box`); K and rho fixed at build."""
+
+    name = "fast"
+
+    def __init__(
+        self,
+        K: ArrayLike,
+        rho: float = DEFAULT_RHO,
+        lo: ArrayLike | None = None,
+        hi: ArrayLike | None = None,
+    ) -> None:
+        """Validate once and cache K's diagonal (and the box, if given) as Python floats.
+
+        Args:
+            K: ``(m, m)`` diagonal matrix or the vector of its diagonal.
+            rho: slack penalty of the relaxed QP (``math.inf``: never relax, raise instead).
+            lo, hi: optional fixed box; otherwise pass it to every :meth:`solve` call.
+
+        Raises:
+            ValueError: if K is not diagonal, not positive definite, or the box is invalid.
+        """
+        kd = _diagonal_of(K)
+        _, lo_a, hi_a = validate_qp_inputs(np.diag(kd), lo, hi, rho)
+        self.m: int = kd.shape[0]
+        self.rho: float = float(rho)
+        self.k_diag: FloatArray = kd
+        self._k = kd.tolist()
+        self._lo = None if lo_a is None else lo_a.tolist()
+        self._hi = None if hi_a is None else hi_a.tolist()
+        self._py = self.m <= _PY_MAX_M
+
+    def solve(
+        self,
+        u_ref: ArrayLike,
+        a: ArrayLike,
+        beta: float,
+        lo: ArrayLike | None = None,
+        hi: ArrayLike | None = None,
+    ) -> QPResult:
+        """Solve (hard first; slack QP if the hard row is infeasible). See :func:`solve_row_box`."""
+        lov = self._lo if lo is None else _as_list(lo)
+        hiv = self._hi if hi is None else _as_list(hi)
+        if lov is None or hiv is None:
+            raise ValueError("no box: pass lo and hi to solve() or to the constructor")
+        if not self._py:
+            return _solve_np_single(
+                _as_list(u_ref), _as_list(a), float(beta), lov, hiv, self._k, self.rho, True
+            )
+        u, lam, relaxed, inv_rho = _row_box_py(
+            _as_list(u_ref), _as_list(a), float(beta), lov, hiv, self._k, self.rho, True
+        )
+        return QPResult(
+            np.array(u),
+            lam * inv_rho,
+            "relaxed" if relaxed else "optimal",
+            lam > 0.0,
+            None,
+            "fast",
+            lam,
+        )
+
+
+# --------------------------------------------------------------------------------------------
+# iterative back-ends
+
+
+class _BoxedBackend:
+    """Shared construction / bookkeeping of the iterative back-ends."""
+
+    name: str
+
+    def __init__(
+        self,
+        K: ArrayLike,
+        rho: float,
+        lo: ArrayLike | None,
+        hi: ArrayLike | None,
+    ) -> None:
+        Km, lo_a, hi_a = validate_qp_inputs(K, lo, hi, rho)
+        self.m: int = Km.shape[0]
+        self.rho: float = float(rho)
+        self.K: FloatArray = Km
+        self._lo = lo_a
+        self._hi = hi_a
+
+    def _box(
+        self, lo: ArrayLike | None, hi: ArrayLike | None
+    ) -> tuple[FloatArray, FloatArray, bool]:
+        """The box for this call, and whether it differs from the stored one."""
+        if lo is None and hi is None:
+            if self._lo is None or self._hi is None:
+                raise ValueError("no box: pass lo and hi to solve() or to the constructor")
+            return self._lo, self._hi, False
+        lov = self._lo if lo is None else np.asarray(lo, dtype=np.float64)
+        hiv = self._hi if hi is None else np.asarray(hi, dtype=np.float64)
+        if lov is None or hiv is None:
+            raise ValueError("no box: pass both lo and hi to solve() or to the constructor")
+        if lov.shape != (self.m,) or hiv.shape != (self.m,):
+            raise ValueError(f"lo and hi must have shape ({self.m},), got {lov.shape}, {hiv.shape}")
+        return lov, hiv, True
+
+    def _row(self, u_ref: ArrayLike, a: ArrayLike, beta: float) -> tuple[FloatArray, FloatArray]:
+        ur = np.asarray(u_ref, dtype=np.float64)
+        av = np.asarray(a, dtype=np.float64)
+        if ur.shape != (self.m,) or av.shape != (self.m,):
+            raise ValueError(f"u_ref and a must have shape ({self.m},), got {ur.shape}, {av.shape}")
+        if not (
+            math.isfinite(float(av @ av)) and math.isfinite(float(ur @ ur)) and math.isfinite(beta)
+        ):
+            raise ValueError(
+                f"QP data must be finite (NaN/inf in u_ref, a or beta): u_ref={ur}, a={av}, "
+                f"beta={beta}"
+            )
+        return ur, av
+
+    def _classify(self, av: FloatArray, beta: float, lo: FloatArray, hi: FloatArray) -> bool:
+        """True if the slack QP must be solved (hard row infeasible); raise if rho is inf."""
+        gmax = max_row_value(av, lo, hi)
+        if gmax >= beta:
+            return False
+        if self.rho == math.inf:
+            raise ValueError(
+                f"hard row infeasible over the box: max a^T u = {gmax!r} < beta = {beta!r}; "
+                "solve the slack-relaxed QP (finite rho)"
+            )
+        return True
+
+
+class ProxsuiteRowBoxQP(_BoxedBackend):
+    """Back-end on persistent ``proxsuite.proxqp.dense.QP`` objects, warm-started.
+
+    Two QP objects are built once: the hard problem (``m`` variables, one inequality row
+    ``beta <= a^T u``, native box constraints) and the slack problem (``m + 1`` variables
+    ``(u, s)``, row ``beta <= a^T u + s``, box ``[lo, 0] <= (u, s) <= [hi, inf]``, Hessian
+    ``blkdiag(K, rho)``). Each :meth:`solve` updates the linear term, the row (and the box, if
+    passed) and solves from the previous solution.
+    """
+
+    name = "proxsuite"
+
+    def __init__(
+        self,
+        K: ArrayLike,
+        rho: float = DEFAULT_RHO,
+        lo: ArrayLike | None = None,
+        hi: ArrayLike | None = None,
+        *,
+        settings: Mapping[str, Any] | None = None,
+        warm_start: bool = True,
+        update_preconditioner: bool = True,
+    ) -> None:
+        """Build and initialise the QP objects.
+
+        Args:
+            K: symmetric positive definite ``(m, m)`` (or its diagonal).
+            rho: slack penalty (``math.inf``: never relax, raise instead).
+            lo, hi: optional fixed box; otherwise pass it to every :meth:`solve` call.
+            settings: proxsuite settings applied to both objects; default
+                :data:`PROXSUITE_EXACT_SETTINGS`. Pass ``{}`` for proxsuite's own defaults
+                (which miss the optimum on some of these QPs while reporting ``SOLVED``).
+            warm_start: start each solve from the previous result.
+            update_preconditioner: recompute the equilibration for each new row (the row's
+                scale changes from step to step; keeping the first preconditioner costs
+                accuracy).
+        """
+        from proxsuite import proxqp
+
+        super().__init__(K, rho, lo, hi)
+        self._proxqp = proxqp
+        self._solved = proxqp.QPSolverOutput.PROXQP_SOLVED
+        self._update_precond = bool(update_preconditioner)
+        m = self.m
+        settings = PROXSUITE_EXACT_SETTINGS if settings is None else settings
+        lo0 = self._lo if self._lo is not None else -np.ones(m)
+        hi0 = self._hi if self._hi is not None else np.ones(m)
+        self._inf1 = np.array([np.inf])
+        row0 = np.ones((1, m))
+
+        self.hard_qp = proxqp.dense.QP(m, 0, 1, True)
+        self._configure(self.hard_qp.settings, settings, warm_start)
+        self.hard_qp.init(
+            H=self.K,
+            g=np.zeros(m),
+            A=None,
+            b=None,
+            C=row0,
+            l=np.zeros(1),
+            u=self._inf1,
+            l_box=lo0,
+            u_box=hi0,
+        )
+
+        self.slack_qp = None
+        if self.rho != math.inf:
+            H = np.zeros((m + 1, m + 1))
+            H[:m, :m] = self.K
+            H[m, m] = self.rho
+            self.slack_qp = proxqp.dense.QP(m + 1, 0, 1, True)
+            self._configure(self.slack_qp.settings, settings, warm_start)
+            self._srow = np.ones((1, m + 1))
+            self._sg = np.zeros(m + 1)
+            self.slack_qp.init(
+                H=H,
+                g=self._sg,
+                A=None,
+                b=None,
+                C=self._srow,
+                l=np.zeros(1),
+                u=self._inf1,
+                l_box=np.append(lo0, 0.0),
+                u_box=np.append(hi0, np.inf),
+            )
+
+    def _configure(self, s: Any, settings: Mapping[str, Any], warm_start: bool) -> None:
+        for key, val in settings.items():
+            if not hasattr(s, key):
+                raise ValueError(f"unknown proxsuite setting {key!r}")
+            setattr(s, key, val)
+        if warm_start:
+            s.initial_guess = self._proxqp.InitialGuess.WARM_START_WITH_PREVIOUS_RESULT
+
+    def solve(
+        self,
+        u_ref: ArrayLike,
+        a: ArrayLike,
+        beta: float,
+        lo: ArrayLike | None = None,
+        hi: ArrayLike | None = None,
+    ) -> QPResult:
+        """Solve (hard first; slack QP if the hard row is infeasible)."""
+        beta = float(beta)
+        ur, av = self._row(u_ref, a, beta)
+        lov, hiv, new_box = self._box(lo, hi)
+        relaxed = self._classify(av, beta, lov, hiv)
+        m = self.m
+        g = -(self.K @ ur)
+        lvec = np.array([beta])
+        if not relaxed:
+            qp = self.hard_qp
+            if new_box:
+                qp.update(
+                    g=g,
+                    C=av.reshape(1, m),
+                    l=lvec,
+                    l_box=lov,
+                    u_box=hiv,
+                    update_preconditioner=self._update_precond,
+                )
+            else:
+                qp.update(
+                    g=g, C=av.reshape(1, m), l=lvec, update_preconditioner=self._update_precond
+                )
+        else:
+            qp = self.slack_qp
+            assert qp is not None
+            self._sg[:m] = g
+            self._srow[0, :m] = av
+            if new_box:
+                qp.update(
+                    g=self._sg,
+                    C=self._srow,
+                    l=lvec,
+                    l_box=np.append(lov, 0.0),
+                    u_box=np.append(hiv, np.inf),
+                    update_preconditioner=self._update_precond,
+                )
+            else:
+                qp.update(
+                    g=self._sg, C=self._srow, l=lvec, update_preconditioner=self._update_precond
+                )
+        qp.solve()
+        res = qp.results
+        ok = res.info.status == self._solved
+        x = res.x
+        u = np.clip(x[:m], lov, hiv)
+        lam = -float(res.z[0])
+        if relaxed:
+            slack = max(float(x[m]), 0.0)
+            status: Status = "relaxed" if ok else "failed"
+        else:
+            slack = 0.0
+            status = "optimal" if ok else "failed"
+        lam = max(lam, 0.0)
+        return QPResult(
+            u,
+            slack,
+            status,
+            lam > _ACTIVE_TOL * (1.0 + float(np.abs(g).max())),
+            int(res.info.iter),
+            self.name,
+            lam,
+        )
+
+
+#: Relative threshold above which an iterative solver's multiplier counts as "active".
+_ACTIVE_TOL = 1e-8
+
+
+class QpsolversRowBoxQP(_BoxedBackend):
+    """Back-end through ``qpsolvers.solve_problem`` with any installed solver.
+
+    The hard QP is ``min 1/2 u^T K u - (K u_ref)^T u`` s.t. ``-a^T u <= -beta``, ``lo <= u <= hi``;
+    the slack QP adds the variable ``s`` (``-a^T u - s <= -beta``, ``0 <= s``) with weight ``rho``.
+    """
+
+    def __init__(
+        self,
+        solver: str,
+        K: ArrayLike,
+        rho: float = DEFAULT_RHO,
+        lo: ArrayLike | None = None,
+        hi: ArrayLike | None = None,
+        **solver_options: Any,
+    ) -> None:
+        """Args: ``solver`` (one of ``qpsolvers.available_solvers``), then as
+        :class:`ProxsuiteRowBoxQP`; ``solver_options`` are forwarded to the solver. For
+        ``"proxqp"`` the defaults are :data:`PROXSUITE_EXACT_SETTINGS` (override by keyword).
+        """
+        import qpsolvers
+
+        if solver not in qpsolvers.available_solvers:
+            raise ValueError(
+                f"unknown or unavailable qpsolvers solver {solver!r}; "
+                f"available: {sorted(qpsolvers.available_solvers)}"
+            )
+        super().__init__(K, rho, lo, hi)
+        self._qps = qpsolvers
+        self.solver = solver
+        self.name = f"qpsolvers:{solver}"
+        opts: dict[str, Any] = {}
+        if solver == "proxqp":
+            opts.update(PROXSUITE_EXACT_SETTINGS)
+        opts.update(solver_options)
+        self.options = opts
+        m = self.m
+        self._G = np.zeros((1, m))
+        self._Hs: FloatArray | None = None
+        if self.rho != math.inf:
+            Hs = np.zeros((m + 1, m + 1))
+            Hs[:m, :m] = self.K
+            Hs[m, m] = self.rho
+            self._Hs = Hs
+            self._Gs = np.zeros((1, m + 1))
+            self._Gs[0, m] = -1.0
+
+    def solve(
+        self,
+        u_ref: ArrayLike,
+        a: ArrayLike,
+        beta: float,
+        lo: ArrayLike | None = None,
+        hi: ArrayLike | None = None,
+    ) -> QPResult:
+        """Solve (hard first; slack QP if the hard row is infeasible)."""
+        beta = float(beta)
+        ur, av = self._row(u_ref, a, beta)
+        lov, hiv, _ = self._box(lo, hi)
+        relaxed = self._classify(av, beta, lov, hiv)
+        m = self.m
+        q = -(self.K @ ur)
+        h = np.array([-beta])
+        if not relaxed:
+            G = self._G.copy()
+            G[0] = -av
+            problem = self._qps.Problem(self.K, q, G, h, lb=lov, ub=hiv)
+        else:
+            assert self._Hs is not None
+            G = self._Gs.copy()
+            G[0, :m] = -av
+            problem = self._qps.Problem(
+                self._Hs,
+                np.append(q, 0.0),
+                G,
+                h,
+                lb=np.append(lov, 0.0),
+                ub=np.append(hiv, _BIG),
+            )
+        sol = self._qps.solve_problem(problem, solver=self.solver, **self.options)
+        x = sol.x
+        found = bool(sol.found) and x is not None and np.all(np.isfinite(x))
+        if not found:
+            u = np.clip(ur, lov, hiv)
+            return QPResult(u, 0.0, "failed", False, None, self.name, math.nan)
+        u = np.clip(x[:m], lov, hiv)
+        lam = max(float(sol.z[0]), 0.0) if sol.z is not None else math.nan
+        slack = max(float(x[m]), 0.0) if relaxed else 0.0
+        active = (lam > _ACTIVE_TOL * (1.0 + float(np.abs(q).max()))) if lam == lam else False
+        return QPResult(
+            u, slack, "relaxed" if relaxed else "optimal", active, _iterations(sol), self.name, lam
+        )
+
+
+#: Finite stand-in for +inf on the slack's upper bound (some solvers reject inf bounds).
+_BIG = 1e30
+
+
+def _iterations(sol: Any) -> int | None:
+    extras = getattr(sol, "extras", None) or {}
+    info = extras.get("info")
+    if info is not None:
+        it = getattr(info, "iter", None)
+        if it is None and isinstance(info, dict):
+            it = info.get("iter", info.get("iterations"))
+        if it is not None:
+            return int(it)
+    return None
+
+
+def make_backend(
+    name: str,
+    K: ArrayLike,
+    rho: float = DEFAULT_RHO,
+    *,
+    lo: ArrayLike | None = None,
+    hi: ArrayLike | None = None,
+    **options: Any,
+) -> RowBoxSolver:
+    """Build a back-end by name: ``"fast"``, ``"proxsuite"`` or ``"qpsolvers:<solver>"``.
+
+    Args:
+        name: back-end name.
+        K: the weight matrix of eq. (7) of the paper, ``(m, m)`` symmetric PD (or its diagonal);
+            ``"fast"`` requires it diagonal.
+        rho: slack penalty of the relaxed QP (``math.inf``: raise when the row is infeasible).
+        lo, hi: optional fixed input box.
+        options: forwarded to the back-end's constructor (e.g. ``settings=`` for proxsuite,
+            solver options for qpsolvers).
+
+    Raises:
+        ValueError: unknown name or solver, non-diagonal K for ``"fast"``, invalid K or box.
+    """
+    if name == "fast":
+        if options:
+            raise ValueError(f"the 'fast' back-end takes no options, got {sorted(options)}")
+        return FastRowBoxQP(K, rho, lo, hi)
+    if name == "proxsuite":
+        return ProxsuiteRowBoxQP(K, rho, lo, hi, **options)
+    if name.startswith("qpsolvers:"):
+        return QpsolversRowBoxQP(name.split(":", 1)[1], K, rho, lo, hi, **options)
+    raise ValueError(
+        f"unknown QP back-end {name!r}; expected 'fast', 'proxsuite' or 'qpsolvers:<solver>'"
+    )

@@ -1,0 +1,554 @@
+"""STT-CBF safety shield: a Gymnasium wrapper that filters every action through a small QP.
+
+The QP (paper, eq. (7), with the policy's action as reference) in physical input units:
+
+    min_u  1/2 (u - u_ref)^T K (u - u_ref)
+    s.t.   a^T u >= beta,     input_lower <= u <= input_upper,
+
+with the CBF row
+
+* relative degree 1 (y_dot = f + g u + w):
+      a = g^T b_x,   beta = -alpha b - b_t - b_x . f + w_bar |b_x|_1 + nu
+  i.e. b_dot >= -alpha b for every disturbance |w_i| <= w_bar, tightened by nu >= 0;
+* relative degree 2 (y_ddot = f + g u + w, HO-CBF of the paper with linear class-K functions
+  alpha_1(s) = k1 s, alpha_2(s) = k2 s and the exact second derivative of REFERENCE.md 1c):
+      b_dot  = b_t + b_x . y_dot
+      b_ddot = b_tt + 2 b_tx . y_dot + y_dot^T b_xx y_dot + b_x . (f + g u + w)
+      a = g^T b_x,  beta = -(b_tt + 2 b_tx.y_dot + y_dot^T b_xx y_dot + b_x.f)
+                           - (k1 + k2) b_dot - k1 k2 b + w_bar |b_x|_1 + nu.
+
+With a zero reference action this is exactly the paper's min-norm controller (min u^T K u).
+If the row cannot be met inside the input box, the slack-relaxed QP
+(extra cost rho s^2 / 2, a^T u + s >= beta) is solved, its action executed and the step
+flagged (``status="relaxed"``); the raw action is never passed through.
+
+Sampled-data safety (why b stays >= 0 between control instants)
+----------------------------------------------------------------
+The paper's condition is continuous-time, but the environment holds each action for its
+control period dt. The shield closes that gap with a *verified* step: every executed input
+is checked over the whole period against a rigorous lower bound of b under every admissible
+disturbance; an input that fails is replaced.
+
+Let B(e) be b as a function of the normalized error e (B does not depend on t) and
+L = sup_e |phi'(e)|. Since |dB/de|_1 = sum_i w_i |phi'(e_i)| <= L (softmax weights sum to
+one), B is L-Lipschitz in the max-norm of e, and |d2B/dtau2| <= (2 a2 + a1 L^2) |e_dot|^2 +
+L |e_ddot| along any C^2 curve (|phi''| <= 2 a2; the softmax variance term is at most
+a1 L^2 |e_dot|^2). The environment supplies the nominal output y_nom(tau) (w = 0) at J + 1
+equally spaced instants tau_j of the period, a bound V_i on |y_nom_i_dot| and, optionally
+(``shield_accel_bound``), a bound A_i on |y_nom_i_ddot| over the period. On the period the
+tube gives (B-spline convex hull, per span): r_i >= r_min_i, |c_dot_i|, |r_dot_i| <= R_i,
+|c_ddot_i|, |r_ddot_i| <= Q_i. With |e|_i the largest sampled |e_nom_i|:
+
+* E_i = (V_i + R_i (1 + |e|_i)) / (r_min_i - R_i dtau / 2) bounds |e_nom_i_dot| between
+  sub-samples (the |e| growth over half a sub-interval is folded into the denominator);
+* with A: |e_nom_i_ddot| <= (A_i + Q_i (1 + |e|_i + E_i dtau / 2) + 2 E_i R_i) / r_min_i, so
+  B(e_nom(tau)) >= min(B_j, B_{j+1}) - M dtau^2 / 8 on [tau_j, tau_{j+1}] (M bounds the
+  second derivative of B(e_nom(tau))); without A the first-order bound
+  min(B_j, B_{j+1}) - L max_i E_i dtau / 2 is used;
+* the true output differs from y_nom by |d_i(tau)| <= w_bar tau (relative degree 1) or
+  w_bar tau^2 / 2 (relative degree 2), which moves e_i by at most |d_i| / r_min_i and b by
+  at most L max_i |d_i| / r_min_i.
+
+A step is accepted when this bound is >= 0 on every sub-interval and >= ``b_margin`` at
+the end of the period (room for the next step). Then b(t, y(t)) >= 0 for ALL t of the
+period and every admissible disturbance, so y(t) stays in the tube, which is certified to be
+inside X, outside every U_j(t) and inside each reach window during its interval.
+
+Candidates, in order: the QP solution; the QP with the row tightened by nu (a few rounds,
+nu grows with the deficit); then blends (1 - theta) u + theta u_backup towards a backup input
+that steers the output to the tube centre (relative degree 1: y_dot = c_dot + e r_dot -
+k e r; relative degree 2: a PD law on y - c). The first verified one is executed. The check
+is skipped (it cannot fail) when b exceeds the worst-case drop over one period under any
+admissible input. If nothing verifies, the candidate with the best bound is executed and the
+step is flagged ``verified=False`` (counted in ``stats``; none occur in the property tests).
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from bisect import bisect_right
+from dataclasses import dataclass
+from typing import Any, SupportsFloat
+
+import gymnasium as gym
+import numpy as np
+from numpy.typing import NDArray
+from scipy.optimize import minimize_scalar
+
+from sttcbf_gym.barrier import STTBarrier, barrier_of_error, validate_parameters
+from sttcbf_gym.protocol import check_protocol
+from sttcbf_gym.qp import QPResult, RowBoxSolver, make_backend
+from sttcbf_gym.tube import Tube
+
+__all__ = ["STTCBFShield", "ShieldDecision", "phi_prime_sup", "phi_second_sup"]
+
+FloatArray = NDArray[np.float64]
+
+
+def phi_prime_sup(a2: float) -> float:
+    """sup over e of |phi'(e)|, phi(e) = e tanh(a2 e) (attained at a finite e, limit 1)."""
+
+    def neg(e: float) -> float:
+        th = math.tanh(a2 * e)
+        return -(th + a2 * e * (1.0 - th * th))
+
+    res = minimize_scalar(neg, bounds=(0.0, 5.0 / a2), method="bounded", options={"xatol": 1e-12})
+    # phi' is smooth with a single interior maximum; a relative safety factor covers the
+    # optimizer's tolerance so that L stays an upper bound.
+    return max(1.0, -float(res.fun)) * (1.0 + 1e-6)
+
+
+def phi_second_sup(a2: float) -> float:
+    """sup over e of |phi''(e)| = |2 a2 sech^2(a2 e) (1 - a2 e tanh(a2 e))| (it is 2 a2, at 0)."""
+    grid = np.linspace(0.0, 20.0 / a2, 200001)
+    th = np.tanh(a2 * grid)
+    vals = np.abs(2.0 * a2 * (1.0 - th * th) * (1.0 - a2 * grid * th))
+    # the maximum is at e = 0 (value 2 a2); the grid guards against a larger side lobe
+    return float(max(2.0 * a2, vals.max())) * (1.0 + 1e-6)
+
+
+@dataclass(frozen=True)
+class ShieldDecision:
+    """What the shield decided for one control step (also exposed as ``info["shield"]``)."""
+
+    policy_action: FloatArray
+    executed_action: FloatArray
+    u_policy: FloatArray
+    u_executed: FloatArray
+    intervened: bool
+    correction_norm: float
+    b: float
+    slack: float
+    status: str
+    verified: bool
+    verified_margin: float
+    tightening: float
+    rounds: int
+    backend: str
+    solve_time: float
+
+    def as_info(self) -> dict[str, Any]:
+        return {
+            "policy_action": self.policy_action,
+            "executed_action": self.executed_action,
+            "intervened": self.intervened,
+            "correction_norm": self.correction_norm,
+            "b": self.b,
+            "slack": self.slack,
+            "status": self.status,
+            "verified": self.verified,
+            "verified_margin": self.verified_margin,
+            "tightening": self.tightening,
+            "rounds": self.rounds,
+            "backend": self.backend,
+            "solve_time": self.solve_time,
+        }
+
+
+class STTCBFShield(gym.Wrapper):
+    """Replace any policy's action by the closest one that keeps the STT-CBF b >= 0.
+
+    Args:
+        env: an environment whose ``unwrapped`` implements :mod:`sttcbf_gym.protocol`.
+        alpha: gain of the linear class-K function alpha(b) = alpha b (relative degree 1).
+            ``alpha * control_period`` must be <= 1.
+        k1, k2: HO-CBF gains (relative degree 2). ``k1`` is raised at reset if needed so
+            that psi_1(0) = b_dot(0) + k1 b(0) >= 0.
+        K: QP weight (m x m symmetric positive definite, physical units); default identity.
+        backend: ``"fast"`` (exact, diagonal K), ``"proxsuite"`` or ``"qpsolvers:<name>"``.
+        rho: slack weight of the relaxed QP.
+        a1, a2: barrier parameters; default: those of ``env.unwrapped.barrier`` or 2, 2.
+        verify: run the sampled-data check (module docstring). Without it only the
+            continuous-time row (plus the robust disturbance term) is enforced.
+        n_verify: sub-intervals J of the check.
+        b_margin: required lower bound of b at the end of each period.
+        max_tightening: tightening rounds before falling back to the best candidate.
+        correction_penalty: reward -= correction_penalty * ||a_exec - a_policy||^2, added
+            here so that a Monitor wrapped *around* the shield records the penalized return.
+
+    Raises:
+        TypeError: the env does not implement the protocol.
+        ValueError: invalid parameters, or (in ``step``) an action of wrong shape, NaN or inf.
+    """
+
+    def __init__(
+        self,
+        env: gym.Env,
+        *,
+        alpha: float = 2.0,
+        k1: float = 2.0,
+        k2: float = 2.0,
+        K: NDArray[np.float64] | None = None,
+        backend: str = "fast",
+        rho: float = 1e6,
+        a1: float | None = None,
+        a2: float | None = None,
+        verify: bool = True,
+        n_verify: int = 10,
+        b_margin: float = 0.02,
+        max_tightening: int = 8,
+        correction_penalty: float = 0.0,
+    ) -> None:
+        super().__init__(env)
+        base = env.unwrapped
+        check_protocol(base)
+        self._base = base
+        self.relative_degree = int(base.relative_degree)
+        dt = float(base.control_period)
+        m = int(np.asarray(base.input_lower).size)
+        for name, val in (("alpha", alpha), ("k1", k1), ("k2", k2), ("rho", rho)):
+            if not (math.isfinite(val) and val > 0):
+                raise ValueError(f"{name} must be a finite positive number, got {val!r}")
+        if self.relative_degree == 1 and alpha * dt > 1.0:
+            raise ValueError(
+                f"alpha * control_period = {alpha * dt} must be <= 1 (alpha = {alpha}, "
+                f"dt = {dt}): larger gains let b overshoot zero within one period"
+            )
+        if not (isinstance(n_verify, int) and n_verify >= 1):
+            raise ValueError(f"n_verify must be a positive integer, got {n_verify!r}")
+        if not (math.isfinite(b_margin) and b_margin >= 0):
+            raise ValueError(f"b_margin must be a finite non-negative number, got {b_margin!r}")
+        if not (isinstance(max_tightening, int) and max_tightening >= 0):
+            raise ValueError(f"max_tightening must be a non-negative integer, got {max_tightening!r}")
+        if not (math.isfinite(correction_penalty) and correction_penalty >= 0):
+            raise ValueError(
+                f"correction_penalty must be a finite non-negative number, got {correction_penalty!r}"
+            )
+        env_barrier = getattr(base, "barrier", None)
+        self.a1 = float(a1 if a1 is not None else getattr(env_barrier, "a1", 2.0))
+        self.a2 = float(a2 if a2 is not None else getattr(env_barrier, "a2", 2.0))
+        self.alpha, self.k1_default, self.k2 = float(alpha), float(k1), float(k2)
+        self.k1 = self.k1_default
+        self.K = np.eye(m) if K is None else np.asarray(K, dtype=np.float64)
+        self.rho = float(rho)
+        self.verify = bool(verify)
+        self.n_verify = n_verify
+        self.b_margin = float(b_margin)
+        self.max_tightening = max_tightening
+        self.correction_penalty = float(correction_penalty)
+        self.dt = dt
+        self.lo = np.asarray(base.input_lower, dtype=np.float64).copy()
+        self.hi = np.asarray(base.input_upper, dtype=np.float64).copy()
+        self.solver: RowBoxSolver = make_backend(backend, self.K, self.rho, lo=self.lo, hi=self.hi)
+        self.backend = backend
+        self._L = phi_prime_sup(self.a2)
+        # sup |phi''| + a1 L^2 bounds the curvature of B along a curve (module docstring)
+        self._H = phi_second_sup(self.a2) + self.a1 * self._L**2
+        self._umax = np.maximum(np.abs(self.lo), np.abs(self.hi))
+        self._taus_levels = [np.linspace(0.0, dt, n_verify * 4**k + 1) for k in range(3)]
+        self._tube: Tube | None = None
+        self.barrier: STTBarrier | None = None
+        self.last_decision: ShieldDecision | None = None
+        self.stats = {"steps": 0, "interventions": 0, "relaxed": 0, "unverified": 0}
+
+    # -- tube bookkeeping ---------------------------------------------------------------------
+    def _sync_tube(self) -> None:
+        tube = self._base.tube
+        if tube is self._tube:
+            return
+        if tube is None:
+            raise RuntimeError("the environment has no tube yet: call reset() first")
+        validate_parameters(self.a1, self.a2, tube.n)
+        self._tube = tube
+        self.n = tube.n
+        self.barrier = STTBarrier(tube, self.a1, self.a2)
+        n, K = tube.n, tube.n_spans
+        bounds = tube.span_bounds()
+        rate, accel = bounds["rate"], bounds["accel"]
+        # per span (convex hull): sup |c_dot|, |r_dot| <= max(sup |gL_dot|, sup |gU_dot|), the same
+        # for second derivatives, and r >= min over the span's control points of (cU - cL) / 2
+        self._span_R = np.maximum(rate[:, :n], rate[:, n:])
+        self._span_Q = np.maximum(accel[:, :n], accel[:, n:])
+        half = 0.5 * (tube.coef[:, n:] - tube.coef[:, :n])
+        self._span_rlo = np.stack([half[s : s + 4].min(axis=0) for s in range(K)])
+        self._span_starts = tube.knots[3 : 3 + K]
+        self._span_starts_list = self._span_starts.tolist()
+
+    def _spans(self, t0: float, t1: float) -> slice:
+        s0 = max(0, bisect_right(self._span_starts_list, t0) - 1)
+        s1 = max(s0, bisect_right(self._span_starts_list, t1) - 1)
+        return slice(s0, s1 + 1)
+
+    # -- gymnasium API ------------------------------------------------------------------------
+    def reset(
+        self, *, seed: int | None = None, options: dict[str, Any] | None = None
+    ) -> tuple[Any, dict[str, Any]]:
+        obs, info = self.env.reset(seed=seed, options=options)
+        self._sync_tube()
+        self.k1 = self.k1_default
+        if self.relative_degree == 2:
+            t = float(self._base.shield_time())
+            y, ydot = self._base.shield_output()
+            assert self.barrier is not None and ydot is not None
+            d = self.barrier.derivatives(t, y, order=1)
+            b0 = float(d.b)
+            bdot0 = float(d.b_t + d.b_x @ ydot)
+            if b0 > 0 and bdot0 + self.k1 * b0 < 0:
+                # psi_1(0) >= 0 is needed for the HO-CBF guarantee
+                self.k1 = -bdot0 / b0 * 1.05
+        return obs, info
+
+    def step(self, action: Any) -> tuple[Any, SupportsFloat, bool, bool, dict[str, Any]]:
+        decision = self.filter(action)
+        obs, reward, terminated, truncated, info = self.env.step(decision.executed_action)
+        if self.correction_penalty:
+            reward = float(reward) - self.correction_penalty * decision.correction_norm**2
+        info["shield"] = decision.as_info()
+        return obs, reward, terminated, truncated, info
+
+    # -- the CBF row --------------------------------------------------------------------------
+    def _check_action(self, action: Any) -> FloatArray:
+        shape = self.action_space.shape
+        try:
+            a = np.asarray(action, dtype=np.float64)
+        except (TypeError, ValueError) as exc:
+            raise ValueError(f"action must be numeric with shape {shape}: {exc}") from None
+        if a.shape != shape:
+            raise ValueError(f"action must have shape {shape}, got {a.shape}")
+        if not np.all(np.isfinite(a)):
+            raise ValueError(f"action must be finite, got {a.tolist()}")
+        return a
+
+    def _row_rd1(
+        self, t: float, y: FloatArray, f: FloatArray, g: FloatArray, wbar: float
+    ) -> tuple[FloatArray, float, float]:
+        """(a, beta, b) for relative degree 1, in plain floats (the per-step hot path)."""
+        assert self._tube is not None
+        gam, gdot, _ = self._tube.evaluate_scalar(t)
+        gl, gd, yl = gam.tolist(), gdot.tolist(), y.tolist()
+        n, a1, a2 = self.n, self.a1, self.a2
+        z, dphi, inv_r, e_t = [0.0] * n, [0.0] * n, [0.0] * n, [0.0] * n
+        for i in range(n):
+            r = 0.5 * (gl[n + i] - gl[i])
+            ir = 1.0 / r
+            ei = (yl[i] - 0.5 * (gl[n + i] + gl[i])) * ir
+            th = math.tanh(a2 * ei)
+            z[i] = a1 * ei * th
+            dphi[i] = th + a2 * ei * (1.0 - th * th)
+            inv_r[i] = ir
+            e_t[i] = -(0.5 * (gd[n + i] + gd[i]) + ei * 0.5 * (gd[n + i] - gd[i])) * ir
+        zm = max(z)
+        ex = [math.exp(zi - zm) for zi in z]
+        s = sum(ex)
+        b = 1.0 - (zm + math.log(s)) / a1
+        bx = [-(ex[i] / s) * dphi[i] * inv_r[i] for i in range(n)]
+        b_t = sum(-(ex[i] / s) * dphi[i] * e_t[i] for i in range(n))
+        bx_arr = np.array(bx)
+        beta = -self.alpha * b - b_t - float(bx_arr @ f) + wbar * sum(abs(v) for v in bx)
+        return bx_arr @ g, beta, b
+
+    def row(self) -> tuple[FloatArray, float, float]:
+        """The CBF row (a, beta) with nu = 0 and b, at the current state (module docstring)."""
+        self._sync_tube()
+        assert self.barrier is not None
+        base = self._base
+        t = float(base.shield_time())
+        y, ydot = base.shield_output()
+        f, g = base.shield_dynamics()
+        wbar = float(base.disturbance_bound)
+        if self.relative_degree == 1:
+            return self._row_rd1(t, np.asarray(y, dtype=np.float64), f, g, wbar)
+        assert ydot is not None
+        d = self.barrier.derivatives(t, y, order=2)
+        assert d.b_tt is not None and d.b_tx is not None and d.b_xx is not None
+        b = float(d.b)
+        bx = d.b_x
+        bdot = float(d.b_t + bx @ ydot)
+        drift = float(d.b_tt + 2.0 * d.b_tx @ ydot + ydot @ d.b_xx @ ydot + bx @ f)
+        beta = (
+            -drift
+            - (self.k1 + self.k2) * bdot
+            - self.k1 * self.k2 * b
+            + wbar * float(np.abs(bx).sum())
+        )
+        return bx @ g, beta, b
+
+    # -- the filter ---------------------------------------------------------------------------
+    def filter(self, action: Any) -> ShieldDecision:
+        """Filter one policy action at the current state (does not step the env)."""
+        t_start = time.perf_counter()
+        a_pol = self._check_action(action)
+        base = self._base
+        u_ref = np.asarray(base.action_to_input(a_pol), dtype=np.float64)
+        a_row, beta0, b = self.row()
+        scale = max(float(np.abs(a_row).max()), 1e-12)
+        a_s = a_row / scale
+        res = self.solver.solve(u_ref, a_s, beta0 / scale)
+        u, status, slack = res.u, res.status, res.slack
+        nu, rounds, verified, margin = 0.0, 0, True, math.inf
+        if self.verify and self._may_violate(b, u):
+            u, status, slack, nu, rounds, verified, margin = self._verified_input(
+                u_ref, a_s, beta0, scale, res
+            )
+        u = np.minimum(np.maximum(u, self.lo), self.hi)  # rounding only: u is in the box
+        a_exec = np.asarray(base.input_to_action(u), dtype=np.float64)
+        a_exec = np.minimum(np.maximum(a_exec, -1.0), 1.0)
+        diff = a_exec - a_pol
+        corr = math.sqrt(float(diff @ diff))
+        decision = ShieldDecision(
+            policy_action=a_pol,
+            executed_action=a_exec,
+            u_policy=u_ref,
+            u_executed=u,
+            intervened=corr > 1e-9,
+            correction_norm=corr,
+            b=b,
+            slack=float(slack * scale),
+            status=status,
+            verified=verified,
+            verified_margin=float(margin),
+            tightening=float(nu),
+            rounds=rounds,
+            backend=res.backend,
+            solve_time=time.perf_counter() - t_start,
+        )
+        st = self.stats
+        st["steps"] += 1
+        st["interventions"] += decision.intervened
+        st["relaxed"] += status == "relaxed"
+        st["unverified"] += not verified
+        self.last_decision = decision
+        return decision
+
+    def _verified_input(
+        self, u_ref: FloatArray, a_s: FloatArray, beta0: float, scale: float, res: QPResult
+    ) -> tuple[FloatArray, str, float, float, int, bool, float]:
+        """Search the candidates of the module docstring for one that verifies."""
+        best: tuple[float, FloatArray, str, float, float] | None = None
+        nu, rounds = 0.0, 0
+        while True:
+            margin = self._verify_refined(res.u)
+            if best is None or margin > best[0]:
+                best = (margin, res.u, res.status, res.slack, nu)
+            if margin >= 0.0:
+                return res.u, res.status, res.slack, nu, rounds, True, margin
+            if rounds >= self.max_tightening or res.status == "relaxed" or not math.isfinite(margin):
+                break
+            rounds += 1
+            nu += max(2.0 * (-margin) / self.dt, 1e-3 * (1.0 + abs(beta0)))
+            res = self.solver.solve(u_ref, a_s, (beta0 + nu) / scale)
+        u_bk = self._backup_input()
+        u_last = best[1]
+        for theta in (0.25, 0.5, 0.75, 1.0):
+            u = (1.0 - theta) * u_last + theta * u_bk
+            margin = self._verify_refined(u)
+            if margin > best[0]:
+                best = (margin, u, "backup", 0.0, nu)
+            if margin >= 0.0:
+                return u, "backup", 0.0, nu, rounds, True, margin
+        margin, u, status, slack, nu = best
+        return u, status, slack, nu, rounds, False, margin
+
+    def _backup_input(self) -> FloatArray:
+        """Input that steers the output towards the tube centre (clipped to the box)."""
+        assert self._tube is not None
+        base = self._base
+        t = float(base.shield_time())
+        y, ydot = base.shield_output()
+        f, g = base.shield_dynamics()
+        c, r, cd, rd, cdd, _ = self._tube.center_radius(t, order=2)
+        e = (np.asarray(y) - c) / r
+        if self.relative_degree == 1:
+            k = min(5.0, 0.5 / self.dt)
+            target = cd + e * rd - k * e * r
+        else:
+            assert ydot is not None
+            wn = min(3.0, 0.3 / self.dt)
+            target = cdd - wn * wn * (np.asarray(y) - c) - 2.0 * wn * (np.asarray(ydot) - cd)
+        u = np.linalg.lstsq(g, target - f, rcond=None)[0]
+        # scale rather than clip, so the output still moves towards the centre
+        mid = 0.5 * (self.lo + self.hi)
+        half = 0.5 * (self.hi - self.lo)
+        excess = float(np.max(np.abs(u - mid) / half))
+        if excess > 1.0:
+            u = mid + (u - mid) / excess
+        return np.minimum(np.maximum(u, self.lo), self.hi)
+
+    # -- sampled-data verification ------------------------------------------------------------
+    def _disturbance_shift(self, taus: FloatArray) -> FloatArray:
+        wbar = float(self._base.disturbance_bound)
+        if self.relative_degree == 1:
+            return wbar * taus
+        return 0.5 * wbar * taus * taus
+
+    def _may_violate(self, b: float, u: FloatArray) -> bool:
+        """False when the held input u cannot bring b below b_margin within one period.
+
+        First-order bound: b drops by at most L max_i |delta e_i| and
+        |e_i_dot| <= (|y_i_dot| + |c_i_dot| + |e_i| |r_i_dot|) / r_i with |e_i| <= 1 while
+        b >= 0; the tube rates are bounded by their value now plus sup |gamma_ddot| dt.
+        """
+        base = self._base
+        t = float(base.shield_time())
+        sl = self._spans(t, t + self.dt)
+        wbar = float(base.disturbance_bound)
+        speed = getattr(base, "shield_speed_bound", None)
+        if speed is not None and self.relative_degree == 1:
+            V = np.asarray(speed(u), dtype=np.float64) + wbar
+        else:
+            _, g = base.shield_dynamics()
+            push = np.abs(g) @ self._umax + wbar
+            if self.relative_degree == 1:
+                V = push
+            else:
+                _, ydot = base.shield_output()
+                V = np.abs(ydot) + push * self.dt
+        gdot = np.abs(self._tube.evaluate_scalar(t)[1])  # type: ignore[union-attr]
+        n = self.n
+        R = np.minimum(
+            np.maximum(gdot[:n], gdot[n:]) + self._span_Q[sl].max(axis=0) * self.dt,
+            self._span_R[sl].max(axis=0),
+        )
+        drop = self._L * float(np.max((V + 2.0 * R) * self.dt / self._span_rlo[sl].min(axis=0)))
+        return b - drop < self.b_margin
+
+    def _verify(self, u: FloatArray, level: int = 0) -> float:
+        """Worst-case lower bound of b over the period minus the requirements (>= 0: safe).
+
+        ``level`` k uses ``n_verify * 4**k`` sub-intervals; the bounds are per sub-interval.
+        """
+        assert self._tube is not None
+        base = self._base
+        t = float(base.shield_time())
+        taus = self._taus_levels[level]
+        y_nom, V = base.shield_predict(u, taus)
+        accel = getattr(base, "shield_accel_bound", None)
+        gam = self._tube.values(t + taus)
+        n = self.n
+        lo, hi = gam[:, :n], gam[:, n:]
+        r = 0.5 * (hi - lo)
+        e = (y_nom - 0.5 * (hi + lo)) / r
+        B = barrier_of_error(e, self.a1, self.a2)[0]
+        sl = self._spans(t, t + self.dt)
+        R = self._span_R[sl].max(axis=0)
+        dtau = self.dt / (taus.size - 1)
+        # lower bound of r_i on each sub-interval, and the e-speed bound E there
+        r_min = np.maximum(np.minimum(r[:-1], r[1:]) - 0.5 * dtau * R, self._span_rlo[sl].min(axis=0))
+        denom = r_min - 0.5 * dtau * R
+        if np.any(denom <= 0.0):
+            return -math.inf
+        abs_e = np.abs(e)
+        e_hat = np.maximum(abs_e[:-1], abs_e[1:])
+        E = (np.asarray(V, dtype=np.float64) + R * (1.0 + e_hat)) / denom  # (J, n)
+        Emax = E.max(axis=1)
+        if accel is None:
+            between = self._L * Emax * 0.5 * dtau
+        else:
+            A = np.asarray(accel(u), dtype=np.float64)
+            Q = self._span_Q[sl].max(axis=0)
+            Ed = (A + Q * (1.0 + e_hat + 0.5 * dtau * E) + 2.0 * E * R) / r_min
+            between = (self._H * Emax * Emax + self._L * Ed.max(axis=1)) * (dtau * dtau / 8.0)
+        dist = self._L * (self._disturbance_shift(taus[1:])[:, None] / r_min).max(axis=1)
+        lower = np.minimum(B[:-1], B[1:]) - between - dist
+        end = B[-1] - dist[-1] - self.b_margin
+        return float(min(lower.min(), end))
+
+    def _verify_refined(self, u: FloatArray) -> float:
+        """:meth:`_verify` at increasing resolution until it passes (narrow tubes need it)."""
+        margin = -math.inf
+        for level in range(len(self._taus_levels)):
+            margin = max(margin, self._verify(u, level))
+            if margin >= 0.0 or margin == -math.inf and level > 0:
+                break
+        return margin
