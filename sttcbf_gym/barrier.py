@@ -46,10 +46,32 @@ __all__ = [
 FloatArray = NDArray[np.float64]
 
 
+def _log_gap(a1: float, n: int) -> float:
+    """ln(1 - ln(exp(a1) - (n - 1)) / a1) for a1 > ln n, without overflow or cancellation.
+
+    1 - ln(e^a1 - (n - 1)) / a1 = -log1p(-q) / a1 with q = (n - 1) e^(-a1) in [0, 1).
+    """
+    if n == 1:
+        return -math.inf
+    lq = math.log(n - 1) - a1
+    q = math.exp(lq)
+    ratio = -math.log1p(-q) / q if q > 0.0 else 1.0
+    return lq + math.log(ratio) - math.log(a1)
+
+
+def _log_one_minus_tanh(a2: float) -> float:
+    """ln(1 - tanh(a2)) = ln 2 - 2 a2 - ln(1 + e^(-2 a2)), accurate for large a2."""
+    return math.log(2.0) - 2.0 * a2 - math.log1p(math.exp(-2.0 * a2))
+
+
 def min_a2(a1: float, n: int) -> float:
     """Smallest a2 (exclusive) for which C(t) lies inside the tube, given a1 > ln n."""
-    arg = math.log(math.exp(a1) - (n - 1)) / a1
-    return math.atanh(arg) if arg < 1.0 else math.inf
+    if not a1 > math.log(n):
+        return math.inf
+    lg = _log_gap(a1, n)  # tanh(a2) > 1 - g, g = e^lg: a2 > atanh(1 - g) = ln((2 - g) / g) / 2
+    if lg == -math.inf:
+        return math.inf
+    return 0.5 * (math.log(2.0 - math.exp(lg)) - lg)
 
 
 def validate_parameters(a1: float, a2: float, n: int) -> None:
@@ -64,8 +86,11 @@ def validate_parameters(a1: float, a2: float, n: int) -> None:
             f"a1 = {a1} must exceed ln(n) = {math.log(n):.6g} for n = {n}: "
             "otherwise b < 0 everywhere and C(t) is empty"
         )
-    bound = math.log(math.exp(a1) - (n - 1)) / a1
-    if not math.tanh(a2) > bound:
+    # tanh(a2) > bound, compared as ln(1 - tanh(a2)) < ln(1 - bound): exp(a1) overflows for
+    # a1 > 709 and both sides round to 1 long before that.
+    lg = _log_gap(a1, n)
+    if not _log_one_minus_tanh(a2) < lg:
+        bound = 1.0 - math.exp(lg)
         raise ValueError(
             f"a2 = {a2} is too small for a1 = {a1}, n = {n}: C(t) leaves the tube unless "
             f"tanh(a2) > ln(exp(a1) - (n - 1)) / a1 = {bound:.6g}, i.e. a2 > {min_a2(a1, n):.6g}"

@@ -93,13 +93,17 @@ DEFAULT_RHO: float = 1e6
 
 PROXSUITE_EXACT_SETTINGS: Mapping[str, Any] = {
     "eps_abs": 1e-9,
-    "eps_rel": 0.0,
+    "eps_rel": 1e-12,
     "check_duality_gap": True,
     "eps_duality_gap_abs": 1e-9,
-    "eps_duality_gap_rel": 0.0,
-    "max_iter": 10_000,
+    "eps_duality_gap_rel": 1e-12,
 }
-"""proxsuite settings under which the dense solver returns the optimum of these QPs."""
+"""proxsuite settings under which the dense solver returns the optimum of these QPs.
+
+``check_duality_gap`` is what removes the wrong ``SOLVED`` answers; the small relative
+tolerances are needed too: the slack QP's multipliers are of order ``rho * s`` (about 1e7 for
+``rho = 1e6``), where purely absolute 1e-9 tolerances are below rounding and the solver runs to
+``max_iter``."""
 
 #: Largest m for which the pure-Python fast path is used (numpy above; measured crossover).
 _PY_MAX_M = 12
@@ -754,14 +758,42 @@ class _BoxedBackend:
         return True
 
 
+#: Relative threshold above which an iterative solver's row multiplier counts as "active".
+_ACTIVE_TOL = 1e-8
+
+SlackForm = Literal["eliminated", "explicit"]
+
+
+def _relaxed_data(
+    K: FloatArray, rho: float, ur: FloatArray, av: FloatArray, beta: float
+) -> tuple[FloatArray, FloatArray]:
+    """Hessian and linear term of the slack QP with the slack eliminated.
+
+    When the hard row is infeasible over the box, ``a^T u <= max_box a^T u < beta`` for every
+    box point, so the optimal slack is ``s = beta - a^T u > 0`` and the slack QP is exactly the
+    box-constrained QP ``min 1/2 (u - u_ref)^T K (u - u_ref) + 1/2 rho (beta - a^T u)^2``:
+    Hessian ``K + rho a a^T``, linear term ``-K u_ref - rho beta a``.
+    """
+    return K + rho * np.outer(av, av), -(K @ ur) - (rho * beta) * av
+
+
 class ProxsuiteRowBoxQP(_BoxedBackend):
     """Back-end on persistent ``proxsuite.proxqp.dense.QP`` objects, warm-started.
 
-    Two QP objects are built once: the hard problem (``m`` variables, one inequality row
-    ``beta <= a^T u``, native box constraints) and the slack problem (``m + 1`` variables
-    ``(u, s)``, row ``beta <= a^T u + s``, box ``[lo, 0] <= (u, s) <= [hi, inf]``, Hessian
-    ``blkdiag(K, rho)``). Each :meth:`solve` updates the linear term, the row (and the box, if
-    passed) and solves from the previous solution.
+    Two QP objects are built once:
+
+    * hard: ``m`` variables, Hessian ``K``, one inequality row ``beta <= a^T u``, native box;
+    * slack (only if ``rho`` is finite; used when the hard row is infeasible over the box):
+      by default (``slack_form="eliminated"``) ``m`` variables, box only, Hessian
+      ``K + rho a a^T`` (see :func:`_relaxed_data`: exact, since the row is then active at
+      every box point). ``slack_form="explicit"`` keeps ``(u, s)`` as ``m + 1`` variables
+      (Hessian ``blkdiag(K, rho)``, row ``beta <= a^T u + s``, box ``0 <= s``); with
+      ``rho = 1e6`` proxsuite hits ``max_iter`` on about a quarter of the infeasible-row
+      problems in that form (the row multiplier is ``rho s``, around 1e7), so it is kept only
+      for comparison.
+
+    Each :meth:`solve` updates the linear term and the row (the Hessian for the slack problem,
+    the box if passed) and solves, by default warm-started from that object's previous result.
     """
 
     name = "proxsuite"
@@ -776,6 +808,7 @@ class ProxsuiteRowBoxQP(_BoxedBackend):
         settings: Mapping[str, Any] | None = None,
         warm_start: bool = True,
         update_preconditioner: bool = True,
+        slack_form: SlackForm = "eliminated",
     ) -> None:
         """Build and initialise the QP objects.
 
@@ -785,59 +818,61 @@ class ProxsuiteRowBoxQP(_BoxedBackend):
             lo, hi: optional fixed box; otherwise pass it to every :meth:`solve` call.
             settings: proxsuite settings applied to both objects; default
                 :data:`PROXSUITE_EXACT_SETTINGS`. Pass ``{}`` for proxsuite's own defaults
-                (which miss the optimum on some of these QPs while reporting ``SOLVED``).
-            warm_start: start each solve from the previous result.
-            update_preconditioner: recompute the equilibration for each new row (the row's
-                scale changes from step to step; keeping the first preconditioner costs
-                accuracy).
+                (which miss the optimum on many of these QPs while reporting ``SOLVED``).
+            warm_start: start each solve from the previous result
+                (``InitialGuess.WARM_START_WITH_PREVIOUS_RESULT``).
+            update_preconditioner: recompute the equilibration for each new row.
+            slack_form: ``"eliminated"`` (default) or ``"explicit"``, see the class docstring.
+
+        Raises:
+            ValueError: invalid K, box or rho, unknown setting or slack form.
         """
         from proxsuite import proxqp
 
         super().__init__(K, rho, lo, hi)
+        if slack_form not in ("eliminated", "explicit"):
+            raise ValueError(f"slack_form must be 'eliminated' or 'explicit', got {slack_form!r}")
+        self.slack_form: SlackForm = slack_form
         self._proxqp = proxqp
         self._solved = proxqp.QPSolverOutput.PROXQP_SOLVED
-        self._update_precond = bool(update_preconditioner)
+        self._upd = bool(update_preconditioner)
         m = self.m
         settings = PROXSUITE_EXACT_SETTINGS if settings is None else settings
         lo0 = self._lo if self._lo is not None else -np.ones(m)
         hi0 = self._hi if self._hi is not None else np.ones(m)
-        self._inf1 = np.array([np.inf])
+        inf1 = np.array([np.inf])
         row0 = np.ones((1, m))
 
         self.hard_qp = proxqp.dense.QP(m, 0, 1, True)
         self._configure(self.hard_qp.settings, settings, warm_start)
         self.hard_qp.init(
-            H=self.K,
-            g=np.zeros(m),
-            A=None,
-            b=None,
-            C=row0,
-            l=np.zeros(1),
-            u=self._inf1,
-            l_box=lo0,
-            u_box=hi0,
+            H=self.K, g=np.zeros(m), C=row0, l=np.zeros(1), u=inf1, l_box=lo0, u_box=hi0
         )
 
-        self.slack_qp = None
+        self.slack_qp: Any = None
         if self.rho != math.inf:
-            H = np.zeros((m + 1, m + 1))
-            H[:m, :m] = self.K
-            H[m, m] = self.rho
-            self.slack_qp = proxqp.dense.QP(m + 1, 0, 1, True)
-            self._configure(self.slack_qp.settings, settings, warm_start)
-            self._srow = np.ones((1, m + 1))
-            self._sg = np.zeros(m + 1)
-            self.slack_qp.init(
-                H=H,
-                g=self._sg,
-                A=None,
-                b=None,
-                C=self._srow,
-                l=np.zeros(1),
-                u=self._inf1,
-                l_box=np.append(lo0, 0.0),
-                u_box=np.append(hi0, np.inf),
-            )
+            if slack_form == "eliminated":
+                self.slack_qp = proxqp.dense.QP(m, 0, 0, True)
+                self._configure(self.slack_qp.settings, settings, warm_start)
+                H, g = _relaxed_data(self.K, self.rho, np.zeros(m), row0[0], 0.0)
+                self.slack_qp.init(H=H, g=g, l_box=lo0, u_box=hi0)
+            else:
+                H = np.zeros((m + 1, m + 1))
+                H[:m, :m] = self.K
+                H[m, m] = self.rho
+                self._srow = np.ones((1, m + 1))
+                self._sg = np.zeros(m + 1)
+                self.slack_qp = proxqp.dense.QP(m + 1, 0, 1, True)
+                self._configure(self.slack_qp.settings, settings, warm_start)
+                self.slack_qp.init(
+                    H=H,
+                    g=self._sg,
+                    C=self._srow,
+                    l=np.zeros(1),
+                    u=inf1,
+                    l_box=np.append(lo0, 0.0),
+                    u_box=np.append(hi0, np.inf),
+                )
 
     def _configure(self, s: Any, settings: Mapping[str, Any], warm_start: bool) -> None:
         for key, val in settings.items():
@@ -861,74 +896,60 @@ class ProxsuiteRowBoxQP(_BoxedBackend):
         lov, hiv, new_box = self._box(lo, hi)
         relaxed = self._classify(av, beta, lov, hiv)
         m = self.m
-        g = -(self.K @ ur)
-        lvec = np.array([beta])
+        box: dict[str, FloatArray] = {"l_box": lov, "u_box": hiv} if new_box else {}
         if not relaxed:
             qp = self.hard_qp
-            if new_box:
-                qp.update(
-                    g=g,
-                    C=av.reshape(1, m),
-                    l=lvec,
-                    l_box=lov,
-                    u_box=hiv,
-                    update_preconditioner=self._update_precond,
-                )
-            else:
-                qp.update(
-                    g=g, C=av.reshape(1, m), l=lvec, update_preconditioner=self._update_precond
-                )
+            g = -(self.K @ ur)
+            qp.update(
+                g=g, C=av.reshape(1, m), l=np.array([beta]), update_preconditioner=self._upd, **box
+            )
+            qp.solve()
+            res = qp.results
+            u = np.clip(res.x, lov, hiv)
+            lam = max(-float(res.z[0]), 0.0)
+            ok = res.info.status == self._solved
+            active = lam > _ACTIVE_TOL * (1.0 + float(np.abs(g).max()))
+            return QPResult(
+                u, 0.0, "optimal" if ok else "failed", active, int(res.info.iter), self.name, lam
+            )
+        qp = self.slack_qp
+        assert qp is not None
+        if self.slack_form == "eliminated":
+            H, g = _relaxed_data(self.K, self.rho, ur, av, beta)
+            qp.update(H=H, g=g, update_preconditioner=self._upd, **box)
+            qp.solve()
+            res = qp.results
+            u = np.clip(res.x, lov, hiv)
         else:
-            qp = self.slack_qp
-            assert qp is not None
-            self._sg[:m] = g
+            self._sg[:m] = -(self.K @ ur)
             self._srow[0, :m] = av
             if new_box:
-                qp.update(
-                    g=self._sg,
-                    C=self._srow,
-                    l=lvec,
-                    l_box=np.append(lov, 0.0),
-                    u_box=np.append(hiv, np.inf),
-                    update_preconditioner=self._update_precond,
-                )
-            else:
-                qp.update(
-                    g=self._sg, C=self._srow, l=lvec, update_preconditioner=self._update_precond
-                )
-        qp.solve()
-        res = qp.results
+                box = {"l_box": np.append(lov, 0.0), "u_box": np.append(hiv, np.inf)}
+            qp.update(
+                g=self._sg, C=self._srow, l=np.array([beta]), update_preconditioner=self._upd, **box
+            )
+            qp.solve()
+            res = qp.results
+            u = np.clip(res.x[:m], lov, hiv)
         ok = res.info.status == self._solved
-        x = res.x
-        u = np.clip(x[:m], lov, hiv)
-        lam = -float(res.z[0])
-        if relaxed:
-            slack = max(float(x[m]), 0.0)
-            status: Status = "relaxed" if ok else "failed"
-        else:
-            slack = 0.0
-            status = "optimal" if ok else "failed"
-        lam = max(lam, 0.0)
+        slack = beta - float(av @ u)  # > 0: the row is infeasible over the box
         return QPResult(
             u,
             slack,
-            status,
-            lam > _ACTIVE_TOL * (1.0 + float(np.abs(g).max())),
+            "relaxed" if ok else "failed",
+            True,
             int(res.info.iter),
             self.name,
-            lam,
+            self.rho * slack,
         )
-
-
-#: Relative threshold above which an iterative solver's multiplier counts as "active".
-_ACTIVE_TOL = 1e-8
 
 
 class QpsolversRowBoxQP(_BoxedBackend):
     """Back-end through ``qpsolvers.solve_problem`` with any installed solver.
 
-    The hard QP is ``min 1/2 u^T K u - (K u_ref)^T u`` s.t. ``-a^T u <= -beta``, ``lo <= u <= hi``;
-    the slack QP adds the variable ``s`` (``-a^T u - s <= -beta``, ``0 <= s``) with weight ``rho``.
+    Hard QP: ``min 1/2 u^T K u - (K u_ref)^T u`` s.t. ``-a^T u <= -beta``, ``lo <= u <= hi``.
+    Slack QP (hard row infeasible over the box): the slack is eliminated exactly as in
+    :class:`ProxsuiteRowBoxQP`, leaving the box-constrained QP with Hessian ``K + rho a a^T``.
     """
 
     def __init__(
@@ -940,9 +961,16 @@ class QpsolversRowBoxQP(_BoxedBackend):
         hi: ArrayLike | None = None,
         **solver_options: Any,
     ) -> None:
-        """Args: ``solver`` (one of ``qpsolvers.available_solvers``), then as
-        :class:`ProxsuiteRowBoxQP`; ``solver_options`` are forwarded to the solver. For
-        ``"proxqp"`` the defaults are :data:`PROXSUITE_EXACT_SETTINGS` (override by keyword).
+        """Build the back-end.
+
+        Args:
+            solver: one of ``qpsolvers.available_solvers`` (e.g. ``"daqp"``, ``"proxqp"``).
+            K, rho, lo, hi: as :class:`ProxsuiteRowBoxQP`.
+            solver_options: forwarded to the solver; for ``"proxqp"`` they default to
+                :data:`PROXSUITE_EXACT_SETTINGS` (override by keyword).
+
+        Raises:
+            ValueError: unknown/unavailable solver, invalid K, box or rho.
         """
         import qpsolvers
 
@@ -960,16 +988,6 @@ class QpsolversRowBoxQP(_BoxedBackend):
             opts.update(PROXSUITE_EXACT_SETTINGS)
         opts.update(solver_options)
         self.options = opts
-        m = self.m
-        self._G = np.zeros((1, m))
-        self._Hs: FloatArray | None = None
-        if self.rho != math.inf:
-            Hs = np.zeros((m + 1, m + 1))
-            Hs[:m, :m] = self.K
-            Hs[m, m] = self.rho
-            self._Hs = Hs
-            self._Gs = np.zeros((1, m + 1))
-            self._Gs[0, m] = -1.0
 
     def solve(
         self,
@@ -985,41 +1003,27 @@ class QpsolversRowBoxQP(_BoxedBackend):
         lov, hiv, _ = self._box(lo, hi)
         relaxed = self._classify(av, beta, lov, hiv)
         m = self.m
-        q = -(self.K @ ur)
-        h = np.array([-beta])
         if not relaxed:
-            G = self._G.copy()
-            G[0] = -av
-            problem = self._qps.Problem(self.K, q, G, h, lb=lov, ub=hiv)
-        else:
-            assert self._Hs is not None
-            G = self._Gs.copy()
-            G[0, :m] = -av
+            q = -(self.K @ ur)
             problem = self._qps.Problem(
-                self._Hs,
-                np.append(q, 0.0),
-                G,
-                h,
-                lb=np.append(lov, 0.0),
-                ub=np.append(hiv, _BIG),
+                self.K, q, -av.reshape(1, m), np.array([-beta]), lb=lov, ub=hiv
             )
+        else:
+            H, q = _relaxed_data(self.K, self.rho, ur, av, beta)
+            problem = self._qps.Problem(H, q, lb=lov, ub=hiv)
         sol = self._qps.solve_problem(problem, solver=self.solver, **self.options)
         x = sol.x
-        found = bool(sol.found) and x is not None and np.all(np.isfinite(x))
-        if not found:
-            u = np.clip(ur, lov, hiv)
-            return QPResult(u, 0.0, "failed", False, None, self.name, math.nan)
-        u = np.clip(x[:m], lov, hiv)
+        if not (sol.found and x is not None and np.all(np.isfinite(x))):
+            return QPResult(np.clip(ur, lov, hiv), 0.0, "failed", False, None, self.name, math.nan)
+        u = np.clip(x, lov, hiv)
+        if relaxed:
+            slack = beta - float(av @ u)
+            return QPResult(
+                u, slack, "relaxed", True, _iterations(sol), self.name, self.rho * slack
+            )
         lam = max(float(sol.z[0]), 0.0) if sol.z is not None else math.nan
-        slack = max(float(x[m]), 0.0) if relaxed else 0.0
-        active = (lam > _ACTIVE_TOL * (1.0 + float(np.abs(q).max()))) if lam == lam else False
-        return QPResult(
-            u, slack, "relaxed" if relaxed else "optimal", active, _iterations(sol), self.name, lam
-        )
-
-
-#: Finite stand-in for +inf on the slack's upper bound (some solvers reject inf bounds).
-_BIG = 1e30
+        active = bool(lam > _ACTIVE_TOL * (1.0 + float(np.abs(q).max()))) if lam == lam else False
+        return QPResult(u, 0.0, "optimal", active, _iterations(sol), self.name, lam)
 
 
 def _iterations(sol: Any) -> int | None:

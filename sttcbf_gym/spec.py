@@ -222,10 +222,12 @@ class UnsafeBox(_DictEq):
             low, high = -math.inf, math.inf
             for i in range(other.n):
                 v = float(self.velocity[i]) if moving else 0.0
-                p = self.box.lower[i] + o_a[i]
-                q = self.box.upper[i] + o_a[i]
+                # python floats: a subnormal v makes c / k overflow to +-inf, which is the
+                # right bound, without numpy's overflow warning
+                p = float(self.box.lower[i] + o_a[i])
+                q = float(self.box.upper[i] + o_a[i])
                 # other.lower < q + v s  and  p + v s < other.upper, with s = t - a
-                for k, c in ((v, other.lower[i] - q), (-v, p - other.upper[i])):
+                for k, c in ((v, float(other.lower[i]) - q), (-v, p - float(other.upper[i]))):
                     if k == 0.0:
                         if c >= 0.0:
                             low, high = math.inf, -math.inf

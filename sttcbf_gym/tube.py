@@ -73,6 +73,8 @@ __all__ = [
     "InfeasibleSpecError",
     "Tube",
     "TubeCertificate",
+    "initial_radius",
+    "start_partition",
     "synthesize_tube",
 ]
 
@@ -358,6 +360,11 @@ class _Problem:
     x0: FloatArray | None
     rho0: float
     cell_size: float
+    x0_hi: FloatArray | None = None  # upper corner when x0-awareness covers a box of starts
+
+    @property
+    def x0_upper(self) -> FloatArray | None:
+        return self.x0 if self.x0_hi is None else self.x0_hi
 
 
 def _grid(prob: _Problem) -> tuple[list[FloatArray], FloatArray, FloatArray]:
@@ -505,7 +512,7 @@ def _search(prob: _Problem) -> tuple[FloatArray, FloatArray] | str:
     src = N - 1
     start_cells = np.flatnonzero(allowed[0])
     if prob.x0 is not None:
-        inside = np.all(cell_lo[start_cells] <= prob.x0 + eps, axis=1) & np.all(
+        inside = np.all(cell_lo[start_cells] <= prob.x0_upper + eps, axis=1) & np.all(
             cell_hi[start_cells] >= prob.x0 - eps, axis=1
         )
         if np.any(inside):
@@ -589,10 +596,32 @@ def _retime(
 
 
 def _sides(prob: _Problem, cp_lo: FloatArray, cp_hi: FloatArray) -> tuple[FloatArray, FloatArray]:
-    """Per control point: lower bound for gamma_lower and upper bound for gamma_upper."""
+    """Per control point: lower bound for gamma_lower and upper bound for gamma_upper.
+
+    For each span and unsafe set, the separating (dimension, side) is one along which the
+    path's cell box is clear of the swept box. Spans with a single such choice are fixed
+    first; where several are possible (cells cut at obstacle faces often touch an obstacle
+    diagonally, a tie), the choice keeps at least ``min_width`` of room in its dimension if
+    it can (largest gap among those), else the one with the most room: a tie broken towards
+    the wrong dimension can pinch the corridor between two obstacles.
+    """
     spec, n, M = prob.spec, prob.spec.n, prob.M
     lbL = np.tile(spec.X.lower, (M, 1))
     ubU = np.tile(spec.X.upper, (M, 1))
+    for k, ms in enumerate(_tied_windows(prob)):
+        for m in ms:
+            w = spec.windows[m]
+            if w.t_start != w.t_end:
+                lbL[k] = np.maximum(lbL[k], w.box.lower)
+                ubU[k] = np.minimum(ubU[k], w.box.upper)
+
+    def apply(blk: slice, lo: FloatArray, hi: FloatArray, j: int) -> None:
+        if j < n:
+            ubU[blk, j] = np.minimum(ubU[blk, j], lo[j])
+        else:
+            lbL[blk, j - n] = np.maximum(lbL[blk, j - n], hi[j - n])
+
+    pending = []
     for u in spec.unsafe:
         for s in range(prob.K):
             lo, hi = u.swept(float(prob.taus[s]), float(prob.taus[s + 1]))
@@ -600,17 +629,26 @@ def _sides(prob: _Problem, cp_lo: FloatArray, cp_hi: FloatArray) -> tuple[FloatA
             blk = slice(s, s + DEGREE + 1)
             box_lo, box_hi = cp_lo[blk].min(axis=0), cp_hi[blk].max(axis=0)
             gaps = np.concatenate([lo - box_hi, box_lo - hi])  # below (dims), above (dims)
-            j = int(np.argmax(gaps))
-            if j < n:
-                ubU[blk, j] = np.minimum(ubU[blk, j], lo[j])
+            valid = np.flatnonzero(gaps >= -1e-9)
+            if valid.size <= 1:
+                apply(blk, lo, hi, int(valid[0]) if valid.size else int(np.argmax(gaps)))
             else:
-                lbL[blk, j - n] = np.maximum(lbL[blk, j - n], hi[j - n])
-    for k, ms in enumerate(_tied_windows(prob)):
-        for m in ms:
-            w = spec.windows[m]
-            if w.t_start != w.t_end:
-                lbL[k] = np.maximum(lbL[k], w.box.lower)
-                ubU[k] = np.minimum(ubU[k], w.box.upper)
+                pending.append((blk, lo, hi, gaps, valid))
+    for blk, lo, hi, gaps, valid in pending:
+        room = np.array(
+            [
+                float((np.minimum(ubU[blk, j], lo[j]) - lbL[blk, j]).min())
+                if j < n
+                else float((ubU[blk, j - n] - np.maximum(lbL[blk, j - n], hi[j - n])).min())
+                for j in valid
+            ]
+        )
+        roomy = room >= prob.min_width + 1e-6
+        if roomy.any():
+            j = int(valid[roomy][np.argmax(gaps[valid][roomy])])
+        else:
+            j = int(valid[np.argmax(room)])
+        apply(blk, lo, hi, j)
     return lbL, ubU
 
 
@@ -698,8 +736,11 @@ def _solve_lp(
                 wmin = np.full(M, prob.min_width if opts.width else 1e-6)
                 if prob.x0 is not None:
                     S0 = spec.initial_set
-                    room = float(min(prob.x0[i] - S0.lower[i], S0.upper[i] - prob.x0[i]))
-                    w0 = min(wmin[0], 2.0 * room)
+                    p_lo, p_hi = prob.x0[i], prob.x0_upper[i]  # type: ignore[index]
+                    room = float(min(p_lo - S0.lower[i], S0.upper[i] - p_hi))
+                    # a box of starts needs r >= (room + its width) / (1 + rho_0)
+                    w0 = min(wmin[0], 2.0 * (room + p_hi - p_lo) / (1.0 + prob.rho0)
+                             if p_hi > p_lo else 2.0 * room)
                     wmin[0] = w0
                     # The width can grow only as fast as the rate/acceleration bounds allow:
                     # relax min_width while it grows from 2*room (generously: twice the time
@@ -728,7 +769,9 @@ def _solve_lp(
                 rhs.append(np.array([spec.windows[int(name[6:])].box.upper[i] - guard]))
             elif name in ("x0_lo", "x0_hi"):
                 assert prob.x0 is not None
-                rhs.append(np.array([(-2.0 if name == "x0_lo" else 2.0) * prob.x0[i]]))
+                # |x - c| <= rho_0 r for x in [p_lo, p_hi]: the far corner in each direction
+                p = prob.x0_upper[i] if name == "x0_lo" else prob.x0[i]  # type: ignore[index]
+                rhs.append(np.array([(-2.0 if name == "x0_lo" else 2.0) * p]))
                 keep[sl] = opts.x0
             row0 += cnt
         b_all.append(np.concatenate(rhs))
@@ -752,10 +795,61 @@ def _solve_lp(
     return np.concatenate([z[:, :M].T, z[:, M : 2 * M].T], axis=1)
 
 
+def initial_radius(a1: float, a2: float, n: int, initial_barrier: float = 0.25) -> float:
+    """rho_0 of the x0 condition: |e_i(0, x0)| <= rho_0 gives b(0, x0) >= initial_barrier max b."""
+    return inner_box_radius(a1, a2, n, level=initial_barrier * (1.0 - math.log(n) / a1))
+
+
+def _start_cell_ok(p: float, q: float, lo: float, hi: float, rho: float) -> bool:
+    # exists c, r: [c - r, c + r] in [lo, hi] and [p, q] in [c - rho r, c + rho r]
+    need = (q - p) / (2.0 * rho)
+    return need <= min((hi - q) / (1.0 - rho), (p - lo) / (1.0 - rho), 0.5 * (hi - lo))
+
+
+def start_partition(S: Box, margin: float, rho: float) -> list[FloatArray]:
+    """Cut S shrunk by ``margin`` into cells, per dimension, that each admit an x0-aware tube.
+
+    A tube at t = 0 must lie in S and hold a cell of starts inside |e_i| <= rho, so cells
+    near the edge of S must be small (width <= 2 rho d / (1 - rho) at distance d from it).
+    The cells grow geometrically from each edge towards the middle (greedy, largest cell
+    first). Returns the cell boundaries of each dimension.
+    """
+    if not (0.0 < rho < 1.0):
+        raise ValueError(f"rho must be in (0, 1), got {rho!r}")
+    edges: list[FloatArray] = []
+    for i in range(S.n):
+        lo, hi = float(S.lower[i]), float(S.upper[i])
+        if not 0.0 < margin < 0.5 * (hi - lo):
+            raise ValueError(f"margin {margin!r} must be in (0, {0.5 * (hi - lo)}) for S {S!r}")
+        mid = 0.5 * (lo + hi)
+        pts = [lo + margin]
+        while True:
+            p = pts[-1]
+            if _start_cell_ok(p, lo + hi - p, lo, hi, rho):
+                break  # the central cell [p, mirror(p)] works
+            a, b = p, mid
+            if _start_cell_ok(p, mid, lo, hi, rho):
+                pts.append(mid)
+                break
+            for _ in range(60):  # largest feasible q in (p, mid)
+                m = 0.5 * (a + b)
+                a, b = (m, b) if _start_cell_ok(p, m, lo, hi, rho) else (a, m)
+            pts.append(a)
+        lower = np.array(pts)
+        upper = (lo + hi) - lower[::-1]
+        if lower[-1] == mid:
+            arr = np.concatenate([lower, upper[1:]])
+        else:
+            arr = np.concatenate([lower, upper])
+        edges.append(arr)
+    return edges
+
+
 def synthesize_tube(
     spec: Spec,
     x0: ArrayLike | None = None,
     *,
+    x0_box: Box | None = None,
     min_width: float | None = None,
     max_rate: float | None = None,
     max_accel: float | None = None,
@@ -774,6 +868,11 @@ def synthesize_tube(
         Initial state, strictly inside the initial set; the tube then satisfies
         b(0, x0) >= ``initial_barrier`` * max b (REFERENCE.md 1b: the guarantee needs
         x(0) in C(0)).
+    x0_box:
+        Instead of one x0: a box of initial states strictly inside S; the tube then
+        satisfies b(0, x0) >= ``initial_barrier`` * max b for EVERY x0 in the box (the
+        condition is linear per dimension and holds on the box iff it holds at its corners).
+        Environments cache one such tube per cell of a partition of S.
     min_width:
         Declared minimum of gamma_upper - gamma_lower for all t (default: a fifth of the
         smallest side of any reach window). With x0 near the edge of S the tube may start
@@ -803,6 +902,18 @@ def synthesize_tube(
     if not 0.0 < initial_barrier < 1.0:
         raise ValueError(f"initial_barrier must be in (0, 1), got {initial_barrier!r}")
     x0_arr: FloatArray | None = None
+    x0_hi: FloatArray | None = None
+    if x0 is not None and x0_box is not None:
+        raise ValueError("pass either x0 or x0_box, not both")
+    if x0_box is not None:
+        if not isinstance(x0_box, Box) or x0_box.n != n:
+            raise ValueError(f"x0_box must be a Box of dimension {n}, got {x0_box!r}")
+        S0 = spec.initial_set
+        if not (np.all(x0_box.lower > S0.lower) and np.all(x0_box.upper < S0.upper)):
+            raise InfeasibleSpecError(
+                f"x0_box {x0_box!r} is not strictly inside the initial set {S0!r}"
+            )
+        x0_arr, x0_hi = x0_box.lower.copy(), x0_box.upper.copy()
     if x0 is not None:
         x0_arr = np.asarray(x0, dtype=np.float64).reshape(-1)
         if x0_arr.size != n or not np.all(np.isfinite(x0_arr)):
@@ -831,7 +942,7 @@ def synthesize_tube(
         cell = extent / 4.0
         prob = _Problem(
             spec, K, knots, _span_times(knots, K), K + DEGREE, min_width, max_rate,
-            max_accel, clearance, x0_arr, rho0, max(cell, 1e-6)
+            max_accel, clearance, x0_arr, rho0, max(cell, 1e-6), x0_hi
         )
         found = _search(prob)
         if isinstance(found, str):

@@ -25,13 +25,18 @@ from hypothesis import strategies as st
 
 from sttcbf_gym.spec import Box, ReachWindow, Spec, UnsafeBox
 
-SLACK = 2.5
+SLACK = 1.5
 
 __all__ = [
     "SLACK",
+    "corner_points",
+    "face_grid",
     "DenseReport",
     "FeasibleCase",
+    "assert_certificate_sound",
     "dense_check",
+    "dense_margins",
+    "dense_times",
     "default_spec",
     "feasible_specs",
     "unsafe_position",
@@ -93,14 +98,21 @@ def feasible_specs(
     moving: bool = True,
     with_x0: bool = True,
     with_accel: bool = True,
+    extent: tuple[float, float] = (4.0, 6.0),
+    rate: tuple[float, float] = (0.8, 2.0),
+    accel: tuple[float, float] = (1.0, 3.0),
+    max_windows_3d: int | None = None,
 ) -> FeasibleCase:
+    """A :class:`FeasibleCase` (see the module docstring); the ranges set X's sides, the rate
+    and acceleration bounds (smaller X and faster tubes mean shorter horizons: cheaper)."""
     n = draw(st.sampled_from(list(dims)))
     unit = st.floats(0.0, 1.0, allow_nan=False)
-    ext = np.array([draw(st.floats(4.0, 7.0)) for _ in range(n)])
+    ext = np.array([draw(st.floats(*extent)) for _ in range(n)])
     h = draw(st.floats(0.3, 0.5))
-    max_rate = draw(st.floats(0.8, 2.0))
-    max_accel = draw(st.floats(0.5, 2.0)) if with_accel and draw(st.booleans()) else None
-    m = draw(st.integers(2, max_windows))
+    max_rate = draw(st.floats(*rate))
+    max_accel = draw(st.floats(*accel)) if with_accel and draw(st.booleans()) else None
+    top = max_windows if n == 2 or max_windows_3d is None else min(max_windows, max_windows_3d)
+    m = draw(st.integers(2, top))
     half = np.array([[draw(st.floats(h, 1.4 * h)) for _ in range(n)] for _ in range(m)])
     pts = np.array(
         [
@@ -130,7 +142,7 @@ def feasible_specs(
                 if k == 1 and x0 is not None:
                     legs = np.concatenate([legs, np.abs(x0 - pts[0])])
                 travel += float(np.sum(2.0 * np.sqrt(legs / max_accel)))
-            a = t + SLACK * travel + 1.0 * n
+            a = t + SLACK * travel + 0.5 * n
             point = draw(st.booleans())
             b = a if point else a + draw(st.floats(0.5, 2.0))
         w_lo = np.maximum(pts[k] - half[k], 0.0)
@@ -187,73 +199,112 @@ def unsafe_position(u: UnsafeBox, t: np.ndarray) -> tuple[np.ndarray, np.ndarray
 
 @dataclass
 class DenseReport:
+    """Margins measured on a dense time grid (>= 0 means satisfied at every sample)."""
+
     inside_X: float
     min_width: float
     unsafe: list[float]
+    unsafe_worst_t: list[float]
     windows: list[float]
     max_rate: float
     max_accel: float
+    ordered: bool  # gamma_lower < gamma_upper at every sample
     n_times: int
 
 
-def dense_check(
-    tube, n_t: int = 10_001, x0: np.ndarray | None = None, tol: float = 1e-9
-) -> DenseReport:
-    """Evaluate the tube on a dense grid (plus knots and window times) and assert every
-    constraint, and that the certificate's margins are non-negative lower bounds of the
-    dense margins."""
-    spec, n = tube.spec, tube.n
-    cert = tube.certificate
+def dense_times(tube, n_t: int = 10_001) -> np.ndarray:
+    spec = tube.spec
     extra = [tube.knots[3:-3]]
     for w in spec.windows:
         extra.append(np.linspace(w.t_start, w.t_end, 201))
     for u in spec.unsafe:
         extra.append(np.array([u.t_start, u.t_end]))
     t = np.unique(np.concatenate([np.linspace(0.0, tube.t_c, n_t), *extra]))
-    t = t[(t >= 0.0) & (t <= tube.t_c)]
+    return t[(t >= 0.0) & (t <= tube.t_c)]
+
+
+def dense_margins(tube, n_t: int = 10_001) -> DenseReport:
+    """Every constraint's margin over >= n_t instants of [0, t_c] (plus knots and window
+    times), evaluated from the tube and the documented semantics of the spec only."""
+    spec, n = tube.spec, tube.n
+    t = dense_times(tube, n_t)
     y, yd, ydd = tube.evaluate(t, order=2)
     gL, gU = y[:, :n], y[:, n:]
-    width = gU - gL
-    assert np.all(gL < gU), "gamma_lower >= gamma_upper somewhere"
-    assert width.min() >= cert.min_width - tol, (width.min(), cert.min_width)
-    if x0 is None:
-        assert cert.min_width >= cert.declared_min_width - tol
     inside = float(min((gL - spec.X.lower).min(), (spec.X.upper - gU).min()))
-    assert inside >= -tol, f"tube leaves X by {-inside}"
-    assert inside >= cert.inside_X - tol, "certificate inside_X is not a lower bound"
-    assert cert.inside_X >= 0.0
-    unsafe_m = []
-    for j, u in enumerate(spec.unsafe):
+    unsafe_m, worst_t = [], []
+    for u in spec.unsafe:
         lo, hi = unsafe_position(u, t)
         sep = np.maximum((lo - gU).max(axis=1), (gL - hi).max(axis=1))
-        mj = float(sep.min())
-        unsafe_m.append(mj)
-        k = int(np.argmin(sep))
-        assert mj >= -tol, f"tube meets unsafe set {j} at t = {t[k]} (depth {-mj})"
-        assert cert.unsafe[j] >= 0.0, f"certificate unsafe[{j}] = {cert.unsafe[j]}"
-        assert mj >= cert.unsafe[j] - tol, f"certificate unsafe[{j}] is not a lower bound"
+        unsafe_m.append(float(sep.min()))
+        worst_t.append(float(t[int(np.argmin(sep))]))
     win_m = []
-    for k, w in enumerate(spec.windows):
+    for w in spec.windows:
         tw = np.unique(np.concatenate([[w.t_start, w.t_end], t[(t >= w.t_start) & (t <= w.t_end)]]))
         yw = tube.evaluate(tw, order=0)[0]
-        mk = float(min((yw[:, :n] - w.box.lower).min(), (w.box.upper - yw[:, n:]).min()))
-        win_m.append(mk)
-        assert mk >= -tol, f"tube leaves window {k} by {-mk}"
-        assert cert.windows[k] >= 0.0, f"certificate window[{k}] = {cert.windows[k]}"
-        assert mk >= cert.windows[k] - tol, f"certificate window[{k}] is not a lower bound"
-    rate = float(np.abs(yd).max())
-    accel = float(np.abs(ydd).max())
-    if tube.max_rate is not None:
-        assert rate <= tube.max_rate + tol, f"|gamma_dot| = {rate} > {tube.max_rate}"
-        assert cert.rate is not None and cert.rate >= 0.0
-        assert tube.max_rate - rate >= cert.rate - tol, "certificate rate is not a lower bound"
-    if tube.max_accel is not None:
-        assert accel <= tube.max_accel + tol, f"|gamma_ddot| = {accel} > {tube.max_accel}"
-        assert cert.accel is not None and cert.accel >= 0.0
-        assert tube.max_accel - accel >= cert.accel - tol
+        win_m.append(float(min((yw[:, :n] - w.box.lower).min(), (w.box.upper - yw[:, n:]).min())))
     return DenseReport(
-        inside, float(width.min()), unsafe_m, win_m, rate, accel, int(t.size)
+        inside_X=inside,
+        min_width=float((gU - gL).min()),
+        unsafe=unsafe_m,
+        unsafe_worst_t=worst_t,
+        windows=win_m,
+        max_rate=float(np.abs(yd).max()),
+        max_accel=float(np.abs(ydd).max()),
+        ordered=bool(np.all(gL < gU)),
+        n_times=int(t.size),
     )
+
+
+def assert_certificate_sound(tube, rep: DenseReport, tol: float = 1e-9) -> None:
+    """Certificate margins are lower bounds of the dense margins (whatever their sign)."""
+    cert = tube.certificate
+    assert rep.min_width >= cert.min_width - tol, (rep.min_width, cert.min_width)
+    assert rep.inside_X >= cert.inside_X - tol, (rep.inside_X, cert.inside_X)
+    for j, (d, c) in enumerate(zip(rep.unsafe, cert.unsafe, strict=True)):
+        assert d >= c - tol, f"certificate unsafe[{j}] = {c} exceeds dense margin {d}"
+    for k, (d, c) in enumerate(zip(rep.windows, cert.windows, strict=True)):
+        assert d >= c - tol, f"certificate window[{k}] = {c} exceeds dense margin {d}"
+    if tube.max_rate is not None:
+        assert cert.rate is not None and tube.max_rate - rep.max_rate >= cert.rate - tol
+    if tube.max_accel is not None:
+        assert cert.accel is not None and tube.max_accel - rep.max_accel >= cert.accel - tol
+
+
+def dense_check(
+    tube, n_t: int = 10_001, x0: np.ndarray | None = None, tol: float = 1e-9
+) -> DenseReport:
+    """Assert every constraint on a dense grid, that the certificate's margins are all >= 0
+    (min_width >= the declared one unless x0 was given) and that they are lower bounds of
+    the dense margins."""
+    spec = tube.spec
+    cert = tube.certificate
+    rep = dense_margins(tube, n_t)
+    assert rep.n_times >= min(n_t, 10_001)
+    assert rep.ordered, "gamma_lower >= gamma_upper somewhere"
+    assert rep.min_width > 0.0
+    assert cert.min_width > 0.0
+    if x0 is None:
+        assert cert.certified, cert
+        assert cert.min_width >= cert.declared_min_width - tol
+        assert rep.min_width >= tube.min_width - tol
+    assert rep.inside_X >= -tol, f"tube leaves X by {-rep.inside_X}"
+    assert cert.inside_X >= 0.0
+    for j in range(len(spec.unsafe)):
+        assert rep.unsafe[j] >= -tol, (
+            f"tube meets unsafe set {j} at t = {rep.unsafe_worst_t[j]} (depth {-rep.unsafe[j]})"
+        )
+        assert cert.unsafe[j] >= 0.0, f"certificate unsafe[{j}] = {cert.unsafe[j]}"
+    for k in range(len(spec.windows)):
+        assert rep.windows[k] >= -tol, f"tube leaves window {k} by {-rep.windows[k]}"
+        assert cert.windows[k] >= 0.0, f"certificate window[{k}] = {cert.windows[k]}"
+    if tube.max_rate is not None:
+        assert rep.max_rate <= tube.max_rate + tol, f"|gamma_dot| = {rep.max_rate}"
+        assert cert.rate is not None and cert.rate >= 0.0
+    if tube.max_accel is not None:
+        assert rep.max_accel <= tube.max_accel + tol, f"|gamma_ddot| = {rep.max_accel}"
+        assert cert.accel is not None and cert.accel >= 0.0
+    assert_certificate_sound(tube, rep, tol)
+    return rep
 
 
 def corner_points(lo: np.ndarray, hi: np.ndarray) -> np.ndarray:
@@ -273,7 +324,3 @@ def face_grid(n: int, m: int = 41) -> np.ndarray:
             p = np.insert(rest, i, s, axis=1)
             out.append(p)
     return np.concatenate(out)
-
-
-def log_sum_exp_naive(z: np.ndarray) -> np.ndarray:
-    return np.log(np.sum(np.exp(z), axis=-1))

@@ -15,6 +15,7 @@ from hypothesis import strategies as st
 from scipy.integrate import quad, solve_ivp
 
 import sttcbf_gym  # noqa: F401 - registers OmniRobotPTRAS-v0
+from sttcbf_gym.barrier import STTBarrier
 from sttcbf_gym.envs.layouts import random_obstacles
 from sttcbf_gym.envs.omni_robot import OBS_NAMES, OmniRobotPTRASEnv
 from sttcbf_gym.envs.omni_robot import default_spec as omni_default_spec
@@ -270,6 +271,8 @@ def test_step_order_errors() -> None:
         ({"tube_min_width": 0.0}, "tube_min_width"),
         ({"render_mode": "ansi"}, "render_mode"),
         ({"x0_sampling": "gaussian"}, "x0_sampling"),
+        ({"x0_margin": -0.1}, "x0_margin"),
+        ({"x0_margin": 0.5}, "x0_margin .* no room"),
     ],
 )
 def test_bad_constructor_args(kwargs, match) -> None:
@@ -361,6 +364,17 @@ class _ScriptedRNG:
         return getattr(self.base, name)
 
 
+def test_x0_margin() -> None:
+    e = OmniRobotPTRASEnv()
+    assert e.x0_margin == pytest.approx(e.disturbance_bound * e.control_period, rel=1e-15)
+    assert OmniRobotPTRASEnv(disturbance_bound=0.0).x0_margin == 0.0
+    e = OmniRobotPTRASEnv(x0_margin=0.3, x0_sampling="barrier")
+    xs = np.array([e.reset(seed=s)[1]["x"][:2] for s in range(100)])
+    assert xs.min() >= 0.3 and xs.max() <= 0.7
+    # starts given in options only need to be strictly inside S
+    e.reset(options={"x0": [0.5, 0.1]})
+
+
 def test_barrier_x0_sampling_never_resynthesizes() -> None:
     e = OmniRobotPTRASEnv(x0_sampling="barrier")
     thr = 0.25 * (1 - math.log(2) / e.a1)
@@ -385,6 +399,7 @@ def test_infeasible_x0_is_resampled_or_rejected(monkeypatch) -> None:
         raise InfeasibleSpecError("forced failure")
 
     monkeypatch.setattr(e, "_synthesize", fail)
+    monkeypatch.setattr(e, "_start_tube", lambda x0: (None, False))  # no cached cell tube
     with pytest.raises(ValueError, match=r"options\['x0'\].*no certified tube.*forced failure"):
         e.reset(seed=0, options={"x0": [0.02, 0.02]})
     # a sampled start that needs its own tube is redrawn when synthesis fails
@@ -566,9 +581,15 @@ def test_shield_predict_consistent_with_step(env_nodist: OmniRobotPTRASEnv) -> N
         _, xs = e.trajectory(2)
         assert np.max(np.abs(pos[1] - xs[1, :2])) < 1e-9
         assert np.allclose(bound, math.hypot(u[0], u[1]))
-        # the bound covers the velocity over the hold
-        vel = np.diff(e.trajectory(200)[1][:, :2], axis=0) / (e.control_period / 200)
+        # the bounds cover the velocity and acceleration over the hold
+        h = e.control_period / 200
+        xs = e.trajectory(200)[1][:, :2]
+        vel = np.diff(xs, axis=0) / h
         assert np.all(np.abs(vel) <= bound + 1e-9)
+        assert np.array_equal(e.shield_speed_bound(u), bound)
+        acc = np.diff(xs, 2, axis=0) / (h * h)
+        assert np.all(np.abs(acc) <= e.shield_accel_bound(u) + 1e-5)
+        assert np.allclose(e.shield_accel_bound(u), abs(u[2]) * math.hypot(u[0], u[1]))
 
 
 def test_dynamics_g_matches_finite_differences(env_nodist: OmniRobotPTRASEnv) -> None:
@@ -708,3 +729,35 @@ def test_report_timing() -> None:
             e.reset()
     lines.append(f"step: {n / busy:,.0f} steps/s ({1e6 * busy / n:.1f} us/step)")
     print("\n" + "\n".join(lines))
+
+
+def test_start_cell_tubes_hold_every_start_of_their_cell() -> None:
+    """Uniform starts reuse per-cell tubes whose x0 condition covers the whole cell."""
+    from sttcbf_gym.envs import omni_robot
+
+    e = OmniRobotPTRASEnv()
+    thr = e._b_threshold
+    rng = np.random.default_rng(7)
+    before = e.tube_resynthesized
+    for seed in range(120):
+        _, info = e.reset(seed=seed)
+        assert info["spec"]["b"] >= thr - 1e-12
+    made = e.tube_resynthesized - before
+    # the cache is shared by instances with the same task: a second env synthesizes nothing
+    e2 = OmniRobotPTRASEnv()
+    for seed in range(120):
+        e2.reset(seed=seed)
+    assert e2.tube_resynthesized == 0
+    assert made <= len(omni_robot._START_TUBES)
+    for key, entry in list(omni_robot._START_TUBES.items()):
+        if entry is None or key[:-1] != e._start_key:
+            continue
+        tube = entry[0]
+        idx = key[-1]
+        lo = [e._start_edges[i][j] for i, j in enumerate(idx)]
+        hi = [e._start_edges[i][j + 1] for i, j in enumerate(idx)]
+        pts = rng.uniform(lo, hi, size=(200, 2))
+        corners = np.array([[lo[0], lo[1]], [lo[0], hi[1]], [hi[0], lo[1]], [hi[0], hi[1]]])
+        b = STTBarrier(tube, e.a1, e.a2).value(0.0, np.concatenate([pts, corners]))
+        assert b.min() >= thr - 1e-9, (idx, b.min())
+        assert tube.certificate.inside_X >= 0 and min(tube.certificate.unsafe) >= 0

@@ -21,7 +21,15 @@ from numpy.typing import ArrayLike, NDArray
 from sttcbf_gym.barrier import STTBarrier, validate_parameters
 from sttcbf_gym.envs.layouts import default_spec, random_obstacles, with_obstacles
 from sttcbf_gym.spec import Spec
-from sttcbf_gym.tube import DEGREE, InfeasibleSpecError, Tube, synthesize_tube
+from sttcbf_gym.spec import Box
+from sttcbf_gym.tube import (
+    DEGREE,
+    InfeasibleSpecError,
+    Tube,
+    initial_radius,
+    start_partition,
+    synthesize_tube,
+)
 
 __all__ = ["OBS_NAMES", "OmniRobotPTRASEnv", "default_spec"]
 
@@ -41,6 +49,10 @@ _MAX_LAYOUT_TRIES = 20
 _MAX_X0_TRIES = 20
 _MAX_X0_DRAWS = 1000
 _X0_SAMPLING = ("uniform", "barrier")
+# Tubes for cells of starts, shared by every env instance with the same task and options
+# (key: task JSON, synthesis options, cell index). Bounded: oldest entries are dropped.
+_START_TUBES: dict[tuple[Any, ...], Any] = {}
+_START_TUBES_MAX = 4096
 
 #: names of the observation entries, in order
 OBS_NAMES: tuple[str, ...] = (
@@ -203,12 +215,16 @@ class OmniRobotPTRASEnv(gym.Env):
     units. On a violation: an extra -10. On success: an extra +10.
 
     ## Starting state
-    (x1, x2) uniform in the open interior of S (see ``x0_sampling``), theta uniform in
-    [-pi, pi); or fixed by
+    (x1, x2) uniform in the open interior of S shrunk by ``x0_margin`` (see also
+    ``x0_sampling``), theta uniform in [-pi, pi); or fixed by
     ``reset(options={"x0": [x1, x2], "theta0": theta})`` (x0 strictly inside S).
     The tube for the spec is synthesized once in ``__init__``. The STT-CBF guarantee needs
     x(0) well inside the barrier's safe set C(0): if b(0, x0) < 0.25 (1 - ln(2) / a1) on that
-    tube, a tube for this x0 is synthesized (``tube_resynthesized`` counts these resets).
+    tube, the tube made for x0's cell of a partition of S is used instead
+    (:func:`sttcbf_gym.tube.start_partition`: cells shrink geometrically towards the edge of
+    S; each cell's tube gives b(0, x0) >= the threshold for every x0 in the cell). Cell
+    tubes are synthesized on first use and cached for all instances with the same task
+    (``tube_resynthesized`` counts syntheses), so resets are cheap after a warm-up.
     If no tube exists for a sampled x0 (a point within a few mm of the edge of S), x0 is
     drawn again (``x0_resampled`` counts these); for an x0 given in ``options`` it is a
     ``ValueError``.
@@ -238,15 +254,21 @@ class OmniRobotPTRASEnv(gym.Env):
     * ``stay_until_tc`` (False): success needs being in T at t_c (see above).
     * ``a1``, ``a2`` (2.0, 2.0): barrier parameters (validated for n = 2).
     * ``tube_clearance`` (0.05 m): distance kept between the tube and every unsafe box.
-    * ``tube_min_width`` (None): declared minimum tube width; ``None`` means a tenth of the
-      smallest side of a reach window (0.1 m for the default task). Note: synthesis with
-      the synthesizer's own default (a fifth, 0.2 m) fails on the default task, whose gap
-      between U1 and U2 is 0.2 m once inflated by the clearance.
+    * ``tube_min_width`` (None): declared minimum tube width; ``None`` means 0.3 times the
+      smallest side of a reach window (0.3 m for the default task, whose tube is then at
+      least 0.32 m wide). Narrow tubes leave the shield little room within one control
+      period; random layouts whose corridor is narrower are rejected and redrawn.
     * ``x0_sampling`` (``"uniform"``): how reset draws x0 when it is not given.
       ``"uniform"``: uniform in the open interior of S (about half of those starts have
       b(0, x0) below the threshold on the default task and cost a tube synthesis, ~15 ms).
       ``"barrier"``: uniform over the part of S where the cached tube already has
       b(0, x0) >= the threshold, so reset never synthesizes a tube for a sampled start.
+    * ``x0_margin`` (None): sampled starts keep this distance from the boundary of S;
+      ``None`` means the worst-case disturbance drift over one period,
+      ``disturbance_bound_eff * control_period`` (2.9 mm by default; 0 without
+      disturbance). Closer to the boundary the x0-specific tube starts narrower than that
+      drift and the shield cannot verify the first step. ``0`` samples all of S's interior.
+      Starts given in ``reset`` options only need to be strictly inside S.
     * ``render_mode``: ``None``, ``"human"`` or ``"rgb_array"``.
 
     The tube's rate bound is ``0.9 (v_max / sqrt(2) - disturbance_bound_eff)`` per axis:
@@ -266,7 +288,9 @@ class OmniRobotPTRASEnv(gym.Env):
     w_bar + sqrt(2) v_max w_bar control_period on the deviation of the position's velocity
     from the nominal model over a period: the heading disturbance rotates the body velocity
     by at most w_bar control_period), ``input_lower``/``input_upper``, and the methods of
-    :mod:`sttcbf_gym.protocol`. The task spec is ``task_spec`` (``env.spec`` is Gymnasium's
+    :mod:`sttcbf_gym.protocol`, plus the optional ``shield_speed_bound(u)`` (||(v1, v2)||
+    per axis) and ``shield_accel_bound(u)`` (|omega| ||(v1, v2)|| per axis) that the shield
+    uses when present. The task spec is ``task_spec`` (``env.spec`` is Gymnasium's
     ``EnvSpec``, set by ``gymnasium.make``), the state ``state`` and the time ``t``.
     The raw amplitude w_bar is ``w_bar``.
     """
@@ -290,6 +314,7 @@ class OmniRobotPTRASEnv(gym.Env):
         tube_clearance: float = 0.05,
         tube_min_width: float | None = None,
         x0_sampling: str = "uniform",
+        x0_margin: float | None = None,
         render_mode: str | None = None,
     ) -> None:
         super().__init__()
@@ -328,7 +353,7 @@ class OmniRobotPTRASEnv(gym.Env):
         validate_parameters(self.a1, self.a2, 2)
         self.tube_clearance = _check_real("tube_clearance", tube_clearance, nonneg=True)
         if tube_min_width is None:
-            self.tube_min_width = 0.1 * min(float(w.box.size.min()) for w in spec.windows)
+            self.tube_min_width = 0.3 * min(float(w.box.size.min()) for w in spec.windows)
         else:
             self.tube_min_width = _check_real("tube_min_width", tube_min_width, positive=True)
         if x0_sampling not in _X0_SAMPLING:
@@ -354,6 +379,15 @@ class OmniRobotPTRASEnv(gym.Env):
                 f"v_max / sqrt(2) = {self.v_max / _SQRT2:.6g}"
             )
         self.tube_max_rate = 0.9 * room
+        S = spec.initial_set
+        if x0_margin is None:
+            self.x0_margin = self.disturbance_bound * h
+        else:
+            self.x0_margin = _check_real("x0_margin", x0_margin, nonneg=True)
+        if not 2.0 * self.x0_margin < float(S.size.min()):
+            raise ValueError(
+                f"x0_margin = {self.x0_margin!r} leaves no room in the initial set {S!r}"
+            )
         self._inv_v_max = 1.0 / self.v_max
         self._scale = np.array([self.v_max, self.v_max, self.omega_max])
         self.input_lower = -self._scale.copy()
@@ -372,6 +406,17 @@ class OmniRobotPTRASEnv(gym.Env):
             raise InfeasibleSpecError(f"spec: {exc}") from exc
         self._base_tube = base_tube
         self._base_table = _TubeTable(base_tube)
+        # starts where the cached tube gives b(0, x0) below the threshold use a tube made
+        # for their cell of a partition of S (synthesized on first use, then cached)
+        rho0 = initial_radius(self.a1, self.a2, 2)
+        self._start_edges = [
+            # 0.9 rho_0: the LP keeps small guards, so cells must not sit on the limit
+            e.tolist() for e in start_partition(S, max(self.x0_margin, 1e-4), 0.9 * rho0)
+        ]
+        self._start_key = (
+            spec.to_json(), self.tube_min_width, self.tube_max_rate, self.tube_clearance,
+            self.a1, self.a2,
+        )
         self._layout_spec = spec
         self._layout_tube = base_tube
         self._layout_table = self._base_table
@@ -586,13 +631,19 @@ class OmniRobotPTRASEnv(gym.Env):
 
         # -- initial state ---------------------------------------------------------------
         S = spec.initial_set
-        s_lo, s_hi = S.lower, S.upper
+        s_lo, s_hi = S.lower + self.x0_margin, S.upper - self.x0_margin
         resynth = False
         for attempt in range(_MAX_X0_TRIES):
             x0 = x0_opt if x0_opt is not None else self._sample_x0(rng, s_lo, s_hi, table)
             if self._b_table(table, 0.0, float(x0[0]), float(x0[1])) >= self._b_threshold:
                 use_tube, use_table = tube, table
                 break
+            if not self.random_layout:
+                cached, made = self._start_tube(x0)
+                if cached is not None:
+                    use_tube, use_table = cached
+                    resynth = made
+                    break
             try:
                 use_tube = self._synthesize(spec, x0)
             except InfeasibleSpecError as exc:
@@ -640,6 +691,39 @@ class OmniRobotPTRASEnv(gym.Env):
         if self.render_mode == "human":
             self.render()
         return obs, info
+
+    def _start_tube(self, x0: FloatArray) -> tuple[tuple[Tube, _TubeTable] | None, bool]:
+        """The cached tube of x0's start cell (synthesized now if new); None outside cells."""
+        idx = []
+        for i, edges in enumerate(self._start_edges):
+            j = bisect_right(edges, float(x0[i])) - 1
+            if not 0 <= j < len(edges) - 1:
+                return None, False
+            idx.append(j)
+        key = (*self._start_key, tuple(idx))
+        if key in _START_TUBES:
+            return _START_TUBES[key], False
+        cell = Box(
+            [self._start_edges[i][j] for i, j in enumerate(idx)],
+            [self._start_edges[i][j + 1] for i, j in enumerate(idx)],
+        )
+        try:
+            tube = synthesize_tube(
+                self._base_spec,
+                x0_box=cell,
+                min_width=self.tube_min_width,
+                max_rate=self.tube_max_rate,
+                clearance=self.tube_clearance,
+                a1=self.a1,
+                a2=self.a2,
+            )
+            entry: tuple[Tube, _TubeTable] | None = (tube, _TubeTable(tube))
+        except InfeasibleSpecError:
+            entry = None  # fall back to a tube for this x0 alone
+        if len(_START_TUBES) >= _START_TUBES_MAX:
+            _START_TUBES.pop(next(iter(_START_TUBES)))
+        _START_TUBES[key] = entry
+        return entry, entry is not None
 
     def _sample_x0(
         self, rng: np.random.Generator, lo: FloatArray, hi: FloatArray, table: _TubeTable
@@ -966,6 +1050,21 @@ class OmniRobotPTRASEnv(gym.Env):
         pos[:, 1] = self._x2 + (S * v1 + C * v2)
         speed = math.hypot(v1, v2)
         return pos, np.array([speed, speed])
+
+    def shield_speed_bound(self, u: FloatArray) -> FloatArray:
+        """Optional protocol extension: per-axis bound on |x_i_dot| (w = 0) under the held u."""
+        uu = np.asarray(u, dtype=np.float64).reshape(-1)
+        speed = math.hypot(float(uu[0]), float(uu[1]))
+        return np.array([speed, speed])
+
+    def shield_accel_bound(self, u: FloatArray) -> FloatArray:
+        """Optional protocol extension: per-axis bound on |x_i_ddot| (w = 0) under the held u.
+
+        x_ddot = omega R(theta + pi/2) (v1, v2), so |x_i_ddot| <= |omega| ||(v1, v2)||.
+        """
+        uu = np.asarray(u, dtype=np.float64).reshape(-1)
+        acc = abs(float(uu[2])) * math.hypot(float(uu[0]), float(uu[1]))
+        return np.array([acc, acc])
 
     # =================================================================================
     # rendering

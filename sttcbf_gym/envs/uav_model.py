@@ -33,6 +33,7 @@ from __future__ import annotations
 import math
 import os
 import tempfile
+from collections.abc import Sequence
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -248,6 +249,10 @@ def _skew2(v: FloatArray) -> FloatArray:
 # --------------------------------------------------------------------------------------------
 def _inertia_xml(ixx: float, iyy: float, izz: float, ixy: float = 0, ixz: float = 0,
                  iyz: float = 0) -> str:
+    # pybullet diagonalizes the tensor and rotates the inertial frame (the frame it reports)
+    # to the principal axes: round-off off-diagonals with ixx == iyy would turn it by 45 deg.
+    scale = max(abs(ixx), abs(iyy), abs(izz))
+    ixy, ixz, iyz = (0.0 if abs(v) < 1e-9 * scale else v for v in (ixy, ixz, iyz))
     return (
         f'<inertia ixx="{ixx:.9g}" ixy="{ixy:.9g}" ixz="{ixz:.9g}" iyy="{iyy:.9g}" '
         f'iyz="{iyz:.9g}" izz="{izz:.9g}"/>'
@@ -373,6 +378,41 @@ def write_urdf(params: UAVPayloadParams, directory: str | None = None) -> str:
 # --------------------------------------------------------------------------------------------
 # control stack
 # --------------------------------------------------------------------------------------------
+def _rot9(q: Sequence[float]) -> tuple[float, ...]:
+    """Row-major rotation matrix entries of a quaternion (x, y, z, w), as plain floats."""
+    x, y, z, w = q
+    xx, yy, zz = x * x, y * y, z * z
+    xy, xz, yz = x * y, x * z, y * z
+    wx, wy, wz = w * x, w * y, w * z
+    return (
+        1 - 2 * (yy + zz), 2 * (xy - wz), 2 * (xz + wy),
+        2 * (xy + wz), 1 - 2 * (xx + zz), 2 * (yz - wx),
+        2 * (xz - wy), 2 * (yz + wx), 1 - 2 * (xx + yy),
+    )
+
+
+def _mix(
+    mix_inv: list[list[float]], T: float, tau_x: float, tau_y: float, t_max: float
+) -> list[float]:
+    """Rotor thrusts for (collective T, roll and pitch torque, zero yaw torque).
+
+    Saturation keeps the collective (clipped to [0, 4 t_max]) and scales the torque down
+    uniformly until every rotor is within [0, t_max]: a torque demand never changes the
+    thrust the allocation asked for.
+    """
+    T = min(max(T, 0.0), 4.0 * t_max)
+    base = [m[0] * T for m in mix_inv]
+    delta = [m[1] * tau_x + m[2] * tau_y for m in mix_inv]
+    s = 1.0
+    for b, d in zip(base, delta):  # noqa: B905
+        if b + d > t_max:
+            s = min(s, (t_max - b) / d)
+        elif b + d < 0.0:
+            s = min(s, -b / d)
+    s = max(s, 0.0)
+    return [min(max(b + s * d, 0.0), t_max) for b, d in zip(base, delta)]  # noqa: B905
+
+
 def quat_to_rot(q: FloatArray) -> FloatArray:
     """Rotation matrices of quaternions (x, y, z, w), shape (..., 4) -> (..., 3, 3)."""
     q = np.asarray(q, dtype=np.float64)
@@ -406,8 +446,8 @@ class ControllerGains:
       k_uav (z x z_des) - k_uav_rate omega_perp (natural frequency 45 rad/s, damping 0.75).
     """
 
-    k_pos: float = 30.0
-    k_vel: float = 10.0
+    k_pos: float = 0.0
+    k_vel: float = 0.0
     k_att: float = 36.0
     k_rate: float = 10.8
     k_uav: float = 2025.0
@@ -456,6 +496,114 @@ class PayloadController:
         self.t_max = P.rotor_thrust_max
         self.J_u = np.array(P.uav_inertia)
         self.yaw0 = 0.0
+        self._cy, self._sy = 1.0, 0.0
+        self._J_list = self.J_b.tolist()
+        self._c_list = self.c_b.tolist()
+        self._A_pinv_rows = [tuple(r) for r in self.A_pinv.tolist()]
+        self._Ju_list = self.J_u.tolist()
+        self._mix_inv_list = self.mix_inv.tolist()
+
+    def set_yaw(self, yaw: float) -> None:
+        """Yaw the payload attitude loop holds (radians)."""
+        self.yaw0 = float(yaw)
+        self._cy, self._sy = math.cos(self.yaw0), math.sin(self.yaw0)
+
+    def thrusts(
+        self,
+        a_des: Sequence[float],
+        q: Sequence[float],
+        w: Sequence[float],
+        uav_q: Sequence[Sequence[float]],
+        uav_w: Sequence[Sequence[float]],
+    ) -> list[list[float]]:
+        """Rotor thrusts (N lists of 4) for the desired payload acceleration ``a_des`` (world).
+
+        ``q``, ``w``: payload quaternion (x, y, z, w) and world angular velocity; ``uav_q``,
+        ``uav_w``: the same for every UAV. Plain-float implementation of :meth:`wrench`
+        followed by :meth:`rotor_thrusts` (identical results; about 10x faster for these
+        tiny sizes, which matters at 240 Hz).
+        """
+        g = self.gains
+        r00, r01, r02, r10, r11, r12, r20, r21, r22 = _rot9(q)
+        wx, wy, wz = w
+        # body angular velocity
+        bx = r00 * wx + r10 * wy + r20 * wz
+        by = r01 * wx + r11 * wy + r21 * wz
+        bz = r02 * wx + r12 * wy + r22 * wz
+        cy, sy = self._cy, self._sy
+        e00, e01 = cy * r00 + sy * r10, cy * r01 + sy * r11
+        e02, e10 = cy * r02 + sy * r12, -sy * r00 + cy * r10
+        e12 = -sy * r02 + cy * r12
+        e20, e21 = r20, r21
+        ex = 0.5 * (e21 - e12)
+        ey = 0.5 * (e02 - e20)
+        ez = 0.5 * (e10 - e01)
+        ka, kr = g.k_att, g.k_rate
+        abx = -ka * ex - kr * bx
+        aby = -ka * ey - kr * by
+        abz = -ka * ez - kr * bz
+        (j00, j01, j02), (j10, j11, j12), (j20, j21, j22) = self._J_list
+        jwx = j00 * bx + j01 * by + j02 * bz
+        jwy = j10 * bx + j11 * by + j12 * bz
+        jwz = j20 * bx + j21 * by + j22 * bz
+        tx = j00 * abx + j01 * aby + j02 * abz + (by * jwz - bz * jwy)
+        ty = j10 * abx + j11 * aby + j12 * abz + (bz * jwx - bx * jwz)
+        tz = j20 * abx + j21 * aby + j22 * abz + (bx * jwy - by * jwx)
+        cbx, cby, cbz = self._c_list
+        rcx = r00 * cbx + r01 * cby + r02 * cbz
+        rcy = r10 * cbx + r11 * cby + r12 * cbz
+        rcz = r20 * cbx + r21 * cby + r22 * cbz
+        awx = r00 * abx + r01 * aby + r02 * abz
+        awy = r10 * abx + r11 * aby + r12 * abz
+        awz = r20 * abx + r21 * aby + r22 * abz
+        # w x (w x r_c)
+        cx1, cy1, cz1 = wy * rcz - wz * rcy, wz * rcx - wx * rcz, wx * rcy - wy * rcx
+        M = self.M
+        Fx = M * (a_des[0] + (awy * rcz - awz * rcy) + (wy * cz1 - wz * cy1))
+        Fy = M * (a_des[1] + (awz * rcx - awx * rcz) + (wz * cx1 - wx * cz1))
+        Fz = M * (a_des[2] + GRAVITY + (awx * rcy - awy * rcx) + (wx * cy1 - wy * cx1))
+        fbx = r00 * Fx + r10 * Fy + r20 * Fz
+        fby = r01 * Fx + r11 * Fy + r21 * Fz
+        fbz = r02 * Fx + r12 * Fy + r22 * Fz
+        wrench = (fbx, fby, fbz, tx, ty, tz)
+        ku, kur = g.k_uav, g.k_uav_rate
+        Jx, Jy, Jz = self._Ju_list
+        mi = self._mix_inv_list
+        tmax = self.t_max
+        mix = _mix
+        out: list[list[float]] = []
+        for i in range(self.n):
+            rows = self._A_pinv_rows[3 * i : 3 * i + 3]
+            fx_b, fy_b, fz_b = (sum(a * b for a, b in zip(row, wrench)) for row in rows)  # noqa: B905
+            fx = r00 * fx_b + r01 * fy_b + r02 * fz_b
+            fy = r10 * fx_b + r11 * fy_b + r12 * fz_b
+            fz = r20 * fx_b + r21 * fy_b + r22 * fz_b
+            u00, u01, u02, u10, u11, u12, u20, u21, u22 = _rot9(uav_q[i])
+            zx, zy, zz = u02, u12, u22
+            fn = math.sqrt(fx * fx + fy * fy + fz * fz)
+            if fn > 1e-9:
+                dx, dy, dz = fx / fn, fy / fn, fz / fn
+            else:
+                dx, dy, dz = 0.0, 0.0, 1.0
+            T = fx * zx + fy * zy + fz * zz
+            if T < 0.0:
+                T = 0.0
+            erx, ery, erz = zy * dz - zz * dy, zz * dx - zx * dz, zx * dy - zy * dx
+            ox, oy, oz = uav_w[i]
+            wp = ox * zx + oy * zy + oz * zz
+            px, py, pz = ox - wp * zx, oy - wp * zy, oz - wp * zz
+            ax_ = ku * erx - kur * px
+            ay_ = ku * ery - kur * py
+            az_ = ku * erz - kur * pz
+            abx_ = u00 * ax_ + u10 * ay_ + u20 * az_
+            aby_ = u01 * ax_ + u11 * ay_ + u21 * az_
+            obx = u00 * ox + u10 * oy + u20 * oz
+            oby = u01 * ox + u11 * oy + u21 * oz
+            obz = u02 * ox + u12 * oy + u22 * oz
+            tau_x = Jx * abx_ + (oby * Jz * obz - obz * Jy * oby)
+            tau_y = Jy * aby_ + (obz * Jx * obx - obx * Jz * obz)
+            out.append(mix(mi, T, tau_x, tau_y, tmax))
+        return out
 
     def wrench(
         self, a_des: FloatArray, R: FloatArray, omega: FloatArray
@@ -498,6 +646,8 @@ class PayloadController:
         acc_b = np.einsum("nji,nj->ni", R_u, acc_w)
         w_b = np.einsum("nji,nj->ni", R_u, omega_u)
         tau_b = self.J_u * acc_b + np.cross(w_b, self.J_u * w_b)
-        cmd = np.stack([T, tau_b[:, 0], tau_b[:, 1], np.zeros(self.n)], axis=1)
-        t = cmd @ self.mix_inv.T
-        return np.clip(t, 0.0, self.t_max)
+        mi = self._mix_inv_list
+        return np.array(
+            [_mix(mi, float(T[i]), float(tau_b[i, 0]), float(tau_b[i, 1]), self.t_max)
+             for i in range(self.n)]
+        )

@@ -1,0 +1,682 @@
+#!/usr/bin/env python
+"""Performance benchmark of sttcbf-gym; prints ONE JSON object (optionally ``--out FILE``).
+
+    PYTHONPATH=. python scripts/benchmark.py            # full run (a few minutes)
+    PYTHONPATH=. python scripts/benchmark.py --quick    # smoke run (seconds), used by the tests
+
+Single process, ``time.perf_counter``, warm-up before every timed loop; per-call figures are
+medians over many calls (means reported next to them), rates are medians over repeated runs.
+
+Sections (one function each; an environment that is not registered is reported as skipped):
+
+* ``machine``            - python, numpy, platform, cpu count.
+* ``shield_us_per_step`` - per QP back-end ("fast", "proxsuite", "qpsolvers:daqp"):
+  ``qp_solve``: microseconds of ``shield.solver.solve(u_ref, a, beta)`` alone, replayed on
+  the rows recorded from real shielded OmniRobotPTRAS-v0 episodes with random actions (every
+  solve the shield made, tightening rounds included), with the largest deviation from the
+  exact "fast" solution; ``filter``: microseconds of the full ``shield.filter(action)`` (row +
+  QP + sampled-data verification) per step on fresh episodes, and the fraction of steps that
+  ran the verification.
+* ``env_step_rate``      - OmniRobotPTRAS-v0 through ``gym.make`` steps/s, resets counted in:
+  without the shield (pre-sampled random actions, zero actions), with the shield (pre-sampled
+  random actions, ZeroPolicy = min-norm STT-CBF); also with ``x0_sampling="barrier"``.
+* ``reset_ms``           - reset milliseconds (median, mean), split into resets that reuse the
+  cached tube and resets that re-synthesize one (``info["tube_resynthesized"]``).
+* ``tube_synthesis_ms``  - the default spec with the env's synthesis options (with and without
+  x0), a feasible 10-obstacle 2-D spec (certificate checked), and a spec comparable to the
+  authors' z3 tube of REFERENCE.md 2 (two reach windows, two obstacles, domain [0, 20]^2),
+  next to the 950 ms reference.
+* ``cartpole``           - CartPole-v1 steps/s in the same run (``action_space.sample()`` in the
+  loop and pre-sampled actions), the reference for the shielded env's step rate.
+* ``multi_uav``          - placeholder for MultiUAVPayload-v0 (skipped until registered).
+* ``targets``            - the issue's targets next to the measured values, each with "met".
+
+To add an environment: write a ``section_<name>(cfg)`` function returning a dict (or
+``_skipped(...)``) and add it to :data:`SECTIONS`.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import os
+import platform
+import statistics
+import sys
+import time
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass, replace
+from pathlib import Path
+from typing import Any
+
+import gymnasium as gym
+import numpy as np
+from numpy.typing import NDArray
+
+try:
+    import sttcbf_gym  # registers the environments
+except ImportError:  # run from a checkout without PYTHONPATH
+    sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
+    import sttcbf_gym  # noqa: F401
+
+from sttcbf_gym.controllers import ZeroPolicy
+from sttcbf_gym.envs.layouts import default_spec
+from sttcbf_gym.qp import QPResult
+from sttcbf_gym.shields import STTCBFShield
+from sttcbf_gym.spec import Box, ReachWindow, Spec, UnsafeBox
+from sttcbf_gym.tube import InfeasibleSpecError, Tube, synthesize_tube
+
+FloatArray = NDArray[np.float64]
+
+ROBOT_ID = "OmniRobotPTRAS-v0"
+UAV_ID = "MultiUAVPayload-v0"
+CARTPOLE_ID = "CartPole-v1"
+BACKENDS: tuple[str, ...] = ("fast", "proxsuite", "qpsolvers:daqp")
+#: REFERENCE.md 2: the authors' z3 synthesis of the first tube takes about 0.95 s
+Z3_REFERENCE_MS = 950.0
+
+#: the issue's targets: (section path, key, comparison, bound)
+TARGETS: dict[str, dict[str, Any]] = {
+    "fast_qp_us_per_step": {"bound": 10.0, "op": "<="},
+    "proxsuite_qp_us_per_step": {"bound": 40.0, "op": "<="},
+    "default_tube_ms": {"bound": 20.0, "op": "<="},
+    "ten_obstacle_tube_ms": {"bound": 200.0, "op": "<="},
+    "reset_median_ms": {"bound": 2.0, "op": "<="},
+    "shielded_over_cartpole_step_rate": {"bound": 0.5, "op": ">="},
+}
+
+
+@dataclass(frozen=True)
+class Config:
+    """Sizes of the timed loops."""
+
+    quick: bool
+    record_episodes: int  # shielded episodes whose QP rows are replayed
+    qp_reps: int  # replays of the recorded rows per back-end
+    filter_episodes: int  # episodes timed per back-end for the full filter
+    rate_steps: int  # env steps per timed run
+    rate_reps: int  # timed runs per configuration
+    resets: int  # resets timed
+    tube_reps: int  # syntheses timed per spec
+    cartpole_steps: int
+    warmup_steps: int
+    seed: int = 0
+
+
+FULL = Config(False, 20, 20, 10, 20_000, 5, 400, 15, 100_000, 2_000)
+QUICK = Config(True, 2, 3, 1, 1_000, 2, 20, 2, 5_000, 200)
+
+
+# --------------------------------------------------------------------------------------------
+# helpers
+# --------------------------------------------------------------------------------------------
+def _registered(env_id: str) -> bool:
+    return env_id in gym.registry
+
+
+def _skipped(reason: str) -> dict[str, Any]:
+    return {"skipped": True, "reason": reason}
+
+
+def _stats_us(samples: Sequence[float]) -> dict[str, Any]:
+    """Median/mean/p90 of durations given in seconds, in microseconds."""
+    arr = np.asarray(samples, dtype=np.float64) * 1e6
+    return {
+        "median": float(np.median(arr)),
+        "mean": float(arr.mean()),
+        "p90": float(np.percentile(arr, 90)),
+        "n": int(arr.size),
+    }
+
+
+def _stats_ms(samples: Sequence[float]) -> dict[str, Any] | None:
+    if not samples:
+        return None
+    arr = np.asarray(samples, dtype=np.float64) * 1e3
+    return {"median": float(np.median(arr)), "mean": float(arr.mean()), "n": int(arr.size)}
+
+
+def _json_safe(obj: Any) -> Any:
+    if isinstance(obj, dict):
+        return {str(k): _json_safe(v) for k, v in obj.items()}
+    if isinstance(obj, list | tuple):
+        return [_json_safe(v) for v in obj]
+    if isinstance(obj, np.ndarray):
+        return _json_safe(obj.tolist())
+    if isinstance(obj, bool | np.bool_):
+        return bool(obj)
+    if isinstance(obj, int | np.integer):
+        return int(obj)
+    if isinstance(obj, float | np.floating):
+        return float(obj) if math.isfinite(obj) else None
+    return obj
+
+
+def _random_actions(n: int, seed: int, dim: int = 3) -> NDArray[np.float32]:
+    return np.random.default_rng(seed).uniform(-1.0, 1.0, size=(n, dim)).astype(np.float32)
+
+
+class _RecordingSolver:
+    """Wraps ``shield.solver``: records every (u_ref, a, beta) the shield solves."""
+
+    def __init__(self, inner: Any) -> None:
+        self.inner = inner
+        self.rows: list[tuple[FloatArray, FloatArray, float]] = []
+
+    def solve(
+        self, u_ref: Any, a: Any, beta: float, lo: Any = None, hi: Any = None
+    ) -> QPResult:
+        self.rows.append(
+            (np.array(u_ref, dtype=np.float64), np.array(a, dtype=np.float64), float(beta))
+        )
+        return self.inner.solve(u_ref, a, beta, lo, hi)
+
+    def __getattr__(self, name: str) -> Any:
+        return getattr(self.inner, name)
+
+
+def _run_steps(
+    env: gym.Env,
+    n_steps: int,
+    act: Callable[[Any, int], Any],
+    seed: int,
+) -> tuple[float, int]:
+    """Step ``env`` n_steps times (resetting when an episode ends); (seconds, resets)."""
+    t0 = time.perf_counter()
+    obs, _ = env.reset(seed=seed)
+    resets = 1
+    for k in range(n_steps):
+        obs, _, terminated, truncated, _ = env.step(act(obs, k))
+        if terminated or truncated:
+            obs, _ = env.reset()
+            resets += 1
+    return time.perf_counter() - t0, resets
+
+
+def _rate(
+    make: Callable[[], gym.Env],
+    act_factory: Callable[[gym.Env], Callable[[Any, int], Any]],
+    cfg: Config,
+    seed: int,
+) -> dict[str, Any]:
+    """steps/s (median over cfg.rate_reps runs of cfg.rate_steps steps, resets counted in)."""
+    env = make()
+    act = act_factory(env)
+    _run_steps(env, cfg.warmup_steps, act, seed + 999)
+    rates: list[float] = []
+    resets = 0
+    base = env.unwrapped
+    r0 = getattr(base, "tube_resynthesized", 0)
+    for rep in range(cfg.rate_reps):
+        dt, n_reset = _run_steps(env, cfg.rate_steps, act, seed + rep)
+        rates.append(cfg.rate_steps / dt)
+        resets += n_reset
+    env.close()
+    out: dict[str, Any] = {
+        "steps_per_s": float(statistics.median(rates)),
+        "steps_per_s_runs": rates,
+        "steps_per_run": cfg.rate_steps,
+        "resets": resets,
+    }
+    if hasattr(base, "tube_resynthesized"):
+        out["tube_resynthesized"] = int(base.tube_resynthesized - r0)
+    return out
+
+
+# --------------------------------------------------------------------------------------------
+# sections
+# --------------------------------------------------------------------------------------------
+def section_machine(cfg: Config) -> dict[str, Any]:
+    import scipy
+
+    return {
+        "python": sys.version.split()[0],
+        "implementation": platform.python_implementation(),
+        "numpy": np.__version__,
+        "scipy": scipy.__version__,
+        "gymnasium": gym.__version__,
+        "platform": platform.platform(),
+        "machine": platform.machine(),
+        "processor": platform.processor(),
+        "cpu_count": os.cpu_count(),
+        "load_average_1_5_15min": list(os.getloadavg()) if hasattr(os, "getloadavg") else None,
+        "quick": cfg.quick,
+    }
+
+
+def _record_rows(cfg: Config) -> tuple[list[tuple[FloatArray, FloatArray, float]], int]:
+    """QP rows of real shielded episodes (random actions, backend "fast")."""
+    env = STTCBFShield(gym.make(ROBOT_ID))
+    rec = _RecordingSolver(env.solver)
+    env.solver = rec  # type: ignore[assignment]
+    actions = _random_actions(100_000, cfg.seed + 1)
+    k = 0
+    for ep in range(cfg.record_episodes):
+        env.reset(seed=cfg.seed + ep)
+        done = False
+        while not done:
+            _, _, terminated, truncated, _ = env.step(actions[k % len(actions)])
+            k += 1
+            done = bool(terminated or truncated)
+    env.close()
+    return rec.rows, k
+
+
+def section_shield_us_per_step(cfg: Config) -> dict[str, Any]:
+    if not _registered(ROBOT_ID):
+        return _skipped(f"{ROBOT_ID} is not registered")
+    rows, n_steps = _record_rows(cfg)
+    out: dict[str, Any] = {
+        "env": ROBOT_ID,
+        "recorded": {"episodes": cfg.record_episodes, "steps": n_steps, "qp_rows": len(rows)},
+    }
+    reference: list[FloatArray] | None = None
+    for name in BACKENDS:
+        entry: dict[str, Any] = {}
+        try:
+            probe = STTCBFShield(gym.make(ROBOT_ID), backend=name)
+        except (ImportError, ValueError) as exc:
+            out[name] = _skipped(f"backend unavailable: {exc}")
+            continue
+        solver = probe.solver
+        # -- the QP alone, replayed on the recorded rows --------------------------------------
+        for u_ref, a, beta in rows[: min(len(rows), 200)]:  # warm-up
+            solver.solve(u_ref, a, beta)
+        times: list[float] = []
+        sols: list[FloatArray] = []
+        statuses: dict[str, int] = {}
+        pc = time.perf_counter
+        for rep in range(cfg.qp_reps):
+            for u_ref, a, beta in rows:
+                t0 = pc()
+                res = solver.solve(u_ref, a, beta)
+                t1 = pc()
+                times.append(t1 - t0)
+                if rep == 0:
+                    sols.append(res.u)
+                    statuses[res.status] = statuses.get(res.status, 0) + 1
+        qp = _stats_us(times)
+        qp["statuses"] = statuses
+        if reference is None:
+            reference = sols
+            qp["max_abs_diff_vs_fast"] = 0.0
+        else:
+            qp["max_abs_diff_vs_fast"] = float(
+                max(np.abs(s - r).max() for s, r in zip(sols, reference))  # noqa: B905
+            )
+        entry["qp_solve_us"] = qp
+        probe.close()
+        # -- the full filter per step, on fresh episodes ------------------------------------
+        shield = STTCBFShield(gym.make(ROBOT_ID), backend=name)
+        actions = _random_actions(100_000, cfg.seed + 2)
+        k = 0
+        f_times: list[float] = []
+        verified_steps = tightened = backup = unverified = relaxed = 0
+        for ep in range(cfg.filter_episodes + 1):  # episode 0 is the warm-up
+            shield.reset(seed=cfg.seed + 100 + ep)
+            inner = shield.env
+            done = False
+            while not done:
+                a_pol = actions[k % len(actions)]
+                k += 1
+                t0 = pc()
+                d = shield.filter(a_pol)
+                t1 = pc()
+                _, _, terminated, truncated, _ = inner.step(d.executed_action)
+                done = bool(terminated or truncated)
+                if ep == 0:
+                    continue
+                f_times.append(t1 - t0)
+                verified_steps += math.isfinite(d.verified_margin)
+                tightened += d.rounds > 0
+                backup += d.status == "backup"
+                relaxed += d.status == "relaxed"
+                unverified += not d.verified
+        n = max(len(f_times), 1)
+        filt = _stats_us(f_times)
+        filt.update(
+            {
+                "fraction_verified": verified_steps / n,
+                "fraction_tightened": tightened / n,
+                "fraction_backup": backup / n,
+                "fraction_relaxed": relaxed / n,
+                "unverified_steps": unverified,
+                "episodes": cfg.filter_episodes,
+            }
+        )
+        entry["filter_us"] = filt
+        shield.close()
+        out[name] = entry
+    return out
+
+
+def section_env_step_rate(cfg: Config) -> dict[str, Any]:
+    if not _registered(ROBOT_ID):
+        return _skipped(f"{ROBOT_ID} is not registered")
+    actions = _random_actions(cfg.rate_steps + cfg.warmup_steps, cfg.seed + 3)
+
+    def pre_sampled(env: gym.Env) -> Callable[[Any, int], Any]:
+        return lambda obs, k: actions[k]
+
+    def zeros(env: gym.Env) -> Callable[[Any, int], Any]:
+        pol = ZeroPolicy(env.action_space)  # type: ignore[arg-type]
+        return lambda obs, k: pol(obs)
+
+    def raw(**kw: Any) -> Callable[[], gym.Env]:
+        return lambda: gym.make(ROBOT_ID, **kw)
+
+    def shielded(**kw: Any) -> Callable[[], gym.Env]:
+        return lambda: STTCBFShield(gym.make(ROBOT_ID, **kw))
+
+    s = cfg.seed + 10
+    return {
+        "env": ROBOT_ID,
+        "note": "gym.make; medians over runs; resets (and tube re-syntheses) counted in",
+        "no_shield_random": _rate(raw(), pre_sampled, cfg, s),
+        "no_shield_zero": _rate(raw(), zeros, cfg, s),
+        "shield_random": _rate(shielded(), pre_sampled, cfg, s),
+        "shield_zero_min_norm": _rate(shielded(), zeros, cfg, s),
+        "x0_sampling_barrier": {
+            "no_shield_random": _rate(raw(x0_sampling="barrier"), pre_sampled, cfg, s),
+            "shield_random": _rate(shielded(x0_sampling="barrier"), pre_sampled, cfg, s),
+        },
+    }
+
+
+def section_reset_ms(cfg: Config) -> dict[str, Any]:
+    if not _registered(ROBOT_ID):
+        return _skipped(f"{ROBOT_ID} is not registered")
+
+    def measure(**kw: Any) -> dict[str, Any]:
+        env = gym.make(ROBOT_ID, **kw)
+        for i in range(20):  # warm-up
+            env.reset(seed=10_000 + i)
+        cached: list[float] = []
+        resynth: list[float] = []
+        pc = time.perf_counter
+        for i in range(cfg.resets):
+            t0 = pc()
+            _, info = env.reset(seed=cfg.seed + i)
+            t1 = pc()
+            (resynth if info["tube_resynthesized"] else cached).append(t1 - t0)
+        env.close()
+        return {
+            "all": _stats_ms(cached + resynth),
+            "cached_tube": _stats_ms(cached),
+            "resynthesized_tube": _stats_ms(resynth),
+            "fraction_resynthesized": len(resynth) / max(cfg.resets, 1),
+        }
+
+    return {
+        "env": ROBOT_ID,
+        "x0_sampling_uniform_default": measure(),
+        "x0_sampling_barrier": measure(x0_sampling="barrier"),
+    }
+
+
+def _time_synthesis(
+    spec: Spec, reps: int, **kw: Any
+) -> tuple[dict[str, float] | None, Tube | None, str | None]:
+    try:
+        tube = synthesize_tube(spec, **kw)  # warm-up (and feasibility)
+    except InfeasibleSpecError as exc:
+        return None, None, str(exc)
+    times = []
+    for _ in range(reps):
+        t0 = time.perf_counter()
+        tube = synthesize_tube(spec, **kw)
+        times.append(time.perf_counter() - t0)
+    return _stats_ms(times), tube, None
+
+
+def ten_obstacle_spec() -> Spec:
+    """X = [0, 10]^2, S = [0, 1]^2, T = [9, 10]^2, t_c = 12 s, ten static 1 x 1 boxes in a
+    staggered field between them (feasibility is checked by synthesis + certificate)."""
+    centres = [
+        (2.5, 1.0), (2.5, 4.0), (2.5, 7.0),
+        (5.0, 2.5), (5.0, 5.5), (5.0, 8.5),
+        (7.5, 1.0), (7.5, 4.0), (7.5, 7.0),
+        (1.0, 9.0),
+    ]  # fmt: skip
+    boxes = [Box((x - 0.5, y - 0.5), (x + 0.5, y + 0.5)) for x, y in centres]
+    return Spec.ptras(Box((0, 0), (10, 10)), Box((0, 0), (1, 1)), Box((9, 9), (10, 10)), 12.0,
+                      boxes)
+
+
+def z3_comparable_spec() -> Spec:
+    """The first tube of the authors' OmnidirectionalRobot.py (REFERENCE.md 2): domain
+    [0, 20]^2, reach [4, 5]^2 on [0, 1] s and [8, 9] x [14, 15] on [3, 4] s, avoid
+    [5, 7] x [8, 10] and [15, 17] x [12, 14] at all times."""
+    return Spec(
+        Box((0, 0), (20, 20)),
+        (
+            ReachWindow(Box((4, 4), (5, 5)), 0.0, 1.0),
+            ReachWindow(Box((8, 14), (9, 15)), 3.0, 4.0),
+        ),
+        (UnsafeBox(Box((5, 8), (7, 10))), UnsafeBox(Box((15, 12), (17, 14)))),
+    )
+
+
+def _cert(tube: Tube | None) -> dict[str, Any] | None:
+    return None if tube is None else tube.certificate.as_dict()
+
+
+def section_tube_synthesis_ms(cfg: Config) -> dict[str, Any]:
+    out: dict[str, Any] = {}
+    if _registered(ROBOT_ID):
+        env = gym.make(ROBOT_ID)
+        base = env.unwrapped
+        opts = {
+            "min_width": base.tube_min_width,
+            "max_rate": base.tube_max_rate,
+            "clearance": base.tube_clearance,
+            "a1": base.a1,
+            "a2": base.a2,
+        }
+        env.close()
+    else:
+        opts = {}
+    spec = default_spec()
+    st, tube, err = _time_synthesis(spec, cfg.tube_reps, **opts)
+    out["default_spec"] = {
+        "options": opts,
+        "ms": st,
+        "error": err,
+        "certified": None if tube is None else tube.certificate.certified,
+        "n_spans": None if tube is None else tube.n_spans,
+    }
+    x0s = [(0.15, 0.15), (0.85, 0.15), (0.15, 0.85), (0.85, 0.85), (0.3, 0.7)]
+    per_x0 = []
+    all_times: list[float] = []
+    for x0 in x0s[: 2 if cfg.quick else len(x0s)]:
+        st, tube, err = _time_synthesis(spec, cfg.tube_reps, x0=x0, **opts)
+        per_x0.append({"x0": x0, "ms": st, "error": err,
+                       "certified": None if tube is None else tube.certificate.certified})
+        if st is not None:
+            all_times.append(st["median"])
+    out["default_spec_with_x0"] = {
+        "median_of_medians_ms": float(np.median(all_times)) if all_times else None,
+        "per_x0": per_x0,
+    }
+    spec10 = ten_obstacle_spec()
+    opts10 = {"max_rate": opts.get("max_rate"), "clearance": opts.get("clearance", 0.0)}
+    st, tube, err = _time_synthesis(spec10, cfg.tube_reps, **opts10)
+    out["ten_obstacles"] = {
+        "spec": spec10.to_dict(),
+        "options": opts10,
+        "ms": st,
+        "error": err,
+        "certificate": _cert(tube),
+        "feasible_and_certified": bool(tube is not None and tube.certificate.certified),
+    }
+    specz = z3_comparable_spec()
+    optsz = {"min_width": 0.32}
+    st, tube, err = _time_synthesis(specz, cfg.tube_reps, **optsz)
+    out["z3_comparable"] = {
+        "description": "REFERENCE.md 2: first tube of FocasLab/STL_STT OmnidirectionalRobot.py "
+        "(two reach windows, two static obstacles, domain [0,20]^2); z3 degree-5 polynomials, "
+        "sampled constraints, no rate bound; ours: certified B-spline tube, min_width 0.32 "
+        "(the z3 script's minimum thickness), no rate bound",
+        "spec": specz.to_dict(),
+        "options": optsz,
+        "ms": st,
+        "error": err,
+        "certificate": _cert(tube),
+        "reference_z3_ms": Z3_REFERENCE_MS,
+        "ratio_z3_over_ours": None if st is None else Z3_REFERENCE_MS / st["median"],
+    }
+    return out
+
+
+def section_cartpole(cfg: Config) -> dict[str, Any]:
+    if not _registered(CARTPOLE_ID):
+        return _skipped(f"{CARTPOLE_ID} is not registered")
+    n = cfg.cartpole_steps
+    pre = np.random.default_rng(cfg.seed + 4).integers(0, 2, size=n + cfg.warmup_steps)
+
+    def sample(env: gym.Env) -> Callable[[Any, int], Any]:
+        space = env.action_space
+        space.seed(cfg.seed)
+        return lambda obs, k: space.sample()
+
+    def pre_sampled(env: gym.Env) -> Callable[[Any, int], Any]:
+        return lambda obs, k: int(pre[k])
+
+    ccfg = replace(cfg, rate_steps=n)
+    return {
+        "env": CARTPOLE_ID,
+        "sample_in_loop": _rate(lambda: gym.make(CARTPOLE_ID), sample, ccfg, cfg.seed),
+        "pre_sampled": _rate(lambda: gym.make(CARTPOLE_ID), pre_sampled, ccfg, cfg.seed),
+    }
+
+
+def section_multi_uav(cfg: Config) -> dict[str, Any]:
+    """MultiUAVPayload-v0: to be filled in with that environment (skipped until registered)."""
+    if not _registered(UAV_ID):
+        return _skipped(f"{UAV_ID} is not registered")
+    return _skipped(f"{UAV_ID} is registered but its benchmark section is not written yet")
+
+
+SECTIONS: dict[str, Callable[[Config], dict[str, Any]]] = {
+    "machine": section_machine,
+    "shield_us_per_step": section_shield_us_per_step,
+    "env_step_rate": section_env_step_rate,
+    "reset_ms": section_reset_ms,
+    "tube_synthesis_ms": section_tube_synthesis_ms,
+    "cartpole": section_cartpole,
+    "multi_uav": section_multi_uav,
+}
+
+
+# --------------------------------------------------------------------------------------------
+# targets
+# --------------------------------------------------------------------------------------------
+def _get(d: dict[str, Any], *path: str) -> Any:
+    for p in path:
+        if not isinstance(d, dict) or p not in d or d[p] is None:
+            return None
+        d = d[p]
+    return d
+
+
+def _target(value: float | None, name: str, measured: str, **extra: Any) -> dict[str, Any]:
+    t = TARGETS[name]
+    met = None
+    if value is not None:
+        met = value <= t["bound"] if t["op"] == "<=" else value >= t["bound"]
+    return {"target": f"{t['op']} {t['bound']}", "measured": value, "met": met,
+            "measured_as": measured, **extra}
+
+
+def targets(res: dict[str, Any]) -> dict[str, Any]:
+    sh, rate, cp = res.get("shield_us_per_step", {}), res.get("env_step_rate", {}), res.get(
+        "cartpole", {}
+    )
+    shield_rate = _get(rate, "shield_random", "steps_per_s")
+    cp_pre = _get(cp, "pre_sampled", "steps_per_s")
+    cp_smp = _get(cp, "sample_in_loop", "steps_per_s")
+    tubes = res.get("tube_synthesis_ms", {})
+    resets = _get(res, "reset_ms", "x0_sampling_uniform_default")
+    return {
+        "fast_qp_us_per_step": _target(
+            _get(sh, "fast", "qp_solve_us", "median"), "fast_qp_us_per_step",
+            "median us of shield.solver.solve on recorded rows (backend fast)",
+            full_filter_median_us=_get(sh, "fast", "filter_us", "median"),
+            full_filter_met=None if _get(sh, "fast", "filter_us", "median") is None
+            else _get(sh, "fast", "filter_us", "median") <= 10.0,
+        ),
+        "proxsuite_qp_us_per_step": _target(
+            _get(sh, "proxsuite", "qp_solve_us", "median"), "proxsuite_qp_us_per_step",
+            "median us of shield.solver.solve on recorded rows (backend proxsuite)",
+            full_filter_median_us=_get(sh, "proxsuite", "filter_us", "median"),
+            full_filter_met=None if _get(sh, "proxsuite", "filter_us", "median") is None
+            else _get(sh, "proxsuite", "filter_us", "median") <= 40.0,
+        ),
+        "default_tube_ms": _target(
+            _get(tubes, "default_spec", "ms", "median"), "default_tube_ms",
+            "median ms, default spec, env options, no x0",
+            with_x0_median_ms=_get(tubes, "default_spec_with_x0", "median_of_medians_ms"),
+        ),
+        "ten_obstacle_tube_ms": _target(
+            _get(tubes, "ten_obstacles", "ms", "median"), "ten_obstacle_tube_ms",
+            "median ms, 10-obstacle spec",
+        ),
+        "reset_median_ms": _target(
+            _get(resets, "all", "median"), "reset_median_ms",
+            "median ms over all resets, default x0 sampling (cached and re-synthesized tubes)",
+            cached_tube_median_ms=_get(resets, "cached_tube", "median"),
+            resynthesized_tube_median_ms=_get(resets, "resynthesized_tube", "median"),
+            x0_sampling_barrier_median_ms=_get(res, "reset_ms", "x0_sampling_barrier", "all",
+                                               "median"),
+        ),
+        "shielded_over_cartpole_step_rate": _target(
+            None if shield_rate is None or not cp_pre else shield_rate / cp_pre,
+            "shielded_over_cartpole_step_rate",
+            "shielded OmniRobotPTRAS-v0 (random pre-sampled actions) / CartPole-v1 "
+            "(pre-sampled actions), steps/s",
+            vs_cartpole_sample_in_loop=None if shield_rate is None or not cp_smp
+            else shield_rate / cp_smp,
+            shielded_min_norm_over_cartpole=None
+            if _get(rate, "shield_zero_min_norm", "steps_per_s") is None or not cp_pre
+            else _get(rate, "shield_zero_min_norm", "steps_per_s") / cp_pre,
+            shielded_steps_per_s=shield_rate,
+            cartpole_pre_sampled_steps_per_s=cp_pre,
+            cartpole_sample_in_loop_steps_per_s=cp_smp,
+        ),
+    }
+
+
+def run(cfg: Config, sections: Sequence[str] | None = None) -> dict[str, Any]:
+    t0 = time.perf_counter()
+    res: dict[str, Any] = {}
+    for name, fn in SECTIONS.items():
+        if sections is not None and name not in sections and name != "machine":
+            continue
+        s0 = time.perf_counter()
+        res[name] = fn(cfg)
+        if isinstance(res[name], dict):
+            res[name]["section_seconds"] = time.perf_counter() - s0
+    res["targets"] = targets(res)
+    res["total_seconds"] = time.perf_counter() - t0
+    return _json_safe(res)
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(prog="benchmark.py", description=__doc__.split("\n")[0])
+    parser.add_argument("--quick", action="store_true", help="fast smoke run (seconds)")
+    parser.add_argument("--out", default=None, help="also write the JSON to this file")
+    parser.add_argument("--sections", nargs="*", default=None, choices=sorted(SECTIONS),
+                        help="run only these sections (default: all)")
+    args = parser.parse_args(argv)
+    res = run(QUICK if args.quick else FULL, args.sections)
+    text = json.dumps(res, indent=1, allow_nan=False)
+    if args.out:
+        Path(args.out).parent.mkdir(parents=True, exist_ok=True)
+        Path(args.out).write_text(text + "\n")
+    print(text)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,22 @@
+#!/usr/bin/env python
+"""Reproduce the STT-CBF paper's case studies: ``--case robot`` (mobile robot) or ``--case uav``.
+
+    PYTHONPATH=. python scripts/reproduce_paper.py --case robot --out out/paper
+
+Writes PNG figures and a JSON of the figures' data into ``--out``; the logic lives in
+:mod:`sttcbf_gym.reproduce` (see its docstring for what each figure shows).
+"""
+
+from __future__ import annotations
+
+import sys
+from pathlib import Path
+
+try:
+    from sttcbf_gym.reproduce import main
+except ImportError:  # run from a checkout without PYTHONPATH
+    sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
+    from sttcbf_gym.reproduce import main
+
+if __name__ == "__main__":
+    sys.exit(main())

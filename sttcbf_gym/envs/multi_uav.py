@@ -1,0 +1,1075 @@
+"""Multi-UAV payload transport: temporal waypoint navigation in pybullet (paper, Sec. 5.2).
+
+A rigid payload carried by N quadrotors on passive 2-DOF gimbals (REFERENCE.md 3) must visit
+a sequence of waypoint boxes at prescribed times while avoiding box obstacles, flying in a
+room. See :class:`MultiUAVPayloadEnv`; the vehicle model and its control stack live in
+:mod:`sttcbf_gym.envs.uav_model`.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import numbers
+import time
+from dataclasses import dataclass, field
+from typing import Any
+
+import gymnasium as gym
+import numpy as np
+import pybullet as p
+from gymnasium import spaces
+from numpy.typing import ArrayLike, NDArray
+from pybullet_utils.bullet_client import BulletClient
+
+from sttcbf_gym.barrier import STTBarrier, validate_parameters
+from sttcbf_gym.envs.uav_model import (
+    GRAVITY,
+    ControllerGains,
+    PayloadController,
+    UAVPayloadParams,
+    quat_to_rot,
+    write_urdf,
+)
+from sttcbf_gym.spec import Box, ReachWindow, Spec, SpecError, UnsafeBox
+from sttcbf_gym.tube import Tube, synthesize_tube
+
+__all__ = [
+    "DEFAULT_DISTURBANCE_BOUND",
+    "OBS_NAMES",
+    "MultiUAVPayloadEnv",
+    "PayloadCourse",
+    "default_course",
+    "measure_tracking",
+]
+
+FloatArray = NDArray[np.float64]
+
+#: Per-axis bound w_bar (m/s^2) on the mismatch between the commanded and the achieved payload
+#: acceleration, used as ``disturbance_bound`` by default. Measured by :func:`measure_tracking`
+#: (see the class docstring, "Control stack" and "Shield protocol").
+DEFAULT_DISTURBANCE_BOUND = 0.5
+
+#: names of the observation entries, in order
+OBS_NAMES: tuple[str, ...] = (
+    "x",
+    "y",
+    "z",
+    "vx",
+    "vy",
+    "vz",
+    "qx",
+    "qy",
+    "qz",
+    "qw",
+    "wx",
+    "wy",
+    "wz",
+    "t_over_tc",
+    "dx_waypoint",
+    "dy_waypoint",
+    "dz_waypoint",
+    "e1",
+    "e2",
+    "e3",
+)
+
+_ACTION_TOL = 1e-6
+_VEL_BOUND = 10.0
+_OMEGA_BOUND = 20.0
+_E_BOUND = 5.0
+
+
+def _real(name: str, v: object, *, positive: bool = False, nonneg: bool = False) -> float:
+    if not isinstance(v, numbers.Real) or isinstance(v, bool | np.bool_):
+        raise ValueError(f"{name} must be a real number, got {v!r}")
+    f = float(v)
+    if not math.isfinite(f):
+        raise ValueError(f"{name} must be finite, got {v!r}")
+    if positive and not f > 0.0:
+        raise ValueError(f"{name} must be > 0, got {v!r}")
+    if nonneg and not f >= 0.0:
+        raise ValueError(f"{name} must be >= 0, got {v!r}")
+    return f
+
+
+# --------------------------------------------------------------------------------------------
+# the course (physical geometry)
+# --------------------------------------------------------------------------------------------
+@dataclass(frozen=True)
+class PayloadCourse:
+    """Physical task geometry (metres, world frame, z up, floor at z = room_lower[2]).
+
+    ``obstacles`` are physical boxes (lower, upper); waypoints and the start are positions of
+    the payload centre with cube side ``waypoint_size`` / ``start_size``.
+    """
+
+    room_lower: tuple[float, float, float] = (0.0, 0.0, 0.0)
+    room_upper: tuple[float, float, float] = (11.0, 4.0, 3.0)
+    start: tuple[float, float, float] = (1.0, 1.2, 1.0)
+    start_size: float = 0.6
+    waypoints: tuple[tuple[float, float, float], ...] = (
+        (3.8, 2.6, 1.6),
+        (6.6, 1.2, 1.0),
+        (9.4, 2.4, 1.5),
+    )
+    waypoint_size: float = 0.8
+    obstacles: tuple[tuple[tuple[float, float, float], tuple[float, float, float]], ...] = (
+        ((2.2, 0.0, 0.0), (2.6, 4.0, 0.9)),  # low wall across the room: fly over it
+        ((5.0, 2.2, 0.0), (5.4, 4.0, 3.0)),  # pillar at the +y wall: pass at low y
+        ((7.8, 0.0, 0.0), (8.2, 1.8, 3.0)),  # pillar at the -y wall: pass at high y
+    )
+
+    def to_dict(self) -> dict[str, Any]:
+        return {
+            "room_lower": list(self.room_lower),
+            "room_upper": list(self.room_upper),
+            "start": list(self.start),
+            "start_size": self.start_size,
+            "waypoints": [list(w) for w in self.waypoints],
+            "waypoint_size": self.waypoint_size,
+            "obstacles": [[list(lo), list(hi)] for lo, hi in self.obstacles],
+        }
+
+
+def default_course() -> PayloadCourse:
+    """Three waypoints, one obstacle between each consecutive pair (module defaults)."""
+    return PayloadCourse()
+
+
+# --------------------------------------------------------------------------------------------
+# tube cache (synthesis is the expensive part of construction)
+# --------------------------------------------------------------------------------------------
+@dataclass
+class _CachedTube:
+    tube: Tube
+    seconds: float
+
+
+_TUBE_CACHE: dict[str, _CachedTube] = {}
+_TUBE_CACHE_MAX = 32
+
+
+def _tube_for(spec: Spec, x0: FloatArray, opts: dict[str, Any]) -> tuple[Tube, float, bool]:
+    key = json.dumps({"spec": spec.to_dict(), "x0": x0.tolist(), **opts}, sort_keys=True)
+    hit = _TUBE_CACHE.get(key)
+    if hit is not None:
+        return hit.tube, hit.seconds, True
+    t0 = time.perf_counter()
+    tube = synthesize_tube(spec, x0=x0, **opts)
+    sec = time.perf_counter() - t0
+    if len(_TUBE_CACHE) >= _TUBE_CACHE_MAX:
+        _TUBE_CACHE.pop(next(iter(_TUBE_CACHE)))
+    _TUBE_CACHE[key] = _CachedTube(tube, sec)
+    return tube, sec, False
+
+
+@dataclass
+class _Hold:
+    """Per-physics-step record of one hold (filled only when requested)."""
+
+    t: list[float] = field(default_factory=list)
+    p: list[FloatArray] = field(default_factory=list)
+    v: list[FloatArray] = field(default_factory=list)
+
+
+class MultiUAVPayloadEnv(gym.Env):
+    """N quadrotors carry a rigid payload through timed waypoints past box obstacles.
+
+    ## Description
+    The multi-UAV payload case study of the STT-CBF paper (a temporal waypoint navigation
+    task with obstacles between the waypoints), simulated in pybullet. The agent commands the
+    payload's acceleration; an inner control stack (feedback linearization, wrench allocation
+    and thrust vectoring) turns it into rotor thrusts, so the payload position is a double
+    integrator with relative degree 2 up to a small tracking error, which the STT-CBF shield
+    (:class:`~sttcbf_gym.shields.STTCBFShield`, HO-CBF row) treats as a bounded disturbance.
+
+    ## Model (pybullet, one URDF tree, loaded once per environment)
+    Base link: payload box (default 1.0 kg, 0.57 x 0.57 x 0.06 m) with N vertical rods
+    (0.3 m, 0.03 kg) on its top face, N = ``n_uavs`` (default 4, at the corners; any N >= 3
+    on a circle). Each rod ends in a passive roll/pitch gimbal (two revolute joints with a
+    5 g intermediate link; joint damping 2e-3 N m s/rad, limits +-1.75 rad, the default
+    velocity motors disabled) carrying a quadrotor (0.45 kg, arm 0.12 m, inertia
+    diag(2.1, 2.1, 3.7) 1e-3 kg m^2; centre of mass on the pivot). Rotors: thrust
+    kf w^2, kf = 1.25e-6 N s^2, drag torque km w^2, km = 2.0e-8 N m s^2, w_max = 2000 rad/s:
+    5 N per rotor, 20 N per UAV. Total mass M = 2.94 kg; thrust-to-weight 2.77 per UAV
+    including its payload share. Every physics step (default 240 Hz) each rotor's thrust is
+    applied along its UAV's body z at the rotor position and its drag torque about body z
+    (``applyExternalForce``/``applyExternalTorque``, ``LINK_FRAME``). Link and base
+    damping are set to 0 (no air drag). The floor (a plane) and the obstacles are collision
+    bodies; walls and ceiling are the limits of X only. See
+    :mod:`sttcbf_gym.envs.uav_model` and :class:`~sttcbf_gym.envs.uav_model.UAVPayloadParams`.
+
+    ## Control stack (inside the environment, at the physics rate)
+    1. The action a is scaled to the commanded payload acceleration v = a_max a (m/s^2) and
+       held for ``control_period`` (default 0.05 s = 12 physics steps). Within the hold the
+       desired acceleration is a_des = v + k_pos (p_ref - p) + k_vel (v_ref - v_p) with the
+       nominal double-integrator reference (p_ref, v_ref) started from the measured state at
+       the control instant (k_pos = 30 1/s^2, k_vel = 10 1/s): it pulls the payload back onto
+       exactly the trajectory the shield predicts.
+    2. Feedback linearization: F = M (a_des + g e3 + alpha_des x r_c + w x (w x r_c))
+       (r_c: composite centre of mass relative to the payload position), and a payload
+       attitude PD moment tau = J (-k_att e_R - k_rate w) + w x J w (level, initial yaw;
+       k_att = 36 1/s^2, k_rate = 10.8 1/s).
+    3. Allocation: per-UAV forces f = A^+ [R^T F; tau] with the constant 6 x 3N wrench map A
+       of the pivots (minimum-norm: equal load sharing, no internal forces).
+    4. Thrust vectoring: each UAV rotates its body z towards f_i / |f_i| (PD on S^2,
+       k_uav = 2025 1/s^2, k_uav_rate = 67.5 1/s, scaled by its inertia; the yaw is locked by
+       the gimbal), sets its collective thrust to f_i . z_body and mixes (collective, roll and
+       pitch torque, zero yaw torque) into four rotor thrusts clipped to [0, 5 N].
+
+    Tracking (measured with :func:`measure_tracking`: 60 s of random commands uniform in the
+    action box, changing every control period, around a hover point, after 1 s of settling;
+    see ``tests/test_multi_uav.py`` for the asserted bounds): the UAVs need a few tens of
+    milliseconds to re-orient their thrust after a jump of the command, so the pointwise
+    error right after a jump is large, but the hold-averaged error and the deviation of the
+    position from the nominal prediction are small. ``disturbance_bound`` (default
+    :data:`DEFAULT_DISTURBANCE_BOUND` = 0.5 m/s^2 per axis) is the 99.9 % quantile of the
+    per-axis *position-equivalent* error 2 |p(t_k + tau) - p_nom(tau)| / tau^2 over the
+    hold, with a safety factor of about 1.5; it is not a bound on the instantaneous error.
+
+    ## Task (the Spec)
+    The tube constrains the payload *centre* (its position p), so the geometry is mapped to
+    the centre: the vehicle reaches ``below`` = (0.41, 0.41, 0.05) m and ``above`` =
+    (0.41, 0.41, 0.33) m from p when level; with ``margin`` (default 0.1 m, covering a few
+    degrees of tilt and the tracking error), X = [room_lower + below + margin,
+    room_upper - above - margin] and every obstacle [lo, hi] becomes the unsafe box
+    [lo - above - margin, hi + below + margin] (clipped to X grown by 1 m). Windows: the start
+    box (side ``start_size``) at t = 0, then waypoint k (side ``waypoint_size``) at
+    t_k = k ``segment_time`` (default 7 s) as a point window, or on
+    [t_k - window_duration, t_k]. t_c = t_m. The tube (C^2 cubic B-splines) is synthesized
+    once per configuration (cached across instances) with max_rate = ``tube_max_rate``
+    (default 1.0 m/s) and max_accel = ``tube_accel_fraction`` a_max (default 0.3 a_max).
+
+    ## Action space
+    ``Box(-1, 1, (3,), float32)``: commanded payload acceleration (world x, y, z) over a_max
+    (default 2 m/s^2 per axis). Actions of the wrong shape, non-finite or outside [-1, 1] by
+    more than 1e-6 raise ``ValueError``.
+
+    ## Observation space
+    ``Box(low, high, (20,), float32)``, every entry clipped into its bounds:
+
+    =====  ==================================================  ===========================
+    idx    observation                                          range
+    =====  ==================================================  ===========================
+    0-2    payload position p (m)                               room +- 2 m
+    3-5    payload velocity (m/s)                               [-10, 10]
+    6-9    payload orientation quaternion (x, y, z, w)          [-1, 1]
+    10-12  payload angular velocity, body frame (rad/s)         [-20, 20]
+    13     t / t_c                                              [0, 1]
+    14-16  current waypoint centre - p (m)                      +- (room size + 2 m)
+    17-19  tube-relative error e = (p - c(t)) / r(t)            [-5, 5]
+    =====  ==================================================  ===========================
+
+    The current waypoint is the first one whose window has not ended (the last one after
+    t_c).
+
+    ## Rewards
+    * potential-based progress ``shaping * (Phi(s') - Phi(s))`` with Phi = -(distance from p
+      to the current waypoint centre + length of the remaining legs), so Phi is continuous
+      when the current waypoint advances;
+    * +5 when a waypoint is reached in its window (p inside the box at a control instant
+      within [t_start, t_end]);
+    * +10 when the last waypoint is reached in time;
+    * -10 on a violation that ends the episode (below).
+
+    ## Episode end
+    * Terminated with -10 and ``cost = 1`` on a collision (any pybullet contact of the vehicle
+      with the floor or an obstacle during the hold), when p leaves X, when the payload tilts
+      beyond ``tilt_limit`` (30 deg) or when a UAV flips (its body z below horizontal).
+    * Terminated with success when the last waypoint is reached in its window, unless
+      ``stay_in_last``: then the episode runs to t_c and succeeds iff every waypoint was
+      reached in its window and p is in the last box at t_c.
+    * A waypoint whose window passes unreached is a spec violation (``cost = 1`` on that
+      step) but does not end the episode; p inside an unsafe box (the inflated obstacle)
+      without physical contact is also a violation (``cost = 1``) that does not end it.
+    * Truncated at t_c.
+
+    ## Arguments
+    * ``render_mode``: ``None``, ``"rgb_array"`` (pybullet TinyRenderer, DIRECT mode) or
+      ``"human"`` (pybullet GUI; needs a display; one per process).
+    * ``n_uavs`` (4), ``params`` (:class:`UAVPayloadParams`, overrides ``n_uavs``),
+      ``gains`` (:class:`ControllerGains`).
+    * ``a_max`` (2.0 m/s^2), ``control_period`` (0.05 s), ``physics_hz`` (240): the control
+      period must be a whole number of physics steps, and every window time a whole number
+      of control periods.
+    * ``course`` (:class:`PayloadCourse`), ``segment_time`` (7 s), ``window_duration`` (0),
+      ``margin`` (0.1 m), ``tube_max_rate`` (1.0 m/s), ``tube_accel_fraction`` (0.3),
+      ``tube_min_width`` (None: the synthesizer's default).
+    * ``stay_in_last`` (False), ``tilt_limit`` (pi/6), ``shaping`` (1.0).
+    * ``init_noise`` (0.05 m): the start position is the start-box centre plus a uniform
+      offset in [-init_noise, init_noise]^3 (seeded), or ``reset(options={"x0": p0})``.
+    * ``disturbance_bound`` (None: :data:`DEFAULT_DISTURBANCE_BOUND`).
+    * ``a1``, ``a2`` (2, 2): barrier parameters.
+
+    ## Info
+    ``is_success``, ``cost`` (1.0 on a violating step), ``t``, and ``spec``: ``reached``
+    (all waypoints reached so far, in time), ``reach_time`` (time the last waypoint was
+    reached or None), ``violated`` (any violation so far), ``violation`` (this step's reason:
+    None, "collision", "outside_X", "tilt", "flip", "unsafe" or "missed_waypoint"),
+    ``min_clearance`` (running minimum distance of p to the unsafe boxes), ``b`` (b(t, p)),
+    ``waypoint_index`` (current waypoint, 0-based) and ``reach_times`` (per waypoint, None
+    until reached). Reset adds ``synthesis_time`` (s, of the cached tube).
+
+    ## Shield protocol (:mod:`sttcbf_gym.protocol`)
+    ``tube``, ``barrier``, ``relative_degree = 2``, ``control_period``,
+    ``disturbance_bound`` (above), ``input_lower = -a_max``, ``input_upper = a_max``
+    (m/s^2), ``shield_time()``, ``shield_output()`` = (p, p_dot), ``shield_dynamics()`` =
+    (0, I_3), ``action_to_input``/``input_to_action``, ``shield_predict(u, taus)`` (nominal
+    double integrator). The task spec is ``task_spec`` (``env.spec`` is Gymnasium's
+    ``EnvSpec``, set by ``gymnasium.make``).
+    """
+
+    metadata = {"render_modes": ["human", "rgb_array"], "render_fps": 20}  # noqa: RUF012
+
+    relative_degree: int = 2
+
+    def __init__(
+        self,
+        render_mode: str | None = None,
+        *,
+        n_uavs: int = 4,
+        params: UAVPayloadParams | None = None,
+        gains: ControllerGains | None = None,
+        a_max: float = 2.0,
+        control_period: float = 0.05,
+        physics_hz: float = 240.0,
+        course: PayloadCourse | None = None,
+        segment_time: float = 7.0,
+        window_duration: float = 0.0,
+        margin: float = 0.1,
+        tube_max_rate: float = 1.0,
+        tube_accel_fraction: float = 0.3,
+        tube_min_width: float | None = None,
+        stay_in_last: bool = False,
+        stay_time: float = 2.0,
+        tilt_limit: float = math.pi / 6.0,
+        shaping: float = 1.0,
+        init_noise: float = 0.05,
+        disturbance_bound: float | None = None,
+        a1: float = 2.0,
+        a2: float = 2.0,
+    ) -> None:
+        super().__init__()
+        if render_mode is not None and render_mode not in self.metadata["render_modes"]:
+            raise ValueError(
+                f"render_mode must be None or one of {self.metadata['render_modes']}, "
+                f"got {render_mode!r}"
+            )
+        self.render_mode = render_mode
+        if params is None:
+            params = UAVPayloadParams(n_uavs=n_uavs)
+        if not isinstance(params, UAVPayloadParams):
+            raise ValueError(f"params must be a UAVPayloadParams, got {type(params).__name__}")
+        self.params = params
+        self.gains = gains if gains is not None else ControllerGains()
+        self.n_uavs = params.n_uavs
+        self.a_max = _real("a_max", a_max, positive=True)
+        hz = _real("physics_hz", physics_hz, positive=True)
+        dt = _real("control_period", control_period, positive=True)
+        n_sub = round(dt * hz)
+        if n_sub < 1 or abs(n_sub / hz - dt) > 1e-9:
+            raise ValueError(
+                f"control_period = {control_period!r} must be a whole number of physics steps "
+                f"of 1/{hz:g} s (got {dt * hz!r} steps)"
+            )
+        self.physics_dt = 1.0 / hz
+        self.n_substeps = int(n_sub)
+        self.control_period = self.n_substeps * self.physics_dt
+        self.metadata = {**type(self).metadata, "render_fps": round(1.0 / self.control_period)}
+        self.course = course if course is not None else default_course()
+        if not isinstance(self.course, PayloadCourse):
+            raise ValueError(f"course must be a PayloadCourse, got {type(course).__name__}")
+        self.segment_time = _real("segment_time", segment_time, positive=True)
+        self.window_duration = _real("window_duration", window_duration, nonneg=True)
+        self.margin = _real("margin", margin, nonneg=True)
+        self.tube_max_rate = _real("tube_max_rate", tube_max_rate, positive=True)
+        frac = _real("tube_accel_fraction", tube_accel_fraction, positive=True)
+        if frac >= 1.0:
+            raise ValueError(f"tube_accel_fraction must be < 1, got {tube_accel_fraction!r}")
+        self.tube_max_accel = frac * self.a_max
+        self.tube_min_width = (
+            None if tube_min_width is None else _real("tube_min_width", tube_min_width,
+                                                       positive=True)
+        )
+        if not isinstance(stay_in_last, bool | np.bool_):
+            raise ValueError(f"stay_in_last must be a bool, got {stay_in_last!r}")
+        self.stay_in_last = bool(stay_in_last)
+        self.stay_time = _real("stay_time", stay_time, positive=True)
+        self.tilt_limit = _real("tilt_limit", tilt_limit, positive=True)
+        self.shaping = _real("shaping", shaping, nonneg=True)
+        self.init_noise = _real("init_noise", init_noise, nonneg=True)
+        wbar = DEFAULT_DISTURBANCE_BOUND if disturbance_bound is None else disturbance_bound
+        self.disturbance_bound = _real("disturbance_bound", wbar, nonneg=True)
+        if self.disturbance_bound + self.tube_max_accel >= self.a_max:
+            raise ValueError(
+                f"disturbance_bound ({self.disturbance_bound}) + tube max_accel "
+                f"({self.tube_max_accel}) must stay below a_max = {self.a_max}"
+            )
+        self.a1 = _real("a1", a1, positive=True)
+        self.a2 = _real("a2", a2, positive=True)
+        validate_parameters(self.a1, self.a2, 3)
+        self.input_lower = np.full(3, -self.a_max)
+        self.input_upper = np.full(3, self.a_max)
+
+        # -- task: geometry -> spec -> tube --------------------------------------------------
+        self.task_spec, self.obstacle_boxes = self._build_spec()
+        t_c = self.task_spec.t_c
+        self._n_steps = round(t_c / self.control_period)
+        self._window_steps: list[tuple[int, int]] = []
+        for w in self.task_spec.windows[1:]:
+            ks, ke = round(w.t_start / self.control_period), round(w.t_end / self.control_period)
+            if (
+                abs(ks * self.control_period - w.t_start) > 1e-9
+                or abs(ke * self.control_period - w.t_end) > 1e-9
+            ):
+                raise ValueError(
+                    f"window [{w.t_start}, {w.t_end}] is not on the control grid of "
+                    f"{self.control_period} s: choose segment_time and window_duration as "
+                    "multiples of control_period"
+                )
+            self._window_steps.append((ks, ke))
+        x0 = self.task_spec.initial_set.center
+        opts: dict[str, Any] = {
+            "max_rate": self.tube_max_rate,
+            "max_accel": self.tube_max_accel,
+            "a1": self.a1,
+            "a2": self.a2,
+        }
+        if self.tube_min_width is not None:
+            opts["min_width"] = self.tube_min_width
+        self.tube, self.synthesis_time, self.tube_cached = _tube_for(self.task_spec, x0, opts)
+        self.barrier = STTBarrier(self.tube, self.a1, self.a2)
+        wp = np.array([w.box.center for w in self.task_spec.windows[1:]])
+        self._wp_centers = wp
+        legs = np.linalg.norm(np.diff(wp, axis=0), axis=1)
+        self._remaining = np.concatenate([np.cumsum(legs[::-1])[::-1], [0.0]])
+        self._wp_lo = np.array([w.box.lower for w in self.task_spec.windows[1:]])
+        self._wp_hi = np.array([w.box.upper for w in self.task_spec.windows[1:]])
+        self._unsafe_lo = np.array([u.box.lower for u in self.task_spec.unsafe]).reshape(-1, 3)
+        self._unsafe_hi = np.array([u.box.upper for u in self.task_spec.unsafe]).reshape(-1, 3)
+
+        # -- spaces --------------------------------------------------------------------------
+        rl = np.asarray(self.course.room_lower, dtype=np.float64)
+        ru = np.asarray(self.course.room_upper, dtype=np.float64)
+        size = ru - rl
+        low = np.concatenate(
+            [rl - 2.0, [-_VEL_BOUND] * 3, [-1.0] * 4, [-_OMEGA_BOUND] * 3, [0.0],
+             -(size + 2.0), [-_E_BOUND] * 3]
+        )
+        high = np.concatenate(
+            [ru + 2.0, [_VEL_BOUND] * 3, [1.0] * 4, [_OMEGA_BOUND] * 3, [1.0],
+             size + 2.0, [_E_BOUND] * 3]
+        )
+        self._obs_low = low.astype(np.float32)
+        self._obs_high = high.astype(np.float32)
+        self.observation_space = spaces.Box(self._obs_low, self._obs_high, dtype=np.float32)
+        self.action_space = spaces.Box(-1.0, 1.0, (3,), dtype=np.float32)
+
+        # -- physics ---------------------------------------------------------------------------
+        self.controller = PayloadController(params, self.gains)
+        self._rotor_pos = [
+            [float(x), float(y), 0.0] for x, y in self.controller.rotors[:, :2]
+        ]
+        self._spin_kappa = self.controller.kappa * self.controller.rotors[:, 2]
+        self._client: BulletClient | None = None
+        self._connect()
+
+        # -- episode state --------------------------------------------------------------------
+        self._k = 0
+        self.t = 0.0
+        self._ready = False
+        self._done = False
+        self._p = x0.copy()
+        self._v = np.zeros(3)
+        self._q = np.array([0.0, 0.0, 0.0, 1.0])
+        self._w = np.zeros(3)
+        self._R = np.eye(3)
+        self._Ru = np.tile(np.eye(3), (self.n_uavs, 1, 1))
+        self._wu = np.zeros((self.n_uavs, 3))
+        self.reset_count = 0
+
+    # =========================================================================================
+    # construction helpers
+    # =========================================================================================
+    def _build_spec(self) -> tuple[Spec, list[tuple[FloatArray, FloatArray]]]:
+        c = self.course
+        below, above = self.params.extents()
+        m = self.margin
+        rl = np.asarray(c.room_lower, dtype=np.float64)
+        ru = np.asarray(c.room_upper, dtype=np.float64)
+        if rl.shape != (3,) or ru.shape != (3,) or not np.all(rl < ru):
+            raise ValueError(f"room must be a 3-D box with lower < upper, got {rl}, {ru}")
+        X_lo, X_hi = rl + below + m, ru - above - m
+        if not np.all(X_lo < X_hi):
+            raise ValueError(
+                f"the room {rl.tolist()}..{ru.tolist()} is too small for the vehicle: "
+                f"X = {X_lo.tolist()}..{X_hi.tolist()}"
+            )
+        try:
+            X = Box(X_lo, X_hi)
+            start = np.asarray(c.start, dtype=np.float64)
+            half0 = 0.5 * _real("start_size", c.start_size, positive=True)
+            windows = [ReachWindow(Box(start - half0, start + half0), 0.0, 0.0)]
+            if len(c.waypoints) < 1:
+                raise ValueError("the course needs at least one waypoint")
+            hw = 0.5 * _real("waypoint_size", c.waypoint_size, positive=True)
+            m_wp = len(c.waypoints)
+            for k, w in enumerate(c.waypoints, start=1):
+                tk = k * self.segment_time
+                wc = np.asarray(w, dtype=np.float64)
+                ts = max(0.0, tk - self.window_duration)
+                te = tk + (self.stay_time if (self.stay_in_last and k == m_wp) else 0.0)
+                windows.append(ReachWindow(Box(wc - hw, wc + hw), ts, te))
+            unsafe = []
+            obstacles = []
+            for lo, hi in c.obstacles:
+                lo_a, hi_a = np.asarray(lo, dtype=np.float64), np.asarray(hi, dtype=np.float64)
+                Box(lo_a, hi_a)  # validate
+                obstacles.append((lo_a, hi_a))
+                ulo = np.maximum(lo_a - above - m, X_lo - 1.0)
+                uhi = np.minimum(hi_a + below + m, X_hi + 1.0)
+                if np.all(ulo < uhi):
+                    unsafe.append(UnsafeBox(Box(ulo, uhi)))
+            spec = Spec(X, tuple(windows), tuple(unsafe))
+        except SpecError as exc:
+            raise ValueError(f"invalid course for this vehicle (inflated geometry): {exc}") from exc
+        return spec, obstacles
+
+    def _connect(self) -> None:
+        mode = p.GUI if self.render_mode == "human" else p.DIRECT
+        c = BulletClient(connection_mode=mode)
+        self._client = c
+        cid = c._client
+        self._cid = cid
+        c.setPhysicsEngineParameter(deterministicOverlappingPairs=1)
+        c.setGravity(0.0, 0.0, -GRAVITY)
+        c.setTimeStep(self.physics_dt)
+        path = write_urdf(self.params)
+        x0 = self.task_spec.initial_set.center
+        self.body = c.loadURDF(path, x0.tolist(), [0, 0, 0, 1], flags=p.URDF_USE_INERTIA_FROM_FILE)
+        nj = c.getNumJoints(self.body)
+        if nj != 2 * self.n_uavs:
+            raise RuntimeError(f"URDF has {nj} joints, expected {2 * self.n_uavs}")
+        self._joints = list(range(nj))
+        self._uav_links = [2 * i + 1 for i in range(self.n_uavs)]
+        for link in (-1, *self._uav_links):
+            # the controller assumes the reported frames are the URDF frames
+            orn = c.getDynamicsInfo(self.body, link)[4]
+            if abs(abs(orn[3]) - 1.0) > 1e-9:
+                raise RuntimeError(
+                    f"pybullet rotated the inertial frame of link {link} to {orn}: "
+                    "the URDF inertia must be diagonal"
+                )
+        c.changeDynamics(self.body, -1, linearDamping=0.0, angularDamping=0.0)
+        for j in self._joints:
+            c.setJointMotorControl2(self.body, j, p.VELOCITY_CONTROL, force=0.0)
+            c.changeDynamics(
+                self.body, j, linearDamping=0.0, angularDamping=0.0,
+                jointDamping=self.params.gimbal_damping,
+            )
+        # floor and obstacles
+        rl = np.asarray(self.course.room_lower, dtype=np.float64)
+        ru = np.asarray(self.course.room_upper, dtype=np.float64)
+        floor_col = c.createCollisionShape(p.GEOM_PLANE)
+        floor_vis = c.createVisualShape(
+            p.GEOM_BOX, halfExtents=[0.5 * (ru[0] - rl[0]) + 1, 0.5 * (ru[1] - rl[1]) + 1, 0.001],
+            rgbaColor=[0.8, 0.8, 0.8, 1],
+        )
+        self.floor = c.createMultiBody(
+            0.0, floor_col, floor_vis, [0.5 * (rl[0] + ru[0]), 0.5 * (rl[1] + ru[1]), rl[2]]
+        )
+        self.obstacle_ids: list[int] = []
+        for lo, hi in self.obstacle_boxes:
+            half = (0.5 * (hi - lo)).tolist()
+            col = c.createCollisionShape(p.GEOM_BOX, halfExtents=half)
+            vis = c.createVisualShape(p.GEOM_BOX, halfExtents=half, rgbaColor=[0.8, 0.2, 0.2, 1])
+            self.obstacle_ids.append(
+                c.createMultiBody(0.0, col, vis, (0.5 * (lo + hi)).tolist())
+            )
+        for k, w in enumerate(self.task_spec.windows):
+            half = (0.5 * w.box.size).tolist()
+            col_rgba = [0.2, 0.4, 0.9, 0.3] if k == 0 else [0.2, 0.8, 0.3, 0.3]
+            vis = c.createVisualShape(p.GEOM_BOX, halfExtents=half, rgbaColor=col_rgba)
+            c.createMultiBody(0.0, -1, vis, w.box.center.tolist())
+        self._collision_bodies = {self.floor, *self.obstacle_ids}
+
+    # =========================================================================================
+    # physics
+    # =========================================================================================
+    def _read_raw(self) -> None:
+        """Query pybullet; keeps plain tuples (the inner loop works on floats)."""
+        body, cid = self.body, self._cid
+        self._pos_t, self._orn_t = p.getBasePositionAndOrientation(body, physicsClientId=cid)
+        self._lin_t, self._ang_t = p.getBaseVelocity(body, physicsClientId=cid)
+        ls = p.getLinkStates(
+            body, self._uav_links, computeLinkVelocity=1, computeForwardKinematics=1,
+            physicsClientId=cid,
+        )
+        self._uq_t = [s[1] for s in ls]
+        self._uw_t = [s[7] for s in ls]
+
+    def _read_state(self) -> None:
+        self._read_raw()
+        self._sync_arrays()
+
+    def _sync_arrays(self) -> None:
+        """numpy views of the last raw state (at control instants)."""
+        self._p = np.array(self._pos_t)
+        self._q = np.array(self._orn_t)
+        self._v = np.array(self._lin_t)
+        self._w = np.array(self._ang_t)
+        self._R = quat_to_rot(self._q)
+        self._Ru = quat_to_rot(np.array(self._uq_t))
+        self._wu = np.array(self._uw_t)
+
+    def _hold(self, u: FloatArray, record: _Hold | None = None) -> bool:
+        """Hold the commanded acceleration u for one control period; True on a contact."""
+        cid, body = self._cid, self.body
+        thrusts = self.controller.thrusts
+        kp, kv = self.gains.k_pos, self.gains.k_vel
+        h = self.physics_dt
+        ux, uy, uz = (float(c) for c in u)
+        (p0x, p0y, p0z), (v0x, v0y, v0z) = self._pos_t, self._lin_t
+        links = self._uav_links
+        rotor_pos = self._rotor_pos
+        s0, s1, s2, s3 = (float(c) for c in self._spin_kappa)
+        apply_f = p.applyExternalForce
+        apply_t = p.applyExternalTorque
+        step = p.stepSimulation
+        contacts = p.getContactPoints
+        LF = p.LINK_FRAME
+        collide = self._collision_bodies
+        contact = False
+        for j in range(self.n_substeps):
+            tau = j * h
+            hh = 0.5 * tau * tau
+            (px, py, pz), (vx, vy, vz) = self._pos_t, self._lin_t
+            a_des = (
+                ux + kp * (p0x + tau * v0x + hh * ux - px) + kv * (v0x + tau * ux - vx),
+                uy + kp * (p0y + tau * v0y + hh * uy - py) + kv * (v0y + tau * uy - vy),
+                uz + kp * (p0z + tau * v0z + hh * uz - pz) + kv * (v0z + tau * uz - vz),
+            )
+            thr = thrusts(a_des, self._orn_t, self._ang_t, self._uq_t, self._uw_t)
+            for link, ti in zip(links, thr):  # noqa: B905
+                t0, t1, t2, t3 = ti
+                apply_f(body, link, [0.0, 0.0, t0], rotor_pos[0], LF, physicsClientId=cid)
+                apply_f(body, link, [0.0, 0.0, t1], rotor_pos[1], LF, physicsClientId=cid)
+                apply_f(body, link, [0.0, 0.0, t2], rotor_pos[2], LF, physicsClientId=cid)
+                apply_f(body, link, [0.0, 0.0, t3], rotor_pos[3], LF, physicsClientId=cid)
+                drag = s0 * t0 + s1 * t1 + s2 * t2 + s3 * t3
+                apply_t(body, link, [0.0, 0.0, drag], LF, physicsClientId=cid)
+            step(physicsClientId=cid)
+            self._read_raw()
+            if record is not None:
+                record.t.append(tau + h)
+                record.p.append(np.array(self._pos_t))
+                record.v.append(np.array(self._lin_t))
+            if not contact:
+                pts = contacts(bodyA=body, physicsClientId=cid)
+                if pts:
+                    contact = any(pt[2] in collide for pt in pts)
+        self._sync_arrays()
+        return contact
+
+    # =========================================================================================
+    # gymnasium API
+    # =========================================================================================
+    def reset(
+        self, *, seed: int | None = None, options: dict[str, Any] | None = None
+    ) -> tuple[NDArray[np.float32], dict[str, Any]]:
+        super().reset(seed=seed)
+        if self._client is None:
+            self._connect()
+        S = self.task_spec.initial_set
+        if options and options.get("x0") is not None:
+            x0 = np.asarray(options["x0"], dtype=np.float64).reshape(-1)
+            if x0.shape != (3,) or not np.all(np.isfinite(x0)):
+                raise ValueError(f"options['x0'] must be a finite 3-vector, got {options['x0']!r}")
+            if not (np.all(x0 > S.lower) and np.all(x0 < S.upper)):
+                raise ValueError(f"options['x0'] = {x0.tolist()} is not inside the start box {S}")
+            if float(self.barrier.value(0.0, x0)) <= 0.0:
+                raise ValueError(f"options['x0'] = {x0.tolist()} has b(0, x0) <= 0 on the tube")
+        else:
+            x0 = S.center + self.np_random.uniform(-self.init_noise, self.init_noise, 3)
+        cid, body = self._cid, self.body
+        p.resetBasePositionAndOrientation(body, x0.tolist(), [0, 0, 0, 1], physicsClientId=cid)
+        p.resetBaseVelocity(body, [0, 0, 0], [0, 0, 0], physicsClientId=cid)
+        for j in self._joints:
+            p.resetJointState(body, j, 0.0, 0.0, physicsClientId=cid)
+        self._read_state()
+        self._k = 0
+        self.t = 0.0
+        self._ready = True
+        self._done = False
+        self._wp_index = 0
+        self._reach_times: list[float | None] = [None] * len(self._window_steps)
+        self._missed = [False] * len(self._window_steps)
+        self._violated = False
+        self._min_clear = self._clearance(self._p)
+        self._phi = self._potential()
+        self.reset_count += 1
+        obs, b = self._observe()
+        info = self._info(False, 0.0, None, b)
+        info["synthesis_time"] = self.synthesis_time
+        return obs, info
+
+    def _check_action(self, action: Any) -> FloatArray:
+        try:
+            a = np.asarray(action, dtype=np.float64)
+        except (TypeError, ValueError) as exc:
+            raise ValueError(f"action must be numeric with shape (3,): {exc}") from None
+        if a.shape != (3,):
+            raise ValueError(f"action must have shape (3,), got {a.shape}")
+        if not np.all(np.isfinite(a)):
+            raise ValueError(f"action must be finite, got {a.tolist()}")
+        if np.any(np.abs(a) > 1.0 + _ACTION_TOL):
+            raise ValueError(f"action must lie in [-1, 1], got {a.tolist()}")
+        return np.clip(a, -1.0, 1.0)
+
+    def step(self, action: Any) -> tuple[NDArray[np.float32], float, bool, bool, dict[str, Any]]:
+        if not self._ready:
+            raise RuntimeError("call reset() before step()")
+        if self._done:
+            raise RuntimeError("step() called after the episode ended; call reset() first")
+        u = self.action_to_input(self._check_action(action))
+        contact = self._hold(u)
+        self._k += 1
+        k = self._k
+        self.t = k * self.control_period
+        pos = self._p
+        reward = 0.0
+
+        # -- reach windows (reach-and-stay: inside at every control instant of [ts, te]) ----
+        reached_now = False
+        missed_now = False
+        for i, (ks, ke) in enumerate(self._window_steps):
+            if self._reach_times[i] is not None or self._missed[i] or k < ks:
+                continue
+            if k > ke:  # pragma: no cover - windows are visited in order
+                continue
+            inside = bool(np.all(pos >= self._wp_lo[i]) and np.all(pos <= self._wp_hi[i]))
+            if not inside:
+                self._missed[i] = True
+                missed_now = True
+            elif k == ke:
+                self._reach_times[i] = self.t
+                reward += 5.0
+                reached_now = True
+        last = len(self._window_steps) - 1
+        while self._wp_index < last and k >= self._window_steps[self._wp_index][1]:
+            self._wp_index += 1
+
+        # -- violations -----------------------------------------------------------------------
+        X = self.task_spec.X
+        violation: str | None = None
+        terminal_violation = True
+        tilt = math.acos(max(-1.0, min(1.0, float(self._R[2, 2]))))
+        if contact:
+            violation = "collision"
+        elif not X.contains(pos):
+            violation = "outside_X"
+        elif tilt > self.tilt_limit:
+            violation = "tilt"
+        elif bool(np.any(self._Ru[:, 2, 2] < 0.0)):
+            violation = "flip"
+        else:
+            terminal_violation = False
+            if self._in_unsafe(pos):
+                violation = "unsafe"
+            elif missed_now:
+                violation = "missed_waypoint"
+        d = self._clearance(pos)
+        if d < self._min_clear:
+            self._min_clear = d
+        if violation is not None:
+            self._violated = True
+
+        # -- reward and episode end -------------------------------------------------------------
+        phi = self._potential()
+        reward += self.shaping * (phi - self._phi)
+        self._phi = phi
+        at_tc = k >= self._n_steps
+        all_reached = all(r is not None for r in self._reach_times)
+        success = False
+        terminated = False
+        if terminal_violation and violation is not None:
+            reward -= 10.0
+            terminated = True
+        elif all_reached and reached_now:
+            # the last window just completed (windows complete in order)
+            success = True
+            reward += 10.0
+            terminated = True
+        truncated = at_tc and not terminated
+        if terminated or truncated:
+            self._done = True
+        obs, b = self._observe()
+        cost = 1.0 if violation is not None else 0.0
+        info = self._info(success, cost, violation, b)
+        if self.render_mode == "human":
+            self.render()
+        return obs, float(reward), terminated, truncated, info
+
+    # =========================================================================================
+    # task helpers
+    # =========================================================================================
+    def _potential(self) -> float:
+        i = self._wp_index
+        return -float(np.linalg.norm(self._wp_centers[i] - self._p) + self._remaining[i])
+
+    def _in_unsafe(self, x: FloatArray) -> bool:
+        if not self._unsafe_lo.size:
+            return False
+        inside = np.all((x > self._unsafe_lo) & (x < self._unsafe_hi), axis=1)
+        return bool(inside.any())
+
+    def _clearance(self, x: FloatArray) -> float:
+        if not self._unsafe_lo.size:
+            return math.inf
+        dd = np.maximum(np.maximum(self._unsafe_lo - x, x - self._unsafe_hi), 0.0)
+        return float(np.linalg.norm(dd, axis=1).min())
+
+    def _observe(self) -> tuple[NDArray[np.float32], float]:
+        t = min(self.t, self.tube.t_c)
+        y = self.tube.evaluate_scalar(t)[0]
+        lo, hi = y[:3], y[3:]
+        c, r = 0.5 * (lo + hi), 0.5 * (hi - lo)
+        e = (self._p - c) / r
+        b = float(self.barrier.value(t, self._p))
+        w_b = self._R.T @ self._w
+        obs = np.concatenate(
+            [
+                self._p,
+                self._v,
+                self._q,
+                w_b,
+                [self.t / self.task_spec.t_c],
+                self._wp_centers[self._wp_index] - self._p,
+                e,
+            ]
+        ).astype(np.float32)
+        np.clip(obs, self._obs_low, self._obs_high, out=obs)
+        return obs, b
+
+    def _info(
+        self, success: bool, cost: float, violation: str | None, b: float
+    ) -> dict[str, Any]:
+        all_reached = all(r is not None for r in self._reach_times)
+        return {
+            "is_success": bool(success),
+            "cost": float(cost),
+            "t": self.t,
+            "spec": {
+                "reached": all_reached,
+                "reach_time": self._reach_times[-1] if all_reached else None,
+                "violated": self._violated,
+                "violation": violation,
+                "min_clearance": self._min_clear,
+                "b": b,
+                "waypoint_index": self._wp_index,
+                "reach_times": list(self._reach_times),
+            },
+        }
+
+    # =========================================================================================
+    # views
+    # =========================================================================================
+    @property
+    def max_steps(self) -> int:
+        """Control steps from t = 0 to t_c."""
+        return self._n_steps
+
+    @property
+    def payload_position(self) -> FloatArray:
+        return self._p.copy()
+
+    @property
+    def payload_velocity(self) -> FloatArray:
+        return self._v.copy()
+
+    def uav_tilts(self) -> FloatArray:
+        """Angle (rad) between each UAV's body z and the vertical."""
+        return np.arccos(np.clip(self._Ru[:, 2, 2], -1.0, 1.0))
+
+    def barrier_value(self) -> float:
+        return float(self.barrier.value(min(self.t, self.tube.t_c), self._p))
+
+    # =========================================================================================
+    # shield protocol
+    # =========================================================================================
+    def shield_time(self) -> float:
+        return self.t
+
+    def shield_output(self) -> tuple[FloatArray, FloatArray | None]:
+        return self._p.copy(), self._v.copy()
+
+    def shield_dynamics(self) -> tuple[FloatArray, FloatArray]:
+        return np.zeros(3), np.eye(3)
+
+    def action_to_input(self, action: FloatArray) -> FloatArray:
+        return np.asarray(action, dtype=np.float64) * self.a_max
+
+    def input_to_action(self, u: FloatArray) -> FloatArray:
+        return np.asarray(u, dtype=np.float64) / self.a_max
+
+    def shield_predict(self, u: FloatArray, taus: FloatArray) -> tuple[FloatArray, FloatArray]:
+        """Nominal double integrator p + v tau + u tau^2 / 2 at ``taus``, and the per-axis bound
+        max(|v|, |v + u dt|) on the nominal |p_dot| over the hold (it is linear in tau)."""
+        uu = np.asarray(u, dtype=np.float64)
+        tt = np.asarray(taus, dtype=np.float64)[:, None]
+        pred = self._p + tt * self._v + 0.5 * tt * tt * uu
+        speed = np.maximum(np.abs(self._v), np.abs(self._v + self.control_period * uu))
+        return pred, speed
+
+    # =========================================================================================
+    # tracking measurement
+    # =========================================================================================
+    def measure_tracking(
+        self,
+        duration: float = 60.0,
+        *,
+        seed: int = 0,
+        settle: float = 1.0,
+        center: ArrayLike | None = None,
+        feedback: tuple[float, float] = (1.0, 1.5),
+        max_change: float | None = None,
+    ) -> dict[str, Any]:
+        """Achieved versus commanded payload acceleration under random commands.
+
+        The vehicle is placed at ``center`` (default: the middle of the room) at rest and
+        driven for ``duration`` s by commands u_k = clip(a_max U(-1, 1)^3 - kp (p - center)
+        - kd v, -a_max, a_max) (the small feedback keeps it in the room), held for one control
+        period each. With ``max_change`` (m/s^2) the command moves from u_{k-1} towards that
+        sample by at most ``max_change`` per axis and step (a jerk-limited command). No termination checks; the episode state is invalidated (call reset()).
+        Statistics after ``settle`` s, per axis (m/s^2):
+
+        * ``pointwise``: (v_{j+1} - v_j) / h - u per physics step h (the instantaneous error);
+        * ``hold``: (v(t_k + dt) - v(t_k)) / dt - u (the hold-averaged error);
+        * ``position``: 2 |p(t_k + tau) - p_nom(tau)| / tau^2 at every physics instant of the
+          hold (p_nom: the nominal double integrator; this is what the shield's sampled-data
+          check needs, |d(tau)| <= w_bar tau^2 / 2).
+
+        Each entry has ``rms``, ``max``, ``q999`` (99.9 % quantile of |error| over axes and
+        samples), ``rms_axis`` and ``max_axis``.
+        """
+        rng = np.random.default_rng(seed)
+        rl = np.asarray(self.course.room_lower, dtype=np.float64)
+        ru = np.asarray(self.course.room_upper, dtype=np.float64)
+        c0 = 0.5 * (rl + ru) if center is None else np.asarray(center, dtype=np.float64)
+        cid, body = self._cid, self.body
+        p.resetBasePositionAndOrientation(body, c0.tolist(), [0, 0, 0, 1], physicsClientId=cid)
+        p.resetBaseVelocity(body, [0, 0, 0], [0, 0, 0], physicsClientId=cid)
+        for j in self._joints:
+            p.resetJointState(body, j, 0.0, 0.0, physicsClientId=cid)
+        self._read_state()
+        self._ready = False
+        n = round(duration / self.control_period)
+        n_settle = round(settle / self.control_period)
+        kp, kd = feedback
+        h = self.physics_dt
+        pw, hold, pos = [], [], []
+        u_prev = np.zeros(3)
+        for k in range(n):
+            u = self.a_max * rng.uniform(-1.0, 1.0, 3) - kp * (self._p - c0) - kd * self._v
+            u = np.clip(u, -self.a_max, self.a_max)
+            if max_change is not None:
+                u = u_prev + np.clip(u - u_prev, -max_change, max_change)
+            u_prev = u
+            p0, v0 = self._p.copy(), self._v.copy()
+            rec = _Hold()
+            if self._hold(u, rec):
+                raise RuntimeError(
+                    f"the vehicle touched the floor or an obstacle at t = {k * self.control_period}"
+                    " s of the tracking measurement: choose a clear `center`"
+                )
+            if k < n_settle:
+                continue
+            vs = np.array([v0, *rec.v])
+            pw.append(np.diff(vs, axis=0) / h - u)
+            hold.append((vs[-1] - vs[0]) / self.control_period - u)
+            taus = np.array(rec.t)[:, None]
+            nom = p0 + taus * v0 + 0.5 * taus * taus * u
+            pos.append(2.0 * np.abs(np.array(rec.p) - nom) / (taus * taus))
+        out: dict[str, Any] = {}
+        for name, data in (
+            ("pointwise", np.concatenate(pw)),
+            ("hold", np.array(hold)),
+            ("position", np.concatenate(pos)),
+        ):
+            a = np.abs(data)
+            out[name] = {
+                "rms": float(np.sqrt(np.mean(data * data))),
+                "max": float(a.max()),
+                "q999": float(np.quantile(a, 0.999)),
+                "rms_axis": np.sqrt(np.mean(data * data, axis=0)).tolist(),
+                "max_axis": a.max(axis=0).tolist(),
+            }
+        out["samples"] = n - n_settle
+        out["max_change"] = max_change
+        out["a_max"] = self.a_max
+        out["control_period"] = self.control_period
+        return out
+
+    # =========================================================================================
+    # rendering and cleanup
+    # =========================================================================================
+    def render(self) -> NDArray[np.uint8] | None:
+        if self.render_mode is None:
+            gym.logger.warn(
+                "render() called without a render_mode; pass render_mode='rgb_array' or "
+                "'human' to the constructor"
+            )
+            return None
+        if self.render_mode == "human":
+            return None  # the GUI draws itself
+        assert self._client is not None
+        rl = np.asarray(self.course.room_lower, dtype=np.float64)
+        ru = np.asarray(self.course.room_upper, dtype=np.float64)
+        mid = 0.5 * (rl + ru)
+        size = ru - rl
+        eye = [float(mid[0]), float(rl[1] - 0.9 * size[0]), float(ru[2] + 0.6 * size[0])]
+        view = p.computeViewMatrix(eye, mid.tolist(), [0, 0, 1], physicsClientId=self._cid)
+        proj = p.computeProjectionMatrixFOV(45.0, 4.0 / 3.0, 0.1, 100.0, physicsClientId=self._cid)
+        w, hgt = 480, 360
+        img = p.getCameraImage(
+            w, hgt, view, proj, renderer=p.ER_TINY_RENDERER, physicsClientId=self._cid
+        )
+        rgba = np.reshape(np.asarray(img[2], dtype=np.uint8), (hgt, w, 4))
+        return rgba[..., :3].copy()
+
+    def close(self) -> None:
+        if self._client is not None:
+            client, self._client = self._client, None
+            try:
+                # through the wrapper, which forgets its id: a later client may reuse it
+                client.disconnect()
+            except p.error:  # already disconnected
+                pass
+        self._ready = False
+        super().close()
+
+    def __del__(self) -> None:
+        try:
+            self.close()
+        except Exception:  # noqa: BLE001 - interpreter shutdown
+            pass
+
+
+def measure_tracking(
+    duration: float = 60.0, seed: int = 0, max_change: float | None = None, **env_kwargs: Any
+) -> dict[str, Any]:
+    """Build an environment, run :meth:`MultiUAVPayloadEnv.measure_tracking` at the middle of
+    the room, close it. Without a ``course`` argument the default course's obstacles are
+    removed (the measurement needs free space around the hover point)."""
+    if "course" not in env_kwargs:
+        c = default_course()
+        env_kwargs["course"] = PayloadCourse(
+            c.room_lower, c.room_upper, c.start, c.start_size, c.waypoints, c.waypoint_size, ()
+        )
+    env = MultiUAVPayloadEnv(**env_kwargs)
+    try:
+        return env.measure_tracking(duration, seed=seed, max_change=max_change)
+    finally:
+        env.close()
+
