@@ -1,6 +1,34 @@
-"""sttcbf-gym: Gymnasium environments and an STT-CBF safety shield for PT-RAS tasks."""
+"""sttcbf-gym: Gymnasium environments and an STT-CBF safety shield for PT-RAS tasks.
+
+Importing the package registers the environments (Gymnasium 1.x has no plugin entry points):
+``OmniRobotPTRAS-v0``. The math core (spec -> tube -> barrier -> QP) is importable without
+creating any environment.
+"""
 
 import gymnasium
+
+from sttcbf_gym.barrier import STTBarrier, validate_parameters
+from sttcbf_gym.controllers import make_policy
+from sttcbf_gym.shields import STTCBFShield
+from sttcbf_gym.spec import Box, ReachWindow, Spec, SpecError, UnsafeBox
+from sttcbf_gym.tube import InfeasibleSpecError, Tube, synthesize_tube
+
+__all__ = [
+    "Box",
+    "InfeasibleSpecError",
+    "ReachWindow",
+    "STTBarrier",
+    "STTCBFShield",
+    "Spec",
+    "SpecError",
+    "Tube",
+    "UnsafeBox",
+    "make_policy",
+    "synthesize_tube",
+    "validate_parameters",
+]
+
+__version__ = "0.1.0"
 
 if "OmniRobotPTRAS-v0" not in gymnasium.registry:
     gymnasium.register(

@@ -29,15 +29,15 @@ SLACK = 1.5
 
 __all__ = [
     "SLACK",
-    "corner_points",
-    "face_grid",
     "DenseReport",
     "FeasibleCase",
     "assert_certificate_sound",
+    "corner_points",
+    "default_spec",
     "dense_check",
     "dense_margins",
     "dense_times",
-    "default_spec",
+    "face_grid",
     "feasible_specs",
     "unsafe_position",
 ]
@@ -115,10 +115,7 @@ def feasible_specs(
     m = draw(st.integers(2, top))
     half = np.array([[draw(st.floats(h, 1.4 * h)) for _ in range(n)] for _ in range(m)])
     pts = np.array(
-        [
-            [half[k, i] + draw(unit) * (ext[i] - 2 * half[k, i]) for i in range(n)]
-            for k in range(m)
-        ]
+        [[half[k, i] + draw(unit) * (ext[i] - 2 * half[k, i]) for i in range(n)] for k in range(m)]
     )
     pts = np.clip(pts, half, ext - half)
     # times

@@ -37,7 +37,9 @@ def clamped_knots(t_c: float, K: int) -> np.ndarray:
 def random_tube(rng: np.random.Generator, n: int, K: int = 9, t_c: float = 6.0) -> Tube:
     """A hand-made tube with random smooth (spline) centre and positive half-width."""
     X = Box(np.full(n, -10.0), np.full(n, 10.0))
-    spec = Spec.ptras(X, Box(np.full(n, -1.0), np.ones(n)), Box(np.full(n, 2.0), np.full(n, 3.0)), t_c)
+    spec = Spec.ptras(
+        X, Box(np.full(n, -1.0), np.ones(n)), Box(np.full(n, 2.0), np.full(n, 3.0)), t_c
+    )
     M = K + DEG
     c = np.cumsum(rng.normal(0.0, 0.6, size=(M, n)), axis=0)
     r = 0.4 + np.abs(np.cumsum(rng.normal(0.0, 0.2, size=(M, n)), axis=0))
@@ -51,7 +53,11 @@ def tubes() -> list[tuple[str, Tube]]:
     out.append(("default_x0", synthesize_tube(default_spec(), x0=[0.3, 0.8], max_rate=1.2)))
     X3 = Box([0, 0, 0], [4, 4, 4])
     spec3 = Spec.ptras(
-        X3, Box([0, 0, 0], [1, 1, 1]), Box([3, 3, 3], [4, 4, 4]), 6.0, [Box([1.5, 1.5, 0], [2.5, 2.5, 4])]
+        X3,
+        Box([0, 0, 0], [1, 1, 1]),
+        Box([3, 3, 3], [4, 4, 4]),
+        6.0,
+        [Box([1.5, 1.5, 0], [2.5, 2.5, 4])],
     )
     out.append(("synth3d", synthesize_tube(spec3, max_rate=1.5, max_accel=3.0)))
     for n in (2, 3):
@@ -143,9 +149,9 @@ def test_barrier_of_error_derivatives_fd(rng, order):
     for n in (1, 2, 3, 4):
         e = rng.uniform(-2.5, 2.5, size=(40, n))
         for a1, a2 in ((2.0, 2.0), (6.0, 5.0), (1.0, 0.8)):
-            b, db, hess = barrier_of_error(e, a1, a2, order=order)
+            _, db, hess = barrier_of_error(e, a1, a2, order=order)
             fd = np.empty_like(e)
-            fdh = np.empty(e.shape + (n,))
+            fdh = np.empty((*e.shape, n))
             for i in range(n):
                 d = np.zeros(n)
                 d[i] = h
@@ -168,9 +174,9 @@ def fd_all(bar: STTBarrier, t: np.ndarray, x: np.ndarray, h: float = 1e-6):
     value = bar.value
     d1 = bar.derivatives
     fx = np.empty_like(x)
-    fxx = np.empty(x.shape + (n,))
+    fxx = np.empty((*x.shape, n))
     ftx_from_x = np.empty_like(x)
-    fxx2 = np.empty(x.shape + (n,))
+    fxx2 = np.empty((*x.shape, n))
     H = 1e-4
     for i in range(n):
         d = np.zeros(n)
@@ -185,7 +191,9 @@ def fd_all(bar: STTBarrier, t: np.ndarray, x: np.ndarray, h: float = 1e-6):
             di[i] = H
             dj[j] = H
             fxx2[..., i, j] = (
-                value(t, x + di + dj) - value(t, x + di - dj) - value(t, x - di + dj)
+                value(t, x + di + dj)
+                - value(t, x + di - dj)
+                - value(t, x - di + dj)
                 + value(t, x - di - dj)
             ) / (4 * H * H)
     ft = (value(t + h, x) - value(t - h, x)) / (2 * h)
@@ -198,7 +206,7 @@ def fd_all(bar: STTBarrier, t: np.ndarray, x: np.ndarray, h: float = 1e-6):
 
 @pytest.mark.parametrize("idx", range(5))
 def test_sttbarrier_derivatives_fd(tubes, idx):
-    name, tube = tubes[idx]
+    _, tube = tubes[idx]
     rng = np.random.default_rng(100 + idx)
     for a1, a2 in ((2.0, 2.0), (4.0, 3.5)):
         bar = STTBarrier(tube, a1, a2)
@@ -240,7 +248,9 @@ def test_sttbarrier_scalar_time_and_single_point(tubes, idx):
         one = bar.derivatives(float(t[k]), x[k], order=2)
         assert one.b.shape == () and one.b_x.shape == (tube.n,) and one.b_xx.shape == (tube.n,) * 2
         for f in ("b", "b_x", "b_t", "b_xx", "b_tx", "b_tt", "e"):
-            np.testing.assert_allclose(getattr(one, f), getattr(batch, f)[k], rtol=1e-13, atol=1e-13)
+            np.testing.assert_allclose(
+                getattr(one, f), getattr(batch, f)[k], rtol=1e-13, atol=1e-13
+            )
         assert float(bar.value(float(t[k]), x[k])) == pytest.approx(float(batch.b[k]), abs=1e-14)
     # scalar t with a batch of states (N, n)
     tk = float(t[0])
@@ -292,6 +302,7 @@ def test_hocbf_second_derivative_along_double_integrator(tubes, idx):
         t0 = float(t[0])
         v0 = rng.normal(0, 1.0, n)
         acc = rng.normal(0, 1.0, n)
+
         # p(t0) = x: p(s) = x + v0 (s - t0) + acc (s - t0)^2 / 2
         def p(s, x=x[0], v0=v0, acc=acc, t0=t0):
             return x + v0 * (s - t0) + 0.5 * acc * (s - t0) ** 2
@@ -325,9 +336,7 @@ def test_hocbf_second_derivative_along_double_integrator(tubes, idx):
 # ------------------------------------------------------------------------------------------
 # parameter validity (REFERENCE 1a)
 # ------------------------------------------------------------------------------------------
-@pytest.mark.parametrize(
-    ("n", "a1", "bound"), [(2, 2.0, 1.64), (2, 5.0, 3.65), (3, 2.0, 1.23)]
-)
+@pytest.mark.parametrize(("n", "a1", "bound"), [(2, 2.0, 1.64), (2, 5.0, 3.65), (3, 2.0, 1.23)])
 def test_validate_parameters_reference_bounds(n, a1, bound):
     validate_parameters(a1, bound, n)  # the REFERENCE value itself is valid
     validate_parameters(a1, bound + 0.5, n)
@@ -408,7 +417,9 @@ def test_superlevel_set_inside_tube_iff_bound(n, a1):
         assert np.count_nonzero(np.abs(e[k]) > 1e-12) == 1
 
 
-@pytest.mark.parametrize(("n", "a1", "a2"), [(2, 2.0, 2.0), (3, 2.0, 2.0), (2, 5.0, 4.0), (4, 3.0, 2.0)])
+@pytest.mark.parametrize(
+    ("n", "a1", "a2"), [(2, 2.0, 2.0), (3, 2.0, 2.0), (2, 5.0, 4.0), (4, 3.0, 2.0)]
+)
 @pytest.mark.parametrize("frac", [0.0, 0.25, 0.6])
 def test_inner_box_radius(n, a1, a2, frac):
     bmax = 1.0 - math.log(n) / a1

@@ -75,9 +75,9 @@ def test_spec_error_is_value_error():
 def test_reach_window_errors():
     with pytest.raises(SpecError, match="reach window box must be a Box, got list"):
         ReachWindow([0, 1], 0.0, 0.0)  # type: ignore[arg-type]
-    with pytest.raises(SpecError, match="reach window starts at negative time -1.0"):
+    with pytest.raises(SpecError, match=r"reach window starts at negative time -1\.0"):
         ReachWindow(S2, -1.0, 0.0)
-    with pytest.raises(SpecError, match="reach window ends at 1.0 before it starts at 2.0"):
+    with pytest.raises(SpecError, match=r"reach window ends at 1\.0 before it starts at 2\.0"):
         ReachWindow(S2, 2.0, 1.0)
     with pytest.raises(SpecError, match="window t_start must be finite"):
         ReachWindow(S2, math.nan, 1.0)
@@ -92,7 +92,7 @@ def test_unsafe_box_errors():
         UnsafeBox(S2, [1, 0, 0])
     with pytest.raises(SpecError, match="unsafe set velocity must be finite"):
         UnsafeBox(S2, [math.nan, 0])
-    with pytest.raises(SpecError, match="unsafe set motion ends at 1.0 before it starts at 2.0"):
+    with pytest.raises(SpecError, match=r"unsafe set motion ends at 1\.0 before it starts at 2\.0"):
         UnsafeBox(S2, [1, 0], 2.0, 1.0)
     with pytest.raises(SpecError, match="unsafe set t_start must be finite"):
         UnsafeBox(S2, [1, 0], math.nan, 1.0)
@@ -105,37 +105,69 @@ def test_unsafe_box_errors():
 @pytest.mark.parametrize(
     ("build", "pattern"),
     [
-        (lambda: Spec([0, 5], windows(([0, 0], [1, 1], 0, 0), ([4, 4], [5, 5], 8, 8))),
-         "state space X must be a Box, got list"),
-        (lambda: Spec(X2, windows(([0, 0], [1, 1], 0, 0))),
-         "a spec needs at least two reach windows .* got 1"),
-        (lambda: Spec(X2, (ReachWindow(S2, 0, 0), (T2, 8, 8))),
-         "window 1 must be a ReachWindow, got tuple"),
-        (lambda: Spec(X2, windows(([0, 0], [1, 1], 0, 0), ([4, 4, 4], [5, 5, 5], 8, 8))),
-         "window 1 has dimension 3, X has 2"),
-        (lambda: Spec(X2, windows(([0, 0], [1, 1], 0, 0), ([4, 4], [5.5, 5], 8, 8))),
-         r"window 1 Box\(lower=\[4.0, 4.0\], upper=\[5.5, 5.0\]\) is not inside X"),
-        (lambda: Spec(X2, windows(([-1, 0], [1, 1], 0, 0), ([4, 4], [5, 5], 8, 8))),
-         "window 0 .* is not inside X"),
-        (lambda: Spec(X2, windows(([0, 0], [1, 1], 0.5, 0.5), ([4, 4], [5, 5], 8, 8))),
-         r"the first window \(initial set\) must start at t = 0, got 0.5"),
-        (lambda: Spec(X2, windows(([0, 0], [1, 1], 0, 2), ([4, 4], [5, 5], 2, 8))),
-         "window times must increase: window 1 starts at 2.0, not after window 0 ends at 2.0"),
-        (lambda: Spec(X2, windows(([0, 0], [1, 1], 0, 0), ([2, 2], [3, 3], 5, 5),
-                                  ([4, 4], [5, 5], 4, 8))),
-         "window times must increase: window 2 starts at 4.0, not after window 1 ends at 5.0"),
-        (lambda: Spec(X2, windows(([0, 0], [1, 1], 0, 0), ([4, 4], [5, 5], 0, 0))),
-         "window times must increase"),
-        (lambda: Spec(X2, windows(([0, 0], [1, 1], 0, 0), ([4, 4], [5, 5], 8, 8)), (S2,)),
-         "unsafe set 0 must be an UnsafeBox, got Box"),
-        (lambda: Spec(X2, windows(([0, 0], [1, 1], 0, 0), ([4, 4], [5, 5], 8, 8)),
-                      (UnsafeBox(Box([1, 1, 1], [2, 2, 2])),)),
-         "unsafe set 0 has dimension 3, X has 2"),
-        (lambda: Spec.ptras(X2, S2, T2, 8.0, [Box([2, 2], [3, 3]), Box([0.5, 0.5], [2, 2])]),
-         r"window 0 Box\(lower=\[0.0, 0.0\], upper=\[1.0, 1.0\]\) intersects unsafe set 1 "
-         r"during \[0.0, 0.0\]"),
-        (lambda: Spec.ptras(X2, S2, T2, 8.0, [Box([4.5, 4.5], [6, 6])]),
-         r"window 1 .* intersects unsafe set 0 during \[8.0, 8.0\]"),
+        (
+            lambda: Spec([0, 5], windows(([0, 0], [1, 1], 0, 0), ([4, 4], [5, 5], 8, 8))),
+            "state space X must be a Box, got list",
+        ),
+        (
+            lambda: Spec(X2, windows(([0, 0], [1, 1], 0, 0))),
+            "a spec needs at least two reach windows .* got 1",
+        ),
+        (
+            lambda: Spec(X2, (ReachWindow(S2, 0, 0), (T2, 8, 8))),
+            "window 1 must be a ReachWindow, got tuple",
+        ),
+        (
+            lambda: Spec(X2, windows(([0, 0], [1, 1], 0, 0), ([4, 4, 4], [5, 5, 5], 8, 8))),
+            "window 1 has dimension 3, X has 2",
+        ),
+        (
+            lambda: Spec(X2, windows(([0, 0], [1, 1], 0, 0), ([4, 4], [5.5, 5], 8, 8))),
+            r"window 1 Box\(lower=\[4.0, 4.0\], upper=\[5.5, 5.0\]\) is not inside X",
+        ),
+        (
+            lambda: Spec(X2, windows(([-1, 0], [1, 1], 0, 0), ([4, 4], [5, 5], 8, 8))),
+            "window 0 .* is not inside X",
+        ),
+        (
+            lambda: Spec(X2, windows(([0, 0], [1, 1], 0.5, 0.5), ([4, 4], [5, 5], 8, 8))),
+            r"the first window \(initial set\) must start at t = 0, got 0.5",
+        ),
+        (
+            lambda: Spec(X2, windows(([0, 0], [1, 1], 0, 2), ([4, 4], [5, 5], 2, 8))),
+            "window times must increase: window 1 starts at 2.0, not after window 0 ends at 2.0",
+        ),
+        (
+            lambda: Spec(
+                X2, windows(([0, 0], [1, 1], 0, 0), ([2, 2], [3, 3], 5, 5), ([4, 4], [5, 5], 4, 8))
+            ),
+            "window times must increase: window 2 starts at 4.0, not after window 1 ends at 5.0",
+        ),
+        (
+            lambda: Spec(X2, windows(([0, 0], [1, 1], 0, 0), ([4, 4], [5, 5], 0, 0))),
+            "window times must increase",
+        ),
+        (
+            lambda: Spec(X2, windows(([0, 0], [1, 1], 0, 0), ([4, 4], [5, 5], 8, 8)), (S2,)),
+            "unsafe set 0 must be an UnsafeBox, got Box",
+        ),
+        (
+            lambda: Spec(
+                X2,
+                windows(([0, 0], [1, 1], 0, 0), ([4, 4], [5, 5], 8, 8)),
+                (UnsafeBox(Box([1, 1, 1], [2, 2, 2])),),
+            ),
+            "unsafe set 0 has dimension 3, X has 2",
+        ),
+        (
+            lambda: Spec.ptras(X2, S2, T2, 8.0, [Box([2, 2], [3, 3]), Box([0.5, 0.5], [2, 2])]),
+            r"window 0 Box\(lower=\[0.0, 0.0\], upper=\[1.0, 1.0\]\) intersects unsafe set 1 "
+            r"during \[0.0, 0.0\]",
+        ),
+        (
+            lambda: Spec.ptras(X2, S2, T2, 8.0, [Box([4.5, 4.5], [6, 6])]),
+            r"window 1 .* intersects unsafe set 0 during \[8.0, 8.0\]",
+        ),
         (lambda: Spec.ptras(X2, S2, T2, 0.0), r"prescribed time t_c must be > 0, got 0.0"),
         (lambda: Spec.ptras(X2, S2, T2, -3.0), r"prescribed time t_c must be > 0, got -3.0"),
         (lambda: Spec.ptras(X2, S2, T2, math.nan), "t_c must be finite, got nan"),
@@ -163,6 +195,7 @@ def _interval_spec(unsafe):
 
 def test_moving_unsafe_meets_window_only_mid_window():
     W = Box([2, 2], [3, 3])
+
     # a 0.5-wide box crossing W from left to right at speed 2: x(t) = [2 (t - ts), 2 (t - ts)
     # + 0.5], inside W's x-range for t - ts in (0.75, 1.5). With ts = 3: on (3.75, 4.5), so it
     # is clear of W at both ends of W's interval [3, 5] and inside it mid-window.
@@ -188,7 +221,7 @@ def test_moving_unsafe_meets_window_only_mid_window():
         _interval_spec([crossing(5.0 - 0.75 - 2.0**-20)])
     # a moving box that parks inside W before it opens
     parked = UnsafeBox(Box([0.0, 2.4], [0.2, 2.6]), [1.0, 0.0], 0.0, 2.5)
-    with pytest.raises(SpecError, match="window 1 .* intersects unsafe set 0"):
+    with pytest.raises(SpecError, match=r"window 1 .* intersects unsafe set 0"):
         _interval_spec([parked])
     # a box moving diagonally: [t - 2, t - 1.5]^2 meets W for t in (3.5, 5), nothing else
     diag = UnsafeBox(Box([-2.0, -2.0], [-1.5, -1.5]), [1.0, 1.0], 0.0, 100.0)
@@ -320,7 +353,7 @@ def brute_meets(u: UnsafeBox, other: Box, t0: float, t1: float) -> bool:
     if t1 == t0:
         ts = np.array([t0])
     else:
-        k = np.arange(int(round((t1 - t0) * 240)))
+        k = np.arange(round((t1 - t0) * 240))
         ts = np.concatenate([[t0, t1], t0 + (2 * k + 1) / 480.0])
     lo, hi = unsafe_position(u, ts)
     hit = np.all(lo < other.upper, axis=1) & np.all(other.lower < hi, axis=1)

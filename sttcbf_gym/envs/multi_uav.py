@@ -46,9 +46,10 @@ __all__ = [
 FloatArray = NDArray[np.float64]
 
 #: Per-axis bound w_bar (m/s^2) on the mismatch between the commanded and the achieved payload
-#: acceleration, used as ``disturbance_bound`` by default. Measured by :func:`measure_tracking`
-#: (see the class docstring, "Control stack" and "Shield protocol").
-DEFAULT_DISTURBANCE_BOUND = 0.5
+#: acceleration, used as ``disturbance_bound`` by default: the measured pointwise maximum
+#: (0.52) for commands that change by at most 0.5 m/s^2 per control step, times 1.15 (see
+#: :func:`measure_tracking` and the class docstring, "Control stack").
+DEFAULT_DISTURBANCE_BOUND = 0.6
 
 #: names of the observation entries, in order
 OBS_NAMES: tuple[str, ...] = (
@@ -116,8 +117,8 @@ class PayloadCourse:
     waypoint_size: float = 0.8
     obstacles: tuple[tuple[tuple[float, float, float], tuple[float, float, float]], ...] = (
         ((2.2, 0.0, 0.0), (2.6, 4.0, 0.9)),  # low wall across the room: fly over it
-        ((5.0, 2.2, 0.0), (5.4, 4.0, 3.0)),  # pillar at the +y wall: pass at low y
-        ((7.8, 0.0, 0.0), (8.2, 1.8, 3.0)),  # pillar at the -y wall: pass at high y
+        ((5.0, 0.0, 1.9), (5.4, 4.0, 3.0)),  # wall hanging from the ceiling: fly under it
+        ((7.8, 0.0, 0.0), (8.2, 1.8, 3.0)),  # wall from the -y side: pass at high y
     )
 
     def to_dict(self) -> dict[str, Any]:
@@ -202,31 +203,44 @@ class MultiUAVPayloadEnv(gym.Env):
 
     ## Control stack (inside the environment, at the physics rate)
     1. The action a is scaled to the commanded payload acceleration v = a_max a (m/s^2) and
-       held for ``control_period`` (default 0.05 s = 12 physics steps). Within the hold the
-       desired acceleration is a_des = v + k_pos (p_ref - p) + k_vel (v_ref - v_p) with the
-       nominal double-integrator reference (p_ref, v_ref) started from the measured state at
-       the control instant (k_pos = 30 1/s^2, k_vel = 10 1/s): it pulls the payload back onto
-       exactly the trajectory the shield predicts.
-    2. Feedback linearization: F = M (a_des + g e3 + alpha_des x r_c + w x (w x r_c))
+       held for ``control_period`` (default 0.05 s = 12 physics steps). Optionally (gains
+       ``k_pos``, ``k_vel``; default 0, i.e. off) an in-period correction towards the nominal
+       double-integrator trajectory of the hold is added; with the thrust-vectoring lag it
+       does not improve tracking, so it is off by default.
+    2. Feedback linearization: F = M (v + g e3 + alpha_des x r_c + w x (w x r_c))
        (r_c: composite centre of mass relative to the payload position), and a payload
        attitude PD moment tau = J (-k_att e_R - k_rate w) + w x J w (level, initial yaw;
        k_att = 36 1/s^2, k_rate = 10.8 1/s).
     3. Allocation: per-UAV forces f = A^+ [R^T F; tau] with the constant 6 x 3N wrench map A
        of the pivots (minimum-norm: equal load sharing, no internal forces).
     4. Thrust vectoring: each UAV rotates its body z towards f_i / |f_i| (PD on S^2,
-       k_uav = 2025 1/s^2, k_uav_rate = 67.5 1/s, scaled by its inertia; the yaw is locked by
+       k_uav = 2025 1/s^2, k_uav_rate = 67.5 1/s, times its inertia; the yaw is locked by
        the gimbal), sets its collective thrust to f_i . z_body and mixes (collective, roll and
-       pitch torque, zero yaw torque) into four rotor thrusts clipped to [0, 5 N].
+       pitch torque, zero yaw torque) into four rotor thrusts in [0, 5 N]; on saturation the
+       collective is kept and the torque scaled down.
 
-    Tracking (measured with :func:`measure_tracking`: 60 s of random commands uniform in the
-    action box, changing every control period, around a hover point, after 1 s of settling;
-    see ``tests/test_multi_uav.py`` for the asserted bounds): the UAVs need a few tens of
-    milliseconds to re-orient their thrust after a jump of the command, so the pointwise
-    error right after a jump is large, but the hold-averaged error and the deviation of the
-    position from the nominal prediction are small. ``disturbance_bound`` (default
-    :data:`DEFAULT_DISTURBANCE_BOUND` = 0.5 m/s^2 per axis) is the 99.9 % quantile of the
-    per-axis *position-equivalent* error 2 |p(t_k + tau) - p_nom(tau)| / tau^2 over the
-    hold, with a safety factor of about 1.5; it is not a bound on the instantaneous error.
+    Tracking (:func:`measure_tracking`; 60 s of commands, hover point in free space, after 1 s
+    of settling; per-axis errors; ``tests/test_multi_uav.py`` asserts the bounds). Vertical
+    force is instant, horizontal force needs the UAVs to tilt (torque-limited: about
+    250 rad/s^2, so a 20 deg re-orientation takes about 0.08 s). Right after a command jump
+    Delta the horizontal error is |Delta|; it then decays with a time constant of about
+    0.03 s:
+
+    ===============================================  ===========  ==========  ==========
+    commands (changing every 0.05 s)                 error        RMS         max
+    ===============================================  ===========  ==========  ==========
+    uniform in [-2, 2]^3 (random policy)             pointwise    0.75        2.9
+    uniform in [-2, 2]^3                             hold-mean    0.73        2.7
+    change <= 0.5 m/s^2 per axis and step            pointwise    0.19        0.52
+    change <= 0.5 m/s^2 per axis and step            hold-mean    0.18        0.31
+    change <= 0.25 m/s^2 per axis and step           pointwise    0.10        0.26
+    ===============================================  ===========  ==========  ==========
+
+    (x and y carry most of it; z: RMS 0.24 for uniform commands.) ``disturbance_bound``
+    (default :data:`DEFAULT_DISTURBANCE_BOUND` = 0.6 m/s^2) is the pointwise maximum for
+    commands that change by at most 0.5 m/s^2 per step, with a safety factor of 1.15. It is
+    *not* a bound for arbitrary command jumps: a policy (or a shield) that switches the
+    command by Delta per step sees errors up to about |Delta| for a few tens of milliseconds.
 
     ## Task (the Spec)
     The tube constrains the payload *centre* (its position p), so the geometry is mapped to
@@ -941,14 +955,16 @@ class MultiUAVPayloadEnv(gym.Env):
         driven for ``duration`` s by commands u_k = clip(a_max U(-1, 1)^3 - kp (p - center)
         - kd v, -a_max, a_max) (the small feedback keeps it in the room), held for one control
         period each. With ``max_change`` (m/s^2) the command moves from u_{k-1} towards that
-        sample by at most ``max_change`` per axis and step (a jerk-limited command). No termination checks; the episode state is invalidated (call reset()).
+        sample by at most ``max_change`` per axis and step (a jerk-limited command). No
+        termination checks; the episode state is invalidated (call reset()).
         Statistics after ``settle`` s, per axis (m/s^2):
 
         * ``pointwise``: (v_{j+1} - v_j) / h - u per physics step h (the instantaneous error);
         * ``hold``: (v(t_k + dt) - v(t_k)) / dt - u (the hold-averaged error);
         * ``position``: 2 |p(t_k + tau) - p_nom(tau)| / tau^2 at every physics instant of the
-          hold (p_nom: the nominal double integrator; this is what the shield's sampled-data
-          check needs, |d(tau)| <= w_bar tau^2 / 2).
+          hold (p_nom: the nominal double integrator integrated like pybullet integrates, so
+          that only the tracking error remains; this is the form the shield's sampled-data
+          check uses, |d(tau)| <= w_bar tau^2 / 2).
 
         Each entry has ``rms``, ``max``, ``q999`` (99.9 % quantile of |error| over axes and
         samples), ``rms_axis`` and ``max_axis``.
@@ -989,7 +1005,11 @@ class MultiUAVPayloadEnv(gym.Env):
             pw.append(np.diff(vs, axis=0) / h - u)
             hold.append((vs[-1] - vs[0]) / self.control_period - u)
             taus = np.array(rec.t)[:, None]
-            nom = p0 + taus * v0 + 0.5 * taus * taus * u
+            jj = np.arange(1, len(rec.t) + 1)[:, None]
+            # nominal double integrator as pybullet integrates it (semi-implicit Euler): the
+            # continuous one differs by u h tau / 2 (<= 0.2 mm per hold), an integrator
+            # artifact that is not part of the tracking error
+            nom = p0 + taus * v0 + (0.5 * h * h) * jj * (jj + 1) * u
             pos.append(2.0 * np.abs(np.array(rec.p) - nom) / (taus * taus))
         out: dict[str, Any] = {}
         for name, data in (
@@ -1052,7 +1072,7 @@ class MultiUAVPayloadEnv(gym.Env):
     def __del__(self) -> None:
         try:
             self.close()
-        except Exception:  # noqa: BLE001 - interpreter shutdown
+        except Exception:  # interpreter shutdown: modules may be gone
             pass
 
 

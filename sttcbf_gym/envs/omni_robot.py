@@ -269,6 +269,11 @@ class OmniRobotPTRASEnv(gym.Env):
       disturbance). Closer to the boundary the x0-specific tube starts narrower than that
       drift and the shield cannot verify the first step. ``0`` samples all of S's interior.
       Starts given in ``reset`` options only need to be strictly inside S.
+    * ``tube`` (None): a ready tube for ``spec`` (e.g. to compare controllers with different
+      input bounds on the SAME tube). It is used for every episode: no synthesis, no
+      start-cell tubes; sampled starts are drawn where b(0, x0) >= the threshold, and a
+      start given in ``reset`` options must have b(0, x0) > 0 (else ``ValueError``).
+      Not combinable with ``random_layout``.
     * ``render_mode``: ``None``, ``"human"`` or ``"rgb_array"``.
 
     The tube's rate bound is ``0.9 (v_max / sqrt(2) - disturbance_bound_eff)`` per axis:
@@ -315,6 +320,7 @@ class OmniRobotPTRASEnv(gym.Env):
         tube_min_width: float | None = None,
         x0_sampling: str = "uniform",
         x0_margin: float | None = None,
+        tube: Tube | None = None,
         render_mode: str | None = None,
     ) -> None:
         super().__init__()
@@ -358,7 +364,8 @@ class OmniRobotPTRASEnv(gym.Env):
             self.tube_min_width = _check_real("tube_min_width", tube_min_width, positive=True)
         if x0_sampling not in _X0_SAMPLING:
             raise ValueError(f"x0_sampling must be one of {_X0_SAMPLING}, got {x0_sampling!r}")
-        self.x0_sampling = x0_sampling
+        self.x0_sampling = "barrier" if tube is not None else x0_sampling
+        self._fixed_tube = tube is not None
         if render_mode is not None and render_mode not in self.metadata["render_modes"]:
             raise ValueError(
                 f"render_mode must be None or one of {self.metadata['render_modes']}, "
@@ -401,7 +408,12 @@ class OmniRobotPTRASEnv(gym.Env):
         # -- task and base tube ----------------------------------------------------------
         self._base_spec = spec
         try:
-            base_tube = self._synthesize(spec, None)
+            if tube is not None:
+                if not isinstance(tube, Tube) or tube.spec != spec:
+                    raise ValueError("tube must be a Tube synthesized for this env's spec")
+                if self.random_layout:
+                    raise ValueError("tube= cannot be combined with random_layout=True")
+            base_tube = tube if tube is not None else self._synthesize(spec, None)
         except InfeasibleSpecError as exc:
             raise InfeasibleSpecError(f"spec: {exc}") from exc
         self._base_tube = base_tube
@@ -636,6 +648,13 @@ class OmniRobotPTRASEnv(gym.Env):
         for attempt in range(_MAX_X0_TRIES):
             x0 = x0_opt if x0_opt is not None else self._sample_x0(rng, s_lo, s_hi, table)
             if self._b_table(table, 0.0, float(x0[0]), float(x0[1])) >= self._b_threshold:
+                use_tube, use_table = tube, table
+                break
+            if self._fixed_tube:
+                if x0_opt is not None and self._b_table(table, 0.0, *map(float, x0)) <= 0.0:
+                    raise ValueError(
+                        f"options['x0'] = {x0.tolist()} has b(0, x0) <= 0 on the given tube"
+                    )
                 use_tube, use_table = tube, table
                 break
             if not self.random_layout:

@@ -13,7 +13,8 @@ The vehicle (REFERENCE.md 3; Rao and Sundaram 2022) is one kinematic tree:
 
 The control stack (:class:`PayloadController`) runs at the physics rate:
 
-1. desired payload acceleration ``a_des`` (the commanded v plus an in-period correction),
+1. desired payload acceleration ``a_des`` (the commanded v, plus an optional in-period
+   correction, off by default),
 2. feedback linearization of the whole vehicle: F = M (a_des + g e3 + alpha x r_c +
    w x (w x r_c)) with the composite centre of mass at r_c from the payload position,
    and a PD moment that keeps the payload level at its initial yaw,
@@ -30,6 +31,7 @@ Rotor speed dynamics are not modelled (thrust changes instantly); there is no ai
 
 from __future__ import annotations
 
+import hashlib
 import math
 import os
 import tempfile
@@ -40,6 +42,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 __all__ = [
+    "ASSETS_DIR",
     "GRAVITY",
     "ControllerGains",
     "PayloadController",
@@ -351,18 +354,30 @@ def urdf_text(params: UAVPayloadParams) -> str:
 
 
 _URDF_CACHE: dict[str, str] = {}
+#: shipped URDFs of the default vehicles (regenerate with ``python -m
+#: sttcbf_gym.envs.uav_model``); used when they match the generator byte for byte
+ASSETS_DIR = os.path.join(os.path.dirname(os.path.abspath(__file__)), "assets")
+
+
+def shipped_urdf_name(n_uavs: int) -> str:
+    return f"multi_uav_payload_{n_uavs}.urdf"
 
 
 def write_urdf(params: UAVPayloadParams, directory: str | None = None) -> str:
-    """Write the URDF once per parameter set (content-addressed file name) and return its path.
-
-    The default directory is the system temp directory (the package may be read-only).
-    """
+    """Path of a URDF file for ``params``: the shipped one in ``assets/`` when it matches,
+    else one written once (content-addressed name) to ``directory`` (default: the system
+    temp directory; the package may be read-only)."""
     text = urdf_text(params)
-    key = f"{hash(text) & 0xFFFFFFFFFFFF:012x}"
+    key = hashlib.sha1(text.encode("utf-8")).hexdigest()[:16]
     cached = _URDF_CACHE.get(key)
     if cached is not None and os.path.exists(cached):
         return cached
+    shipped = os.path.join(ASSETS_DIR, shipped_urdf_name(params.n_uavs))
+    if directory is None and os.path.exists(shipped):
+        with open(shipped, encoding="utf-8") as fh:
+            if fh.read() == text:
+                _URDF_CACHE[key] = shipped
+                return shipped
     d = directory or os.path.join(tempfile.gettempdir(), "sttcbf_gym_urdf")
     os.makedirs(d, exist_ok=True)
     path = os.path.join(d, f"multi_uav_payload_{params.n_uavs}_{key}.urdf")
@@ -439,11 +454,14 @@ class ControllerGains:
 
     * ``k_pos``, ``k_vel``: in-period correction a_des = v + k_pos (p_ref - p) + k_vel
       (v_ref - v) towards the nominal double-integrator reference of the current hold
-      (p_ref, v_ref restart from the measured state at every control instant);
+      (p_ref, v_ref restart from the measured state at every control instant); default 0
+      (off): with the thrust-vectoring lag it made the measured tracking slightly worse;
     * ``k_att``, ``k_rate``: payload attitude PD, alpha_des = -k_att e_R - k_rate omega
       (1/s^2, 1/s; natural frequency 6 rad/s, damping 0.9);
     * ``k_uav``, ``k_uav_rate``: UAV thrust-direction PD, angular acceleration
-      k_uav (z x z_des) - k_uav_rate omega_perp (natural frequency 45 rad/s, damping 0.75).
+      k_uav (z x z_des) - k_uav_rate omega_perp (natural frequency 45 rad/s, damping 0.75;
+      faster gains trade a smaller error for smooth commands against a larger one for
+      command jumps, which saturate the rotors).
     """
 
     k_pos: float = 0.0
@@ -531,7 +549,7 @@ class PayloadController:
         by = r01 * wx + r11 * wy + r21 * wz
         bz = r02 * wx + r12 * wy + r22 * wz
         cy, sy = self._cy, self._sy
-        e00, e01 = cy * r00 + sy * r10, cy * r01 + sy * r11
+        e01 = cy * r01 + sy * r11
         e02, e10 = cy * r02 + sy * r12, -sy * r00 + cy * r10
         e12 = -sy * r02 + cy * r12
         e20, e21 = r20, r21
@@ -651,3 +669,12 @@ class PayloadController:
             [_mix(mi, float(T[i]), float(tau_b[i, 0]), float(tau_b[i, 1]), self.t_max)
              for i in range(self.n)]
         )
+
+
+if __name__ == "__main__":  # regenerate the shipped URDFs
+    os.makedirs(ASSETS_DIR, exist_ok=True)
+    for n in (3, 4):
+        out = os.path.join(ASSETS_DIR, shipped_urdf_name(n))
+        with open(out, "w", encoding="utf-8") as fh:
+            fh.write(urdf_text(UAVPayloadParams(n_uavs=n)))
+        print(out)

@@ -132,6 +132,8 @@ class ShieldDecision:
         return {
             "policy_action": self.policy_action,
             "executed_action": self.executed_action,
+            "u_policy": self.u_policy,
+            "u_executed": self.u_executed,
             "intervened": self.intervened,
             "correction_norm": self.correction_norm,
             "b": self.b,
@@ -161,7 +163,7 @@ class STTCBFShield(gym.Wrapper):
         a1, a2: barrier parameters; default: those of ``env.unwrapped.barrier`` or 2, 2.
         verify: run the sampled-data check (module docstring). Without it only the
             continuous-time row (plus the robust disturbance term) is enforced.
-        n_verify: sub-intervals J of the check.
+        n_verify: sub-intervals J of the check (refined x4, x16, x64 when it fails).
         b_margin: required lower bound of b at the end of each period.
         max_tightening: tightening rounds before falling back to the best candidate.
         correction_penalty: reward -= correction_penalty * ||a_exec - a_policy||^2, added
@@ -185,7 +187,7 @@ class STTCBFShield(gym.Wrapper):
         a1: float | None = None,
         a2: float | None = None,
         verify: bool = True,
-        n_verify: int = 10,
+        n_verify: int = 4,
         b_margin: float = 0.02,
         max_tightening: int = 8,
         correction_penalty: float = 0.0,
@@ -236,7 +238,10 @@ class STTCBFShield(gym.Wrapper):
         # sup |phi''| + a1 L^2 bounds the curvature of B along a curve (module docstring)
         self._H = phi_second_sup(self.a2) + self.a1 * self._L**2
         self._umax = np.maximum(np.abs(self.lo), np.abs(self.hi))
-        self._taus_levels = [np.linspace(0.0, dt, n_verify * 4**k + 1) for k in range(3)]
+        # optional protocol members (sttcbf_gym.protocol): tighter bounds when present
+        self._speed_fn = getattr(base, "shield_speed_bound", None)
+        self._accel_fn = getattr(base, "shield_accel_bound", None)
+        self._taus_levels = [np.linspace(0.0, dt, n_verify * 4**k + 1) for k in range(4)]
         self._tube: Tube | None = None
         self.barrier: STTBarrier | None = None
         self.last_decision: ShieldDecision | None = None
@@ -372,6 +377,7 @@ class STTCBFShield(gym.Wrapper):
         base = self._base
         u_ref = np.asarray(base.action_to_input(a_pol), dtype=np.float64)
         a_row, beta0, b = self.row()
+        self._context()
         scale = max(float(np.abs(a_row).max()), 1e-12)
         a_s = a_row / scale
         res = self.solver.solve(u_ref, a_s, beta0 / scale)
@@ -472,6 +478,15 @@ class STTCBFShield(gym.Wrapper):
             return wbar * taus
         return 0.5 * wbar * taus * taus
 
+    def _context(self) -> None:
+        """Tube bounds on the coming period (B-spline convex hull), shared by the checks."""
+        t = float(self._base.shield_time())
+        sl = self._spans(t, t + self.dt)
+        self._ctx_t = t
+        self._ctx_R = self._span_R[sl].max(axis=0)
+        self._ctx_Q = self._span_Q[sl].max(axis=0)
+        self._ctx_rlo = self._span_rlo[sl].min(axis=0)
+
     def _may_violate(self, b: float, u: FloatArray) -> bool:
         """False when the held input u cannot bring b below b_margin within one period.
 
@@ -480,10 +495,9 @@ class STTCBFShield(gym.Wrapper):
         b >= 0; the tube rates are bounded by their value now plus sup |gamma_ddot| dt.
         """
         base = self._base
-        t = float(base.shield_time())
-        sl = self._spans(t, t + self.dt)
+        t = self._ctx_t
         wbar = float(base.disturbance_bound)
-        speed = getattr(base, "shield_speed_bound", None)
+        speed = self._speed_fn
         if speed is not None and self.relative_degree == 1:
             V = np.asarray(speed(u), dtype=np.float64) + wbar
         else:
@@ -496,11 +510,8 @@ class STTCBFShield(gym.Wrapper):
                 V = np.abs(ydot) + push * self.dt
         gdot = np.abs(self._tube.evaluate_scalar(t)[1])  # type: ignore[union-attr]
         n = self.n
-        R = np.minimum(
-            np.maximum(gdot[:n], gdot[n:]) + self._span_Q[sl].max(axis=0) * self.dt,
-            self._span_R[sl].max(axis=0),
-        )
-        drop = self._L * float(np.max((V + 2.0 * R) * self.dt / self._span_rlo[sl].min(axis=0)))
+        R = np.minimum(np.maximum(gdot[:n], gdot[n:]) + self._ctx_Q * self.dt, self._ctx_R)
+        drop = self._L * float(np.max((V + 2.0 * R) * self.dt / self._ctx_rlo))
         return b - drop < self.b_margin
 
     def _verify(self, u: FloatArray, level: int = 0) -> float:
@@ -510,21 +521,20 @@ class STTCBFShield(gym.Wrapper):
         """
         assert self._tube is not None
         base = self._base
-        t = float(base.shield_time())
+        t = self._ctx_t
         taus = self._taus_levels[level]
         y_nom, V = base.shield_predict(u, taus)
-        accel = getattr(base, "shield_accel_bound", None)
+        accel = self._accel_fn
         gam = self._tube.values(t + taus)
         n = self.n
         lo, hi = gam[:, :n], gam[:, n:]
         r = 0.5 * (hi - lo)
         e = (y_nom - 0.5 * (hi + lo)) / r
         B = barrier_of_error(e, self.a1, self.a2)[0]
-        sl = self._spans(t, t + self.dt)
-        R = self._span_R[sl].max(axis=0)
+        R = self._ctx_R
         dtau = self.dt / (taus.size - 1)
         # lower bound of r_i on each sub-interval, and the e-speed bound E there
-        r_min = np.maximum(np.minimum(r[:-1], r[1:]) - 0.5 * dtau * R, self._span_rlo[sl].min(axis=0))
+        r_min = np.maximum(np.minimum(r[:-1], r[1:]) - 0.5 * dtau * R, self._ctx_rlo)
         denom = r_min - 0.5 * dtau * R
         if np.any(denom <= 0.0):
             return -math.inf
@@ -536,7 +546,7 @@ class STTCBFShield(gym.Wrapper):
             between = self._L * Emax * 0.5 * dtau
         else:
             A = np.asarray(accel(u), dtype=np.float64)
-            Q = self._span_Q[sl].max(axis=0)
+            Q = self._ctx_Q
             Ed = (A + Q * (1.0 + e_hat + 0.5 * dtau * E) + 2.0 * E * R) / r_min
             between = (self._H * Emax * Emax + self._L * Ed.max(axis=1)) * (dtau * dtau / 8.0)
         dist = self._L * (self._disturbance_shift(taus[1:])[:, None] / r_min).max(axis=1)

@@ -1,0 +1,985 @@
+"""Evaluate policies on PT-RAS environments: spec satisfaction, safety, effort, shield activity.
+
+:func:`evaluate_policy` runs one policy (an SB3 model or ``.zip``, a built-in controller of
+:mod:`sttcbf_gym.controllers`, or any callable ``obs -> action``) for N episodes over the seeds
+``seed, seed + 1, ...``, with or without :class:`~sttcbf_gym.shields.STTCBFShield`, and returns
+an :class:`EvaluationResult`: per-episode :class:`EpisodeRecord` rows and aggregate
+:class:`EvalMetrics` with Wilson score intervals on every rate.
+
+Definitions (per episode):
+
+* **satisfied** (spec satisfaction): the episode ended with ``info["is_success"]`` (every
+  reach window met), no step had ``info["cost"] > 0`` (no violation of X, U or a collision),
+  no violation was found between control instants (below) and the policy did not raise.
+* **violated**: some step had ``info["cost"] > 0`` or an inter-sample violation was found;
+  ``violation`` is the first reason (``info["spec"]["violation"]``: "unsafe", "outside_X",
+  "collision", ...; ``"intersample_<reason>"`` for one found only between control instants).
+* **inter-sample check** (``intersample = n_sub > 0``, environments with ``trajectory()``
+  such as ``OmniRobotPTRAS-v0``): the continuous trajectory of every control period is sampled
+  at ``n_sub`` sub-steps and checked against X and the unsafe boxes of ``task_spec``; b is
+  evaluated there too, so ``min_b`` covers the whole trajectory and not only the instants.
+* **input norm**: ||u||_2 of the *executed* input in physical units,
+  u = ``env.unwrapped.action_to_input(a_exec)`` (with the shield a_exec =
+  ``info["shield"]["executed_action"]``; without it the action sent to the env, clipped to the
+  action space). The input is held over each control period, so the integral is
+  sum_k ||u_k|| dt. ``policy_input_sup`` is the same for the policy's own (unfiltered,
+  unclipped) action.
+* shield counters: interventions (``info["shield"]["intervened"]``), the correction norm
+  ||a_exec - a_policy|| (normalized action units), QP infeasibility (``status == "relaxed"``:
+  the CBF row could not be met inside the input box and the slack QP was used), backup steps
+  (``status == "backup"``) and unverified steps (``verified`` False).
+
+Aggregates (:func:`compute_metrics`): rates over episodes (satisfaction, violation, reach) and
+over steps (interventions; steps within an episode are correlated, so read that interval as
+indicative only), reach times over the episodes that reached, sup of the input norm over all
+steps, the mean of the per-episode integrals, and the minimum of b.
+"""
+
+from __future__ import annotations
+
+import csv
+import json
+import math
+import os
+import pickle
+import time
+from collections import Counter
+from collections.abc import Callable, Iterable, Mapping, Sequence
+from dataclasses import asdict, dataclass, field, fields
+from pathlib import Path
+from statistics import NormalDist
+from typing import Any
+
+import gymnasium as gym
+import numpy as np
+from numpy.typing import NDArray
+
+__all__ = [
+    "BUILTIN_POLICIES",
+    "EpisodeRecord",
+    "EpisodeRecorder",
+    "EvalMetrics",
+    "EvaluationResult",
+    "SB3Policy",
+    "Trajectory",
+    "compute_metrics",
+    "evaluate_policy",
+    "format_table",
+    "load_sb3_policy",
+    "plot_satisfaction",
+    "plot_trajectories",
+    "wilson_interval",
+    "write_csv",
+    "write_json",
+]
+
+FloatArray = NDArray[np.float64]
+
+#: names accepted by :func:`sttcbf_gym.controllers.make_policy`
+BUILTIN_POLICIES: tuple[str, ...] = (
+    "zero",
+    "random",
+    "adversarial",
+    "adversarial-mixed",
+    "stt-baseline",
+)
+#: display names of the built-in policies
+_DISPLAY = {"zero": "min-norm STT-CBF (zero)", "stt-baseline": "STT baseline"}
+
+
+# ------------------------------------------------------------------------------------------
+# statistics
+# ------------------------------------------------------------------------------------------
+def wilson_interval(k: int, n: int, confidence: float = 0.95) -> tuple[float, float]:
+    """Wilson score interval for a binomial proportion k / n.
+
+    ``(nan, nan)`` for n = 0. With z the two-sided normal quantile,
+    centre = (p + z^2 / 2n) / (1 + z^2 / n) and
+    half-width = z / (1 + z^2 / n) sqrt(p (1 - p) / n + z^2 / 4n^2).
+    For k = n the lower bound is n / (n + z^2) (500 / 500 at 95%: 0.99238).
+    """
+    if not (isinstance(k, int | np.integer) and isinstance(n, int | np.integer)):
+        raise TypeError(f"k and n must be integers, got {k!r}, {n!r}")
+    if n < 0 or k < 0 or k > n:
+        raise ValueError(f"need 0 <= k <= n, got k = {k}, n = {n}")
+    if not 0.0 < confidence < 1.0:
+        raise ValueError(f"confidence must be in (0, 1), got {confidence!r}")
+    if n == 0:
+        return math.nan, math.nan
+    z = NormalDist().inv_cdf(0.5 + 0.5 * confidence)
+    p = k / n
+    z2n = z * z / n
+    centre = (p + 0.5 * z2n) / (1.0 + z2n)
+    half = z / (1.0 + z2n) * math.sqrt(p * (1.0 - p) / n + z2n / (4.0 * n))
+    lo, hi = centre - half, centre + half
+    # exact end points at k = 0 and k = n (the formula gives them up to rounding)
+    if k == 0:
+        lo = 0.0
+    if k == n:
+        hi = 1.0
+    return max(0.0, lo), min(1.0, hi)
+
+
+# ------------------------------------------------------------------------------------------
+# records
+# ------------------------------------------------------------------------------------------
+@dataclass
+class EpisodeRecord:
+    """Outcome of one evaluation episode (see the module docstring for the definitions)."""
+
+    seed: int | None
+    steps: int = 0
+    duration: float = 0.0
+    episode_return: float = 0.0
+    success: bool = False
+    satisfied: bool = False
+    violated: bool = False
+    violation: str | None = None
+    violation_steps: int = 0
+    intersample_violations: int = 0
+    reached: bool = False
+    reach_time: float | None = None
+    min_b: float = math.inf
+    min_clearance: float = math.inf
+    input_sup: float = 0.0
+    input_integral: float = 0.0
+    policy_input_sup: float = 0.0
+    interventions: int = 0
+    correction_sum: float = 0.0
+    correction_max: float = 0.0
+    qp_relaxed: int = 0
+    backup_steps: int = 0
+    unverified_steps: int = 0
+    terminated: bool = False
+    truncated: bool = False
+    error: str | None = None
+
+    def to_dict(self) -> dict[str, Any]:
+        return {k: _json_value(v) for k, v in asdict(self).items()}
+
+
+@dataclass
+class Trajectory:
+    """Positions (the tube-constrained output y) of one episode, for plots."""
+
+    seed: int | None
+    times: FloatArray
+    positions: FloatArray
+    satisfied: bool
+    violated: bool
+    tube: Any = None
+    spec: Any = None
+
+
+class EpisodeRecorder:
+    """Accumulate an :class:`EpisodeRecord` from the info dicts of one episode.
+
+    Call :meth:`start` with the reset info, :meth:`step` after every env step and
+    :meth:`finish` at the end. Usable on hand-made info dicts (tests).
+    """
+
+    def __init__(self, seed: int | None, control_period: float) -> None:
+        self.rec = EpisodeRecord(seed=seed)
+        self.dt = float(control_period)
+
+    def start(self, info: Mapping[str, Any]) -> None:
+        spec = info.get("spec") or {}
+        if spec.get("b") is not None:
+            self.rec.min_b = min(self.rec.min_b, float(spec["b"]))
+        if spec.get("min_clearance") is not None:
+            self.rec.min_clearance = float(spec["min_clearance"])
+
+    def step(
+        self,
+        reward: float,
+        terminated: bool,
+        truncated: bool,
+        info: Mapping[str, Any],
+        u_executed: FloatArray,
+        u_policy: FloatArray | None = None,
+        dense_b: FloatArray | None = None,
+        intersample_violation: str | None = None,
+    ) -> None:
+        r = self.rec
+        r.steps += 1
+        r.duration = float(info.get("t", r.steps * self.dt))
+        r.episode_return += float(reward)
+        cost = float(info.get("cost", 0.0))
+        spec = info.get("spec") or {}
+        if cost > 0.0:
+            r.violation_steps += 1
+            if not r.violated:
+                r.violated = True
+                r.violation = str(spec.get("violation") or "cost")
+        if intersample_violation is not None:
+            r.intersample_violations += 1
+            if not r.violated:
+                r.violated = True
+                r.violation = f"intersample_{intersample_violation}"
+        if spec.get("b") is not None:
+            r.min_b = min(r.min_b, float(spec["b"]))
+        if dense_b is not None and np.size(dense_b):
+            r.min_b = min(r.min_b, float(np.min(dense_b)))
+        if spec.get("min_clearance") is not None:
+            r.min_clearance = min(r.min_clearance, float(spec["min_clearance"]))
+        norm = float(np.linalg.norm(np.asarray(u_executed, dtype=np.float64)))
+        r.input_sup = max(r.input_sup, norm)
+        r.input_integral += norm * self.dt
+        if u_policy is not None:
+            pn = float(np.linalg.norm(np.asarray(u_policy, dtype=np.float64)))
+            r.policy_input_sup = max(r.policy_input_sup, pn)
+        sh = info.get("shield")
+        if sh is not None:
+            r.interventions += bool(sh.get("intervened", False))
+            corr = float(sh.get("correction_norm", 0.0))
+            r.correction_sum += corr
+            r.correction_max = max(r.correction_max, corr)
+            status = sh.get("status")
+            r.qp_relaxed += status == "relaxed"
+            r.backup_steps += status == "backup"
+            r.unverified_steps += not bool(sh.get("verified", True))
+        r.terminated, r.truncated = bool(terminated), bool(truncated)
+        r.success = bool(info.get("is_success", False))
+        r.reached = bool(spec.get("reached", r.success))
+        rt = spec.get("reach_time")
+        r.reach_time = None if rt is None else float(rt)
+
+    def fail(self, error: str) -> None:
+        """The policy raised: the episode ends unsatisfied."""
+        self.rec.error = error
+
+    def finish(self) -> EpisodeRecord:
+        r = self.rec
+        r.satisfied = bool(r.success and not r.violated and r.error is None)
+        if not r.reached:
+            r.reach_time = None
+        return r
+
+
+@dataclass
+class EvalMetrics:
+    """Aggregate metrics of :func:`compute_metrics` (rates with Wilson intervals)."""
+
+    n_episodes: int
+    n_steps: int
+    confidence: float
+    satisfied: int
+    satisfaction_rate: float
+    satisfaction_ci: tuple[float, float]
+    violated: int
+    violation_rate: float
+    violation_ci: tuple[float, float]
+    violations_by_type: dict[str, int]
+    violation_steps: int
+    intersample_violations: int
+    reached: int
+    reach_rate: float
+    reach_ci: tuple[float, float]
+    mean_reach_time: float
+    max_reach_time: float
+    min_b: float
+    min_clearance: float
+    sup_input_norm: float
+    mean_input_integral: float
+    max_input_integral: float
+    sup_policy_input_norm: float
+    interventions: int
+    intervention_rate: float
+    intervention_ci: tuple[float, float]
+    mean_correction: float
+    mean_correction_when_intervened: float
+    max_correction: float
+    qp_infeasible: int
+    backup_steps: int
+    unverified_steps: int
+    policy_errors: int
+    mean_return: float
+    std_return: float
+    mean_length: float
+
+    def to_dict(self) -> dict[str, Any]:
+        return {f.name: _json_value(getattr(self, f.name)) for f in fields(self)}
+
+
+def _mean(xs: Sequence[float]) -> float:
+    return float(np.mean(xs)) if len(xs) else math.nan
+
+
+def compute_metrics(episodes: Sequence[EpisodeRecord], confidence: float = 0.95) -> EvalMetrics:
+    """Aggregate per-episode records (definitions in the module docstring)."""
+    n = len(episodes)
+    steps = sum(e.steps for e in episodes)
+    sat = sum(e.satisfied for e in episodes)
+    vio = sum(e.violated for e in episodes)
+    rea = sum(e.reached for e in episodes)
+    rts = [e.reach_time for e in episodes if e.reached and e.reach_time is not None]
+    inter = sum(e.interventions for e in episodes)
+    corr = sum(e.correction_sum for e in episodes)
+    returns = [e.episode_return for e in episodes]
+    by_type = Counter(e.violation for e in episodes if e.violated and e.violation)
+    return EvalMetrics(
+        n_episodes=n,
+        n_steps=steps,
+        confidence=confidence,
+        satisfied=sat,
+        satisfaction_rate=sat / n if n else math.nan,
+        satisfaction_ci=wilson_interval(sat, n, confidence),
+        violated=vio,
+        violation_rate=vio / n if n else math.nan,
+        violation_ci=wilson_interval(vio, n, confidence),
+        violations_by_type=dict(sorted(by_type.items())),
+        violation_steps=sum(e.violation_steps for e in episodes),
+        intersample_violations=sum(e.intersample_violations for e in episodes),
+        reached=rea,
+        reach_rate=rea / n if n else math.nan,
+        reach_ci=wilson_interval(rea, n, confidence),
+        mean_reach_time=_mean(rts),
+        max_reach_time=float(max(rts)) if rts else math.nan,
+        min_b=float(min((e.min_b for e in episodes), default=math.nan)),
+        min_clearance=float(min((e.min_clearance for e in episodes), default=math.nan)),
+        sup_input_norm=float(max((e.input_sup for e in episodes), default=math.nan)),
+        mean_input_integral=_mean([e.input_integral for e in episodes]),
+        max_input_integral=float(max((e.input_integral for e in episodes), default=math.nan)),
+        sup_policy_input_norm=float(max((e.policy_input_sup for e in episodes), default=math.nan)),
+        interventions=inter,
+        intervention_rate=inter / steps if steps else math.nan,
+        intervention_ci=wilson_interval(inter, steps, confidence),
+        mean_correction=corr / steps if steps else math.nan,
+        mean_correction_when_intervened=corr / inter if inter else 0.0,
+        max_correction=float(max((e.correction_max for e in episodes), default=math.nan)),
+        qp_infeasible=sum(e.qp_relaxed for e in episodes),
+        backup_steps=sum(e.backup_steps for e in episodes),
+        unverified_steps=sum(e.unverified_steps for e in episodes),
+        policy_errors=sum(e.error is not None for e in episodes),
+        mean_return=_mean(returns),
+        std_return=float(np.std(returns)) if n else math.nan,
+        mean_length=_mean([e.steps for e in episodes]),
+    )
+
+
+@dataclass
+class EvaluationResult:
+    """What :func:`evaluate_policy` returns."""
+
+    name: str
+    env_id: str
+    shielded: bool
+    metrics: EvalMetrics
+    episodes: list[EpisodeRecord]
+    trajectories: list[Trajectory] = field(default_factory=list)
+    config: dict[str, Any] = field(default_factory=dict)
+    wall_time: float = 0.0
+
+    @property
+    def steps_per_second(self) -> float:
+        return self.metrics.n_steps / self.wall_time if self.wall_time > 0 else math.nan
+
+    def to_dict(self, episodes: bool = True) -> dict[str, Any]:
+        out: dict[str, Any] = {
+            "name": self.name,
+            "env_id": self.env_id,
+            "shielded": self.shielded,
+            "config": _json_value(self.config),
+            "wall_time": self.wall_time,
+            "steps_per_second": _json_value(self.steps_per_second),
+            "metrics": self.metrics.to_dict(),
+        }
+        if episodes:
+            out["episodes"] = [e.to_dict() for e in self.episodes]
+        return out
+
+
+# ------------------------------------------------------------------------------------------
+# policies
+# ------------------------------------------------------------------------------------------
+class SB3Policy:
+    """An SB3 model as ``policy(obs) -> action``, with VecNormalize observation statistics.
+
+    Args:
+        model: a stable-baselines3 algorithm (anything with ``predict``).
+        obs_rms: ``RunningMeanStd`` of the observations (VecNormalize ``obs_rms``) or None.
+        clip_obs, epsilon: VecNormalize's clipping and epsilon.
+        deterministic: use the distribution's mode.
+    """
+
+    def __init__(
+        self,
+        model: Any,
+        obs_rms: Any = None,
+        clip_obs: float = 10.0,
+        epsilon: float = 1e-8,
+        deterministic: bool = True,
+    ) -> None:
+        self.model = model
+        self.obs_rms = obs_rms
+        self.clip_obs = float(clip_obs)
+        self.epsilon = float(epsilon)
+        self.deterministic = bool(deterministic)
+
+    @classmethod
+    def from_vecnormalize(cls, model: Any, vecnorm: Any, deterministic: bool = True) -> SB3Policy:
+        """Copy the observation statistics of a ``VecNormalize`` (None: no normalization)."""
+        if vecnorm is None or not getattr(vecnorm, "norm_obs", False):
+            return cls(model, None, deterministic=deterministic)
+        rms = pickle.loads(pickle.dumps(vecnorm.obs_rms))
+        return cls(model, rms, vecnorm.clip_obs, vecnorm.epsilon, deterministic)
+
+    def reset(self, seed: int | None = None) -> None:
+        return None
+
+    def normalize(self, obs: Any) -> Any:
+        if self.obs_rms is None:
+            return obs
+        o = (np.asarray(obs, dtype=np.float64) - self.obs_rms.mean) / np.sqrt(
+            self.obs_rms.var + self.epsilon
+        )
+        return np.clip(o, -self.clip_obs, self.clip_obs).astype(np.float32)
+
+    def __call__(self, obs: Any) -> FloatArray:
+        action, _ = self.model.predict(self.normalize(obs), deterministic=self.deterministic)
+        return np.asarray(action, dtype=np.float64)
+
+
+def _read_config(path: Path) -> dict[str, Any]:
+    cfg = path.parent / "config.json"
+    if cfg.is_file():
+        return dict(json.loads(cfg.read_text()))
+    return {}
+
+
+def load_sb3_policy(
+    path: str | os.PathLike[str],
+    vecnormalize: str | os.PathLike[str] | None = None,
+    deterministic: bool = True,
+) -> tuple[SB3Policy, dict[str, Any]]:
+    """Load an SB3 PPO ``.zip`` (and ``vecnormalize.pkl`` next to it, if present).
+
+    Returns the policy and the training configuration (``config.json`` next to the zip, or
+    ``{}``), from which :func:`evaluate_policy` takes the env id, env and shield options.
+    """
+    import torch
+    from stable_baselines3 import PPO
+
+    torch.set_num_threads(1)
+    p = Path(path)
+    if p.is_dir():
+        p = p / "model.zip"
+    if not p.is_file() and p.with_suffix(".zip").is_file():
+        p = p.with_suffix(".zip")
+    if not p.is_file():
+        raise FileNotFoundError(f"no SB3 model at {path}")
+    model = PPO.load(p, device="cpu")
+    config = _read_config(p)
+    vn_path = Path(vecnormalize) if vecnormalize is not None else None
+    if vn_path is None:
+        for cand in (
+            p.with_name(p.stem + "_vecnormalize.pkl"),
+            p.with_name("vecnormalize.pkl"),
+        ):
+            if cand.is_file():
+                vn_path = cand
+                break
+    policy: SB3Policy
+    if vn_path is not None:
+        with open(vn_path, "rb") as fh:
+            vn = pickle.load(fh)  # VecNormalize without its venv: only the statistics are used
+        policy = SB3Policy.from_vecnormalize(model, vn, deterministic)
+    else:
+        policy = SB3Policy(model, None, deterministic=deterministic)
+    return policy, config
+
+
+def _resolve_policy(
+    policy: Any, env: gym.Env, seed: int, vecnormalize: Any, deterministic: bool
+) -> tuple[Callable[[Any], Any], str]:
+    from sttcbf_gym.controllers import make_policy
+
+    if isinstance(policy, str) and policy in BUILTIN_POLICIES:
+        return make_policy(policy, env, seed=seed), _DISPLAY.get(policy, policy)
+    if isinstance(policy, str | os.PathLike):
+        pol, _ = load_sb3_policy(policy, vecnormalize, deterministic)
+        return pol, Path(policy).stem if Path(policy).suffix else str(policy)
+    if hasattr(policy, "predict") and hasattr(policy, "policy"):
+        # an SB3 algorithm object
+        vn = vecnormalize
+        if vn is None and hasattr(policy, "get_vec_normalize_env"):
+            vn = policy.get_vec_normalize_env()
+        if isinstance(vn, str | os.PathLike):
+            with open(vn, "rb") as fh:
+                vn = pickle.load(fh)
+        return SB3Policy.from_vecnormalize(policy, vn, deterministic), type(policy).__name__
+    if callable(policy):
+        return policy, getattr(policy, "name", type(policy).__name__)
+    raise TypeError(
+        f"policy must be a built-in name {BUILTIN_POLICIES}, a path to an SB3 .zip, an SB3 "
+        f"model or a callable obs -> action; got {policy!r}"
+    )
+
+
+# ------------------------------------------------------------------------------------------
+# inter-sample check
+# ------------------------------------------------------------------------------------------
+def _dense_check(base: Any, n_sub: int) -> tuple[FloatArray, FloatArray, FloatArray, str | None]:
+    """Sample the last control period: (times, positions, b, first violation reason or None)."""
+    times, states = base.trajectory(n_sub)
+    n = int(base.tube.n)
+    pos = np.asarray(states, dtype=np.float64)[:, :n]
+    spec = base.task_spec
+    X = spec.X
+    reason: str | None = None
+    if not bool(np.all((pos >= X.lower) & (pos <= X.upper))):
+        reason = "outside_X"
+    for u in spec.unsafe:
+        off = u.offset(times)
+        lo = u.box.lower + off
+        hi = u.box.upper + off
+        if bool(np.any(np.all((pos > lo) & (pos < hi), axis=1))):
+            reason = reason or "unsafe"
+            break
+    b = np.asarray(base.barrier.value(times, pos), dtype=np.float64)
+    return times, pos, b, reason
+
+
+# ------------------------------------------------------------------------------------------
+# the evaluation loop
+# ------------------------------------------------------------------------------------------
+def make_eval_env(
+    env_id: str,
+    shield: bool = True,
+    shield_kwargs: Mapping[str, Any] | None = None,
+    env_kwargs: Mapping[str, Any] | None = None,
+) -> gym.Env:
+    """``gym.make(env_id, **env_kwargs)``, wrapped in :class:`STTCBFShield` if ``shield``."""
+    import sttcbf_gym  # noqa: F401  (registers the environments)
+    from sttcbf_gym.shields import STTCBFShield
+
+    env = gym.make(env_id, **dict(env_kwargs or {}))
+    if shield:
+        env = STTCBFShield(env, **dict(shield_kwargs or {}))
+    return env
+
+
+def evaluate_policy(
+    policy: Any,
+    env_id: str | None = None,
+    *,
+    n_episodes: int = 100,
+    seed: int = 0,
+    shield: bool | None = None,
+    shield_kwargs: Mapping[str, Any] | None = None,
+    env_kwargs: Mapping[str, Any] | None = None,
+    vecnormalize: Any = None,
+    deterministic: bool = True,
+    intersample: int | None = None,
+    keep_trajectories: int = 20,
+    confidence: float = 0.95,
+    name: str | None = None,
+    env: gym.Env | None = None,
+    progress: bool = False,
+) -> EvaluationResult:
+    """Run ``policy`` for ``n_episodes`` episodes (reset seeds ``seed + i``) and measure it.
+
+    Args:
+        policy: a built-in name (:data:`BUILTIN_POLICIES`; ``"zero"`` under the shield is the
+            paper's min-norm STT-CBF controller), a path to an SB3 ``.zip`` (its
+            ``config.json`` and ``vecnormalize.pkl`` are read from the same folder), an SB3
+            model, or a callable ``obs -> action`` (optionally with ``reset(seed)``).
+        env_id: Gymnasium id; default: the model's training env, else ``OmniRobotPTRAS-v0``.
+        shield: wrap the env in :class:`STTCBFShield`; default: as trained (``True`` for
+            built-ins).
+        shield_kwargs, env_kwargs: options of the shield and of ``gym.make``; defaults: those
+            of the training configuration for an SB3 zip. ``correction_penalty`` only changes
+            the reported return.
+        vecnormalize: a ``VecNormalize`` (or the path of its pickle) whose observation
+            statistics the SB3 policy was trained with.
+        intersample: sub-steps of the inter-sample check (0: off); default 5 when the env
+            has ``trajectory()``.
+        keep_trajectories: number of episodes whose positions are kept for plots.
+        env: a ready environment to reuse (then ``env_id``/``shield``/kwargs are only
+            recorded); it must be wrapped in the shield iff ``shield``.
+        progress: print one line per 10% of the episodes.
+
+    Returns:
+        an :class:`EvaluationResult`.
+    """
+    if not (isinstance(n_episodes, int) and n_episodes >= 1):
+        raise ValueError(f"n_episodes must be a positive int, got {n_episodes!r}")
+    train_cfg: dict[str, Any] = {}
+    if isinstance(policy, str | os.PathLike) and not (
+        isinstance(policy, str) and policy in BUILTIN_POLICIES
+    ):
+        p = Path(policy)
+        train_cfg = _read_config(p / "model.zip" if p.is_dir() else p)
+    if env_id is None:
+        env_id = str(train_cfg.get("env_id", "OmniRobotPTRAS-v0"))
+    if shield is None:
+        shield = bool(train_cfg.get("shield", True))
+    if shield_kwargs is None:
+        shield_kwargs = dict(train_cfg.get("shield_kwargs", {}))
+    if env_kwargs is None:
+        env_kwargs = dict(train_cfg.get("env_kwargs", {}))
+    own_env = env is None
+    if env is None:
+        env = make_eval_env(env_id, shield, shield_kwargs, env_kwargs)
+    base = env.unwrapped
+    if intersample is None:
+        intersample = 5 if hasattr(base, "trajectory") else 0
+    if intersample and not hasattr(base, "trajectory"):
+        intersample = 0
+    pol, default_name = _resolve_policy(policy, env, seed, vecnormalize, deterministic)
+    name = name or default_name
+    low = np.asarray(env.action_space.low, dtype=np.float64)
+    high = np.asarray(env.action_space.high, dtype=np.float64)
+    dt = float(base.control_period)
+    has_output = hasattr(base, "shield_output")
+
+    episodes: list[EpisodeRecord] = []
+    trajs: list[Trajectory] = []
+    t_start = time.perf_counter()
+    try:
+        for i in range(n_episodes):
+            ep_seed = seed + i
+            obs, info = env.reset(seed=ep_seed)
+            if hasattr(pol, "reset"):
+                pol.reset(ep_seed)
+            rec = EpisodeRecorder(ep_seed, dt)
+            rec.start(info)
+            keep = i < keep_trajectories and has_output
+            ts: list[float] = [0.0]
+            ps: list[FloatArray] = [np.array(base.shield_output()[0], dtype=np.float64)] if keep else []
+            while True:
+                try:
+                    a_pol = np.asarray(pol(obs), dtype=np.float64).reshape(low.shape)
+                except Exception as exc:  # a controller outside its domain, e.g. |e| >= 1
+                    rec.fail(f"{type(exc).__name__}: {exc}")
+                    break
+                a_sent = a_pol if shield else np.clip(a_pol, low, high)
+                obs, reward, terminated, truncated, info = env.step(a_sent)
+                sh = info.get("shield")
+                a_exec = np.asarray(sh["executed_action"]) if sh is not None else a_sent
+                u_exec = np.asarray(base.action_to_input(a_exec), dtype=np.float64)
+                u_pol = np.asarray(base.action_to_input(a_pol), dtype=np.float64)
+                dense_b = None
+                reason = None
+                if intersample:
+                    dts, dps, dense_b, reason = _dense_check(base, intersample)
+                    if keep:
+                        ts.extend(dts[1:].tolist())
+                        ps.extend(dps[1:])
+                elif keep:
+                    ts.append(float(info.get("t", ts[-1] + dt)))
+                    ps.append(np.array(base.shield_output()[0], dtype=np.float64))
+                rec.step(
+                    float(reward), terminated, truncated, info, u_exec, u_pol, dense_b, reason
+                )
+                if terminated or truncated:
+                    break
+            ep = rec.finish()
+            episodes.append(ep)
+            if keep:
+                trajs.append(
+                    Trajectory(
+                        ep_seed,
+                        np.asarray(ts),
+                        np.asarray(ps),
+                        ep.satisfied,
+                        ep.violated,
+                        getattr(base, "tube", None),
+                        getattr(base, "task_spec", None),
+                    )
+                )
+            if progress and (i + 1) % max(1, n_episodes // 10) == 0:
+                print(f"  [{name}] {i + 1}/{n_episodes} episodes", flush=True)
+    finally:
+        if own_env:
+            env.close()
+    wall = time.perf_counter() - t_start
+    config = {
+        "policy": str(policy) if isinstance(policy, str | os.PathLike) else name,
+        "env_id": env_id,
+        "n_episodes": n_episodes,
+        "seed": seed,
+        "seeds": [seed, seed + n_episodes - 1],
+        "shield": bool(shield),
+        "shield_kwargs": dict(shield_kwargs or {}),
+        "env_kwargs": dict(env_kwargs or {}),
+        "deterministic": deterministic,
+        "intersample": intersample,
+        "confidence": confidence,
+    }
+    return EvaluationResult(
+        name=name,
+        env_id=env_id,
+        shielded=bool(shield),
+        metrics=compute_metrics(episodes, confidence),
+        episodes=episodes,
+        trajectories=trajs,
+        config=config,
+        wall_time=wall,
+    )
+
+
+# ------------------------------------------------------------------------------------------
+# reporting
+# ------------------------------------------------------------------------------------------
+def _json_value(v: Any) -> Any:
+    if isinstance(v, dict):
+        return {str(k): _json_value(x) for k, x in v.items()}
+    if isinstance(v, list | tuple):
+        return [_json_value(x) for x in v]
+    if isinstance(v, np.generic):
+        v = v.item()
+    if isinstance(v, np.ndarray):
+        return [_json_value(x) for x in v.tolist()]
+    if isinstance(v, float) and not math.isfinite(v):
+        return None
+    if isinstance(v, Path):
+        return str(v)
+    return v
+
+
+def _label(r: EvaluationResult) -> str:
+    return f"{r.name} [{'shield' if r.shielded else 'no shield'}]"
+
+
+def _f(x: float, fmt: str = ".3f") -> str:
+    return "-" if x is None or (isinstance(x, float) and math.isnan(x)) else format(x, fmt)
+
+
+_COLUMNS: tuple[tuple[str, str], ...] = (
+    ("policy", "policy"),
+    ("N", "episodes"),
+    ("sat", "spec satisfaction [Wilson]"),
+    ("viol", "violation rate [Wilson]"),
+    ("reach_t", "mean / max reach time (s)"),
+    ("min_b", "min b"),
+    ("sup_u", "sup ||u||"),
+    ("int_u", "mean int ||u|| dt"),
+    ("interv", "intervention rate"),
+    ("corr", "mean correction"),
+    ("qp_inf", "QP infeasible steps"),
+    ("return", "mean return"),
+)
+
+
+def _row(r: EvaluationResult) -> list[str]:
+    m = r.metrics
+    lo, hi = m.satisfaction_ci
+    vlo, vhi = m.violation_ci
+    viol = f"{m.violation_rate:.3f} [{vlo:.3f},{vhi:.3f}]"
+    if m.violations_by_type:
+        viol += " " + ",".join(f"{k}:{v}" for k, v in m.violations_by_type.items())
+    return [
+        _label(r),
+        str(m.n_episodes),
+        f"{m.satisfaction_rate:.3f} [{lo:.3f},{hi:.3f}]",
+        viol,
+        f"{_f(m.mean_reach_time, '.2f')} / {_f(m.max_reach_time, '.2f')}",
+        _f(m.min_b, ".4f"),
+        _f(m.sup_input_norm, ".3f"),
+        _f(m.mean_input_integral, ".2f"),
+        _f(m.intervention_rate, ".3f") if r.shielded else "-",
+        _f(m.mean_correction, ".3f") if r.shielded else "-",
+        str(m.qp_infeasible) if r.shielded else "-",
+        _f(m.mean_return, ".2f"),
+    ]
+
+
+def format_table(results: Iterable[EvaluationResult]) -> str:
+    """A plain-text table, one row per result (Wilson intervals in brackets)."""
+    rows = [[c[0] for c in _COLUMNS]] + [_row(r) for r in results]
+    widths = [max(len(row[j]) for row in rows) for j in range(len(_COLUMNS))]
+    lines = []
+    for k, row in enumerate(rows):
+        lines.append("  ".join(cell.ljust(w) for cell, w in zip(row, widths, strict=True)))
+        if k == 0:
+            lines.append("  ".join("-" * w for w in widths))
+    legend = "; ".join(f"{a} = {b}" for a, b in _COLUMNS[1:])
+    return "\n".join(lines) + "\n(" + legend + "; u in physical units)"
+
+
+def write_json(results: Sequence[EvaluationResult], path: str | os.PathLike[str]) -> Path:
+    """All results (metrics, configuration and per-episode records) as one JSON file."""
+    p = Path(path)
+    p.parent.mkdir(parents=True, exist_ok=True)
+    p.write_text(json.dumps({"results": [r.to_dict() for r in results]}, indent=2))
+    return p
+
+
+def _flat_metrics(r: EvaluationResult) -> dict[str, Any]:
+    row: dict[str, Any] = {"policy": r.name, "env_id": r.env_id, "shielded": r.shielded}
+    for k, v in r.metrics.to_dict().items():
+        if isinstance(v, list) and len(v) == 2:
+            row[f"{k}_lo"], row[f"{k}_hi"] = v
+        elif isinstance(v, dict):
+            row[k] = ";".join(f"{a}:{b}" for a, b in v.items())
+        else:
+            row[k] = v
+    row["wall_time"] = r.wall_time
+    return row
+
+
+def write_csv(
+    results: Sequence[EvaluationResult],
+    path: str | os.PathLike[str],
+    episodes_path: str | os.PathLike[str] | None = None,
+) -> Path:
+    """One CSV row of metrics per result; optionally one row per episode in ``episodes_path``."""
+    p = Path(path)
+    p.parent.mkdir(parents=True, exist_ok=True)
+    rows = [_flat_metrics(r) for r in results]
+    keys = list(dict.fromkeys(k for row in rows for k in row))
+    with open(p, "w", newline="") as fh:
+        w = csv.DictWriter(fh, fieldnames=keys)
+        w.writeheader()
+        w.writerows(rows)
+    if episodes_path is not None:
+        ep_rows = [
+            {"policy": r.name, "shielded": r.shielded, **e.to_dict()}
+            for r in results
+            for e in r.episodes
+        ]
+        keys = ["policy", "shielded", *[f.name for f in fields(EpisodeRecord)]]
+        with open(episodes_path, "w", newline="") as fh:
+            w = csv.DictWriter(fh, fieldnames=keys)
+            w.writeheader()
+            w.writerows(ep_rows)
+    return p
+
+
+def _figure(figsize: tuple[float, float]) -> Any:
+    from matplotlib.backends.backend_agg import FigureCanvasAgg
+    from matplotlib.figure import Figure
+
+    fig = Figure(figsize=figsize, dpi=110)
+    FigureCanvasAgg(fig)
+    return fig
+
+
+def _draw_scene(ax: Any, traj: Trajectory, dims: tuple[int, int]) -> None:
+    from matplotlib.patches import Rectangle
+
+    i, j = dims
+    spec = traj.spec
+    if spec is not None:
+        X = spec.X
+        ax.add_patch(
+            Rectangle(
+                (X.lower[i], X.lower[j]), X.size[i], X.size[j], fill=False, ec="black", lw=1.2
+            )
+        )
+        for u in spec.unsafe:
+            b = u.at(0.0)
+            ax.add_patch(
+                Rectangle(
+                    (b.lower[i], b.lower[j]), b.size[i], b.size[j],
+                    fc="tab:red", alpha=0.5, ec="darkred",
+                )
+            )
+        last = len(spec.windows) - 1
+        for k, w in enumerate(spec.windows):
+            col = "tab:blue" if k == 0 else "tab:green"
+            box = w.box
+            ax.add_patch(
+                Rectangle(
+                    (box.lower[i], box.lower[j]), box.size[i], box.size[j],
+                    fc=col, alpha=0.25, ec=col,
+                )
+            )
+            label = "S" if k == 0 else ("T" if k == last else f"W{k}")
+            ax.text(box.center[i], box.center[j], label, ha="center", va="center", color=col)
+        pad = 0.04 * float(X.size.max())
+        ax.set_xlim(X.lower[i] - pad, X.upper[i] + pad)
+        ax.set_ylim(X.lower[j] - pad, X.upper[j] + pad)
+    tube = traj.tube
+    if tube is not None:
+        for t in np.linspace(0.0, float(tube.t_c), 13):
+            lo, hi = tube.gamma(np.array(t))
+            ax.add_patch(
+                Rectangle(
+                    (lo[i], lo[j]), hi[i] - lo[i], hi[j] - lo[j],
+                    fill=False, ec="tab:orange", lw=0.8, alpha=0.6,
+                )
+            )
+    ax.set_aspect("equal")
+    names = "xyz"
+    ax.set_xlabel(f"{names[i] if i < 3 else i} [m]")
+    ax.set_ylabel(f"{names[j] if j < 3 else j} [m]")
+
+
+def plot_trajectories(
+    results: Sequence[EvaluationResult], path: str | os.PathLike[str], max_per_policy: int = 20
+) -> Path | None:
+    """Trajectory overlay per result with the tube (orange, the first episode's, at 13
+    instants), the reach sets and the unsafe boxes (red). 2-D envs: the plane; 3-D: the x-y
+    and x-z projections. Violating episodes are drawn in red. Returns None without data."""
+    res = [r for r in results if r.trajectories]
+    if not res:
+        return None
+    n = int(res[0].trajectories[0].positions.shape[1])
+    views = [(0, 1)] if n == 2 else [(0, 1), (0, 2)]
+    fig = _figure((4.2 * len(res), 4.0 * len(views)))
+    for c, r in enumerate(res):
+        for v, dims in enumerate(views):
+            ax = fig.add_subplot(len(views), len(res), v * len(res) + c + 1)
+            trajs = r.trajectories[:max_per_policy]
+            _draw_scene(ax, trajs[0], dims)
+            for tr in trajs:
+                col = "tab:red" if tr.violated else ("tab:purple" if tr.satisfied else "tab:gray")
+                ax.plot(tr.positions[:, dims[0]], tr.positions[:, dims[1]], "-", color=col, lw=0.9)
+            if v == 0:
+                m = r.metrics
+                ax.set_title(f"{_label(r)}\nsat {m.satisfaction_rate:.3f}", fontsize=9)
+    fig.tight_layout()
+    p = Path(path)
+    p.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(p)
+    return p
+
+
+def plot_satisfaction(
+    results: Sequence[EvaluationResult], path: str | os.PathLike[str]
+) -> Path:
+    """Spec satisfaction and violation rates per result, with Wilson intervals."""
+    fig = _figure((max(4.0, 1.6 * len(results) + 2.0), 3.8))
+    ax = fig.add_subplot(1, 1, 1)
+    x = np.arange(len(results))
+    w = 0.38
+    for off, key, col, lab in (
+        (-w / 2, "satisfaction", "tab:green", "spec satisfaction"),
+        (w / 2, "violation", "tab:red", "violation"),
+    ):
+        vals = np.array([getattr(r.metrics, f"{key}_rate") for r in results])
+        ci = np.array([getattr(r.metrics, f"{key}_ci") for r in results])
+        err = np.vstack([vals - ci[:, 0], ci[:, 1] - vals])
+        ax.bar(x + off, vals, w, yerr=err, color=col, alpha=0.8, capsize=3, label=lab)
+    ax.set_xticks(x)
+    ax.set_xticklabels([_label(r) for r in results], rotation=20, ha="right", fontsize=8)
+    ax.set_ylim(0.0, 1.05)
+    ax.set_ylabel(f"rate ({int(100 * results[0].metrics.confidence)}% Wilson)")
+    ax.legend(fontsize=8)
+    fig.tight_layout()
+    p = Path(path)
+    p.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(p)
+    return p
+
+
+def write_report(
+    results: Sequence[EvaluationResult], out_dir: str | os.PathLike[str], plots: bool = True
+) -> dict[str, str]:
+    """Write ``evaluation.json``, ``evaluation.csv``, ``episodes.csv`` and (``plots``)
+    ``trajectories.png`` and ``satisfaction.png`` into ``out_dir``; returns their paths."""
+    d = Path(out_dir)
+    d.mkdir(parents=True, exist_ok=True)
+    files = {
+        "json": str(write_json(results, d / "evaluation.json")),
+        "csv": str(write_csv(results, d / "evaluation.csv", d / "episodes.csv")),
+        "episodes_csv": str(d / "episodes.csv"),
+    }
+    if plots:
+        tp = plot_trajectories(results, d / "trajectories.png")
+        if tp is not None:
+            files["trajectories"] = str(tp)
+        files["satisfaction"] = str(plot_satisfaction(results, d / "satisfaction.png"))
+    return files
