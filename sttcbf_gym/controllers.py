@@ -116,7 +116,7 @@ class AdversarialPolicy(_StatePolicy):
             return self.rng.uniform(self.action_space.low, self.action_space.high)
         base = self.base
         t = float(base.shield_time())
-        y, ydot = base.shield_output()
+        y, _ = base.shield_output()
         d = self.barrier().derivatives(t, y, order=1)
         _, g = base.shield_dynamics()
         direction = g.T @ d.b_x

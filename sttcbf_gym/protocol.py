@@ -89,6 +89,6 @@ def check_protocol(env: object) -> None:
             f"{type(env).__name__} does not implement the STT-CBF shield protocol; "
             f"missing: {', '.join(missing)} (see sttcbf_gym.protocol)"
         )
-    rd = getattr(env, "relative_degree")
+    rd = env.relative_degree
     if rd not in (1, 2):
         raise TypeError(f"relative_degree must be 1 or 2, got {rd!r}")

@@ -18,6 +18,7 @@ unsafe set during their time interval, non-increasing times, t_c <= 0. Nothing i
 
 from __future__ import annotations
 
+import itertools
 import json
 import math
 from collections.abc import Sequence
@@ -216,7 +217,7 @@ class UnsafeBox(_DictEq):
         # U(t) is linear in t on at most three pieces; on each piece the overlap condition is
         # 2n strict linear inequalities in t, whose solution set is an open interval (L, H).
         cuts = sorted({t0, t1, *(s for s in (self.t_start, self.t_end) if t0 < s < t1)})
-        for a, b in zip(cuts[:-1], cuts[1:]):  # noqa: B905 - python 3.10 support
+        for a, b in itertools.pairwise(cuts):
             moving = self.t_start <= a and b <= self.t_end
             o_a = self.offset(a)
             low, high = -math.inf, math.inf

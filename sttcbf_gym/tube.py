@@ -54,6 +54,7 @@ Failure raises :class:`InfeasibleSpecError` naming what could not be met.
 
 from __future__ import annotations
 
+import itertools
 import math
 from bisect import bisect_right
 from dataclasses import dataclass, field
@@ -127,7 +128,8 @@ class TubeCertificate:
 
     @property
     def certified(self) -> bool:
-        vals = [self.inside_X, self.min_width - self.declared_min_width, *self.unsafe, *self.windows]
+        vals = [self.inside_X, self.min_width - self.declared_min_width]
+        vals += [*self.unsafe, *self.windows]
         vals += [v for v in (self.rate, self.accel) if v is not None]
         return all(v >= 0.0 for v in vals)
 
@@ -383,7 +385,7 @@ def _grid(prob: _Problem) -> tuple[list[FloatArray], FloatArray, FloatArray]:
         arr = np.array(sorted(p for p in pts if lo <= p <= hi))
         arr = arr[np.concatenate([[True], np.diff(arr) > 1e-9])]
         fine = [arr[0]]
-        for a, b in zip(arr[:-1], arr[1:]):  # noqa: B905 - python 3.10 support
+        for a, b in itertools.pairwise(arr):
             m = max(1, math.ceil((b - a) / prob.cell_size - 1e-9))
             fine += list(np.linspace(a, b, m + 1)[1:])
         coords.append(np.array(fine))
@@ -938,7 +940,6 @@ def synthesize_tube(
     for attempt in range(3):
         K = int(n_spans) * (2**attempt)
         knots = _knots(spec.t_c, K)
-        h = spec.t_c / K
         cell = extent / 4.0
         prob = _Problem(
             spec, K, knots, _span_times(knots, K), K + DEGREE, min_width, max_rate,

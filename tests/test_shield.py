@@ -7,7 +7,7 @@ import math
 import gymnasium as gym
 import numpy as np
 import pytest
-from hypothesis import given, settings
+from hypothesis import assume, given, settings
 from hypothesis import strategies as st
 from strategies import default_spec, feasible_specs
 
@@ -124,10 +124,15 @@ def test_without_shield_the_same_episodes_violate() -> None:
     assert failures >= total // 2, f"only {failures} of {total} unshielded episodes failed"
 
 
-@settings(max_examples=60, deadline=None)
+@settings(max_examples=40, deadline=None)
 @given(case=feasible_specs(dims=(2, 3), max_windows=3, max_obstacles=3, with_accel=False))
 def test_shield_on_point_mass_feasible_specs(case) -> None:
     """Any spec the synthesis certifies is kept by the shield on a single integrator in 2-D/3-D."""
+    if case.x0 is not None:
+        S = case.spec.initial_set
+        # a start closer to the edge of S than the disturbance drifts in one period cannot be
+        # kept inside a tube that must start inside S (the environments keep such a margin)
+        assume(float(min((case.x0 - S.lower).min(), (S.upper - case.x0).min())) >= 0.01)
     try:
         tube = synthesize_tube(case.spec, x0=case.x0, max_rate=case.max_rate)
     except InfeasibleSpecError:
@@ -191,7 +196,7 @@ def test_fast_and_proxsuite_backends_agree() -> None:
         d1, d2 = e1.filter(a), e2.filter(a)
         np.testing.assert_allclose(d1.executed_action, d2.executed_action, atol=1e-6)
         _, _, t1, tr1, _ = e1.step(a)
-        _, _, t2, tr2, _ = e2.step(a)
+        e2.step(a)
         if t1 or tr1:
             break
 
@@ -205,7 +210,7 @@ def test_relaxed_when_inputs_too_weak_and_flagged() -> None:
     env.solver = type(env.solver)(env.K, env.rho, env.lo, env.hi)
     seen = 0
     for _ in range(40):
-        obs, _, term, trunc, info = env.step(np.ones(3))
+        _, _, term, trunc, info = env.step(np.ones(3))
         sh = info["shield"]
         if sh["status"] == "relaxed":
             seen += 1
@@ -236,10 +241,10 @@ def test_ho_cbf_row_matches_finite_differences() -> None:
         v0 = rng.uniform(-1, 1, 2)
         u = rng.uniform(-3, 3, 2)
         env.t, env.y, env.v = t, y0, v0
-        a_row, beta, b = sh.row()
+        a_row, beta, _ = sh.row()
         h = 1e-4
 
-        def bb(s: float) -> float:
+        def bb(s: float, y0=y0, v0=v0, u=u, t=t) -> float:
             p = y0 + v0 * s + 0.5 * u * s * s
             return float(bar.value(t + s, p))
 

@@ -20,8 +20,7 @@ from numpy.typing import ArrayLike, NDArray
 
 from sttcbf_gym.barrier import STTBarrier, validate_parameters
 from sttcbf_gym.envs.layouts import default_spec, random_obstacles, with_obstacles
-from sttcbf_gym.spec import Spec
-from sttcbf_gym.spec import Box
+from sttcbf_gym.spec import Box, Spec
 from sttcbf_gym.tube import (
     DEGREE,
     InfeasibleSpecError,

@@ -63,7 +63,9 @@ class PointMassEnv(gym.Env):
             if not (math.isfinite(v) and v > 0):
                 raise ValueError(f"{name} must be a finite positive number, got {v!r}")
         if not (math.isfinite(disturbance_bound) and disturbance_bound >= 0):
-            raise ValueError(f"disturbance_bound must be finite and >= 0, got {disturbance_bound!r}")
+            raise ValueError(
+                f"disturbance_bound must be finite and >= 0, got {disturbance_bound!r}"
+            )
         self.task_spec = spec
         self.n = spec.n
         self.relative_degree = relative_degree
@@ -124,7 +126,8 @@ class PointMassEnv(gym.Env):
         if not self.disturbance_bound:
             return np.zeros(self.n)
         om = self._om
-        return self.disturbance_bound * (np.cos(om * t0 + self._ph) - np.cos(om * t1 + self._ph)) / om
+        ph = self._ph
+        return self.disturbance_bound * (np.cos(om * t0 + ph) - np.cos(om * t1 + ph)) / om
 
     def _w_int2(self, t0: float, t1: float) -> FloatArray:
         """int_{t0}^{t1} int_{t0}^{s} w, for the double integrator's position."""
@@ -171,7 +174,8 @@ class PointMassEnv(gym.Env):
             self.y = self.y + dt * self.v + 0.5 * dt * dt * u + self._w_int2(t0, t1)
             self.v = self.v + dt * u + self._w_int(t0, t1)
         self.t = t1
-        violated = (not self.task_spec.X.contains(self.y)) or self.task_spec.in_unsafe(self.y, self.t)
+        task = self.task_spec
+        violated = (not task.X.contains(self.y)) or task.in_unsafe(self.y, self.t)
         truncated = self.t >= self.task_spec.t_c - 1e-9
         info = {"cost": float(violated), "t": self.t}
         return self._obs(), 0.0, bool(violated), bool(truncated and not violated), info

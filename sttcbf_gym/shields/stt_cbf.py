@@ -212,10 +212,13 @@ class STTCBFShield(gym.Wrapper):
         if not (math.isfinite(b_margin) and b_margin >= 0):
             raise ValueError(f"b_margin must be a finite non-negative number, got {b_margin!r}")
         if not (isinstance(max_tightening, int) and max_tightening >= 0):
-            raise ValueError(f"max_tightening must be a non-negative integer, got {max_tightening!r}")
+            raise ValueError(
+                f"max_tightening must be a non-negative integer, got {max_tightening!r}"
+            )
         if not (math.isfinite(correction_penalty) and correction_penalty >= 0):
             raise ValueError(
-                f"correction_penalty must be a finite non-negative number, got {correction_penalty!r}"
+                "correction_penalty must be a finite non-negative number, "
+                f"got {correction_penalty!r}"
             )
         env_barrier = getattr(base, "barrier", None)
         self.a1 = float(a1 if a1 is not None else getattr(env_barrier, "a1", 2.0))
@@ -429,7 +432,8 @@ class STTCBFShield(gym.Wrapper):
                 best = (margin, res.u, res.status, res.slack, nu)
             if margin >= 0.0:
                 return res.u, res.status, res.slack, nu, rounds, True, margin
-            if rounds >= self.max_tightening or res.status == "relaxed" or not math.isfinite(margin):
+            stuck = res.status == "relaxed" or not math.isfinite(margin)
+            if rounds >= self.max_tightening or stuck:
                 break
             rounds += 1
             nu += max(2.0 * (-margin) / self.dt, 1e-3 * (1.0 + abs(beta0)))
@@ -559,6 +563,6 @@ class STTCBFShield(gym.Wrapper):
         margin = -math.inf
         for level in range(len(self._taus_levels)):
             margin = max(margin, self._verify(u, level))
-            if margin >= 0.0 or margin == -math.inf and level > 0:
+            if margin >= 0.0 or (margin == -math.inf and level > 0):
                 break
         return margin
