@@ -1,7 +1,7 @@
 """sttcbf-gym: Gymnasium environments and an STT-CBF safety shield for PT-RAS tasks.
 
 Importing the package registers the environments (Gymnasium 1.x has no plugin entry points):
-``OmniRobotPTRAS-v0``. The math core (spec -> tube -> barrier -> QP) is importable without
+``OmniRobotPTRAS-v0`` and ``MultiUAVPayload-v0``. The math core (spec -> tube -> barrier -> QP) is importable without
 creating any environment.
 """
 
@@ -34,5 +34,12 @@ if "OmniRobotPTRAS-v0" not in gymnasium.registry:
     gymnasium.register(
         id="OmniRobotPTRAS-v0",
         entry_point="sttcbf_gym.envs.omni_robot:OmniRobotPTRASEnv",
+        max_episode_steps=None,
+    )
+if "MultiUAVPayload-v0" not in gymnasium.registry:
+    # pybullet is imported only when the environment is made
+    gymnasium.register(
+        id="MultiUAVPayload-v0",
+        entry_point="sttcbf_gym.envs.multi_uav:MultiUAVPayloadEnv",
         max_episode_steps=None,
     )

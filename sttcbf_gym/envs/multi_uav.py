@@ -11,6 +11,8 @@ from __future__ import annotations
 import json
 import math
 import numbers
+import os
+import sys
 import time
 from dataclasses import dataclass, field
 from typing import Any
@@ -39,6 +41,7 @@ __all__ = [
     "OBS_NAMES",
     "MultiUAVPayloadEnv",
     "PayloadCourse",
+    "TubeCentrePolicy",
     "default_course",
     "measure_tracking",
 ]
@@ -243,17 +246,26 @@ class MultiUAVPayloadEnv(gym.Env):
     command by Delta per step sees errors up to about |Delta| for a few tens of milliseconds.
 
     ## Task (the Spec)
-    The tube constrains the payload *centre* (its position p), so the geometry is mapped to
-    the centre: the vehicle reaches ``below`` = (0.41, 0.41, 0.05) m and ``above`` =
-    (0.41, 0.41, 0.33) m from p when level; with ``margin`` (default 0.1 m, covering a few
-    degrees of tilt and the tracking error), X = [room_lower + below + margin,
+    Default course (:class:`PayloadCourse`): a room 11 x 4 x 3 m; start (1.0, 1.2, 1.0);
+    waypoints (3.8, 2.6, 1.6), (6.6, 1.2, 1.0), (9.4, 2.4, 1.5) (0.8 m cubes); between them
+    a 0.9 m high wall across the room (fly over it), a wall hanging from the ceiling down to
+    1.9 m (fly under it) and a wall from the -y side to y = 1.8 m (pass at high y), each
+    0.4 m thick. The tube constrains the payload *centre* p, so the geometry is mapped to the
+    centre: the level vehicle reaches ``below`` = (0.41, 0.41, 0.05) m and ``above`` =
+    (0.41, 0.41, 0.33) m from p (rotor disks included); with ``margin`` (default 0.1 m,
+    covering a few degrees of tilt and the tracking error), X = [room_lower + below + margin,
     room_upper - above - margin] and every obstacle [lo, hi] becomes the unsafe box
-    [lo - above - margin, hi + below + margin] (clipped to X grown by 1 m). Windows: the start
-    box (side ``start_size``) at t = 0, then waypoint k (side ``waypoint_size``) at
-    t_k = k ``segment_time`` (default 7 s) as a point window, or on
-    [t_k - window_duration, t_k]. t_c = t_m. The tube (C^2 cubic B-splines) is synthesized
-    once per configuration (cached across instances) with max_rate = ``tube_max_rate``
-    (default 1.0 m/s) and max_accel = ``tube_accel_fraction`` a_max (default 0.3 a_max).
+    [lo - above - margin, hi + below + margin] (clipped to X grown by 1 m), so a centre
+    outside it keeps the whole vehicle off the obstacle. Windows (reach-and-stay, as in
+    :class:`~sttcbf_gym.spec.ReachWindow`): the start box (side ``start_size``) at t = 0,
+    then waypoint k at t_k = k ``segment_time`` (default 7 s; the paper used 25 s) as a point
+    window, or on [t_k - window_duration, t_k]; with ``stay_in_last`` the last window is
+    [t_m, t_m + stay_time]. t_c is the end of the last window (21 s by default). The tube
+    (C^2 cubic B-splines, x0-aware for the start-box centre) is synthesized once per
+    configuration and cached across instances (about 0.5-1.5 s; ``synthesis_time``), with
+    max_rate = ``tube_max_rate`` (1.0 m/s per axis) and max_accel = ``tube_accel_fraction``
+    a_max (0.3 a_max = 0.6 m/s^2). Synthesis can fail for other courses or parameters
+    (:class:`~sttcbf_gym.tube.InfeasibleSpecError`).
 
     ## Action space
     ``Box(-1, 1, (3,), float32)``: commanded payload acceleration (world x, y, z) over a_max
@@ -281,23 +293,24 @@ class MultiUAVPayloadEnv(gym.Env):
     ## Rewards
     * potential-based progress ``shaping * (Phi(s') - Phi(s))`` with Phi = -(distance from p
       to the current waypoint centre + length of the remaining legs), so Phi is continuous
-      when the current waypoint advances;
-    * +5 when a waypoint is reached in its window (p inside the box at a control instant
-      within [t_start, t_end]);
-    * +10 when the last waypoint is reached in time;
+      when the current waypoint advances (the shaping telescopes over an episode);
+    * +5 when a waypoint is reached in its window: p inside the box at every control instant
+      of [t_start, t_end] (for a point window: at t_k), credited at t_end;
+    * +10 when the last waypoint is reached in its window (success);
     * -10 on a violation that ends the episode (below).
 
     ## Episode end
     * Terminated with -10 and ``cost = 1`` on a collision (any pybullet contact of the vehicle
-      with the floor or an obstacle during the hold), when p leaves X, when the payload tilts
-      beyond ``tilt_limit`` (30 deg) or when a UAV flips (its body z below horizontal).
-    * Terminated with success when the last waypoint is reached in its window, unless
-      ``stay_in_last``: then the episode runs to t_c and succeeds iff every waypoint was
-      reached in its window and p is in the last box at t_c.
-    * A waypoint whose window passes unreached is a spec violation (``cost = 1`` on that
-      step) but does not end the episode; p inside an unsafe box (the inflated obstacle)
-      without physical contact is also a violation (``cost = 1``) that does not end it.
-    * Truncated at t_c.
+      with the floor or an obstacle at any physics step of the hold), when p leaves X, when
+      the payload tilts beyond ``tilt_limit`` (30 deg) or when a UAV flips (its body z below
+      horizontal), checked at control instants (contacts: every physics step).
+    * Terminated with success (+10) when the last window is met with every earlier one met
+      and no violation so far; the last window ends at t_c, so this is the step that reaches
+      t_c (``stay_in_last`` adds ``stay_time`` s of staying in the last box).
+    * A waypoint missed in its window is a spec violation (``cost = 1`` on that step) that
+      does not end the episode (success is then impossible); p inside an unsafe box (the
+      inflated obstacle) without physical contact is also a non-terminal violation.
+    * Truncated at t_c otherwise. Calling ``step`` after the end raises ``RuntimeError``.
 
     ## Arguments
     * ``render_mode``: ``None``, ``"rgb_array"`` (pybullet TinyRenderer, DIRECT mode) or
@@ -310,7 +323,7 @@ class MultiUAVPayloadEnv(gym.Env):
     * ``course`` (:class:`PayloadCourse`), ``segment_time`` (7 s), ``window_duration`` (0),
       ``margin`` (0.1 m), ``tube_max_rate`` (1.0 m/s), ``tube_accel_fraction`` (0.3),
       ``tube_min_width`` (None: the synthesizer's default).
-    * ``stay_in_last`` (False), ``tilt_limit`` (pi/6), ``shaping`` (1.0).
+    * ``stay_in_last`` (False), ``stay_time`` (2 s), ``tilt_limit`` (pi/6), ``shaping`` (1).
     * ``init_noise`` (0.05 m): the start position is the start-box centre plus a uniform
       offset in [-init_noise, init_noise]^3 (seeded), or ``reset(options={"x0": p0})``.
     * ``disturbance_bound`` (None: :data:`DEFAULT_DISTURBANCE_BOUND`).
@@ -318,8 +331,8 @@ class MultiUAVPayloadEnv(gym.Env):
 
     ## Info
     ``is_success``, ``cost`` (1.0 on a violating step), ``t``, and ``spec``: ``reached``
-    (all waypoints reached so far, in time), ``reach_time`` (time the last waypoint was
-    reached or None), ``violated`` (any violation so far), ``violation`` (this step's reason:
+    (every waypoint reached in its window), ``reach_time`` (when the last one was, else
+    None), ``violated`` (any violation so far), ``violation`` (this step's reason:
     None, "collision", "outside_X", "tilt", "flip", "unsafe" or "missed_waypoint"),
     ``min_clearance`` (running minimum distance of p to the unsafe boxes), ``b`` (b(t, p)),
     ``waypoint_index`` (current waypoint, 0-based) and ``reach_times`` (per waypoint, None
@@ -330,13 +343,16 @@ class MultiUAVPayloadEnv(gym.Env):
     ``disturbance_bound`` (above), ``input_lower = -a_max``, ``input_upper = a_max``
     (m/s^2), ``shield_time()``, ``shield_output()`` = (p, p_dot), ``shield_dynamics()`` =
     (0, I_3), ``action_to_input``/``input_to_action``, ``shield_predict(u, taus)`` (nominal
-    double integrator). The task spec is ``task_spec`` (``env.spec`` is Gymnasium's
-    ``EnvSpec``, set by ``gymnasium.make``).
+    double integrator) and the optional ``shield_accel_bound(u)`` = |u|. The task spec is
+    ``task_spec`` (``env.spec`` is Gymnasium's ``EnvSpec``, set by ``gymnasium.make``); the
+    time is ``t``. :class:`TubeCentrePolicy` is a reference controller that tracks the tube
+    centre; :meth:`measure_tracking` measures the control stack.
     """
 
     metadata = {"render_modes": ["human", "rgb_array"], "render_fps": 20}  # noqa: RUF012
 
     relative_degree: int = 2
+    _gui_owner: int | None = None
 
     def __init__(
         self,
@@ -551,8 +567,21 @@ class MultiUAVPayloadEnv(gym.Env):
         return spec, obstacles
 
     def _connect(self) -> None:
-        mode = p.GUI if self.render_mode == "human" else p.DIRECT
-        c = BulletClient(connection_mode=mode)
+        if self.render_mode == "human":
+            # pybullet ends the whole process when the GUI cannot open: check first
+            if sys.platform.startswith("linux") and not (
+                os.environ.get("DISPLAY") or os.environ.get("WAYLAND_DISPLAY")
+            ):
+                raise RuntimeError(
+                    "render_mode='human' opens the pybullet GUI, which needs a display "
+                    "(DISPLAY is not set); use render_mode='rgb_array' on a headless machine"
+                )
+            if MultiUAVPayloadEnv._gui_owner is not None:
+                raise RuntimeError("pybullet allows one GUI per process; close the other env")
+            c = BulletClient(connection_mode=p.GUI)
+            MultiUAVPayloadEnv._gui_owner = id(self)
+        else:
+            c = BulletClient(connection_mode=p.DIRECT)
         self._client = c
         cid = c._client
         self._cid = cid
@@ -810,8 +839,8 @@ class MultiUAVPayloadEnv(gym.Env):
         if terminal_violation and violation is not None:
             reward -= 10.0
             terminated = True
-        elif all_reached and reached_now:
-            # the last window just completed (windows complete in order)
+        elif all_reached and reached_now and not self._violated:
+            # the last window just completed (windows complete in order), spec satisfied
             success = True
             reward += 10.0
             terminated = True
@@ -935,6 +964,10 @@ class MultiUAVPayloadEnv(gym.Env):
         pred = self._p + tt * self._v + 0.5 * tt * tt * uu
         speed = np.maximum(np.abs(self._v), np.abs(self._v + self.control_period * uu))
         return pred, speed
+
+    def shield_accel_bound(self, u: FloatArray) -> FloatArray:
+        """Per-axis bound |u| on the nominal |p_ddot| over the hold (optional protocol member)."""
+        return np.abs(np.asarray(u, dtype=np.float64))
 
     # =========================================================================================
     # tracking measurement
@@ -1061,6 +1094,8 @@ class MultiUAVPayloadEnv(gym.Env):
     def close(self) -> None:
         if self._client is not None:
             client, self._client = self._client, None
+            if MultiUAVPayloadEnv._gui_owner == id(self):
+                MultiUAVPayloadEnv._gui_owner = None
             try:
                 # through the wrapper, which forgets its id: a later client may reuse it
                 client.disconnect()
@@ -1074,6 +1109,33 @@ class MultiUAVPayloadEnv(gym.Env):
             self.close()
         except Exception:  # interpreter shutdown: modules may be gone
             pass
+
+
+class TubeCentrePolicy:
+    """Reference (non-learning) policy: PD tracking of the tube centre,
+    u = c_ddot + kp (c - p) + kd (c_dot - p_dot) at the middle of the coming hold, clipped to
+    the input box. It uses the tube as a plan and ignores the barrier; on the default task it
+    reaches every waypoint with b well above 0 (see the tests)."""
+
+    def __init__(self, env: gym.Env, kp: float = 8.0, kd: float = 5.0) -> None:
+        base = env.unwrapped
+        if not isinstance(base, MultiUAVPayloadEnv):
+            raise TypeError(f"needs a MultiUAVPayloadEnv, got {type(base).__name__}")
+        self.base = base
+        self.kp = _real("kp", kp, nonneg=True)
+        self.kd = _real("kd", kd, nonneg=True)
+
+    def reset(self, seed: int | None = None) -> None:
+        return None
+
+    def __call__(self, obs: Any) -> FloatArray:
+        b = self.base
+        t = min(b.t + 0.5 * b.control_period, b.tube.t_c)
+        c, _, cd, _, cdd, _ = b.tube.center_radius(t, order=2)
+        p, v = b.shield_output()
+        assert v is not None
+        u = cdd + self.kp * (c - p) + self.kd * (cd - v)
+        return np.clip(b.input_to_action(u), -1.0, 1.0)
 
 
 def measure_tracking(

@@ -22,7 +22,13 @@ The control stack (:class:`PayloadController`) runs at the physics rate:
    map A of the pivots in the payload frame (minimum-norm, no internal forces),
 4. thrust vectoring: each UAV's attitude PD rotates its body z onto f_i / |f_i|; its collective
    thrust is f_i . z_body; a mixer turns (collective, roll and pitch torque, zero yaw torque)
-   into four rotor thrusts, saturated to [0, t_max].
+   into four rotor thrusts in [0, t_max]; on saturation the collective is kept and the
+   torque scaled down (so attitude demands never change the allocated thrust).
+
+pybullet pitfall (checked by the environment): pybullet diagonalizes every link's inertia
+tensor and reports the principal frame as the link frame; with ixx == iyy, round-off
+off-diagonal terms turned the reported payload frame by 45 deg. :func:`urdf_text` writes
+exact zeros.
 
 Rotor model (per rotor j of a UAV): thrust t_j = kf w_j^2 along the UAV body z at the rotor
 position, drag torque s_j km w_j^2 = s_j (km / kf) t_j about body z (s_j = +-1 alternating).
@@ -415,17 +421,27 @@ def _mix(
     uniformly until every rotor is within [0, t_max]: a torque demand never changes the
     thrust the allocation asked for.
     """
-    T = min(max(T, 0.0), 4.0 * t_max)
-    base = [m[0] * T for m in mix_inv]
-    delta = [m[1] * tau_x + m[2] * tau_y for m in mix_inv]
+    if T < 0.0:
+        T = 0.0
+    elif T > 4.0 * t_max:
+        T = 4.0 * t_max
     s = 1.0
-    for b, d in zip(base, delta):  # noqa: B905
+    out = []
+    for m0, m1, m2, _m3 in mix_inv:
+        b = m0 * T
+        d = m1 * tau_x + m2 * tau_y
+        out.append((b, d))
         if b + d > t_max:
             s = min(s, (t_max - b) / d)
         elif b + d < 0.0:
             s = min(s, -b / d)
-    s = max(s, 0.0)
-    return [min(max(b + s * d, 0.0), t_max) for b, d in zip(base, delta)]  # noqa: B905
+    if s < 0.0:
+        s = 0.0
+    res = []
+    for b, d in out:
+        t = b + s * d
+        res.append(0.0 if t < 0.0 else (t_max if t > t_max else t))
+    return res
 
 
 def quat_to_rot(q: FloatArray) -> FloatArray:
@@ -583,16 +599,20 @@ class PayloadController:
         fbx = r00 * Fx + r10 * Fy + r20 * Fz
         fby = r01 * Fx + r11 * Fy + r21 * Fz
         fbz = r02 * Fx + r12 * Fy + r22 * Fz
-        wrench = (fbx, fby, fbz, tx, ty, tz)
         ku, kur = g.k_uav, g.k_uav_rate
         Jx, Jy, Jz = self._Ju_list
         mi = self._mix_inv_list
         tmax = self.t_max
         mix = _mix
+        rows = self._A_pinv_rows
         out: list[list[float]] = []
         for i in range(self.n):
-            rows = self._A_pinv_rows[3 * i : 3 * i + 3]
-            fx_b, fy_b, fz_b = (sum(a * b for a, b in zip(row, wrench)) for row in rows)  # noqa: B905
+            a0, a1, a2, a3, a4, a5 = rows[3 * i]
+            fx_b = a0 * fbx + a1 * fby + a2 * fbz + a3 * tx + a4 * ty + a5 * tz
+            a0, a1, a2, a3, a4, a5 = rows[3 * i + 1]
+            fy_b = a0 * fbx + a1 * fby + a2 * fbz + a3 * tx + a4 * ty + a5 * tz
+            a0, a1, a2, a3, a4, a5 = rows[3 * i + 2]
+            fz_b = a0 * fbx + a1 * fby + a2 * fbz + a3 * tx + a4 * ty + a5 * tz
             fx = r00 * fx_b + r01 * fy_b + r02 * fz_b
             fy = r10 * fx_b + r11 * fy_b + r12 * fz_b
             fz = r20 * fx_b + r21 * fy_b + r22 * fz_b
