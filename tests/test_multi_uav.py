@@ -517,7 +517,6 @@ _SHIELD_XFAIL = pytest.mark.xfail(
 )
 
 
-@_SHIELD_XFAIL
 @pytest.mark.parametrize("policy", ["random", "adversarial"])
 def test_shielded_policies_reach_every_waypoint_safely(env, policy):
     sh = STTCBFShield(env)
@@ -532,7 +531,6 @@ def test_shielded_policies_reach_every_waypoint_safely(env, policy):
 
 
 @pytest.mark.slow
-@_SHIELD_XFAIL
 @pytest.mark.parametrize("policy", ["random", "adversarial", "adversarial-mixed"])
 def test_shielded_policies_many_episodes(env, policy):
     sh = STTCBFShield(env)

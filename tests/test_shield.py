@@ -342,3 +342,33 @@ def test_verification_is_what_keeps_b_nonnegative() -> None:
         results[verify] = worst
     assert results[True] >= 0.0
     assert results[False] < 0.0, results
+
+
+@settings(max_examples=15, deadline=None)
+@given(case=feasible_specs(dims=(2, 3), max_windows=3, max_obstacles=2, moving=False,
+                           with_x0=False, with_accel=True), seed=st.integers(0, 1000))
+def test_relative_degree_2_shield_on_double_integrator(case, seed: int) -> None:
+    """HO-CBF shield on y_ddot = u + w: random and adversarial policies keep b >= 0."""
+    accel = case.max_accel if case.max_accel is not None else 1.0
+    try:
+        tube = synthesize_tube(case.spec, max_rate=case.max_rate, max_accel=accel)
+    except InfeasibleSpecError:
+        return
+    x0 = tube.center_radius(0.0, 0)[0]
+    env = PointMassEnv(case.spec, 2, 0.05, u_max=max(2.0, 4.0 * accel),
+                       disturbance_bound=0.05, tube=tube, x0=x0)
+    sh = STTCBFShield(env)
+    for policy in (RandomPolicy(env.action_space, seed), AdversarialPolicy(env)):
+        obs, _ = sh.reset(seed=seed)
+        b_min = math.inf
+        while True:
+            a = policy(obs)
+            sub = env.substeps(sh.filter(a).executed_action, 8)
+            times = env.t + np.linspace(0, env.control_period, 9)
+            b_min = min(b_min, float(env.barrier.value(times, sub).min()))
+            obs, _, term, trunc, info = sh.step(a)
+            assert not term, info
+            if trunc:
+                break
+        assert b_min >= 0.0
+        assert case.spec.windows[-1].box.contains(env.y)

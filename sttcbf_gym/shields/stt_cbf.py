@@ -54,6 +54,14 @@ the end of the period (room for the next step). Then b(t, y(t)) >= 0 for ALL t o
 period and every admissible disturbance, so y(t) stays in the tube, which is certified to be
 inside X, outside every U_j(t) and inside each reach window during its interval.
 
+Relative degree 2 adds one heuristic: a double integrator can build up speed relative to the
+tube while b sits at its margin, until the curvature term y_dot^T b_xx y_dot of the HO-CBF
+row outgrows the input bounds (HO-CBFs with input bounds are not recursively feasible in
+general). The shield therefore also bounds the normalized error rate |e_i_dot| at the end of
+each period by ``max_error_rate`` (default 0.5 sqrt(u_max / (r H)), H = 2 a2 + a1 L^2),
+which for y_ddot = u is a tightening of the input box, so the QP keeps its one-row-plus-box
+form. It is what the relative-degree-2 tests rely on, not a proof.
+
 Candidates, in order: the QP solution; the QP with the row tightened by nu (a few rounds,
 nu grows with the deficit); then blends (1 - theta) u + theta u_backup towards a backup input
 that steers the output to the tube centre (relative degree 1: y_dot = c_dot + e r_dot -
@@ -166,6 +174,8 @@ class STTCBFShield(gym.Wrapper):
         n_verify: sub-intervals J of the check (refined x4, x16, x64 when it fails).
         b_margin: required lower bound of b at the end of each period.
         max_tightening: tightening rounds before falling back to the best candidate.
+        max_error_rate: relative degree 2: bound on |e_i_dot| enforced through the input box
+            (``None``: from the input bounds and the tube width; ``0``: off).
         correction_penalty: reward -= correction_penalty * ||a_exec - a_policy||^2, added
             here so that a Monitor wrapped *around* the shield records the penalized return.
 
@@ -191,6 +201,7 @@ class STTCBFShield(gym.Wrapper):
         b_margin: float = 0.02,
         max_tightening: int = 8,
         correction_penalty: float = 0.0,
+        max_error_rate: float | None = None,
     ) -> None:
         super().__init__(env)
         base = env.unwrapped
@@ -232,6 +243,11 @@ class STTCBFShield(gym.Wrapper):
         self.b_margin = float(b_margin)
         self.max_tightening = max_tightening
         self.correction_penalty = float(correction_penalty)
+        if max_error_rate is not None and not (
+            math.isfinite(max_error_rate) and max_error_rate >= 0
+        ):
+            raise ValueError(f"max_error_rate must be None or >= 0, got {max_error_rate!r}")
+        self.max_error_rate = max_error_rate
         self.dt = dt
         self.lo = np.asarray(base.input_lower, dtype=np.float64).copy()
         self.hi = np.asarray(base.input_upper, dtype=np.float64).copy()
@@ -381,16 +397,17 @@ class STTCBFShield(gym.Wrapper):
         u_ref = np.asarray(base.action_to_input(a_pol), dtype=np.float64)
         a_row, beta0, b = self.row()
         self._context()
+        self._step_lo, self._step_hi = self._input_box()
         scale = max(float(np.abs(a_row).max()), 1e-12)
         a_s = a_row / scale
-        res = self.solver.solve(u_ref, a_s, beta0 / scale)
+        res = self.solver.solve(u_ref, a_s, beta0 / scale, self._step_lo, self._step_hi)
         u, status, slack = res.u, res.status, res.slack
         nu, rounds, verified, margin = 0.0, 0, True, math.inf
         if self.verify and self._may_violate(b, u):
             u, status, slack, nu, rounds, verified, margin = self._verified_input(
                 u_ref, a_s, beta0, scale, res
             )
-        u = np.minimum(np.maximum(u, self.lo), self.hi)  # rounding only: u is in the box
+        u = np.minimum(np.maximum(u, self._step_lo), self._step_hi)  # rounding only
         a_exec = np.asarray(base.input_to_action(u), dtype=np.float64)
         a_exec = np.minimum(np.maximum(a_exec, -1.0), 1.0)
         diff = a_exec - a_pol
@@ -437,7 +454,9 @@ class STTCBFShield(gym.Wrapper):
                 break
             rounds += 1
             nu += max(2.0 * (-margin) / self.dt, 1e-3 * (1.0 + abs(beta0)))
-            res = self.solver.solve(u_ref, a_s, (beta0 + nu) / scale)
+            res = self.solver.solve(
+                u_ref, a_s, (beta0 + nu) / scale, self._step_lo, self._step_hi
+            )
         u_bk = self._backup_input()
         u_last = best[1]
         for theta in (0.25, 0.5, 0.75, 1.0):
@@ -473,7 +492,47 @@ class STTCBFShield(gym.Wrapper):
         excess = float(np.max(np.abs(u - mid) / half))
         if excess > 1.0:
             u = mid + (u - mid) / excess
-        return np.minimum(np.maximum(u, self.lo), self.hi)
+        return np.minimum(np.maximum(u, self._step_lo), self._step_hi)
+
+    def _input_box(self) -> tuple[FloatArray, FloatArray]:
+        """The input box of this step: the physical bounds, and for relative degree 2 also
+        |e_i_dot| <= max_error_rate at the end of the period.
+
+        A double integrator may build up speed relative to the tube while b sits at its
+        margin; the curvature term y_dot^T b_xx y_dot of the HO-CBF row then outgrows the
+        input bounds and the row becomes infeasible. Bounding the normalized error rate keeps
+        that term below what the inputs can compensate (heuristic; see the module docstring).
+        """
+        if self.relative_degree == 1 or self.max_error_rate == 0.0:
+            return self.lo, self.hi
+        assert self._tube is not None
+        base = self._base
+        t = self._ctx_t
+        y, ydot = base.shield_output()
+        f, g = base.shield_dynamics()
+        if not (g.shape[0] == g.shape[1] and np.allclose(g, np.diag(np.diag(g)))):
+            return self.lo, self.hi
+        _, r, cd, rd, _, _ = self._tube.center_radius(t + self.dt, order=1)
+        c0, r0 = self._tube.center_radius(t, order=0)[:2]
+        e = (np.asarray(y) - c0) / r0
+        rate = self.max_error_rate
+        if rate is None:  # from |b_x| u ~ u / r against (2 a2 + a1 L^2) e_dot^2
+            umin = float(np.min(self._umax))
+            rate = 0.5 * math.sqrt(umin / (float(r.min()) * self._H))
+        gd = np.diag(g)
+        centre_speed = cd + e * rd
+        lo_acc = (centre_speed - rate * r - np.asarray(ydot)) / self.dt - f
+        hi_acc = (centre_speed + rate * r - np.asarray(ydot)) / self.dt - f
+        u1, u2 = lo_acc / gd, hi_acc / gd
+        lo = np.maximum(self.lo, np.minimum(u1, u2))
+        hi = np.minimum(self.hi, np.maximum(u1, u2))
+        empty = lo > hi
+        if np.any(empty):
+            # already too fast: brake as hard as the bounds allow (the box collapses there)
+            brake = np.clip(0.5 * (u1 + u2), self.lo, self.hi)
+            lo = np.where(empty, brake, lo)
+            hi = np.where(empty, brake, hi)
+        return lo, hi
 
     # -- sampled-data verification ------------------------------------------------------------
     def _disturbance_shift(self, taus: FloatArray) -> FloatArray:
