@@ -28,7 +28,12 @@ Sections (one function each; an environment that is not registered is reported a
   next to the 950 ms reference.
 * ``cartpole``           - CartPole-v1 steps/s in the same run (``action_space.sample()`` in the
   loop and pre-sampled actions), the reference for the shielded env's step rate.
-* ``multi_uav``          - placeholder for MultiUAVPayload-v0 (skipped until registered).
+* ``multi_uav``          - MultiUAVPayload-v0 (default configuration): steps/s and real-time
+  factor (simulated s per wall s) without and with the shield (pre-sampled random actions,
+  zero actions / min-norm), reset ms (URDF loaded once), first ``gym.make`` (tube synthesis)
+  and cached ``gym.make`` times, direct tube synthesis, the acceleration tracking error of
+  ``measure_tracking`` (RMS, max), and the issue's targets (>= 50x real time shielded,
+  reset <= 5 ms median) with "met" flags next to gym-pybullet-drones (REFERENCE.md 4).
 * ``targets``            - the issue's targets next to the measured values, each with "met".
 
 To add an environment: write a ``section_<name>(cfg)`` function returning a dict (or
@@ -45,7 +50,8 @@ import platform
 import statistics
 import sys
 import time
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Iterator, Sequence
+from contextlib import contextmanager
 from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import Any
@@ -551,11 +557,296 @@ def section_cartpole(cfg: Config) -> dict[str, Any]:
     }
 
 
+#: REFERENCE.md 4: gym-pybullet-drones (DIRECT, 240 Hz physics, 48 Hz DSLPID) on a machine like
+#: ours, times real time, and its HoverAviary.reset() milliseconds
+GPD_REFERENCE: dict[str, float] = {
+    "one_drone_x_real_time": 21.6,
+    "three_drones_x_real_time": 7.8,
+    "hover_aviary_reset_ms": 31.0,
+}
+#: the issue's targets for MultiUAVPayload-v0 (default configuration, one core)
+UAV_TARGETS: dict[str, dict[str, Any]] = {
+    "shielded_real_time_factor": {"bound": 50.0, "op": ">="},
+    "reset_median_ms": {"bound": 5.0, "op": "<="},
+}
+
+
+@dataclass(frozen=True)
+class UAVSizes:
+    """Sizes of the multi_uav loops (a control step is 12 physics steps: far slower than the
+    robot's, so the section has its own sizes)."""
+
+    rate_steps: int  # control steps per timed run
+    rate_reps: int
+    warmup_steps: int
+    resets: int
+    synth_reps: int  # direct tube syntheses timed (0: only the first make's)
+    makes: int  # gym.make calls timed with the tube cached
+    tracking_s: float  # simulated seconds of each measure_tracking run
+
+
+UAV_FULL = UAVSizes(1_680, 3, 100, 200, 3, 5, 60.0)
+UAV_QUICK = UAVSizes(60, 1, 10, 20, 0, 1, 3.0)
+
+
+@contextmanager
+def _quiet_fd1() -> Iterator[None]:
+    """pybullet prints ``argv[0]=`` to the C-level stdout on every connect: keep the printed
+    JSON clean by silencing file descriptor 1 while environments are built."""
+    sys.stdout.flush()
+    try:
+        fd = sys.stdout.fileno()
+    except (AttributeError, OSError, ValueError):
+        yield
+        return
+    saved = os.dup(fd)
+    try:
+        with open(os.devnull, "w") as null:
+            os.dup2(null.fileno(), fd)
+            try:
+                yield
+            finally:
+                sys.stdout.flush()
+                os.dup2(saved, fd)
+    finally:
+        os.close(saved)
+
+
+def _uav_target(value: float | None, name: str, **extra: Any) -> dict[str, Any]:
+    t = UAV_TARGETS[name]
+    met = None
+    if value is not None:
+        met = value <= t["bound"] if t["op"] == "<=" else value >= t["bound"]
+    return {"target": f"{t['op']} {t['bound']}", "measured": value, "met": met, **extra}
+
+
+def _uav_rate(
+    make: Callable[[], gym.Env],
+    act_factory: Callable[[gym.Env], Callable[[Any, int], Any]],
+    sizes: UAVSizes,
+    seed: int,
+) -> dict[str, Any]:
+    """steps/s and real-time factor (simulated s per wall s), median over runs, resets in."""
+    with _quiet_fd1():
+        env = make()
+    base = env.unwrapped
+    act = act_factory(env)
+    _run_steps(env, sizes.warmup_steps, act, seed + 999)
+    rates: list[float] = []
+    cpu_rates: list[float] = []
+    resets = 0
+    for rep in range(sizes.rate_reps):
+        c0 = time.process_time()
+        dt, n_reset = _run_steps(env, sizes.rate_steps, act, seed + rep)
+        cpu = time.process_time() - c0
+        rates.append(sizes.rate_steps / dt)
+        cpu_rates.append(sizes.rate_steps / cpu if cpu > 0 else math.inf)
+        resets += n_reset
+    stats = dict(getattr(env, "stats", {}))
+    env.close()
+    sps = float(statistics.median(rates))
+    cp = float(base.control_period)
+    cps = float(statistics.median(cpu_rates))
+    out: dict[str, Any] = {
+        "steps_per_s": sps,
+        "real_time_factor": sps * cp,
+        "physics_steps_per_s": sps * int(base.n_substeps),
+        "steps_per_cpu_s": cps,
+        "real_time_factor_cpu": cps * cp,
+        "steps_per_s_runs": rates,
+        "steps_per_run": sizes.rate_steps,
+        "resets": resets,
+    }
+    if stats:
+        out["shield_stats"] = stats
+    return out
+
+
+def _uav_breakdown(sizes: UAVSizes, actions: NDArray[np.float32], seed: int) -> dict[str, Any]:
+    """Where a shielded step's time goes: ``shield.filter`` versus the env step (us/step)."""
+    with _quiet_fd1():
+        shield = STTCBFShield(gym.make(UAV_ID))
+    inner = shield.env
+    pc = time.perf_counter
+    f_times: list[float] = []
+    s_times: list[float] = []
+    shield.reset(seed=seed)
+    for k in range(sizes.warmup_steps + sizes.rate_steps):
+        t0 = pc()
+        d = shield.filter(actions[k % len(actions)])
+        t1 = pc()
+        _, _, terminated, truncated, _ = inner.step(d.executed_action)
+        t2 = pc()
+        if k >= sizes.warmup_steps:
+            f_times.append(t1 - t0)
+            s_times.append(t2 - t1)
+        if terminated or truncated:
+            shield.reset()
+    shield.close()
+    f, e = _stats_us(f_times), _stats_us(s_times)
+    return {"shield_filter": f, "env_step": e,
+            "filter_share_of_mean": f["mean"] / (f["mean"] + e["mean"])}
+
+
 def section_multi_uav(cfg: Config) -> dict[str, Any]:
-    """MultiUAVPayload-v0: to be filled in with that environment (skipped until registered)."""
+    """MultiUAVPayload-v0: step rate and real-time factor with and without the shield, reset
+    and construction times, tube synthesis, and the acceleration tracking error."""
     if not _registered(UAV_ID):
         return _skipped(f"{UAV_ID} is not registered")
-    return _skipped(f"{UAV_ID} is registered but its benchmark section is not written yet")
+    from sttcbf_gym.envs.multi_uav import MultiUAVPayloadEnv, measure_tracking
+
+    sizes = UAV_QUICK if cfg.quick else UAV_FULL
+    pc = time.perf_counter
+    out: dict[str, Any] = {"env": UAV_ID, "sizes": sizes.__dict__}
+
+    # -- construction: the first make synthesizes the tube (unless this process has it) ------
+    t0 = pc()
+    with _quiet_fd1():
+        env = gym.make(UAV_ID)
+    first_make = pc() - t0
+    base = env.unwrapped
+    assert isinstance(base, MultiUAVPayloadEnv)
+    dt = float(base.control_period)
+    config = {
+        "n_uavs": base.n_uavs,
+        "control_period_s": dt,
+        "physics_hz": 1.0 / base.physics_dt,
+        "n_substeps": base.n_substeps,
+        "t_c_s": base.task_spec.t_c,
+        "episode_steps": base.max_steps,
+        "disturbance_bound": base.disturbance_bound,
+    }
+    make_times: list[float] = []
+    for _ in range(sizes.makes):
+        t0 = pc()
+        with _quiet_fd1():
+            e2 = gym.make(UAV_ID)
+        make_times.append(pc() - t0)
+        e2.close()
+    synth: dict[str, Any] = {
+        "first_make_s": first_make,
+        "first_make_synthesis_s": base.synthesis_time,
+        "first_make_tube_was_cached": bool(base.tube_cached),
+        "make_cached_tube_ms": _stats_ms(make_times),
+        "certified": base.tube.certificate.certified,
+        "n_spans": base.tube.n_spans,
+    }
+    if sizes.synth_reps:
+        spec, x0 = base.task_spec, base.task_spec.initial_set.center
+        opts: dict[str, Any] = {"max_rate": base.tube_max_rate, "max_accel": base.tube_max_accel,
+                                "a1": base.a1, "a2": base.a2}
+        if base.tube_min_width is not None:
+            opts["min_width"] = base.tube_min_width
+        times = []
+        for _ in range(sizes.synth_reps):
+            t0 = pc()
+            synthesize_tube(spec, x0=x0, **opts)
+            times.append(pc() - t0)
+        synth["synthesize_tube_ms"] = _stats_ms(times)
+    out["config"] = config
+    out["tube_synthesis_and_make"] = synth
+
+    # -- reset: the URDF is loaded once per env; reset only moves the bodies -----------------
+    import pybullet as p
+
+    cid = base._cid
+    bodies0, body0 = p.getNumBodies(physicsClientId=cid), base.body
+    for i in range(10):
+        env.reset(seed=10_000 + i)
+    r_times: list[float] = []
+    for i in range(sizes.resets):
+        t0 = pc()
+        env.reset(seed=cfg.seed + i)
+        r_times.append(pc() - t0)
+    out["reset_ms"] = {
+        **(_stats_ms(r_times) or {}),
+        "urdf_loaded_once": bool(
+            p.getNumBodies(physicsClientId=cid) == bodies0 and base.body == body0
+        ),
+        "bodies_in_world": bodies0,
+    }
+    env.close()
+
+    # -- step rates ------------------------------------------------------------------------
+    n_act = sizes.rate_steps + sizes.warmup_steps
+    actions = _random_actions(n_act, cfg.seed + 20)
+
+    def pre_sampled(env: gym.Env) -> Callable[[Any, int], Any]:
+        return lambda obs, k: actions[k % n_act]
+
+    def zeros(env: gym.Env) -> Callable[[Any, int], Any]:
+        pol = ZeroPolicy(env.action_space)  # type: ignore[arg-type]
+        return lambda obs, k: pol(obs)
+
+    def raw() -> gym.Env:
+        return gym.make(UAV_ID)
+
+    def shielded() -> gym.Env:
+        return STTCBFShield(gym.make(UAV_ID))
+
+    s = cfg.seed + 30
+    rates = {
+        "no_shield_random": _uav_rate(raw, pre_sampled, sizes, s),
+        "no_shield_zero": _uav_rate(raw, zeros, sizes, s),
+        "shield_random": _uav_rate(shielded, pre_sampled, sizes, s),
+        "shield_zero_min_norm": _uav_rate(shielded, zeros, sizes, s),
+    }
+    out["step_rate"] = {
+        "note": "gym.make (+ STTCBFShield); pre-sampled uniform actions or ZeroPolicy; medians "
+        "over runs; resets counted in; real_time_factor = steps/s x control_period (wall "
+        "clock); *_cpu: the same per CPU second of this process (time.process_time), less "
+        "sensitive to a loaded machine; one process, pybullet DIRECT (single-threaded)",
+        **rates,
+    }
+    out["shielded_step_breakdown_us"] = _uav_breakdown(sizes, actions, cfg.seed + 40)
+
+    # -- acceleration tracking error (measure_tracking: free space, middle of the room) ------
+    tracking: dict[str, Any] = {"duration_s": sizes.tracking_s}
+    for key, mc in (("uniform_commands", None), ("max_change_0.5_per_step", 0.5)):
+        t0 = pc()
+        with _quiet_fd1():
+            r = measure_tracking(sizes.tracking_s, seed=cfg.seed, max_change=mc)
+        tracking[key] = {
+            "pointwise_rms": r["pointwise"]["rms"],
+            "pointwise_max": r["pointwise"]["max"],
+            "hold_rms": r["hold"]["rms"],
+            "hold_max": r["hold"]["max"],
+            "position_rms": r["position"]["rms"],
+            "position_max": r["position"]["max"],
+            "samples": r["samples"],
+            "seconds": pc() - t0,
+        }
+    tracking["disturbance_bound"] = config["disturbance_bound"]
+    tracking["bound_holds_for_max_change_0.5"] = (
+        tracking["max_change_0.5_per_step"]["pointwise_max"] <= config["disturbance_bound"]
+    )
+    out["tracking_error_m_per_s2"] = tracking
+
+    # -- targets and the reference ---------------------------------------------------------
+    rtf = rates["shield_random"]["real_time_factor"]
+    out["reference_gym_pybullet_drones"] = {
+        **GPD_REFERENCE,
+        "source": "REFERENCE.md 4 (DIRECT, 240 Hz physics, 48 Hz DSLPID, machine like ours)",
+        "ours_shielded_over_one_drone": rtf / GPD_REFERENCE["one_drone_x_real_time"],
+        "ours_shielded_over_three_drones": rtf / GPD_REFERENCE["three_drones_x_real_time"],
+    }
+    out["targets"] = {
+        "shielded_real_time_factor": _uav_target(
+            rtf, "shielded_real_time_factor",
+            measured_as="shielded MultiUAVPayload-v0, random pre-sampled actions, "
+            "sim s per wall s",
+            shield_zero_min_norm=rates["shield_zero_min_norm"]["real_time_factor"],
+            shield_zero_min_norm_met=rates["shield_zero_min_norm"]["real_time_factor"] >= 50.0,
+            no_shield_random=rates["no_shield_random"]["real_time_factor"],
+            cpu_time_based=rates["shield_random"]["real_time_factor_cpu"],
+            cpu_time_based_met=rates["shield_random"]["real_time_factor_cpu"] >= 50.0,
+        ),
+        "reset_median_ms": _uav_target(out["reset_ms"]["median"], "reset_median_ms",
+                                       measured_as="median ms of env.reset()"),
+        "load_average_1min": os.getloadavg()[0] if hasattr(os, "getloadavg") else None,
+        "cpu_count": os.cpu_count(),
+    }
+    return out
 
 
 SECTIONS: dict[str, Callable[[Config], dict[str, Any]]] = {

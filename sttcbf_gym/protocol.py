@@ -20,6 +20,12 @@ The shield never looks inside an environment. It reads, from ``env.unwrapped``:
                                   and a per-axis bound on |y_dot| over the whole hold, shape (n,)
 ================================  ==============================================================
 
+Optional members, used when present: ``shield_speed_bound(u)`` and ``shield_accel_bound(u)``
+(per-axis bounds on |y_dot| and |y_ddot| of the nominal motion over a period, for tighter
+checks), ``input_rate_limit`` (per-axis bound on the change of the physical input between
+control steps that ``disturbance_bound`` relies on) with ``initial_input()`` (the input
+held before the first step).
+
 y is the part of the state that the tube constrains (the robot's position, the payload's
 position); f and g are those of y's relative-degree derivative, so that the barrier's
 Lie derivatives are grad_y b . f and grad_y b . g.

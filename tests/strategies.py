@@ -7,13 +7,20 @@ rectilinear path (one axis at a time, in a random axis order). The *corridor* is
 the boxes of half-width h around every leg and the reach windows (boxes of half-size >= h
 around each waypoint). Obstacles are random boxes (static or moving) whose interior, swept
 over the whole horizon [0, t_c], is disjoint from the corridor; candidates that would touch
-it are dropped. Window times leave every leg at least ``SLACK`` times the time it takes to
-cover its L1 length at ``max_rate`` plus a second per leg. A C^2 tube of constant half-width
-0.95 h that follows the path (stopping at every corner) then meets every constraint with
-room to spare: inside X, disjoint from every U_j(t), inside every window on its interval,
-width 1.9 h >= the default min_width (a fifth of the smallest window side <= 0.56 h) and,
-with enough knots, within the rate bound. So the spec is feasible, and an
-:class:`~sttcbf_gym.tube.InfeasibleSpecError` on it is a bug of the synthesis.
+it are dropped. Window k opens ``SLACK`` times the travel time after window k - 1 closes,
+plus half a second per dimension; the travel time is the leg's L1 length at ``max_rate``
+(plus, with ``max_accel``, 2 sqrt(length / max_accel) per axis, a bang-bang stop-and-go, and
+the way from x0 to p_0 when x0 is drawn). A C^2 tube of constant half-width 0.95 h that
+follows the path (stopping at every corner) then meets every constraint with room to spare:
+inside X, disjoint from every U_j(t), inside every window on its interval, width 1.9 h >=
+the default min_width (a fifth of the smallest window side, <= 0.56 h) and, with enough
+knots, within the rate and acceleration bounds. With x0 (strictly inside S = W_0, which is
+free) the tube may start narrow around x0 as synthesize_tube documents. So the spec is
+feasible, and an :class:`~sttcbf_gym.tube.InfeasibleSpecError` on it is a synthesis bug.
+
+Also: :func:`dense_margins` / :func:`dense_check` (every constraint of a tube on >= 10^4
+instants, from the spec's documented semantics, and soundness of the certificate), and
+small geometry helpers for the barrier tests.
 """
 
 from __future__ import annotations

@@ -71,6 +71,40 @@ def test_benchmark_sections_and_machine(bench: dict[str, Any]) -> None:
         assert bench["multi_uav"]["skipped"] is True
 
 
+def test_benchmark_multi_uav(bench: dict[str, Any]) -> None:
+    if "MultiUAVPayload-v0" not in gym.registry:
+        pytest.skip("MultiUAVPayload-v0 is not registered")
+    uav = bench["multi_uav"]
+    assert uav.get("skipped") is not True, uav
+    dt = uav["config"]["control_period_s"]
+    rates = uav["step_rate"]
+    for key in ("no_shield_random", "no_shield_zero", "shield_random", "shield_zero_min_norm"):
+        r = rates[key]
+        assert _positive(r["steps_per_s"]) and r["resets"] >= 1, key
+        assert math.isclose(r["real_time_factor"], r["steps_per_s"] * dt, rel_tol=1e-9), key
+    for key in ("shield_random", "shield_zero_min_norm"):
+        assert rates[key]["shield_stats"]["unverified"] == 0, key
+    br = uav["shielded_step_breakdown_us"]
+    assert _positive(br["shield_filter"]["median"]) and _positive(br["env_step"]["median"])
+    reset = uav["reset_ms"]
+    assert _positive(reset["median"]) and reset["urdf_loaded_once"] is True
+    synth = uav["tube_synthesis_and_make"]
+    assert _positive(synth["first_make_s"]) and synth["certified"] is True
+    assert _positive(synth["make_cached_tube_ms"]["median"])
+    tr = uav["tracking_error_m_per_s2"]
+    for key in ("uniform_commands", "max_change_0.5_per_step"):
+        assert 0 < tr[key]["pointwise_rms"] <= tr[key]["pointwise_max"], key
+        assert 0 < tr[key]["hold_rms"] <= tr[key]["hold_max"], key
+    ref = uav["reference_gym_pybullet_drones"]
+    assert ref["one_drone_x_real_time"] == 21.6 and ref["three_drones_x_real_time"] == 7.8
+    t = uav["targets"]
+    rtf = t["shielded_real_time_factor"]
+    assert rtf["measured"] == rates["shield_random"]["real_time_factor"]
+    assert rtf["met"] is (rtf["measured"] >= 50.0)
+    assert t["reset_median_ms"]["measured"] == reset["median"]
+    assert t["reset_median_ms"]["met"] is (reset["median"] <= 5.0)
+
+
 def test_benchmark_shield_numbers(bench: dict[str, Any]) -> None:
     sh = bench["shield_us_per_step"]
     assert sh["recorded"]["qp_rows"] > 0
@@ -190,3 +224,85 @@ def test_reproduce_uav_case_is_a_clear_error(
     assert "MultiUAVPayload-v0" in capsys.readouterr().err
     with pytest.raises(reproduce.CaseUnavailableError):
         reproduce.reproduce("uav", tmp_path)
+
+
+# ------------------------------------------------------------------------------------------
+# reproduce_paper --case uav
+# ------------------------------------------------------------------------------------------
+@pytest.fixture(scope="module")
+def uav(tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, dict[str, Any], dict[str, Any]]:
+    if "MultiUAVPayload-v0" not in gym.registry:
+        pytest.skip("MultiUAVPayload-v0 is not registered")
+    out = tmp_path_factory.mktemp("paper_uav")
+    proc = subprocess.run(
+        [sys.executable, str(ROOT / "scripts" / "reproduce_paper.py"), "--case", "uav",
+         "--out", str(out), "--tracking-duration", "2"],
+        capture_output=True,
+        text=True,
+        env=_env(),
+        cwd=ROOT,
+        timeout=300,
+        check=False,
+    )
+    assert proc.returncode == 0, proc.stderr
+    printed = json.loads(proc.stdout)  # the summary, and nothing else (pybullet is silenced)
+    res = json.loads((out / "uav.json").read_text())
+    return out, res, printed
+
+
+def test_reproduce_uav_files(uav: tuple[Path, dict[str, Any], dict[str, Any]]) -> None:
+    out, res, printed = uav
+    files = res["files"]
+    for key in ("tubes", "barrier_thrust", "trajectory_3d", "trajectory_views"):
+        p = out / files[key]
+        assert p.exists() and p.read_bytes()[:8] == PNG_MAGIC, key
+    assert printed["min_b"] == res["min_b"] and printed["runs"] == res["runs"]
+    assert "figures" not in printed and res["figures"]["runs"]["stt_cbf_min_norm"]["b"]
+
+
+def test_reproduce_uav_numbers_consistent(
+    uav: tuple[Path, dict[str, Any], dict[str, Any]],
+) -> None:
+    _, res, _ = uav
+    cfg = res["configuration"]
+    assert set(res["runs"]) == {"stt_cbf_min_norm", "random_under_shield"}
+    main = res["runs"]["stt_cbf_min_norm"]
+    # the top level repeats the min-norm run
+    assert res["min_b"] == main["min_b"] and res["success"] == main["success"]
+    assert res["reach_times_s"] == main["reach_times_s"]
+    assert res["thrust_per_uav"] == main["thrust_per_uav"]
+    assert res["shield_stats"] == main["shield_stats"]
+    assert res["tracking_error"]["episode_min_norm"] == main["tracking_error_m_per_s2"]
+    prescribed = [w["t_end"] for w in res["spec"]["windows"][1:]]
+    for name, run in res["runs"].items():
+        # safe and on time: every waypoint at its prescribed time, b >= 0 at the physics rate
+        assert run["success"] is True and run["violations"] == [], name
+        assert run["reach_times_s"] == prescribed == run["prescribed_times_s"], name
+        assert run["min_b"] >= 0.0, name
+        assert run["min_b"] <= run["min_b_control_instants"] + 1e-12, name
+        assert run["spec_check_dense"]["met"] is True, name
+        assert run["cost_sum"] == 0.0 and run["final_t_s"] == res["spec"]["windows"][-1]["t_end"]
+        st = run["shield_stats"]
+        assert st["steps"] == round(run["final_t_s"] / cfg["control_period_s"]), name
+        assert 0 <= st["relaxed"] <= st["interventions"] <= st["steps"], name
+        assert st["unverified"] == 0, name
+        assert sum(st["statuses"].values()) == st["steps"], name
+        # thrusts: one entry per UAV, min <= mean <= sup <= limit, mean near the hover share
+        thr = run["thrust_per_uav"]
+        assert len(thr) == cfg["n_uavs"], name
+        for t in thr:
+            assert 0.0 <= t["min_N"] <= t["mean_N"] <= t["sup_N"] <= cfg["max_thrust_per_uav_N"]
+            assert abs(t["mean_N"] / cfg["hover_thrust_per_uav_N"] - 1.0) < 0.1, (name, t)
+        assert run["thrust_sup_N"] == max(t["sup_N"] for t in thr)
+        track = run["tracking_error_m_per_s2"]
+        for form in ("pointwise", "hold", "position"):
+            assert 0.0 < track[form]["rms"] <= track[form]["max"], (name, form)
+        assert run["sup_abs_input_m_per_s2"] <= cfg["a_max_m_per_s2"] + 1e-9
+    fig = res["figures"]["runs"]["stt_cbf_min_norm"]
+    assert len(fig["u"]) == main["shield_stats"]["steps"] == len(fig["t"]) - 1
+    assert min(fig["b"]) == pytest.approx(main["min_b_control_instants"], abs=1e-6)
+    assert res["tube"]["certificate"]["certified"] is True and res["spec_met"] is True
+    mt = res["tracking_error"]["measure_tracking"]
+    assert mt["duration_s"] == 2.0
+    for key in ("uniform_commands", "max_change_0.5_per_step"):
+        assert 0.0 < mt[key]["pointwise"]["rms"] <= mt[key]["pointwise"]["max"], key

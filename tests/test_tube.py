@@ -161,13 +161,14 @@ def test_evaluate_matches_scipy_and_scalar(default_tubes):
         vals = tube.evaluate(t, order=2)
         assert len(vals) == 3 and vals[0].shape == (t.size, 2 * tube.n)
         scale = 1.0 + np.abs(tube.coef).max()
+        # agreement to 1e-12 relative to each derivative's magnitude
+        mags = [1.0 + np.abs(ref(t, nu=nu)).max() for nu in range(3)]
         for nu in range(3):
-            exp = ref(t, nu=nu)
-            np.testing.assert_allclose(vals[nu], exp, rtol=0, atol=1e-12 * scale * (1 + 10 * nu))
+            np.testing.assert_allclose(vals[nu], ref(t, nu=nu), rtol=0, atol=1e-12 * mags[nu])
         for k, tk in enumerate(t):
             s = tube.evaluate_scalar(float(tk))
             for nu in range(3):
-                np.testing.assert_allclose(s[nu], vals[nu][k], rtol=0, atol=1e-12 * scale)
+                np.testing.assert_allclose(s[nu], vals[nu][k], rtol=0, atol=1e-12 * mags[nu])
         assert len(tube.evaluate(t, order=0)) == 1 and len(tube.evaluate(t, order=1)) == 2
         # batch shape is preserved
         tt = t[:12].reshape(3, 4)
@@ -427,6 +428,24 @@ def test_waypoints_with_interval_windows_and_clearance():
         assert min(rep.unsafe) >= clearance - 1e-9
 
 
+def test_regression_corridor_pinched_by_tie_break():
+    """Found by the property test: x0 in S's cell between two obstacles' faces (x = 1.65 and
+    x = 1.78, a 0.13-wide column); the side choice broke a tie towards separating *both*
+    obstacles along x and pinched the corridor below min_width = 0.14 although separating
+    U2 along y leaves plenty of room. Used to raise "the corridor is narrower than min_width"."""
+    X = Box([0, 0], [4, 4.5])
+    spec = Spec.ptras(
+        X,
+        Box([1.1, 3.8], [2.1, 4.5]),
+        Box([3.1, 0.9], [4, 1.8]),
+        5.4,
+        [Box([0, 0], [1.65, 2.2]), Box([1.78, 2.97], [3.0, 3.39])],
+    )
+    for x0 in (None, [1.6, 4.1], [1.63, 4.45]):
+        tube = synthesize_tube(spec, x0=x0, max_rate=1.7)
+        dense_check(tube, x0=None if x0 is None else np.asarray(x0))
+
+
 # ------------------------------------------------------------------------------------------
 # property test over feasible-by-construction specs
 # ------------------------------------------------------------------------------------------
@@ -468,14 +487,19 @@ def test_property_feasible_specs_3d_slow(case):
     _synthesize_and_check(case)
 
 
-def test_default_spec_rate_one_is_feasible_but_not_synthesized():
-    """Known incompleteness (reported): the default spec with max_rate = 1.0 has a certified
-    tube (built here by hand: side choices on a time line, then an LP), yet synthesize_tube
-    raises InfeasibleSpecError. Kept as a strict xfail inside the test so that a fix shows."""
+@pytest.mark.parametrize(("v", "phases"), [(1.0, (2.0, 4.0, 6.0)), (0.8, (2.0, 4.0, 5.5))])
+def test_default_spec_low_rate_feasible_but_not_synthesized(v, phases):
+    """Known incompleteness (reported): the default spec at max_rate = 1.0 and 0.8 has a
+    certified tube (built here: obstacle sides fixed on a time line by hand, then the
+    module's own LP), yet synthesize_tube raises InfeasibleSpecError below about 1.05 (its
+    corridor search times each cell move centre to centre). The lower bound for any tube of
+    width 0.2 is about 0.64 (see test_infeasible_tiny_rate_names_the_bound). xfails while
+    synthesis fails; passes (with a dense check) once it succeeds."""
     from sttcbf_gym import tube as tm
 
     spec = default_spec()
-    K, v = 48, 1.0
+    K = 48
+    b1, b2, b3 = phases
     knots = tm._knots(spec.t_c, K)
     prob = tm._Problem(
         spec, K, knots, tm._span_times(knots, K), K + DEG, 0.2, v, None, 0.0, None, 0.5, 1.25
@@ -486,25 +510,25 @@ def test_default_spec_rate_one_is_feasible_but_not_synthesized():
     taus = knots[DEG : DEG + K + 1]
     for s in range(K):
         blk = slice(s, s + DEG + 1)
-        a, b = taus[s], taus[s + 1]
-        if b <= 2.0 + 1e-12:
+        b = taus[s + 1]
+        if b <= b1 + 1e-12:
             ubU[blk, 0] = np.minimum(ubU[blk, 0], 1.5)  # left of U1
-        elif b <= 4.0 + 1e-12:
+        elif b <= b2 + 1e-12:
             lbL[blk, 1] = np.maximum(lbL[blk, 1], 2.2)  # above U1
         else:
             lbL[blk, 0] = np.maximum(lbL[blk, 0], 2.5)  # right of U1
-        if b <= 6.0 + 1e-12:
+        if b <= b3 + 1e-12:
             ubU[blk, 1] = np.minimum(ubU[blk, 1], 3.0)  # below U2
         else:
             lbL[blk, 0] = np.maximum(lbL[blk, 0], 3.8)  # right of U2
-        assert a < b
     coef = tm._solve_lp(prob, lbL, ubU, tm._LPOptions())
     assert coef is not None
-    tube = Tube(spec, knots, coef, max_rate=v, min_width=0.2)
-    dense_check(tube)  # a certified tube with |gamma_dot| <= 1.0 exists
-    with pytest.raises(InfeasibleSpecError):
-        synthesize_tube(spec, max_rate=v)
-    pytest.xfail("synthesize_tube misses a certified tube for the default spec at max_rate=1.0")
+    dense_check(Tube(spec, knots, coef, max_rate=v, min_width=0.2))  # a certified tube exists
+    try:
+        tube = synthesize_tube(spec, max_rate=v)
+    except InfeasibleSpecError as exc:
+        pytest.xfail(f"synthesize_tube misses a certified tube at max_rate={v}: {exc}")
+    dense_check(tube)
 
 
 # ------------------------------------------------------------------------------------------

@@ -969,6 +969,14 @@ class MultiUAVPayloadEnv(gym.Env):
         """Per-axis bound |u| on the nominal |p_ddot| over the hold (optional protocol member)."""
         return np.abs(np.asarray(u, dtype=np.float64))
 
+    #: Per-axis bound (m/s^2 per control step) on command changes for which
+    #: ``disturbance_bound`` was measured; the shield enforces it (optional protocol member).
+    input_rate_limit: FloatArray = np.full(3, 0.5)
+
+    def initial_input(self) -> FloatArray:
+        """The command held before the first step: zero acceleration (hover)."""
+        return np.zeros(3)
+
     # =========================================================================================
     # tracking measurement
     # =========================================================================================

@@ -259,6 +259,9 @@ class STTCBFShield(gym.Wrapper):
         self._umax = np.maximum(np.abs(self.lo), np.abs(self.hi))
         # optional protocol members (sttcbf_gym.protocol): tighter bounds when present
         self._speed_fn = getattr(base, "shield_speed_bound", None)
+        limit = getattr(base, "input_rate_limit", None)
+        self._rate_limit = None if limit is None else np.asarray(limit, dtype=np.float64)
+        self._u_prev: FloatArray | None = None
         self._accel_fn = getattr(base, "shield_accel_bound", None)
         self._taus_levels = [np.linspace(0.0, dt, n_verify * 4**k + 1) for k in range(4)]
         self._tube: Tube | None = None
@@ -300,6 +303,8 @@ class STTCBFShield(gym.Wrapper):
     ) -> tuple[Any, dict[str, Any]]:
         obs, info = self.env.reset(seed=seed, options=options)
         self._sync_tube()
+        start = getattr(self._base, "initial_input", None)
+        self._u_prev = None if start is None else np.asarray(start(), dtype=np.float64)
         self.k1 = self.k1_default
         if self.relative_degree == 2:
             t = float(self._base.shield_time())
@@ -316,6 +321,7 @@ class STTCBFShield(gym.Wrapper):
     def step(self, action: Any) -> tuple[Any, SupportsFloat, bool, bool, dict[str, Any]]:
         decision = self.filter(action)
         obs, reward, terminated, truncated, info = self.env.step(decision.executed_action)
+        self._u_prev = decision.u_executed
         if self.correction_penalty:
             reward = float(reward) - self.correction_penalty * decision.correction_norm**2
         info["shield"] = decision.as_info()
@@ -495,14 +501,31 @@ class STTCBFShield(gym.Wrapper):
         return np.minimum(np.maximum(u, self._step_lo), self._step_hi)
 
     def _input_box(self) -> tuple[FloatArray, FloatArray]:
-        """The input box of this step: the physical bounds, and for relative degree 2 also
-        |e_i_dot| <= max_error_rate at the end of the period.
+        """The input box of this step: the physical bounds; for relative degree 2 also
+        |e_i_dot| <= max_error_rate at the end of the period; and, if the environment
+        declares ``input_rate_limit``, |u - u_previous| <= that limit.
 
         A double integrator may build up speed relative to the tube while b sits at its
         margin; the curvature term y_dot^T b_xx y_dot of the HO-CBF row then outgrows the
         input bounds and the row becomes infeasible. Bounding the normalized error rate keeps
         that term below what the inputs can compensate (heuristic; see the module docstring).
         """
+        lo, hi = self._error_rate_box()
+        limit = self._rate_limit
+        if limit is None or self._u_prev is None:
+            return lo, hi
+        # the environment's disturbance bound holds only for commands that change slowly
+        r_lo = np.maximum(self._u_prev - limit, self.lo)
+        r_hi = np.minimum(self._u_prev + limit, self.hi)
+        lo2, hi2 = np.maximum(lo, r_lo), np.minimum(hi, r_hi)
+        empty = lo2 > hi2
+        if np.any(empty):  # the rate limit wins: the nearest point of its box
+            near = np.clip(0.5 * (lo + hi), r_lo, r_hi)
+            lo2 = np.where(empty, near, lo2)
+            hi2 = np.where(empty, near, hi2)
+        return lo2, hi2
+
+    def _error_rate_box(self) -> tuple[FloatArray, FloatArray]:
         if self.relative_degree == 1 or self.max_error_rate == 0.0:
             return self.lo, self.hi
         assert self._tube is not None
