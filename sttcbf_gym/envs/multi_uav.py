@@ -10,7 +10,6 @@ from __future__ import annotations
 
 import json
 import math
-import numbers
 import os
 import sys
 import time
@@ -35,6 +34,7 @@ from sttcbf_gym.envs.uav_model import (
 )
 from sttcbf_gym.spec import Box, ReachWindow, Spec, SpecError, UnsafeBox
 from sttcbf_gym.tube import Tube, synthesize_tube
+from sttcbf_gym.validation import check_real as _real
 
 __all__ = [
     "DEFAULT_DISTURBANCE_BOUND",
@@ -82,19 +82,6 @@ _ACTION_TOL = 1e-6
 _VEL_BOUND = 10.0
 _OMEGA_BOUND = 20.0
 _E_BOUND = 5.0
-
-
-def _real(name: str, v: object, *, positive: bool = False, nonneg: bool = False) -> float:
-    if not isinstance(v, numbers.Real) or isinstance(v, bool | np.bool_):
-        raise ValueError(f"{name} must be a real number, got {v!r}")
-    f = float(v)
-    if not math.isfinite(f):
-        raise ValueError(f"{name} must be finite, got {v!r}")
-    if positive and not f > 0.0:
-        raise ValueError(f"{name} must be > 0, got {v!r}")
-    if nonneg and not f >= 0.0:
-        raise ValueError(f"{name} must be >= 0, got {v!r}")
-    return f
 
 
 # --------------------------------------------------------------------------------------------

@@ -29,6 +29,8 @@ from sttcbf_gym.tube import (
     start_partition,
     synthesize_tube,
 )
+from sttcbf_gym.validation import check_bool as _check_bool
+from sttcbf_gym.validation import check_real as _check_real
 
 __all__ = ["OBS_NAMES", "OmniRobotPTRASEnv", "default_spec"]
 
@@ -72,29 +74,6 @@ OBS_NAMES: tuple[str, ...] = (
 )
 _OBS_LOW = np.array([-1, -1, -1, -1, 0, -3, -3, 0, 0, -1, -1, -1, -1, -1], dtype=np.float32)
 _OBS_HIGH = np.array([1, 1, 1, 1, 1, 3, 3, 1, 1, 1, 1, 1, 1, 1], dtype=np.float32)
-
-
-def _is_real(v: object) -> bool:
-    return isinstance(v, numbers.Real) and not isinstance(v, bool | np.bool_)
-
-
-def _check_real(name: str, v: object, *, positive: bool = False, nonneg: bool = False) -> float:
-    if not _is_real(v):
-        raise ValueError(f"{name} must be a real number, got {v!r}")
-    f = float(v)  # type: ignore[arg-type]
-    if not math.isfinite(f):
-        raise ValueError(f"{name} must be finite, got {v!r}")
-    if positive and not f > 0.0:
-        raise ValueError(f"{name} must be > 0, got {v!r}")
-    if nonneg and not f >= 0.0:
-        raise ValueError(f"{name} must be >= 0, got {v!r}")
-    return f
-
-
-def _check_bool(name: str, v: object) -> bool:
-    if not isinstance(v, bool | np.bool_):
-        raise ValueError(f"{name} must be a bool, got {v!r}")
-    return bool(v)
 
 
 class _TubeTable:
