@@ -849,6 +849,31 @@ def section_multi_uav(cfg: Config) -> dict[str, Any]:
     return out
 
 
+def section_omni_vector(cfg: Config) -> dict[str, Any]:
+    """Native vector env and batched shield (issue 5): env-steps/s at several N, one core."""
+    from sttcbf_gym.envs.omni_robot_vector import benchmark_vector
+
+    sizes = (1, 64) if cfg.quick else (1, 64, 1024, 4096)
+    res = benchmark_vector(sizes, min_time=0.2 if cfg.quick else 1.0)
+    top = res.get("omni_vector", {}).get(sizes[-1], res.get("omni_vector", {}).get(str(sizes[-1])))
+    if top is not None and not cfg.quick:
+        res["targets"] = {
+            "unshielded_steps_per_s_at_4096": {
+                "target": ">= 2e6", "measured": top["unshielded"]["wall"],
+                "met": top["unshielded"]["wall"] >= 2e6,
+            },
+            "shielded_steps_per_s_at_4096": {
+                "target": ">= 1e6", "measured": top["shielded"]["wall"],
+                "met": top["shielded"]["wall"] >= 1e6,
+            },
+            "shield_us_per_env_at_4096": {
+                "target": "<= 0.2", "measured": top["shield_us_per_env"],
+                "met": top["shield_us_per_env"] <= 0.2,
+            },
+        }
+    return res
+
+
 SECTIONS: dict[str, Callable[[Config], dict[str, Any]]] = {
     "machine": section_machine,
     "shield_us_per_step": section_shield_us_per_step,
@@ -857,6 +882,7 @@ SECTIONS: dict[str, Callable[[Config], dict[str, Any]]] = {
     "tube_synthesis_ms": section_tube_synthesis_ms,
     "cartpole": section_cartpole,
     "multi_uav": section_multi_uav,
+    "omni_vector": section_omni_vector,
 }
 
 

@@ -34,6 +34,7 @@ if "OmniRobotPTRAS-v0" not in gymnasium.registry:
     gymnasium.register(
         id="OmniRobotPTRAS-v0",
         entry_point="sttcbf_gym.envs.omni_robot:OmniRobotPTRASEnv",
+        vector_entry_point="sttcbf_gym.envs.omni_robot_vector:OmniRobotPTRASVectorEnv",
         max_episode_steps=None,
     )
 if "MultiUAVPayload-v0" not in gymnasium.registry:

@@ -1,0 +1,1472 @@
+"""Native numpy-batched Gymnasium vector environment for OmniRobotPTRAS (N robots at once).
+
+:class:`OmniRobotPTRASVectorEnv` steps ``num_envs`` independent copies of
+:class:`~sttcbf_gym.envs.omni_robot.OmniRobotPTRASEnv` with array operations only: dynamics,
+disturbance, tube and barrier evaluation, rewards, termination and observations are computed
+for all sub-envs by a fixed number of numpy calls per step, whatever ``num_envs`` is. Resets
+loop in Python over the sub-envs being reset only (random draws of each sub-env's own
+generator, tube choice), followed by vectorized set-up.
+
+Build it with ``gym.make_vec("OmniRobotPTRAS-v0", num_envs=N,
+vectorization_mode="vector_entry_point")`` or directly; every keyword argument of the single
+env is accepted (same meaning) and shared by all sub-envs.
+
+How the batching works
+----------------------
+* **Layout.** Every per-sub-env quantity is a contiguous row of length N (structure of
+  arrays: (k, N) arrays), so no numpy reduction ever runs over a short inner axis.
+* **Tubes.** Each sub-env carries its own tube (the cached tube, a start-cell tube, an
+  x0-specific tube, the env's ``tube=`` or, with ``random_layout``, a fresh tube per reset).
+  The distinct tubes live in a :class:`TubePool`: one slot per tube, holding the tube's values
+  at every control instant t_k (c1, c2, r1, r2, c1_dot, c2_dot, computed by the single env's
+  own table, so they are identical to its values). A step gathers these columns by
+  ``slot * K1 + k``: there is no per-step spline evaluation. Slots are reference counted;
+  unused slots stay cached (LRU) so that recurring tubes (the start cells) are built once.
+  Extensions (the batched shield) register extra per-slot tables. Memory: about 8 KB per
+  live tube, plus about 90 KB with the batched shield.
+* **Trigonometry.** numpy's float64 ``cos``/``sin`` cost about 30 ns per element, far above
+  the per-step budget, so none is called per step: the 9 disturbance harmonics are complex
+  phasors advanced by one rotation per step, the heading's cosine and sine are rotated by the
+  (small) heading increment, and the 5 Gauss-Legendre nodes use the angle-addition formula
+  with precomputed node phasors and a short Taylor series of the small in-period angle
+  (|angle| <= (omega_max + w_bar) dt; first omitted term < 2^-58; numpy's cos/sin are used
+  instead if an argument is ever outside the series' range).
+* **Resets** loop in Python over the sub-envs being reset only: each draws from its own
+  generator in the single env's order (with cheaper calls that give bit-identical draws,
+  checked at first use), picks its tube exactly as the single env does (through the template
+  env's helpers: start cells, x0-specific synthesis, layouts), and the set-up of all reset
+  rows is then vectorized.
+* **Autoreset.** Gymnasium 1.x NEXT_STEP (default): the step after a sub-env terminated or
+  truncated resets it, ignores its action and returns its reset observation with reward 0,
+  terminated = truncated = False and the reset info (``tube_resynthesized`` is present, with
+  its mask, exactly for these rows). ``autoreset_mode=AutoresetMode.DISABLED`` is also
+  supported: then ``step`` raises for ended sub-envs and they must be reset with
+  ``reset(options={"reset_mask": mask})`` (partial resets work in both modes).
+
+Seeding
+-------
+``reset(seed=s)`` seeds sub-env i with ``s + i`` (a list of N seeds or Nones is accepted too),
+exactly like :class:`gymnasium.vector.SyncVectorEnv`; each sub-env keeps its own
+``np.random.Generator`` and draws its reset randomness (x0, theta0, disturbance, layout) in
+the same order as the single env. Hence sub-env i reproduces ``OmniRobotPTRASEnv`` reset with
+seed s + i (and its later unseeded resets) under the same actions.
+
+Equivalence with the single env (and why not bitwise)
+-----------------------------------------------------
+Same seeds and actions give the same trajectories up to floating-point rounding: states,
+rewards and barrier values agree to a few 1e-15 over whole episodes (the tests check 1e-12),
+episode ends, successes and violations agree exactly, observations (float32) agree to one
+float32 rounding. The differences come only from (a) the rotation recurrences and series
+above instead of fresh libm cos/sin (rounding error growing like k * 1e-16 over k steps),
+(b) numpy's vectorized exp/log/tanh/sqrt versus libm's and ``math.hypot`` (last-bit
+differences), (c) a few algebraically equal regroupings. A discrete decision could differ
+only if a state landed within ~1e-14 of a set boundary (never observed in the tests).
+
+Deviations from the single env
+------------------------------
+* ``info["spec"]["reach_time"]`` is a float array with ``nan`` where the single env has
+  ``None`` (numeric arrays are what vector consumers need; an object array would cost a
+  Python object per sub-env per step; note that gymnasium's ``SyncVectorEnv`` cannot even
+  batch a None/float mix). ``info["spec"]["violation"]`` is an object array of ``None`` /
+  ``"unsafe"`` / ``"outside_X"`` as in the single env.
+* ``render_mode`` must be ``None`` (no rendering of the batch); there is no ``trajectory()``.
+* Options of ``reset``: ``x0`` (shape (2,) or (N, 2)), ``theta0`` (scalar or (N,)) and
+  ``reset_mask``; with a mask only the masked sub-envs are reset (the info masks say which).
+* The statistics counters (``reset_count``, ``tube_resynthesized``, ``x0_resampled``) are
+  totals over the sub-envs.
+* Per-step cost is a fixed number of numpy calls (about 0.2 ms) plus about 0.25 us per
+  sub-env: below ~16 sub-envs the single env (pure-Python fast path) is faster.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from bisect import bisect_right
+from collections import OrderedDict
+from collections.abc import Callable, Sequence
+from typing import Any
+
+import gymnasium as gym
+import numpy as np
+from gymnasium.utils import seeding
+from gymnasium.vector import AutoresetMode, VectorEnv
+from gymnasium.vector.utils import batch_space
+from numpy.typing import ArrayLike, NDArray
+
+from sttcbf_gym.envs import omni_robot as _single
+from sttcbf_gym.envs.omni_robot import OmniRobotPTRASEnv
+from sttcbf_gym.spec import Spec
+from sttcbf_gym.tube import InfeasibleSpecError, Tube
+
+__all__ = ["OmniRobotPTRASVectorEnv", "TubePool", "benchmark_vector"]
+
+FloatArray = NDArray[np.float64]
+IntArray = NDArray[np.int64]
+BoolArray = NDArray[np.bool_]
+
+_NH = 9  # disturbance harmonics: 3 components x 3
+_GL_U = np.array([u for u, _ in _single._GL])  # Gauss-Legendre nodes on [0, 1]
+_GL_W = np.array([w for _, w in _single._GL])
+# |x| <= _POLY_MAX: the Taylor series of cos/sin below is used instead of numpy's cos/sin
+_POLY_MAX = 0.5
+_POLY_TOL = 2.0**-58
+
+
+def _series(bound: float) -> tuple[tuple[float, ...], tuple[float, ...]]:
+    """Taylor coefficients (in x^2) of cos(x) and sin(x)/x (first omitted term < _POLY_TOL)."""
+    cos_c: list[float] = []
+    sin_c: list[float] = []
+    p = 0
+    while True:
+        cos_c.append((-1.0) ** p / math.factorial(2 * p))
+        sin_c.append((-1.0) ** p / math.factorial(2 * p + 1))
+        p += 1
+        if bound ** (2 * p) / math.factorial(2 * p) < _POLY_TOL:
+            break
+    return tuple(cos_c), tuple(sin_c)
+
+
+class _SmallAngle:
+    """cos(x), sin(x) for |x| <= bound by truncated Taylor series (error < 2^-58)."""
+
+    def __init__(self, bound: float) -> None:
+        # the series is accurate on |x| <= self.bound; larger arguments use numpy's cos/sin
+        self.bound = min(max(1.01 * float(bound), 1e-3), _POLY_MAX)
+        self.use_series = float(bound) <= _POLY_MAX
+        self._c, self._s = _series(self.bound)
+
+    def _ok(self, x: FloatArray) -> bool:
+        return self.use_series and not np.abs(x).max(initial=0.0) > self.bound
+
+    def __call__(self, x: FloatArray) -> tuple[FloatArray, FloatArray]:
+        if not self._ok(x):
+            return np.cos(x), np.sin(x)
+        c, s = np.empty_like(x), np.empty_like(x)
+        self._horner(x, c, s, x * x)
+        return c, s
+
+    def into(
+        self, x: FloatArray, c: FloatArray, s: FloatArray, x2: FloatArray
+    ) -> tuple[FloatArray, FloatArray]:
+        """cos(x), sin(x) written into the buffers c, s (x2: scratch), all of x's shape."""
+        if not self._ok(x):
+            np.cos(x, out=c)
+            np.sin(x, out=s)
+            return c, s
+        np.multiply(x, x, out=x2)
+        self._horner(x, c, s, x2)
+        return c, s
+
+    def _horner(self, x: FloatArray, c: FloatArray, s: FloatArray, x2: FloatArray) -> None:
+        cc, sc = self._c, self._s
+        np.multiply(x2, cc[-1], out=c)
+        for a in cc[-2:0:-1]:
+            c += a
+            c *= x2
+        c += 1.0
+        np.multiply(x2, sc[-1], out=s)
+        for a in sc[-2:0:-1]:
+            s += a
+            s *= x2
+        s += 1.0
+        s *= x
+
+    def cos_sinc(self, x: FloatArray) -> tuple[FloatArray, FloatArray]:
+        """cos(x) and sin(x) / x (1 at 0)."""
+        if not self._ok(x):
+            return np.cos(x), np.sinc(x / math.pi)
+        x2 = x * x
+        c, s = np.empty_like(x), np.empty_like(x)
+        cc, sc = self._c, self._s
+        np.multiply(x2, cc[-1], out=c)
+        for a in cc[-2:0:-1]:
+            c += a
+            c *= x2
+        c += 1.0
+        np.multiply(x2, sc[-1], out=s)
+        for a in sc[-2:0:-1]:
+            s += a
+            s *= x2
+        s += 1.0
+        return c, s
+
+    def one_minus_cos(self, x: FloatArray) -> FloatArray:
+        """1 - cos(x) without cancellation (series without its constant term)."""
+        if not self._ok(x):
+            return 2.0 * np.sin(0.5 * x) ** 2
+        x2 = x * x
+        cc = self._c
+        acc = (-cc[-1]) * x2
+        for a in cc[-2:0:-1]:
+            acc -= a
+            acc *= x2
+        return acc
+
+    def sinc(self, x: FloatArray) -> FloatArray:
+        """sin(x) / x (1 at 0)."""
+        if not self._ok(x):
+            return np.sinc(x / math.pi)
+        x2 = x * x
+        sc = self._s
+        acc = sc[-1] * x2
+        for a in sc[-2:0:-1]:
+            acc += a
+            acc *= x2
+        acc += 1.0
+        return acc
+
+
+# =============================================================================================
+# tube pool
+# =============================================================================================
+SlotBuilder = Callable[[Tube, Any], dict[str, FloatArray]]
+
+_EMPTY_BOX = (np.inf, np.inf, -np.inf, -np.inf, 0.0, 0.0, 0.0, 0.0)
+
+
+class TubePool:
+    """The distinct tubes of a vector env, one slot each, with tables at the control instants.
+
+    Tables are stored flat, (features, capacity * K1) with K1 = number of control instants,
+    and gathered with :meth:`index` ``= slot * K1 + k``:
+
+    * ``env_tab``: (c1, c2, r1, r2, c1_dot, c2_dot) at t_k, from the single env's
+      ``_TubeTable`` (hence identical to the single env's values);
+    * ``ext[name + "." + key]``: tables of the extensions registered by
+      :meth:`add_extension` (the batched shield), built by ``builder(tube, table)`` as a dict
+      of (F, K1) arrays.
+
+    ``boxes[slot]`` holds the slot's unsafe boxes (nb, 8): lo1, lo2, hi1, hi2, w1, w2,
+    t_start, t_end (padded with empty boxes). Slots are reference counted; unreferenced slots
+    stay cached (LRU, at most ``idle_cap``) so that recurring tubes are built once.
+    """
+
+    def __init__(self, times: FloatArray, idle_cap: int = 256) -> None:
+        self.times = times
+        self.K1 = int(times.size)
+        self.idle_cap = int(idle_cap)
+        self._slot_of: dict[int, int] = {}
+        self.tubes: list[Tube | None] = []
+        self._tables: list[Any] = []
+        self.refs: list[int] = []
+        self._idle: OrderedDict[int, None] = OrderedDict()
+        self._free: list[int] = []
+        self.capacity = 0
+        self.env_tab = np.zeros((6, 0))
+        self.n_boxes = 0
+        self.boxes = np.zeros((0, 0, 8))
+        self.moving = np.zeros(0, dtype=bool)
+        self.gen = np.zeros(0, dtype=np.int64)  # bumped whenever a slot gets a new tube
+        self._ext: dict[str, SlotBuilder] = {}
+        self.ext: dict[str, FloatArray] = {}
+        self.builds = 0
+
+    def __len__(self) -> int:
+        return len(self._slot_of)
+
+    def index(self, slot: IntArray, k: IntArray) -> IntArray:
+        """Flat column index of (slot, k) in the tables."""
+        return slot * self.K1 + k
+
+    def tube_of(self, slot: int) -> Tube:
+        tube = self.tubes[slot]
+        if tube is None:
+            raise KeyError(f"slot {slot} is empty")
+        return tube
+
+    # -- extensions ---------------------------------------------------------------------------
+    def add_extension(self, name: str, builder: SlotBuilder) -> None:
+        """Register per-slot tables ``builder(tube, table) -> {key: (F, K1) array}``."""
+        if name in self._ext:
+            return
+        self._ext[name] = builder
+        for slot in self._slot_of.values():
+            self._store_ext(name, slot, builder(self.tube_of(slot), self._tables[slot]))
+
+    def _store_ext(self, name: str, slot: int, vals: dict[str, FloatArray]) -> None:
+        K1 = self.K1
+        for key, arr in vals.items():
+            a = np.asarray(arr, dtype=np.float64)
+            if a.ndim != 2 or a.shape[1] != K1:
+                raise ValueError(f"extension {name}.{key}: expected shape (F, {K1}), got {a.shape}")
+            full = f"{name}.{key}"
+            cur = self.ext.get(full)
+            if cur is None:
+                cur = self.ext[full] = np.zeros((a.shape[0], self.capacity * K1))
+            cur[:, slot * K1 : (slot + 1) * K1] = a
+
+    # -- slots --------------------------------------------------------------------------------
+    def _grow(self) -> None:
+        old, new = self.capacity, max(8, 2 * self.capacity)
+        K1 = self.K1
+
+        def grown(a: FloatArray) -> FloatArray:
+            out = np.zeros((a.shape[0], new * K1))
+            out[:, : old * K1] = a
+            return out
+
+        self.env_tab = grown(self.env_tab)
+        for key in self.ext:
+            self.ext[key] = grown(self.ext[key])
+        boxes = np.empty((new, self.n_boxes, 8))
+        boxes[:] = _EMPTY_BOX
+        boxes[:old] = self.boxes
+        moving = np.zeros(new, dtype=bool)
+        moving[:old] = self.moving
+        gen = np.zeros(new, dtype=np.int64)
+        gen[:old] = self.gen
+        self.boxes, self.moving, self.gen = boxes, moving, gen
+        self._free.extend(range(new - 1, old - 1, -1))
+        self.tubes.extend([None] * (new - old))
+        self._tables.extend([None] * (new - old))
+        self.refs.extend([0] * (new - old))
+        self.capacity = new
+
+    def _set_boxes(self, slot: int, spec: Spec) -> None:
+        rows = [
+            (*u.box.lower.tolist(), *u.box.upper.tolist(), *u.velocity.tolist(), u.t_start, u.t_end)
+            for u in spec.unsafe
+        ]
+        if len(rows) > self.n_boxes:
+            boxes = np.empty((self.capacity, len(rows), 8))
+            boxes[:] = _EMPTY_BOX
+            boxes[:, : self.n_boxes] = self.boxes
+            self.boxes, self.n_boxes = boxes, len(rows)
+        self.boxes[slot] = _EMPTY_BOX
+        if rows:
+            self.boxes[slot, : len(rows)] = rows
+        self.moving[slot] = not all(u.is_static for u in spec.unsafe)
+
+    def acquire(self, tube: Tube, table: Any, spec: Spec) -> int:
+        """Slot of ``tube`` (built now if new), with its reference count incremented."""
+        slot = self._slot_of.get(id(tube))
+        if slot is None:
+            slot = self._new_slot(tube, table, spec)
+        if self.refs[slot] == 0:
+            self._idle.pop(slot, None)
+        self.refs[slot] += 1
+        return slot
+
+    def _new_slot(self, tube: Tube, table: Any, spec: Spec) -> int:
+        if not self._free:
+            if self._idle and len(self._idle) >= self.idle_cap:
+                self._evict(next(iter(self._idle)))
+            else:
+                self._grow()
+        slot = self._free.pop()
+        self.gen[slot] += 1
+        self._slot_of[id(tube)] = slot
+        self.tubes[slot] = tube
+        self._tables[slot] = table
+        K1 = self.K1
+        vals = np.array([table(float(t)) for t in self.times])  # (K1, 6)
+        self.env_tab[:, slot * K1 : (slot + 1) * K1] = vals.T
+        self._set_boxes(slot, spec)
+        for name, builder in self._ext.items():
+            self._store_ext(name, slot, builder(tube, table))
+        self.builds += 1
+        return slot
+
+    def release(self, slot: int) -> None:
+        self.refs[slot] -= 1
+        if self.refs[slot] == 0:
+            self._idle[slot] = None
+            while len(self._idle) > self.idle_cap:
+                self._evict(next(iter(self._idle)))
+
+    def _evict(self, slot: int) -> None:
+        self._idle.pop(slot, None)
+        del self._slot_of[id(self.tube_of(slot))]
+        self.tubes[slot] = None
+        self._tables[slot] = None
+        self._free.append(slot)
+
+
+# =============================================================================================
+# the vector env
+# =============================================================================================
+class _FastDraws:
+    """The single env's reset draws with cheaper, bit-identical Generator calls.
+
+    ``rng.uniform(lo, hi)`` == ``lo + (hi - lo) * rng.random(n)``, and
+    ``rng.dirichlet(ones(3), size=3)`` == ``g * (1 / ((g0 + g1) + g2))`` row-wise with
+    ``g = rng.standard_exponential(9)`` (numpy's Generator; checked once against the reference
+    calls; if they ever disagree the reference calls are used).
+    """
+
+    _checked: bool | None = None
+
+    @classmethod
+    def ok(cls) -> bool:
+        if cls._checked is None:
+            good = True
+            lo, hi = np.array([0.01, 0.02]), np.array([0.97, 0.99])
+            two_pi = _single._TWO_PI
+            for s in range(16):
+                a, b = np.random.default_rng(s), np.random.default_rng(s)
+                x_ref = a.uniform(lo, hi)
+                th_ref = float(a.uniform(-math.pi, math.pi))
+                c_ref = a.dirichlet(np.ones(3), size=3)
+                om_ref = a.uniform(0.5, 3.0, size=(3, 3))
+                ph_ref = a.uniform(0.0, two_pi, size=(3, 3))
+                r0, r1 = b.random(2).tolist()
+                x = np.array([0.01 + (0.97 - 0.01) * r0, 0.02 + (0.99 - 0.02) * r1])
+                th = -math.pi + (math.pi - -math.pi) * b.random()
+                g = b.standard_exponential(9).reshape(1, 9)
+                u = b.random(18).reshape(1, 18)
+                c, om, ph = _FastDraws.finish(g, u, two_pi)
+                good &= bool(
+                    np.array_equal(x, x_ref)
+                    and th == th_ref
+                    and np.array_equal(c.reshape(3, 3), c_ref)
+                    and np.array_equal(om.reshape(3, 3), om_ref)
+                    and np.array_equal(ph.reshape(3, 3), ph_ref)
+                )
+            cls._checked = good
+        return cls._checked
+
+    @staticmethod
+    def finish(g: FloatArray, u: FloatArray, two_pi: float) -> tuple[FloatArray, ...]:
+        """(c, om, ph), each (R, 9), from the raw draws g (R, 9) and u (R, 18)."""
+        g3 = g.reshape(-1, 3, 3)
+        inv = 1.0 / ((g3[:, :, 0] + g3[:, :, 1]) + g3[:, :, 2])
+        c = (g3 * inv[:, :, None]).reshape(-1, 9)
+        om = 0.5 + (3.0 - 0.5) * u[:, :9]
+        ph = 0.0 + (two_pi - 0.0) * u[:, 9:]
+        return c, om, ph
+
+
+class OmniRobotPTRASVectorEnv(VectorEnv):
+    """``num_envs`` OmniRobotPTRAS robots stepped together with numpy (see the module docstring).
+
+    Args:
+        num_envs: number of sub-environments N.
+        autoreset_mode: ``AutoresetMode.NEXT_STEP`` (default) or ``AutoresetMode.DISABLED``
+            (or their string values).
+        max_episode_steps: optional extra time limit (truncation), as ``TimeLimit`` would add.
+        tube_cache: number of unused tubes kept in the pool (LRU).
+        **kwargs: the arguments of :class:`OmniRobotPTRASEnv`, shared by all sub-envs;
+            ``render_mode`` must be ``None``.
+
+    Spaces: ``single_observation_space`` / ``single_action_space`` are the single env's;
+    ``observation_space`` is (N, 14) float32, ``action_space`` (N, 3) float32 in [-1, 1].
+
+    ``step`` returns obs (N, 14) float32, rewards (N,) float64, terminations and truncations
+    (N,) bool and an info dict of arrays with the single env's keys (``is_success``, ``cost``,
+    ``t``, ``x`` (N, 3), ``spec`` = {``reached``, ``reach_time``, ``violated``, ``violation``,
+    ``min_clearance``, ``b``}; after resets ``tube_resynthesized``), each with Gymnasium's
+    ``_key`` mask.
+
+    Batched shield protocol (see :class:`~sttcbf_gym.shields.batched.BatchedSTTCBFShield`):
+    :meth:`shield_state` (state arrays), :attr:`tube_pool` (tube tables, extensible),
+    :meth:`shield_predict_batch` (nominal positions over a period), ``control_period``,
+    ``disturbance_bound``, ``input_lower`` / ``input_upper``, :meth:`action_to_input`,
+    :meth:`input_to_action`, ``relative_degree`` = 1, :attr:`autoreset_pending`.
+    """
+
+    metadata: dict[str, Any] = {  # noqa: RUF012
+        "autoreset_mode": AutoresetMode.NEXT_STEP,
+        "render_modes": [],
+    }
+    relative_degree: int = 1
+
+    def __init__(
+        self,
+        num_envs: int = 1,
+        *,
+        autoreset_mode: AutoresetMode | str = AutoresetMode.NEXT_STEP,
+        max_episode_steps: int | None = None,
+        tube_cache: int = 256,
+        **kwargs: Any,
+    ) -> None:
+        if isinstance(num_envs, bool) or not isinstance(num_envs, int | np.integer):
+            raise ValueError(f"num_envs must be a positive int, got {num_envs!r}")
+        if num_envs < 1:
+            raise ValueError(f"num_envs must be >= 1, got {num_envs!r}")
+        mode = AutoresetMode(autoreset_mode) if isinstance(autoreset_mode, str) else autoreset_mode
+        if mode not in (AutoresetMode.NEXT_STEP, AutoresetMode.DISABLED):
+            raise ValueError(
+                f"autoreset_mode must be NEXT_STEP or DISABLED, got {autoreset_mode!r}"
+            )
+        if kwargs.get("render_mode") is not None:
+            raise ValueError("OmniRobotPTRASVectorEnv does not render: render_mode must be None")
+        if max_episode_steps is not None and (
+            isinstance(max_episode_steps, bool)
+            or not isinstance(max_episode_steps, int | np.integer)
+            or max_episode_steps < 1
+        ):
+            raise ValueError(
+                f"max_episode_steps must be None or an int >= 1, got {max_episode_steps!r}"
+            )
+        self.autoreset_mode = mode
+        self.metadata = {**type(self).metadata, "autoreset_mode": mode}
+        N = self.num_envs = int(num_envs)
+        # the template single env: validates the arguments, synthesizes the cached tube once
+        # and provides the reset building blocks (tube choice, layouts); it is never stepped
+        self.single_env = base = OmniRobotPTRASEnv(**kwargs)
+        self.render_mode = None
+        self.single_observation_space = base.observation_space
+        self.single_action_space = base.action_space
+        self.observation_space = batch_space(base.observation_space, N)
+        self.action_space = batch_space(base.action_space, N)
+
+        # -- constants shared by all sub-envs ----------------------------------------------------
+        self.task_spec: Spec = base.task_spec
+        self.tube: Tube = base.tube  # the cached tube of the task (sub-envs may use others)
+        self.control_period = float(base.control_period)
+        self.v_max, self.omega_max = base.v_max, base.omega_max
+        self.w_bar = base.w_bar
+        self.disturbance_bound = base.disturbance_bound
+        self.input_lower, self.input_upper = base.input_lower.copy(), base.input_upper.copy()
+        self.a1, self.a2 = base.a1, base.a2
+        self.stay_until_tc = base.stay_until_tc
+        self.random_layout = base.random_layout
+        self._n_steps = int(base.max_steps)
+        self._max_episode_steps = None if max_episode_steps is None else int(max_episode_steps)
+        self._scale = base._scale.copy()
+        self._times = np.array([base._time_of(k) for k in range(self._n_steps + 1)])
+        self._X, self._T, self._T_c = base._X, base._T, base._T_c
+        self._X_c, self._X_inv_half, self._X_inv = base._X_c, base._X_inv_half, base._X_inv
+        self._inv_t_c = base._inv_t_c
+        self._inv_v_max = base._inv_v_max
+        self._obs_low = _single._OBS_LOW.copy()
+        self._obs_high = _single._OBS_HIGH.copy()
+        self._w_on = base.w_bar > 0.0
+        h = self.control_period
+        # largest in-period angle: |omega| h + |int w3| <= (omega_max + w_bar) h
+        self._small = _SmallAngle((self.omega_max * (1.0 + _single._ACTION_TOL) + self.w_bar) * h)
+        self._fast_draws = _FastDraws.ok()
+        self._cells: dict[tuple[int, int], tuple[Tube, Any]] = {}
+        self._gl_u = _GL_U[:, None]
+        self._tab0_base = base._base_table(0.0)
+
+        # -- tube pool -------------------------------------------------------------------------
+        self.tube_pool = TubePool(self._times, idle_cap=tube_cache)
+
+        # -- per-sub-env state (structure of arrays: one contiguous row per quantity) ------------
+        z = np.zeros
+        self._x1, self._x2, self._th = z(N), z(N), z(N)
+        self._cth, self._sth = np.ones(N), z(N)
+        self._k = z(N, dtype=np.int64)
+        self._t = z(N)
+        self._slot = np.full(N, -1, dtype=np.int64)
+        self._boxes = z((8, 0, N))
+        self._moving = z(N, dtype=bool)
+        # disturbance w_j = sum_m amp_jm sin(om_jm t + ph_jm), harmonic jm in row 3 j + m
+        self._dist = z((N, 3, _NH))  # (amp, om, ph) rows, for disturbance() only
+        self._B = z((_NH, N))  # amp / om: int_t0^t1 w_j = sum_m B_jm (cos(.)(t0) - cos(.)(t1))
+        self._P = np.ones((_NH, N), dtype=np.complex128)  # e^{i (om t + ph)} at the current t
+        self._Rot = np.ones((_NH, N), dtype=np.complex128)  # e^{i om dt}: one period
+        # heading harmonics at the Gauss-Legendre nodes s_j = u_j dt (3 x 5 x N):
+        # int_0^s_j w3 = sum_m Zc_mj Re(P_3m) + Zs_mj Im(P_3m)
+        self._Zc, self._Zs = z((3, 5, N)), z((3, 5, N))
+        self._ws: dict[str, Any] = {
+            "s5": z((5, N)), "phi": z((5, N)), "t5": z((5, N)), "c5": z((5, N)),
+            "q5": z((5, N)), "x5": z((5, N)), "P1": np.ones((_NH, N), dtype=np.complex128),
+            "W9": z((_NH, N)),
+        }  # fmt: skip
+        self._small_h = _SmallAngle(3.0 * h)  # harmonic frequencies om_jm <= 3 rad/s
+        self._reached = z(N, dtype=bool)
+        self._reach_time = np.full(N, np.nan)
+        self._left_T = z(N, dtype=bool)
+        self._d_prev = z(N)
+        self._min_clear = np.full(N, np.inf)
+        self._ended = z(N, dtype=bool)  # terminated or truncated at the last step
+        self._obs = z((N, 14), dtype=np.float32)
+        self._last_b = z(N)
+        self._rngs: list[np.random.Generator | None] = [None] * N
+        self._ready = False
+
+        # -- statistics -------------------------------------------------------------------------
+        self.reset_count = 0
+        self.tube_resynthesized = 0
+        self.x0_resampled = 0
+        self.timing: dict[str, float] = {"reset_s": 0.0, "step_s": 0.0}
+
+    # =========================================================================================
+    # properties
+    # =========================================================================================
+    @property
+    def max_steps(self) -> int:
+        """Steps per episode: t_c / control_period."""
+        return self._n_steps
+
+    @property
+    def layouts_rejected(self) -> int:
+        return int(self.single_env.layouts_rejected)
+
+    @property
+    def states(self) -> FloatArray:
+        """(N, 3) copy of the states (x1, x2, theta)."""
+        return np.stack([self._x1, self._x2, self._th], axis=1)
+
+    @property
+    def times(self) -> FloatArray:
+        """(N,) copy of the sub-envs' times."""
+        return self._t.copy()
+
+    @property
+    def step_index(self) -> IntArray:
+        """(N,) copy of the sub-envs' step counters k (t = t_k)."""
+        return self._k.copy()
+
+    @property
+    def autoreset_pending(self) -> BoolArray:
+        """(N,) sub-envs whose episode ended at the last step (reset by the next ``step``)."""
+        return self._ended.copy()
+
+    def tubes(self) -> list[Tube]:
+        """The tube of each sub-env (list of N, shared objects)."""
+        return [self.tube_pool.tube_of(int(s)) for s in self._slot]
+
+    def barrier_values(self) -> FloatArray:
+        """(N,) b(t, x) of every sub-env at its current time and position."""
+        return self._last_b.copy()
+
+    def disturbance(self, t: ArrayLike) -> FloatArray:
+        """(N, 3): w(t_i) of sub-env i at the times t (N,) (for analysis)."""
+        tt = np.broadcast_to(np.asarray(t, dtype=np.float64), (self.num_envs,))
+        amp, om, ph = self._dist[:, 0], self._dist[:, 1], self._dist[:, 2]  # (N, 9)
+        w = amp * np.sin(om * tt[:, None] + ph)
+        return w.reshape(-1, 3, 3).sum(axis=2)
+
+    def action_to_input(self, action: ArrayLike) -> FloatArray:
+        return np.asarray(action, dtype=np.float64) * self._scale
+
+    def input_to_action(self, u: ArrayLike) -> FloatArray:
+        return np.asarray(u, dtype=np.float64) / self._scale
+
+    # =========================================================================================
+    # reset
+    # =========================================================================================
+    def reset(
+        self,
+        *,
+        seed: int | Sequence[int | None] | None = None,
+        options: dict[str, Any] | None = None,
+    ) -> tuple[NDArray[np.float32], dict[str, Any]]:
+        """Reset all sub-envs, or those of ``options["reset_mask"]`` (seeds: see the module doc)."""
+        t_start = time.perf_counter()
+        N = self.num_envs
+        if seed is None:
+            seeds: list[int | None] = [None] * N
+        elif isinstance(seed, int | np.integer) and not isinstance(seed, bool):
+            super().reset(seed=int(seed))
+            seeds = [int(seed) + i for i in range(N)]
+        else:
+            seeds = [None if s is None else int(s) for s in seed]  # type: ignore[union-attr]
+            if len(seeds) != N:
+                raise ValueError(
+                    f"If seeds are passed as a list the length must match num_envs={N} but got "
+                    f"length={len(seeds)}."
+                )
+        opts = dict(options) if options else {}
+        mask = opts.pop("reset_mask", None)
+        if mask is not None:
+            if not isinstance(mask, np.ndarray) or mask.dtype != np.bool_ or mask.shape != (N,):
+                raise ValueError(
+                    f"options['reset_mask'] must be a numpy bool array of shape ({N},), got "
+                    f"{type(mask).__name__} {getattr(mask, 'dtype', '')} {np.shape(mask)}"
+                )
+            if not mask.any():
+                raise ValueError("options['reset_mask'] must contain at least one True value")
+            rows = np.flatnonzero(mask)
+        else:
+            rows = np.arange(N)
+        unknown = sorted(set(opts) - {"x0", "theta0"})
+        if unknown:
+            raise ValueError(
+                f"unknown reset option(s) {unknown}; allowed: 'x0', 'theta0', 'reset_mask'"
+            )
+        x0_all = self._option_rows("x0", opts.get("x0"), (2,))
+        th_all = self._option_rows("theta0", opts.get("theta0"), ())
+        self._obs = self._obs.copy()  # the last returned array is the caller's: do not write it
+        made = self._reset_rows(rows, [seeds[i] for i in rows.tolist()], x0_all, th_all)
+        self._ready = True
+        self._ended[rows] = False
+        info = self._info(
+            np.zeros(N, dtype=bool), np.zeros(N), np.zeros(N, dtype=bool), None, self._last_b
+        )
+        rs = np.zeros(N, dtype=bool)
+        rs[rows] = made
+        info["tube_resynthesized"] = rs
+        info["_tube_resynthesized"] = self._row_mask(rows)
+        if mask is not None:
+            info = self._masked_info(info, self._row_mask(rows))
+        self.timing["reset_s"] += time.perf_counter() - t_start
+        return self._obs, info
+
+    def _option_rows(self, name: str, value: Any, shape: tuple[int, ...]) -> FloatArray | None:
+        if value is None:
+            return None
+        try:
+            arr = np.asarray(value, dtype=np.float64)
+        except (TypeError, ValueError):
+            raise ValueError(f"options[{name!r}] must be numeric, got {value!r}") from None
+        if arr.shape == shape:
+            return np.broadcast_to(arr, (self.num_envs, *shape))
+        if arr.shape == (self.num_envs, *shape):
+            return arr
+        raise ValueError(
+            f"options[{name!r}] must have shape {shape} or {(self.num_envs, *shape)}, "
+            f"got {arr.shape}"
+        )
+
+    @staticmethod
+    def _masked_info(info: dict[str, Any], rows: BoolArray) -> dict[str, Any]:
+        """Info of a partial reset: the masks are True only for the reset rows."""
+        out: dict[str, Any] = {}
+        for key, val in info.items():
+            if isinstance(val, dict):
+                out[key] = OmniRobotPTRASVectorEnv._masked_info(val, rows)
+            elif key.startswith("_"):
+                out[key] = val & rows
+            else:
+                out[key] = val
+        return out
+
+    def _row_mask(self, rows: IntArray) -> BoolArray:
+        m = np.zeros(self.num_envs, dtype=bool)
+        m[rows] = True
+        return m
+
+    def _reset_rows(
+        self,
+        rows: IntArray,
+        seeds: list[int | None],
+        x0_all: FloatArray | None,
+        th_all: FloatArray | None,
+    ) -> BoolArray:
+        """Reset sub-envs ``rows``: per-row draws in the single env's order, then batched set-up.
+
+        Mirrors :meth:`OmniRobotPTRASEnv.reset` (layout, x0 with its tube, theta0,
+        disturbance), using the template env's helpers for the tube choice.
+        """
+        base = self.single_env
+        pool = self.tube_pool
+        R = rows.size
+        x0s = np.empty((R, 2))
+        th0s = np.empty(R)
+        G = np.empty((R, _NH))
+        U = np.empty((R, 2 * _NH))
+        cs = np.empty((R, 3, 3))
+        oms = np.empty((R, 3, 3))
+        phs = np.empty((R, 3, 3))
+        made = np.zeros(R, dtype=bool)
+        fast = self._fast_draws
+        threshold = base._b_threshold
+        tanh, exp, log = math.tanh, math.exp, math.log
+        a1, a2 = self.a1, self.a2
+        base_table = base._base_table
+        bc1, bc2, br1, br2 = self._tab0_base[:4]
+        uniform = base.x0_sampling == "uniform"
+        random_layout = self.random_layout
+        fixed_tube = bool(getattr(base, "_fixed_tube", False))
+        margin = base.x0_margin
+        nh = _single._N_HARMONICS
+        ones3 = np.ones(nh)
+        two_pi = _single._TWO_PI
+        S = base._base_spec.initial_set
+        s_lo0, s_hi0 = S.lower + margin, S.upper - margin
+        l0, l1 = s_lo0.tolist()
+        h0, h1 = s_hi0.tolist()
+        d0, d1 = (s_hi0 - s_lo0).tolist()
+        slot_list = self._slot.tolist()
+        pool_tubes = pool.tubes
+        # start cells of S (the single env's partition) -> cached (tube, table)
+        cells = self._cells
+        e0, e1 = base._start_edges
+        n0, n1 = len(e0) - 1, len(e1) - 1
+        for r, i in enumerate(rows.tolist()):
+            if seeds[r] is not None:
+                self._rngs[i], _ = seeding.np_random(seeds[r])
+            elif self._rngs[i] is None:
+                self._rngs[i], _ = seeding.np_random()
+            rng = self._rngs[i]
+            assert rng is not None
+            x0_opt = None if x0_all is None else base._check_x0(x0_all[i])
+            th_opt = None
+            if th_all is not None:
+                th_opt = _single._check_real("options['theta0']", float(th_all[i]))
+            # -- layout -----------------------------------------------------------------------
+            if random_layout:
+                base._sample_layout(rng)
+            spec, tube, table = base._layout_spec, base._layout_tube, base._layout_table
+            if spec is not base._base_spec:
+                S = spec.initial_set
+                s_lo, s_hi = S.lower + margin, S.upper - margin
+            else:
+                s_lo, s_hi = s_lo0, s_hi0
+            # -- initial state and its tube ---------------------------------------------------
+            use_tube, use_table, made_r = tube, table, False
+            q_next: float | None = None  # a drawn double not used yet (see below)
+            for attempt in range(_single._MAX_X0_TRIES):
+                if x0_opt is not None:
+                    x0a, x0b = x0_opt.tolist()
+                elif fast and uniform and th_opt is None and spec is base._base_spec:
+                    # x0 = lo + (hi - lo) * random(2), redrawn until strictly inside; the
+                    # heading's uniform draw follows directly, so three doubles are drawn
+                    # at once and a redraw reuses the third one (same stream of doubles)
+                    for _ in range(_single._MAX_X0_DRAWS):
+                        if q_next is None:
+                            q0, q1, q_next = rng.random(3).tolist()
+                        else:
+                            q0, q1 = q_next, float(rng.random())
+                            q_next = None
+                        x0a, x0b = l0 + d0 * q0, l1 + d1 * q1
+                        if l0 < x0a < h0 and l1 < x0b < h1:
+                            break
+                else:
+                    x0a, x0b = base._sample_x0(rng, s_lo, s_hi, table).tolist()
+                if table is base_table:
+                    # OmniRobotPTRASEnv._b_of_error, inlined
+                    e_a, e_b = (x0a - bc1) / br1, (x0b - bc2) / br2
+                    z_a, z_b = a1 * e_a * tanh(a2 * e_a), a1 * e_b * tanh(a2 * e_b)
+                    zm = z_a if z_a > z_b else z_b
+                    b0 = 1.0 - (zm + log(exp(z_a - zm) + exp(z_b - zm))) / a1
+                else:
+                    b0 = base._b_table(table, 0.0, x0a, x0b)
+                if b0 >= threshold:
+                    use_tube, use_table = tube, table
+                    break
+                if fixed_tube:  # the env's tube= option: always that tube
+                    if x0_opt is not None and b0 <= 0.0:
+                        raise ValueError(
+                            f"options['x0'] = {[x0a, x0b]} has b(0, x0) <= 0 on the given tube"
+                        )
+                    use_tube, use_table = tube, table
+                    break
+                if not random_layout:
+                    j0 = bisect_right(e0, x0a) - 1
+                    j1 = bisect_right(e1, x0b) - 1
+                    cached = cells.get((j0, j1))
+                    if cached is None and 0 <= j0 < n0 and 0 <= j1 < n1:
+                        cached, made_r = base._start_tube(np.array((x0a, x0b)))
+                        if cached is not None:
+                            cells[(j0, j1)] = cached
+                    if cached is not None:
+                        use_tube, use_table = cached
+                        break
+                x0 = np.array((x0a, x0b))
+                try:
+                    use_tube = base._synthesize(spec, x0)
+                except InfeasibleSpecError as exc:
+                    if x0_opt is not None:
+                        raise ValueError(
+                            f"options['x0'] = {x0.tolist()}: no certified tube starts there "
+                            f"with b(0, x0) >= {threshold:.4g} ({exc})"
+                        ) from exc
+                    self.x0_resampled += 1
+                    if attempt == _single._MAX_X0_TRIES - 1:
+                        raise RuntimeError(
+                            f"reset: no certified tube found for {_single._MAX_X0_TRIES} sampled "
+                            f"initial positions in S {S!r}; last failure: {exc}"
+                        ) from exc
+                    continue
+                use_table = _single._TubeTable(use_tube)
+                made_r = True
+                break
+            # -- heading and disturbance ------------------------------------------------------
+            if th_opt is not None:
+                th0 = th_opt
+            elif fast:
+                q = q_next if q_next is not None else rng.random()
+                th0 = -math.pi + (math.pi - -math.pi) * q
+            else:
+                th0 = float(rng.uniform(-math.pi, math.pi))
+            if fast:
+                G[r] = rng.standard_exponential(_NH)
+                U[r] = rng.random(2 * _NH)
+            else:
+                cs[r] = rng.dirichlet(ones3, size=3)
+                oms[r] = rng.uniform(0.5, 3.0, size=(3, nh))
+                phs[r] = rng.uniform(0.0, two_pi, size=(3, nh))
+            x0s[r, 0] = x0a
+            x0s[r, 1] = x0b
+            th0s[r] = th0
+            made[r] = made_r
+            old = slot_list[i]
+            if old < 0 or pool_tubes[old] is not use_tube:
+                slot_list[i] = pool.acquire(use_tube, use_table, spec)
+                if old >= 0:
+                    pool.release(old)
+        self._slot[rows] = np.array(slot_list, dtype=np.int64)[rows]
+        if fast:
+            c, om, ph = _FastDraws.finish(G, U, two_pi)
+        else:
+            c, om, ph = cs.reshape(R, _NH), oms.reshape(R, _NH), phs.reshape(R, _NH)
+        self.reset_count += R
+        self.tube_resynthesized += int(made.sum())
+        self._setup_rows(rows, x0s, th0s, c, om, ph)
+        return made
+
+    def _setup_rows(
+        self,
+        rows: IntArray,
+        x0s: FloatArray,
+        th0s: FloatArray,
+        c: FloatArray,
+        om: FloatArray,
+        ph: FloatArray,
+    ) -> None:
+        """Batched set-up of the reset rows (c, om, ph: (R, 9) in the single env's order)."""
+        pool = self.tube_pool
+        h = self.control_period
+        ampR = self.w_bar * c  # (R, 9), as the single env's _set_disturbance
+        self._dist[rows] = np.stack([ampR, om, ph], axis=1)
+        amp, omT, phT = ampR.T, om.T, ph.T
+        B = amp / omT
+        self._B[:, rows] = B
+        P = np.empty(phT.shape, dtype=np.complex128)
+        P.real = np.cos(phT)  # cos(om * 0 + ph), as the single env at t = 0
+        P.imag = np.sin(phT)
+        self._P[:, rows] = P
+        rc, rs = self._small_h(omT * h)
+        Rot = np.empty(phT.shape, dtype=np.complex128)
+        Rot.real, Rot.imag = rc, rs
+        self._Rot[:, rows] = Rot
+        node = omT[6:9, None, :] * (_GL_U * h)[None, :, None]  # (3, 5, R)
+        B3 = B[6:9, None, :]
+        self._Zc[:, :, rows] = B3 * self._small_h.one_minus_cos(node)
+        self._Zs[:, :, rows] = B3 * self._small_h(node)[1]
+        x1, x2 = x0s[:, 0].copy(), x0s[:, 1].copy()
+        self._x1[rows], self._x2[rows], self._th[rows] = x1, x2, th0s
+        cth, sth = np.cos(th0s), np.sin(th0s)
+        self._cth[rows], self._sth[rows] = cth, sth
+        self._k[rows] = 0
+        self._t[rows] = 0.0
+        self._reached[rows] = False
+        self._reach_time[rows] = np.nan
+        self._left_T[rows] = False
+        dx, dy = x1 - self._T_c[0], x2 - self._T_c[1]
+        self._d_prev[rows] = np.sqrt(dx * dx + dy * dy)
+        slots = self._slot[rows]
+        nb = pool.n_boxes
+        if self._boxes.shape[1] != nb:
+            grown = np.empty((8, nb, self.num_envs))
+            grown[:] = np.array(_EMPTY_BOX)[:, None, None]
+            grown[:, : self._boxes.shape[1]] = self._boxes
+            self._boxes = grown
+        self._boxes[:, :, rows] = pool.boxes[slots].transpose(2, 1, 0)
+        self._moving[rows] = pool.moving[slots]
+        zero = np.zeros(rows.size)
+        boxes = self._boxes_at(self._boxes[:, :, rows], self._moving[rows], zero)
+        self._min_clear[rows] = self._unsafe_scan(boxes, x1, x2)[1]
+        tab = np.take(pool.env_tab, pool.index(slots, 0), axis=1)
+        obs, b = self._observe(tab, x1, x2, sth, cth, zero)
+        self._obs[rows] = obs
+        self._last_b[rows] = b
+
+    # =========================================================================================
+    # step
+    # =========================================================================================
+    def step(
+        self, actions: Any
+    ) -> tuple[NDArray[np.float32], FloatArray, BoolArray, BoolArray, dict[str, Any]]:
+        t_start = time.perf_counter()
+        if not self._ready:
+            raise RuntimeError("call reset() before step()")
+        N = self.num_envs
+        act = np.asarray(actions, dtype=np.float64)
+        if act.shape != (N, 3):
+            raise ValueError(f"actions must have shape ({N}, 3), got {act.shape}")
+        pending = self._ended
+        any_pending = bool(pending.any())
+        if any_pending:
+            if self.autoreset_mode == AutoresetMode.DISABLED:
+                bad_rows = np.flatnonzero(pending).tolist()
+                raise RuntimeError(
+                    f"step() called on sub-envs {bad_rows[:10]} whose episode ended; reset them "
+                    "with reset(options={'reset_mask': mask}) (autoreset_mode=DISABLED)"
+                )
+            act = act.copy()
+            act[pending] = 0.0  # ignored: these sub-envs are reset below
+        self._check_actions(act)
+        actT = act.T
+        v1 = actT[0] * self.v_max
+        v2 = actT[1] * self.v_max
+        om = actT[2] * self.omega_max
+        k1 = self._k + 1
+        if any_pending:
+            np.minimum(k1, self._n_steps, out=k1)
+        t0 = self._t
+        t1 = self._times[k1]
+        h = t1 - t0
+        x1, x2, th, cth, sth = self._propagate(v1, v2, om, h)
+        self._x1, self._x2, self._th, self._cth, self._sth = x1, x2, th, cth, sth
+        self._k = k1
+        self._t = t1
+
+        # -- spec -------------------------------------------------------------------------------
+        X = self._X
+        outside = (x1 < X[0]) | (x2 < X[1]) | (x1 > X[2]) | (x2 > X[3])
+        if self._boxes.shape[1]:
+            boxes = self._boxes_at(self._boxes, self._moving, t1)
+            inside, d = self._unsafe_scan(boxes, x1, x2)
+            np.minimum(self._min_clear, d, out=self._min_clear)
+            unsafe = inside & ~outside
+        else:
+            unsafe = np.zeros(N, dtype=bool)
+        violated = outside | unsafe
+        T = self._T
+        in_T = (T[0] <= x1) & (x1 <= T[2]) & (T[1] <= x2) & (x2 <= T[3])
+        first = in_T & ~self._reached
+        if first.any():
+            self._reach_time[first] = t1[first]
+            self._reached |= first
+        self._left_T |= self._reached & ~in_T
+        at_tc = k1 >= self._n_steps
+
+        # -- reward and episode end ---------------------------------------------------------
+        dx, dy = x1 - self._T_c[0], x2 - self._T_c[1]
+        d_now = np.sqrt(dx * dx + dy * dy)
+        reward = (self._d_prev - d_now) - 0.01 * (v1 * v1 + v2 * v2 + om * om) * h
+        self._d_prev = d_now
+        if self.stay_until_tc:
+            success = ~violated & at_tc & in_T & ~self._left_T
+        else:
+            success = ~violated & in_T
+        if violated.any():
+            reward[violated] -= 10.0
+        if success.any():
+            reward[success] += 10.0
+        terminated = violated | success
+        truncated = at_tc & ~terminated
+        if self._max_episode_steps is not None:
+            truncated |= k1 >= self._max_episode_steps
+        pool = self.tube_pool
+        tab = np.take(pool.env_tab, pool.index(self._slot, k1), axis=1)
+        obs, b = self._observe(tab, x1, x2, sth, cth, t1)
+        self._obs = obs
+        self._last_b = b
+        info = self._info(success, violated.astype(np.float64), violated, (outside, unsafe), b)
+        if any_pending:
+            rows = np.flatnonzero(pending)
+            reward[rows] = 0.0
+            terminated[rows] = False
+            truncated[rows] = False
+            made = self._reset_rows(rows, [None] * rows.size, None, None)
+            self._patch_reset_info(info, rows, made)
+        self._ended = terminated | truncated
+        self.timing["step_s"] += time.perf_counter() - t_start
+        return obs, reward, terminated, truncated, info
+
+    def _check_actions(self, act: FloatArray) -> None:
+        lim = 1.0 + _single._ACTION_TOL
+        if float(act.max(initial=0.0)) <= lim and float(act.min(initial=0.0)) >= -lim:
+            return  # (NaN makes max / min NaN, which fails both comparisons)
+        bad = ~(np.abs(act) <= lim)
+        i, j = (int(v) for v in np.argwhere(bad)[0])
+        val = float(act[i, j])
+        if not math.isfinite(val):
+            raise ValueError(
+                f"action of sub-env {i} must be finite, got {act[i].tolist()} (component {j})"
+            )
+        raise ValueError(
+            f"action component {j} of sub-env {i} = {val!r} is outside [-1, 1] "
+            f"(tolerance {_single._ACTION_TOL}); actions are not clipped"
+        )
+
+    def _patch_reset_info(self, info: dict[str, Any], rows: IntArray, made: BoolArray) -> None:
+        """Replace the step info of the autoreset ``rows`` by their reset info."""
+        info["is_success"][rows] = False
+        info["cost"][rows] = 0.0
+        info["t"][rows] = 0.0
+        info["x"][rows, 0] = self._x1[rows]
+        info["x"][rows, 1] = self._x2[rows]
+        info["x"][rows, 2] = self._th[rows]
+        sp = info["spec"]
+        sp["reached"][rows] = False
+        sp["reach_time"][rows] = np.nan
+        sp["violated"][rows] = False
+        sp["violation"][rows] = None
+        sp["min_clearance"][rows] = self._min_clear[rows]
+        sp["b"][rows] = self._last_b[rows]
+        rs = np.zeros(self.num_envs, dtype=bool)
+        rs[rows] = made
+        info["tube_resynthesized"] = rs
+        info["_tube_resynthesized"] = self._row_mask(rows)
+
+    # =========================================================================================
+    # numerics
+    # =========================================================================================
+    def _propagate(
+        self, v1: FloatArray, v2: FloatArray, om: FloatArray, h: FloatArray
+    ) -> tuple[FloatArray, FloatArray, FloatArray, FloatArray, FloatArray]:
+        """State after holding (v1, v2, om) for h: the single env's integrator, batched.
+
+        theta(s) = th + om s + int_0^s w3; int_0^h R(theta(s)) (v1, v2) ds by the 5-node
+        Gauss-Legendre rule; the disturbance integrals in closed form. cos/sin by rotation.
+        """
+        cth, sth = self._cth, self._sth
+        ws = self._ws
+        s5, phi, t5 = ws["s5"], ws["phi"], ws["t5"]
+        np.multiply(self._gl_u, h, out=s5)  # node offsets s_j (5, N)
+        np.multiply(s5, om, out=phi)
+        if self._w_on:
+            P, B = self._P, self._B
+            Pr, Pi = P.real, P.imag
+            Zc, Zs = self._Zc, self._Zs
+            for m in range(3):  # phi_j += int_0^s_j w3 (angle addition from the phasor at t0)
+                np.multiply(Zc[m], Pr[6 + m], out=t5)
+                phi += t5
+                np.multiply(Zs[m], Pi[6 + m], out=t5)
+                phi += t5
+            P1 = ws["P1"]
+            np.multiply(P, self._Rot, out=P1)  # phasors at t1
+            Wm = ws["W9"]
+            np.subtract(Pr, P1.real, out=Wm)
+            Wm *= B
+            W1 = Wm[0] + Wm[1] + Wm[2]
+            W2 = Wm[3] + Wm[4] + Wm[5]
+            W3 = Wm[6] + Wm[7] + Wm[8]
+            self._P, ws["P1"] = P1, P
+        cp, sp = self._small.into(phi, ws["c5"], ws["q5"], ws["x5"])
+        mc = _GL_W @ cp  # sum_j w_j cos(phi_j)
+        ms = _GL_W @ sp
+        C = (mc * cth - ms * sth) * h  # int_0^h cos(theta(s)) ds
+        S = (mc * sth + ms * cth) * h
+        x1, x2, th = self._x1, self._x2, self._th
+        x1 += C * v1 - S * v2
+        x2 += S * v1 + C * v2
+        dth = om * h
+        th += dth
+        if self._w_on:
+            x1 += W1
+            x2 += W2
+            th += W3
+            dth += W3
+        cd, sd = self._small(dth)
+        return x1, x2, th, cth * cd - sth * sd, sth * cd + cth * sd
+
+    def _barrier(
+        self, tab: FloatArray, x1: FloatArray, x2: FloatArray
+    ) -> tuple[FloatArray, FloatArray, FloatArray]:
+        """(b, e1, e2) from gathered tube rows tab = (c1, c2, r1, r2, ...) x M."""
+        e1 = (x1 - tab[0]) / tab[2]
+        e2 = (x2 - tab[1]) / tab[3]
+        a1, a2 = self.a1, self.a2
+        z1 = a1 * e1 * np.tanh(a2 * e1)
+        z2 = a1 * e2 * np.tanh(a2 * e2)
+        m = np.maximum(z1, z2)
+        b = 1.0 - (m + np.log(1.0 + np.exp(-np.abs(z1 - z2)))) / a1
+        return b, e1, e2
+
+    def _observe(
+        self,
+        tab: FloatArray,
+        x1: FloatArray,
+        x2: FloatArray,
+        sth: FloatArray,
+        cth: FloatArray,
+        t: FloatArray,
+    ) -> tuple[NDArray[np.float32], FloatArray]:
+        """Observations (M, 14) float32 and b (M,), as :meth:`OmniRobotPTRASEnv._observe`."""
+        b, e1, e2 = self._barrier(tab, x1, x2)
+        xc, xih, xi, tc = self._X_c, self._X_inv_half, self._X_inv, self._T_c
+        iv = self._inv_v_max
+        o = np.empty((14, x1.size), dtype=np.float32)
+        o[0] = (x1 - xc[0]) * xih[0]
+        o[1] = (x2 - xc[1]) * xih[1]
+        o[2] = sth
+        o[3] = cth
+        o[4] = t * self._inv_t_c
+        o[5] = np.minimum(np.maximum(e1, -3.0), 3.0)
+        o[6] = np.minimum(np.maximum(e2, -3.0), 3.0)
+        o[7] = tab[2] * xi[0]
+        o[8] = tab[3] * xi[1]
+        o[9] = tab[4] * iv
+        o[10] = tab[5] * iv
+        o[11] = np.minimum(np.maximum(b, -1.0), 1.0)
+        o[12] = (tc[0] - x1) * xi[0]
+        o[13] = (tc[1] - x2) * xi[1]
+        obs = np.ascontiguousarray(o.T)
+        # inside X every entry is in range already (as in the single env); outside, clip
+        X = self._X
+        out = (x1 < X[0]) | (x2 < X[1]) | (x1 > X[2]) | (x2 > X[3])
+        if out.any():
+            obs[out] = np.minimum(np.maximum(obs[out], self._obs_low), self._obs_high)
+        return obs, b
+
+    @staticmethod
+    def _boxes_at(boxes: FloatArray, moving: BoolArray, t: FloatArray) -> FloatArray:
+        """(4, nb, M) unsafe boxes (lo1, lo2, hi1, hi2) at the times t (M,)."""
+        if not moving.any():
+            return boxes[:4]
+        ts, te = boxes[6], boxes[7]
+        tt = t[None, :]
+        s = np.where(tt < ts, ts, np.where(tt > te, te, tt)) - ts
+        out = boxes[:4].copy()
+        out[0] += s * boxes[4]
+        out[1] += s * boxes[5]
+        out[2] += s * boxes[4]
+        out[3] += s * boxes[5]
+        return out
+
+    @staticmethod
+    def _unsafe_scan(
+        boxes: FloatArray, x1: FloatArray, x2: FloatArray
+    ) -> tuple[BoolArray, FloatArray]:
+        """(inside the interior of some box, Euclidean distance to the nearest box), batched."""
+        inside = np.zeros(x1.size, dtype=bool)
+        best = np.full(x1.size, np.inf)
+        for j in range(boxes.shape[1]):
+            lo1, lo2, hi1, hi2 = boxes[0, j], boxes[1, j], boxes[2, j], boxes[3, j]
+            d1 = np.maximum(np.maximum(lo1 - x1, x1 - hi1), 0.0)
+            d2 = np.maximum(np.maximum(lo2 - x2, x2 - hi2), 0.0)
+            inside |= (lo1 < x1) & (x1 < hi1) & (lo2 < x2) & (x2 < hi2)
+            d1 *= d1
+            d2 *= d2
+            d1 += d2
+            np.minimum(best, np.sqrt(d1), out=best)
+        return inside, best
+
+    def _info(
+        self,
+        success: BoolArray,
+        cost: FloatArray,
+        violated: BoolArray,
+        kinds: tuple[BoolArray, BoolArray] | None,
+        b: FloatArray,
+    ) -> dict[str, Any]:
+        N = self.num_envs
+        violation = np.full(N, None, dtype=object)
+        if kinds is not None and violated.any():
+            outside, unsafe = kinds
+            violation[outside] = "outside_X"
+            violation[unsafe] = "unsafe"
+        ones = np.ones(N, dtype=bool)
+        spec = {
+            "reached": self._reached.copy(),
+            "reach_time": self._reach_time.copy(),
+            "violated": violated.copy(),
+            "violation": violation,
+            "min_clearance": self._min_clear.copy(),
+            "b": b.copy(),
+            "_reached": ones,
+            "_reach_time": ones.copy(),
+            "_violated": ones.copy(),
+            "_violation": ones.copy(),
+            "_min_clearance": ones.copy(),
+            "_b": ones.copy(),
+        }
+        x = np.empty((N, 3))
+        x[:, 0] = self._x1
+        x[:, 1] = self._x2
+        x[:, 2] = self._th
+        return {
+            "is_success": success.copy(),
+            "cost": cost,
+            "spec": spec,
+            "t": self._t.copy(),
+            "x": x,
+            "_is_success": ones.copy(),
+            "_cost": ones.copy(),
+            "_spec": ones.copy(),
+            "_t": ones.copy(),
+            "_x": ones.copy(),
+        }
+
+    # =========================================================================================
+    # batched shield protocol
+    # =========================================================================================
+    def shield_state(self) -> dict[str, Any]:
+        """Current state arrays (do not modify): x1, x2, th, cth, sth, k, t, slot (N,)."""
+        return {
+            "x1": self._x1,
+            "x2": self._x2,
+            "th": self._th,
+            "cth": self._cth,
+            "sth": self._sth,
+            "k": self._k,
+            "t": self._t,
+            "slot": self._slot,
+        }
+
+    def shield_predict_batch(
+        self, rows: IntArray, u: FloatArray, taus: FloatArray
+    ) -> tuple[FloatArray, FloatArray, FloatArray]:
+        """Nominal (w = 0) positions of sub-envs ``rows`` at offsets ``taus`` (J,) under the
+        held inputs u (3, M) (component-major).
+
+        Returns the positions p (2, J, M) (p[0] = x1, p[1] = x2), the speed bound
+        ||(v1, v2)|| (M,) (both axes) and the acceleration bound |omega| ||(v1, v2)|| (M,):
+        the single env's ``shield_predict``,
+        ``shield_speed_bound`` and ``shield_accel_bound``, with its closed form
+        int_0^tau e^{i(theta + omega s)} ds = tau sinc(omega tau / 2) e^{i(theta + omega tau/2)}.
+        """
+        v1, v2, om = u[0], u[1], u[2]
+        tc = taus[:, None]
+        half = tc * (0.5 * om)  # (J, M)
+        small = self._small
+        ch, sinc = small.cos_sinc(half)
+        sh = half * sinc
+        cth, sth = self._cth[rows], self._sth[rows]
+        # C v1 - S v2 = mag (cos(half) alpha - sin(half) beta), S v1 + C v2 = mag (cos beta +
+        # sin alpha), with alpha = cos(th) v1 - sin(th) v2, beta = sin(th) v1 + cos(th) v2
+        alpha = cth * v1 - sth * v2
+        beta = sth * v1 + cth * v2
+        mag = tc * sinc
+        mc = mag * ch
+        ms = mag * sh
+        p = np.empty((2, *half.shape))
+        np.multiply(mc, alpha, out=p[0])
+        p[0] -= ms * beta
+        p[0] += self._x1[rows]
+        np.multiply(mc, beta, out=p[1])
+        p[1] += ms * alpha
+        p[1] += self._x2[rows]
+        speed = np.sqrt(v1 * v1 + v2 * v2)
+        return p, speed, np.abs(om) * speed
+
+    def close_extras(self, **kwargs: Any) -> None:
+        self.single_env.close()
+
+
+# =============================================================================================
+# benchmark
+# =============================================================================================
+def _rate(
+    step: Callable[[], Any], n_envs: int, min_time: float, repeats: int = 3
+) -> dict[str, float]:
+    """Env-steps/s of ``step`` (one call = n_envs env-steps): the median over ``repeats`` runs
+    of at least ``min_time`` s, by wall clock and by this process's CPU time (the machine may
+    be shared: CPU time is what one core spends)."""
+    wall, cpu = [], []
+    for _ in range(repeats):
+        n = 0
+        t0, c0 = time.perf_counter(), time.process_time()
+        while True:
+            step()
+            n += 1
+            el = time.perf_counter() - t0
+            if el >= min_time and n >= 3:
+                break
+        wall.append(n * n_envs / el)
+        cpu.append(n * n_envs / max(time.process_time() - c0, 1e-9))
+    return {"wall": float(np.median(wall)), "cpu": float(np.median(cpu))}
+
+
+def benchmark_vector(
+    sizes: Sequence[int] = (1, 64, 1024, 4096),
+    *,
+    min_time: float = 1.0,
+    warmup_steps: int | None = None,
+    shield: bool = True,
+    cartpole: bool = True,
+    seed: int = 0,
+    env_kwargs: dict[str, Any] | None = None,
+) -> dict[str, Any]:
+    """Env-steps per second of the vector env (unshielded and shielded) and of CartPole-v1.
+
+    One core (numpy's element-wise kernels are single-threaded), pre-sampled uniform random
+    actions, NEXT_STEP autoresets counted in. Each rate is the median of 3 runs of at least
+    ``min_time`` s after ``warmup_steps`` steps (default: 3 episode lengths, so that the
+    start-cell tubes are synthesized and tabulated before timing). Rates are reported by wall
+    clock and by process CPU time.
+
+    Returns ``{"machine": {...}, "omni_vector": {N: {"unshielded": {"wall", "cpu"},
+    "shielded": {...}, "shield_us_per_env": ..., "shield_stats": ..., "pool_tubes": ...}},
+    "cartpole": {"single": {...}, "vector_N": {...}}}``; ``shield_us_per_env`` is the wall
+    time spent in ``BatchedSTTCBFShield.filter`` (row, QP, verification) per filtered
+    sub-env step, measured during the shielded runs; ``shielded_no_verify`` and
+    ``row_qp_us_per_env`` the same with ``verify=False`` (CBF row and exact QP only).
+    """
+    import os
+    import platform
+
+    from sttcbf_gym.shields.batched import BatchedSTTCBFShield
+
+    out: dict[str, Any] = {
+        "machine": {
+            "python": platform.python_version(),
+            "numpy": np.__version__,
+            "gymnasium": gym.__version__,
+            "cpu_count": os.cpu_count(),
+            "processor": platform.processor() or platform.machine(),
+        },
+        "omni_vector": {},
+    }
+    kw = dict(env_kwargs or {})
+    rng = np.random.default_rng(seed)
+    for N in sizes:
+        res: dict[str, Any] = {}
+        env = OmniRobotPTRASVectorEnv(N, **kw)
+        n_warm = 3 * env.max_steps if warmup_steps is None else int(warmup_steps)
+        acts = rng.uniform(-1.0, 1.0, size=(64, N, 3)).astype(np.float32)
+        env.reset(seed=seed)
+        it = [0]
+
+        def step_plain(env: Any = env, acts: FloatArray = acts, it: list[int] = it) -> None:
+            env.step(acts[it[0] % 64])
+            it[0] += 1
+
+        for _ in range(n_warm):
+            step_plain()
+        res["unshielded"] = _rate(step_plain, N, min_time)
+        res["pool_tubes"] = len(env.tube_pool)
+        env.close()
+        if shield:
+            senv = BatchedSTTCBFShield(OmniRobotPTRASVectorEnv(N, **kw))
+            senv.reset(seed=seed)
+
+            def step_sh(senv: Any = senv, acts: FloatArray = acts, it: list[int] = it) -> None:
+                senv.step(acts[it[0] % 64])
+                it[0] += 1
+
+            for _ in range(n_warm):
+                step_sh()
+            senv.timing.update(filter_s=0.0, env_steps=0)
+            res["shielded"] = _rate(step_sh, N, min_time)
+            tm = senv.timing
+            res["shield_us_per_env"] = 1e6 * tm["filter_s"] / max(tm["env_steps"], 1)
+            res["shield_stats"] = dict(senv.stats)
+            senv.close()
+            # the row and the exact QP alone (no sampled-data verification)
+            qenv = BatchedSTTCBFShield(OmniRobotPTRASVectorEnv(N, **kw), verify=False)
+            qenv.reset(seed=seed)
+
+            def step_q(qenv: Any = qenv, acts: FloatArray = acts, it: list[int] = it) -> None:
+                qenv.step(acts[it[0] % 64])
+                it[0] += 1
+
+            for _ in range(min(n_warm, qenv.unwrapped.max_steps)):
+                step_q()
+            qenv.timing.update(filter_s=0.0, env_steps=0)
+            res["shielded_no_verify"] = _rate(step_q, N, min_time)
+            res["row_qp_us_per_env"] = (
+                1e6 * qenv.timing["filter_s"] / max(qenv.timing["env_steps"], 1)
+            )
+            qenv.close()
+        out["omni_vector"][N] = res
+    if cartpole:
+        cp: dict[str, Any] = {}
+        single = gym.make("CartPole-v1")
+        single.reset(seed=seed)
+        sa = [single.action_space.sample() for _ in range(1000)]
+        j = [0]
+
+        def cp_step() -> None:
+            _, _, te, tr, _ = single.step(sa[j[0] % 1000])
+            j[0] += 1
+            if te or tr:
+                single.reset()
+
+        cp["single"] = _rate(cp_step, 1, min_time)
+        single.close()
+        for N in sizes:
+            venv = gym.make_vec("CartPole-v1", num_envs=N, vectorization_mode="vector_entry_point")
+            venv.reset(seed=seed)
+            va = rng.integers(0, 2, size=(64, N))
+
+            def cpv_step(venv: Any = venv, va: NDArray[np.int64] = va) -> None:
+                venv.step(va[j[0] % 64])
+                j[0] += 1
+
+            for _ in range(50):
+                cpv_step()
+            cp[f"vector_{N}"] = _rate(cpv_step, N, min_time)
+            venv.close()
+        out["cartpole"] = cp
+    return out
