@@ -40,24 +40,36 @@ Back-ends, all with the :class:`RowBoxSolver` interface::
   a single linear interpolation, with no tolerance loop. Pure-Python floats for small ``m``
   (a few microseconds), numpy for large ``m``; :func:`solve_row_box_batch` is the
   ``(N, m)`` vectorised version.
-* ``"proxsuite"`` (:class:`ProxsuiteRowBoxQP`): persistent ``proxsuite.proxqp.dense.QP`` objects
-  (hard: ``m`` variables; slack: ``m + 1``), warm-started. Any symmetric PD ``K``.
-  Configured with ``check_duality_gap=True`` and tight tolerances
+* ``"proxsuite"`` (:class:`ProxsuiteRowBoxQP`): persistent ``proxsuite.proxqp.dense.QP`` objects,
+  warm-started, for any symmetric PD ``K``. The hard QP has ``m`` variables, one row and native
+  box constraints. The slack QP is solved with the slack eliminated (``m`` variables, box only,
+  Hessian ``K + rho a a^T``; exact because the row is active at every box point when the hard row
+  is infeasible): in the ``(u, s)`` form with ``rho = 1e6`` proxsuite often runs to
+  ``max_iter``. Configured with ``check_duality_gap=True`` and tight tolerances
   (:data:`PROXSUITE_EXACT_SETTINGS`): with proxsuite's defaults it reports ``SOLVED`` while
-  missing the optimum on a sizeable fraction of these problems.
+  missing the optimum on a large fraction of these problems. A warm-started solve that stalls
+  is redone cold on a fresh object.
 * ``"qpsolvers:<solver>"`` (:class:`QpsolversRowBoxQP`): any solver installed for
-  ``qpsolvers`` (``daqp``, ``proxqp``, ...), through ``qpsolvers.solve_problem``.
+  ``qpsolvers`` (``daqp``, ``proxqp``, ...), through ``qpsolvers.solve_problem`` (slack
+  eliminated in the same way).
 
 ``K`` and ``rho`` are fixed at construction (the shield's weight matrix does not change), which
-lets the fast back-end extract the diagonal once and the proxsuite back-end keep its Hessian
-factorisation. ``lo``/``hi`` may be fixed at construction (validated once) or passed per call.
+lets the fast back-end extract the diagonal once and the iterative back-ends build their QP data
+once. ``lo``/``hi`` may be fixed at construction (validated once) or passed per call.
 Construction validates everything (:func:`validate_qp_inputs`); the per-call path only checks
-sizes and, for the fast back-end, finiteness (a NaN anywhere raises ``ValueError``).
+sizes and finiteness (a NaN anywhere raises ``ValueError``). Rows of extreme scale
+(``max |a_j|`` outside ``[2^-64, 2^64]``) are rescaled exactly by a power of two first.
+
+Measured medians at ``m = 3`` (CPython 3.11, a shared 2-core machine; mix of inactive, active,
+saturated and infeasible rows): ``"fast"`` 4 us, ``"proxsuite"`` 30-40 us (fewer iterations on
+the shield's slowly varying rows), ``"qpsolvers:daqp"`` 25 us, ``"qpsolvers:proxqp"`` 75 us;
+:func:`solve_row_box_batch` 0.15-0.45 us per row at ``N = 4096``.
 """
 
 from __future__ import annotations
 
 import math
+import sys
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 from typing import Any, Literal, Protocol, runtime_checkable
@@ -93,20 +105,30 @@ DEFAULT_RHO: float = 1e6
 
 PROXSUITE_EXACT_SETTINGS: Mapping[str, Any] = {
     "eps_abs": 1e-9,
-    "eps_rel": 1e-12,
+    "eps_rel": 1e-13,
     "check_duality_gap": True,
     "eps_duality_gap_abs": 1e-9,
-    "eps_duality_gap_rel": 1e-12,
+    "eps_duality_gap_rel": 1e-13,
+    "eps_primal_inf": 1e-12,
+    "eps_dual_inf": 1e-12,
+    "preconditioner_max_iter": 3,
 }
 """proxsuite settings under which the dense solver returns the optimum of these QPs.
 
-``check_duality_gap`` is what removes the wrong ``SOLVED`` answers; the small relative
+``check_duality_gap`` is what removes the wrong ``SOLVED`` answers. The small relative
 tolerances are needed too: the slack QP's multipliers are of order ``rho * s`` (about 1e7 for
 ``rho = 1e6``), where purely absolute 1e-9 tolerances are below rounding and the solver runs to
-``max_iter``."""
+``max_iter``. The infeasibility thresholds are tiny because feasibility is decided exactly
+before the solve (the hard QP is only solved when feasible; the slack QP always is): with the
+default 1e-4, warm-started solves occasionally stop with a false ``PROXQP_PRIMAL_INFEASIBLE``.
+Three equilibration passes instead of ten: the preconditioner is recomputed at every update
+(see ``update_preconditioner`` of :class:`ProxsuiteRowBoxQP`), which then costs about 10 us
+instead of 18 us, with the same answers on the test problems."""
 
-#: Largest m for which the pure-Python fast path is used (numpy above; measured crossover).
-_PY_MAX_M = 12
+#: Largest m for which the pure-Python fast path is used, numpy above. Measured (CPython 3.11):
+#: pure Python 2-4 us at m = 3-6 and still faster than the numpy single-row path (about 50 us of
+#: fixed overhead) at m = 64 (26-210 us against 240-550 us); its general case is O(m^2).
+_PY_MAX_M = 64
 
 
 @dataclass(frozen=True, slots=True)
@@ -217,7 +239,11 @@ def validate_qp_inputs(
     if lo_a is not None and hi_a is not None and not np.all(lo_a < hi_a):
         bad = np.flatnonzero(~(lo_a < hi_a))
         raise ValueError(f"lo < hi required component-wise; violated at indices {bad.tolist()}")
-    if not (isinstance(rho, int | float) and rho > 0) or math.isnan(rho):
+    try:
+        rho_f = float(rho)
+    except (TypeError, ValueError):
+        rho_f = math.nan
+    if not rho_f > 0.0:  # also rejects NaN
         raise ValueError(f"rho must be > 0 (math.inf for the hard problem), got {rho!r}")
     if u_ref is not None:
         _vector(u_ref, "u_ref", m)
@@ -288,10 +314,9 @@ def row_box_objective(
 
 
 def _as_list(x: ArrayLike) -> list[float]:
-    if isinstance(x, np.ndarray):
+    """Python floats (fast for float64 arrays, the shield's case)."""
+    if type(x) is np.ndarray and x.dtype == np.float64:
         return x.tolist()  # type: ignore[no-any-return]
-    if isinstance(x, list):
-        return x
     return np.asarray(x, dtype=np.float64).tolist()  # type: ignore[no-any-return]
 
 
@@ -299,7 +324,7 @@ def _as_list(x: ArrayLike) -> list[float]:
 # exact fast path (diagonal K)
 
 
-def _row_box_py(
+def _row_box_core(
     ur: list[float],
     a: list[float],
     beta: float,
@@ -309,13 +334,8 @@ def _row_box_py(
     rho: float,
     hard_first: bool,
 ) -> tuple[list[float], float, bool, float]:
-    """Pure-Python exact solve. Returns ``(u, lam, relaxed, inv_rho)``."""
+    """Pure-Python exact solve of a row of moderate scale. Returns ``(u, lam, relaxed, slack)``."""
     m = len(k)
-    if len(ur) != m or len(a) != m or len(lo) != m or len(hi) != m:
-        raise ValueError(
-            f"u_ref, a, lo, hi must all have length m = {m}; got "
-            f"{len(ur)}, {len(a)}, {len(lo)}, {len(hi)}"
-        )
     u0 = [0.0] * m
     g0 = 0.0
     gmax = 0.0
@@ -335,7 +355,7 @@ def _row_box_py(
         raise ValueError(
             f"QP data must be finite (NaN/inf in u_ref, a or beta): u_ref={ur}, a={a}, beta={beta}"
         )
-    # exact hard-feasibility decision (same sum order as the breakpoint walk below)
+    # exact hard-feasibility decision (same summation order as max_row_value)
     feasible = gmax >= beta
     if feasible and (hard_first or rho == math.inf):
         inv_rho = 0.0
@@ -346,67 +366,152 @@ def _row_box_py(
             "solve the slack-relaxed QP (finite rho)"
         )
     else:
-        inv_rho = 1.0 / rho
+        inv_rho = 1.0 / rho if rho > 0.0 else math.inf
         relaxed = True
     if g0 >= beta:
-        return u0, 0.0, relaxed, inv_rho
+        return u0, 0.0, relaxed, 0.0
+    if inv_rho == math.inf:  # rho underflowed after rescaling a tiny row: the slack is free
+        return u0, 0.0, relaxed, beta - g0
 
-    # breakpoints lam > 0 at which a component of u(lam) reaches a bound
+    # breakpoints lam > 0 at which a component of u(lam) enters or leaves (lo, hi); the slope of
+    # g on (0, first breakpoint)
     d = [0.0] * m
     bps: list[float] = []
+    slope0 = inv_rho
+    t_first = math.inf
     for j in range(m):
         aj = a[j]
-        if aj != 0.0:
-            dj = aj / k[j]
+        dj = aj / k[j]
+        if dj != 0.0:  # (a_j = 0, or a_j / k_j below the smallest double: u_j does not move)
             d[j] = dj
             x = ur[j]
-            t = (lo[j] - x) / dj
-            if t > 0.0:
-                bps.append(t)
-            t = (hi[j] - x) / dj
-            if t > 0.0:
-                bps.append(t)
-    bps.sort()
-    t_prev = 0.0
-    g_prev = g0
-    for t in bps:
-        g = t * inv_rho
-        for j in range(m):
-            x = ur[j] + t * d[j]
-            if x < lo[j]:
-                x = lo[j]
-            elif x > hi[j]:
-                x = hi[j]
-            g += a[j] * x
-        if g >= beta:
-            lam = t_prev + (beta - g_prev) * ((t - t_prev) / (g - g_prev))
-            break
-        t_prev = t
-        g_prev = g
-    else:
-        if inv_rho == 0.0:
-            # hard feasible with the root at the last breakpoint (rounding): the box corner
-            # maximising a^T u, exactly
-            u = [(hi[j] if a[j] > 0.0 else lo[j]) if a[j] != 0.0 else u0[j] for j in range(m)]
-            return u, t_prev, relaxed, inv_rho
-        lam = t_prev + (beta - g_prev) / inv_rho  # only the slack moves beyond the last breakpoint
+            t_lo = (lo[j] - x) / dj
+            t_hi = (hi[j] - x) / dj
+            t_in, t_out = (t_lo, t_hi) if aj > 0.0 else (t_hi, t_lo)
+            if t_out > 0.0:
+                if t_in > 0.0:
+                    if t_in < math.inf:  # (an overflowed t_in: u_j never leaves its bound)
+                        bps.append(t_in)
+                        if t_out < math.inf:
+                            bps.append(t_out)
+                        if t_in < t_first:
+                            t_first = t_in
+                else:
+                    slope0 += aj * dj
+                    if t_out < math.inf:
+                        bps.append(t_out)
+                        if t_out < t_first:
+                            t_first = t_out
+    # common case: the root lies before the first breakpoint, where g is g0 + slope0 * lam
+    lam = (beta - g0) / slope0 if slope0 > 0.0 else math.inf
+    if lam > t_first:
+        # general case: g at the sorted breakpoints, then one linear interpolation
+        bps.sort()
+        t_prev = 0.0
+        g_prev = g0
+        for t in bps:
+            g = t * inv_rho
+            for j in range(m):
+                x = ur[j] + t * d[j]
+                if x < lo[j]:
+                    x = lo[j]
+                elif x > hi[j]:
+                    x = hi[j]
+                g += a[j] * x
+            if g >= beta:
+                lam = t_prev + (beta - g_prev) * ((t - t_prev) / (g - g_prev))
+                break
+            t_prev = t
+            g_prev = g
+        else:
+            if inv_rho == 0.0:
+                # hard feasible, root at the last breakpoint up to rounding: the box corner
+                # maximising a^T u, exactly
+                u = [(hi[j] if a[j] > 0.0 else lo[j]) if a[j] != 0.0 else u0[j] for j in range(m)]
+                return u, t_prev, relaxed, 0.0
+            lam = t_prev + (beta - g_prev) / inv_rho  # only s moves past the last breakpoint
     u = u0
     for j in range(m):
-        x = ur[j] + lam * d[j]
+        dj = d[j]
+        x = ur[j] + lam * dj if dj else ur[j]
         if x < lo[j]:
             x = lo[j]
         elif x > hi[j]:
             x = hi[j]
         u[j] = x
-    return u, lam, relaxed, inv_rho
+    return u, lam, relaxed, lam * inv_rho
+
+
+#: Rows with max |a_j| outside [2^-64, 2^64] are rescaled by a power of two (exact) first.
+_ROW_SCALE_LO = 2.0**-64
+_ROW_SCALE_HI = 2.0**64
+
+
+def _row_box_py(
+    ur: list[float],
+    a: list[float],
+    beta: float,
+    lo: list[float],
+    hi: list[float],
+    k: list[float],
+    rho: float,
+    hard_first: bool,
+) -> tuple[list[float], float, bool, float]:
+    """Pure-Python exact solve. Returns ``(u, lam, relaxed, slack)``.
+
+    The problem is invariant under ``(a, beta, s, lam, rho) -> (c a, c beta, c s, lam / c,
+    rho / c^2)``; with ``c`` a power of two the rescaling is exact, so rows of extreme scale
+    (where ``a_j^2 / k_j`` or the breakpoints would under/overflow) are solved at unit scale.
+    """
+    m = len(k)
+    if len(ur) != m or len(a) != m or len(lo) != m or len(hi) != m:
+        raise ValueError(
+            f"u_ref, a, lo, hi must all have length m = {m}; got "
+            f"{len(ur)}, {len(a)}, {len(lo)}, {len(hi)}"
+        )
+    amax = 0.0
+    for x in a:
+        if x > amax:
+            amax = x
+        elif -x > amax:
+            amax = -x
+    if amax == 0.0 or _ROW_SCALE_LO <= amax <= _ROW_SCALE_HI or amax == math.inf:
+        return _row_box_core(ur, a, beta, lo, hi, k, rho, hard_first)
+    e = math.frexp(amax)[1]
+    beta_s = _ldexp(beta, -e)
+    if math.isinf(beta_s):  # |beta| far beyond anything a^T u reaches: the row is negligible
+        return _row_box_core(ur, [0.0] * m, beta, lo, hi, k, rho, hard_first)
+    a_s = [math.ldexp(x, -e) for x in a]
+    rho_s = min(_ldexp(rho, 2 * e), _FLOAT_MAX) if rho != math.inf else rho
+    u, lam, relaxed, slack = _row_box_core(ur, a_s, beta_s, lo, hi, k, rho_s, hard_first)
+    if relaxed:  # the row is active: s = beta - a^T u (rescaled rho may be at its limits)
+        g = 0.0
+        for j in range(m):
+            g += a_s[j] * u[j]
+        slack = _ldexp(max(beta_s - g, 0.0), e)
+        lam = rho * slack
+    else:
+        lam = _ldexp(lam, -e)
+    return u, lam, relaxed, slack
+
+
+_FLOAT_MAX = sys.float_info.max
+
+
+def _ldexp(x: float, n: int) -> float:
+    """``x * 2**n`` with overflow to +-inf instead of OverflowError."""
+    try:
+        return math.ldexp(x, n)
+    except OverflowError:
+        return math.copysign(math.inf, x)
 
 
 def _result_from(
-    u: list[float] | FloatArray, lam: float, relaxed: bool, inv_rho: float, backend: str
+    u: list[float] | FloatArray, lam: float, relaxed: bool, slack: float, backend: str
 ) -> QPResult:
     return QPResult(
         np.array(u, dtype=np.float64),
-        lam * inv_rho if relaxed else 0.0,
+        slack if relaxed else 0.0,
         "relaxed" if relaxed else "optimal",
         lam > 0.0,
         None,
@@ -460,10 +565,10 @@ def solve_row_box(
     m = len(kv)
     if m > _PY_MAX_M:
         return _solve_np_single(ur, av, beta, lov, hiv, kv, rho, hard_first)
-    u, lam, relaxed, inv_rho = _row_box_py(ur, av, float(beta), lov, hiv, kv, rho, hard_first)
+    u, lam, relaxed, slack = _row_box_py(ur, av, float(beta), lov, hiv, kv, rho, hard_first)
     if relaxed and not hard_first:
-        relaxed = lam > 0.0
-    return _result_from(u, lam, relaxed, inv_rho, "fast")
+        relaxed = slack > 0.0
+    return _result_from(u, lam, relaxed, slack, "fast")
 
 
 def _solve_np_single(
@@ -499,7 +604,7 @@ def _solve_np_single(
     lam0 = float(lam[0])
     rel = bool(relaxed[0])
     if rel and not hard_first:
-        rel = lam0 > 0.0
+        rel = float(slack[0]) > 0.0
     return QPResult(
         u[0].copy(),
         float(slack[0]) if rel else 0.0,
@@ -521,12 +626,42 @@ def _batch_core(
     rho: float,
     hard_first: bool,
 ) -> tuple[FloatArray, FloatArray, NDArray[np.bool_], FloatArray]:
-    """Vectorised exact solve; returns ``(u, slack, relaxed, lam)``."""
-    lo = np.broadcast_to(lo, ur.shape)
-    hi = np.broadcast_to(hi, ur.shape)
-    u0 = np.clip(ur, lo, hi)
-    g0 = np.einsum("ij,ij->i", a, u0)
-    gmax = np.einsum("ij,ij->i", a, np.where(a > 0.0, hi, lo))
+    """Vectorised exact solve (same steps as :func:`_row_box_py`); ``(u, slack, relaxed, lam)``.
+
+    Works on transposed ``(m, N)`` copies so that every reduction over the short ``m`` axis is
+    an elementwise operation over contiguous rows (numpy reduces short inner axes slowly).
+    """
+    n_rows, m = ur.shape
+    urT = np.ascontiguousarray(ur.T)
+    aT = np.ascontiguousarray(a.T)
+    loT = np.ascontiguousarray(np.broadcast_to(lo, ur.shape).T)
+    hiT = np.ascontiguousarray(np.broadcast_to(hi, ur.shape).T)
+    kT = k[:, None]
+    # rows of extreme scale: exact power-of-two rescaling, as in _row_box_py
+    amax = np.abs(aT).max(axis=0)
+    scaled = (amax != 0.0) & (amax < np.inf) & ((amax < _ROW_SCALE_LO) | (amax > _ROW_SCALE_HI))
+    e: NDArray[np.int_] | None = None
+    if scaled.any():
+        e = np.where(scaled, np.frexp(amax)[1], 0)
+        with np.errstate(over="ignore", under="ignore"):
+            beta_s = np.ldexp(beta, -e)
+            a_s = np.ldexp(aT, -e)
+        negligible = np.isinf(beta_s)  # |beta| far beyond anything a^T u reaches
+        aT = np.where(negligible, 0.0, a_s)
+        beta = np.where(negligible, beta, beta_s)
+        scaled &= ~negligible
+        e = np.where(scaled, e, 0)
+    u0 = np.minimum(np.maximum(urT, loT), hiT)
+    pos = aT > 0.0
+    fav = np.where(pos, hiT, loT)  # the bound that maximises a_j u_j
+    au0 = aT * u0
+    afav = aT * fav
+    # row-by-row sums: the same rounding as the scalar path (exact feasibility decision)
+    g0 = au0[0].copy()
+    gmax = afav[0].copy()
+    for j in range(1, m):
+        g0 += au0[j]
+        gmax += afav[j]
     feasible = gmax >= beta
     if rho == math.inf:
         if not np.all(feasible):
@@ -535,44 +670,89 @@ def _batch_core(
                 f"hard row infeasible over the box for rows {bad[:10].tolist()}"
                 f"{' ...' if bad.size > 10 else ''}; solve the slack-relaxed QP (finite rho)"
             )
-        inv_rho = np.zeros_like(beta)
-        relaxed = np.zeros(beta.shape, dtype=bool)
-    elif hard_first:
-        relaxed = ~feasible
-        inv_rho = np.where(relaxed, 1.0 / rho, 0.0)
+        inv_rho = np.zeros(n_rows)
+        relaxed = np.zeros(n_rows, dtype=bool)
     else:
-        relaxed = np.ones(beta.shape, dtype=bool)
-        inv_rho = np.full_like(beta, 1.0 / rho)
+        inv_full: float | FloatArray = 1.0 / rho
+        if e is not None:
+            with np.errstate(over="ignore", under="ignore", divide="ignore"):
+                rho_s = np.minimum(np.ldexp(rho, 2 * e), _FLOAT_MAX)
+                inv_full = np.where(rho_s > 0.0, 1.0 / rho_s, np.inf)
+        if hard_first:
+            relaxed = ~feasible
+            inv_rho = np.where(relaxed, inv_full, 0.0)
+        else:
+            relaxed = np.ones(n_rows, dtype=bool)
+            inv_rho = np.broadcast_to(inv_full, (n_rows,)).copy()
 
-    nz = a != 0.0
-    d = a / k  # du/dlam
+    d = aT / kT  # du/dlam
+    nz = d != 0.0  # (a_j = 0, or a_j / k_j below the smallest double: u_j does not move)
+    with np.errstate(divide="ignore", invalid="ignore", over="ignore"):
+        t_lo = (loT - urT) / d
+        t_hi = (hiT - urT) / d
+    t_in = np.where(pos, t_lo, t_hi)
+    t_out = np.where(pos, t_hi, t_lo)
+    live = nz & (t_out > 0.0)
+    free0 = live & (t_in <= 0.0)
+    slope_terms = np.where(free0, aT * d, 0.0)
+    first = np.where(live, np.where(free0, t_out, t_in), np.inf)
+    slope0 = inv_rho + slope_terms[0]
+    t_first = first[0].copy()
+    for j in range(1, m):
+        slope0 += slope_terms[j]
+        np.minimum(t_first, first[j], out=t_first)
+    below0 = g0 < beta
     with np.errstate(divide="ignore", invalid="ignore"):
-        t = np.concatenate(((lo - ur) / d, (hi - ur) / d), axis=1)  # (N, 2m) breakpoints
-    t = np.where(np.concatenate((nz, nz), axis=1) & (t > 0.0), t, 0.0)
-    # g at every breakpoint: (N, 2m, m) work; no sort is needed since g is nondecreasing
-    ub = np.clip(ur[:, None, :] + t[:, :, None] * d[:, None, :], lo[:, None, :], hi[:, None, :])
-    G = np.einsum("ikj,ij->ik", ub, a) + t * inv_rho[:, None]
-    below = beta[:, None] > G
-    t_prev = np.max(np.where(below, t, 0.0), axis=1)
-    g_prev = np.max(np.where(below, G, -np.inf), axis=1)
-    g_prev = np.maximum(g_prev, g0)
-    above = ~below
-    has_next = np.any(above, axis=1)
-    t_next = np.min(np.where(above, t, np.inf), axis=1)
-    g_next = np.min(np.where(above, G, np.inf), axis=1)
-    with np.errstate(divide="ignore", invalid="ignore"):
-        lam_interp = t_prev + (beta - g_prev) * ((t_next - t_prev) / (g_next - g_prev))
-        lam_tail = np.where(inv_rho > 0.0, t_prev + (beta - g_prev) / inv_rho, t_prev)
-    lam = np.where(has_next, lam_interp, lam_tail)
-    lam = np.where(g0 >= beta, 0.0, lam)
-    u = np.clip(ur + lam[:, None] * d, lo, hi)
-    # hard-feasible rows whose root is the last breakpoint up to rounding: the exact corner
-    corner_rows = ~has_next & (inv_rho == 0.0) & (g0 < beta)
-    if np.any(corner_rows):
-        corner = np.where(a > 0.0, hi, np.where(a < 0.0, lo, u0))
-        u = np.where(corner_rows[:, None], corner, u)
-    slack = lam * inv_rho
-    return u, slack, relaxed, lam
+        lam = np.where(below0, (beta - g0) / slope0, 0.0)
+    # rows whose root is past the first breakpoint: g at every breakpoint of those rows, then one
+    # interpolation (no sort: g is nondecreasing, so the bracketing breakpoints are the largest
+    # with g < beta and the smallest with g >= beta)
+    rows = np.flatnonzero(below0 & ~(lam <= t_first))
+    if rows.size:
+        urr, ar, dr, lor, hir = urT[:, rows], aT[:, rows], d[:, rows], loT[:, rows], hiT[:, rows]
+        br, ir = beta[rows], inv_rho[rows]
+        nzr = nz[:, rows]
+        t = np.concatenate((t_lo[:, rows], t_hi[:, rows]))  # (2m, R)
+        t = np.where(np.concatenate((nzr, nzr)) & (t > 0.0) & (t < np.inf), t, 0.0)
+        G = t * ir  # (2m, R): g at each breakpoint
+        for j in range(m):
+            x = np.minimum(np.maximum(urr[j] + t * dr[j], lor[j]), hir[j])
+            G += ar[j] * x
+        below = G < br
+        t_prev = np.where(below, t, 0.0).max(axis=0)
+        g_prev = np.maximum(np.where(below, G, -np.inf).max(axis=0), g0[rows])
+        above = ~below
+        has_next = above.any(axis=0)
+        t_next = np.where(above, t, np.inf).min(axis=0)
+        g_next = np.where(above, G, np.inf).min(axis=0)
+        with np.errstate(divide="ignore", invalid="ignore"):
+            lam_in = t_prev + (br - g_prev) * ((t_next - t_prev) / (g_next - g_prev))
+            lam_tail = np.where(ir > 0.0, t_prev + (br - g_prev) / ir, t_prev)
+        lam[rows] = np.where(has_next, lam_in, lam_tail)
+        corner_rows = rows[~has_next & (ir == 0.0)]
+    else:
+        corner_rows = rows
+    with np.errstate(invalid="ignore"):
+        step = np.where(nz, lam * d, 0.0)
+    uT = np.minimum(np.maximum(urT + step, loT), hiT)
+    if corner_rows.size:
+        # hard feasible, root at the last breakpoint up to rounding: the exact maximising corner
+        c = corner_rows
+        uT[:, c] = np.where(aT[:, c] != 0.0, fav[:, c], u0[:, c])
+    with np.errstate(invalid="ignore"):
+        slack = lam * inv_rho
+    slack = np.where(lam == 0.0, 0.0, slack)
+    if e is not None:  # back to the original scale; relaxed: s = beta - a^T u
+        sr = scaled & relaxed
+        g = aT[0] * uT[0]
+        for j in range(1, m):
+            g += aT[j] * uT[j]
+        with np.errstate(over="ignore", under="ignore"):
+            s_orig = np.ldexp(np.maximum(beta - g, 0.0), e)
+            lam_orig = np.ldexp(lam, -e)
+        slack = np.where(sr, s_orig, slack)
+        lam = np.where(sr, rho * s_orig, np.where(scaled, lam_orig, lam))
+    return np.ascontiguousarray(uT.T), slack, relaxed, lam
 
 
 def solve_row_box_batch(
@@ -622,9 +802,9 @@ def solve_row_box_batch(
             raise ValueError(f"{name} must have shape ({m},) or {ur.shape}, got {arr.shape}")
     if not (np.all(np.isfinite(ur)) and np.all(np.isfinite(av)) and np.all(np.isfinite(bv))):
         raise ValueError("QP data must be finite (NaN/inf in u_ref, a or beta)")
-    u, slack, relaxed, lam = _batch_core(ur, av, bv, lov, hiv, kv, rho, hard_first)
+    u, slack, relaxed, _ = _batch_core(ur, av, bv, lov, hiv, kv, rho, hard_first)
     if not hard_first and rho != math.inf:
-        relaxed = lam > 0.0
+        relaxed = slack > 0.0
     slack = np.where(relaxed, slack, 0.0)
     return u, slack, relaxed
 
@@ -678,12 +858,12 @@ class FastRowBoxQP:
             return _solve_np_single(
                 _as_list(u_ref), _as_list(a), float(beta), lov, hiv, self._k, self.rho, True
             )
-        u, lam, relaxed, inv_rho = _row_box_py(
-            _as_list(u_ref), _as_list(a), float(beta), lov, hiv, self._k, self.rho, True
-        )
+        ur = _as_list(u_ref)
+        av = _as_list(a)
+        u, lam, relaxed, slack = _row_box_py(ur, av, float(beta), lov, hiv, self._k, self.rho, True)
         return QPResult(
             np.array(u),
-            lam * inv_rho,
+            slack,
             "relaxed" if relaxed else "optimal",
             lam > 0.0,
             None,
@@ -715,30 +895,27 @@ class _BoxedBackend:
         self._lo = lo_a
         self._hi = hi_a
 
-    def _box(
-        self, lo: ArrayLike | None, hi: ArrayLike | None
-    ) -> tuple[FloatArray, FloatArray, bool]:
-        """The box for this call, and whether it differs from the stored one."""
+    def _box(self, lo: ArrayLike | None, hi: ArrayLike | None) -> tuple[FloatArray, FloatArray]:
+        """The box for this call (per-call arguments override the constructor's)."""
         if lo is None and hi is None:
             if self._lo is None or self._hi is None:
                 raise ValueError("no box: pass lo and hi to solve() or to the constructor")
-            return self._lo, self._hi, False
+            return self._lo, self._hi
         lov = self._lo if lo is None else np.asarray(lo, dtype=np.float64)
         hiv = self._hi if hi is None else np.asarray(hi, dtype=np.float64)
         if lov is None or hiv is None:
             raise ValueError("no box: pass both lo and hi to solve() or to the constructor")
         if lov.shape != (self.m,) or hiv.shape != (self.m,):
             raise ValueError(f"lo and hi must have shape ({self.m},), got {lov.shape}, {hiv.shape}")
-        return lov, hiv, True
+        return lov, hiv
 
     def _row(self, u_ref: ArrayLike, a: ArrayLike, beta: float) -> tuple[FloatArray, FloatArray]:
         ur = np.asarray(u_ref, dtype=np.float64)
         av = np.asarray(a, dtype=np.float64)
         if ur.shape != (self.m,) or av.shape != (self.m,):
             raise ValueError(f"u_ref and a must have shape ({self.m},), got {ur.shape}, {av.shape}")
-        if not (
-            math.isfinite(float(av @ av)) and math.isfinite(float(ur @ ur)) and math.isfinite(beta)
-        ):
+        total = sum(ur.tolist()) + sum(av.tolist()) + beta
+        if total - total != 0.0:  # NaN or inf somewhere
             raise ValueError(
                 f"QP data must be finite (NaN/inf in u_ref, a or beta): u_ref={ur}, a={av}, "
                 f"beta={beta}"
@@ -788,12 +965,17 @@ class ProxsuiteRowBoxQP(_BoxedBackend):
       ``K + rho a a^T`` (see :func:`_relaxed_data`: exact, since the row is then active at
       every box point). ``slack_form="explicit"`` keeps ``(u, s)`` as ``m + 1`` variables
       (Hessian ``blkdiag(K, rho)``, row ``beta <= a^T u + s``, box ``0 <= s``); with
-      ``rho = 1e6`` proxsuite hits ``max_iter`` on about a quarter of the infeasible-row
-      problems in that form (the row multiplier is ``rho s``, around 1e7), so it is kept only
-      for comparison.
+      ``rho = 1e6`` the row multiplier is ``rho s`` (about 1e7) and proxsuite ran to
+      ``max_iter`` on about one in eight such problems (one in four with the absolute-only
+      tolerances), so that form is kept only for comparison.
 
     Each :meth:`solve` updates the linear term and the row (the Hessian for the slack problem,
-    the box if passed) and solves, by default warm-started from that object's previous result.
+    the box if passed) and solves, warm-started from that object's previous result. A
+    warm-started solve that does not return ``SOLVED`` within ``warm_max_iter`` iterations is
+    redone cold on a freshly built QP object, which then replaces the old one (``retries``
+    counts these): warm starts from a distant previous solution (random test sequences, not
+    the shield's smooth ones) occasionally stall for up to seconds, and ``cleanup()`` +
+    ``init()`` on the stalled object does not fully reset it.
     """
 
     name = "proxsuite"
@@ -809,6 +991,7 @@ class ProxsuiteRowBoxQP(_BoxedBackend):
         warm_start: bool = True,
         update_preconditioner: bool = True,
         slack_form: SlackForm = "eliminated",
+        warm_max_iter: int = 30,
     ) -> None:
         """Build and initialise the QP objects.
 
@@ -820,9 +1003,17 @@ class ProxsuiteRowBoxQP(_BoxedBackend):
                 :data:`PROXSUITE_EXACT_SETTINGS`. Pass ``{}`` for proxsuite's own defaults
                 (which miss the optimum on many of these QPs while reporting ``SOLVED``).
             warm_start: start each solve from the previous result
-                (``InitialGuess.WARM_START_WITH_PREVIOUS_RESULT``).
-            update_preconditioner: recompute the equilibration for each new row.
+                (``InitialGuess.WARM_START_WITH_PREVIOUS_RESULT``), with the cold fallback.
+            update_preconditioner: recompute proxsuite's equilibration at every update
+                (default). With ``False`` (proxsuite's default) and native box constraints,
+                warm-started solves returned ``SOLVED`` with a wrong ``u`` (error 2e-2 on one
+                of the 2100 test problems, up to 0.66 on slack problems); this matches
+                proxsuite PR #477 (open): with a kept preconditioner the scaling of the box
+                multipliers compounds on every update, and the warm start reuses them.
             slack_form: ``"eliminated"`` (default) or ``"explicit"``, see the class docstring.
+            warm_max_iter: ``max_iter`` and ``max_iter_in`` of a warm-started solve before the
+                cold fallback (capping only the outer iterations still let stalled warm starts
+                run for tens of milliseconds).
 
         Raises:
             ValueError: invalid K, box or rho, unknown setting or slack form.
@@ -832,55 +1023,77 @@ class ProxsuiteRowBoxQP(_BoxedBackend):
         super().__init__(K, rho, lo, hi)
         if slack_form not in ("eliminated", "explicit"):
             raise ValueError(f"slack_form must be 'eliminated' or 'explicit', got {slack_form!r}")
+        if int(warm_max_iter) < 1:
+            raise ValueError(f"warm_max_iter must be >= 1, got {warm_max_iter!r}")
         self.slack_form: SlackForm = slack_form
         self._proxqp = proxqp
         self._solved = proxqp.QPSolverOutput.PROXQP_SOLVED
+        self._settings = dict(PROXSUITE_EXACT_SETTINGS if settings is None else settings)
+        self._warm = bool(warm_start)
+        self._warm_max_iter = int(warm_max_iter)
         self._upd = bool(update_preconditioner)
+        self.retries = 0  # cold re-solves after a warm-started solve failed
         m = self.m
-        settings = PROXSUITE_EXACT_SETTINGS if settings is None else settings
+        self._inf1 = np.array([np.inf])
         lo0 = self._lo if self._lo is not None else -np.ones(m)
         hi0 = self._hi if self._hi is not None else np.ones(m)
-        inf1 = np.array([np.inf])
         row0 = np.ones((1, m))
 
-        self.hard_qp = proxqp.dense.QP(m, 0, 1, True)
-        self._configure(self.hard_qp.settings, settings, warm_start)
+        # the box currently loaded in each QP object (updated only when it changes)
+        box0 = (lo0.tolist(), hi0.tolist())
+        self._loaded_box: dict[str, tuple[list[float], list[float]]] = {
+            "hard_qp": box0,
+            "slack_qp": box0,
+        }
+        # fixed data of each QP object (passed again when an object is rebuilt)
+        self._hard_fixed: dict[str, Any] = {"H": self.K, "u": self._inf1}
+        self.hard_qp: Any = self._new_qp(m, 1, self._warm)
         self.hard_qp.init(
-            H=self.K, g=np.zeros(m), C=row0, l=np.zeros(1), u=inf1, l_box=lo0, u_box=hi0
+            g=np.zeros(m), C=row0, l=np.zeros(1), l_box=lo0, u_box=hi0, **self._hard_fixed
         )
-
         self.slack_qp: Any = None
-        if self.rho != math.inf:
-            if slack_form == "eliminated":
-                self.slack_qp = proxqp.dense.QP(m, 0, 0, True)
-                self._configure(self.slack_qp.settings, settings, warm_start)
-                H, g = _relaxed_data(self.K, self.rho, np.zeros(m), row0[0], 0.0)
-                self.slack_qp.init(H=H, g=g, l_box=lo0, u_box=hi0)
-            else:
-                H = np.zeros((m + 1, m + 1))
-                H[:m, :m] = self.K
-                H[m, m] = self.rho
-                self._srow = np.ones((1, m + 1))
-                self._sg = np.zeros(m + 1)
-                self.slack_qp = proxqp.dense.QP(m + 1, 0, 1, True)
-                self._configure(self.slack_qp.settings, settings, warm_start)
-                self.slack_qp.init(
-                    H=H,
-                    g=self._sg,
-                    C=self._srow,
-                    l=np.zeros(1),
-                    u=inf1,
-                    l_box=np.append(lo0, 0.0),
-                    u_box=np.append(hi0, np.inf),
-                )
+        self._slack_fixed: dict[str, Any] = {}
+        if self.rho == math.inf:
+            return
+        if slack_form == "eliminated":
+            self.slack_qp = self._new_qp(m, 0, self._warm)
+            H, g = _relaxed_data(self.K, self.rho, np.zeros(m), row0[0], 0.0)
+            self.slack_qp.init(H=H, g=g, l_box=lo0, u_box=hi0)
+        else:
+            H = np.zeros((m + 1, m + 1))
+            H[:m, :m] = self.K
+            H[m, m] = self.rho
+            self._slack_fixed = {"H": H, "u": self._inf1}
+            self._srow = np.ones((1, m + 1))
+            self._sg = np.zeros(m + 1)
+            self.slack_qp = self._new_qp(m + 1, 1, self._warm)
+            self.slack_qp.init(
+                g=self._sg,
+                C=self._srow,
+                l=np.zeros(1),
+                l_box=np.append(lo0, 0.0),
+                u_box=np.append(hi0, np.inf),
+                **self._slack_fixed,
+            )
 
-    def _configure(self, s: Any, settings: Mapping[str, Any], warm_start: bool) -> None:
-        for key, val in settings.items():
+    def _new_qp(self, n: int, n_in: int, warm: bool) -> Any:
+        qp = self._proxqp.dense.QP(n, 0, n_in, True)
+        s = qp.settings
+        for key, val in self._settings.items():
             if not hasattr(s, key):
                 raise ValueError(f"unknown proxsuite setting {key!r}")
             setattr(s, key, val)
-        if warm_start:
-            s.initial_guess = self._proxqp.InitialGuess.WARM_START_WITH_PREVIOUS_RESULT
+        if warm:
+            self._set_warm(qp)
+        return qp
+
+    def _set_warm(self, qp: Any) -> None:
+        s = qp.settings
+        s.initial_guess = self._proxqp.InitialGuess.WARM_START_WITH_PREVIOUS_RESULT
+        s.max_iter = min(self._warm_max_iter, int(self._settings.get("max_iter", s.max_iter)))
+        s.max_iter_in = min(
+            self._warm_max_iter, int(self._settings.get("max_iter_in", s.max_iter_in))
+        )
 
     def solve(
         self,
@@ -893,55 +1106,78 @@ class ProxsuiteRowBoxQP(_BoxedBackend):
         """Solve (hard first; slack QP if the hard row is infeasible)."""
         beta = float(beta)
         ur, av = self._row(u_ref, a, beta)
-        lov, hiv, new_box = self._box(lo, hi)
+        lov, hiv = self._box(lo, hi)
         relaxed = self._classify(av, beta, lov, hiv)
         m = self.m
-        box: dict[str, FloatArray] = {"l_box": lov, "u_box": hiv} if new_box else {}
+        lvec = np.array([beta])
         if not relaxed:
-            qp = self.hard_qp
             g = -(self.K @ ur)
-            qp.update(
-                g=g, C=av.reshape(1, m), l=np.array([beta]), update_preconditioner=self._upd, **box
-            )
-            qp.solve()
-            res = qp.results
-            u = np.clip(res.x, lov, hiv)
+            data: dict[str, Any] = {"g": g, "C": av.reshape(1, m), "l": lvec}
+            ok, iters, res = self._solve_qp("hard_qp", data, lov, hiv)
+            u = np.minimum(np.maximum(res.x, lov), hiv)
             lam = max(-float(res.z[0]), 0.0)
-            ok = res.info.status == self._solved
             active = lam > _ACTIVE_TOL * (1.0 + float(np.abs(g).max()))
-            return QPResult(
-                u, 0.0, "optimal" if ok else "failed", active, int(res.info.iter), self.name, lam
-            )
-        qp = self.slack_qp
-        assert qp is not None
+            return QPResult(u, 0.0, "optimal" if ok else "failed", active, iters, self.name, lam)
         if self.slack_form == "eliminated":
             H, g = _relaxed_data(self.K, self.rho, ur, av, beta)
-            qp.update(H=H, g=g, update_preconditioner=self._upd, **box)
-            qp.solve()
-            res = qp.results
-            u = np.clip(res.x, lov, hiv)
+            ok, iters, res = self._solve_qp("slack_qp", {"H": H, "g": g}, lov, hiv)
+            u = np.minimum(np.maximum(res.x, lov), hiv)
         else:
             self._sg[:m] = -(self.K @ ur)
             self._srow[0, :m] = av
-            if new_box:
-                box = {"l_box": np.append(lov, 0.0), "u_box": np.append(hiv, np.inf)}
-            qp.update(
-                g=self._sg, C=self._srow, l=np.array([beta]), update_preconditioner=self._upd, **box
+            ok, iters, res = self._solve_qp(
+                "slack_qp", {"g": self._sg, "C": self._srow, "l": lvec}, lov, hiv
             )
-            qp.solve()
-            res = qp.results
-            u = np.clip(res.x[:m], lov, hiv)
-        ok = res.info.status == self._solved
+            u = np.minimum(np.maximum(res.x[:m], lov), hiv)
         slack = beta - float(av @ u)  # > 0: the row is infeasible over the box
         return QPResult(
-            u,
-            slack,
-            "relaxed" if ok else "failed",
-            True,
-            int(res.info.iter),
-            self.name,
-            self.rho * slack,
+            u, slack, "relaxed" if ok else "failed", True, iters, self.name, self.rho * slack
         )
+
+    def _solve_qp(
+        self,
+        attr: str,
+        data: dict[str, Any],
+        lo: FloatArray,
+        hi: FloatArray,
+    ) -> tuple[bool, int, Any]:
+        """update (+ the box if it changed) and solve ``self.<attr>``; cold fallback on a fresh
+        object if a warm-started solve fails."""
+        qp = getattr(self, attr)
+        key = (lo.tolist(), hi.tolist())
+        new_box = key != self._loaded_box[attr]
+        if self.slack_form == "explicit" and attr == "slack_qp":
+            lo, hi = np.append(lo, 0.0), np.append(hi, np.inf)
+        if new_box:
+            qp.update(update_preconditioner=self._upd, l_box=lo, u_box=hi, **data)
+            self._loaded_box[attr] = key
+        else:
+            qp.update(update_preconditioner=self._upd, **data)
+        qp.solve()
+        res = qp.results
+        iters = int(res.info.iter)
+        if res.info.status == self._solved or not self._warm:
+            return res.info.status == self._solved, iters, res
+        self.retries += 1
+        model = qp.model
+        fresh = self._new_qp(model.dim, model.n_in, warm=False)
+        fixed = self._hard_fixed if attr == "hard_qp" else self._slack_fixed
+        fresh.init(l_box=lo, u_box=hi, **fixed, **data)
+        fresh.solve()
+        self._set_warm(fresh)
+        setattr(self, attr, fresh)
+        self._loaded_box[attr] = key
+        res = fresh.results
+        return res.info.status == self._solved, iters + int(res.info.iter), res
+
+
+_PROXQP_ONE_SHOT_KEYS = (
+    "eps_abs",
+    "eps_rel",
+    "check_duality_gap",
+    "eps_duality_gap_abs",
+    "eps_duality_gap_rel",
+)
 
 
 class QpsolversRowBoxQP(_BoxedBackend):
@@ -966,8 +1202,8 @@ class QpsolversRowBoxQP(_BoxedBackend):
         Args:
             solver: one of ``qpsolvers.available_solvers`` (e.g. ``"daqp"``, ``"proxqp"``).
             K, rho, lo, hi: as :class:`ProxsuiteRowBoxQP`.
-            solver_options: forwarded to the solver; for ``"proxqp"`` they default to
-                :data:`PROXSUITE_EXACT_SETTINGS` (override by keyword).
+            solver_options: forwarded to the solver; for ``"proxqp"`` they default to the
+                tolerances of :data:`PROXSUITE_EXACT_SETTINGS` (override by keyword).
 
         Raises:
             ValueError: unknown/unavailable solver, invalid K, box or rho.
@@ -985,7 +1221,8 @@ class QpsolversRowBoxQP(_BoxedBackend):
         self.name = f"qpsolvers:{solver}"
         opts: dict[str, Any] = {}
         if solver == "proxqp":
-            opts.update(PROXSUITE_EXACT_SETTINGS)
+            # the subset that the one-shot proxsuite.proxqp.dense.solve accepts
+            opts.update({k: PROXSUITE_EXACT_SETTINGS[k] for k in _PROXQP_ONE_SHOT_KEYS})
         opts.update(solver_options)
         self.options = opts
 
@@ -1000,7 +1237,7 @@ class QpsolversRowBoxQP(_BoxedBackend):
         """Solve (hard first; slack QP if the hard row is infeasible)."""
         beta = float(beta)
         ur, av = self._row(u_ref, a, beta)
-        lov, hiv, _ = self._box(lo, hi)
+        lov, hiv = self._box(lo, hi)
         relaxed = self._classify(av, beta, lov, hiv)
         m = self.m
         if not relaxed:
@@ -1015,7 +1252,7 @@ class QpsolversRowBoxQP(_BoxedBackend):
         x = sol.x
         if not (sol.found and x is not None and np.all(np.isfinite(x))):
             return QPResult(np.clip(ur, lov, hiv), 0.0, "failed", False, None, self.name, math.nan)
-        u = np.clip(x, lov, hiv)
+        u = np.minimum(np.maximum(x, lov), hiv)
         if relaxed:
             slack = beta - float(av @ u)
             return QPResult(
