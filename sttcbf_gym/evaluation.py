@@ -131,6 +131,7 @@ class EpisodeRecord:
     steps: int = 0
     duration: float = 0.0
     episode_return: float = 0.0
+    task_return: float = 0.0
     success: bool = False
     satisfied: bool = False
     violated: bool = False
@@ -199,11 +200,13 @@ class EpisodeRecorder:
         u_policy: FloatArray | None = None,
         dense_b: FloatArray | None = None,
         intersample_violation: str | None = None,
+        correction_penalty: float = 0.0,
     ) -> None:
         r = self.rec
         r.steps += 1
         r.duration = float(info.get("t", r.steps * self.dt))
         r.episode_return += float(reward)
+        task_reward = float(reward)
         cost = float(info.get("cost", 0.0))
         spec = info.get("spec") or {}
         if cost > 0.0:
@@ -232,12 +235,14 @@ class EpisodeRecorder:
         if sh is not None:
             r.interventions += bool(sh.get("intervened", False))
             corr = float(sh.get("correction_norm", 0.0))
+            task_reward += correction_penalty * corr * corr
             r.correction_sum += corr
             r.correction_max = max(r.correction_max, corr)
             status = sh.get("status")
             r.qp_relaxed += status == "relaxed"
             r.backup_steps += status == "backup"
             r.unverified_steps += not bool(sh.get("verified", True))
+        r.task_return += task_reward
         r.terminated, r.truncated = bool(terminated), bool(truncated)
         r.success = bool(info.get("is_success", False))
         r.reached = bool(spec.get("reached", r.success))
@@ -295,6 +300,7 @@ class EvalMetrics:
     policy_errors: int
     mean_return: float
     std_return: float
+    mean_task_return: float
     mean_length: float
 
     def to_dict(self) -> dict[str, Any]:
@@ -353,6 +359,7 @@ def compute_metrics(episodes: Sequence[EpisodeRecord], confidence: float = 0.95)
         policy_errors=sum(e.error is not None for e in episodes),
         mean_return=_mean(returns),
         std_return=float(np.std(returns)) if n else math.nan,
+        mean_task_return=_mean([e.task_return for e in episodes]),
         mean_length=_mean([e.steps for e in episodes]),
     )
 
@@ -441,10 +448,28 @@ class SB3Policy:
 
 
 def _read_config(path: Path) -> dict[str, Any]:
-    cfg = path.parent / "config.json"
-    if cfg.is_file():
-        return dict(json.loads(cfg.read_text()))
+    """``config.json`` of the run a model belongs to (its folder, or the one above for
+    ``checkpoints/``); ``{}`` if there is none."""
+    for folder in (path.parent, path.parent.parent):
+        cfg = folder / "config.json"
+        if cfg.is_file():
+            return dict(json.loads(cfg.read_text()))
     return {}
+
+
+def _vecnormalize_candidates(p: Path) -> list[Path]:
+    """Where :mod:`sttcbf_gym.training` and SB3's CheckpointCallback put the statistics."""
+    stem = p.stem
+    out = [p.with_name(stem + "_vecnormalize.pkl")]
+    if stem.endswith("_model"):  # best_model.zip -> best_vecnormalize.pkl
+        out.append(p.with_name(stem[: -len("_model")] + "_vecnormalize.pkl"))
+    parts = stem.split("_")
+    if len(parts) >= 3 and parts[-1] == "steps" and parts[-2].isdigit():
+        # CheckpointCallback: <prefix>_<N>_steps.zip -> <prefix>_vecnormalize_<N>_steps.pkl
+        prefix = "_".join(parts[:-2])
+        out.append(p.with_name(f"{prefix}_vecnormalize_{parts[-2]}_steps.pkl"))
+    out.append(p.with_name("vecnormalize.pkl"))
+    return out
 
 
 def load_sb3_policy(
@@ -472,10 +497,7 @@ def load_sb3_policy(
     config = _read_config(p)
     vn_path = Path(vecnormalize) if vecnormalize is not None else None
     if vn_path is None:
-        for cand in (
-            p.with_name(p.stem + "_vecnormalize.pkl"),
-            p.with_name("vecnormalize.pkl"),
-        ):
+        for cand in _vecnormalize_candidates(p):
             if cand.is_file():
                 vn_path = cand
                 break
@@ -497,8 +519,14 @@ def _resolve_policy(
     if isinstance(policy, str) and policy in BUILTIN_POLICIES:
         return make_policy(policy, env, seed=seed), _DISPLAY.get(policy, policy)
     if isinstance(policy, str | os.PathLike):
-        pol, _ = load_sb3_policy(policy, vecnormalize, deterministic)
-        return pol, Path(policy).stem if Path(policy).suffix else str(policy)
+        pol, cfg = load_sb3_policy(policy, vecnormalize, deterministic)
+        p = Path(policy)
+        run = p if p.is_dir() else p.parent
+        stem = "model" if p.is_dir() else p.stem
+        label = "shielded" if cfg.get("shield", True) else "unshielded"
+        if cfg.get("executed_action"):
+            label += ", executed-action"
+        return pol, f"PPO {run.name}/{stem} ({label})"
     if hasattr(policy, "predict") and hasattr(policy, "policy"):
         # an SB3 algorithm object
         vn = vecnormalize
@@ -559,6 +587,18 @@ def make_eval_env(
     return env
 
 
+def _correction_penalty(env: gym.Env) -> float:
+    """``correction_penalty`` of the first STTCBFShield in the wrapper chain (0 if none)."""
+    from sttcbf_gym.shields import STTCBFShield
+
+    e: Any = env
+    while isinstance(e, gym.Wrapper):
+        if isinstance(e, STTCBFShield):
+            return float(e.correction_penalty)
+        e = e.env
+    return 0.0
+
+
 def evaluate_policy(
     policy: Any,
     env_id: str | None = None,
@@ -587,9 +627,9 @@ def evaluate_policy(
         env_id: Gymnasium id; default: the model's training env, else ``OmniRobotPTRAS-v0``.
         shield: wrap the env in :class:`STTCBFShield`; default: as trained (``True`` for
             built-ins).
-        shield_kwargs, env_kwargs: options of the shield and of ``gym.make``; defaults: those
-            of the training configuration for an SB3 zip. ``correction_penalty`` only changes
-            the reported return.
+        shield_kwargs, env_kwargs: options of the shield and of ``gym.make``; for an SB3 zip
+            they update those of its training configuration. ``correction_penalty`` only
+            changes the reported return.
         vecnormalize: a ``VecNormalize`` (or the path of its pickle) whose observation
             statistics the SB3 policy was trained with.
         intersample: sub-steps of the inter-sample check (0: off); default 5 when the env
@@ -614,10 +654,9 @@ def evaluate_policy(
         env_id = str(train_cfg.get("env_id", "OmniRobotPTRAS-v0"))
     if shield is None:
         shield = bool(train_cfg.get("shield", True))
-    if shield_kwargs is None:
-        shield_kwargs = dict(train_cfg.get("shield_kwargs", {}))
-    if env_kwargs is None:
-        env_kwargs = dict(train_cfg.get("env_kwargs", {}))
+    # options given here override those of the training configuration
+    shield_kwargs = {**train_cfg.get("shield_kwargs", {}), **dict(shield_kwargs or {})}
+    env_kwargs = {**train_cfg.get("env_kwargs", {}), **dict(env_kwargs or {})}
     own_env = env is None
     if env is None:
         env = make_eval_env(env_id, shield, shield_kwargs, env_kwargs)
@@ -631,6 +670,7 @@ def evaluate_policy(
     low = np.asarray(env.action_space.low, dtype=np.float64)
     high = np.asarray(env.action_space.high, dtype=np.float64)
     dt = float(base.control_period)
+    penalty = _correction_penalty(env) if shield else 0.0
     has_output = hasattr(base, "shield_output")
 
     episodes: list[EpisodeRecord] = []
@@ -646,7 +686,9 @@ def evaluate_policy(
             rec.start(info)
             keep = i < keep_trajectories and has_output
             ts: list[float] = [0.0]
-            ps: list[FloatArray] = [np.array(base.shield_output()[0], dtype=np.float64)] if keep else []
+            ps: list[FloatArray] = (
+                [np.array(base.shield_output()[0], dtype=np.float64)] if keep else []
+            )
             while True:
                 try:
                     a_pol = np.asarray(pol(obs), dtype=np.float64).reshape(low.shape)
@@ -670,7 +712,15 @@ def evaluate_policy(
                     ts.append(float(info.get("t", ts[-1] + dt)))
                     ps.append(np.array(base.shield_output()[0], dtype=np.float64))
                 rec.step(
-                    float(reward), terminated, truncated, info, u_exec, u_pol, dense_b, reason
+                    float(reward),
+                    terminated,
+                    truncated,
+                    info,
+                    u_exec,
+                    u_pol,
+                    dense_b,
+                    reason,
+                    penalty,
                 )
                 if terminated or truncated:
                     break
@@ -758,7 +808,8 @@ _COLUMNS: tuple[tuple[str, str], ...] = (
     ("interv", "intervention rate"),
     ("corr", "mean correction"),
     ("qp_inf", "QP infeasible steps"),
-    ("return", "mean return"),
+    ("err", "episodes ended by a policy error"),
+    ("return", "mean task return (env reward, without the shield's correction penalty)"),
 )
 
 
@@ -781,7 +832,8 @@ def _row(r: EvaluationResult) -> list[str]:
         _f(m.intervention_rate, ".3f") if r.shielded else "-",
         _f(m.mean_correction, ".3f") if r.shielded else "-",
         str(m.qp_infeasible) if r.shielded else "-",
-        _f(m.mean_return, ".2f"),
+        str(m.policy_errors),
+        _f(m.mean_task_return, ".2f"),
     ]
 
 
@@ -872,8 +924,12 @@ def _draw_scene(ax: Any, traj: Trajectory, dims: tuple[int, int]) -> None:
             b = u.at(0.0)
             ax.add_patch(
                 Rectangle(
-                    (b.lower[i], b.lower[j]), b.size[i], b.size[j],
-                    fc="tab:red", alpha=0.5, ec="darkred",
+                    (b.lower[i], b.lower[j]),
+                    b.size[i],
+                    b.size[j],
+                    fc="tab:red",
+                    alpha=0.5,
+                    ec="darkred",
                 )
             )
         last = len(spec.windows) - 1
@@ -882,8 +938,12 @@ def _draw_scene(ax: Any, traj: Trajectory, dims: tuple[int, int]) -> None:
             box = w.box
             ax.add_patch(
                 Rectangle(
-                    (box.lower[i], box.lower[j]), box.size[i], box.size[j],
-                    fc=col, alpha=0.25, ec=col,
+                    (box.lower[i], box.lower[j]),
+                    box.size[i],
+                    box.size[j],
+                    fc=col,
+                    alpha=0.25,
+                    ec=col,
                 )
             )
             label = "S" if k == 0 else ("T" if k == last else f"W{k}")
@@ -897,8 +957,13 @@ def _draw_scene(ax: Any, traj: Trajectory, dims: tuple[int, int]) -> None:
             lo, hi = tube.gamma(np.array(t))
             ax.add_patch(
                 Rectangle(
-                    (lo[i], lo[j]), hi[i] - lo[i], hi[j] - lo[j],
-                    fill=False, ec="tab:orange", lw=0.8, alpha=0.6,
+                    (lo[i], lo[j]),
+                    hi[i] - lo[i],
+                    hi[j] - lo[j],
+                    fill=False,
+                    ec="tab:orange",
+                    lw=0.8,
+                    alpha=0.6,
                 )
             )
     ax.set_aspect("equal")
@@ -918,10 +983,21 @@ def plot_trajectories(
         return None
     n = int(res[0].trajectories[0].positions.shape[1])
     views = [(0, 1)] if n == 2 else [(0, 1), (0, 2)]
-    fig = _figure((4.2 * len(res), 4.0 * len(views)))
+    # panel heights follow the extents of X in each view (equal aspect)
+    width = 4.2
+    heights = []
+    spec0 = res[0].trajectories[0].spec
+    for i, j in views:
+        ratio = 1.0
+        if spec0 is not None:
+            size = spec0.X.size
+            ratio = float(size[j] / size[i])
+        heights.append(min(max(width * ratio, 1.6), 2.0 * width) + 0.9)
+    fig = _figure((width * len(res), sum(heights)))
+    grid = fig.add_gridspec(len(views), len(res), height_ratios=heights)
     for c, r in enumerate(res):
         for v, dims in enumerate(views):
-            ax = fig.add_subplot(len(views), len(res), v * len(res) + c + 1)
+            ax = fig.add_subplot(grid[v, c])
             trajs = r.trajectories[:max_per_policy]
             _draw_scene(ax, trajs[0], dims)
             for tr in trajs:
@@ -937,9 +1013,7 @@ def plot_trajectories(
     return p
 
 
-def plot_satisfaction(
-    results: Sequence[EvaluationResult], path: str | os.PathLike[str]
-) -> Path:
+def plot_satisfaction(results: Sequence[EvaluationResult], path: str | os.PathLike[str]) -> Path:
     """Spec satisfaction and violation rates per result, with Wilson intervals."""
     fig = _figure((max(4.0, 1.6 * len(results) + 2.0), 3.8))
     ax = fig.add_subplot(1, 1, 1)
@@ -957,7 +1031,7 @@ def plot_satisfaction(
     ax.set_xticklabels([_label(r) for r in results], rotation=20, ha="right", fontsize=8)
     ax.set_ylim(0.0, 1.05)
     ax.set_ylabel(f"rate ({int(100 * results[0].metrics.confidence)}% Wilson)")
-    ax.legend(fontsize=8)
+    ax.legend(fontsize=8, loc="upper center", bbox_to_anchor=(0.5, 1.13), ncol=2, frameon=False)
     fig.tight_layout()
     p = Path(path)
     p.parent.mkdir(parents=True, exist_ok=True)
@@ -983,3 +1057,113 @@ def write_report(
             files["trajectories"] = str(tp)
         files["satisfaction"] = str(plot_satisfaction(results, d / "satisfaction.png"))
     return files
+
+
+# ------------------------------------------------------------------------------------------
+# command line (scripts/evaluate.py)
+# ------------------------------------------------------------------------------------------
+def add_shield_arguments(parser: Any) -> None:
+    """Shield options shared by ``scripts/evaluate.py`` and ``scripts/train_ppo.py``."""
+    g = parser.add_argument_group("shield options (STTCBFShield; defaults: the shield's)")
+    g.add_argument("--alpha", type=float, help="class-K gain (relative degree 1)")
+    g.add_argument("--k1", type=float, help="HO-CBF gain k1 (relative degree 2)")
+    g.add_argument("--k2", type=float, help="HO-CBF gain k2 (relative degree 2)")
+    g.add_argument("--backend", help='QP backend: "fast", "proxsuite", "qpsolvers:<name>"')
+    g.add_argument("--b-margin", type=float, help="required lower bound of b after each period")
+    g.add_argument(
+        "--no-verify", action="store_true", help="skip the sampled-data verification (unsafe)"
+    )
+    g.add_argument(
+        "--correction-penalty",
+        type=float,
+        help="reward -= penalty * ||a_exec - a_policy||^2 (training default 0.1)",
+    )
+
+
+def shield_kwargs_from_args(args: Any) -> dict[str, Any]:
+    out: dict[str, Any] = {}
+    for key in ("alpha", "k1", "k2", "backend", "b_margin", "correction_penalty"):
+        v = getattr(args, key, None)
+        if v is not None:
+            out[key] = v
+    if getattr(args, "no_verify", False):
+        out["verify"] = False
+    return out
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    """``scripts/evaluate.py``: evaluate policies, print the table, write JSON/CSV/plots."""
+    import argparse
+
+    ap = argparse.ArgumentParser(
+        description="Evaluate policies on a PT-RAS env: spec satisfaction, violations, effort, "
+        "shield activity (Wilson intervals). Writes evaluation.json, evaluation.csv, "
+        "episodes.csv, trajectories.png and satisfaction.png into --out.",
+    )
+    ap.add_argument(
+        "--policy",
+        action="append",
+        help=f"built-in ({', '.join(BUILTIN_POLICIES)}) or SB3 .zip / run folder; repeatable "
+        "(default: zero and random)",
+    )
+    ap.add_argument("--env", default=None, help="env id (default: the model's, else the robot)")
+    ap.add_argument(
+        "--shield",
+        choices=("on", "off", "both", "auto"),
+        default="auto",
+        help="with / without the shield, or both (auto: as trained; on for built-ins)",
+    )
+    ap.add_argument("--episodes", type=int, default=100)
+    ap.add_argument("--seed", type=int, default=10_000, help="first reset seed")
+    ap.add_argument("--out", default="runs/eval")
+    ap.add_argument("--env-kwargs", default=None, help="JSON dict of gym.make options")
+    ap.add_argument("--vecnormalize", default=None, help="VecNormalize pickle of the SB3 model")
+    ap.add_argument("--stochastic", action="store_true", help="sample SB3 actions")
+    ap.add_argument(
+        "--intersample", type=int, default=None, help="sub-steps of the inter-sample check"
+    )
+    ap.add_argument("--no-plots", action="store_true")
+    ap.add_argument("--confidence", type=float, default=0.95)
+    add_shield_arguments(ap)
+    args = ap.parse_args(argv)
+
+    import sys
+
+    if "torch" in sys.modules:  # SB3 models set this when they are loaded
+        sys.modules["torch"].set_num_threads(1)
+    policies = args.policy or ["zero", "random"]
+    env_kwargs = json.loads(args.env_kwargs) if args.env_kwargs else None
+    sk = shield_kwargs_from_args(args)
+    results: list[EvaluationResult] = []
+    for pol in policies:
+        builtin = pol in BUILTIN_POLICIES
+        modes: list[bool | None]
+        if args.shield == "both":
+            modes = [True, False]
+        elif args.shield == "auto":
+            modes = [True] if builtin else [None]
+        else:
+            modes = [args.shield == "on"]
+        for mode in modes:
+            res = evaluate_policy(
+                pol,
+                args.env,
+                n_episodes=args.episodes,
+                seed=args.seed,
+                shield=mode,
+                shield_kwargs=sk,
+                env_kwargs=env_kwargs,
+                vecnormalize=args.vecnormalize,
+                deterministic=not args.stochastic,
+                intersample=args.intersample,
+                confidence=args.confidence,
+            )
+            results.append(res)
+            print(
+                f"{_label(res)}: {res.metrics.n_steps} steps in {res.wall_time:.1f} s", flush=True
+            )
+    print(format_table(results))
+    files = write_report(results, args.out, plots=not args.no_plots)
+    for k, v in files.items():
+        print(f"{k}: {v}")
+    return 0
