@@ -1,7 +1,8 @@
 """sttcbf-gym: Gymnasium environments and an STT-CBF safety shield for PT-RAS tasks.
 
 Importing the package registers the environments (Gymnasium 1.x has no plugin entry points):
-``OmniRobotPTRAS-v0`` and ``MultiUAVPayload-v0``. The math core (spec -> tube -> barrier -> QP) is importable without
+``OmniRobotPTRAS-v0`` and ``MultiUAVPayload-v0``. The math core (spec -> tube -> barrier -> QP)
+is importable without
 creating any environment.
 """
 
@@ -15,6 +16,7 @@ from sttcbf_gym.tube import InfeasibleSpecError, Tube, synthesize_tube
 
 __all__ = [
     "Box",
+    "EvaluationResult",
     "InfeasibleSpecError",
     "ReachWindow",
     "STTBarrier",
@@ -23,10 +25,20 @@ __all__ = [
     "SpecError",
     "Tube",
     "UnsafeBox",
+    "evaluate_policy",
     "make_policy",
     "synthesize_tube",
     "validate_parameters",
 ]
+
+
+def __getattr__(name: str) -> object:
+    # the evaluation API may pull in stable-baselines3 (the "rl" extra): import it on use
+    if name in ("evaluate_policy", "EvaluationResult"):
+        from sttcbf_gym import evaluation
+
+        return getattr(evaluation, name)
+    raise AttributeError(f"module 'sttcbf_gym' has no attribute {name!r}")
 
 __version__ = "0.1.0"
 
