@@ -2,8 +2,7 @@
 
 Importing the package registers the environments (Gymnasium 1.x has no plugin entry points):
 ``OmniRobotPTRAS-v0`` and ``MultiUAVPayload-v0``. The math core (spec -> tube -> barrier -> QP)
-is importable without
-creating any environment.
+is importable without creating any environment.
 """
 
 import gymnasium
