@@ -79,13 +79,13 @@ __all__ = [
 QUICK_PRESET: dict[str, Any] = {
     "env_id": "OmniRobotPTRAS-v0",
     "shield": True,
-    "timesteps": 40_000,
+    "timesteps": 80_000,
     "n_envs": 2,
     "n_steps": 1024,
     "batch_size": 256,
-    "eval_freq": 10_000,
+    "eval_freq": 20_000,
     "eval_episodes": 10,
-    "checkpoint_freq": 20_000,
+    "checkpoint_freq": 40_000,
 }
 
 
