@@ -50,8 +50,7 @@ import platform
 import statistics
 import sys
 import time
-from collections.abc import Callable, Iterator, Sequence
-from contextlib import contextmanager
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import Any
@@ -69,6 +68,7 @@ except ImportError:  # run from a checkout without PYTHONPATH
 from sttcbf_gym.controllers import ZeroPolicy
 from sttcbf_gym.envs.layouts import default_spec
 from sttcbf_gym.qp import QPResult
+from sttcbf_gym.reproduce import quiet_stdout
 from sttcbf_gym.shields import STTCBFShield
 from sttcbf_gym.spec import Box, ReachWindow, Spec, UnsafeBox
 from sttcbf_gym.tube import InfeasibleSpecError, Tube, synthesize_tube
@@ -589,27 +589,8 @@ UAV_FULL = UAVSizes(1_680, 3, 100, 200, 3, 5, 60.0)
 UAV_QUICK = UAVSizes(60, 1, 10, 20, 0, 1, 3.0)
 
 
-@contextmanager
-def _quiet_fd1() -> Iterator[None]:
-    """pybullet prints ``argv[0]=`` to the C-level stdout on every connect: keep the printed
-    JSON clean by silencing file descriptor 1 while environments are built."""
-    sys.stdout.flush()
-    try:
-        fd = sys.stdout.fileno()
-    except (AttributeError, OSError, ValueError):
-        yield
-        return
-    saved = os.dup(fd)
-    try:
-        with open(os.devnull, "w") as null:
-            os.dup2(null.fileno(), fd)
-            try:
-                yield
-            finally:
-                sys.stdout.flush()
-                os.dup2(saved, fd)
-    finally:
-        os.close(saved)
+# pybullet prints to fd 1 on connect; keep the JSON on stdout clean
+_quiet_fd1 = quiet_stdout
 
 
 def _uav_target(value: float | None, name: str, **extra: Any) -> dict[str, Any]:

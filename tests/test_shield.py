@@ -52,6 +52,21 @@ def run_episode(env: gym.Env, policy, seed: int, n_sub: int = 8) -> dict:
             return out
 
 
+def point_mass_episode_b_min(sh: STTCBFShield, env: PointMassEnv, policy, seed: int) -> float:
+    """One shielded point-mass episode; min of b over 8 exact sub-steps of every period."""
+    obs, _ = sh.reset(seed=seed)
+    b_min = math.inf
+    while True:
+        a = policy(obs)
+        sub = env.substeps(sh.filter(a).executed_action, 8)
+        times = env.t + np.linspace(0, env.control_period, 9)
+        b_min = min(b_min, float(env.barrier.value(times, sub).min()))
+        obs, _, term, trunc, info = sh.step(a)
+        assert not term, info
+        if trunc:
+            return b_min
+
+
 # --------------------------------------------------------------------------------------------
 # property tests: random layouts, random x0, random / adversarial / zero policies, disturbance
 # at its declared bound, default control period
@@ -142,20 +157,8 @@ def test_shield_on_point_mass_feasible_specs(case) -> None:
                        x0=case.x0 if case.x0 is not None else tube.center_radius(0.0, 0)[0])
     sh = STTCBFShield(env)
     for policy in (RandomPolicy(env.action_space, 1), AdversarialPolicy(env)):
-        obs, _ = sh.reset(seed=0)
-        b_min = math.inf
-        while True:
-            a = policy(obs)
-            sub = env.substeps(sh.filter(a).executed_action, 8)
-            times = env.t + np.linspace(0, env.control_period, 9)
-            b_min = min(b_min, float(env.barrier.value(times, sub).min()))
-            obs, _, term, trunc, info = sh.step(a)
-            assert not term, info
-            if trunc:
-                break
-        assert b_min >= 0.0
-        for w in case.spec.windows[-1:]:
-            assert w.box.contains(env.y)
+        assert point_mass_episode_b_min(sh, env, policy, seed=0) >= 0.0
+        assert case.spec.windows[-1].box.contains(env.y)
 
 
 # --------------------------------------------------------------------------------------------
@@ -359,16 +362,5 @@ def test_relative_degree_2_shield_on_double_integrator(case, seed: int) -> None:
                        disturbance_bound=0.05, tube=tube, x0=x0)
     sh = STTCBFShield(env)
     for policy in (RandomPolicy(env.action_space, seed), AdversarialPolicy(env)):
-        obs, _ = sh.reset(seed=seed)
-        b_min = math.inf
-        while True:
-            a = policy(obs)
-            sub = env.substeps(sh.filter(a).executed_action, 8)
-            times = env.t + np.linspace(0, env.control_period, 9)
-            b_min = min(b_min, float(env.barrier.value(times, sub).min()))
-            obs, _, term, trunc, info = sh.step(a)
-            assert not term, info
-            if trunc:
-                break
-        assert b_min >= 0.0
+        assert point_mass_episode_b_min(sh, env, policy, seed=seed) >= 0.0
         assert case.spec.windows[-1].box.contains(env.y)
