@@ -346,6 +346,7 @@ class STTCBFShield(gym.Wrapper):
         """(a, beta, b) for relative degree 1, in plain floats (the per-step hot path)."""
         assert self._tube is not None
         gam, gdot, _ = self._tube.evaluate_scalar(t)
+        self._ctx_gdot = gdot  # reused by _may_violate
         gl, gd, yl = gam.tolist(), gdot.tolist(), y.tolist()
         n, a1, a2 = self.n, self.a1, self.a2
         z, dphi, inv_r, e_t = [0.0] * n, [0.0] * n, [0.0] * n, [0.0] * n
@@ -380,6 +381,7 @@ class STTCBFShield(gym.Wrapper):
         if self.relative_degree == 1:
             return self._row_rd1(t, np.asarray(y, dtype=np.float64), f, g, wbar)
         assert ydot is not None
+        self._ctx_gdot = self._tube.evaluate_scalar(t)[1]  # type: ignore[union-attr]
         d = self.barrier.derivatives(t, y, order=2)
         assert d.b_tt is not None and d.b_tx is not None and d.b_xx is not None
         b = float(d.b)
@@ -581,7 +583,6 @@ class STTCBFShield(gym.Wrapper):
         b >= 0; the tube rates are bounded by their value now plus sup |gamma_ddot| dt.
         """
         base = self._base
-        t = self._ctx_t
         wbar = float(base.disturbance_bound)
         speed = self._speed_fn
         if speed is not None and self.relative_degree == 1:
@@ -594,7 +595,7 @@ class STTCBFShield(gym.Wrapper):
             else:
                 _, ydot = base.shield_output()
                 V = np.abs(ydot) + push * self.dt
-        gdot = np.abs(self._tube.evaluate_scalar(t)[1])  # type: ignore[union-attr]
+        gdot = np.abs(self._ctx_gdot)
         n = self.n
         R = np.minimum(np.maximum(gdot[:n], gdot[n:]) + self._ctx_Q * self.dt, self._ctx_R)
         drop = self._L * float(np.max((V + 2.0 * R) * self.dt / self._ctx_rlo))
