@@ -506,15 +506,6 @@ def _assert_safe_and_on_time(info, bs, costs, label):
     assert bs.min() >= 0.0, f"{label}: min b = {bs.min():.3f}"
 
 
-_SHIELD_XFAIL = pytest.mark.xfail(
-    reason=(
-        "STTCBFShield (relative degree 2) loses feasibility: the output slides along the "
-        "boundary of C(t) with a large tangential velocity until the curvature term exceeds "
-        "the input bound; reproduced on PointMassEnv(relative_degree=2) with w = 0 (see the "
-        "report). Remove this marker when the shield is fixed."
-    ),
-    strict=False,
-)
 
 
 @pytest.mark.parametrize("policy", ["random", "adversarial"])
