@@ -65,10 +65,16 @@ form. It is what the relative-degree-2 tests rely on, not a proof.
 Candidates, in order: the QP solution; the QP with the row tightened by nu (a few rounds,
 nu grows with the deficit); then blends (1 - theta) u + theta u_backup towards a backup input
 that steers the output to the tube centre (relative degree 1: y_dot = c_dot + e r_dot -
-k e r; relative degree 2: a PD law on y - c). The first verified one is executed. The check
-is skipped (it cannot fail) when b exceeds the worst-case drop over one period under any
-admissible input. If nothing verifies, the candidate with the best bound is executed and the
-step is flagged ``verified=False`` (counted in ``stats``; none occur in the property tests).
+k e r; relative degree 2: a PD law on y - c). The first verified one is executed; a failed
+check is repeated with 4, 16 and 64 times more sub-intervals before a candidate is dropped
+(narrow tubes need it). The check is skipped (it cannot fail) when b exceeds the first-order
+worst-case drop over one period under the held input. If nothing verifies, the candidate with
+the best bound is executed and the step is flagged ``verified=False`` (counted in ``stats``;
+none occur in the property tests, about one per million steps in the vectorized benchmark).
+
+An environment may declare ``input_rate_limit`` (see :mod:`sttcbf_gym.protocol`): the input box
+of each step is then also limited to that distance from the previous input, because its
+``disturbance_bound`` was measured for such commands (the UAV payload's control stack).
 """
 
 from __future__ import annotations
