@@ -68,7 +68,7 @@ except ImportError:  # run from a checkout without PYTHONPATH
 from sttcbf_gym.controllers import ZeroPolicy
 from sttcbf_gym.envs.layouts import default_spec
 from sttcbf_gym.qp import QPResult
-from sttcbf_gym.reproduce import quiet_stdout
+from sttcbf_gym.reproduce import _json_safe, quiet_stdout
 from sttcbf_gym.shields import STTCBFShield
 from sttcbf_gym.spec import Box, ReachWindow, Spec, UnsafeBox
 from sttcbf_gym.tube import InfeasibleSpecError, Tube, synthesize_tube
@@ -141,22 +141,6 @@ def _stats_ms(samples: Sequence[float]) -> dict[str, Any] | None:
         return None
     arr = np.asarray(samples, dtype=np.float64) * 1e3
     return {"median": float(np.median(arr)), "mean": float(arr.mean()), "n": int(arr.size)}
-
-
-def _json_safe(obj: Any) -> Any:
-    if isinstance(obj, dict):
-        return {str(k): _json_safe(v) for k, v in obj.items()}
-    if isinstance(obj, list | tuple):
-        return [_json_safe(v) for v in obj]
-    if isinstance(obj, np.ndarray):
-        return _json_safe(obj.tolist())
-    if isinstance(obj, bool | np.bool_):
-        return bool(obj)
-    if isinstance(obj, int | np.integer):
-        return int(obj)
-    if isinstance(obj, float | np.floating):
-        return float(obj) if math.isfinite(obj) else None
-    return obj
 
 
 def _random_actions(n: int, seed: int, dim: int = 3) -> NDArray[np.float32]:

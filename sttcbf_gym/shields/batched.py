@@ -40,7 +40,6 @@ filtered sub-envs.
 
 from __future__ import annotations
 
-import math
 import time
 from bisect import bisect_right
 from dataclasses import dataclass
@@ -52,7 +51,7 @@ from gymnasium.vector import VectorWrapper
 from numpy.typing import ArrayLike, NDArray
 
 from sttcbf_gym.barrier import validate_parameters
-from sttcbf_gym.shields.stt_cbf import phi_prime_sup, phi_second_sup
+from sttcbf_gym.shields.stt_cbf import phi_prime_sup, phi_second_sup, validate_shield_options
 from sttcbf_gym.tube import Tube
 
 __all__ = ["BatchDecision", "BatchedSTTCBFShield", "solve_row_box_soa"]
@@ -307,31 +306,11 @@ class BatchedSTTCBFShield(VectorWrapper):
         self._base = base
         self.relative_degree = 1
         dt = float(base.control_period)
-        for name, val in (("alpha", alpha), ("k1", k1), ("k2", k2), ("rho", rho)):
-            if not (math.isfinite(val) and val > 0):
-                raise ValueError(f"{name} must be a finite positive number, got {val!r}")
-        if alpha * dt > 1.0:
-            raise ValueError(
-                f"alpha * control_period = {alpha * dt} must be <= 1 (alpha = {alpha}, "
-                f"dt = {dt}): larger gains let b overshoot zero within one period"
-            )
-        if not (isinstance(n_verify, int) and n_verify >= 1):
-            raise ValueError(f"n_verify must be a positive integer, got {n_verify!r}")
-        if not (math.isfinite(b_margin) and b_margin >= 0):
-            raise ValueError(f"b_margin must be a finite non-negative number, got {b_margin!r}")
-        if not (isinstance(max_tightening, int) and max_tightening >= 0):
-            raise ValueError(
-                f"max_tightening must be a non-negative integer, got {max_tightening!r}"
-            )
-        if not (math.isfinite(correction_penalty) and correction_penalty >= 0):
-            raise ValueError(
-                "correction_penalty must be a finite non-negative number, "
-                f"got {correction_penalty!r}"
-            )
-        if max_error_rate is not None and not (
-            math.isfinite(max_error_rate) and max_error_rate >= 0
-        ):
-            raise ValueError(f"max_error_rate must be None or >= 0, got {max_error_rate!r}")
+        validate_shield_options(
+            alpha=alpha, k1=k1, k2=k2, rho=rho, dt=dt, relative_degree=1,
+            n_verify=n_verify, b_margin=b_margin, max_tightening=max_tightening,
+            correction_penalty=correction_penalty, max_error_rate=max_error_rate,
+        )
         self.max_error_rate = max_error_rate  # relative degree 2 only: unused here
         if backend != "fast":
             raise ValueError(

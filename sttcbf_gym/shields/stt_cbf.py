@@ -95,7 +95,13 @@ from sttcbf_gym.protocol import check_protocol
 from sttcbf_gym.qp import QPResult, RowBoxSolver, make_backend
 from sttcbf_gym.tube import Tube
 
-__all__ = ["STTCBFShield", "ShieldDecision", "phi_prime_sup", "phi_second_sup"]
+__all__ = [
+    "STTCBFShield",
+    "ShieldDecision",
+    "phi_prime_sup",
+    "phi_second_sup",
+    "validate_shield_options",
+]
 
 FloatArray = NDArray[np.float64]
 
@@ -120,6 +126,43 @@ def phi_second_sup(a2: float) -> float:
     vals = np.abs(2.0 * a2 * (1.0 - th * th) * (1.0 - a2 * grid * th))
     # the maximum is at e = 0 (value 2 a2); the grid guards against a larger side lobe
     return float(max(2.0 * a2, vals.max())) * (1.0 + 1e-6)
+
+
+def validate_shield_options(
+    *,
+    alpha: float,
+    k1: float,
+    k2: float,
+    rho: float,
+    dt: float,
+    relative_degree: int,
+    n_verify: int,
+    b_margin: float,
+    max_tightening: int,
+    correction_penalty: float,
+    max_error_rate: float | None,
+) -> None:
+    """Raise ``ValueError`` naming the first invalid shield option (shared by all shields)."""
+    for name, val in (("alpha", alpha), ("k1", k1), ("k2", k2), ("rho", rho)):
+        if not (math.isfinite(val) and val > 0):
+            raise ValueError(f"{name} must be a finite positive number, got {val!r}")
+    if relative_degree == 1 and alpha * dt > 1.0:
+        raise ValueError(
+            f"alpha * control_period = {alpha * dt} must be <= 1 (alpha = {alpha}, "
+            f"dt = {dt}): larger gains let b overshoot zero within one period"
+        )
+    if not (isinstance(n_verify, int) and n_verify >= 1):
+        raise ValueError(f"n_verify must be a positive integer, got {n_verify!r}")
+    if not (math.isfinite(b_margin) and b_margin >= 0):
+        raise ValueError(f"b_margin must be a finite non-negative number, got {b_margin!r}")
+    if not (isinstance(max_tightening, int) and max_tightening >= 0):
+        raise ValueError(f"max_tightening must be a non-negative integer, got {max_tightening!r}")
+    if not (math.isfinite(correction_penalty) and correction_penalty >= 0):
+        raise ValueError(
+            f"correction_penalty must be a finite non-negative number, got {correction_penalty!r}"
+        )
+    if max_error_rate is not None and not (math.isfinite(max_error_rate) and max_error_rate >= 0):
+        raise ValueError(f"max_error_rate must be None or >= 0, got {max_error_rate!r}")
 
 
 @dataclass(frozen=True)
@@ -216,27 +259,11 @@ class STTCBFShield(gym.Wrapper):
         self.relative_degree = int(base.relative_degree)
         dt = float(base.control_period)
         m = int(np.asarray(base.input_lower).size)
-        for name, val in (("alpha", alpha), ("k1", k1), ("k2", k2), ("rho", rho)):
-            if not (math.isfinite(val) and val > 0):
-                raise ValueError(f"{name} must be a finite positive number, got {val!r}")
-        if self.relative_degree == 1 and alpha * dt > 1.0:
-            raise ValueError(
-                f"alpha * control_period = {alpha * dt} must be <= 1 (alpha = {alpha}, "
-                f"dt = {dt}): larger gains let b overshoot zero within one period"
-            )
-        if not (isinstance(n_verify, int) and n_verify >= 1):
-            raise ValueError(f"n_verify must be a positive integer, got {n_verify!r}")
-        if not (math.isfinite(b_margin) and b_margin >= 0):
-            raise ValueError(f"b_margin must be a finite non-negative number, got {b_margin!r}")
-        if not (isinstance(max_tightening, int) and max_tightening >= 0):
-            raise ValueError(
-                f"max_tightening must be a non-negative integer, got {max_tightening!r}"
-            )
-        if not (math.isfinite(correction_penalty) and correction_penalty >= 0):
-            raise ValueError(
-                "correction_penalty must be a finite non-negative number, "
-                f"got {correction_penalty!r}"
-            )
+        validate_shield_options(
+            alpha=alpha, k1=k1, k2=k2, rho=rho, dt=dt, relative_degree=self.relative_degree,
+            n_verify=n_verify, b_margin=b_margin, max_tightening=max_tightening,
+            correction_penalty=correction_penalty, max_error_rate=max_error_rate,
+        )
         env_barrier = getattr(base, "barrier", None)
         self.a1 = float(a1 if a1 is not None else getattr(env_barrier, "a1", 2.0))
         self.a2 = float(a2 if a2 is not None else getattr(env_barrier, "a2", 2.0))
@@ -249,10 +276,6 @@ class STTCBFShield(gym.Wrapper):
         self.b_margin = float(b_margin)
         self.max_tightening = max_tightening
         self.correction_penalty = float(correction_penalty)
-        if max_error_rate is not None and not (
-            math.isfinite(max_error_rate) and max_error_rate >= 0
-        ):
-            raise ValueError(f"max_error_rate must be None or >= 0, got {max_error_rate!r}")
         self.max_error_rate = max_error_rate
         self.dt = dt
         self.lo = np.asarray(base.input_lower, dtype=np.float64).copy()
