@@ -158,7 +158,10 @@ class _SmallAngle:
         self._horner(x, c, s, x2)
         return c, s
 
-    def _horner(self, x: FloatArray, c: FloatArray, s: FloatArray, x2: FloatArray) -> None:
+    def _horner(
+        self, x: FloatArray, c: FloatArray, s: FloatArray, x2: FloatArray, sinc: bool = False
+    ) -> None:
+        """Series for cos into c and sin (or sin(x)/x with ``sinc``) into s, in place."""
         cc, sc = self._c, self._s
         np.multiply(x2, cc[-1], out=c)
         for a in cc[-2:0:-1]:
@@ -170,25 +173,15 @@ class _SmallAngle:
             s += a
             s *= x2
         s += 1.0
-        s *= x
+        if not sinc:
+            s *= x
 
     def cos_sinc(self, x: FloatArray) -> tuple[FloatArray, FloatArray]:
         """cos(x) and sin(x) / x (1 at 0)."""
         if not self._ok(x):
             return np.cos(x), np.sinc(x / math.pi)
-        x2 = x * x
         c, s = np.empty_like(x), np.empty_like(x)
-        cc, sc = self._c, self._s
-        np.multiply(x2, cc[-1], out=c)
-        for a in cc[-2:0:-1]:
-            c += a
-            c *= x2
-        c += 1.0
-        np.multiply(x2, sc[-1], out=s)
-        for a in sc[-2:0:-1]:
-            s += a
-            s *= x2
-        s += 1.0
+        self._horner(x, c, s, x * x, sinc=True)
         return c, s
 
     def one_minus_cos(self, x: FloatArray) -> FloatArray:
