@@ -1,0 +1,27 @@
+#!/usr/bin/env python
+"""Evaluation and training sweeps on Ray (or serially), resumable, one table per sweep.
+
+    python scripts/sweep.py --random-specs --policy zero --policy random --shield both \
+        --episodes 1000 --chunk 50 --workers 2 --out runs/sweep
+
+``--address auto`` (or ``ray://host:10001``) joins an existing Ray cluster; without it a local
+Ray instance is started. ``--serial`` runs in this process without Ray. ``--config grid.json``
+takes the whole grid (:class:`sttcbf_gym.sweep.SweepConfig`, including a ``train`` section).
+Rerunning with the same ``--out`` skips finished chunks. Writes ``evaluation.json``,
+``evaluation.csv``, ``episodes.csv`` (the schema of ``scripts/evaluate.py``) and ``sweep.json``.
+The logic lives in :mod:`sttcbf_gym.sweep`.
+"""
+
+from __future__ import annotations
+
+import sys
+from pathlib import Path
+
+try:
+    from sttcbf_gym.sweep import main
+except ImportError:  # run from a checkout without PYTHONPATH
+    sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
+    from sttcbf_gym.sweep import main
+
+if __name__ == "__main__":
+    sys.exit(main())
