@@ -20,7 +20,7 @@ import sttcbf_gym  # noqa: F401 - registers OmniRobotPTRAS-v0 (with its vector e
 from sttcbf_gym.envs.omni_robot import OmniRobotPTRASEnv
 from sttcbf_gym.envs.omni_robot_vector import OmniRobotPTRASVectorEnv, TubePool, benchmark_vector
 from sttcbf_gym.qp import solve_row_box
-from sttcbf_gym.shields import STTCBFShield
+from sttcbf_gym.shields import STTCBFShield, _kernels
 from sttcbf_gym.shields.batched import BatchedSTTCBFShield, solve_row_box_soa
 
 TOL = 1e-12
@@ -452,6 +452,30 @@ def test_solve_row_box_soa_matches_the_single_solver() -> None:
     for i in range(M):
         res = solve_row_box(u_ref[:, i], a[:, i], beta[i], lo, hi, k, 1e6)
         np.testing.assert_allclose(u[:, i], res.u, rtol=0, atol=TOL)
+        assert relaxed[i] == (res.status == "relaxed")
+        assert slack[i] == pytest.approx(res.slack, rel=1e-9, abs=TOL)
+    assert 0 < relaxed.sum() < M
+
+
+def test_compiled_row_qp_matches_the_single_solver() -> None:
+    """The shield's compiled QP (a row on v1, v2; omega's column is 0) against the exact
+    single fast path, on feasible, active, inactive, infeasible (relaxed) and zero rows."""
+    rng = np.random.default_rng(5)
+    M = 3000
+    lo = np.array([-2.0, -1.0])
+    hi = np.array([2.0, 3.0])
+    k = np.array([1.0, 0.5])
+    u_ref = rng.uniform(-4, 4, (M, 2))
+    a = rng.normal(size=(M, 2))
+    a[: M // 4, 1] = 0.0
+    a[-5:] = 0.0
+    beta = rng.normal(scale=3.0, size=M)
+    u, slack, lam = np.empty((M, 2)), np.empty(M), np.empty(M)
+    relaxed = np.empty(M, dtype=bool)
+    _kernels.qp_row2_batch(u_ref, a, beta, lo, hi, k, 1e6, u, slack, lam, relaxed)
+    for i in range(M):
+        res = solve_row_box(u_ref[i], a[i], beta[i], lo, hi, k, 1e6)
+        np.testing.assert_allclose(u[i], res.u, rtol=0, atol=TOL)
         assert relaxed[i] == (res.status == "relaxed")
         assert slack[i] == pytest.approx(res.slack, rel=1e-9, abs=TOL)
     assert 0 < relaxed.sum() < M

@@ -23,7 +23,7 @@ How the batching works
   ``slot * K1 + k``: there is no per-step spline evaluation. Slots are reference counted;
   unused slots stay cached (LRU) so that recurring tubes (the start cells) are built once.
   Extensions (the batched shield) register extra per-slot tables. Memory: about 8 KB per
-  live tube, plus about 90 KB with the batched shield.
+  live tube, plus about 40 KB with the batched shield.
 * **Trigonometry.** numpy's float64 ``cos``/``sin`` cost about 30 ns per element, far above
   the per-step budget, so none is called per step: the 9 disturbance harmonics are complex
   phasors advanced by one rotation per step, the heading's cosine and sine are rotated by the
@@ -228,7 +228,8 @@ class TubePool:
       ``_TubeTable`` (hence identical to the single env's values);
     * ``ext[name + "." + key]``: tables of the extensions registered by
       :meth:`add_extension` (the batched shield), built by ``builder(tube, table)`` as a dict
-      of (F, K1) arrays.
+      of (F, K1) arrays and stored row-major, (capacity * K1, F): a compiled consumer reads
+      the F values of one (slot, k) from one or two cache lines.
 
     ``boxes[slot]`` holds the slot's unsafe boxes (nb, 8): lo1, lo2, hi1, hi2, w1, w2,
     t_start, t_end (padded with empty boxes). Slots are reference counted; unreferenced slots
@@ -286,8 +287,8 @@ class TubePool:
             full = f"{name}.{key}"
             cur = self.ext.get(full)
             if cur is None:
-                cur = self.ext[full] = np.zeros((a.shape[0], self.capacity * K1))
-            cur[:, slot * K1 : (slot + 1) * K1] = a
+                cur = self.ext[full] = np.zeros((self.capacity * K1, a.shape[0]))
+            cur[slot * K1 : (slot + 1) * K1] = a.T
 
     # -- slots --------------------------------------------------------------------------------
     def _grow(self) -> None:
@@ -300,8 +301,9 @@ class TubePool:
             return out
 
         self.env_tab = grown(self.env_tab)
-        for key in self.ext:
-            self.ext[key] = grown(self.ext[key])
+        for key, tab in self.ext.items():  # row-major: (capacity * K1, F)
+            self.ext[key] = np.zeros((new * K1, tab.shape[1]))
+            self.ext[key][: old * K1] = tab
         boxes = np.empty((new, self.n_boxes, 8))
         boxes[:] = _EMPTY_BOX
         boxes[:old] = self.boxes
@@ -453,7 +455,7 @@ class OmniRobotPTRASVectorEnv(VectorEnv):
 
     Batched shield protocol (see :class:`~sttcbf_gym.shields.batched.BatchedSTTCBFShield`):
     :meth:`shield_state` (state arrays), :attr:`tube_pool` (tube tables, extensible),
-    :meth:`shield_predict_batch` (nominal positions over a period), ``control_period``,
+    :attr:`shield_small_angle` (the series of the in-period rotation), ``control_period``,
     ``disturbance_bound``, ``input_lower`` / ``input_upper``, :meth:`action_to_input`,
     :meth:`input_to_action`, ``relative_degree`` = 1, :attr:`autoreset_pending`.
     """
@@ -1277,41 +1279,15 @@ class OmniRobotPTRASVectorEnv(VectorEnv):
             "slot": self._slot,
         }
 
-    def shield_predict_batch(
-        self, rows: IntArray, u: FloatArray, taus: FloatArray
-    ) -> tuple[FloatArray, FloatArray, FloatArray]:
-        """Nominal (w = 0) positions of sub-envs ``rows`` at offsets ``taus`` (J,) under the
-        held inputs u (3, M) (component-major).
-
-        Returns the positions p (2, J, M) (p[0] = x1, p[1] = x2), the speed bound
-        ||(v1, v2)|| (M,) (both axes) and the acceleration bound |omega| ||(v1, v2)|| (M,):
-        the single env's ``shield_predict``,
-        ``shield_speed_bound`` and ``shield_accel_bound``, with its closed form
-        int_0^tau e^{i(theta + omega s)} ds = tau sinc(omega tau / 2) e^{i(theta + omega tau/2)}.
-        """
-        v1, v2, om = u[0], u[1], u[2]
-        tc = taus[:, None]
-        half = tc * (0.5 * om)  # (J, M)
+    @property
+    def shield_small_angle(self) -> tuple[float, bool, FloatArray, FloatArray]:
+        """(bound, use_series, cos coefficients, sin(x)/x coefficients) of the Taylor series
+        for cos and sin of the in-period angle
+        |omega tau / 2| <= (omega_max + w_bar) dt / 2 of the nominal prediction (libm beyond
+        ``bound``): the batched shield's compiled prediction uses the same series as the
+        integrator."""
         small = self._small
-        ch, sinc = small.cos_sinc(half)
-        sh = half * sinc
-        cth, sth = self._cth[rows], self._sth[rows]
-        # C v1 - S v2 = mag (cos(half) alpha - sin(half) beta), S v1 + C v2 = mag (cos beta +
-        # sin alpha), with alpha = cos(th) v1 - sin(th) v2, beta = sin(th) v1 + cos(th) v2
-        alpha = cth * v1 - sth * v2
-        beta = sth * v1 + cth * v2
-        mag = tc * sinc
-        mc = mag * ch
-        ms = mag * sh
-        p = np.empty((2, *half.shape))
-        np.multiply(mc, alpha, out=p[0])
-        p[0] -= ms * beta
-        p[0] += self._x1[rows]
-        np.multiply(mc, beta, out=p[1])
-        p[1] += ms * alpha
-        p[1] += self._x2[rows]
-        speed = np.sqrt(v1 * v1 + v2 * v2)
-        return p, speed, np.abs(om) * speed
+        return small.bound, small.use_series, np.array(small._c), np.array(small._s)
 
     def close_extras(self, **kwargs: Any) -> None:
         self.single_env.close()

@@ -3,39 +3,48 @@
 :class:`BatchedSTTCBFShield` is a Gymnasium ``VectorWrapper`` around a native vector env that
 implements the *batched shield protocol* (currently
 :class:`~sttcbf_gym.envs.omni_robot_vector.OmniRobotPTRASVectorEnv`). It takes the same options
-as ``STTCBFShield``, makes the same decisions and reports the same info, per sub-env, with array
-operations only:
+as ``STTCBFShield``, makes the same decisions and reports the same info, per sub-env:
 
-1. the CBF row (a, beta) and b for all sub-envs (relative degree 1, robust disturbance term);
-2. the exact one-row-plus-box QP for all sub-envs in one vectorized call
-   (:func:`solve_row_box_soa`: the breakpoint walk of :func:`sttcbf_gym.qp.solve_row_box`,
-   evaluated for all candidate breakpoints at once, "hard first", slack QP when the hard row
-   is infeasible over the box);
+1. the CBF row (a, beta) and b (relative degree 1, robust disturbance term);
+2. the exact one-row-plus-box QP (the breakpoint method of :func:`sttcbf_gym.qp.solve_row_box`,
+   "hard first", slack QP when the hard row is infeasible over the box);
 3. the sampled-data verification of the executed input over the whole control period, with
    the same bound as the single shield (module docstring of :mod:`sttcbf_gym.shields.stt_cbf`):
    the cheap "cannot fail" test first, then the per-sub-interval lower bound of b under every
-   admissible disturbance at ``n_verify`` sub-intervals, refined x4, x16, x64 for the sub-envs
-   where it fails; sub-envs that fail are re-solved
-   with the tightened row (up to ``max_tightening`` rounds, all failing sub-envs in one
-   vectorized re-solve per round) and then blended towards the backup input, exactly as the
-   single shield does. Each round only touches the sub-envs that still need work.
+   admissible disturbance at ``n_verify`` sub-intervals, refined x4, x16, x64 where it fails;
+   sub-envs that fail are re-solved with the tightened row (up to ``max_tightening`` rounds)
+   and then blended towards the backup input, exactly as the single shield does.
+
+All three run in one compiled loop over the filtered sub-envs
+(:func:`sttcbf_gym.shields._kernels.filter_rows`, numba): the per-sub-env work is small and
+branchy (only 1-8 % of the sub-envs need refinement or tightening), which numpy can only
+express as compress/scatter passes over all operands; compiled scalar code also follows the
+single shield expression by expression.
 
 Hence the guarantee is the same: an executed input that verifies keeps b(t, y(t)) >= 0 for
 all t of the period and every admissible disturbance (and b >= ``b_margin`` at its end);
 unverified steps (none occur in the tests) are counted in ``stats["unverified"]`` and flagged
 in the info.
 
-Speed comes from the tube tables of the vector env's :class:`TubePool`: everything about the
-tube that the shield needs at a control instant t_k (centre, radius and their rates for the
-row, the convex-hull span bounds, and the tube at the ``n_verify + 1`` sub-samples of the
-period with the derived lower bounds of r) is tabulated once per tube and gathered per step.
-The finer levels evaluate the tube directly, once per distinct tube among the sub-envs that
-need them.
+Speed also comes from the tube tables of the vector env's :class:`TubePool`: what the shield
+needs about the tube at a control instant t_k (centre, radius and their rates for the row,
+the convex-hull span bounds of [t_k, t_k + dt], the backup target) is tabulated once per tube;
+the tube at the verification sub-samples is evaluated from the span Taylor polynomials
+(the formula of :meth:`sttcbf_gym.tube.Tube.values`), once per sub-env and level.
 
 Equivalence: with the same states the decisions equal the single shield's up to rounding
 (the tests compare executed actions and infos with ``STTCBFShield`` on N single envs to
-1e-12). ``info["shield"]["solve_time"]`` is the batch's wall time divided by the number of
-filtered sub-envs.
+1e-12). The remaining differences are a few units in the last place, none of them in a
+bound's direction (every quantity is computed from the same formula; only its rounding
+differs): the heading's cosine and sine come from the vector env's rotation recurrence; the
+nominal positions of the period use the angle addition formula with a Taylor series of the
+small in-period angle; tanh is evaluated as 1 - 2 / (exp(2 x) + 1) (one exp instead of
+libm's tanh, absolute error a few 1e-16); |(v1, v2)| is sqrt(v1^2 + v2^2) instead of
+``math.hypot``; the QP evaluates g at all breakpoints instead of walking them sorted (same
+bracketing breakpoints); the backup input is the closed-form minimum-norm solution instead
+of ``lstsq``. A decision could differ only where a margin is within ~1e-15 of 0 (never seen
+in the tests). ``info["shield"]["solve_time"]`` is the batch's wall time divided by the
+number of filtered sub-envs.
 """
 
 from __future__ import annotations
@@ -51,6 +60,7 @@ from gymnasium.vector import VectorWrapper
 from numpy.typing import ArrayLike, NDArray
 
 from sttcbf_gym.barrier import validate_parameters
+from sttcbf_gym.shields import _kernels
 from sttcbf_gym.shields.stt_cbf import phi_prime_sup, phi_second_sup, validate_shield_options
 from sttcbf_gym.tube import Tube
 
@@ -60,12 +70,12 @@ FloatArray = NDArray[np.float64]
 IntArray = NDArray[np.int64]
 BoolArray = NDArray[np.bool_]
 
-OPTIMAL, RELAXED, BACKUP = 0, 1, 2
+OPTIMAL, RELAXED, BACKUP = _kernels.OPTIMAL, _kernels.RELAXED, _kernels.BACKUP
 STATUS_NAMES = np.array(["optimal", "relaxed", "backup"], dtype=object)
 
 _PROTOCOL = (
     "shield_state",
-    "shield_predict_batch",
+    "shield_small_angle",
     "tube_pool",
     "control_period",
     "disturbance_bound",
@@ -246,6 +256,8 @@ class BatchDecision:
         return info
 
 
+
+
 # =============================================================================================
 # the wrapper
 # =============================================================================================
@@ -354,9 +366,24 @@ class BatchedSTTCBFShield(VectorWrapper):
             self._scale = np.asarray(base.action_to_input(np.ones(m)), dtype=np.float64)
         self._L = phi_prime_sup(self.a2)
         self._H = phi_second_sup(self.a2) + self.a1 * self._L**2
-        self._taus_levels = [np.linspace(0.0, dt, n_verify * 4**k + 1) for k in range(4)]
+        # sub-sample offsets of the verification levels (n_verify 4^k sub-intervals), padded
+        levels = [np.linspace(0.0, dt, n_verify * 4**k + 1) for k in range(4)]
+        self._ntaus = np.array([lv.size for lv in levels], dtype=np.int64)
+        self._taus = np.zeros((len(levels), levels[-1].size))
+        for i, lv in enumerate(levels):
+            self._taus[i, : lv.size] = lv
         self._mid = 0.5 * (self.lo + self.hi)
         self._half = 0.5 * (self.hi - self.lo)
+        # parameters of the compiled filter (indices P_* / I_* of sttcbf_gym.shields._kernels);
+        # the series of the nominal prediction is the env's (same cos/sin of the small angle)
+        bound, use_series, self._cos_c, self._sin_c = base.shield_small_angle
+        self._fp = np.array(
+            [
+                self.a1, self.a2, self.alpha, self.wbar, self._L, self._H, dt, self.b_margin,
+                self.rho, float(base.task_spec.t_c), min(5.0, 0.5 / dt), bound,
+            ]
+        )  # fmt: skip
+        self._ip = np.array([max_tightening, int(self.verify), int(use_series)], dtype=np.int64)
         self.last_decision: BatchDecision | None = None
         self.stats = {"steps": 0, "interventions": 0, "relaxed": 0, "unverified": 0}
         self.timing: dict[str, float] = {"filter_s": 0.0, "env_steps": 0}
@@ -368,7 +395,6 @@ class BatchedSTTCBFShield(VectorWrapper):
         self._tay_starts = np.full((0, 1), np.inf)
         self._tay_K = np.ones(0, dtype=np.int64)
         self._tay_gen = np.full(0, -1, dtype=np.int64)
-        self._tay_T = np.zeros((16, 0))
 
     # =========================================================================================
     # per-tube tables
@@ -384,28 +410,6 @@ class BatchedSTTCBFShield(VectorWrapper):
         span_rlo = np.stack([half[s : s + 4].min(axis=0) for s in range(K)])
         return span_R, span_Q, span_rlo, tube.knots[3 : 3 + K].tolist()
 
-    def _r_bounds(
-        self,
-        r1: FloatArray,
-        r2: FloatArray,
-        R: FloatArray,
-        rlo: FloatArray,
-        dtau: float,
-        taus: FloatArray,
-    ) -> tuple[FloatArray, FloatArray, FloatArray, FloatArray, FloatArray, BoolArray]:
-        """r_min, denom per axis (J, M), dist (J, M) and the denom <= 0 flag (M,) of ``_verify``.
-
-        r1, r2: (J + 1, M) tube half-widths at the sub-samples; R, rlo: (2, M).
-        """
-        hd = 0.5 * dtau
-        rmin1 = np.maximum(np.minimum(r1[:-1], r1[1:]) - hd * R[0], rlo[0])
-        rmin2 = np.maximum(np.minimum(r2[:-1], r2[1:]) - hd * R[1], rlo[1])
-        den1 = rmin1 - hd * R[0]
-        den2 = rmin2 - hd * R[1]
-        bad = ((den1 <= 0.0) | (den2 <= 0.0)).any(axis=0)
-        shift = (self.wbar * taus[1:])[:, None]
-        dist = self._L * np.maximum(shift / rmin1, shift / rmin2)
-        return rmin1, rmin2, den1, den2, dist, bad
 
     def _build_tables(self, tube: Tube, table: Any) -> dict[str, FloatArray]:
         """Tables at every control instant t_k of the pool (columns) for one tube."""
@@ -445,22 +449,7 @@ class BatchedSTTCBFShield(VectorWrapper):
         mv = np.concatenate([Rmv.T, rlov.T])  # (4, K1)
         bk = np.concatenate(list(tube.center_radius(times, order=2)[:4]), axis=1).T  # (8, K1)
         sp = np.concatenate([Rv.T, Qv.T, rlov.T])  # (6, K1)
-        # level-0 sub-samples of the period and the derived bounds of _verify
-        taus = self._taus_levels[0]
-        tt = (times[:, None] + taus[None, :]).ravel()
-        g0 = tube.values(tt).reshape(K1, taus.size, 4)
-        lo, hi = g0[:, :, :2], g0[:, :, 2:]
-        rr = (0.5 * (hi - lo)).transpose(2, 1, 0)  # (2, J + 1, K1)
-        cc = (0.5 * (hi + lo)).transpose(2, 1, 0)
-        dtau = dt / (taus.size - 1)
-        rmin1, rmin2, den1, den2, dist, bad = self._r_bounds(rr[0], rr[1], Rv.T, rlov.T, dtau, taus)
-        v0 = np.concatenate(
-            [cc[0], cc[1], rr[0], rr[1], rmin1, rmin2, den1, den2, dist, bad[None, :]]
-        )
-        return {"row": row, "mv": mv, "bk": bk, "sp": sp, "v0": v0}
-
-    def _gather(self, key: str, idx: IntArray) -> FloatArray:
-        return np.take(self._base.tube_pool.ext[f"{self._ext}.{key}"], idx, axis=1)
+        return {"row": row, "mv": mv, "bk": bk, "sp": sp}
 
     # =========================================================================================
     # gymnasium API
@@ -507,68 +496,51 @@ class BatchedSTTCBFShield(VectorWrapper):
         t_start = time.perf_counter()
         base = self._base
         N = self.num_envs
-        act = np.asarray(actions, dtype=np.float64)
+        act = np.ascontiguousarray(actions, dtype=np.float64)
         rows = np.arange(N) if rows is None else np.asarray(rows, dtype=np.int64)
-        a_pol = act[rows]
-        if not np.all(np.isfinite(a_pol)):
+        if not np.isfinite(act[rows].sum()):  # (one reduction; NaN/inf make the sum non-finite)
+            a_pol = act[rows]
             bad = int(np.flatnonzero(~np.all(np.isfinite(a_pol), axis=1))[0])
             raise ValueError(
                 f"action of sub-env {int(rows[bad])} must be finite, got {a_pol[bad].tolist()}"
             )
         M = rows.size
+        m = self.lo.size
         st = base.shield_state()
         pool = base.tube_pool
-        k = st["k"][rows]
-        idx = pool.index(st["slot"][rows], k)
-        u_ref = (a_pol * self._scale).T  # (m, M)
-        a_row, beta0, b = self._row(rows, idx, st)
-        scale = np.maximum(
-            np.maximum(np.maximum(np.abs(a_row[0]), np.abs(a_row[1])), np.abs(a_row[2])), 1e-12
-        )
-        a_s = a_row / scale
-        u, slack, relaxed, _ = solve_row_box_soa(
-            u_ref, a_s, beta0 / scale, self.lo, self.hi, self.k_diag, self.rho
-        )
-        status = np.where(relaxed, RELAXED, OPTIMAL).astype(np.int8)
-        nu = np.zeros(M)
-        rounds = np.zeros(M, dtype=np.int64)
-        verified = np.ones(M, dtype=bool)
-        margin = np.full(M, np.inf)
         if self.verify and M:
-            self._cache = [{"pos": np.full(N, -1, dtype=np.int64)} for _ in self._taus_levels]
-            need = self._may_violate(idx, b, u)
-            if need.any():
-                w = np.flatnonzero(need)
-                out = self._verified_input(
-                    rows[w],
-                    idx[w],
-                    k[w],
-                    u_ref[:, w],
-                    a_s[:, w],
-                    beta0[w],
-                    scale[w],
-                    u[:, w],
-                    status[w],
-                    slack[w],
-                    st,
-                )
-                u[:, w], status[w], slack[w], nu[w], rounds[w], verified[w], margin[w] = out
-        lo, hi = self.lo[:, None], self.hi[:, None]
-        u = np.minimum(np.maximum(u, lo), hi)  # rounding only: u is in the box
-        a_exec = np.minimum(np.maximum(u / self._scale[:, None], -1.0), 1.0)
-        diff = a_exec - a_pol.T
-        corr = np.sqrt(diff[0] * diff[0] + diff[1] * diff[1] + diff[2] * diff[2])
+            self._sync_taylor(np.unique(st["slot"][rows]))
+        ext = pool.ext
+        u_pol = np.empty((M, m))
+        u_exe = np.empty((M, m))
+        a_exe = np.empty((M, m))
+        b = np.empty(M)
+        slack = np.empty(M)
+        status = np.empty(M, dtype=np.int8)
+        verified = np.empty(M, dtype=np.bool_)
+        margin = np.empty(M)
+        nu = np.empty(M)
+        rounds = np.empty(M, dtype=np.int64)
+        corr = np.empty(M)
+        _kernels.filter_rows(
+            rows, act, st["x1"], st["x2"], st["cth"], st["sth"], st["t"], st["k"], st["slot"],
+            pool.K1, ext[self._ext + ".row"], ext[self._ext + ".mv"], ext[self._ext + ".sp"],
+            ext[self._ext + ".bk"], self._tay, self._tay_starts, self._tay_K,
+            self._fp, self._ip, self.lo, self.hi, self.k_diag, self._scale, self._mid,
+            self._half, self._taus, self._ntaus, self._cos_c, self._sin_c,
+            u_pol, u_exe, a_exe, b, slack, status, verified, margin, nu, rounds, corr,
+        )  # fmt: skip
         elapsed = time.perf_counter() - t_start
         dec = BatchDecision(
             rows=rows,
-            policy_action=a_pol,
-            executed_action=a_exec.T.copy(),
-            u_policy=u_ref.T.copy(),
-            u_executed=u.T.copy(),
+            policy_action=act[rows],
+            executed_action=a_exe,
+            u_policy=u_pol,
+            u_executed=u_exe,
             intervened=corr > 1e-9,
             correction_norm=corr,
             b=b,
-            slack=slack * scale,
+            slack=slack,
             status=status,
             verified=verified,
             verified_margin=margin,
@@ -579,183 +551,13 @@ class BatchedSTTCBFShield(VectorWrapper):
         )
         s = self.stats
         s["steps"] += M
-        s["interventions"] += int(dec.intervened.sum())
-        s["relaxed"] += int((status == RELAXED).sum())
-        s["unverified"] += int((~verified).sum())
+        s["interventions"] += int(np.count_nonzero(dec.intervened))
+        s["relaxed"] += int(np.count_nonzero(status == RELAXED))
+        s["unverified"] += M - int(np.count_nonzero(verified))
         self.timing["filter_s"] += elapsed
         self.timing["env_steps"] += M
         self.last_decision = dec
         return dec
-
-    def _row(
-        self, rows: IntArray, idx: IntArray, st: dict[str, Any]
-    ) -> tuple[FloatArray, FloatArray, FloatArray]:
-        """(a (m, M), beta (M,), b (M,)): ``STTCBFShield._row_rd1`` for every sub-env."""
-        tab = self._gather("row", idx)
-        _, _, c1, c2, cd1, cd2, rd1, rd2, ir1, ir2 = tab
-        a1, a2 = self.a1, self.a2
-        e1 = (st["x1"][rows] - c1) * ir1
-        e2 = (st["x2"][rows] - c2) * ir2
-        th1 = np.tanh(a2 * e1)
-        th2 = np.tanh(a2 * e2)
-        z1 = a1 * e1 * th1
-        z2 = a1 * e2 * th2
-        dphi1 = th1 + a2 * e1 * (1.0 - th1 * th1)
-        dphi2 = th2 + a2 * e2 * (1.0 - th2 * th2)
-        et1 = -(cd1 + e1 * rd1) * ir1
-        et2 = -(cd2 + e2 * rd2) * ir2
-        zm = np.maximum(z1, z2)
-        ex1 = np.exp(z1 - zm)
-        ex2 = np.exp(z2 - zm)
-        s = ex1 + ex2
-        b = 1.0 - (zm + np.log(s)) / a1
-        w1 = ex1 / s
-        w2 = ex2 / s
-        bx1 = -w1 * dphi1 * ir1
-        bx2 = -w2 * dphi2 * ir2
-        b_t = -w1 * dphi1 * et1 + -w2 * dphi2 * et2
-        beta = -self.alpha * b - b_t + self.wbar * (np.abs(bx1) + np.abs(bx2))
-        cth, sth = st["cth"][rows], st["sth"][rows]
-        a = np.empty((self.lo.size, rows.size))
-        a[0] = bx1 * cth + bx2 * sth
-        a[1] = bx1 * -sth + bx2 * cth
-        a[2:] = 0.0
-        return a, beta, b
-
-    def _may_violate(self, idx: IntArray, b: FloatArray, u: FloatArray) -> BoolArray:
-        """``STTCBFShield._may_violate`` for every sub-env: False when the check cannot fail."""
-        R1, R2, rlo1, rlo2 = self._gather("mv", idx)
-        V = np.sqrt(u[0] * u[0] + u[1] * u[1]) + self.wbar
-        dt = self.dt
-        drop = self._L * np.maximum((V + 2.0 * R1) * dt / rlo1, (V + 2.0 * R2) * dt / rlo2)
-        return b - drop < self.b_margin
-
-    # -- verification -------------------------------------------------------------------------
-    def _verify(
-        self,
-        rows: IntArray,
-        idx: IntArray,
-        k: IntArray,
-        u: FloatArray,
-        level: int,
-        st: dict[str, Any],
-    ) -> FloatArray:
-        """``STTCBFShield._verify`` for sub-envs ``rows`` under inputs u (m, M): margins (M,)."""
-        taus = self._taus_levels[level]
-        J = taus.size - 1
-        dtau = self.dt / J
-        base = self._base
-        p, V, A = base.shield_predict_batch(rows, u, taus)  # (2, J + 1, M), (M,), (M,)
-        sp = self._gather("sp", idx)
-        R, Q = sp[0:2], sp[2:4]
-        if level == 0:
-            v0 = self._gather("v0", idx)
-        else:
-            v0 = self._level_table(level, rows, R, sp[4:6], st)
-        P = J + 1
-        M = rows.size
-        c = v0[0 : 2 * P].reshape(2, P, M)
-        r = v0[2 * P : 4 * P].reshape(2, P, M)
-        o = 4 * P
-        rmin = v0[o : o + 2 * J].reshape(2, J, M)
-        den = v0[o + 2 * J : o + 4 * J].reshape(2, J, M)
-        dist = v0[o + 4 * J : o + 5 * J]
-        bad = v0[o + 5 * J] != 0.0
-        return self._margin(p, V, A, c, r, rmin, den, dist, bad, R, Q, dtau)
-
-    def _margin(
-        self,
-        p: FloatArray,
-        V: FloatArray,
-        A: FloatArray,
-        c: FloatArray,
-        r: FloatArray,
-        rmin: FloatArray,
-        den: FloatArray,
-        dist: FloatArray,
-        bad: BoolArray,
-        R: FloatArray,
-        Q: FloatArray,
-        dtau: float,
-    ) -> FloatArray:
-        """The bound of ``STTCBFShield._verify``: axes (output axis, sub-sample, sub-env).
-
-        p, c, r: (2, J + 1, M) nominal positions, tube centre and half-width; rmin, den:
-        (2, J, M) lower bounds of r and the e-speed denominators; dist (J, M) the disturbance
-        shift of b; R, Q (2, M) the span bounds; V, A (M,) the speed and acceleration bounds.
-        B_j from the nominal positions; E (e-speed) and Ed (e-acceleration) bounds per
-        sub-interval; margin = min_j (min(B_j, B_j+1) - M dtau^2 / 8 - disturbance shift),
-        also against the end value minus b_margin; -inf where the tube is too thin
-        (denom <= 0). Algebraically the single shield's expressions (a few are regrouped, so
-        rounding may differ in the last bits).
-        """
-        e = p - c
-        e /= r
-        a1, a2 = self.a1, self.a2
-        z = np.tanh(a2 * e)
-        z *= a1 * e
-        zm = np.maximum(z[0], z[1])
-        d = np.subtract(z[0], z[1])
-        np.abs(d, out=d)
-        np.negative(d, out=d)
-        np.exp(d, out=d)
-        d += 1.0
-        np.log(d, out=d)
-        d += zm
-        d /= a1
-        Bv = np.subtract(1.0, d, out=d)  # (J + 1, M)
-        np.abs(e, out=e)
-        g = np.maximum(e[:, :-1], e[:, 1:])
-        g += 1.0  # 1 + e_hat, (2, J, M)
-        Rb = R[:, None, :]
-        Qb = Q[:, None, :]
-        E = Rb * g
-        E += V
-        E /= den
-        Emax = np.maximum(E[0], E[1])
-        # Ed = (A + Q (1 + e_hat + dtau E / 2) + 2 E R) / r_min
-        #    = (A + Q g + E (Q dtau / 2 + 2 R)) / r_min   with g = 1 + e_hat
-        Ed = Qb * g
-        Ed += A
-        E *= Qb * (0.5 * dtau) + 2.0 * Rb
-        Ed += E
-        Ed /= rmin
-        Edm = np.maximum(Ed[0], Ed[1])
-        c8 = dtau * dtau / 8.0
-        Edm *= self._L * c8
-        Emax *= Emax
-        Emax *= self._H * c8
-        Emax += Edm  # M dtau^2 / 8
-        Emax += dist
-        lower = np.minimum(Bv[:-1], Bv[1:])
-        lower -= Emax
-        end = Bv[-1] - dist[-1] - self.b_margin
-        margin = np.minimum(lower.min(axis=0), end)
-        margin[bad] = -np.inf
-        return margin
-
-    def _level_table(
-        self, level: int, rows: IntArray, R: FloatArray, rlo: FloatArray, st: dict[str, Any]
-    ) -> FloatArray:
-        """The tube part of a finer level for sub-envs ``rows``, stacked like the level-0
-        table; computed once per sub-env and filter call (the tightening rounds and backup
-        blends of one step reuse it: only the input changes)."""
-        cache = self._cache[level]
-        pos = cache["pos"]
-        p = pos[rows]
-        miss = p < 0
-        if miss.any():
-            new = rows[miss]
-            taus = self._taus_levels[level]
-            c1, c2, r1, r2 = self._tube_at(st["slot"][new], st["t"][new], taus)
-            rb = self._r_bounds(r1, r2, R[:, miss], rlo[:, miss], self.dt / (taus.size - 1), taus)
-            tab = np.concatenate([c1, c2, r1, r2, *rb[:5], rb[5][None, :].astype(np.float64)])
-            data = cache.get("data")
-            start = 0 if data is None else data.shape[1]
-            cache["data"] = tab if data is None else np.concatenate([data, tab], axis=1)
-            pos[new] = np.arange(start, start + new.size)
-            p = pos[rows]
-        return cache["data"][:, p]
 
     def _sync_taylor(self, slots: IntArray) -> None:
         """Copy the Taylor tables of the tubes in ``slots`` (unique) that changed since last use."""
@@ -787,172 +589,4 @@ class BatchedSTTCBFShield(VectorWrapper):
             self._tay_starts[s, :K] = tube._starts
             self._tay_K[s] = K
             self._tay_gen[s] = pool.gen[s]
-        # coefficient-major copy for the gathers: (16, slots x spans)
-        self._tay_T = np.ascontiguousarray(self._tay.reshape(-1, 16).T)
 
-    def _tube_at(
-        self, slots: IntArray, t: FloatArray, taus: FloatArray
-    ) -> tuple[FloatArray, FloatArray, FloatArray, FloatArray]:
-        """Tube centre and half-width (c1, c2, r1, r2), each (J + 1, M), at t + taus.
-
-        ``Tube.values`` of each sub-env's tube, vectorized over sub-envs with different tubes:
-        the span is the largest one starting at or before the (clipped) time, as
-        ``searchsorted(starts, t, "right") - 1`` (uniform knots: a floor guess corrected by
-        one step each way), then the span's Taylor polynomial.
-        """
-        self._sync_taylor(np.unique(slots))
-        tt = t[None, :] + taus[:, None]  # (P, M), as t + taus in the single shield
-        t_c = self._base.task_spec.t_c
-        tc = np.minimum(np.maximum(tt, 0.0), t_c)
-        K = self._tay_K[slots]
-        Kmax = self._tay_starts.shape[1]
-        starts = self._tay_starts.ravel()
-        s = np.minimum((tc * (K / t_c)).astype(np.int64), K - 1)
-        base_i = slots * Kmax  # (M,)
-        s = np.where(tc < np.take(starts, base_i + s), s - 1, s)
-        np.maximum(s, 0, out=s)
-        nxt = np.minimum(s + 1, Kmax - 1)
-        s = np.where((s + 1 < K) & (tc >= np.take(starts, base_i + nxt)), s + 1, s)
-        flat = base_i + s
-        u = tc - np.take(starts, flat)
-        a = np.take(self._tay_T, flat.ravel(), axis=1)  # (4 powers x 4 columns, P M)
-        u = u.ravel()
-        y = a[12:16] * u
-        y += a[8:12]
-        y *= u
-        y += a[4:8]
-        y *= u
-        y += a[0:4]
-        y = y.reshape(4, *tc.shape)
-        lo1, lo2, hi1, hi2 = y[0], y[1], y[2], y[3]
-        return 0.5 * (hi1 + lo1), 0.5 * (hi2 + lo2), 0.5 * (hi1 - lo1), 0.5 * (hi2 - lo2)
-
-    def _verify_refined(
-        self, rows: IntArray, idx: IntArray, k: IntArray, u: FloatArray, st: dict[str, Any]
-    ) -> FloatArray:
-        """``STTCBFShield._verify_refined``: finer levels only for the sub-envs that still fail."""
-        M = rows.size
-        margin = np.full(M, -np.inf)
-        todo = np.arange(M)
-        for level in range(len(self._taus_levels)):
-            mg = self._verify(rows[todo], idx[todo], k[todo], u[:, todo], level, st)
-            cur = np.maximum(margin[todo], mg)
-            margin[todo] = cur
-            stop = (cur >= 0.0) | ((cur == -np.inf) & (level > 0))
-            todo = todo[~stop]
-            if not todo.size:
-                break
-        return margin
-
-    def _backup_input(self, rows: IntArray, idx: IntArray, st: dict[str, Any]) -> FloatArray:
-        """``STTCBFShield._backup_input`` for sub-envs ``rows``: (m, M)."""
-        c1, c2, r1, r2, cd1, cd2, rd1, rd2 = self._gather("bk", idx)
-        e1 = (st["x1"][rows] - c1) / r1
-        e2 = (st["x2"][rows] - c2) / r2
-        kk = min(5.0, 0.5 / self.dt)
-        t1 = cd1 + e1 * rd1 - kk * e1 * r1
-        t2 = cd2 + e2 * rd2 - kk * e2 * r2
-        cth, sth = st["cth"][rows], st["sth"][rows]
-        # least squares (minimum norm) solution of g u = target, g = [[c, -s, 0], [s, c, 0]]
-        nrm = cth * cth + sth * sth
-        u = np.zeros((self.lo.size, rows.size))
-        u[0] = (cth * t1 + sth * t2) / nrm
-        u[1] = (-sth * t1 + cth * t2) / nrm
-        mid, half = self._mid[:, None], self._half[:, None]
-        excess = (np.abs(u - mid) / half).max(axis=0)
-        big = excess > 1.0
-        if big.any():
-            u[:, big] = mid + (u[:, big] - mid) / excess[big]
-        return np.minimum(np.maximum(u, self.lo[:, None]), self.hi[:, None])
-
-    def _verified_input(
-        self,
-        rows: IntArray,
-        idx: IntArray,
-        k: IntArray,
-        u_ref: FloatArray,
-        a_s: FloatArray,
-        beta0: FloatArray,
-        scale: FloatArray,
-        u: FloatArray,
-        status: NDArray[np.int8],
-        slack: FloatArray,
-        st: dict[str, Any],
-    ) -> tuple[
-        FloatArray, NDArray[np.int8], FloatArray, FloatArray, IntArray, BoolArray, FloatArray
-    ]:
-        """``STTCBFShield._verified_input`` for all sub-envs that need the check, vectorized."""
-        M = rows.size
-        cu, cst, csl = u.copy(), status.copy(), slack.copy()
-        nu = np.zeros(M)
-        rounds = np.zeros(M, dtype=np.int64)
-        best_m = np.full(M, np.nan)
-        best_u, best_st, best_sl, best_nu = cu.copy(), cst.copy(), csl.copy(), nu.copy()
-        out_u, out_st, out_sl = cu.copy(), cst.copy(), csl.copy()
-        out_ver = np.zeros(M, dtype=bool)
-        out_m = np.full(M, -np.inf)
-        act = np.arange(M)
-        while act.size:
-            mg = self._verify_refined(rows[act], idx[act], k[act], cu[:, act], st)
-            upd = np.isnan(best_m[act]) | (mg > best_m[act])
-            iu = act[upd]
-            best_m[iu] = mg[upd]
-            best_u[:, iu] = cu[:, iu]
-            best_st[iu], best_sl[iu], best_nu[iu] = cst[iu], csl[iu], nu[iu]
-            ok = mg >= 0.0
-            io = act[ok]
-            out_u[:, io], out_st[io], out_sl[io] = cu[:, io], cst[io], csl[io]
-            out_ver[io] = True
-            out_m[io] = mg[ok]
-            stop = (rounds[act] >= self.max_tightening) | (cst[act] == RELAXED) | ~np.isfinite(mg)
-            go = ~ok & ~stop
-            act, mg = act[go], mg[go]
-            if not act.size:
-                break
-            rounds[act] += 1
-            nu[act] += np.maximum(2.0 * (-mg) / self.dt, 1e-3 * (1.0 + np.abs(beta0[act])))
-            sc = scale[act]
-            u2, sl2, rel2, _ = solve_row_box_soa(
-                u_ref[:, act],
-                a_s[:, act],
-                (beta0[act] + nu[act]) / sc,
-                self.lo,
-                self.hi,
-                self.k_diag,
-                self.rho,
-            )
-            cu[:, act] = u2
-            cst[act] = np.where(rel2, RELAXED, OPTIMAL)
-            csl[act] = sl2
-        # backup blends for those that did not verify
-        rest = np.flatnonzero(~out_ver)
-        if rest.size:
-            u_bk = self._backup_input(rows[rest], idx[rest], st)
-            u_last = best_u[:, rest].copy()
-            pend = np.arange(rest.size)
-            for theta in (0.25, 0.5, 0.75, 1.0):
-                if not pend.size:
-                    break
-                g = rest[pend]
-                uc = (1.0 - theta) * u_last[:, pend] + theta * u_bk[:, pend]
-                mg = self._verify_refined(rows[g], idx[g], k[g], uc, st)
-                upd = mg > best_m[g]
-                gu = g[upd]
-                best_m[gu] = mg[upd]
-                best_u[:, gu] = uc[:, upd]
-                best_st[gu], best_sl[gu], best_nu[gu] = BACKUP, 0.0, nu[gu]
-                ok = mg >= 0.0
-                go = g[ok]
-                out_u[:, go] = uc[:, ok]
-                out_st[go], out_sl[go] = BACKUP, 0.0
-                out_ver[go] = True
-                out_m[go] = mg[ok]
-                pend = pend[~ok]
-            g = rest[pend]  # nothing verified: the best candidate
-            out_u[:, g], out_st[g], out_sl[g] = best_u[:, g], best_st[g], best_sl[g]
-            out_m[g] = best_m[g]
-            nu_out = nu.copy()
-            nu_out[g] = best_nu[g]
-        else:
-            nu_out = nu
-        return out_u, out_st, out_sl, nu_out, rounds, out_ver, out_m

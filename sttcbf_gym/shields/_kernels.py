@@ -1,0 +1,502 @@
+"""Fused numba kernels of the batched STT-CBF shield (:mod:`sttcbf_gym.shields.batched`).
+
+:func:`filter_rows` is one compiled loop over the filtered sub-envs that makes, per sub-env,
+exactly the decisions of :meth:`sttcbf_gym.shields.STTCBFShield.filter` for the omni robot
+(relative degree 1, y_dot = R(theta) (v1, v2) + w, diagonal K, the exact "fast" QP), in the
+single shield's order of operations:
+
+1. the CBF row (paper eq. (7) with the robust disturbance term; ``STTCBFShield._row_rd1``)
+   from the tube values tabulated at the control instant t_k;
+2. the exact one-row-plus-box QP (:func:`qp_row_box`, the breakpoint method of
+   :func:`sttcbf_gym.qp.solve_row_box`, "hard first");
+3. the cheap "cannot fail" test (``_may_violate``) and, where it does not settle the step,
+   the sampled-data verification of the held input over the whole period (the bound of the
+   module docstring of :mod:`sttcbf_gym.shields.stt_cbf`: Lipschitz and curvature bounds of
+   b in the normalized error, convex-hull bounds of the tube on the period, the disturbance
+   shift), refined x4, x16, x64 where it fails, the tightening rounds and the backup blends.
+
+Why a compiled loop: the per-sub-env work is a few hundred flops with data-dependent
+branches (refinement levels, tightening rounds) that only 1-8 % of the sub-envs take; as
+numpy array passes every such branch costs a compress/scatter of all its operands, which is
+what dominated the numpy version. Scalar code per sub-env also follows the single shield
+expression by expression, in scalars (the rounding differences that remain are listed in
+the module docstring of :mod:`sttcbf_gym.shields.batched`).
+
+The tube at the verification sub-samples t_k + tau_j is evaluated here from the tube's span
+Taylor polynomials (the formula of :meth:`sttcbf_gym.tube.Tube.values`), once per sub-env,
+level and filter call (the tightening rounds and blends of one step only change the input).
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+from numba import njit
+from numpy.typing import NDArray
+
+F1 = NDArray[np.float64]  # (annotations only: numba types the arguments at the call)
+F2 = NDArray[np.float64]
+F4 = NDArray[np.float64]
+I1 = NDArray[np.int64]
+I8 = NDArray[np.int8]
+B1 = NDArray[np.bool_]
+
+OPTIMAL, RELAXED, BACKUP = 0, 1, 2
+
+#: indices of the float parameters of :func:`filter_rows`
+(P_A1, P_A2, P_ALPHA, P_WBAR, P_L, P_H, P_DT, P_BMARGIN, P_RHO, P_TC, P_KBACK, P_SBOUND) = range(12)
+#: indices of the integer parameters
+I_MAXT, I_VERIFY, I_SERIES = range(3)
+
+
+@njit(cache=True, nogil=True, inline="always")
+def _breaks(aj: float, dj: float, x: float, lo: float, hi: float) -> tuple[float, float, float]:
+    """Breakpoints lam > 0 of one input component of u(lam) = clip(u_ref + lam a / k) and its
+    contribution to the slope of g on (0, first breakpoint), as in the single fast path:
+    (first breakpoint, second breakpoint, a_j d_j if the component is free at 0+ else 0);
+    inf marks an absent breakpoint."""
+    if dj == 0.0:  # (a_j = 0, or a_j / k_j below the smallest double: u_j does not move)
+        return math.inf, math.inf, 0.0
+    t_lo = (lo - x) / dj
+    t_hi = (hi - x) / dj
+    if aj > 0.0:
+        t_in, t_out = t_lo, t_hi
+    else:
+        t_in, t_out = t_hi, t_lo
+    if t_out > 0.0:
+        if t_in > 0.0:
+            if t_in < math.inf:  # (an overflowed t_in: u_j never leaves its bound)
+                return t_in, t_out, 0.0
+        else:
+            return t_out, math.inf, aj * dj
+    return math.inf, math.inf, 0.0
+
+
+@njit(cache=True, nogil=True, inline="always")
+def _clip(x: float, lo: float, hi: float) -> float:
+    if x < lo:
+        return lo
+    if x > hi:
+        return hi
+    return x
+
+
+@njit(cache=True, nogil=True)
+def qp_row2(
+    ur0: float, ur1: float, a0: float, a1: float, beta: float, lo0: float, lo1: float,
+    hi0: float, hi1: float, k0: float, k1: float, rho: float,
+) -> tuple[float, float, float, bool, float]:  # fmt: skip
+    """Exact row-plus-box QP (eq. (7)) with a row on two of the inputs, "hard first".
+
+    ``min 1/2 sum_j k_j (u_j - u_ref_j)^2 + 1/2 rho s^2`` s.t. ``a^T u + s >= beta``,
+    ``s >= 0``, ``lo <= u <= hi``; the other inputs (the omni robot's omega, a_2 = 0) stay at
+    clip(u_ref). :func:`sttcbf_gym.qp.solve_row_box` in scalars: u(lam) = clip(u_ref + lam
+    a / k, lo, hi), g(lam) = a^T u(lam) + lam / rho nondecreasing, g evaluated at every
+    breakpoint, the root between the largest breakpoint with g < beta and the smallest with
+    g >= beta (the neighbours at which the single solver's sorted walk stops) by the same
+    linear interpolation; same sums in the same order (a zero column adds an exact 0), so
+    the results agree to rounding (the tests check 1e-12). Scalars only: a compiled call
+    with array arguments costs more than this whole solve (reference counting).
+
+    Returns ``(u0, u1, lam, relaxed, slack)`` (slack 0 unless relaxed).
+    """
+    x0 = _clip(ur0, lo0, hi0)
+    x1 = _clip(ur1, lo1, hi1)
+    g0 = a0 * x0 + a1 * x1
+    gmax = (a0 * hi0 if a0 > 0.0 else a0 * lo0) + (a1 * hi1 if a1 > 0.0 else a1 * lo1)
+    if not (math.isfinite(g0) and math.isfinite(gmax) and math.isfinite(beta)):
+        raise ValueError("QP data must be finite (NaN/inf in u_ref, a or beta)")
+    if gmax >= beta:
+        inv_rho = 0.0
+        relaxed = False
+    elif rho == math.inf:
+        raise ValueError("hard row infeasible over the box: solve the slack QP (finite rho)")
+    else:
+        inv_rho = 1.0 / rho if rho > 0.0 else math.inf
+        relaxed = True
+    if g0 >= beta:
+        return x0, x1, 0.0, relaxed, 0.0
+    if inv_rho == math.inf:  # rho underflowed: the slack is free
+        return x0, x1, 0.0, relaxed, beta - g0
+    d0 = a0 / k0
+    d1 = a1 / k1
+    b0, b1, sl0 = _breaks(a0, d0, ur0, lo0, hi0)
+    b2, b3, sl1 = _breaks(a1, d1, ur1, lo1, hi1)
+    slope0 = inv_rho + sl0 + sl1
+    t_first = min(b0, b2)
+    lam = (beta - g0) / slope0 if slope0 > 0.0 else math.inf
+    if lam > t_first:
+        t_prev = 0.0
+        g_prev = g0
+        t_next = math.inf
+        g_next = math.inf
+        for t in (b0, b1, b2, b3):
+            if t == math.inf:  # absent
+                continue
+            g = t * inv_rho + a0 * _clip(ur0 + t * d0, lo0, hi0)
+            g += a1 * _clip(ur1 + t * d1, lo1, hi1)
+            if g >= beta:
+                if t < t_next:
+                    t_next = t
+                    g_next = g
+            elif t > t_prev:
+                t_prev = t
+                g_prev = g
+        if t_next < math.inf:
+            lam = t_prev + (beta - g_prev) * ((t_next - t_prev) / (g_next - g_prev))
+        elif inv_rho == 0.0:
+            # hard feasible, root at the last breakpoint up to rounding: the box corner
+            # maximising a^T u, exactly
+            c0 = hi0 if a0 > 0.0 else (lo0 if a0 < 0.0 else x0)
+            c1 = hi1 if a1 > 0.0 else (lo1 if a1 < 0.0 else x1)
+            return c0, c1, t_prev, relaxed, 0.0
+        else:
+            lam = t_prev + (beta - g_prev) / inv_rho  # only s moves past the last breakpoint
+    u0 = _clip(ur0 + lam * d0 if d0 != 0.0 else ur0, lo0, hi0)
+    u1 = _clip(ur1 + lam * d1 if d1 != 0.0 else ur1, lo1, hi1)
+    return u0, u1, lam, relaxed, lam * inv_rho
+
+
+@njit(cache=True, nogil=True)
+def qp_row2_batch(
+    u_ref: F2, a: F2, beta: F1, lo: F1, hi: F1, k: F1, rho: float, u: F2, slack: F1, lam: F1,
+    relaxed: B1,
+) -> None:  # fmt: skip
+    """:func:`qp_row2` for M problems (u_ref, a: (M, 2); writes u (M, 2), slack, lam, relaxed)."""
+    for i in range(beta.size):
+        u[i, 0], u[i, 1], lam[i], relaxed[i], slack[i] = qp_row2(
+            u_ref[i, 0], u_ref[i, 1], a[i, 0], a[i, 1], beta[i], lo[0], lo[1], hi[0], hi[1],
+            k[0], k[1], rho,
+        )  # fmt: skip
+
+
+@njit(cache=True, nogil=True, inline="always")
+def _taylor(tay: F4, slot: int, span: int, col: int, uu: float) -> float:
+    """Tube column ``col`` (lo1, lo2, hi1, hi2) at offset uu into span ``span`` of tube
+    ``slot``: the formula of :meth:`sttcbf_gym.tube.Tube.values`."""
+    a0, a1 = tay[slot, span, 0, col], tay[slot, span, 1, col]
+    a2, a3 = tay[slot, span, 2, col], tay[slot, span, 3, col]
+    return a0 + uu * (a1 + uu * (a2 + uu * a3))
+
+
+@njit(cache=True, nogil=True, inline="always")
+def _tanh(x: float) -> float:
+    """tanh(x) = 1 - 2 / (exp(2 x) + 1): one exp (libm's tanh costs ~3x more here).
+
+    Absolute error a few 1e-16 (relative accuracy is lost only where |tanh x| is itself
+    below ~1e-8; tanh enters b, b_x and the bounds only through e tanh(a2 e) and
+    tanh + a2 e sech^2, i.e. absolutely); exp overflow gives exactly +-1.
+    """
+    return 1.0 - 2.0 / (math.exp(2.0 * x) + 1.0)
+
+
+@njit(cache=True, nogil=True, inline="always")
+def _b_of_error(e1: float, e2: float, a1: float, a2: float) -> float:
+    """b(e) of eq. (6) for n = 2 (:func:`sttcbf_gym.barrier.barrier_of_error`).
+
+    The softmax term of the larger z is exp(0) = 1 exactly, and z_other - z_max is exactly
+    -|z1 - z2|, so one exp gives the single shield's sum bit for bit.
+    """
+    z1 = a1 * e1 * _tanh(a2 * e1)
+    z2 = a1 * e2 * _tanh(a2 * e2)
+    if z1 > z2:
+        return 1.0 - (z1 + math.log(1.0 + math.exp(z2 - z1))) / a1
+    return 1.0 - (z2 + math.log(math.exp(z1 - z2) + 1.0)) / a1
+
+
+@njit(cache=True, nogil=True)
+def filter_rows(
+    rows: I1, act: F2, x1s: F1, x2s: F1, cths: F1, sths: F1, ts: F1, ks: I1, slots: I1,
+    K1: int, row_tab: F2, mv_tab: F2, sp_tab: F2, bk_tab: F2, tay: F4, tay_starts: F2,
+    tay_K: I1, fp: F1, ip: I1, lo: F1, hi: F1, kd: F1, scale: F1, mid: F1, half: F1,
+    taus: F2, ntaus: I1, cos_c: F1, sin_c: F1,
+    u_pol: F2, u_out: F2, a_out: F2, b_out: F1, slack_out: F1, status_out: I8,
+    verified_out: B1, margin_out: F1, nu_out: F1, rounds_out: I1, corr_out: F1,
+) -> None:  # fmt: skip
+    """The batched shield's decisions for sub-envs ``rows`` (module docstring).
+
+    Inputs: policy actions ``act`` (N, 3); the env's state arrays (N,); the pool's tables
+    (rows ``slot * K1 + k``): ``row_tab`` (r1, r2, c1, c2, c1_dot, c2_dot, r1_dot, r2_dot,
+    1/r1, 1/r2), ``mv_tab`` (R1, R2, rlo1, rlo2 of ``_may_violate``), ``sp_tab`` (R1, R2, Q1,
+    Q2, rlo1, rlo2: span bounds on [t, t + dt]), ``bk_tab`` (c, r, c_dot, r_dot at t_k);
+    the span Taylor tables ``tay`` (slots, spans, 4, 4), ``tay_starts``, ``tay_K``; float and
+    int parameters ``fp``, ``ip`` (indices P_*, I_*); the box, K's diagonal, action scale,
+    the sub-sample offsets per level ``taus`` (levels, P_max) with counts ``ntaus``, the
+    series coefficients. Outputs, one entry per row: u_pol, u_out, a_out (M, 3), the rest (M,).
+
+    Everything is inline in this one loop (helpers take scalars only): a compiled call with
+    array arguments pays reference counting per array, which cost more than the work here.
+    """
+    a1, a2, alpha, wbar = fp[P_A1], fp[P_A2], fp[P_ALPHA], fp[P_WBAR]
+    L, H, dt, b_margin, rho = fp[P_L], fp[P_H], fp[P_DT], fp[P_BMARGIN], fp[P_RHO]
+    t_c, kb, bound = fp[P_TC], fp[P_KBACK], fp[P_SBOUND]
+    max_t = ip[I_MAXT]
+    verify = ip[I_VERIFY] != 0
+    use_series = ip[I_SERIES] != 0
+    nlev = ntaus.size
+    pmax = taus.shape[1]
+    ncos = cos_c.size
+    nsin = sin_c.size
+    lo0, lo1, lo2, hi0, hi1, hi2 = lo[0], lo[1], lo[2], hi[0], hi[1], hi[2]
+    have = np.zeros(nlev, dtype=np.bool_)
+    good = np.zeros(nlev, dtype=np.bool_)
+    tub = np.empty((nlev, 4, pmax))  # c1, c2, r1, r2 at the sub-samples
+    der = np.empty((nlev, 5, pmax))  # r_min1, r_min2, denom1, denom2, disturbance shift
+    eb = np.empty((3, pmax))  # |e1|, |e2|, b at the sub-samples
+    for i in range(rows.size):
+        r = rows[i]
+        col = slots[r] * K1 + ks[r]
+        x1, x2, c, s = x1s[r], x2s[r], cths[r], sths[r]
+        ur0, ur1, ur2 = act[r, 0] * scale[0], act[r, 1] * scale[1], act[r, 2] * scale[2]
+        u_pol[i, 0], u_pol[i, 1], u_pol[i, 2] = ur0, ur1, ur2
+        # -- the CBF row (STTCBFShield._row_rd1) -----------------------------------------
+        ir1, ir2 = row_tab[col, 8], row_tab[col, 9]
+        e1 = (x1 - row_tab[col, 2]) * ir1
+        e2 = (x2 - row_tab[col, 3]) * ir2
+        th1 = _tanh(a2 * e1)
+        th2 = _tanh(a2 * e2)
+        z1 = a1 * e1 * th1
+        z2 = a1 * e2 * th2
+        dphi1 = th1 + a2 * e1 * (1.0 - th1 * th1)
+        dphi2 = th2 + a2 * e2 * (1.0 - th2 * th2)
+        et1 = -(row_tab[col, 4] + e1 * row_tab[col, 6]) * ir1
+        et2 = -(row_tab[col, 5] + e2 * row_tab[col, 7]) * ir2
+        # softmax weights: exp(z - z_max) is exactly 1 for the larger z (see _b_of_error)
+        if z1 > z2:
+            zm, ex1 = z1, 1.0
+            ex2 = math.exp(z2 - z1)
+        else:
+            zm, ex2 = z2, 1.0
+            ex1 = math.exp(z1 - z2)
+        sm = ex1 + ex2
+        b = 1.0 - (zm + math.log(sm)) / a1
+        w1 = ex1 / sm
+        w2 = ex2 / sm
+        bx1 = -w1 * dphi1 * ir1
+        bx2 = -w2 * dphi2 * ir2
+        b_t = -w1 * dphi1 * et1 + -w2 * dphi2 * et2
+        beta0 = -alpha * b - b_t + wbar * (abs(bx1) + abs(bx2))
+        # a = g^T b_x, g = [[c, -s, 0], [s, c, 0]]: the omega column is 0
+        ra0 = bx1 * c + bx2 * s
+        ra1 = bx1 * -s + bx2 * c
+        sc = max(max(abs(ra0), abs(ra1)), 1e-12)
+        as0 = ra0 / sc
+        as1 = ra1 / sc
+        # -- the QP (omega: a_2 = 0, so u_2 = clip(u_ref_2)) ------------------------------
+        u0, u1, _, rel, slack = qp_row2(ur0, ur1, as0, as1, beta0 / sc, lo0, lo1, hi0, hi1,
+                                        kd[0], kd[1], rho)  # fmt: skip
+        u2 = _clip(ur2, lo2, hi2)
+        status = RELAXED if rel else OPTIMAL
+        nu = 0.0
+        rounds = 0
+        verified = True
+        margin = math.inf
+        need = False
+        if verify:
+            # -- _may_violate: first-order worst-case drop of b over the period ----------
+            V = math.sqrt(u0 * u0 + u1 * u1) + wbar
+            da = (V + 2.0 * mv_tab[col, 0]) * dt / mv_tab[col, 2]
+            db = (V + 2.0 * mv_tab[col, 1]) * dt / mv_tab[col, 3]
+            need = b - L * (da if da > db else db) < b_margin
+        if need:
+            # -- _verified_input: candidates QP, tightened QPs, backup blends -------------
+            R1, R2, Q1, Q2 = sp_tab[col, 0], sp_tab[col, 1], sp_tab[col, 2], sp_tab[col, 3]
+            rlo1, rlo2 = sp_tab[col, 4], sp_tab[col, 5]
+            slot = slots[r]
+            K = tay_K[slot]
+            t = ts[r]
+            have[:] = False
+            e0a = e0b = e0c = 0.0  # |e| and b at tau = 0 (set with the level-0 tube part)
+            cu0, cu1, cu2, cst, csl = u0, u1, u2, status, slack  # the candidate
+            best_m = math.nan
+            bu0, bu1, bu2, best_st, best_sl, best_nu = cu0, cu1, cu2, cst, csl, 0.0
+            ul0, ul1, ul2 = u0, u1, u2  # the blends' start (the best QP candidate)
+            bk0, bk1, bk2 = u0, u1, u2  # the backup input
+            phase = 0  # 0: QP and tightening rounds; 1 + q: backup blend q
+            done = False
+            while True:
+                # ---- _verify_refined(candidate): levels until the bound passes ----------
+                al = c * cu0 - s * cu1
+                be = s * cu0 + c * cu1
+                hom = 0.5 * cu2
+                Vn = math.sqrt(cu0 * cu0 + cu1 * cu1)
+                An = abs(cu2) * Vn
+                mg = -math.inf
+                for lev in range(nlev):
+                    P = ntaus[lev]
+                    if not have[lev]:
+                        # tube part of the level (Tube.values at t + taus), once per sub-env
+                        sidx = 0
+                        for j in range(P):
+                            tc = _clip(t + taus[lev, j], 0.0, t_c)
+                            # span: searchsorted(starts, tc, "right") - 1, clipped to [0, K-1]
+                            # (a walk from the previous sub-sample's span: the sub-samples
+                            # increase, so this is O(1) per sub-sample)
+                            while sidx > 0 and tay_starts[slot, sidx] > tc:
+                                sidx -= 1
+                            while sidx < K - 1 and tay_starts[slot, sidx + 1] <= tc:
+                                sidx += 1
+                            uu = tc - tay_starts[slot, sidx]
+                            g_l1 = _taylor(tay, slot, sidx, 0, uu)
+                            g_l2 = _taylor(tay, slot, sidx, 1, uu)
+                            g_u1 = _taylor(tay, slot, sidx, 2, uu)
+                            g_u2 = _taylor(tay, slot, sidx, 3, uu)
+                            tub[lev, 0, j] = 0.5 * (g_u1 + g_l1)
+                            tub[lev, 1, j] = 0.5 * (g_u2 + g_l2)
+                            tub[lev, 2, j] = 0.5 * (g_u1 - g_l1)
+                            tub[lev, 3, j] = 0.5 * (g_u2 - g_l2)
+                        hd = 0.5 * (dt / (P - 1))
+                        ok = True
+                        for j in range(P - 1):
+                            ra = max(min(tub[lev, 2, j], tub[lev, 2, j + 1]) - hd * R1, rlo1)
+                            rb = max(min(tub[lev, 3, j], tub[lev, 3, j + 1]) - hd * R2, rlo2)
+                            der[lev, 0, j] = ra
+                            der[lev, 1, j] = rb
+                            der[lev, 2, j] = ra - hd * R1
+                            der[lev, 3, j] = rb - hd * R2
+                            if der[lev, 2, j] <= 0.0 or der[lev, 3, j] <= 0.0:
+                                ok = False  # too thin: _verify returns -inf
+                            shift = wbar * taus[lev, j + 1]
+                            dist = max(shift / ra, shift / rb)
+                            der[lev, 4, j] = L * dist
+                        good[lev] = ok
+                        have[lev] = True
+                        if lev == 0:  # tau = 0: y_nom = x whatever the input, at every level
+                            f1 = (x1 - tub[lev, 0, 0]) / tub[lev, 2, 0]
+                            f2 = (x2 - tub[lev, 1, 0]) / tub[lev, 3, 0]
+                            e0a, e0b, e0c = abs(f1), abs(f2), _b_of_error(f1, f2, a1, a2)
+                    lv = -math.inf
+                    if good[lev]:
+                        # ---- _verify at this level ------------------------------------
+                        eb[0, 0], eb[1, 0], eb[2, 0] = e0a, e0b, e0c
+                        for j in range(1, P):
+                            # shield_predict: int_0^tau e^{i(theta + om s)} ds =
+                            # tau sinc(om tau / 2) e^{i(theta + om tau / 2)}, cos/sin of the
+                            # small angle by the env's series
+                            tau = taus[lev, j]
+                            hf = tau * hom
+                            if use_series and abs(hf) <= bound:
+                                hh = hf * hf
+                                ch = hh * cos_c[ncos - 1]
+                                for qq in range(ncos - 2, 0, -1):
+                                    ch += cos_c[qq]
+                                    ch *= hh
+                                ch += 1.0
+                                sn = hh * sin_c[nsin - 1]
+                                for qq in range(nsin - 2, 0, -1):
+                                    sn += sin_c[qq]
+                                    sn *= hh
+                                sn += 1.0
+                            elif hf == 0.0:
+                                ch, sn = 1.0, 1.0
+                            else:
+                                ch, sn = math.cos(hf), math.sin(hf) / hf
+                            sh = hf * sn
+                            mag = tau * sn
+                            mc = mag * ch
+                            ms = mag * sh
+                            f1 = (mc * al - ms * be + x1 - tub[lev, 0, j]) / tub[lev, 2, j]
+                            f2 = (mc * be + ms * al + x2 - tub[lev, 1, j]) / tub[lev, 3, j]
+                            eb[0, j] = abs(f1)
+                            eb[1, j] = abs(f2)
+                            eb[2, j] = _b_of_error(f1, f2, a1, a2)
+                        dtau = dt / (P - 1)
+                        hdt = 0.5 * dtau
+                        c8 = dtau * dtau / 8.0
+                        low = math.inf
+                        for j in range(P - 1):
+                            eh1 = max(eb[0, j], eb[0, j + 1])
+                            eh2 = max(eb[1, j], eb[1, j + 1])
+                            E1 = (Vn + R1 * (1.0 + eh1)) / der[lev, 2, j]
+                            E2 = (Vn + R2 * (1.0 + eh2)) / der[lev, 3, j]
+                            Em = max(E1, E2)
+                            Ed1 = An + Q1 * (1.0 + eh1 + hdt * E1) + 2.0 * E1 * R1
+                            Ed2 = An + Q2 * (1.0 + eh2 + hdt * E2) + 2.0 * E2 * R2
+                            Ed1 /= der[lev, 0, j]
+                            Ed2 /= der[lev, 1, j]
+                            between = (H * Em * Em + L * max(Ed1, Ed2)) * c8
+                            lower = min(eb[2, j], eb[2, j + 1]) - between - der[lev, 4, j]
+                            low = min(low, lower)
+                        lv = min(low, eb[2, P - 1] - der[lev, 4, P - 2] - b_margin)
+                    mg = max(mg, lv)
+                    if mg >= 0.0 or (mg == -math.inf and lev > 0):
+                        break
+                # ---- the candidate search of STTCBFShield._verified_input --------------
+                if phase == 0:
+                    if math.isnan(best_m) or mg > best_m:
+                        best_m = mg
+                        bu0, bu1, bu2, best_st, best_sl, best_nu = cu0, cu1, cu2, cst, csl, nu
+                    if mg >= 0.0:
+                        done = True
+                        break
+                    stuck = cst == RELAXED or not math.isfinite(mg)
+                    if not (rounds >= max_t or stuck):
+                        rounds += 1
+                        nu += max(2.0 * (-mg) / dt, 1e-3 * (1.0 + abs(beta0)))
+                        bt = (beta0 + nu) / sc
+                        cu0, cu1, _, rel, csl = qp_row2(
+                            ur0, ur1, as0, as1, bt, lo0, lo1, hi0, hi1, kd[0], kd[1], rho
+                        )
+                        cu2 = u2
+                        cst = RELAXED if rel else OPTIMAL
+                        continue
+                    # _backup_input: towards the tube centre, y_dot = c_dot + e r_dot - k e r
+                    ul0, ul1, ul2 = bu0, bu1, bu2
+                    bc1, bc2 = bk_tab[col, 0], bk_tab[col, 1]
+                    br1, br2 = bk_tab[col, 2], bk_tab[col, 3]
+                    f1 = (x1 - bc1) / br1
+                    f2 = (x2 - bc2) / br2
+                    tg1 = bk_tab[col, 4] + f1 * bk_tab[col, 6] - kb * f1 * br1
+                    tg2 = bk_tab[col, 5] + f2 * bk_tab[col, 7] - kb * f2 * br2
+                    # minimum-norm solution of g u = target (g g^T = (c^2 + s^2) I)
+                    nrm = c * c + s * s
+                    bk0 = (c * tg1 + s * tg2) / nrm
+                    bk1 = (-s * tg1 + c * tg2) / nrm
+                    bk2 = 0.0
+                    # scale rather than clip, so the output still moves towards the centre
+                    excess = max(max(abs(bk0 - mid[0]) / half[0], abs(bk1 - mid[1]) / half[1]),
+                                 abs(bk2 - mid[2]) / half[2])  # fmt: skip
+                    if excess > 1.0:
+                        bk0 = mid[0] + (bk0 - mid[0]) / excess
+                        bk1 = mid[1] + (bk1 - mid[1]) / excess
+                        bk2 = mid[2] + (bk2 - mid[2]) / excess
+                    bk0, bk1, bk2 = _clip(bk0, lo0, hi0), _clip(bk1, lo1, hi1), _clip(bk2, lo2, hi2)
+                else:
+                    if mg > best_m:
+                        best_m = mg
+                        bu0, bu1, bu2, best_st, best_sl, best_nu = cu0, cu1, cu2, BACKUP, 0.0, nu
+                    if mg >= 0.0:
+                        done = True
+                        break
+                    if phase == 4:
+                        break
+                # next blend (1 - theta) u_last + theta u_backup, theta = 0.25, 0.5, 0.75, 1
+                theta = 0.25 * (phase + 1)
+                cu0 = (1.0 - theta) * ul0 + theta * bk0
+                cu1 = (1.0 - theta) * ul1 + theta * bk1
+                cu2 = (1.0 - theta) * ul2 + theta * bk2
+                cst, csl = BACKUP, 0.0
+                phase += 1
+            if done:
+                u0, u1, u2, status, slack, margin = cu0, cu1, cu2, cst, csl, mg
+            else:  # nothing verified: the candidate with the best bound, flagged
+                u0, u1, u2 = bu0, bu1, bu2
+                status, slack, margin, nu = best_st, best_sl, best_m, best_nu
+                verified = False
+        # -- outputs (u is in the box; the clip only removes rounding) ----------------------
+        u0, u1, u2 = _clip(u0, lo0, hi0), _clip(u1, lo1, hi1), _clip(u2, lo2, hi2)
+        u_out[i, 0], u_out[i, 1], u_out[i, 2] = u0, u1, u2
+        ae0 = _clip(u0 / scale[0], -1.0, 1.0)
+        ae1 = _clip(u1 / scale[1], -1.0, 1.0)
+        ae2 = _clip(u2 / scale[2], -1.0, 1.0)
+        a_out[i, 0], a_out[i, 1], a_out[i, 2] = ae0, ae1, ae2
+        d0, d1, d2 = ae0 - act[r, 0], ae1 - act[r, 1], ae2 - act[r, 2]
+        corr_out[i] = math.sqrt(d0 * d0 + d1 * d1 + d2 * d2)
+        b_out[i] = b
+        slack_out[i] = slack * sc
+        status_out[i] = status
+        verified_out[i] = verified
+        margin_out[i] = margin
+        nu_out[i] = nu
+        rounds_out[i] = rounds
