@@ -34,6 +34,10 @@ Sections (one function each; an environment that is not registered is reported a
   and cached ``gym.make`` times, direct tube synthesis, the acceleration tracking error of
   ``measure_tracking`` (RMS, max), and the issue's targets (>= 50x real time shielded,
   reset <= 5 ms median) with "met" flags next to gym-pybullet-drones (REFERENCE.md 4).
+* ``sweep``              - a shielded evaluation sweep (random policy, random specs) run by
+  ``sttcbf_gym.sweep.run_sweep`` serially (the reference) and on a local Ray with 1 and 2
+  workers: wall clock, Ray's overhead per episode, the 1 -> 2 worker scaling, and whether the
+  three tables are identical.
 * ``targets``            - the issue's targets next to the measured values, each with "met".
 
 To add an environment: write a ``section_<name>(cfg)`` function returning a dict (or
@@ -819,7 +823,14 @@ def section_omni_vector(cfg: Config) -> dict[str, Any]:
     from sttcbf_gym.envs.omni_robot_vector import benchmark_vector
 
     sizes = (1, 64) if cfg.quick else (1, 64, 1024, 4096)
+    load_start = os.getloadavg() if hasattr(os, "getloadavg") else None
     res = benchmark_vector(sizes, min_time=0.2 if cfg.quick else 1.0)
+    # the machine may be shared: the 1-minute load before and after (CPU-time rates are in
+    # the "cpu" entries)
+    res["load_average_1_5_15min"] = {
+        "start": load_start,
+        "end": os.getloadavg() if hasattr(os, "getloadavg") else None,
+    }
     top = res.get("omni_vector", {}).get(sizes[-1], res.get("omni_vector", {}).get(str(sizes[-1])))
     if top is not None and not cfg.quick:
         res["targets"] = {
@@ -839,6 +850,53 @@ def section_omni_vector(cfg: Config) -> dict[str, Any]:
     return res
 
 
+def section_sweep(cfg: Config) -> dict[str, Any]:
+    """Ray sweeps (issue 6): one shielded evaluation sweep (random policy, random specs) run
+    serially in this process (the reference), then on a local Ray with 1 and 2 workers."""
+    import tempfile
+
+    try:
+        import ray  # noqa: F401
+    except ImportError:
+        return _skipped("ray is not installed (pip install -e '.[ray]')")
+    from sttcbf_gym.sweep import SweepConfig, run_sweep
+
+    episodes, chunk = (8, 4) if cfg.quick else (400, 20)
+    sweep = SweepConfig(
+        env_kwargs=[{"random_layout": True}],
+        policies=["random"],
+        seeds=[cfg.seed + 20_000],
+        episodes=episodes,
+        chunk_episodes=chunk,
+    )
+    out: dict[str, Any] = {"episodes": episodes, "chunk_episodes": chunk}
+    tables = {}
+    with tempfile.TemporaryDirectory() as d:
+        for name, kw in (
+            ("serial", {"executor": "serial"}),
+            ("ray_1_worker", {"workers": 1}),
+            ("ray_2_workers", {"workers": 2}),
+        ):
+            with quiet_stdout():
+                r = run_sweep(sweep, Path(d) / name, log=None, **kw)
+            s = r.summary
+            out[name] = {
+                "eval_wall_s": s["eval_wall_time"],
+                "total_wall_s": s["wall_time"],
+                "episodes_per_s": episodes / s["eval_wall_time"],
+                "workers": s["workers"],
+                "complete": r.complete,
+            }
+            tables[name] = [[e.to_dict() for e in res.episodes] for res in r.results]
+    ser, one, two = out["serial"], out["ray_1_worker"], out["ray_2_workers"]
+    out["ray_overhead_ms_per_episode"] = 1e3 * (one["eval_wall_s"] - ser["eval_wall_s"]) / episodes
+    out["scaling_1_to_2_workers"] = one["eval_wall_s"] / two["eval_wall_s"]
+    out["same_table_serial_1_2"] = tables["serial"] == tables["ray_1_worker"] == tables[
+        "ray_2_workers"
+    ]
+    return out
+
+
 SECTIONS: dict[str, Callable[[Config], dict[str, Any]]] = {
     "machine": section_machine,
     "shield_us_per_step": section_shield_us_per_step,
@@ -848,6 +906,7 @@ SECTIONS: dict[str, Callable[[Config], dict[str, Any]]] = {
     "cartpole": section_cartpole,
     "multi_uav": section_multi_uav,
     "omni_vector": section_omni_vector,
+    "sweep": section_sweep,
 }
 
 

@@ -124,9 +124,9 @@ class TrainGrid:
     """PPO runs of a sweep: ``variants`` (dicts of :class:`~sttcbf_gym.training.TrainConfig`
     fields) x ``seeds``, for every ``(env_id, env_kwargs)`` of the sweep.
 
-    ``base`` holds the fields common to all runs (default: the ``--quick`` preset, without
-    progress bar and tensorboard). Each run is evaluated as the policy
-    ``"trained:<variant index>"`` on its own environment.
+    ``base`` holds the fields common to all runs (default: the ``--quick`` preset; progress
+    bar and tensorboard are always off). Each run is evaluated on its own environment and
+    appears in the table as ``PPO <variant options> seed <s>``.
     """
 
     seeds: list[int]
@@ -153,7 +153,7 @@ class TrainGrid:
 class TrainRun:
     """One PPO run: the :class:`~sttcbf_gym.training.TrainConfig` fields it trains with."""
 
-    variant: int
+    variant: dict[str, Any]
     options: dict[str, Any]
 
     def key(self) -> str:
@@ -161,7 +161,8 @@ class TrainRun:
 
     @property
     def label(self) -> str:
-        return f"PPO v{self.variant} seed {self.options['seed']}"
+        opts = "".join(f" {k}={v}" for k, v in self.variant.items())
+        return f"PPO{opts} seed {self.options['seed']}"
 
 
 @dataclass(frozen=True)
@@ -293,10 +294,10 @@ class SweepConfig:
         base.update(progress_bar=False, tensorboard=False, verbose=0)
         runs = []
         for env_id, kw in itertools.product(self.env_ids, self.env_kwargs):
-            for vi, variant in enumerate(self.train.variants):
+            for variant in self.train.variants:
                 for s in self.train.seeds:
                     opts = {**base, **variant, "env_id": env_id, "env_kwargs": kw, "seed": s}
-                    runs.append((env_id, kw, TrainRun(vi, opts)))
+                    runs.append((env_id, kw, TrainRun(variant, opts)))
         return runs
 
     def cells(self) -> list[EvalCell]:
@@ -456,10 +457,12 @@ class _RayExecutor:
         self._owns = not ray.is_initialized()
         if self._owns:
             if address is None:
+                # workers print nothing useful; errors come back as exceptions
                 ray.init(
                     num_cpus=workers or os.cpu_count() or 1,
                     include_dashboard=False,
                     logging_level="WARNING",
+                    log_to_driver=False,
                 )
             else:
                 ray.init(address=address, logging_level="WARNING")

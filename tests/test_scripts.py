@@ -61,6 +61,7 @@ def test_benchmark_sections_and_machine(bench: dict[str, Any]) -> None:
         "tube_synthesis_ms",
         "cartpole",
         "multi_uav",
+        "sweep",
         "targets",
     ):
         assert key in bench, key
@@ -69,6 +70,18 @@ def test_benchmark_sections_and_machine(bench: dict[str, Any]) -> None:
     assert m["quick"] is True
     if "MultiUAVPayload-v0" not in gym.registry:
         assert bench["multi_uav"]["skipped"] is True
+
+
+def test_benchmark_sweep(bench: dict[str, Any]) -> None:
+    sw = bench["sweep"]
+    if sw.get("skipped"):
+        pytest.skip(sw["reason"])
+    for name, workers in (("serial", 1), ("ray_1_worker", 1), ("ray_2_workers", 2)):
+        assert sw[name]["complete"] and sw[name]["workers"] == workers
+        assert _positive(sw[name]["eval_wall_s"]) and _positive(sw[name]["episodes_per_s"])
+    assert sw["same_table_serial_1_2"] is True
+    assert math.isfinite(sw["ray_overhead_ms_per_episode"])
+    assert _positive(sw["scaling_1_to_2_workers"])
 
 
 def test_benchmark_multi_uav(bench: dict[str, Any]) -> None:

@@ -252,7 +252,7 @@ def test_training_runs_are_evaluated_and_reused(tmp_path: Path) -> None:
     res = run_sweep(cfg, tmp_path, workers=2, log=None)
     assert res.complete
     names = [r.name for r in res.results]
-    assert names == ["min-norm STT-CBF (zero)", "PPO v0 seed 0", "PPO v0 seed 1"]
+    assert names == ["min-norm STT-CBF (zero)", "PPO seed 0", "PPO seed 1"]
     runs = sorted((tmp_path / "train").iterdir())
     assert len(runs) == 2 and all((r / "model.zip").is_file() for r in runs)
     assert all(r.metrics.n_episodes == 2 for r in res.results)
