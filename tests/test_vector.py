@@ -437,6 +437,38 @@ def test_batched_shield_keeps_b_nonnegative(policy: str) -> None:
     assert min_b >= 0.0
 
 
+@pytest.mark.parametrize("kwargs", [{}, {"control_period": 0.1, "disturbance_bound": 0.04}])
+def test_kernel_shortcuts_change_no_bit(kwargs: dict[str, Any]) -> None:
+    """The compiled filter's shortcuts (finer levels reuse the coarser levels' sub-samples, a
+    level stops once it can neither pass nor raise the margin, level 0's tube part comes
+    from a per-tube table) against the plain computation: every output bit for bit."""
+    N = 256
+    fast = BatchedSTTCBFShield(OmniRobotPTRASVectorEnv(N, **kwargs))
+    plain = BatchedSTTCBFShield(OmniRobotPTRASVectorEnv(N, **kwargs))
+    plain._shortcuts = False
+    obs_f, _ = fast.reset(seed=31)
+    obs_p, _ = plain.reset(seed=31)
+    rng = np.random.default_rng(2)
+    fields = (
+        "executed_action", "u_executed", "b", "slack", "status", "verified",
+        "verified_margin", "tightening", "rounds", "correction_norm",
+    )  # fmt: skip
+    rounds = 0
+    for _ in range(200):
+        a = rng.uniform(-1, 1, (N, 3))
+        obs_f, *_ = fast.step(a)
+        obs_p, *_ = plain.step(a)
+        df, dp = fast.last_decision, plain.last_decision
+        assert df is not None and dp is not None
+        np.testing.assert_array_equal(df.rows, dp.rows)
+        for key in fields:
+            assert np.array_equal(getattr(df, key), getattr(dp, key)), key
+        np.testing.assert_array_equal(obs_f, obs_p)
+        rounds += int(df.rounds.sum())
+    assert fast.stats == plain.stats
+    assert rounds > 0  # tightening rounds: the finer levels were evaluated
+
+
 def test_solve_row_box_soa_matches_the_single_solver() -> None:
     rng = np.random.default_rng(4)
     M, m = 3000, 3

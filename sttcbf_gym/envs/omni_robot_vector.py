@@ -1,11 +1,11 @@
-"""Native numpy-batched Gymnasium vector environment for OmniRobotPTRAS (N robots at once).
+"""Native batched Gymnasium vector environment for OmniRobotPTRAS (N robots at once).
 
 :class:`OmniRobotPTRASVectorEnv` steps ``num_envs`` independent copies of
-:class:`~sttcbf_gym.envs.omni_robot.OmniRobotPTRASEnv` with array operations only: dynamics,
-disturbance, tube and barrier evaluation, rewards, termination and observations are computed
-for all sub-envs by a fixed number of numpy calls per step, whatever ``num_envs`` is. Resets
-loop in Python over the sub-envs being reset only (random draws of each sub-env's own
-generator, tube choice), followed by vectorized set-up.
+:class:`~sttcbf_gym.envs.omni_robot.OmniRobotPTRASEnv` in one compiled loop (numba,
+:func:`_step_kernel`): dynamics, disturbance, tube and barrier evaluation, rewards,
+termination and observations of all sub-envs, on structure-of-arrays state. Resets loop in
+Python over the sub-envs being reset only (random draws of each sub-env's own generator,
+tube choice), followed by one compiled set-up loop (:func:`_setup_kernel`).
 
 Build it with ``gym.make_vec("OmniRobotPTRAS-v0", num_envs=N,
 vectorization_mode="vector_entry_point")`` or directly; every keyword argument of the single
@@ -24,18 +24,23 @@ How the batching works
   unused slots stay cached (LRU) so that recurring tubes (the start cells) are built once.
   Extensions (the batched shield) register extra per-slot tables. Memory: about 8 KB per
   live tube, plus about 40 KB with the batched shield.
-* **Trigonometry.** numpy's float64 ``cos``/``sin`` cost about 30 ns per element, far above
-  the per-step budget, so none is called per step: the 9 disturbance harmonics are complex
+* **Trigonometry.** float64 ``cos``/``sin`` cost about 30 ns per element, far above the
+  per-step budget, so none is called per step: the 9 disturbance harmonics are complex
   phasors advanced by one rotation per step, the heading's cosine and sine are rotated by the
   (small) heading increment, and the 5 Gauss-Legendre nodes use the angle-addition formula
   with precomputed node phasors and a short Taylor series of the small in-period angle
-  (|angle| <= (omega_max + w_bar) dt; first omitted term < 2^-58; numpy's cos/sin are used
-  instead if an argument is ever outside the series' range).
+  (|angle| <= (omega_max + w_bar) dt; first omitted term < 2^-58; libm's cos/sin are used
+  instead for an argument outside the series' range). The compiled loops evaluate the series
+  of :class:`_SmallAngle` with the same operations in the same order as its numpy methods.
+* **Memory.** The step kernel makes one pass per table row where it can (the harmonic
+  phasors, the node angles, the Gauss-Legendre sums), then one pass over the sub-envs; the
+  tube values at t_k are gathered from a row-major copy of the pool's table
+  (``TubePool.env_rows``: one cache line per sub-env).
 * **Resets** loop in Python over the sub-envs being reset only: each draws from its own
   generator in the single env's order (with cheaper calls that give bit-identical draws,
   checked at first use), picks its tube exactly as the single env does (through the template
   env's helpers: start cells, x0-specific synthesis, layouts), and the set-up of all reset
-  rows is then vectorized.
+  rows (disturbance phasors, state, boxes, clearance, observation) is one compiled loop.
 * **Autoreset.** Gymnasium 1.x NEXT_STEP (default): the step after a sub-env terminated or
   truncated resets it, ignores its action and returns its reset observation with reward 0,
   terminated = truncated = False and the reset info (``tube_resynthesized`` is present, with
@@ -58,9 +63,11 @@ rewards and barrier values agree to a few 1e-15 over whole episodes (the tests c
 episode ends, successes and violations agree exactly, observations (float32) agree to one
 float32 rounding. The differences come only from (a) the rotation recurrences and series
 above instead of fresh libm cos/sin (rounding error growing like k * 1e-16 over k steps),
-(b) numpy's vectorized exp/log/tanh/sqrt versus libm's and ``math.hypot`` (last-bit
-differences), (c) a few algebraically equal regroupings. A discrete decision could differ
-only if a state landed within ~1e-14 of a set boundary (never observed in the tests).
+(b) ``sqrt(dx^2 + dy^2)`` instead of ``math.hypot`` and, in the step's b and observation,
+tanh(x) = 1 - 2 / (exp(2 x) + 1) (one exp; libm's tanh costs ~3x more; absolute error a few
+1e-16) (exp, log, cos, sin are libm's in both), (c) a few algebraically equal regroupings.
+A discrete decision could differ only if a state landed within ~1e-14 of a set boundary
+(never observed in the tests).
 
 Deviations from the single env
 ------------------------------
@@ -74,8 +81,10 @@ Deviations from the single env
   ``reset_mask``; with a mask only the masked sub-envs are reset (the info masks say which).
 * The statistics counters (``reset_count``, ``tube_resynthesized``, ``x0_resampled``) are
   totals over the sub-envs.
-* Per-step cost is a fixed number of numpy calls (about 0.2 ms) plus about 0.25 us per
-  sub-env: below ~16 sub-envs the single env (pure-Python fast path) is faster.
+* Per-step cost (random actions, autoresets included) is a fixed overhead of about 30 us
+  plus about 0.35 us per sub-env, of which about a quarter is the Python part of the
+  autoresets (each sub-env's own generator and tube choice, ~5 us per reset): below ~3
+  sub-envs the single env (pure-Python fast path) is faster.
 """
 
 from __future__ import annotations
@@ -92,6 +101,7 @@ import numpy as np
 from gymnasium.utils import seeding
 from gymnasium.vector import AutoresetMode, VectorEnv
 from gymnasium.vector.utils import batch_space
+from numba import njit
 from numpy.typing import ArrayLike, NDArray
 
 from sttcbf_gym.envs import omni_robot as _single
@@ -225,7 +235,8 @@ class TubePool:
     and gathered with :meth:`index` ``= slot * K1 + k``:
 
     * ``env_tab``: (c1, c2, r1, r2, c1_dot, c2_dot) at t_k, from the single env's
-      ``_TubeTable`` (hence identical to the single env's values);
+      ``_TubeTable`` (hence identical to the single env's values); ``env_rows`` holds the
+      same values row-major, (capacity * K1, 6), for the compiled step's gather;
     * ``ext[name + "." + key]``: tables of the extensions registered by
       :meth:`add_extension` (the batched shield), built by ``builder(tube, table)`` as a dict
       of (F, K1) arrays and stored row-major, (capacity * K1, F): a compiled consumer reads
@@ -248,6 +259,7 @@ class TubePool:
         self._free: list[int] = []
         self.capacity = 0
         self.env_tab = np.zeros((6, 0))
+        self.env_rows = np.zeros((0, 6))  # env_tab row-major (the compiled step's gather)
         self.n_boxes = 0
         self.boxes = np.zeros((0, 0, 8))
         self.moving = np.zeros(0, dtype=bool)
@@ -301,6 +313,9 @@ class TubePool:
             return out
 
         self.env_tab = grown(self.env_tab)
+        rows = np.zeros((new * K1, 6))
+        rows[: old * K1] = self.env_rows
+        self.env_rows = rows
         for key, tab in self.ext.items():  # row-major: (capacity * K1, F)
             self.ext[key] = np.zeros((new * K1, tab.shape[1]))
             self.ext[key][: old * K1] = tab
@@ -357,6 +372,7 @@ class TubePool:
         K1 = self.K1
         vals = np.array([table(float(t)) for t in self.times])  # (K1, 6)
         self.env_tab[:, slot * K1 : (slot + 1) * K1] = vals.T
+        self.env_rows[slot * K1 : (slot + 1) * K1] = vals
         self._set_boxes(slot, spec)
         for name, builder in self._ext.items():
             self._store_ext(name, slot, builder(tube, table))
@@ -376,6 +392,326 @@ class TubePool:
         self.tubes[slot] = None
         self._tables[slot] = None
         self._free.append(slot)
+
+
+# =============================================================================================
+# compiled set-up of reset rows
+# =============================================================================================
+@njit(cache=True, nogil=True, inline="always")
+def _cos_sin(x: float, cc: FloatArray, sc: FloatArray, bound: float, use: bool) -> tuple:
+    """cos(x), sin(x) and 1 - cos(x) as :class:`_SmallAngle` computes them: its series (the
+    same operations in the same order, hence the same bits as its numpy version) where
+    |x| <= bound, else libm (numpy's cos/sin there: last-bit differences at most)."""
+    if use and abs(x) <= bound:
+        x2 = x * x
+        nc, ns = cc.size, sc.size
+        c = x2 * cc[nc - 1]
+        omc = (-cc[nc - 1]) * x2
+        for q in range(nc - 2, 0, -1):
+            c += cc[q]
+            c *= x2
+            omc -= cc[q]
+            omc *= x2
+        c += 1.0
+        s = x2 * sc[ns - 1]
+        for q in range(ns - 2, 0, -1):
+            s += sc[q]
+            s *= x2
+        s += 1.0
+        return c, s * x, omc
+    hs = math.sin(0.5 * x)
+    return math.cos(x), math.sin(x), 2.0 * (hs * hs)
+
+
+@njit(cache=True, nogil=True)
+def _setup_kernel(
+    rows: IntArray, x0s: FloatArray, th0s: FloatArray, c: FloatArray, om: FloatArray,
+    ph: FloatArray, fp: FloatArray, gl_u: FloatArray, hc: FloatArray, hs: FloatArray,
+    use_h: bool, slots: IntArray, K1: int, env_tab: FloatArray, pool_boxes: FloatArray,
+    pool_moving: BoolArray, obs_lo: NDArray[np.float32], obs_hi: NDArray[np.float32],
+    dist: FloatArray, B: FloatArray, P: NDArray[np.complex128], Rot: NDArray[np.complex128],
+    Zc: FloatArray, Zs: FloatArray, x1s: FloatArray, x2s: FloatArray, ths: FloatArray,
+    cths: FloatArray, sths: FloatArray, ks: IntArray, ts: FloatArray, reached: BoolArray,
+    reach_time: FloatArray, left_T: BoolArray, d_prev: FloatArray, boxes: FloatArray,
+    moving: BoolArray, min_clear: FloatArray, obs: NDArray[np.float32], last_b: FloatArray,
+) -> None:  # fmt: skip
+    """:meth:`OmniRobotPTRASVectorEnv._setup_rows` per reset row, in scalars.
+
+    ``fp``: w_bar, h, bound of the harmonic series, a1, a2, T_c (2), X (4), X centre (2),
+    1 / X half-width (2), 1 / X width (2), 1 / t_c, 1 / v_max. The same formulas as the numpy
+    version it replaces (libm's cos/sin/tanh/exp/log instead of numpy's: last-bit
+    differences; the harmonic series and all products and sums are the same operations).
+    """
+    wbar, h, hb, a1, a2 = fp[0], fp[1], fp[2], fp[3], fp[4]
+    tc0, tc1 = fp[5], fp[6]
+    X0, X1, X2, X3 = fp[7], fp[8], fp[9], fp[10]
+    xc0, xc1, xih0, xih1, xi0, xi1 = fp[11], fp[12], fp[13], fp[14], fp[15], fp[16]
+    iv = fp[18]
+    nb = boxes.shape[1]
+    for r in range(rows.size):
+        i = rows[r]
+        # -- disturbance: amplitudes, integral coefficients, phasors at t = 0 and per period
+        for m in range(9):
+            amp = wbar * c[r, m]
+            omm, phm = om[r, m], ph[r, m]
+            dist[i, 0, m] = amp
+            dist[i, 1, m] = omm
+            dist[i, 2, m] = phm
+            Bm = amp / omm
+            B[m, i] = Bm
+            P[m, i] = complex(math.cos(phm), math.sin(phm))
+            x = omm * h
+            cr, sr, _ = _cos_sin(x, hc, hs, hb, use_h)
+            Rot[m, i] = complex(cr, sr)
+        for m in range(3):
+            Bm = B[6 + m, i]
+            omm = om[r, 6 + m]
+            for j in range(5):
+                node = omm * (gl_u[j] * h)
+                _, sn, omc = _cos_sin(node, hc, hs, hb, use_h)
+                Zc[m, j, i] = Bm * omc
+                Zs[m, j, i] = Bm * sn
+        # -- state ---------------------------------------------------------------------------
+        x1, x2, th = x0s[r, 0], x0s[r, 1], th0s[r]
+        cth, sth = math.cos(th), math.sin(th)
+        x1s[i], x2s[i], ths[i], cths[i], sths[i] = x1, x2, th, cth, sth
+        ks[i] = 0
+        ts[i] = 0.0
+        reached[i] = False
+        reach_time[i] = np.nan
+        left_T[i] = False
+        dx, dy = x1 - tc0, x2 - tc1
+        d_prev[i] = math.sqrt(dx * dx + dy * dy)
+        # -- unsafe boxes and the clearance at t = 0 -----------------------------------------
+        slot = slots[r]
+        mv = pool_moving[slot]
+        moving[i] = mv
+        best = math.inf
+        for jb in range(nb):
+            for f in range(8):
+                boxes[f, jb, i] = pool_boxes[slot, jb, f]
+            lo1, lo2 = pool_boxes[slot, jb, 0], pool_boxes[slot, jb, 1]
+            hi1, hi2 = pool_boxes[slot, jb, 2], pool_boxes[slot, jb, 3]
+            if mv:  # _boxes_at(t = 0)
+                t_s, t_e = pool_boxes[slot, jb, 6], pool_boxes[slot, jb, 7]
+                sft = (t_s if 0.0 < t_s else (t_e if 0.0 > t_e else 0.0)) - t_s
+                w1, w2 = pool_boxes[slot, jb, 4], pool_boxes[slot, jb, 5]
+                lo1 += sft * w1
+                lo2 += sft * w2
+                hi1 += sft * w1
+                hi2 += sft * w2
+            d1 = max(max(lo1 - x1, x1 - hi1), 0.0)
+            d2 = max(max(lo2 - x2, x2 - hi2), 0.0)
+            d = math.sqrt(d1 * d1 + d2 * d2)
+            if d < best:
+                best = d
+        min_clear[i] = best
+        # -- observation and b (OmniRobotPTRASVectorEnv._observe at k = 0) -------------------
+        col = slot * K1
+        g0, g1, g2, g3 = env_tab[col, 0], env_tab[col, 1], env_tab[col, 2], env_tab[col, 3]
+        e1 = (x1 - g0) / g2
+        e2 = (x2 - g1) / g3
+        z1 = a1 * e1 * math.tanh(a2 * e1)
+        z2 = a1 * e2 * math.tanh(a2 * e2)
+        zm = max(z1, z2)
+        b = 1.0 - (zm + math.log(1.0 + math.exp(-abs(z1 - z2)))) / a1
+        last_b[i] = b
+        o = obs[i]
+        o[0] = (x1 - xc0) * xih0
+        o[1] = (x2 - xc1) * xih1
+        o[2] = sth
+        o[3] = cth
+        o[4] = 0.0
+        o[5] = min(max(e1, -3.0), 3.0)
+        o[6] = min(max(e2, -3.0), 3.0)
+        o[7] = g2 * xi0
+        o[8] = g3 * xi1
+        o[9] = env_tab[col, 4] * iv
+        o[10] = env_tab[col, 5] * iv
+        o[11] = min(max(b, -1.0), 1.0)
+        o[12] = (tc0 - x1) * xi0
+        o[13] = (tc1 - x2) * xi1
+        if x1 < X0 or x2 < X1 or x1 > X2 or x2 > X3:
+            for f in range(14):
+                o[f] = min(max(o[f], obs_lo[f]), obs_hi[f])
+
+
+@njit(cache=True, nogil=True, inline="always")
+def _tanh(x: float) -> float:
+    """tanh(x) = 1 - 2 / (exp(2 x) + 1): one exp (libm's tanh costs ~3x more; absolute
+    error a few 1e-16, as in :func:`sttcbf_gym.shields._kernels._tanh`)."""
+    return 1.0 - 2.0 / (math.exp(2.0 * x) + 1.0)
+
+
+@njit(cache=True, nogil=True)
+def _step_kernel(
+    act: FloatArray, k1: IntArray, t1: FloatArray, fp: FloatArray, ip: IntArray,
+    cc: FloatArray, sc: FloatArray, gl_u: FloatArray, gl_w: FloatArray,
+    P: NDArray[np.complex128], Rot: NDArray[np.complex128], B: FloatArray, Zc: FloatArray,
+    Zs: FloatArray, x1s: FloatArray, x2s: FloatArray, ths: FloatArray, cths: FloatArray,
+    sths: FloatArray, ts: FloatArray, boxes: FloatArray, moving: BoolArray,
+    min_clear: FloatArray, reached: BoolArray, reach_time: FloatArray, left_T: BoolArray,
+    d_prev: FloatArray, slots: IntArray, K1: int, env_tab: FloatArray,
+    obs_lo: NDArray[np.float32], obs_hi: NDArray[np.float32], obs: NDArray[np.float32],
+    b_out: FloatArray, reward: FloatArray, terminated: BoolArray, truncated: BoolArray,
+    success: BoolArray, violated: BoolArray, outside_o: BoolArray, unsafe_o: BoolArray,
+) -> None:  # fmt: skip
+    """One step of every sub-env (the single env's step, the formulas of the module
+    docstring), fused into one compiled loop: integrator (5-node Gauss-Legendre, phasor
+    rotation of the disturbance harmonics, rotation of the heading), spec, reward, episode
+    end, observation and b at t_{k+1}. ``ts`` holds t_k on entry (not written).
+
+    ``fp``: v_max, omega_max, series bound, a1, a2, T_c (2), X (4), T (4), X centre (2),
+    1 / X half-width (2), 1 / X width (2), 1 / t_c, 1 / v_max; ``ip``: w_on, use_series,
+    n_steps, stay_until_tc, max_episode_steps (-1: none).
+    """
+    v_max, om_max, bound, a1, a2 = fp[0], fp[1], fp[2], fp[3], fp[4]
+    tc0, tc1 = fp[5], fp[6]
+    X0, X1, X2, X3 = fp[7], fp[8], fp[9], fp[10]
+    T0, T1, T2, T3 = fp[11], fp[12], fp[13], fp[14]
+    xc0, xc1, xih0, xih1, xi0, xi1 = fp[15], fp[16], fp[17], fp[18], fp[19], fp[20]
+    inv_tc, iv = fp[21], fp[22]
+    w_on, use = ip[0] != 0, ip[1] != 0
+    n_steps, stay, max_ep = ip[2], ip[3] != 0, ip[4]
+    nb = boxes.shape[1]
+    N = x1s.size
+    # passes over one (sub-env) row at a time keep the memory access sequential
+    # (a per-sub-env loop would touch ~80 rows of the harmonic and box tables at once)
+    phi = np.empty((5, N))
+    for j in range(5):
+        for i in range(N):
+            phi[j, i] = gl_u[j] * (t1[i] - ts[i]) * (act[i, 2] * om_max)
+    W = np.zeros((3, N))
+    if w_on:
+        for m in range(9):
+            q = m // 3
+            for i in range(N):
+                pr, pim = P[m, i].real, P[m, i].imag
+                rr, ri = Rot[m, i].real, Rot[m, i].imag
+                p1r = pr * rr - pim * ri  # (complex product, numpy's formula)
+                p1i = pr * ri + pim * rr
+                W[q, i] += (pr - p1r) * B[m, i]
+                P[m, i] = complex(p1r, p1i)
+                if m >= 6:  # the heading harmonics at the nodes: phi_j += int_0^s_j w3
+                    for j in range(5):
+                        phi[j, i] += Zc[m - 6, j, i] * pr
+                        phi[j, i] += Zs[m - 6, j, i] * pim
+    mcs = np.zeros(N)
+    mss = np.zeros(N)
+    for j in range(5):
+        wj = gl_w[j]
+        for i in range(N):
+            cp, sp, _ = _cos_sin(phi[j, i], cc, sc, bound, use)
+            mcs[i] += wj * cp
+            mss[i] += wj * sp
+    for i in range(N):
+        v1 = act[i, 0] * v_max
+        v2 = act[i, 1] * v_max
+        om = act[i, 2] * om_max
+        kk = k1[i]
+        tt = t1[i]
+        h = tt - ts[i]
+        mc, ms = mcs[i], mss[i]
+        W1, W2, W3 = W[0, i], W[1, i], W[2, i]
+        cth, sth = cths[i], sths[i]
+        C = (mc * cth - ms * sth) * h
+        S = (mc * sth + ms * cth) * h
+        x1 = x1s[i] + (C * v1 - S * v2)
+        x2 = x2s[i] + (S * v1 + C * v2)
+        dth = om * h
+        th = ths[i] + dth
+        if w_on:
+            x1 += W1
+            x2 += W2
+            th += W3
+            dth += W3
+        cd, sd, _ = _cos_sin(dth, cc, sc, bound, use)
+        cth, sth = cth * cd - sth * sd, sth * cd + cth * sd
+        x1s[i], x2s[i], ths[i], cths[i], sths[i] = x1, x2, th, cth, sth
+        # -- spec -----------------------------------------------------------------------------
+        out = x1 < X0 or x2 < X1 or x1 > X2 or x2 > X3
+        inside = False
+        best = math.inf
+        mv = moving[i]
+        for jb in range(nb):
+            lo1, lo2, hi1, hi2 = boxes[0, jb, i], boxes[1, jb, i], boxes[2, jb, i], boxes[3, jb, i]
+            if mv:  # _boxes_at(t_{k+1})
+                t_s, t_e = boxes[6, jb, i], boxes[7, jb, i]
+                sft = (t_s if tt < t_s else (t_e if tt > t_e else tt)) - t_s
+                lo1 += sft * boxes[4, jb, i]
+                lo2 += sft * boxes[5, jb, i]
+                hi1 += sft * boxes[4, jb, i]
+                hi2 += sft * boxes[5, jb, i]
+            d1 = max(max(lo1 - x1, x1 - hi1), 0.0)
+            d2 = max(max(lo2 - x2, x2 - hi2), 0.0)
+            d = math.sqrt(d1 * d1 + d2 * d2)
+            if d < best:
+                best = d
+            if lo1 < x1 and x1 < hi1 and lo2 < x2 and x2 < hi2:
+                inside = True
+        if best < min_clear[i]:
+            min_clear[i] = best
+        uns = inside and not out
+        viol = out or uns
+        in_T = T0 <= x1 and x1 <= T2 and T1 <= x2 and x2 <= T3
+        if in_T and not reached[i]:
+            reach_time[i] = tt
+            reached[i] = True
+        if reached[i] and not in_T:
+            left_T[i] = True
+        at_tc = kk >= n_steps
+        # -- reward and episode end -----------------------------------------------------------
+        dx, dy = x1 - tc0, x2 - tc1
+        d_now = math.sqrt(dx * dx + dy * dy)
+        rew = (d_prev[i] - d_now) - 0.01 * (v1 * v1 + v2 * v2 + om * om) * h
+        d_prev[i] = d_now
+        if stay:
+            succ = not viol and at_tc and in_T and not left_T[i]
+        else:
+            succ = not viol and in_T
+        if viol:
+            rew -= 10.0
+        if succ:
+            rew += 10.0
+        term = viol or succ
+        trunc = at_tc and not term
+        if max_ep >= 0 and kk >= max_ep:
+            trunc = True
+        reward[i] = rew
+        terminated[i] = term
+        truncated[i] = trunc
+        success[i] = succ
+        violated[i] = viol
+        outside_o[i] = out
+        unsafe_o[i] = uns
+        # -- observation and b at t_{k+1} (OmniRobotPTRASVectorEnv._observe) -----------------
+        col = slots[i] * K1 + kk
+        g0, g1, g2, g3 = env_tab[col, 0], env_tab[col, 1], env_tab[col, 2], env_tab[col, 3]
+        e1 = (x1 - g0) / g2
+        e2 = (x2 - g1) / g3
+        z1 = a1 * e1 * _tanh(a2 * e1)
+        z2 = a1 * e2 * _tanh(a2 * e2)
+        zm = max(z1, z2)
+        b = 1.0 - (zm + math.log(1.0 + math.exp(-abs(z1 - z2)))) / a1
+        b_out[i] = b
+        o = obs[i]
+        o[0] = (x1 - xc0) * xih0
+        o[1] = (x2 - xc1) * xih1
+        o[2] = sth
+        o[3] = cth
+        o[4] = tt * inv_tc
+        o[5] = min(max(e1, -3.0), 3.0)
+        o[6] = min(max(e2, -3.0), 3.0)
+        o[7] = g2 * xi0
+        o[8] = g3 * xi1
+        o[9] = env_tab[col, 4] * iv
+        o[10] = env_tab[col, 5] * iv
+        o[11] = min(max(b, -1.0), 1.0)
+        o[12] = (tc0 - x1) * xi0
+        o[13] = (tc1 - x2) * xi1
+        if out:
+            for f in range(14):
+                o[f] = min(max(o[f], obs_lo[f]), obs_hi[f])
 
 
 # =============================================================================================
@@ -408,8 +744,10 @@ class _FastDraws:
                 r0, r1 = b.random(2).tolist()
                 x = np.array([0.01 + (0.97 - 0.01) * r0, 0.02 + (0.99 - 0.02) * r1])
                 th = -math.pi + (math.pi - -math.pi) * b.random()
-                g = b.standard_exponential(9).reshape(1, 9)
-                u = b.random(18).reshape(1, 18)
+                g = np.empty((1, 9))
+                u = np.empty((1, 18))
+                b.standard_exponential(out=g[0])  # (the reset draws into preallocated rows)
+                b.random(out=u[0])
                 c, om, ph = _FastDraws.finish(g, u, two_pi)
                 good &= bool(
                     np.array_equal(x, x_ref)
@@ -533,7 +871,6 @@ class OmniRobotPTRASVectorEnv(VectorEnv):
         self._small = _SmallAngle((self.omega_max * (1.0 + _single._ACTION_TOL) + self.w_bar) * h)
         self._fast_draws = _FastDraws.ok()
         self._cells: dict[tuple[int, int], tuple[Tube, Any]] = {}
-        self._gl_u = _GL_U[:, None]
         self._tab0_base = base._base_table(0.0)
 
         # -- tube pool -------------------------------------------------------------------------
@@ -556,12 +893,59 @@ class OmniRobotPTRASVectorEnv(VectorEnv):
         # heading harmonics at the Gauss-Legendre nodes s_j = u_j dt (3 x 5 x N):
         # int_0^s_j w3 = sum_m Zc_mj Re(P_3m) + Zs_mj Im(P_3m)
         self._Zc, self._Zs = z((3, 5, N)), z((3, 5, N))
-        self._ws: dict[str, Any] = {
-            "s5": z((5, N)), "phi": z((5, N)), "t5": z((5, N)), "c5": z((5, N)),
-            "q5": z((5, N)), "x5": z((5, N)), "P1": np.ones((_NH, N), dtype=np.complex128),
-            "W9": z((_NH, N)),
-        }  # fmt: skip
         self._small_h = _SmallAngle(3.0 * h)  # harmonic frequencies om_jm <= 3 rad/s
+        self._sh_c = np.array(self._small_h._c)
+        self._sh_s = np.array(self._small_h._s)
+        self._setup_fp = np.array(
+            [
+                self.w_bar,
+                h,
+                self._small_h.bound,
+                self.a1,
+                self.a2,
+                *self._T_c,
+                *self._X,
+                *self._X_c,
+                *self._X_inv_half,
+                *self._X_inv,
+                self._inv_t_c,
+                self._inv_v_max,
+            ],
+            dtype=np.float64,
+        )
+        assert self._setup_fp.size == 19
+        # constants of the compiled step (_step_kernel)
+        self._sm_c = np.array(self._small._c)
+        self._sm_s = np.array(self._small._s)
+        self._step_fp = np.array(
+            [
+                self.v_max,
+                self.omega_max,
+                self._small.bound,
+                self.a1,
+                self.a2,
+                *self._T_c,
+                *self._X,
+                *self._T,
+                *self._X_c,
+                *self._X_inv_half,
+                *self._X_inv,
+                self._inv_t_c,
+                self._inv_v_max,
+            ],
+            dtype=np.float64,
+        )
+        assert self._step_fp.size == 23
+        self._step_ip = np.array(
+            [
+                int(self._w_on),
+                int(self._small.use_series),
+                self._n_steps,
+                int(self.stay_until_tc),
+                -1 if self._max_episode_steps is None else self._max_episode_steps,
+            ],
+            dtype=np.int64,
+        )
         self._reached = z(N, dtype=bool)
         self._reach_time = np.full(N, np.nan)
         self._left_T = z(N, dtype=bool)
@@ -767,7 +1151,8 @@ class OmniRobotPTRASVectorEnv(VectorEnv):
         l0, l1 = s_lo0.tolist()
         h0, h1 = s_hi0.tolist()
         d0, d1 = (s_hi0 - s_lo0).tolist()
-        slot_list = self._slot.tolist()
+        slot_list = self._slot[rows].tolist()
+        slot_of, refs = pool._slot_of, pool.refs
         pool_tubes = pool.tubes
         # start cells of S (the single env's partition) -> cached (tube, table)
         cells = self._cells
@@ -870,9 +1255,9 @@ class OmniRobotPTRASVectorEnv(VectorEnv):
                 th0 = -math.pi + (math.pi - -math.pi) * q
             else:
                 th0 = float(rng.uniform(-math.pi, math.pi))
-            if fast:
-                G[r] = rng.standard_exponential(_NH)
-                U[r] = rng.random(2 * _NH)
+            if fast:  # (into the rows: the same draws as returning arrays, checked)
+                rng.standard_exponential(out=G[r])
+                rng.random(out=U[r])
             else:
                 cs[r] = rng.dirichlet(ones3, size=3)
                 oms[r] = rng.uniform(0.5, 3.0, size=(3, nh))
@@ -881,12 +1266,21 @@ class OmniRobotPTRASVectorEnv(VectorEnv):
             x0s[r, 1] = x0b
             th0s[r] = th0
             made[r] = made_r
-            old = slot_list[i]
+            old = slot_list[r]
             if old < 0 or pool_tubes[old] is not use_tube:
-                slot_list[i] = pool.acquire(use_tube, use_table, spec)
+                # TubePool.acquire / release, inlined where they only count references
+                sl = slot_of.get(id(use_tube))
+                if sl is not None and refs[sl] > 0:
+                    refs[sl] += 1
+                else:
+                    sl = pool.acquire(use_tube, use_table, spec)
+                slot_list[r] = sl
                 if old >= 0:
-                    pool.release(old)
-        self._slot[rows] = np.array(slot_list, dtype=np.int64)[rows]
+                    if refs[old] > 1:
+                        refs[old] -= 1
+                    else:
+                        pool.release(old)
+        self._slot[rows] = slot_list
         if fast:
             c, om, ph = _FastDraws.finish(G, U, two_pi)
         else:
@@ -905,53 +1299,24 @@ class OmniRobotPTRASVectorEnv(VectorEnv):
         om: FloatArray,
         ph: FloatArray,
     ) -> None:
-        """Batched set-up of the reset rows (c, om, ph: (R, 9) in the single env's order)."""
+        """Set-up of the reset rows (c, om, ph: (R, 9) in the single env's order): one
+        compiled loop (:func:`_setup_kernel`, the formulas of the single env's reset)."""
         pool = self.tube_pool
-        h = self.control_period
-        ampR = self.w_bar * c  # (R, 9), as the single env's _set_disturbance
-        self._dist[rows] = np.stack([ampR, om, ph], axis=1)
-        amp, omT, phT = ampR.T, om.T, ph.T
-        B = amp / omT
-        self._B[:, rows] = B
-        P = np.empty(phT.shape, dtype=np.complex128)
-        P.real = np.cos(phT)  # cos(om * 0 + ph), as the single env at t = 0
-        P.imag = np.sin(phT)
-        self._P[:, rows] = P
-        rc, rs = self._small_h(omT * h)
-        Rot = np.empty(phT.shape, dtype=np.complex128)
-        Rot.real, Rot.imag = rc, rs
-        self._Rot[:, rows] = Rot
-        node = omT[6:9, None, :] * (_GL_U * h)[None, :, None]  # (3, 5, R)
-        B3 = B[6:9, None, :]
-        self._Zc[:, :, rows] = B3 * self._small_h.one_minus_cos(node)
-        self._Zs[:, :, rows] = B3 * self._small_h(node)[1]
-        x1, x2 = x0s[:, 0].copy(), x0s[:, 1].copy()
-        self._x1[rows], self._x2[rows], self._th[rows] = x1, x2, th0s
-        cth, sth = np.cos(th0s), np.sin(th0s)
-        self._cth[rows], self._sth[rows] = cth, sth
-        self._k[rows] = 0
-        self._t[rows] = 0.0
-        self._reached[rows] = False
-        self._reach_time[rows] = np.nan
-        self._left_T[rows] = False
-        dx, dy = x1 - self._T_c[0], x2 - self._T_c[1]
-        self._d_prev[rows] = np.sqrt(dx * dx + dy * dy)
-        slots = self._slot[rows]
         nb = pool.n_boxes
         if self._boxes.shape[1] != nb:
             grown = np.empty((8, nb, self.num_envs))
             grown[:] = np.array(_EMPTY_BOX)[:, None, None]
             grown[:, : self._boxes.shape[1]] = self._boxes
             self._boxes = grown
-        self._boxes[:, :, rows] = pool.boxes[slots].transpose(2, 1, 0)
-        self._moving[rows] = pool.moving[slots]
-        zero = np.zeros(rows.size)
-        boxes = self._boxes_at(self._boxes[:, :, rows], self._moving[rows], zero)
-        self._min_clear[rows] = self._unsafe_scan(boxes, x1, x2)[1]
-        tab = np.take(pool.env_tab, pool.index(slots, 0), axis=1)
-        obs, b = self._observe(tab, x1, x2, sth, cth, zero)
-        self._obs[rows] = obs
-        self._last_b[rows] = b
+        sh = self._small_h
+        _setup_kernel(
+            rows, x0s, th0s, c, om, ph, self._setup_fp, _GL_U, self._sh_c, self._sh_s,
+            sh.use_series, self._slot[rows], pool.K1, pool.env_rows, pool.boxes, pool.moving,
+            self._obs_low, self._obs_high, self._dist, self._B, self._P, self._Rot, self._Zc,
+            self._Zs, self._x1, self._x2, self._th, self._cth, self._sth, self._k, self._t,
+            self._reached, self._reach_time, self._left_T, self._d_prev, self._boxes,
+            self._moving, self._min_clear, self._obs, self._last_b,
+        )  # fmt: skip
 
     # =========================================================================================
     # step
@@ -978,61 +1343,30 @@ class OmniRobotPTRASVectorEnv(VectorEnv):
             act = act.copy()
             act[pending] = 0.0  # ignored: these sub-envs are reset below
         self._check_actions(act)
-        actT = act.T
-        v1 = actT[0] * self.v_max
-        v2 = actT[1] * self.v_max
-        om = actT[2] * self.omega_max
         k1 = self._k + 1
         if any_pending:
             np.minimum(k1, self._n_steps, out=k1)
-        t0 = self._t
         t1 = self._times[k1]
-        h = t1 - t0
-        x1, x2, th, cth, sth = self._propagate(v1, v2, om, h)
-        self._x1, self._x2, self._th, self._cth, self._sth = x1, x2, th, cth, sth
+        obs = np.empty((N, 14), dtype=np.float32)
+        b = np.empty(N)
+        reward = np.empty(N)
+        terminated = np.empty(N, dtype=bool)
+        truncated = np.empty(N, dtype=bool)
+        success = np.empty(N, dtype=bool)
+        violated = np.empty(N, dtype=bool)
+        outside = np.empty(N, dtype=bool)
+        unsafe = np.empty(N, dtype=bool)
+        pool = self.tube_pool
+        _step_kernel(
+            np.ascontiguousarray(act), k1, t1, self._step_fp, self._step_ip, self._sm_c,
+            self._sm_s, _GL_U, _GL_W, self._P, self._Rot, self._B, self._Zc, self._Zs,
+            self._x1, self._x2, self._th, self._cth, self._sth, self._t, self._boxes,
+            self._moving, self._min_clear, self._reached, self._reach_time, self._left_T,
+            self._d_prev, self._slot, pool.K1, pool.env_rows, self._obs_low, self._obs_high,
+            obs, b, reward, terminated, truncated, success, violated, outside, unsafe,
+        )  # fmt: skip
         self._k = k1
         self._t = t1
-
-        # -- spec -------------------------------------------------------------------------------
-        X = self._X
-        outside = (x1 < X[0]) | (x2 < X[1]) | (x1 > X[2]) | (x2 > X[3])
-        if self._boxes.shape[1]:
-            boxes = self._boxes_at(self._boxes, self._moving, t1)
-            inside, d = self._unsafe_scan(boxes, x1, x2)
-            np.minimum(self._min_clear, d, out=self._min_clear)
-            unsafe = inside & ~outside
-        else:
-            unsafe = np.zeros(N, dtype=bool)
-        violated = outside | unsafe
-        T = self._T
-        in_T = (T[0] <= x1) & (x1 <= T[2]) & (T[1] <= x2) & (x2 <= T[3])
-        first = in_T & ~self._reached
-        if first.any():
-            self._reach_time[first] = t1[first]
-            self._reached |= first
-        self._left_T |= self._reached & ~in_T
-        at_tc = k1 >= self._n_steps
-
-        # -- reward and episode end ---------------------------------------------------------
-        dx, dy = x1 - self._T_c[0], x2 - self._T_c[1]
-        d_now = np.sqrt(dx * dx + dy * dy)
-        reward = (self._d_prev - d_now) - 0.01 * (v1 * v1 + v2 * v2 + om * om) * h
-        self._d_prev = d_now
-        if self.stay_until_tc:
-            success = ~violated & at_tc & in_T & ~self._left_T
-        else:
-            success = ~violated & in_T
-        if violated.any():
-            reward[violated] -= 10.0
-        if success.any():
-            reward[success] += 10.0
-        terminated = violated | success
-        truncated = at_tc & ~terminated
-        if self._max_episode_steps is not None:
-            truncated |= k1 >= self._max_episode_steps
-        pool = self.tube_pool
-        tab = np.take(pool.env_tab, pool.index(self._slot, k1), axis=1)
-        obs, b = self._observe(tab, x1, x2, sth, cth, t1)
         self._obs = obs
         self._last_b = b
         info = self._info(success, violated.astype(np.float64), violated, (outside, unsafe), b)
@@ -1084,139 +1418,8 @@ class OmniRobotPTRASVectorEnv(VectorEnv):
         info["_tube_resynthesized"] = self._row_mask(rows)
 
     # =========================================================================================
-    # numerics
+    # info
     # =========================================================================================
-    def _propagate(
-        self, v1: FloatArray, v2: FloatArray, om: FloatArray, h: FloatArray
-    ) -> tuple[FloatArray, FloatArray, FloatArray, FloatArray, FloatArray]:
-        """State after holding (v1, v2, om) for h: the single env's integrator, batched.
-
-        theta(s) = th + om s + int_0^s w3; int_0^h R(theta(s)) (v1, v2) ds by the 5-node
-        Gauss-Legendre rule; the disturbance integrals in closed form. cos/sin by rotation.
-        """
-        cth, sth = self._cth, self._sth
-        ws = self._ws
-        s5, phi, t5 = ws["s5"], ws["phi"], ws["t5"]
-        np.multiply(self._gl_u, h, out=s5)  # node offsets s_j (5, N)
-        np.multiply(s5, om, out=phi)
-        if self._w_on:
-            P, B = self._P, self._B
-            Pr, Pi = P.real, P.imag
-            Zc, Zs = self._Zc, self._Zs
-            for m in range(3):  # phi_j += int_0^s_j w3 (angle addition from the phasor at t0)
-                np.multiply(Zc[m], Pr[6 + m], out=t5)
-                phi += t5
-                np.multiply(Zs[m], Pi[6 + m], out=t5)
-                phi += t5
-            P1 = ws["P1"]
-            np.multiply(P, self._Rot, out=P1)  # phasors at t1
-            Wm = ws["W9"]
-            np.subtract(Pr, P1.real, out=Wm)
-            Wm *= B
-            W1 = Wm[0] + Wm[1] + Wm[2]
-            W2 = Wm[3] + Wm[4] + Wm[5]
-            W3 = Wm[6] + Wm[7] + Wm[8]
-            self._P, ws["P1"] = P1, P
-        cp, sp = self._small.into(phi, ws["c5"], ws["q5"], ws["x5"])
-        mc = _GL_W @ cp  # sum_j w_j cos(phi_j)
-        ms = _GL_W @ sp
-        C = (mc * cth - ms * sth) * h  # int_0^h cos(theta(s)) ds
-        S = (mc * sth + ms * cth) * h
-        x1, x2, th = self._x1, self._x2, self._th
-        x1 += C * v1 - S * v2
-        x2 += S * v1 + C * v2
-        dth = om * h
-        th += dth
-        if self._w_on:
-            x1 += W1
-            x2 += W2
-            th += W3
-            dth += W3
-        cd, sd = self._small(dth)
-        return x1, x2, th, cth * cd - sth * sd, sth * cd + cth * sd
-
-    def _barrier(
-        self, tab: FloatArray, x1: FloatArray, x2: FloatArray
-    ) -> tuple[FloatArray, FloatArray, FloatArray]:
-        """(b, e1, e2) from gathered tube rows tab = (c1, c2, r1, r2, ...) x M."""
-        e1 = (x1 - tab[0]) / tab[2]
-        e2 = (x2 - tab[1]) / tab[3]
-        a1, a2 = self.a1, self.a2
-        z1 = a1 * e1 * np.tanh(a2 * e1)
-        z2 = a1 * e2 * np.tanh(a2 * e2)
-        m = np.maximum(z1, z2)
-        b = 1.0 - (m + np.log(1.0 + np.exp(-np.abs(z1 - z2)))) / a1
-        return b, e1, e2
-
-    def _observe(
-        self,
-        tab: FloatArray,
-        x1: FloatArray,
-        x2: FloatArray,
-        sth: FloatArray,
-        cth: FloatArray,
-        t: FloatArray,
-    ) -> tuple[NDArray[np.float32], FloatArray]:
-        """Observations (M, 14) float32 and b (M,), as :meth:`OmniRobotPTRASEnv._observe`."""
-        b, e1, e2 = self._barrier(tab, x1, x2)
-        xc, xih, xi, tc = self._X_c, self._X_inv_half, self._X_inv, self._T_c
-        iv = self._inv_v_max
-        o = np.empty((14, x1.size), dtype=np.float32)
-        o[0] = (x1 - xc[0]) * xih[0]
-        o[1] = (x2 - xc[1]) * xih[1]
-        o[2] = sth
-        o[3] = cth
-        o[4] = t * self._inv_t_c
-        o[5] = np.minimum(np.maximum(e1, -3.0), 3.0)
-        o[6] = np.minimum(np.maximum(e2, -3.0), 3.0)
-        o[7] = tab[2] * xi[0]
-        o[8] = tab[3] * xi[1]
-        o[9] = tab[4] * iv
-        o[10] = tab[5] * iv
-        o[11] = np.minimum(np.maximum(b, -1.0), 1.0)
-        o[12] = (tc[0] - x1) * xi[0]
-        o[13] = (tc[1] - x2) * xi[1]
-        obs = np.ascontiguousarray(o.T)
-        # inside X every entry is in range already (as in the single env); outside, clip
-        X = self._X
-        out = (x1 < X[0]) | (x2 < X[1]) | (x1 > X[2]) | (x2 > X[3])
-        if out.any():
-            obs[out] = np.minimum(np.maximum(obs[out], self._obs_low), self._obs_high)
-        return obs, b
-
-    @staticmethod
-    def _boxes_at(boxes: FloatArray, moving: BoolArray, t: FloatArray) -> FloatArray:
-        """(4, nb, M) unsafe boxes (lo1, lo2, hi1, hi2) at the times t (M,)."""
-        if not moving.any():
-            return boxes[:4]
-        ts, te = boxes[6], boxes[7]
-        tt = t[None, :]
-        s = np.where(tt < ts, ts, np.where(tt > te, te, tt)) - ts
-        out = boxes[:4].copy()
-        out[0] += s * boxes[4]
-        out[1] += s * boxes[5]
-        out[2] += s * boxes[4]
-        out[3] += s * boxes[5]
-        return out
-
-    @staticmethod
-    def _unsafe_scan(
-        boxes: FloatArray, x1: FloatArray, x2: FloatArray
-    ) -> tuple[BoolArray, FloatArray]:
-        """(inside the interior of some box, Euclidean distance to the nearest box), batched."""
-        inside = np.zeros(x1.size, dtype=bool)
-        best = np.full(x1.size, np.inf)
-        for j in range(boxes.shape[1]):
-            lo1, lo2, hi1, hi2 = boxes[0, j], boxes[1, j], boxes[2, j], boxes[3, j]
-            d1 = np.maximum(np.maximum(lo1 - x1, x1 - hi1), 0.0)
-            d2 = np.maximum(np.maximum(lo2 - x2, x2 - hi2), 0.0)
-            inside |= (lo1 < x1) & (x1 < hi1) & (lo2 < x2) & (x2 < hi2)
-            d1 *= d1
-            d2 *= d2
-            d1 += d2
-            np.minimum(best, np.sqrt(d1), out=best)
-        return inside, best
-
     def _info(
         self,
         success: BoolArray,

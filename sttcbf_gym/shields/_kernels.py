@@ -24,7 +24,30 @@ the module docstring of :mod:`sttcbf_gym.shields.batched`).
 
 The tube at the verification sub-samples t_k + tau_j is evaluated here from the tube's span
 Taylor polynomials (the formula of :meth:`sttcbf_gym.tube.Tube.values`), once per sub-env,
-level and filter call (the tightening rounds and blends of one step only change the input).
+level and filter call (the tightening rounds and blends of one step only change the input);
+level 0 is tabulated per (tube, t_k) by :func:`level0_table` with the same code.
+
+Three shortcuts, none of which changes a single bit of any output (the tests compare the
+kernel with them against the kernel without them, and against N single shields):
+
+* **Nested sub-samples.** Level k + 1's sub-samples contain level k's (linspace: tau_i =
+  i * (dt / J) and J -> 4 J divides the step by 4 exactly, so taus[k + 1, 4 i] ==
+  taus[k, i] bit for bit; the shield checks this and disables the reuse otherwise): a
+  sample (|e1|, |e2|, b of the nominal output) that a coarser level computed for the same
+  candidate is copied instead of recomputed (same tau, tube values, formula: same bits).
+* **Early exit of a level that cannot matter.** A level's bound is lv = min(end term,
+  min_j lower_j) and the candidate's margin is max over the levels so far; min and max are
+  exact in any order. As soon as the running minimum is <= the margin of the coarser
+  levels, max(margin, lv) = margin is certain and the level can neither pass nor change the
+  margin, so its remaining sub-intervals are skipped. The sub-intervals are visited from
+  where the coarser level was lowest (in blocks of 16 from level 2 on), which finds such a
+  minimum early. Levels that pass or raise the margin are always evaluated completely, so
+  every reported margin (and the tightening nu computed from it) is the exact value.
+* **Level-0 table.** The tube part of level 0 (c, r at t_k + tau_j, r_min, the e-speed
+  denominators, the disturbance shift, the "too thin" flag) depends only on the tube and
+  t_k: it is computed once per tube and control instant by :func:`_tube_level`, the same
+  inlined code the kernel runs for the finer levels, and used where the sub-env's time
+  equals the pool's t_k exactly (always, in the vector env).
 """
 
 from __future__ import annotations
@@ -47,7 +70,7 @@ OPTIMAL, RELAXED, BACKUP = 0, 1, 2
 #: indices of the float parameters of :func:`filter_rows`
 (P_A1, P_A2, P_ALPHA, P_WBAR, P_L, P_H, P_DT, P_BMARGIN, P_RHO, P_TC, P_KBACK, P_SBOUND) = range(12)
 #: indices of the integer parameters
-I_MAXT, I_VERIFY, I_SERIES = range(3)
+I_MAXT, I_VERIFY, I_SERIES, I_REUSE, I_EXIT = range(5)
 
 
 @njit(cache=True, nogil=True, inline="always")
@@ -205,10 +228,82 @@ def _b_of_error(e1: float, e2: float, a1: float, a2: float) -> float:
     return 1.0 - (z2 + math.log(math.exp(z1 - z2) + 1.0)) / a1
 
 
+@njit(cache=True, nogil=True, inline="always")
+def _tube_level(
+    tay: F4, tay_starts: F2, slot: int, K: int, t: float, taus: F2, lev: int, P: int,
+    t_c: float, dt: float, R1: float, R2: float, rlo1: float, rlo2: float, wbar: float,
+    L: float, tub: F4, der: F4,
+) -> bool:  # fmt: skip
+    """Tube part of verification level ``lev`` at t: c, r at the sub-samples t + taus
+    (:meth:`sttcbf_gym.tube.Tube.values`) into tub[lev], the per-sub-interval r_min, the
+    e-speed denominators and the disturbance shift into der[lev]; False if too thin."""
+    sidx = 0
+    for j in range(P):
+        tc = _clip(t + taus[lev, j], 0.0, t_c)
+        # span: searchsorted(starts, tc, "right") - 1, clipped to [0, K-1] (a walk from the
+        # previous sub-sample's span: the sub-samples increase, so O(1) per sub-sample)
+        while sidx > 0 and tay_starts[slot, sidx] > tc:
+            sidx -= 1
+        while sidx < K - 1 and tay_starts[slot, sidx + 1] <= tc:
+            sidx += 1
+        uu = tc - tay_starts[slot, sidx]
+        g_l1 = _taylor(tay, slot, sidx, 0, uu)
+        g_l2 = _taylor(tay, slot, sidx, 1, uu)
+        g_u1 = _taylor(tay, slot, sidx, 2, uu)
+        g_u2 = _taylor(tay, slot, sidx, 3, uu)
+        tub[lev, 0, j] = 0.5 * (g_u1 + g_l1)
+        tub[lev, 1, j] = 0.5 * (g_u2 + g_l2)
+        tub[lev, 2, j] = 0.5 * (g_u1 - g_l1)
+        tub[lev, 3, j] = 0.5 * (g_u2 - g_l2)
+    hd = 0.5 * (dt / (P - 1))
+    ok = True
+    for j in range(P - 1):
+        ra = max(min(tub[lev, 2, j], tub[lev, 2, j + 1]) - hd * R1, rlo1)
+        rb = max(min(tub[lev, 3, j], tub[lev, 3, j + 1]) - hd * R2, rlo2)
+        der[lev, 0, j] = ra
+        der[lev, 1, j] = rb
+        der[lev, 2, j] = ra - hd * R1
+        der[lev, 3, j] = rb - hd * R2
+        if der[lev, 2, j] <= 0.0 or der[lev, 3, j] <= 0.0:
+            ok = False  # too thin: _verify returns -inf
+        shift = wbar * taus[lev, j + 1]
+        dist = max(shift / ra, shift / rb)
+        der[lev, 4, j] = L * dist
+    return ok
+
+
+@njit(cache=True, nogil=True)
+def level0_table(
+    tay: F4, tay_starts: F2, K: int, times: F1, sp: F2, taus: F2, P: int, t_c: float,
+    dt: float, wbar: float, L: float,
+) -> F2:  # fmt: skip
+    """Level 0 of the verification's tube part at every control instant of one tube (tay,
+    tay_starts with a leading axis of 1; sp: the shield's span table (K1, 6)): rows
+    (c1, c2, r1, r2 at the P sub-samples; r_min1, r_min2, denom1, denom2, shift at the P - 1
+    sub-intervals; ok), by the kernel's own code (:func:`_tube_level`), hence the same bits."""
+    K1 = times.size
+    F = 4 * P + 5 * (P - 1) + 1
+    out = np.empty((K1, F))
+    tub = np.empty((1, 4, P))
+    der = np.empty((1, 5, P))
+    for k in range(K1):
+        ok = _tube_level(tay, tay_starts, 0, K, times[k], taus, 0, P, t_c, dt, sp[k, 0],
+                         sp[k, 1], sp[k, 4], sp[k, 5], wbar, L, tub, der)  # fmt: skip
+        for q in range(4):
+            for j in range(P):
+                out[k, q * P + j] = tub[0, q, j]
+        for q in range(5):
+            for j in range(P - 1):
+                out[k, 4 * P + q * (P - 1) + j] = der[0, q, j]
+        out[k, F - 1] = 1.0 if ok else 0.0
+    return out
+
+
 @njit(cache=True, nogil=True)
 def filter_rows(
     rows: I1, act: F2, x1s: F1, x2s: F1, cths: F1, sths: F1, ts: F1, ks: I1, slots: I1,
-    K1: int, row_tab: F2, mv_tab: F2, sp_tab: F2, bk_tab: F2, tay: F4, tay_starts: F2,
+    K1: int, times: F1, row_tab: F2, mv_tab: F2, sp_tab: F2, bk_tab: F2, lv0_tab: F2, tay: F4,
+    tay_starts: F2,
     tay_K: I1, fp: F1, ip: I1, lo: F1, hi: F1, kd: F1, scale: F1, mid: F1, half: F1,
     taus: F2, ntaus: I1, cos_c: F1, sin_c: F1,
     u_pol: F2, u_out: F2, a_out: F2, b_out: F1, slack_out: F1, status_out: I8,
@@ -219,7 +314,8 @@ def filter_rows(
     Inputs: policy actions ``act`` (N, 3); the env's state arrays (N,); the pool's tables
     (rows ``slot * K1 + k``): ``row_tab`` (r1, r2, c1, c2, c1_dot, c2_dot, r1_dot, r2_dot,
     1/r1, 1/r2), ``mv_tab`` (R1, R2, rlo1, rlo2 of ``_may_violate``), ``sp_tab`` (R1, R2, Q1,
-    Q2, rlo1, rlo2: span bounds on [t, t + dt]), ``bk_tab`` (c, r, c_dot, r_dot at t_k);
+    Q2, rlo1, rlo2: span bounds on [t, t + dt]), ``bk_tab`` (c, r, c_dot, r_dot at t_k),
+    ``lv0_tab`` (:func:`level0_table`, used where t is the pool's ``times[k]`` exactly);
     the span Taylor tables ``tay`` (slots, spans, 4, 4), ``tay_starts``, ``tay_K``; float and
     int parameters ``fp``, ``ip`` (indices P_*, I_*); the box, K's diagonal, action scale,
     the sub-sample offsets per level ``taus`` (levels, P_max) with counts ``ntaus``, the
@@ -243,7 +339,12 @@ def filter_rows(
     good = np.zeros(nlev, dtype=np.bool_)
     tub = np.empty((nlev, 4, pmax))  # c1, c2, r1, r2 at the sub-samples
     der = np.empty((nlev, 5, pmax))  # r_min1, r_min2, denom1, denom2, disturbance shift
-    eb = np.empty((3, pmax))  # |e1|, |e2|, b at the sub-samples
+    eb = np.empty((nlev, 3, pmax))  # |e1|, |e2|, b at the sub-samples, per level
+    full = np.full(nlev, -1, dtype=np.int64)  # candidate whose samples eb[lev] all hold
+    jat = np.zeros(nlev, dtype=np.int64)  # sub-interval where each level was lowest
+    cid = 0  # candidate counter
+    reuse = ip[I_REUSE] != 0  # copy the coarser levels' samples (nested sub-samples)
+    early = ip[I_EXIT] != 0  # stop a level that can neither pass nor raise the margin
     for i in range(rows.size):
         r = rows[i]
         col = slots[r] * K1 + ks[r]
@@ -317,6 +418,7 @@ def filter_rows(
             done = False
             while True:
                 # ---- _verify_refined(candidate): levels until the bound passes ----------
+                cid += 1
                 al = c * cu0 - s * cu1
                 be = s * cu0 + c * cu1
                 hom = 0.5 * cu2
@@ -326,40 +428,20 @@ def filter_rows(
                 for lev in range(nlev):
                     P = ntaus[lev]
                     if not have[lev]:
-                        # tube part of the level (Tube.values at t + taus), once per sub-env
-                        sidx = 0
-                        for j in range(P):
-                            tc = _clip(t + taus[lev, j], 0.0, t_c)
-                            # span: searchsorted(starts, tc, "right") - 1, clipped to [0, K-1]
-                            # (a walk from the previous sub-sample's span: the sub-samples
-                            # increase, so this is O(1) per sub-sample)
-                            while sidx > 0 and tay_starts[slot, sidx] > tc:
-                                sidx -= 1
-                            while sidx < K - 1 and tay_starts[slot, sidx + 1] <= tc:
-                                sidx += 1
-                            uu = tc - tay_starts[slot, sidx]
-                            g_l1 = _taylor(tay, slot, sidx, 0, uu)
-                            g_l2 = _taylor(tay, slot, sidx, 1, uu)
-                            g_u1 = _taylor(tay, slot, sidx, 2, uu)
-                            g_u2 = _taylor(tay, slot, sidx, 3, uu)
-                            tub[lev, 0, j] = 0.5 * (g_u1 + g_l1)
-                            tub[lev, 1, j] = 0.5 * (g_u2 + g_l2)
-                            tub[lev, 2, j] = 0.5 * (g_u1 - g_l1)
-                            tub[lev, 3, j] = 0.5 * (g_u2 - g_l2)
-                        hd = 0.5 * (dt / (P - 1))
-                        ok = True
-                        for j in range(P - 1):
-                            ra = max(min(tub[lev, 2, j], tub[lev, 2, j + 1]) - hd * R1, rlo1)
-                            rb = max(min(tub[lev, 3, j], tub[lev, 3, j + 1]) - hd * R2, rlo2)
-                            der[lev, 0, j] = ra
-                            der[lev, 1, j] = rb
-                            der[lev, 2, j] = ra - hd * R1
-                            der[lev, 3, j] = rb - hd * R2
-                            if der[lev, 2, j] <= 0.0 or der[lev, 3, j] <= 0.0:
-                                ok = False  # too thin: _verify returns -inf
-                            shift = wbar * taus[lev, j + 1]
-                            dist = max(shift / ra, shift / rb)
-                            der[lev, 4, j] = L * dist
+                        # tube part of the level (Tube.values at t + taus), once per sub-env;
+                        # level 0 tabulated per (tube, t_k) by the same code (level0_table)
+                        if lev == 0 and t == times[ks[r]]:
+                            for q in range(4):
+                                for j in range(P):
+                                    tub[0, q, j] = lv0_tab[col, q * P + j]
+                            o5 = 4 * P
+                            for q in range(5):
+                                for j in range(P - 1):
+                                    der[0, q, j] = lv0_tab[col, o5 + q * (P - 1) + j]
+                            ok = lv0_tab[col, o5 + 5 * (P - 1)] != 0.0
+                        else:
+                            ok = _tube_level(tay, tay_starts, slot, K, t, taus, lev, P, t_c, dt,
+                                             R1, R2, rlo1, rlo2, wbar, L, tub, der)  # fmt: skip
                         good[lev] = ok
                         have[lev] = True
                         if lev == 0:  # tau = 0: y_nom = x whatever the input, at every level
@@ -369,56 +451,101 @@ def filter_rows(
                     lv = -math.inf
                     if good[lev]:
                         # ---- _verify at this level ------------------------------------
-                        eb[0, 0], eb[1, 0], eb[2, 0] = e0a, e0b, e0c
-                        for j in range(1, P):
-                            # shield_predict: int_0^tau e^{i(theta + om s)} ds =
-                            # tau sinc(om tau / 2) e^{i(theta + om tau / 2)}, cos/sin of the
-                            # small angle by the env's series
-                            tau = taus[lev, j]
-                            hf = tau * hom
-                            if use_series and abs(hf) <= bound:
-                                hh = hf * hf
-                                ch = hh * cos_c[ncos - 1]
-                                for qq in range(ncos - 2, 0, -1):
-                                    ch += cos_c[qq]
-                                    ch *= hh
-                                ch += 1.0
-                                sn = hh * sin_c[nsin - 1]
-                                for qq in range(nsin - 2, 0, -1):
-                                    sn += sin_c[qq]
-                                    sn *= hh
-                                sn += 1.0
-                            elif hf == 0.0:
-                                ch, sn = 1.0, 1.0
-                            else:
-                                ch, sn = math.cos(hf), math.sin(hf) / hf
-                            sh = hf * sn
-                            mag = tau * sn
-                            mc = mag * ch
-                            ms = mag * sh
-                            f1 = (mc * al - ms * be + x1 - tub[lev, 0, j]) / tub[lev, 2, j]
-                            f2 = (mc * be + ms * al + x2 - tub[lev, 1, j]) / tub[lev, 3, j]
-                            eb[0, j] = abs(f1)
-                            eb[1, j] = abs(f2)
-                            eb[2, j] = _b_of_error(f1, f2, a1, a2)
+                        eb[lev, 0, 0], eb[lev, 1, 0], eb[lev, 2, 0] = e0a, e0b, e0c
+                        # coarser level whose samples (every stride-th) can be copied
+                        q = -1
+                        if reuse:
+                            for qq in range(lev - 1, -1, -1):
+                                if full[qq] == cid:
+                                    q = qq
+                                    break
+                        shift = 2 * (lev - q) if q >= 0 else 0
+                        smask = (1 << shift) - 1
                         dtau = dt / (P - 1)
                         hdt = 0.5 * dtau
                         c8 = dtau * dtau / 8.0
+                        nb = (P - 1) // 16 if lev >= 2 else 1  # blocks of sub-intervals
+                        bs = (P - 1) // nb
+                        b0 = ((4 * jat[lev - 1]) // bs) % nb if lev > 0 else 0
+                        jm = b0 * bs
                         low = math.inf
-                        for j in range(P - 1):
-                            eh1 = max(eb[0, j], eb[0, j + 1])
-                            eh2 = max(eb[1, j], eb[1, j + 1])
-                            E1 = (Vn + R1 * (1.0 + eh1)) / der[lev, 2, j]
-                            E2 = (Vn + R2 * (1.0 + eh2)) / der[lev, 3, j]
-                            Em = max(E1, E2)
-                            Ed1 = An + Q1 * (1.0 + eh1 + hdt * E1) + 2.0 * E1 * R1
-                            Ed2 = An + Q2 * (1.0 + eh2 + hdt * E2) + 2.0 * E2 * R2
-                            Ed1 /= der[lev, 0, j]
-                            Ed2 /= der[lev, 1, j]
-                            between = (H * Em * Em + L * max(Ed1, Ed2)) * c8
-                            lower = min(eb[2, j], eb[2, j + 1]) - between - der[lev, 4, j]
-                            low = min(low, lower)
-                        lv = min(low, eb[2, P - 1] - der[lev, 4, P - 2] - b_margin)
+                        broke = False
+                        for ib in range(-1, nb):
+                            if ib < 0:  # the end of the period first: j = P - 1 only
+                                ja, jb = P - 1, P - 1
+                            else:
+                                blk = b0 + ib
+                                if blk >= nb:
+                                    blk -= nb
+                                ja, jb = blk * bs, blk * bs + bs
+                            for j in range(ja, jb + 1):
+                                if j == 0 or (ib >= 0 and j == P - 1):
+                                    continue  # tau = 0 above; the end already done
+                                if q >= 0 and (j & smask) == 0:  # the same bits
+                                    jq = j >> shift
+                                    eb[lev, 0, j] = eb[q, 0, jq]
+                                    eb[lev, 1, j] = eb[q, 1, jq]
+                                    eb[lev, 2, j] = eb[q, 2, jq]
+                                    continue
+                                # shield_predict: int_0^tau e^{i(theta + om s)} ds =
+                                # tau sinc(om tau / 2) e^{i(theta + om tau / 2)}, cos/sin of
+                                # the small angle by the env's series
+                                tau = taus[lev, j]
+                                hf = tau * hom
+                                if use_series and abs(hf) <= bound:
+                                    hh = hf * hf
+                                    ch = hh * cos_c[ncos - 1]
+                                    for qq in range(ncos - 2, 0, -1):
+                                        ch += cos_c[qq]
+                                        ch *= hh
+                                    ch += 1.0
+                                    sn = hh * sin_c[nsin - 1]
+                                    for qq in range(nsin - 2, 0, -1):
+                                        sn += sin_c[qq]
+                                        sn *= hh
+                                    sn += 1.0
+                                elif hf == 0.0:
+                                    ch, sn = 1.0, 1.0
+                                else:
+                                    ch, sn = math.cos(hf), math.sin(hf) / hf
+                                sh = hf * sn
+                                mag = tau * sn
+                                mc = mag * ch
+                                ms = mag * sh
+                                f1 = (mc * al - ms * be + x1 - tub[lev, 0, j]) / tub[lev, 2, j]
+                                f2 = (mc * be + ms * al + x2 - tub[lev, 1, j]) / tub[lev, 3, j]
+                                eb[lev, 0, j] = abs(f1)
+                                eb[lev, 1, j] = abs(f2)
+                                eb[lev, 2, j] = _b_of_error(f1, f2, a1, a2)
+                            if ib < 0:
+                                low = eb[lev, 2, P - 1] - der[lev, 4, P - 2] - b_margin
+                            else:
+                                for j in range(ja, jb):
+                                    eh1 = max(eb[lev, 0, j], eb[lev, 0, j + 1])
+                                    eh2 = max(eb[lev, 1, j], eb[lev, 1, j + 1])
+                                    E1 = (Vn + R1 * (1.0 + eh1)) / der[lev, 2, j]
+                                    E2 = (Vn + R2 * (1.0 + eh2)) / der[lev, 3, j]
+                                    Em = max(E1, E2)
+                                    Ed1 = An + Q1 * (1.0 + eh1 + hdt * E1) + 2.0 * E1 * R1
+                                    Ed2 = An + Q2 * (1.0 + eh2 + hdt * E2) + 2.0 * E2 * R2
+                                    Ed1 /= der[lev, 0, j]
+                                    Ed2 /= der[lev, 1, j]
+                                    between = (H * Em * Em + L * max(Ed1, Ed2)) * c8
+                                    bmin = min(eb[lev, 2, j], eb[lev, 2, j + 1])
+                                    lower = bmin - between - der[lev, 4, j]
+                                    if lower < low:
+                                        low = lower
+                                        jm = j
+                            # lv = min(end, min_j lower_j) is exact in any order; once
+                            # lv <= mg is certain the level can neither pass nor raise the
+                            # margin (max(mg, lv) = mg): the rest is not needed
+                            if early and low <= mg:
+                                broke = True
+                                break
+                        jat[lev] = jm
+                        if not broke:
+                            full[lev] = cid
+                        lv = low
                     mg = max(mg, lv)
                     if mg >= 0.0 or (mg == -math.inf and lev > 0):
                         break
@@ -500,3 +627,30 @@ def filter_rows(
         margin_out[i] = margin
         nu_out[i] = nu
         rounds_out[i] = rounds
+
+
+@njit(cache=True, nogil=True)
+def scatter_rows(rows: I1, vals: F2, out: F2) -> None:
+    """``out[rows] = vals`` for 2-D arrays (numpy's fancy-index scatter costs ~10x more)."""
+    for i in range(rows.size):
+        r = rows[i]
+        for j in range(vals.shape[1]):
+            out[r, j] = vals[i, j]
+
+
+@njit(cache=True, nogil=True)
+def scatter_1d(rows: I1, vals: F1, out: F1) -> None:
+    """``out[rows] = vals`` for 1-D arrays (any dtype)."""
+    for i in range(rows.size):
+        out[rows[i]] = vals[i]
+
+
+@njit(cache=True, nogil=True)
+def gather_rows(src: F2, rows: I1) -> F2:
+    """``src[rows]`` for 2-D arrays."""
+    out = np.empty((rows.size, src.shape[1]), dtype=src.dtype)
+    for i in range(rows.size):
+        r = rows[i]
+        for j in range(src.shape[1]):
+            out[i, j] = src[r, j]
+    return out

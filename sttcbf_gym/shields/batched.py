@@ -32,6 +32,12 @@ the convex-hull span bounds of [t_k, t_k + dt], the backup target) is tabulated 
 the tube at the verification sub-samples is evaluated from the span Taylor polynomials
 (the formula of :meth:`sttcbf_gym.tube.Tube.values`), once per sub-env and level.
 
+The kernel's shortcuts (the finer levels reuse the coarser levels' sub-samples, a level
+stops as soon as it provably can neither pass nor raise the margin, level 0's tube part is
+tabulated per tube and t_k) are exact: they change no bit of any output (module docstring of
+:mod:`sttcbf_gym.shields._kernels`; ``tests/test_vector.py`` compares the kernel with and
+without them). Every filtered step is still verified by the full bound or flagged.
+
 Equivalence: with the same states the decisions equal the single shield's up to rounding
 (the tests compare executed actions and infos with ``STTCBFShield`` on N single envs to
 1e-12). The remaining differences are a few units in the last place, none of them in a
@@ -72,6 +78,7 @@ BoolArray = NDArray[np.bool_]
 
 OPTIMAL, RELAXED, BACKUP = _kernels.OPTIMAL, _kernels.RELAXED, _kernels.BACKUP
 STATUS_NAMES = np.array(["optimal", "relaxed", "backup"], dtype=object)
+_STATUS_OR_NONE = np.array(["optimal", "relaxed", "backup", None], dtype=object)
 
 _PROTOCOL = (
     "shield_state",
@@ -223,15 +230,19 @@ class BatchDecision:
         M = rows.size
         N = num_envs
 
-        def full(vals: NDArray[Any], fill: Any, dtype: Any = None) -> NDArray[Any]:
-            out = np.full((N, *vals.shape[1:]), fill, dtype=dtype or vals.dtype)
-            out[rows] = vals
+        def full(vals: NDArray[Any], fill: Any) -> NDArray[Any]:
+            out = np.full((N, *vals.shape[1:]), fill, dtype=vals.dtype)
+            if vals.ndim == 2:
+                _kernels.scatter_rows(rows, vals, out)
+            else:
+                _kernels.scatter_1d(rows, vals, out)
             return out
 
-        status = np.full(N, None, dtype=object)
-        status[rows] = STATUS_NAMES[self.status]
-        backend = np.full(N, None, dtype=object)
-        backend[rows] = self.backend
+        # object arrays by one take each: code 3 (status) / 0 (backend) means "not filtered"
+        status = _STATUS_OR_NONE[full(self.status, np.int8(3))]
+        mask = np.zeros(N, dtype=bool)
+        mask[rows] = True
+        backend = np.array([None, self.backend], dtype=object)[mask.view(np.int8)]
         info: dict[str, Any] = {
             "policy_action": full(self.policy_action, 0.0),
             "executed_action": full(self.executed_action, 0.0),
@@ -247,15 +258,11 @@ class BatchDecision:
             "tightening": full(self.tightening, 0.0),
             "rounds": full(self.rounds, 0),
             "backend": backend,
-            "solve_time": full(np.full(M, self.solve_time / max(M, 1)), 0.0),
+            "solve_time": np.where(mask, self.solve_time / max(M, 1), 0.0),
         }
-        mask = np.zeros(N, dtype=bool)
-        mask[rows] = True
         for key in list(info):
             info[f"_{key}"] = mask.copy()
         return info
-
-
 
 
 # =============================================================================================
@@ -319,9 +326,17 @@ class BatchedSTTCBFShield(VectorWrapper):
         self.relative_degree = 1
         dt = float(base.control_period)
         validate_shield_options(
-            alpha=alpha, k1=k1, k2=k2, rho=rho, dt=dt, relative_degree=1,
-            n_verify=n_verify, b_margin=b_margin, max_tightening=max_tightening,
-            correction_penalty=correction_penalty, max_error_rate=max_error_rate,
+            alpha=alpha,
+            k1=k1,
+            k2=k2,
+            rho=rho,
+            dt=dt,
+            relative_degree=1,
+            n_verify=n_verify,
+            b_margin=b_margin,
+            max_tightening=max_tightening,
+            correction_penalty=correction_penalty,
+            max_error_rate=max_error_rate,
         )
         self.max_error_rate = max_error_rate  # relative degree 2 only: unused here
         if backend != "fast":
@@ -383,7 +398,18 @@ class BatchedSTTCBFShield(VectorWrapper):
                 self.rho, float(base.task_spec.t_c), min(5.0, 0.5 / dt), bound,
             ]
         )  # fmt: skip
-        self._ip = np.array([max_tightening, int(self.verify), int(use_series)], dtype=np.int64)
+        # the finer levels reuse the coarser levels' samples where the sub-samples coincide
+        # bit for bit (linspace: tau = i * (dt / J), and J -> 4 J only halves the step twice)
+        nested = all(np.array_equal(levels[k][::4], levels[k - 1]) for k in range(1, len(levels)))
+        self._ip = np.array(
+            [max_tightening, int(self.verify), int(use_series), int(nested), 1], dtype=np.int64
+        )
+        # the kernel's exact shortcuts (sample reuse, early exit, level-0 table); False runs
+        # the plain computation (the tests check that both give the same bits)
+        self._shortcuts = True
+        self._ip_plain = self._ip.copy()
+        self._ip_plain[_kernels.I_REUSE] = 0
+        self._ip_plain[_kernels.I_EXIT] = 0
         self.last_decision: BatchDecision | None = None
         self.stats = {"steps": 0, "interventions": 0, "relaxed": 0, "unverified": 0}
         self.timing: dict[str, float] = {"filter_s": 0.0, "env_steps": 0}
@@ -409,7 +435,6 @@ class BatchedSTTCBFShield(VectorWrapper):
         half = 0.5 * (tube.coef[:, n:] - tube.coef[:, :n])
         span_rlo = np.stack([half[s : s + 4].min(axis=0) for s in range(K)])
         return span_R, span_Q, span_rlo, tube.knots[3 : 3 + K].tolist()
-
 
     def _build_tables(self, tube: Tube, table: Any) -> dict[str, FloatArray]:
         """Tables at every control instant t_k of the pool (columns) for one tube."""
@@ -449,7 +474,14 @@ class BatchedSTTCBFShield(VectorWrapper):
         mv = np.concatenate([Rmv.T, rlov.T])  # (4, K1)
         bk = np.concatenate(list(tube.center_radius(times, order=2)[:4]), axis=1).T  # (8, K1)
         sp = np.concatenate([Rv.T, Qv.T, rlov.T])  # (6, K1)
-        return {"row": row, "mv": mv, "bk": bk, "sp": sp}
+        # level 0 of the verification's tube part at every t_k (the kernel's own code)
+        lv0 = _kernels.level0_table(
+            np.ascontiguousarray(tube._taylor)[None], np.ascontiguousarray(tube._starts)[None],
+            int(tube.n_spans), np.ascontiguousarray(times, dtype=np.float64),
+            np.ascontiguousarray(sp.T), self._taus, int(self._ntaus[0]),
+            float(self._base.task_spec.t_c), dt, self.wbar, self._L,
+        )  # fmt: skip
+        return {"row": row, "mv": mv, "bk": bk, "sp": sp, "lv0": lv0.T}
 
     # =========================================================================================
     # gymnasium API
@@ -466,7 +498,7 @@ class BatchedSTTCBFShield(VectorWrapper):
         rows = np.flatnonzero(~pending)
         dec = self.filter(act, rows)
         exec_all = np.zeros((N, act.shape[1]))
-        exec_all[rows] = dec.executed_action
+        _kernels.scatter_rows(rows, dec.executed_action, exec_all)
         obs, reward, terminated, truncated, info = self.env.step(exec_all)
         if self.correction_penalty:
             reward = np.asarray(reward, dtype=np.float64).copy()
@@ -498,8 +530,8 @@ class BatchedSTTCBFShield(VectorWrapper):
         N = self.num_envs
         act = np.ascontiguousarray(actions, dtype=np.float64)
         rows = np.arange(N) if rows is None else np.asarray(rows, dtype=np.int64)
-        if not np.isfinite(act[rows].sum()):  # (one reduction; NaN/inf make the sum non-finite)
-            a_pol = act[rows]
+        a_pol = _kernels.gather_rows(act, rows)
+        if not np.isfinite(a_pol.sum()):  # (one reduction; NaN/inf make the sum non-finite)
             bad = int(np.flatnonzero(~np.all(np.isfinite(a_pol), axis=1))[0])
             raise ValueError(
                 f"action of sub-env {int(rows[bad])} must be finite, got {a_pol[bad].tolist()}"
@@ -509,7 +541,7 @@ class BatchedSTTCBFShield(VectorWrapper):
         st = base.shield_state()
         pool = base.tube_pool
         if self.verify and M:
-            self._sync_taylor(np.unique(st["slot"][rows]))
+            self._sync_taylor()
         ext = pool.ext
         u_pol = np.empty((M, m))
         u_exe = np.empty((M, m))
@@ -522,18 +554,22 @@ class BatchedSTTCBFShield(VectorWrapper):
         nu = np.empty(M)
         rounds = np.empty(M, dtype=np.int64)
         corr = np.empty(M)
+        if self._shortcuts:
+            times, ip = pool.times, self._ip
+        else:  # no time equals NaN: the level-0 table is not used
+            times, ip = np.full_like(pool.times, np.nan), self._ip_plain
         _kernels.filter_rows(
             rows, act, st["x1"], st["x2"], st["cth"], st["sth"], st["t"], st["k"], st["slot"],
-            pool.K1, ext[self._ext + ".row"], ext[self._ext + ".mv"], ext[self._ext + ".sp"],
-            ext[self._ext + ".bk"], self._tay, self._tay_starts, self._tay_K,
-            self._fp, self._ip, self.lo, self.hi, self.k_diag, self._scale, self._mid,
-            self._half, self._taus, self._ntaus, self._cos_c, self._sin_c,
+            pool.K1, times, ext[self._ext + ".row"], ext[self._ext + ".mv"],
+            ext[self._ext + ".sp"], ext[self._ext + ".bk"], ext[self._ext + ".lv0"], self._tay,
+            self._tay_starts, self._tay_K, self._fp, ip, self.lo, self.hi, self.k_diag,
+            self._scale, self._mid, self._half, self._taus, self._ntaus, self._cos_c, self._sin_c,
             u_pol, u_exe, a_exe, b, slack, status, verified, margin, nu, rounds, corr,
         )  # fmt: skip
         elapsed = time.perf_counter() - t_start
         dec = BatchDecision(
             rows=rows,
-            policy_action=act[rows],
+            policy_action=a_pol,
             executed_action=a_exe,
             u_policy=u_pol,
             u_executed=u_exe,
@@ -559,8 +595,9 @@ class BatchedSTTCBFShield(VectorWrapper):
         self.last_decision = dec
         return dec
 
-    def _sync_taylor(self, slots: IntArray) -> None:
-        """Copy the Taylor tables of the tubes in ``slots`` (unique) that changed since last use."""
+    def _sync_taylor(self) -> None:
+        """Copy the Taylor tables of the pool's tubes that changed since the last call (a
+        comparison of the pool's slot generations: O(pool capacity), not O(N))."""
         pool = self._base.tube_pool
         cap = pool.capacity
         if self._tay_gen.size < cap:
@@ -570,11 +607,14 @@ class BatchedSTTCBFShield(VectorWrapper):
             self._tay = np.concatenate([self._tay, np.zeros((grow, *self._tay.shape[1:]))])
             st = np.full((grow, self._tay_starts.shape[1]), np.inf)
             self._tay_starts = np.concatenate([self._tay_starts, st])
-        stale = slots[self._tay_gen[slots] != pool.gen[slots]]
+        stale = np.flatnonzero(self._tay_gen[:cap] != pool.gen[:cap])
         if not stale.size:
             return
         for s in stale.tolist():
-            tube = pool.tube_of(s)
+            tube = pool.tubes[s]
+            if tube is None:  # a free slot: nothing to copy (its gen moves with a new tube)
+                self._tay_gen[s] = pool.gen[s]
+                continue
             K = tube.n_spans
             if K > self._tay.shape[1]:
                 extra = K - self._tay.shape[1]
@@ -589,4 +629,3 @@ class BatchedSTTCBFShield(VectorWrapper):
             self._tay_starts[s, :K] = tube._starts
             self._tay_K[s] = K
             self._tay_gen[s] = pool.gen[s]
-
