@@ -138,86 +138,17 @@ def _series(bound: float) -> tuple[tuple[float, ...], tuple[float, ...]]:
 
 
 class _SmallAngle:
-    """cos(x), sin(x) for |x| <= bound by truncated Taylor series (error < 2^-58)."""
+    """Taylor coefficients of cos(x) and sin(x)/x for |x| <= bound (error < 2^-58).
+
+    The compiled kernels (``_step_kernel``, ``_setup_kernel`` and the batched shield's
+    prediction) evaluate them; beyond ``bound`` (or ``use_series`` False) they call libm.
+    """
 
     def __init__(self, bound: float) -> None:
         # the series is accurate on |x| <= self.bound; larger arguments use numpy's cos/sin
         self.bound = min(max(1.01 * float(bound), 1e-3), _POLY_MAX)
         self.use_series = float(bound) <= _POLY_MAX
         self._c, self._s = _series(self.bound)
-
-    def _ok(self, x: FloatArray) -> bool:
-        return self.use_series and not np.abs(x).max(initial=0.0) > self.bound
-
-    def __call__(self, x: FloatArray) -> tuple[FloatArray, FloatArray]:
-        if not self._ok(x):
-            return np.cos(x), np.sin(x)
-        c, s = np.empty_like(x), np.empty_like(x)
-        self._horner(x, c, s, x * x)
-        return c, s
-
-    def into(
-        self, x: FloatArray, c: FloatArray, s: FloatArray, x2: FloatArray
-    ) -> tuple[FloatArray, FloatArray]:
-        """cos(x), sin(x) written into the buffers c, s (x2: scratch), all of x's shape."""
-        if not self._ok(x):
-            np.cos(x, out=c)
-            np.sin(x, out=s)
-            return c, s
-        np.multiply(x, x, out=x2)
-        self._horner(x, c, s, x2)
-        return c, s
-
-    def _horner(
-        self, x: FloatArray, c: FloatArray, s: FloatArray, x2: FloatArray, sinc: bool = False
-    ) -> None:
-        """Series for cos into c and sin (or sin(x)/x with ``sinc``) into s, in place."""
-        cc, sc = self._c, self._s
-        np.multiply(x2, cc[-1], out=c)
-        for a in cc[-2:0:-1]:
-            c += a
-            c *= x2
-        c += 1.0
-        np.multiply(x2, sc[-1], out=s)
-        for a in sc[-2:0:-1]:
-            s += a
-            s *= x2
-        s += 1.0
-        if not sinc:
-            s *= x
-
-    def cos_sinc(self, x: FloatArray) -> tuple[FloatArray, FloatArray]:
-        """cos(x) and sin(x) / x (1 at 0)."""
-        if not self._ok(x):
-            return np.cos(x), np.sinc(x / math.pi)
-        c, s = np.empty_like(x), np.empty_like(x)
-        self._horner(x, c, s, x * x, sinc=True)
-        return c, s
-
-    def one_minus_cos(self, x: FloatArray) -> FloatArray:
-        """1 - cos(x) without cancellation (series without its constant term)."""
-        if not self._ok(x):
-            return 2.0 * np.sin(0.5 * x) ** 2
-        x2 = x * x
-        cc = self._c
-        acc = (-cc[-1]) * x2
-        for a in cc[-2:0:-1]:
-            acc -= a
-            acc *= x2
-        return acc
-
-    def sinc(self, x: FloatArray) -> FloatArray:
-        """sin(x) / x (1 at 0)."""
-        if not self._ok(x):
-            return np.sinc(x / math.pi)
-        x2 = x * x
-        sc = self._s
-        acc = sc[-1] * x2
-        for a in sc[-2:0:-1]:
-            acc += a
-            acc *= x2
-        acc += 1.0
-        return acc
 
 
 # =============================================================================================
