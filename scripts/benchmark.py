@@ -94,6 +94,9 @@ TARGETS: dict[str, dict[str, Any]] = {
     "ten_obstacle_tube_ms": {"bound": 200.0, "op": "<="},
     "reset_median_ms": {"bound": 2.0, "op": "<="},
     "shielded_over_cartpole_step_rate": {"bound": 0.5, "op": ">="},
+    "vector_unshielded_steps_per_s_at_4096": {"bound": 2e6, "op": ">="},
+    "vector_shielded_steps_per_s_at_4096": {"bound": 1e6, "op": ">="},
+    "batched_shield_us_per_env_at_4096": {"bound": 0.2, "op": "<="},
 }
 
 
@@ -834,18 +837,18 @@ def section_omni_vector(cfg: Config) -> dict[str, Any]:
     top = res.get("omni_vector", {}).get(sizes[-1], res.get("omni_vector", {}).get(str(sizes[-1])))
     if top is not None and not cfg.quick:
         res["targets"] = {
-            "unshielded_steps_per_s_at_4096": {
-                "target": ">= 2e6", "measured": top["unshielded"]["wall"],
-                "met": top["unshielded"]["wall"] >= 2e6,
-            },
-            "shielded_steps_per_s_at_4096": {
-                "target": ">= 1e6", "measured": top["shielded"]["wall"],
-                "met": top["shielded"]["wall"] >= 1e6,
-            },
-            "shield_us_per_env_at_4096": {
-                "target": "<= 0.2", "measured": top["shield_us_per_env"],
-                "met": top["shield_us_per_env"] <= 0.2,
-            },
+            "unshielded_steps_per_s_at_4096": _target(
+                top["unshielded"]["wall"], "vector_unshielded_steps_per_s_at_4096",
+                "env-steps/s (wall), N = 4096, one process",
+            ),
+            "shielded_steps_per_s_at_4096": _target(
+                top["shielded"]["wall"], "vector_shielded_steps_per_s_at_4096",
+                "env-steps/s (wall) with BatchedSTTCBFShield, N = 4096",
+            ),
+            "shield_us_per_env_at_4096": _target(
+                top["shield_us_per_env"], "batched_shield_us_per_env_at_4096",
+                "us of the batched shield per sub-env and step, N = 4096",
+            ),
         }
     return res
 

@@ -447,14 +447,20 @@ class SB3Policy:
         return np.asarray(action, dtype=np.float64)
 
 
-def _read_config(path: Path) -> dict[str, Any]:
+def config_path(path: Path) -> Path | None:
     """``config.json`` of the run a model belongs to (its folder, or the one above for
-    ``checkpoints/``); ``{}`` if there is none."""
+    ``checkpoints/``), or None."""
     for folder in (path.parent, path.parent.parent):
         cfg = folder / "config.json"
         if cfg.is_file():
-            return dict(json.loads(cfg.read_text()))
-    return {}
+            return cfg
+    return None
+
+
+def _read_config(path: Path) -> dict[str, Any]:
+    """The parsed :func:`config_path` of a model; ``{}`` if there is none."""
+    cfg = config_path(path)
+    return dict(json.loads(cfg.read_text())) if cfg is not None else {}
 
 
 def _vecnormalize_candidates(p: Path) -> list[Path]:
@@ -597,6 +603,34 @@ def _correction_penalty(env: gym.Env) -> float:
             return float(e.correction_penalty)
         e = e.env
     return 0.0
+
+
+def result_config(
+    policy: str,
+    env_id: str,
+    n_episodes: int,
+    seed: int,
+    shield: bool,
+    shield_kwargs: Mapping[str, Any] | None,
+    env_kwargs: Mapping[str, Any] | None,
+    deterministic: bool,
+    intersample: int,
+    confidence: float,
+) -> dict[str, Any]:
+    """``EvaluationResult.config``: what an evaluation over seeds ``seed, ...`` ran."""
+    return {
+        "policy": policy,
+        "env_id": env_id,
+        "n_episodes": n_episodes,
+        "seed": seed,
+        "seeds": [seed, seed + n_episodes - 1],
+        "shield": shield,
+        "shield_kwargs": dict(shield_kwargs or {}),
+        "env_kwargs": dict(env_kwargs or {}),
+        "deterministic": deterministic,
+        "intersample": intersample,
+        "confidence": confidence,
+    }
 
 
 def evaluate_policy(
@@ -744,19 +778,18 @@ def evaluate_policy(
         if own_env:
             env.close()
     wall = time.perf_counter() - t_start
-    config = {
-        "policy": str(policy) if isinstance(policy, str | os.PathLike) else name,
-        "env_id": env_id,
-        "n_episodes": n_episodes,
-        "seed": seed,
-        "seeds": [seed, seed + n_episodes - 1],
-        "shield": bool(shield),
-        "shield_kwargs": dict(shield_kwargs or {}),
-        "env_kwargs": dict(env_kwargs or {}),
-        "deterministic": deterministic,
-        "intersample": intersample,
-        "confidence": confidence,
-    }
+    config = result_config(
+        str(policy) if isinstance(policy, str | os.PathLike) else name,
+        env_id,
+        n_episodes,
+        seed,
+        bool(shield),
+        shield_kwargs,
+        env_kwargs,
+        deterministic,
+        intersample,
+        confidence,
+    )
     return EvaluationResult(
         name=name,
         env_id=env_id,

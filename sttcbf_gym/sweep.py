@@ -55,8 +55,10 @@ from sttcbf_gym.evaluation import (
     EpisodeRecord,
     EvaluationResult,
     compute_metrics,
+    config_path,
     evaluate_policy,
     format_table,
+    result_config,
     write_report,
 )
 
@@ -589,10 +591,9 @@ def _policy_files(policy: str) -> dict[str, bytes]:
         if cand.is_file():
             files["vecnormalize.pkl"] = cand.read_bytes()
             break
-    for folder in (p.parent, p.parent.parent):
-        if (folder / "config.json").is_file():
-            files["config.json"] = (folder / "config.json").read_bytes()
-            break
+    cfg = config_path(p)
+    if cfg is not None:
+        files["config.json"] = cfg.read_bytes()
     return files
 
 
@@ -817,19 +818,18 @@ def _cell_result(
         shielded=cell.shielded,
         metrics=compute_metrics(episodes, config.confidence),
         episodes=episodes,
-        config={
-            "policy": policy,
-            "env_id": cell.env_id,
-            "n_episodes": cell.n_episodes,
-            "seed": cell.seed,
-            "seeds": [cell.seed, cell.seed + cell.n_episodes - 1],
-            "shield": cell.shielded,
-            "shield_kwargs": cell.shield_kwargs,
-            "env_kwargs": cell.env_kwargs,
-            "deterministic": cell.deterministic,
-            "intersample": recs[0]["intersample"] if recs else cell.intersample,
-            "confidence": config.confidence,
-        },
+        config=result_config(
+            policy,
+            cell.env_id,
+            cell.n_episodes,
+            cell.seed,
+            cell.shielded,
+            cell.shield_kwargs,
+            cell.env_kwargs,
+            cell.deterministic,
+            recs[0]["intersample"] if recs else cell.intersample,
+            config.confidence,
+        ),
         wall_time=wall,
     )
 
