@@ -24,7 +24,7 @@ Sections (one function each; an environment that is not registered is reported a
   cached tube and resets that re-synthesize one (``info["tube_resynthesized"]``).
 * ``tube_synthesis_ms``  - the default spec with the env's synthesis options (with and without
   x0), a feasible 10-obstacle 2-D spec (certificate checked), and a spec comparable to the
-  authors' z3 tube of REFERENCE.md 2 (two reach windows, two obstacles, domain [0, 20]^2),
+  authors' z3 tube of docs/theory.md §A.1 (two reach windows, two obstacles, domain [0, 20]^2),
   next to the 950 ms reference.
 * ``cartpole``           - CartPole-v1 steps/s in the same run (``action_space.sample()`` in the
   loop and pre-sampled actions), the reference for the shielded env's step rate.
@@ -33,7 +33,7 @@ Sections (one function each; an environment that is not registered is reported a
   zero actions / min-norm), reset ms (URDF loaded once), first ``gym.make`` (tube synthesis)
   and cached ``gym.make`` times, direct tube synthesis, the acceleration tracking error of
   ``measure_tracking`` (RMS, max), and the issue's targets (>= 50x real time shielded,
-  reset <= 5 ms median) with "met" flags next to gym-pybullet-drones (REFERENCE.md 4).
+  reset <= 5 ms median) with "met" flags next to gym-pybullet-drones (docs/theory.md §A.2).
 * ``sweep``              - a shielded evaluation sweep (random policy, random specs) run by
   ``sttcbf_gym.sweep.run_sweep`` serially (the reference) and on a local Ray with 1 and 2
   workers: wall clock, Ray's overhead per episode, the 1 -> 2 worker scaling, and whether the
@@ -83,7 +83,7 @@ ROBOT_ID = "OmniRobotPTRAS-v0"
 UAV_ID = "MultiUAVPayload-v0"
 CARTPOLE_ID = "CartPole-v1"
 BACKENDS: tuple[str, ...] = ("fast", "proxsuite", "qpsolvers:daqp")
-#: REFERENCE.md 2: the authors' z3 synthesis of the first tube takes about 0.95 s
+#: docs/theory.md §A.1: the authors' z3 synthesis of the first tube takes about 0.95 s
 Z3_REFERENCE_MS = 950.0
 
 #: the issue's targets: (section path, key, comparison, bound)
@@ -442,7 +442,7 @@ def ten_obstacle_spec() -> Spec:
 
 
 def z3_comparable_spec() -> Spec:
-    """The first tube of the authors' OmnidirectionalRobot.py (REFERENCE.md 2): domain
+    """The first tube of the authors' OmnidirectionalRobot.py (docs/theory.md §A.1): domain
     [0, 20]^2, reach [4, 5]^2 on [0, 1] s and [8, 9] x [14, 15] on [3, 4] s, avoid
     [5, 7] x [8, 10] and [15, 17] x [12, 14] at all times."""
     return Spec(
@@ -511,7 +511,7 @@ def section_tube_synthesis_ms(cfg: Config) -> dict[str, Any]:
     optsz = {"min_width": 0.32}
     st, tube, err = _time_synthesis(specz, cfg.tube_reps, **optsz)
     out["z3_comparable"] = {
-        "description": "REFERENCE.md 2: first tube of FocasLab/STL_STT OmnidirectionalRobot.py "
+        "description": "docs/theory.md A.1: first tube of FocasLab/STL_STT OmnidirectionalRobot.py "
         "(two reach windows, two static obstacles, domain [0,20]^2); z3 degree-5 polynomials, "
         "sampled constraints, no rate bound; ours: certified B-spline tube, min_width 0.32 "
         "(the z3 script's minimum thickness), no rate bound",
@@ -548,7 +548,7 @@ def section_cartpole(cfg: Config) -> dict[str, Any]:
     }
 
 
-#: REFERENCE.md 4: gym-pybullet-drones (DIRECT, 240 Hz physics, 48 Hz DSLPID) on a machine like
+#: docs/theory.md §A.2: gym-pybullet-drones (DIRECT, 240 Hz physics, 48 Hz DSLPID) on a machine like
 #: ours, times real time, and its HoverAviary.reset() milliseconds
 GPD_REFERENCE: dict[str, float] = {
     "one_drone_x_real_time": 21.6,
@@ -798,7 +798,7 @@ def section_multi_uav(cfg: Config) -> dict[str, Any]:
     rtf = rates["shield_random"]["real_time_factor"]
     out["reference_gym_pybullet_drones"] = {
         **GPD_REFERENCE,
-        "source": "REFERENCE.md 4 (DIRECT, 240 Hz physics, 48 Hz DSLPID, machine like ours)",
+        "source": "docs/theory.md A.2 (DIRECT, 240 Hz physics, 48 Hz DSLPID, machine like ours)",
         "ours_shielded_over_one_drone": rtf / GPD_REFERENCE["one_drone_x_real_time"],
         "ours_shielded_over_three_drones": rtf / GPD_REFERENCE["three_drones_x_real_time"],
     }

@@ -6,7 +6,7 @@ e_i = (x_i - c_i) / r_i and
 
     b(t, x) = 1 - (1 / a1) ln( sum_i exp(a1 e_i tanh(a2 e_i)) ),      a1, a2 > 0.
 
-Write z_i = phi(e_i) = e_i tanh(a2 e_i) and w = softmax(a1 z). Then (REFERENCE.md 1c)
+Write z_i = phi(e_i) = e_i tanh(a2 e_i) and w = softmax(a1 z). Then (docs/theory.md §2)
 
     db/de_i       = -w_i phi'(e_i),
     d2b/de_i de_j = -w_i phi''(e_i) delta_ij - a1 phi'(e_i) phi'(e_j) (w_i delta_ij - w_i w_j),
@@ -16,7 +16,7 @@ Write z_i = phi(e_i) = e_i tanh(a2 e_i) and w = softmax(a1 z). Then (REFERENCE.m
 and the chain rule through e(t, x) gives b_x, b_t, b_xx, b_tx, b_tt exactly. The log-sum-exp
 is evaluated with its maximum factored out, so large a1 or large errors do not overflow.
 
-Parameter validity (REFERENCE.md 1a, derived; the paper's "b >= 0 iff |e_i| < 1" holds only
+Parameter validity (docs/theory.md §3; the paper's "b >= 0 iff |e_i| < 1" holds only
 in one direction): the 0-superlevel set C(t) is non-empty iff a1 > ln n, and C(t) lies inside
 the tube box iff tanh(a2) > ln(exp(a1) - (n - 1)) / a1. :func:`validate_parameters` checks both
 and raises ``ValueError`` stating the bound that failed.

@@ -11,7 +11,7 @@ of the environment they were built for.
 * :class:`AdversarialPolicy` - bang-bang input that decreases b as fast as the input bounds
   allow (u_j = -u_max_j sign((g^T grad b)_j)), optionally mixed with random actions.
 * :class:`STTBaselinePolicy` - the approximation-free STT controller of Das & Jagtap
-  (REFERENCE.md 2): u = -k g^+ Xi eps with eps_i = ln((1 + e_i) / (1 - e_i)) and
+  (docs/theory.md §8): u = -k g^+ Xi eps with eps_i = ln((1 + e_i) / (1 - e_i)) and
   Xi = diag(4 / ((gamma_U,i - gamma_L,i)(1 - e_i^2))). It ignores input bounds by design
   (its effort grows without bound near the tube boundary), so :meth:`STTBaselinePolicy.input`
   returns the physical input; ``__call__`` maps it to a normalized action, which may leave
@@ -128,7 +128,7 @@ class AdversarialPolicy(_StatePolicy):
 
 
 class STTBaselinePolicy(_StatePolicy):
-    """Approximation-free STT controller (REFERENCE.md 2, control-affine form)."""
+    """Approximation-free STT controller (docs/theory.md §8, control-affine form)."""
 
     def __init__(self, env: gym.Env, k: float = 1.0) -> None:
         super().__init__(env)

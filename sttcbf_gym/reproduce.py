@@ -9,9 +9,9 @@
 * ``robot_trajectory.png``  - the plane: X, the unsafe boxes U (red), S, T, tube
   cross-sections at a few instants and the trajectories;
 * ``robot_superlevel.png``  - the 0-superlevel set C(t) of b(t, .) at one instant
-  (a1 = a2 = 2) inside the tube box: C(t) is a strict subset of the box (REFERENCE.md 1a);
+  (a1 = a2 = 2) inside the tube box: C(t) is a strict subset of the box (docs/theory.md §3.3);
 * ``robot_effort.png``      - ||(v1, v2)|| over time of the STT baseline controller
-  (REFERENCE.md 2) and of the min-norm STT-CBF controller, on the same tube, with suprema;
+  (docs/theory.md §8) and of the min-norm STT-CBF controller, on the same tube, with suprema;
 * ``robot.json``            - the summary numbers and the figures' data.
 
 Controllers
@@ -296,7 +296,7 @@ def run_stt_baseline(
     omega_max: float = 1.5,
     k: float = 1.0,
 ) -> tuple[ControllerRun, OmniRobotPTRASEnv]:
-    """The STT baseline (REFERENCE.md 2) on ``tube``, integrated by the robot env's own step.
+    """The STT baseline (docs/theory.md §8) on ``tube``, integrated by the robot env's own step.
 
     The env has input bounds ``v_max``/``omega_max`` wide enough for the baseline and the
     given control period; the policy reads ``tube`` (not the env's own) through a view.
@@ -1483,7 +1483,7 @@ def reproduce_uav(
                 "segment_time_s": 25.0,
                 "simulator": "Gazebo",
                 "note": "the paper gives figures only (no numbers) for this case; its "
-                "parameters, number of UAVs and waypoints are not public (REFERENCE.md 3)",
+                "parameters, number of UAVs and waypoints are not public (docs/theory.md §9)",
             },
             # the min-norm STT-CBF run (the paper's figure)
             "reach_times_s": main_sum["reach_times_s"],

@@ -15,7 +15,7 @@ Wrapper order of every training env (:class:`EnvFactory`)::
 so Monitor (and SB3's ``rollout/ep_rew_mean``) sees the reward *after* the shield's
 correction penalty, and the last info of each episode carries ``is_success`` (SB3's
 ``rollout/success_rate``), ``episode_cost`` and ``episode_interventions`` (Monitor columns).
-(``make_vec_env(wrapper_class=...)`` would put Monitor *inside* the shield: REFERENCE.md 6.)
+(``make_vec_env(wrapper_class=...)`` would put Monitor *inside* the shield: docs/theory.md §A.4.)
 
 Executed-action learning (``TrainConfig.executed_action``): PPO stores the action it sampled,
 not the one the shield executed, so the update never sees the corrections.

@@ -868,7 +868,7 @@ def synthesize_tube(
     ----------
     x0:
         Initial state, strictly inside the initial set; the tube then satisfies
-        b(0, x0) >= ``initial_barrier`` * max b (REFERENCE.md 1b: the guarantee needs
+        b(0, x0) >= ``initial_barrier`` * max b (docs/theory.md §3.4: the guarantee needs
         x(0) in C(0)).
     x0_box:
         Instead of one x0: a box of initial states strictly inside S; the tube then

@@ -265,8 +265,9 @@ def test_sttbarrier_scalar_time_and_single_point(tubes, idx):
 
 
 def test_reference_softmax_form_of_time_derivatives(tubes):
-    """REFERENCE 1c: b_dot = -sum w phi' e_dot, b_ddot = -sum w (phi'' e_dot^2 + phi' e_ddot)
-    - a1 Var_w(phi' e_dot), with e_dot = de/dt along a path (here x fixed: partial t)."""
+    """docs/theory.md (2.8): b_dot = -sum w phi' e_dot,
+    b_ddot = -sum w (phi'' e_dot^2 + phi' e_ddot) - a1 Var_w(phi' e_dot),
+    with e_dot = de/dt along a path (here x fixed: partial t)."""
     _, tube = tubes[3]
     rng = np.random.default_rng(3)
     a1, a2 = 2.5, 2.5
@@ -291,7 +292,8 @@ def test_reference_softmax_form_of_time_derivatives(tubes):
 
 @pytest.mark.parametrize("idx", range(5))
 def test_hocbf_second_derivative_along_double_integrator(tubes, idx):
-    """d^2/dt^2 b(t, p(t)) = b_tt + 2 b_tx.p_dot + p_dot^T b_xx p_dot + b_x.a (REFERENCE 1c)."""
+    """d^2/dt^2 b(t, p(t)) = b_tt + 2 b_tx.p_dot + p_dot^T b_xx p_dot + b_x.a
+    (docs/theory.md (2.9))."""
     _, tube = tubes[idx]
     rng = np.random.default_rng(200 + idx)
     bar = STTBarrier(tube, 2.0, 2.0)
@@ -334,11 +336,11 @@ def test_hocbf_second_derivative_along_double_integrator(tubes, idx):
 
 
 # ------------------------------------------------------------------------------------------
-# parameter validity (REFERENCE 1a)
+# parameter validity (docs/theory.md §3)
 # ------------------------------------------------------------------------------------------
 @pytest.mark.parametrize(("n", "a1", "bound"), [(2, 2.0, 1.64), (2, 5.0, 3.65), (3, 2.0, 1.23)])
 def test_validate_parameters_reference_bounds(n, a1, bound):
-    validate_parameters(a1, bound, n)  # the REFERENCE value itself is valid
+    validate_parameters(a1, bound, n)  # the tabulated value (docs/theory.md §3.2) is valid
     validate_parameters(a1, bound + 0.5, n)
     with pytest.raises(ValueError, match=r"a2 = .* is too small for a1") as exc:
         validate_parameters(a1, bound - 0.01, n)

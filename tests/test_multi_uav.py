@@ -457,7 +457,7 @@ def test_protocol_members(env):
 
 def test_hocbf_row_identity_against_finite_differences(env):
     """d2/dt2 b(t, p(t)) = b_tt + 2 b_tx.p_dot + p_dot^T b_xx p_dot + b_x.a along
-    p_ddot = a (REFERENCE.md 1c), on this environment's tube."""
+    p_ddot = a (docs/theory.md §4.2), on this environment's tube."""
     bar = STTBarrier(env.tube, env.a1, env.a2)
     rng = np.random.default_rng(3)
     h = 1e-4

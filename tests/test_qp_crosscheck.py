@@ -87,7 +87,7 @@ def test_fast_path_matches_proxsuite_and_daqp_on_2000_problems() -> None:
 
 
 def test_proxsuite_default_settings_miss_optima_configured_do_not() -> None:
-    """REFERENCE.md 5: with default settings proxsuite reports SOLVED yet misses the optimum."""
+    """docs/theory.md §A.3: with default settings proxsuite reports SOLVED yet misses optima."""
     default = ProxsuiteRowBoxQP(np.eye(M), math.inf, LO, HI, settings={})
     configured = ProxsuiteRowBoxQP(np.eye(M), math.inf, LO, HI)
     missed_default = missed_configured = total = 0

@@ -115,7 +115,7 @@ def test_x0_closer_to_edge_than_lp_guard_is_reported():
 
 
 def test_x0_edge_of_S_has_negative_barrier_without_x0(default_tubes):
-    """REFERENCE 1b: x(0) in S is not enough; a state near S's edge has b(0, x) < 0 on a
+    """docs/theory.md §3.4: x(0) in S is not enough; a state near S's edge has b(0, x) < 0 on a
     tube synthesized without x0 (which is why x0-awareness exists)."""
     tube = default_tubes["plain"]
     bar = STTBarrier(tube)

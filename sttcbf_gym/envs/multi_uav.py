@@ -1,6 +1,6 @@
 """Multi-UAV payload transport: temporal waypoint navigation in pybullet (paper, Sec. 5.2).
 
-A rigid payload carried by N quadrotors on passive 2-DOF gimbals (REFERENCE.md 3) must visit
+A rigid payload carried by N quadrotors on passive 2-DOF gimbals (docs/theory.md §9) must visit
 a sequence of waypoint boxes at prescribed times while avoiding box obstacles, flying in a
 room. See :class:`MultiUAVPayloadEnv`; the vehicle model and its control stack live in
 :mod:`sttcbf_gym.envs.uav_model`.

@@ -1,6 +1,6 @@
 """Multi-UAV payload model: parameters, URDF generation and the inner control stack.
 
-The vehicle (REFERENCE.md 3; Rao and Sundaram 2022) is one kinematic tree:
+The vehicle (docs/theory.md §9; Rao and Sundaram 2022) is one kinematic tree:
 
 * base link ``payload``: a rigid box with ``n_uavs`` vertical rigid rods standing on its top
   face (rods are extra visual/collision elements of the same link, so the payload frame is

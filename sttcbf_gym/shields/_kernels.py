@@ -11,7 +11,7 @@ single shield's order of operations:
    :func:`sttcbf_gym.qp.solve_row_box`, "hard first");
 3. the cheap "cannot fail" test (``_may_violate``) and, where it does not settle the step,
    the sampled-data verification of the held input over the whole period (the bound of the
-   module docstring of :mod:`sttcbf_gym.shields.stt_cbf`: Lipschitz and curvature bounds of
+   single shield, docs/theory.md §7: Lipschitz and curvature bounds of
    b in the normalized error, convex-hull bounds of the tube on the period, the disturbance
    shift), refined x4, x16, x64 where it fails, the tightening rounds and the backup blends.
 

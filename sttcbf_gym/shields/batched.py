@@ -9,7 +9,7 @@ as ``STTCBFShield``, makes the same decisions and reports the same info, per sub
 2. the exact one-row-plus-box QP (the breakpoint method of :func:`sttcbf_gym.qp.solve_row_box`,
    "hard first", slack QP when the hard row is infeasible over the box);
 3. the sampled-data verification of the executed input over the whole control period, with
-   the same bound as the single shield (module docstring of :mod:`sttcbf_gym.shields.stt_cbf`):
+   the same bound as the single shield (docs/theory.md §7):
    the cheap "cannot fail" test first, then the per-sub-interval lower bound of b under every
    admissible disturbance at ``n_verify`` sub-intervals, refined x4, x16, x64 where it fails;
    sub-envs that fail are re-solved with the tightened row (up to ``max_tightening`` rounds)

@@ -1,17 +1,19 @@
 """STT-CBF safety shield: a Gymnasium wrapper that filters every action through a small QP.
 
-The QP (paper, eq. (7), with the policy's action as reference) in physical input units:
+The QP (paper, eq. (8), with the policy's action as reference; docs/theory.md §6) in physical
+input units:
 
     min_u  1/2 (u - u_ref)^T K (u - u_ref)
     s.t.   a^T u >= beta,     input_lower <= u <= input_upper,
 
-with the CBF row
+with the CBF row (docs/theory.md §4)
 
 * relative degree 1 (y_dot = f + g u + w):
       a = g^T b_x,   beta = -alpha b - b_t - b_x . f + w_bar |b_x|_1 + nu
   i.e. b_dot >= -alpha b for every disturbance |w_i| <= w_bar, tightened by nu >= 0;
 * relative degree 2 (y_ddot = f + g u + w, HO-CBF of the paper with linear class-K functions
-  alpha_1(s) = k1 s, alpha_2(s) = k2 s and the exact second derivative of REFERENCE.md 1c):
+  alpha_1(s) = k1 s, alpha_2(s) = k2 s and the exact second derivative of docs/theory.md §4.2,
+  with the mixed term 2 b_tx . y_dot that the paper's eq. (12) omits):
       b_dot  = b_t + b_x . y_dot
       b_ddot = b_tt + 2 b_tx . y_dot + y_dot^T b_xx y_dot + b_x . (f + g u + w)
       a = g^T b_x,  beta = -(b_tt + 2 b_tx.y_dot + y_dot^T b_xx y_dot + b_x.f)
@@ -22,59 +24,28 @@ If the row cannot be met inside the input box, the slack-relaxed QP
 (extra cost rho s^2 / 2, a^T u + s >= beta) is solved, its action executed and the step
 flagged (``status="relaxed"``); the raw action is never passed through.
 
-Sampled-data safety (why b stays >= 0 between control instants)
-----------------------------------------------------------------
+Sampled-data safety (docs/theory.md §7)
+---------------------------------------
 The paper's condition is continuous-time, but the environment holds each action for its
-control period dt. The shield closes that gap with a *verified* step: every executed input
-is checked over the whole period against a rigorous lower bound of b under every admissible
-disturbance; an input that fails is replaced.
+control period dt. Every executed input is therefore *verified* over the whole period: from
+the environment's nominal prediction (``shield_predict``, optional ``shield_accel_bound``),
+the tube's convex-hull bounds on the period, the Lipschitz constant L = sup |phi'| and the
+curvature constant H = sup |phi''| + a1 L^2 of b in the normalized error, and the disturbance
+shift, :meth:`STTCBFShield._verify` computes a lower bound of b on every sub-interval under
+every admissible disturbance (refined x4, x16, x64 where it fails). A step is accepted when
+the bound is >= 0 throughout and >= ``b_margin`` at the end of the period; then y(t) stays in
+the tube for ALL t of the period (Theorem 7.1 of docs/theory.md). The check is skipped when a
+first-order worst-case drop cannot reach ``b_margin`` (§7.7).
 
-Let B(e) be b as a function of the normalized error e (B does not depend on t) and
-L = sup_e |phi'(e)|. Since |dB/de|_1 = sum_i w_i |phi'(e_i)| <= L (softmax weights sum to
-one), B is L-Lipschitz in the max-norm of e, and |d2B/dtau2| <= (2 a2 + a1 L^2) |e_dot|^2 +
-L |e_ddot| along any C^2 curve (|phi''| <= 2 a2; the softmax variance term is at most
-a1 L^2 |e_dot|^2). The environment supplies the nominal output y_nom(tau) (w = 0) at J + 1
-equally spaced instants tau_j of the period, a bound V_i on |y_nom_i_dot| and, optionally
-(``shield_accel_bound``), a bound A_i on |y_nom_i_ddot| over the period. On the period the
-tube gives (B-spline convex hull, per span): r_i >= r_min_i, |c_dot_i|, |r_dot_i| <= R_i,
-|c_ddot_i|, |r_ddot_i| <= Q_i. With |e|_i the largest sampled |e_nom_i|:
-
-* E_i = (V_i + R_i (1 + |e|_i)) / (r_min_i - R_i dtau / 2) bounds |e_nom_i_dot| between
-  sub-samples (the |e| growth over half a sub-interval is folded into the denominator);
-* with A: |e_nom_i_ddot| <= (A_i + Q_i (1 + |e|_i + E_i dtau / 2) + 2 E_i R_i) / r_min_i, so
-  B(e_nom(tau)) >= min(B_j, B_{j+1}) - M dtau^2 / 8 on [tau_j, tau_{j+1}] (M bounds the
-  second derivative of B(e_nom(tau))); without A the first-order bound
-  min(B_j, B_{j+1}) - L max_i E_i dtau / 2 is used;
-* the true output differs from y_nom by |d_i(tau)| <= w_bar tau (relative degree 1) or
-  w_bar tau^2 / 2 (relative degree 2), which moves e_i by at most |d_i| / r_min_i and b by
-  at most L max_i |d_i| / r_min_i.
-
-A step is accepted when this bound is >= 0 on every sub-interval and >= ``b_margin`` at
-the end of the period (room for the next step). Then b(t, y(t)) >= 0 for ALL t of the
-period and every admissible disturbance, so y(t) stays in the tube, which is certified to be
-inside X, outside every U_j(t) and inside each reach window during its interval.
-
-Relative degree 2 adds one heuristic: a double integrator can build up speed relative to the
-tube while b sits at its margin, until the curvature term y_dot^T b_xx y_dot of the HO-CBF
-row outgrows the input bounds (HO-CBFs with input bounds are not recursively feasible in
-general). The shield therefore also bounds the normalized error rate |e_i_dot| at the end of
-each period by ``max_error_rate`` (default 0.5 sqrt(u_max / (r H)), H = 2 a2 + a1 L^2),
-which for y_ddot = u is a tightening of the input box, so the QP keeps its one-row-plus-box
-form. It is what the relative-degree-2 tests rely on, not a proof.
-
-Candidates, in order: the QP solution; the QP with the row tightened by nu (a few rounds,
-nu grows with the deficit); then blends (1 - theta) u + theta u_backup towards a backup input
-that steers the output to the tube centre (relative degree 1: y_dot = c_dot + e r_dot -
-k e r; relative degree 2: a PD law on y - c). The first verified one is executed; a failed
-check is repeated with 4, 16 and 64 times more sub-intervals before a candidate is dropped
-(narrow tubes need it). The check is skipped (it cannot fail) when b exceeds the first-order
-worst-case drop over one period under the held input. If nothing verifies, the candidate with
-the best bound is executed and the step is flagged ``verified=False`` (counted in ``stats``;
-none occur in the property tests, about one per million steps in the vectorized benchmark).
-
-An environment may declare ``input_rate_limit`` (see :mod:`sttcbf_gym.protocol`): the input box
+Candidates, in order (§7.8): the QP solution; the QP with the row tightened by nu; blends
+towards a backup input that steers the output to the tube centre. The first verified one is
+executed; if none verifies, the candidate with the best bound is executed and the step is
+flagged ``verified=False`` (counted in ``stats``; none occur in the property tests, about one
+per million steps in the vectorized benchmark). Relative degree 2 also bounds the normalized
+error rate at the end of each period through the input box (a heuristic, §7.10). An
+environment may declare ``input_rate_limit`` (see :mod:`sttcbf_gym.protocol`): the input box
 of each step is then also limited to that distance from the previous input, because its
-``disturbance_bound`` was measured for such commands (the UAV payload's control stack).
+``disturbance_bound`` was measured for such commands (§7.9).
 """
 
 from __future__ import annotations
@@ -218,7 +189,7 @@ class STTCBFShield(gym.Wrapper):
         backend: ``"fast"`` (exact, diagonal K), ``"proxsuite"`` or ``"qpsolvers:<name>"``.
         rho: slack weight of the relaxed QP.
         a1, a2: barrier parameters; default: those of ``env.unwrapped.barrier`` or 2, 2.
-        verify: run the sampled-data check (module docstring). Without it only the
+        verify: run the sampled-data check (docs/theory.md §7). Without it only the
             continuous-time row (plus the robust disturbance term) is enforced.
         n_verify: sub-intervals J of the check (refined x4, x16, x64 when it fails).
         b_margin: required lower bound of b at the end of each period.
@@ -283,7 +254,7 @@ class STTCBFShield(gym.Wrapper):
         self.solver: RowBoxSolver = make_backend(backend, self.K, self.rho, lo=self.lo, hi=self.hi)
         self.backend = backend
         self._L = phi_prime_sup(self.a2)
-        # sup |phi''| + a1 L^2 bounds the curvature of B along a curve (module docstring)
+        # sup |phi''| + a1 L^2 bounds the curvature of B along a curve (docs/theory.md §2.6)
         self._H = phi_second_sup(self.a2) + self.a1 * self._L**2
         self._umax = np.maximum(np.abs(self.lo), np.abs(self.hi))
         # optional protocol members (sttcbf_gym.protocol): tighter bounds when present
@@ -399,7 +370,7 @@ class STTCBFShield(gym.Wrapper):
         return bx_arr @ g, beta, b
 
     def row(self) -> tuple[FloatArray, float, float]:
-        """The CBF row (a, beta) with nu = 0 and b, at the current state (module docstring)."""
+        """The CBF row (a, beta) with nu = 0 and b, at the current state (docs/theory.md §4)."""
         self._sync_tube()
         assert self.barrier is not None
         base = self._base
@@ -477,7 +448,7 @@ class STTCBFShield(gym.Wrapper):
     def _verified_input(
         self, u_ref: FloatArray, a_s: FloatArray, beta0: float, scale: float, res: QPResult
     ) -> tuple[FloatArray, str, float, float, int, bool, float]:
-        """Search the candidates of the module docstring for one that verifies."""
+        """Search the candidates (docs/theory.md §7.8) for one that verifies."""
         best: tuple[float, FloatArray, str, float, float] | None = None
         nu, rounds = 0.0, 0
         while True:
@@ -539,7 +510,7 @@ class STTCBFShield(gym.Wrapper):
         A double integrator may build up speed relative to the tube while b sits at its
         margin; the curvature term y_dot^T b_xx y_dot of the HO-CBF row then outgrows the
         input bounds and the row becomes infeasible. Bounding the normalized error rate keeps
-        that term below what the inputs can compensate (heuristic; see the module docstring).
+        that term below what the inputs can compensate (heuristic; docs/theory.md §7.10).
         """
         lo, hi = self._error_rate_box()
         limit = self._rate_limit
@@ -607,9 +578,8 @@ class STTCBFShield(gym.Wrapper):
     def _may_violate(self, b: float, u: FloatArray) -> bool:
         """False when the held input u cannot bring b below b_margin within one period.
 
-        First-order bound: b drops by at most L max_i |delta e_i| and
-        |e_i_dot| <= (|y_i_dot| + |c_i_dot| + |e_i| |r_i_dot|) / r_i with |e_i| <= 1 while
-        b >= 0; the tube rates are bounded by their value now plus sup |gamma_ddot| dt.
+        First-order worst-case drop L max_i (V_i + 2 R_i) dt / r_min_i (docs/theory.md (7.8));
+        the fallback speed bound assumes f = 0 and g constant over the period.
         """
         base = self._base
         wbar = float(base.disturbance_bound)
@@ -633,7 +603,8 @@ class STTCBFShield(gym.Wrapper):
     def _verify(self, u: FloatArray, level: int = 0) -> float:
         """Worst-case lower bound of b over the period minus the requirements (>= 0: safe).
 
-        ``level`` k uses ``n_verify * 4**k`` sub-intervals; the bounds are per sub-interval.
+        The margin (7.7) of docs/theory.md §7.2-7.5. ``level`` k uses ``n_verify * 4**k``
+        sub-intervals; the bounds are per sub-interval.
         """
         assert self._tube is not None
         base = self._base
@@ -649,7 +620,7 @@ class STTCBFShield(gym.Wrapper):
         B = barrier_of_error(e, self.a1, self.a2)[0]
         R = self._ctx_R
         dtau = self.dt / (taus.size - 1)
-        # lower bound of r_i on each sub-interval, and the e-speed bound E there
+        # lower bound of r_i on each sub-interval, and the e-speed bound E there ((7.2), (7.3))
         r_min = np.maximum(np.minimum(r[:-1], r[1:]) - 0.5 * dtau * R, self._ctx_rlo)
         denom = r_min - 0.5 * dtau * R
         if np.any(denom <= 0.0):
