@@ -1483,7 +1483,7 @@ def reproduce_uav(
                 "segment_time_s": 25.0,
                 "simulator": "Gazebo",
                 "note": "the paper gives figures only (no numbers) for this case; its "
-                "parameters, number of UAVs and waypoints are not public (docs/theory.md §9)",
+                "parameters, number of UAVs and waypoints are not public (docs/theory.md section 9)",
             },
             # the min-norm STT-CBF run (the paper's figure)
             "reach_times_s": main_sum["reach_times_s"],
