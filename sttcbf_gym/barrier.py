@@ -1,7 +1,7 @@
-"""The STT time-varying control barrier function b(t, x) (paper, eq. (6)) and its derivatives.
+"""The STT time-varying control barrier function b(t, x) (paper, eq. (7)) and its derivatives.
 
 With the tube centre c_i(t) = (gamma_upper_i + gamma_lower_i) / 2 and half-width
-r_i(t) = (gamma_upper_i - gamma_lower_i) / 2, the normalized error (paper, eq. (5)) is
+r_i(t) = (gamma_upper_i - gamma_lower_i) / 2, the normalized error (paper, eq. (6)) is
 e_i = (x_i - c_i) / r_i and
 
     b(t, x) = 1 - (1 / a1) ln( sum_i exp(a1 e_i tanh(a2 e_i)) ),      a1, a2 > 0.
@@ -163,7 +163,7 @@ class BarrierDerivatives:
 
 
 class STTBarrier:
-    """b(t, x) of paper eq. (6) built on a :class:`~sttcbf_gym.tube.Tube`."""
+    """b(t, x) of paper eq. (7) built on a :class:`~sttcbf_gym.tube.Tube`."""
 
     def __init__(self, tube: Tube, a1: float = 2.0, a2: float = 2.0) -> None:
         validate_parameters(a1, a2, tube.n)

@@ -5,7 +5,7 @@ that need the physical state read it through the shield protocol (:mod:`sttcbf_g
 of the environment they were built for.
 
 * :class:`ZeroPolicy` - action 0. Wrapped in :class:`~sttcbf_gym.shields.STTCBFShield` with
-  K = I this is exactly the paper's min-norm STT-CBF controller, eq. (7): min u^T K u subject
+  K = I this is exactly the paper's min-norm STT-CBF controller, eq. (8): min u^T K u subject
   to the CBF row and the input bounds.
 * :class:`RandomPolicy` - uniform samples of the action space.
 * :class:`AdversarialPolicy` - bang-bang input that decreases b as fast as the input bounds

@@ -1,6 +1,6 @@
 r"""The one-row-plus-box QP that the STT-CBF shield solves at every control step.
 
-The paper's controller (eq. (7), ``\label{eq:QP}`` of the STT-CBF paper) is
+The paper's controller (eq. (8), ``\label{eq:QP}`` of the STT-CBF paper) is
 
 .. math::
 
@@ -18,7 +18,7 @@ for ``u`` in ``R^m``,
     \quad\text{s.t.}\quad a^T u + s \ge \beta,\; s \ge 0,\; lo \le u \le hi,
 
 with ``K`` symmetric positive definite. ``rho = inf`` is the *hard* problem (``s = 0``); with
-``u_ref = 0`` it is exactly eq. (7) plus the box.
+``u_ref = 0`` it is exactly eq. (8) plus the box.
 
 Policy ("hard first"): hard feasibility is decided exactly,
 ``max_{lo<=u<=hi} a^T u = sum_j max(a_j lo_j, a_j hi_j) >= beta`` (:func:`hard_feasible`).
@@ -212,7 +212,7 @@ def validate_qp_inputs(
     a: ArrayLike | None = None,
     beta: float | None = None,
 ) -> tuple[FloatArray, FloatArray | None, FloatArray | None]:
-    """Validate the data of the QP (eq. (7) of the paper, plus box and slack); raise ValueError.
+    """Validate the data of the QP (eq. (8) of the paper, plus box and slack); raise ValueError.
 
     Checks that ``K`` (an ``(m, m)`` matrix, or a vector read as its diagonal) is finite,
     symmetric and positive definite; that ``lo`` and ``hi`` are finite with ``lo < hi``
@@ -531,7 +531,7 @@ def solve_row_box(
     *,
     hard_first: bool = True,
 ) -> QPResult:
-    """Exact solution of the row-plus-box QP (eq. (7) of the paper) for diagonal ``K``.
+    """Exact solution of the row-plus-box QP (eq. (8) of the paper) for diagonal ``K``.
 
     Solves ``min 1/2 sum_j k_j (u_j - u_ref_j)^2 + 1/2 rho s^2`` s.t. ``a^T u + s >= beta``,
     ``s >= 0``, ``lo <= u <= hi`` through the multiplier ``lam`` of the row:
@@ -1288,7 +1288,7 @@ def make_backend(
 
     Args:
         name: back-end name.
-        K: the weight matrix of eq. (7) of the paper, ``(m, m)`` symmetric PD (or its diagonal);
+        K: the weight matrix of eq. (8) of the paper, ``(m, m)`` symmetric PD (or its diagonal);
             ``"fast"`` requires it diagonal.
         rho: slack penalty of the relaxed QP (``math.inf``: raise when the row is infeasible).
         lo, hi: optional fixed input box.

@@ -1,7 +1,7 @@
 """Reproduce the STT-CBF paper's case-study figures (the logic of ``scripts/reproduce_paper.py``).
 
 ``python scripts/reproduce_paper.py --case robot --out DIR`` runs the mobile-robot case study
-(paper, Sec. 5.1) on the default task of ``OmniRobotPTRAS-v0`` and writes, into DIR:
+(paper, Sec. 4.1) on the default task of ``OmniRobotPTRAS-v0`` and writes, into DIR:
 
 * ``robot_tubes.png``       - gamma_lower, gamma_upper of x1 and x2 over [0, t_c] with the
   trajectory x_i(t) of the min-norm STT-CBF controller inside (paper, Fig. "STTs");
@@ -17,7 +17,7 @@
 Controllers
 -----------
 * STT-CBF: :class:`~sttcbf_gym.controllers.ZeroPolicy` under
-  :class:`~sttcbf_gym.shields.STTCBFShield` with K = I (the paper's min-norm controller, eq. (7)),
+  :class:`~sttcbf_gym.shields.STTCBFShield` with K = I (the paper's min-norm controller, eq. (8)),
   on ``gym.make("OmniRobotPTRAS-v0", stay_until_tc=True)`` so that the episode runs to t_c.
 * STT baseline: :class:`~sttcbf_gym.controllers.STTBaselinePolicy` (u = -k g^+ Xi eps, k = 1).
   It ignores input bounds and is a continuous-time law, so it runs on a second
@@ -30,7 +30,7 @@ Controllers
   x0, theta0 and seed, hence the same disturbance realization (checked and reported).
 
 ``python scripts/reproduce_paper.py --case uav --out DIR`` runs the multi-UAV payload case
-study (paper, Sec. 5.2, figure "STTs, barrier function and thrust, controlled trajectory") on
+study (paper, Sec. 4.2, figure "STTs, barrier function and thrust, controlled trajectory") on
 the default configuration of ``MultiUAVPayload-v0`` (:func:`reproduce_uav`) and writes:
 
 * ``uav_tubes.png``          - gamma_lower, gamma_upper of x, y and z over [0, t_c] with the
@@ -1467,7 +1467,7 @@ def reproduce_uav(
                 "relative_degree": base.relative_degree,
                 "parameters": _shield_defaults(),
                 "note": "ZeroPolicy under the shield = the paper's min-norm controller "
-                "(HO-CBF row, eq. (7) with the relative-degree-2 constraint)",
+                "(HO-CBF row, eq. (8) with the relative-degree-2 constraint)",
             },
             "course": base.course.to_dict(),
             "spec": spec.to_dict(),

@@ -1,4 +1,4 @@
-"""The STT barrier b(t, x) of paper eq. (6): value, derivatives, parameter validity."""
+"""The STT barrier b(t, x) of paper eq. (7): value, derivatives, parameter validity."""
 
 from __future__ import annotations
 
@@ -26,7 +26,7 @@ DEG = 3
 
 
 def naive_b(e: np.ndarray, a1: float, a2: float) -> np.ndarray:
-    """Paper eq. (6), computed literally."""
+    """Paper eq. (7), computed literally."""
     return 1.0 - np.log(np.sum(np.exp(a1 * e * np.tanh(a2 * e)), axis=-1)) / a1
 
 

@@ -1,4 +1,4 @@
-"""Tests of :mod:`sttcbf_gym.qp`, the shield's one-row-plus-box QP (eq. (7) of the paper).
+"""Tests of :mod:`sttcbf_gym.qp`, the shield's one-row-plus-box QP (eq. (8) of the paper).
 
 The exact fast path is checked against proxsuite (configured), DAQP through qpsolvers, its own
 KKT conditions, a brute-force active-set enumeration (hypothesis) and, for the relaxed case, the

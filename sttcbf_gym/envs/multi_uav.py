@@ -1,4 +1,4 @@
-"""Multi-UAV payload transport: temporal waypoint navigation in pybullet (paper, Sec. 5.2).
+"""Multi-UAV payload transport: temporal waypoint navigation in pybullet (paper, Sec. 4.2).
 
 A rigid payload carried by N quadrotors on passive 2-DOF gimbals (docs/theory.md §9) must visit
 a sequence of waypoint boxes at prescribed times while avoiding box obstacles, flying in a

@@ -1,4 +1,4 @@
-"""Omnidirectional mobile robot under a prescribed-time reach-avoid-stay task (paper, Sec. 5.1).
+"""Omnidirectional mobile robot under a prescribed-time reach-avoid-stay task (paper, Sec. 4.1).
 
 The robot of the paper's "Mobile Robot" case study: planar position (x1, x2), heading
 x3 = theta, body-frame velocity inputs (v1, v2) and turn rate omega, and an unknown bounded

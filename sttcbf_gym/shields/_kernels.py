@@ -5,7 +5,7 @@ exactly the decisions of :meth:`sttcbf_gym.shields.STTCBFShield.filter` for the 
 (relative degree 1, y_dot = R(theta) (v1, v2) + w, diagonal K, the exact "fast" QP), in the
 single shield's order of operations:
 
-1. the CBF row (paper eq. (7) with the robust disturbance term; ``STTCBFShield._row_rd1``)
+1. the CBF row (paper eq. (8) with the robust disturbance term; ``STTCBFShield._row_rd1``)
    from the tube values tabulated at the control instant t_k;
 2. the exact one-row-plus-box QP (:func:`qp_row_box`, the breakpoint method of
    :func:`sttcbf_gym.qp.solve_row_box`, "hard first");
@@ -110,7 +110,7 @@ def qp_row2(
     ur0: float, ur1: float, a0: float, a1: float, beta: float, lo0: float, lo1: float,
     hi0: float, hi1: float, k0: float, k1: float, rho: float,
 ) -> tuple[float, float, float, bool, float]:  # fmt: skip
-    """Exact row-plus-box QP (eq. (7)) with a row on two of the inputs, "hard first".
+    """Exact row-plus-box QP (eq. (8)) with a row on two of the inputs, "hard first".
 
     ``min 1/2 sum_j k_j (u_j - u_ref_j)^2 + 1/2 rho s^2`` s.t. ``a^T u + s >= beta``,
     ``s >= 0``, ``lo <= u <= hi``; the other inputs (the omni robot's omega, a_2 = 0) stay at
@@ -216,7 +216,7 @@ def _tanh(x: float) -> float:
 
 @njit(cache=True, nogil=True, inline="always")
 def _b_of_error(e1: float, e2: float, a1: float, a2: float) -> float:
-    """b(e) of eq. (6) for n = 2 (:func:`sttcbf_gym.barrier.barrier_of_error`).
+    """b(e) of eq. (7) for n = 2 (:func:`sttcbf_gym.barrier.barrier_of_error`).
 
     The softmax term of the larger z is exp(0) = 1 exactly, and z_other - z_max is exactly
     -|z1 - z2|, so one exp gives the single shield's sum bit for bit.
