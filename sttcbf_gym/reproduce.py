@@ -1,7 +1,7 @@
 """Reproduce the STT-CBF paper's case-study figures (the logic of ``scripts/reproduce_paper.py``).
 
 ``python scripts/reproduce_paper.py --case robot --out DIR`` runs the mobile-robot case study
-(paper, Sec. 5.1) on the default task of ``OmniRobotPTRAS-v0`` and writes, into DIR:
+(paper, Sec. 4.1) on the default task of ``OmniRobotPTRAS-v0`` and writes, into DIR:
 
 * ``robot_tubes.png``       - gamma_lower, gamma_upper of x1 and x2 over [0, t_c] with the
   trajectory x_i(t) of the min-norm STT-CBF controller inside (paper, Fig. "STTs");
@@ -9,15 +9,15 @@
 * ``robot_trajectory.png``  - the plane: X, the unsafe boxes U (red), S, T, tube
   cross-sections at a few instants and the trajectories;
 * ``robot_superlevel.png``  - the 0-superlevel set C(t) of b(t, .) at one instant
-  (a1 = a2 = 2) inside the tube box: C(t) is a strict subset of the box (REFERENCE.md 1a);
+  (a1 = a2 = 2) inside the tube box: C(t) is a strict subset of the box (docs/theory.md §3.3);
 * ``robot_effort.png``      - ||(v1, v2)|| over time of the STT baseline controller
-  (REFERENCE.md 2) and of the min-norm STT-CBF controller, on the same tube, with suprema;
+  (docs/theory.md §8) and of the min-norm STT-CBF controller, on the same tube, with suprema;
 * ``robot.json``            - the summary numbers and the figures' data.
 
 Controllers
 -----------
 * STT-CBF: :class:`~sttcbf_gym.controllers.ZeroPolicy` under
-  :class:`~sttcbf_gym.shields.STTCBFShield` with K = I (the paper's min-norm controller, eq. (7)),
+  :class:`~sttcbf_gym.shields.STTCBFShield` with K = I (the paper's min-norm controller, eq. (8)),
   on ``gym.make("OmniRobotPTRAS-v0", stay_until_tc=True)`` so that the episode runs to t_c.
 * STT baseline: :class:`~sttcbf_gym.controllers.STTBaselinePolicy` (u = -k g^+ Xi eps, k = 1).
   It ignores input bounds and is a continuous-time law, so it runs on a second
@@ -30,7 +30,7 @@ Controllers
   x0, theta0 and seed, hence the same disturbance realization (checked and reported).
 
 ``python scripts/reproduce_paper.py --case uav --out DIR`` runs the multi-UAV payload case
-study (paper, Sec. 5.2, figure "STTs, barrier function and thrust, controlled trajectory") on
+study (paper, Sec. 4.2, figure "STTs, barrier function and thrust, controlled trajectory") on
 the default configuration of ``MultiUAVPayload-v0`` (:func:`reproduce_uav`) and writes:
 
 * ``uav_tubes.png``          - gamma_lower, gamma_upper of x, y and z over [0, t_c] with the
@@ -296,7 +296,7 @@ def run_stt_baseline(
     omega_max: float = 1.5,
     k: float = 1.0,
 ) -> tuple[ControllerRun, OmniRobotPTRASEnv]:
-    """The STT baseline (REFERENCE.md 2) on ``tube``, integrated by the robot env's own step.
+    """The STT baseline (docs/theory.md §8) on ``tube``, integrated by the robot env's own step.
 
     The env has input bounds ``v_max``/``omega_max`` wide enough for the baseline and the
     given control period; the policy reads ``tube`` (not the env's own) through a view.
@@ -1467,7 +1467,7 @@ def reproduce_uav(
                 "relative_degree": base.relative_degree,
                 "parameters": _shield_defaults(),
                 "note": "ZeroPolicy under the shield = the paper's min-norm controller "
-                "(HO-CBF row, eq. (7) with the relative-degree-2 constraint)",
+                "(HO-CBF row, eq. (8) with the relative-degree-2 constraint)",
             },
             "course": base.course.to_dict(),
             "spec": spec.to_dict(),
@@ -1483,7 +1483,7 @@ def reproduce_uav(
                 "segment_time_s": 25.0,
                 "simulator": "Gazebo",
                 "note": "the paper gives figures only (no numbers) for this case; its "
-                "parameters, number of UAVs and waypoints are not public (REFERENCE.md 3)",
+                "parameters, number of UAVs and waypoints are not public (docs/theory.md section 9)",
             },
             # the min-norm STT-CBF run (the paper's figure)
             "reach_times_s": main_sum["reach_times_s"],
