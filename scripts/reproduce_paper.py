@@ -13,10 +13,11 @@ import sys
 from pathlib import Path
 
 try:
-    from sttcbf_gym.reproduce import main
+    from sttcbf_gym.cli import run_main
 except ImportError:  # run from a checkout without PYTHONPATH
     sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
-    from sttcbf_gym.reproduce import main
+    from sttcbf_gym.cli import run_main
+from sttcbf_gym.reproduce import main
 
 if __name__ == "__main__":
-    sys.exit(main())
+    sys.exit(run_main(main))

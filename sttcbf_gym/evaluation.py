@@ -54,20 +54,30 @@ import gymnasium as gym
 import numpy as np
 from numpy.typing import NDArray
 
+from sttcbf_gym.validation import did_you_mean
+
 __all__ = [
     "BUILTIN_POLICIES",
     "EpisodeRecord",
     "EpisodeRecorder",
     "EvalMetrics",
+    "EvaluationPlan",
     "EvaluationResult",
+    "PolicyNotFoundError",
     "SB3Policy",
+    "SpaceMismatchError",
     "Trajectory",
+    "check_policy_spaces",
     "compute_metrics",
+    "error_summary",
     "evaluate_policy",
+    "find_sb3_model",
     "format_table",
     "load_sb3_policy",
+    "plan_evaluation",
     "plot_satisfaction",
     "plot_trajectories",
+    "run_evaluation",
     "wilson_interval",
     "write_csv",
     "write_json",
@@ -478,6 +488,54 @@ def _vecnormalize_candidates(p: Path) -> list[Path]:
     return out
 
 
+class PolicyNotFoundError(FileNotFoundError):
+    """A policy that is neither a built-in name nor the path of an SB3 model."""
+
+
+class SpaceMismatchError(ValueError):
+    """An SB3 model whose observation or action space does not fit the environment."""
+
+
+def find_sb3_model(policy: str | os.PathLike[str]) -> Path:
+    """The ``.zip`` of an SB3 model given as a file, a file without ``.zip`` or a run folder
+    (its ``model.zip``); :class:`PolicyNotFoundError` naming the built-ins otherwise."""
+    p = Path(policy)
+    candidates = [p / "model.zip"] if p.is_dir() else [p, p.with_suffix(".zip")]
+    for c in candidates:
+        if c.is_file():
+            return c
+    tried = ", ".join(str(c) for c in ([p] if p.is_dir() else []) + candidates)
+    hint = did_you_mean(str(policy), BUILTIN_POLICIES)
+    raise PolicyNotFoundError(
+        f"policy {str(policy)!r} is neither a built-in policy "
+        f"({', '.join(BUILTIN_POLICIES)}{hint}) nor an SB3 model file (no {tried})"
+    )
+
+
+def _space_text(space: Any) -> str:
+    shape = getattr(space, "shape", None)
+    return f"{type(space).__name__}{tuple(shape) if shape is not None else ''}"
+
+
+def check_policy_spaces(model: Any, env: gym.Env, what: str, env_id: str) -> None:
+    """:class:`SpaceMismatchError` unless the SB3 ``model`` observes and acts in the spaces
+    of ``env`` (same space types and shapes; same bounds for the actions)."""
+    m_obs, m_act = model.observation_space, model.action_space
+    e_obs, e_act = env.observation_space, env.action_space
+
+    def same(a: Any, b: Any) -> bool:
+        return type(a) is type(b) and getattr(a, "shape", None) == getattr(b, "shape", None)
+
+    ok = same(m_obs, e_obs) and same(m_act, e_act)
+    if ok and hasattr(m_act, "low") and hasattr(e_act, "low"):
+        ok = bool(np.array_equal(m_act.low, e_act.low) and np.array_equal(m_act.high, e_act.high))
+    if not ok:
+        raise SpaceMismatchError(
+            f"{what} does not fit {env_id}: the model observes {_space_text(m_obs)} and acts in "
+            f"{_space_text(m_act)}, the env has {_space_text(e_obs)} and {_space_text(e_act)}"
+        )
+
+
 def load_sb3_policy(
     path: str | os.PathLike[str],
     vecnormalize: str | os.PathLike[str] | None = None,
@@ -487,18 +545,13 @@ def load_sb3_policy(
 
     Returns the policy and the training configuration (``config.json`` next to the zip, or
     ``{}``), from which :func:`evaluate_policy` takes the env id, env and shield options.
+    Raises :class:`PolicyNotFoundError` if there is no model at ``path``.
     """
     import torch
     from stable_baselines3 import PPO
 
     torch.set_num_threads(1)
-    p = Path(path)
-    if p.is_dir():
-        p = p / "model.zip"
-    if not p.is_file() and p.with_suffix(".zip").is_file():
-        p = p.with_suffix(".zip")
-    if not p.is_file():
-        raise FileNotFoundError(f"no SB3 model at {path}")
+    p = find_sb3_model(path)
     model = PPO.load(p, device="cpu")
     config = _read_config(p)
     vn_path = Path(vecnormalize) if vecnormalize is not None else None
@@ -518,7 +571,7 @@ def load_sb3_policy(
 
 
 def _resolve_policy(
-    policy: Any, env: gym.Env, seed: int, vecnormalize: Any, deterministic: bool
+    policy: Any, env: gym.Env, seed: int, vecnormalize: Any, deterministic: bool, env_id: str
 ) -> tuple[Callable[[Any], Any], str]:
     from sttcbf_gym.controllers import make_policy
 
@@ -526,6 +579,8 @@ def _resolve_policy(
         return make_policy(policy, env, seed=seed), _DISPLAY.get(policy, policy)
     if isinstance(policy, str | os.PathLike):
         pol, cfg = load_sb3_policy(policy, vecnormalize, deterministic)
+        trained = f" (trained on {cfg['env_id']})" if cfg.get("env_id") else ""
+        check_policy_spaces(pol.model, env, f"the SB3 model {str(policy)!r}{trained}", env_id)
         p = Path(policy)
         run = p if p.is_dir() else p.parent
         stem = "model" if p.is_dir() else p.stem
@@ -535,6 +590,7 @@ def _resolve_policy(
         return pol, f"PPO {run.name}/{stem} ({label})"
     if hasattr(policy, "predict") and hasattr(policy, "policy"):
         # an SB3 algorithm object
+        check_policy_spaces(policy, env, f"the SB3 model {type(policy).__name__}", env_id)
         vn = vecnormalize
         if vn is None and hasattr(policy, "get_vec_normalize_env"):
             vn = policy.get_vec_normalize_env()
@@ -633,6 +689,204 @@ def result_config(
     }
 
 
+DEFAULT_ENV_ID = "OmniRobotPTRAS-v0"
+
+
+def training_config(policy: Any) -> dict[str, Any]:
+    """The training configuration of an SB3 model given by path (``config.json`` beside it),
+    ``{}`` for anything else."""
+    if isinstance(policy, str | os.PathLike) and not (
+        isinstance(policy, str) and policy in BUILTIN_POLICIES
+    ):
+        p = Path(policy)
+        return _read_config(p / "model.zip" if p.is_dir() else p)
+    return {}
+
+
+@dataclass
+class EvaluationPlan:
+    """An evaluation ready to run (:func:`plan_evaluation`): env built, policy loaded and
+    checked against the env. :func:`run_evaluation` runs it; :meth:`close` releases the env
+    of a plan that will not run."""
+
+    act: Callable[[Any], Any]
+    name: str
+    env: gym.Env
+    own_env: bool
+    shield: bool
+    intersample: int
+    config: dict[str, Any]
+
+    def close(self) -> None:
+        if self.own_env:
+            self.env.close()
+
+
+def plan_evaluation(
+    policy: Any,
+    env_id: str | None = None,
+    *,
+    n_episodes: int = 100,
+    seed: int = 0,
+    shield: bool | None = None,
+    shield_kwargs: Mapping[str, Any] | None = None,
+    env_kwargs: Mapping[str, Any] | None = None,
+    vecnormalize: Any = None,
+    deterministic: bool = True,
+    intersample: int | None = None,
+    confidence: float = 0.95,
+    name: str | None = None,
+    env: gym.Env | None = None,
+) -> EvaluationPlan:
+    """Check and set up an evaluation (arguments as :func:`evaluate_policy`): every bad
+    argument, env option, unknown policy (:class:`PolicyNotFoundError`) and SB3 model whose
+    spaces do not fit the env (:class:`SpaceMismatchError`) raises here, before any episode."""
+    if not (isinstance(n_episodes, int) and n_episodes >= 1):
+        raise ValueError(f"n_episodes must be a positive int, got {n_episodes!r}")
+    if not (isinstance(confidence, float) and 0.0 < confidence < 1.0):
+        raise ValueError(f"confidence must be a float in (0, 1), got {confidence!r}")
+    if intersample is not None and not (isinstance(intersample, int) and intersample >= 0):
+        raise ValueError(f"intersample must be an int >= 0, got {intersample!r}")
+    if isinstance(policy, str | os.PathLike) and not (
+        isinstance(policy, str) and policy in BUILTIN_POLICIES
+    ):
+        find_sb3_model(policy)  # an unknown name fails before the env is built
+    train_cfg = training_config(policy)
+    env_id = env_id if env_id is not None else str(train_cfg.get("env_id", DEFAULT_ENV_ID))
+    shield = bool(train_cfg.get("shield", True)) if shield is None else bool(shield)
+    # options given here override those of the training configuration
+    shield_kwargs = {**train_cfg.get("shield_kwargs", {}), **dict(shield_kwargs or {})}
+    env_kwargs = {**train_cfg.get("env_kwargs", {}), **dict(env_kwargs or {})}
+    own_env = env is None
+    if env is None:
+        env = make_eval_env(env_id, shield, shield_kwargs, env_kwargs)
+    try:
+        has_traj = hasattr(env.unwrapped, "trajectory")
+        if intersample is None:
+            intersample = 5 if has_traj else 0
+        elif intersample and not has_traj:
+            raise ValueError(
+                f"intersample = {intersample}: {env_id} has no trajectory() to check between "
+                "control instants; use intersample = 0 or leave it unset"
+            )
+        act, default_name = _resolve_policy(
+            policy, env, seed, vecnormalize, deterministic, env_id
+        )
+    except BaseException:
+        if own_env:
+            env.close()
+        raise
+    name = name or default_name
+    config = result_config(
+        str(policy) if isinstance(policy, str | os.PathLike) else name,
+        env_id,
+        n_episodes,
+        seed,
+        shield,
+        shield_kwargs,
+        env_kwargs,
+        deterministic,
+        intersample,
+        confidence,
+    )
+    return EvaluationPlan(act, name, env, own_env, shield, intersample, config)
+
+
+def _run_episode(
+    plan: EvaluationPlan, ep_seed: int, keep: bool, penalty: float
+) -> tuple[EpisodeRecord, Trajectory | None]:
+    """One episode of ``plan`` from reset seed ``ep_seed`` (positions kept if ``keep``)."""
+    env, pol, base = plan.env, plan.act, plan.env.unwrapped
+    low = np.asarray(env.action_space.low, dtype=np.float64)
+    high = np.asarray(env.action_space.high, dtype=np.float64)
+    dt = float(base.control_period)
+    obs, info = env.reset(seed=ep_seed)
+    if hasattr(pol, "reset"):
+        pol.reset(ep_seed)
+    rec = EpisodeRecorder(ep_seed, dt)
+    rec.start(info)
+    ts: list[float] = [0.0]
+    ps: list[FloatArray] = [np.array(base.shield_output()[0], dtype=np.float64)] if keep else []
+    while True:
+        try:
+            a_pol = np.asarray(pol(obs), dtype=np.float64).reshape(low.shape)
+        except Exception as exc:  # a controller outside its domain, e.g. |e| >= 1
+            rec.fail(f"{type(exc).__name__}: {exc}")
+            break
+        a_sent = a_pol if plan.shield else np.clip(a_pol, low, high)
+        obs, reward, terminated, truncated, info = env.step(a_sent)
+        sh = info.get("shield")
+        a_exec = np.asarray(sh["executed_action"]) if sh is not None else a_sent
+        u_exec = np.asarray(base.action_to_input(a_exec), dtype=np.float64)
+        u_pol = np.asarray(base.action_to_input(a_pol), dtype=np.float64)
+        dense_b = None
+        reason = None
+        if plan.intersample:
+            dts, dps, dense_b, reason = _dense_check(base, plan.intersample)
+            if keep:
+                ts.extend(dts[1:].tolist())
+                ps.extend(dps[1:])
+        elif keep:
+            ts.append(float(info.get("t", ts[-1] + dt)))
+            ps.append(np.array(base.shield_output()[0], dtype=np.float64))
+        rec.step(
+            float(reward), terminated, truncated, info, u_exec, u_pol, dense_b, reason, penalty
+        )
+        if terminated or truncated:
+            break
+    ep = rec.finish()
+    if not keep:
+        return ep, None
+    traj = Trajectory(
+        ep_seed,
+        np.asarray(ts),
+        np.asarray(ps),
+        ep.satisfied,
+        ep.violated,
+        getattr(base, "tube", None),
+        getattr(base, "task_spec", None),
+    )
+    return ep, traj
+
+
+def run_evaluation(
+    plan: EvaluationPlan,
+    keep_trajectories: int = 20,
+    progress: bool | Callable[[int], None] = False,
+) -> EvaluationResult:
+    """Run a :func:`plan_evaluation` (closing the env it built); ``progress``: True prints
+    one line per 10% of the episodes, a callable is called with the episodes done."""
+    cfg = plan.config
+    n_episodes, seed = int(cfg["n_episodes"]), int(cfg["seed"])
+    has_output = hasattr(plan.env.unwrapped, "shield_output")
+    penalty = _correction_penalty(plan.env) if plan.shield else 0.0
+    episodes: list[EpisodeRecord] = []
+    trajs: list[Trajectory] = []
+    t_start = time.perf_counter()
+    try:
+        for i in range(n_episodes):
+            ep, traj = _run_episode(plan, seed + i, i < keep_trajectories and has_output, penalty)
+            episodes.append(ep)
+            if traj is not None:
+                trajs.append(traj)
+            if callable(progress):
+                progress(i + 1)
+            elif progress and (i + 1) % max(1, n_episodes // 10) == 0:
+                print(f"  [{plan.name}] {i + 1}/{n_episodes} episodes", flush=True)
+    finally:
+        plan.close()
+    return EvaluationResult(
+        name=plan.name,
+        env_id=str(cfg["env_id"]),
+        shielded=plan.shield,
+        metrics=compute_metrics(episodes, float(cfg["confidence"])),
+        episodes=episodes,
+        trajectories=trajs,
+        config=cfg,
+        wall_time=time.perf_counter() - t_start,
+    )
+
+
 def evaluate_policy(
     policy: Any,
     env_id: str | None = None,
@@ -649,7 +903,7 @@ def evaluate_policy(
     confidence: float = 0.95,
     name: str | None = None,
     env: gym.Env | None = None,
-    progress: bool = False,
+    progress: bool | Callable[[int], None] = False,
 ) -> EvaluationResult:
     """Run ``policy`` for ``n_episodes`` episodes (reset seeds ``seed + i``) and measure it.
 
@@ -671,134 +925,42 @@ def evaluate_policy(
         keep_trajectories: number of episodes whose positions are kept for plots.
         env: a ready environment to reuse (then ``env_id``/``shield``/kwargs are only
             recorded); it must be wrapped in the shield iff ``shield``.
-        progress: print one line per 10% of the episodes.
+        progress: True prints one line per 10% of the episodes; a callable is called with
+            the number of episodes done after each one.
 
     Returns:
-        an :class:`EvaluationResult`.
+        an :class:`EvaluationResult`. An exception of the policy ends its episode (counted in
+        ``metrics.policy_errors``, message in ``EpisodeRecord.error``, see
+        :func:`error_summary`); an SB3 model whose spaces do not fit the env raises
+        :class:`SpaceMismatchError` before any episode.
     """
-    if not (isinstance(n_episodes, int) and n_episodes >= 1):
-        raise ValueError(f"n_episodes must be a positive int, got {n_episodes!r}")
-    train_cfg: dict[str, Any] = {}
-    if isinstance(policy, str | os.PathLike) and not (
-        isinstance(policy, str) and policy in BUILTIN_POLICIES
-    ):
-        p = Path(policy)
-        train_cfg = _read_config(p / "model.zip" if p.is_dir() else p)
-    if env_id is None:
-        env_id = str(train_cfg.get("env_id", "OmniRobotPTRAS-v0"))
-    if shield is None:
-        shield = bool(train_cfg.get("shield", True))
-    # options given here override those of the training configuration
-    shield_kwargs = {**train_cfg.get("shield_kwargs", {}), **dict(shield_kwargs or {})}
-    env_kwargs = {**train_cfg.get("env_kwargs", {}), **dict(env_kwargs or {})}
-    own_env = env is None
-    if env is None:
-        env = make_eval_env(env_id, shield, shield_kwargs, env_kwargs)
-    base = env.unwrapped
-    if intersample is None:
-        intersample = 5 if hasattr(base, "trajectory") else 0
-    if intersample and not hasattr(base, "trajectory"):
-        intersample = 0
-    pol, default_name = _resolve_policy(policy, env, seed, vecnormalize, deterministic)
-    name = name or default_name
-    low = np.asarray(env.action_space.low, dtype=np.float64)
-    high = np.asarray(env.action_space.high, dtype=np.float64)
-    dt = float(base.control_period)
-    penalty = _correction_penalty(env) if shield else 0.0
-    has_output = hasattr(base, "shield_output")
-
-    episodes: list[EpisodeRecord] = []
-    trajs: list[Trajectory] = []
-    t_start = time.perf_counter()
-    try:
-        for i in range(n_episodes):
-            ep_seed = seed + i
-            obs, info = env.reset(seed=ep_seed)
-            if hasattr(pol, "reset"):
-                pol.reset(ep_seed)
-            rec = EpisodeRecorder(ep_seed, dt)
-            rec.start(info)
-            keep = i < keep_trajectories and has_output
-            ts: list[float] = [0.0]
-            ps: list[FloatArray] = (
-                [np.array(base.shield_output()[0], dtype=np.float64)] if keep else []
-            )
-            while True:
-                try:
-                    a_pol = np.asarray(pol(obs), dtype=np.float64).reshape(low.shape)
-                except Exception as exc:  # a controller outside its domain, e.g. |e| >= 1
-                    rec.fail(f"{type(exc).__name__}: {exc}")
-                    break
-                a_sent = a_pol if shield else np.clip(a_pol, low, high)
-                obs, reward, terminated, truncated, info = env.step(a_sent)
-                sh = info.get("shield")
-                a_exec = np.asarray(sh["executed_action"]) if sh is not None else a_sent
-                u_exec = np.asarray(base.action_to_input(a_exec), dtype=np.float64)
-                u_pol = np.asarray(base.action_to_input(a_pol), dtype=np.float64)
-                dense_b = None
-                reason = None
-                if intersample:
-                    dts, dps, dense_b, reason = _dense_check(base, intersample)
-                    if keep:
-                        ts.extend(dts[1:].tolist())
-                        ps.extend(dps[1:])
-                elif keep:
-                    ts.append(float(info.get("t", ts[-1] + dt)))
-                    ps.append(np.array(base.shield_output()[0], dtype=np.float64))
-                rec.step(
-                    float(reward),
-                    terminated,
-                    truncated,
-                    info,
-                    u_exec,
-                    u_pol,
-                    dense_b,
-                    reason,
-                    penalty,
-                )
-                if terminated or truncated:
-                    break
-            ep = rec.finish()
-            episodes.append(ep)
-            if keep:
-                trajs.append(
-                    Trajectory(
-                        ep_seed,
-                        np.asarray(ts),
-                        np.asarray(ps),
-                        ep.satisfied,
-                        ep.violated,
-                        getattr(base, "tube", None),
-                        getattr(base, "task_spec", None),
-                    )
-                )
-            if progress and (i + 1) % max(1, n_episodes // 10) == 0:
-                print(f"  [{name}] {i + 1}/{n_episodes} episodes", flush=True)
-    finally:
-        if own_env:
-            env.close()
-    wall = time.perf_counter() - t_start
-    config = result_config(
-        str(policy) if isinstance(policy, str | os.PathLike) else name,
+    plan = plan_evaluation(
+        policy,
         env_id,
-        n_episodes,
-        seed,
-        bool(shield),
-        shield_kwargs,
-        env_kwargs,
-        deterministic,
-        intersample,
-        confidence,
-    )
-    return EvaluationResult(
+        n_episodes=n_episodes,
+        seed=seed,
+        shield=shield,
+        shield_kwargs=shield_kwargs,
+        env_kwargs=env_kwargs,
+        vecnormalize=vecnormalize,
+        deterministic=deterministic,
+        intersample=intersample,
+        confidence=confidence,
         name=name,
-        env_id=env_id,
-        shielded=bool(shield),
-        metrics=compute_metrics(episodes, confidence),
-        episodes=episodes,
-        trajectories=trajs,
-        config=config,
-        wall_time=wall,
+        env=env,
+    )
+    return run_evaluation(plan, keep_trajectories, progress)
+
+
+def error_summary(result: EvaluationResult) -> str | None:
+    """One line on the episodes of ``result`` that a policy error ended (None if none)."""
+    failed = [e for e in result.episodes if e.error is not None]
+    if not failed:
+        return None
+    first = failed[0]
+    return (
+        f"{_label(result)}: {len(failed)} of {len(result.episodes)} episodes ended by a policy "
+        f"error (first, seed {first.seed}: {' '.join(str(first.error).split())})"
     )
 
 
@@ -1125,10 +1287,12 @@ def shield_kwargs_from_args(args: Any) -> dict[str, Any]:
 
 
 def main(argv: Sequence[str] | None = None) -> int:
-    """``scripts/evaluate.py``: evaluate policies, print the table, write JSON/CSV/plots."""
-    import argparse
+    """``scripts/evaluate.py``: evaluate policies, print the table, write JSON/CSV/plots.
 
-    ap = argparse.ArgumentParser(
+    Every policy is loaded and checked against its env before the first episode runs."""
+    from sttcbf_gym import cli
+
+    ap = cli.ArgumentParser(
         description="Evaluate policies on a PT-RAS env: spec satisfaction, violations, effort, "
         "shield activity (Wilson intervals). Writes evaluation.json, evaluation.csv, "
         "episodes.csv, trajectories.png and satisfaction.png into --out.",
@@ -1148,8 +1312,21 @@ def main(argv: Sequence[str] | None = None) -> int:
     )
     ap.add_argument("--episodes", type=int, default=100)
     ap.add_argument("--seed", type=int, default=10_000, help="first reset seed")
-    ap.add_argument("--out", default="runs/eval")
+    ap.add_argument(
+        "--out",
+        default="runs/eval",
+        help="output folder (default runs/eval), written in a temporary folder beside it and "
+        "moved into place when the run succeeded; an existing non-empty one needs --overwrite",
+    )
+    ap.add_argument(
+        "--overwrite", action="store_true", help="replace an existing --out (after success)"
+    )
     ap.add_argument("--env-kwargs", default=None, help="JSON dict of gym.make options")
+    ap.add_argument(
+        "--spec",
+        metavar="FILE.json",
+        help="custom task spec (Spec.to_dict JSON) for envs with a spec= option",
+    )
     ap.add_argument("--vecnormalize", default=None, help="VecNormalize pickle of the SB3 model")
     ap.add_argument("--stochastic", action="store_true", help="sample SB3 actions")
     ap.add_argument(
@@ -1157,46 +1334,108 @@ def main(argv: Sequence[str] | None = None) -> int:
     )
     ap.add_argument("--no-plots", action="store_true")
     ap.add_argument("--confidence", type=float, default=0.95)
+    ap.add_argument(
+        "--quiet", action="store_true", help="print only the table (no progress on stderr)"
+    )
     add_shield_arguments(ap)
     args = ap.parse_args(argv)
 
+    cli.check_output_dir(args.out, overwrite=args.overwrite)
+    plans = _cli_plans(args)
+    try:
+        with cli.staged_output(args.out, overwrite=args.overwrite) as stage:
+            results = []
+            for plan in list(plans):
+                plans.remove(plan)
+                label = f"{plan.name} [{'shield' if plan.shield else 'no shield'}]"
+                n = int(plan.config["n_episodes"])
+                with cli.episode_progress(label, n, enabled=not args.quiet) as progress:
+                    res = run_evaluation(plan, progress=progress or False)
+                results.append(res)
+                if not args.quiet:
+                    print(f"{label}: {res.metrics.n_steps} steps in {res.wall_time:.1f} s")
+            print(format_table(results), flush=True)
+            files = write_report(results, stage, plots=not args.no_plots)
+    finally:
+        for plan in plans:
+            plan.close()
+    for k, v in files.items():
+        print(f"{k}: {Path(args.out) / Path(v).name}")
+    return _report_policy_errors(results)
+
+
+def _cli_plans(args: Any) -> list[EvaluationPlan]:
+    """The evaluations ``scripts/evaluate.py`` was asked for, all checked (UsageError)."""
     import sys
 
+    from sttcbf_gym import cli
+
+    with cli.validating():
+        if args.episodes < 1:
+            raise ValueError(f"--episodes must be >= 1, got {args.episodes}")
+        if not 0.0 < args.confidence < 1.0:
+            raise ValueError(f"--confidence must be in (0, 1), got {args.confidence}")
+    if args.env is not None:
+        cli.check_env_id(args.env)
+    env_kwargs = cli.mapping_arg(args.env_kwargs, "--env-kwargs") if args.env_kwargs else {}
+    policies = args.policy or ["zero", "random"]
+    if args.spec:
+        env_kwargs["spec"] = cli.read_spec_file(args.spec)
+    sk = shield_kwargs_from_args(args)
+    plans: list[EvaluationPlan] = []
+    try:
+        for pol in policies:
+            builtin = pol in BUILTIN_POLICIES
+            with cli.validating():
+                if not builtin:
+                    find_sb3_model(pol)
+                if args.spec:
+                    cli.check_spec_option(
+                        args.env or str(training_config(pol).get("env_id", DEFAULT_ENV_ID))
+                    )
+            modes: list[bool | None]
+            if args.shield == "both":
+                modes = [True, False]
+            elif args.shield == "auto":
+                modes = [True] if builtin else [None]
+            else:
+                modes = [args.shield == "on"]
+            for mode in modes:
+                with cli.validating():
+                    plans.append(
+                        plan_evaluation(
+                            pol,
+                            args.env,
+                            n_episodes=args.episodes,
+                            seed=args.seed,
+                            shield=mode,
+                            shield_kwargs=sk,
+                            env_kwargs=env_kwargs,
+                            vecnormalize=args.vecnormalize,
+                            deterministic=not args.stochastic,
+                            intersample=args.intersample,
+                            confidence=args.confidence,
+                        )
+                    )
+    except BaseException:
+        for plan in plans:
+            plan.close()
+        raise
     if "torch" in sys.modules:  # SB3 models set this when they are loaded
         sys.modules["torch"].set_num_threads(1)
-    policies = args.policy or ["zero", "random"]
-    env_kwargs = json.loads(args.env_kwargs) if args.env_kwargs else None
-    sk = shield_kwargs_from_args(args)
-    results: list[EvaluationResult] = []
-    for pol in policies:
-        builtin = pol in BUILTIN_POLICIES
-        modes: list[bool | None]
-        if args.shield == "both":
-            modes = [True, False]
-        elif args.shield == "auto":
-            modes = [True] if builtin else [None]
-        else:
-            modes = [args.shield == "on"]
-        for mode in modes:
-            res = evaluate_policy(
-                pol,
-                args.env,
-                n_episodes=args.episodes,
-                seed=args.seed,
-                shield=mode,
-                shield_kwargs=sk,
-                env_kwargs=env_kwargs,
-                vecnormalize=args.vecnormalize,
-                deterministic=not args.stochastic,
-                intersample=args.intersample,
-                confidence=args.confidence,
-            )
-            results.append(res)
-            print(
-                f"{_label(res)}: {res.metrics.n_steps} steps in {res.wall_time:.1f} s", flush=True
-            )
-    print(format_table(results))
-    files = write_report(results, args.out, plots=not args.no_plots)
-    for k, v in files.items():
-        print(f"{k}: {v}")
-    return 0
+    return plans
+
+
+def _report_policy_errors(results: Sequence[EvaluationResult]) -> int:
+    """Warn on stderr of policy errors; 1 if a policy failed in every episode, else 0."""
+    import sys
+
+    code = 0
+    for res in results:
+        line = error_summary(res)
+        if line is None:
+            continue
+        every = res.metrics.policy_errors == res.metrics.n_episodes
+        print(f"{'error' if every else 'warning'}: {line}", file=sys.stderr)
+        code = 1 if every else code
+    return code

@@ -31,6 +31,7 @@ from __future__ import annotations
 import json
 import math
 import os
+import sys
 import time
 from collections import Counter
 from collections.abc import Callable, Mapping
@@ -655,14 +656,16 @@ def _clean(v: Any) -> Any:
     return v
 
 
-def train(config: TrainConfig) -> TrainResult:
-    """Train PPO as configured and write the files listed in the module docstring."""
+def train(config: TrainConfig, out_dir: str | os.PathLike[str] | None = None) -> TrainResult:
+    """Train PPO as configured and write the files listed in the module docstring into
+    ``out_dir`` (default ``config.out``; ``scripts/train_ppo.py`` gives a temporary folder
+    that becomes ``config.out`` when the run succeeded)."""
     _set_torch_threads(config.torch_threads)
     import sttcbf_gym  # noqa: F401
 
     if config.env_id not in gym.registry:
         raise gym.error.UnregisteredEnv(f"environment id {config.env_id!r} is not registered")
-    out = Path(config.out)
+    out = Path(config.out if out_dir is None else out_dir)
     out.mkdir(parents=True, exist_ok=True)
     config_path = out / "config.json"
     config_path.write_text(json.dumps(config.to_dict(), indent=2, default=_json_default))
@@ -766,32 +769,34 @@ def train(config: TrainConfig) -> TrainResult:
 # ------------------------------------------------------------------------------------------
 # command line (scripts/train_ppo.py)
 # ------------------------------------------------------------------------------------------
-def main(argv: list[str] | None = None) -> int:
-    """``scripts/train_ppo.py``: train, then evaluate the saved model and print the table."""
+def _parser() -> Any:
+    """The argument parser of ``scripts/train_ppo.py``."""
     import argparse
 
-    from sttcbf_gym.evaluation import (
-        BUILTIN_POLICIES,
-        add_shield_arguments,
-        format_table,
-        shield_kwargs_from_args,
-        write_report,
-    )
+    from sttcbf_gym.cli import ArgumentParser
+    from sttcbf_gym.evaluation import BUILTIN_POLICIES, add_shield_arguments
 
     d = TrainConfig()
-    ap = argparse.ArgumentParser(
+    ap = ArgumentParser(
         description="Train PPO (optionally behind the STT-CBF shield) on a PT-RAS env, then "
-        "evaluate the saved model and print the spec-satisfaction table.",
+        "evaluate the saved model and print the spec-satisfaction table. Every argument is "
+        "checked (env built once, --compare names, --out) before training starts.",
     )
     ap.add_argument(
         "--quick",
         action="store_true",
         help=f"short shielded run on {QUICK_PRESET['env_id']}: "
         + ", ".join(f"{k}={v}" for k, v in QUICK_PRESET.items() if k != "env_id")
-        + " (explicit options override it)",
+        + ", out=runs/quick (explicit options override it)",
     )
     ap.add_argument("--env", default=None, help=f"env id (default {d.env_id})")
     ap.add_argument("--env-kwargs", default=None, help="JSON dict of gym.make options")
+    ap.add_argument(
+        "--spec",
+        metavar="FILE.json",
+        help="custom task spec (Spec.to_dict JSON) for envs with a spec= option; stored in "
+        "config.json, so evaluate.py uses it for the model too",
+    )
     ap.add_argument(
         "--shield", action=argparse.BooleanOptionalAction, default=None, help="default: on"
     )
@@ -805,7 +810,16 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--n-envs", type=int, default=None, help=f"default {d.n_envs}")
     ap.add_argument("--vec-env", choices=("auto", "dummy", "subproc"), default=None)
     ap.add_argument("--seed", type=int, default=None, help=f"default {d.seed}")
-    ap.add_argument("--out", default=None, help=f"output folder (default {d.out})")
+    ap.add_argument(
+        "--out",
+        default=None,
+        help=f"output folder (default {d.out}), written in a temporary folder beside it and "
+        "moved into place when the run (training and final evaluation) succeeded; an existing "
+        "non-empty one needs --overwrite",
+    )
+    ap.add_argument(
+        "--overwrite", action="store_true", help="replace an existing --out (after success)"
+    )
     ppo = ap.add_argument_group("PPO")
     for flag, typ in (
         ("learning-rate", float),
@@ -827,7 +841,7 @@ def main(argv: list[str] | None = None) -> int:
     )
     cb.add_argument("--eval-episodes", type=int, default=None, help=f"default {d.eval_episodes}")
     cb.add_argument("--checkpoint-freq", type=int, default=None)
-    cb.add_argument("--no-progress", action="store_true", help="no progress bar")
+    cb.add_argument("--no-progress", action="store_true", help="no progress bars")
     cb.add_argument("--no-tensorboard", action="store_true")
     cb.add_argument("--verbose", type=int, default=None)
     fe = ap.add_argument_group("final evaluation")
@@ -843,44 +857,79 @@ def main(argv: list[str] | None = None) -> int:
     )
     fe.add_argument("--no-plots", action="store_true")
     add_shield_arguments(ap)
-    args = ap.parse_args(argv)
+    return ap
+
+
+_EXPLICIT = (
+    "shield", "executed_action", "timesteps", "n_envs", "vec_env", "seed", "out",
+    "learning_rate", "n_steps", "batch_size", "n_epochs", "gamma", "gae_lambda", "clip_range",
+    "ent_coef", "log_std_init", "eval_freq", "eval_episodes", "checkpoint_freq", "verbose",
+)  # fmt: skip
+
+
+def _cli_config(args: Any) -> tuple[TrainConfig, list[str]]:
+    """The :class:`TrainConfig` and ``--compare`` names of the command line, all checked
+    (UsageError) and the env built once with its options and the shield's."""
+    from sttcbf_gym import cli
+    from sttcbf_gym.evaluation import BUILTIN_POLICIES, shield_kwargs_from_args
+    from sttcbf_gym.validation import did_you_mean
 
     values: dict[str, Any] = dict(QUICK_PRESET) if args.quick else {}
     if args.quick:
         values["out"] = "runs/quick"
-    explicit = {
-        "env_id": args.env,
-        "shield": args.shield,
-        "executed_action": args.executed_action,
-        "timesteps": args.timesteps,
-        "n_envs": args.n_envs,
-        "vec_env": args.vec_env,
-        "seed": args.seed,
-        "out": args.out,
-        "learning_rate": args.learning_rate,
-        "n_steps": args.n_steps,
-        "batch_size": args.batch_size,
-        "n_epochs": args.n_epochs,
-        "gamma": args.gamma,
-        "gae_lambda": args.gae_lambda,
-        "clip_range": args.clip_range,
-        "ent_coef": args.ent_coef,
-        "log_std_init": args.log_std_init,
-        "eval_freq": args.eval_freq,
-        "eval_episodes": args.eval_episodes,
-        "checkpoint_freq": args.checkpoint_freq,
-        "verbose": args.verbose,
-    }
-    values.update({k: v for k, v in explicit.items() if v is not None})
+    if args.env is not None:
+        values["env_id"] = args.env
+    values.update({k: getattr(args, k) for k in _EXPLICIT if getattr(args, k) is not None})
     if args.net_arch:
-        values["net_arch"] = [int(x) for x in args.net_arch.split(",") if x]
-    if args.env_kwargs:
-        values["env_kwargs"] = json.loads(args.env_kwargs)
-    values["shield_kwargs"] = {**d.shield_kwargs, **shield_kwargs_from_args(args)}
+        parts = [x.strip() for x in args.net_arch.split(",") if x.strip()]
+        if not parts or not all(x.isdigit() and int(x) > 0 for x in parts):
+            raise cli.UsageError(
+                f"--net-arch: hidden sizes must be positive ints separated by commas, such as "
+                f"64,64; got {args.net_arch!r}"
+            )
+        values["net_arch"] = [int(x) for x in parts]
+    env_id = str(values.get("env_id", TrainConfig.env_id))
+    cli.check_env_id(env_id)
+    kw = cli.mapping_arg(args.env_kwargs, "--env-kwargs") if args.env_kwargs else {}
+    if args.spec:
+        cli.check_spec_option(env_id)
+        kw["spec"] = cli.read_spec_file(args.spec)
+    values["env_kwargs"] = kw
+    values["shield_kwargs"] = {**TrainConfig().shield_kwargs, **shield_kwargs_from_args(args)}
     values["progress_bar"] = not args.no_progress
     values["tensorboard"] = not args.no_tensorboard
-    config = TrainConfig(**values)
+    with cli.validating():
+        config = TrainConfig(**values)
+        if args.final_episodes < 0:
+            raise ValueError(f"--final-episodes must be >= 0, got {args.final_episodes}")
+    compare = [c.strip() for c in args.compare.split(",") if c.strip()]
+    for name in compare:
+        if name not in BUILTIN_POLICIES:
+            raise cli.UsageError(
+                f"--compare: {name!r} is not a built-in policy; choose from "
+                f"{', '.join(BUILTIN_POLICIES)}{did_you_mean(name, BUILTIN_POLICIES)}"
+            )
+    cli.check_output_dir(config.out, overwrite=args.overwrite)
+    with cli.validating():
+        # the env and shield options fail here rather than after the first rollout; the
+        # shield is built when the final evaluation of the built-ins needs it
+        env = make_eval_env(
+            config.env_id,
+            config.shield or bool(compare and args.final_episodes),
+            config.shield_kwargs,
+            config.env_kwargs,
+        )
+        env.close()
+    return config, compare
 
+
+def main(argv: list[str] | None = None) -> int:
+    """``scripts/train_ppo.py``: train, then evaluate the saved model and print the table."""
+    from sttcbf_gym import cli
+    from sttcbf_gym.evaluation import error_summary, format_table, write_report
+
+    args = _parser().parse_args(argv)
+    config, compare = _cli_config(args)
     t0 = time.perf_counter()
     label = "shielded" if config.shield else "unshielded"
     print(
@@ -888,7 +937,27 @@ def main(argv: list[str] | None = None) -> int:
         f"{config.n_envs} envs, seed {config.seed} -> {config.out}",
         flush=True,
     )
-    result = train(config)
+    with cli.staged_output(config.out, overwrite=args.overwrite) as stage:
+        result = train(config, out_dir=stage)
+        _print_training(result)
+        if args.final_episodes > 0:
+            results = _final_evaluation(result, config, compare, args)
+            print()
+            print(format_table(results))
+            write_report(results, stage / "eval", plots=not args.no_plots)
+            for res in results:
+                line = error_summary(res)
+                if line is not None:
+                    print(f"warning: {line}", file=sys.stderr)
+    out = Path(config.out)
+    if args.final_episodes > 0:
+        ev = out / "eval"
+        print(f"evaluation files: {ev / 'evaluation.json'}, {ev / 'evaluation.csv'}")
+    print(f"total wall clock {time.perf_counter() - t0:.1f} s; model {out / 'model.zip'}")
+    return 0
+
+
+def _print_training(result: TrainResult) -> None:
     s = result.summary
     tr = s["training"]
     print(
@@ -898,35 +967,46 @@ def main(argv: list[str] | None = None) -> int:
         f"{tr['violation_episodes']} episodes"
         + (
             f"; shield interventions {tr['intervention_rate']:.3f} of steps"
-            if config.shield and tr["intervention_rate"] is not None
+            if result.config.shield and tr["intervention_rate"] is not None
             else ""
         ),
         flush=True,
     )
-    if args.final_episodes > 0:
-        results = [
-            evaluate_policy(
-                str(result.model_path),
-                n_episodes=args.final_episodes,
-                seed=args.final_seed,
-                name=f"PPO ({label})",
+
+
+def _final_evaluation(
+    result: TrainResult, config: TrainConfig, compare: list[str], args: Any
+) -> list[EvaluationResult]:
+    """The trained model and the ``--compare`` built-ins on the same seeds."""
+    from sttcbf_gym.cli import episode_progress
+
+    label = "shielded" if config.shield else "unshielded"
+    runs: list[tuple[str, dict[str, Any]]] = [
+        (str(result.model_path), {"name": f"PPO ({label})"})
+    ]
+    for name in compare:
+        runs.append(
+            (
+                name,
+                {
+                    "env_id": config.env_id,
+                    "shield": True,
+                    "shield_kwargs": config.shield_kwargs,
+                    "env_kwargs": config.env_kwargs,
+                },
             )
-        ]
-        for name in [c.strip() for c in args.compare.split(",") if c.strip()]:
+        )
+    results = []
+    for policy, kwargs in runs:
+        desc = kwargs.get("name", policy)
+        with episode_progress(desc, args.final_episodes, not args.no_progress) as progress:
             results.append(
                 evaluate_policy(
-                    name,
-                    config.env_id,
+                    policy,
                     n_episodes=args.final_episodes,
                     seed=args.final_seed,
-                    shield=True,
-                    shield_kwargs=config.shield_kwargs,
-                    env_kwargs=config.env_kwargs,
+                    progress=progress or False,
+                    **kwargs,
                 )
             )
-        print()
-        print(format_table(results))
-        files = write_report(results, result.out_dir / "eval", plots=not args.no_plots)
-        print(f"evaluation files: {files['json']}, {files['csv']}")
-    print(f"total wall clock {time.perf_counter() - t0:.1f} s; model {result.model_path}")
-    return 0
+    return results

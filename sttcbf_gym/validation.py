@@ -2,12 +2,14 @@
 
 from __future__ import annotations
 
+import difflib
 import math
 import numbers
+from collections.abc import Iterable
 
 import numpy as np
 
-__all__ = ["check_bool", "check_real", "is_real"]
+__all__ = ["check_bool", "check_real", "did_you_mean", "is_real"]
 
 
 def is_real(v: object) -> bool:
@@ -34,3 +36,9 @@ def check_bool(name: str, v: object) -> bool:
     if not isinstance(v, bool | np.bool_):
         raise ValueError(f"{name} must be a bool, got {v!r}")
     return bool(v)
+
+
+def did_you_mean(name: str, choices: Iterable[str]) -> str:
+    """``"; did you mean 'x'?"`` for the closest of ``choices`` to ``name``, or ``""``."""
+    close = difflib.get_close_matches(str(name), [str(c) for c in choices], n=1, cutoff=0.6)
+    return f"; did you mean {close[0]!r}?" if close else ""

@@ -10,6 +10,7 @@ from __future__ import annotations
 import math
 import numbers
 from bisect import bisect_right
+from collections.abc import Mapping
 from typing import Any
 
 import gymnasium as gym
@@ -220,7 +221,9 @@ class OmniRobotPTRASEnv(gym.Env):
 
     ## Arguments
     * ``spec``: a 2-D :class:`~sttcbf_gym.spec.Spec` with exactly two reach windows (S at
-      t = 0, then T), or ``None`` for :func:`default_spec`.
+      t = 0, then T), its :meth:`~sttcbf_gym.spec.Spec.to_dict` (so that JSON option sets,
+      e.g. ``--spec FILE.json`` of the scripts, can carry it), or ``None`` for
+      :func:`default_spec`.
     * ``control_period`` (0.05 s): hold time of each action; t_c must be a whole multiple
       of it (within 1e-9 s). The stored value is t_c / round(t_c / control_period).
     * ``v_max`` (2.0 m/s), ``omega_max`` (1.5 rad/s): input bounds.
@@ -284,7 +287,7 @@ class OmniRobotPTRASEnv(gym.Env):
 
     def __init__(
         self,
-        spec: Spec | None = None,
+        spec: Spec | Mapping[str, Any] | None = None,
         control_period: float = 0.05,
         v_max: float = 2.0,
         omega_max: float = 1.5,
@@ -305,8 +308,12 @@ class OmniRobotPTRASEnv(gym.Env):
         # -- arguments -------------------------------------------------------------------
         if spec is None:
             spec = default_spec()
+        if isinstance(spec, Mapping):
+            spec = Spec.from_dict(dict(spec))
         if not isinstance(spec, Spec):
-            raise ValueError(f"spec must be a sttcbf_gym.spec.Spec or None, got {type(spec)!r}")
+            raise ValueError(
+                f"spec must be a sttcbf_gym.spec.Spec, its to_dict() or None, got {type(spec)!r}"
+            )
         if spec.n != 2:
             raise ValueError(f"spec must be 2-dimensional (x1, x2), got n = {spec.n}")
         if len(spec.windows) != 2:
