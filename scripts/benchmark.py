@@ -46,7 +46,6 @@ To add an environment: write a ``section_<name>(cfg)`` function returning a dict
 
 from __future__ import annotations
 
-import argparse
 import json
 import math
 import os
@@ -69,6 +68,7 @@ except ImportError:  # run from a checkout without PYTHONPATH
     sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
     import sttcbf_gym  # noqa: F401
 
+from sttcbf_gym.cli import ArgumentParser, UsageError, run_main, write_text_atomic
 from sttcbf_gym.controllers import ZeroPolicy
 from sttcbf_gym.envs.layouts import default_spec
 from sttcbf_gym.qp import QPResult
@@ -1007,20 +1007,25 @@ def run(cfg: Config, sections: Sequence[str] | None = None) -> dict[str, Any]:
 
 
 def main(argv: Sequence[str] | None = None) -> int:
-    parser = argparse.ArgumentParser(prog="benchmark.py", description=__doc__.split("\n")[0])
+    parser = ArgumentParser(prog="benchmark.py", description=__doc__.split("\n")[0])
     parser.add_argument("--quick", action="store_true", help="fast smoke run (seconds)")
-    parser.add_argument("--out", default=None, help="also write the JSON to this file")
+    parser.add_argument(
+        "--out",
+        default=None,
+        help="also write the JSON to this file (replaced only when the run succeeded)",
+    )
     parser.add_argument("--sections", nargs="*", default=None, choices=sorted(SECTIONS),
                         help="run only these sections (default: all)")
     args = parser.parse_args(argv)
+    if args.out is not None and Path(args.out).is_dir():
+        raise UsageError(f"--out {args.out!r} is a folder; give the path of a JSON file")
     res = run(QUICK if args.quick else FULL, args.sections)
     text = json.dumps(res, indent=1, allow_nan=False)
     if args.out:
-        Path(args.out).parent.mkdir(parents=True, exist_ok=True)
-        Path(args.out).write_text(text + "\n")
+        write_text_atomic(args.out, text + "\n")
     print(text)
     return 0
 
 
 if __name__ == "__main__":
-    sys.exit(main())
+    sys.exit(run_main(main))

@@ -56,7 +56,6 @@ raises :class:`CaseUnavailableError` and ``main`` exits with 2.
 
 from __future__ import annotations
 
-import argparse
 import json
 import math
 import os
@@ -1532,29 +1531,82 @@ def _summary_view(result: dict[str, Any]) -> dict[str, Any]:
     return {k: v for k, v in result.items() if k not in ("figures", "spec")}
 
 
-def main(argv: Sequence[str] | None = None) -> int:
-    parser = argparse.ArgumentParser(
-        prog="reproduce_paper.py", description="Reproduce the STT-CBF paper's case studies."
+#: options of one case only, with their defaults (given for the other case: an error)
+_CASE_OPTIONS: dict[str, dict[str, Any]] = {
+    "robot": {"x0": None, "theta0": 0.0, "disturbance": "default", "baseline_dt": 1e-3,
+              "no_sweep": False},
+    "uav": {"no_random": False, "tracking_duration": 20.0},
+}  # fmt: skip
+
+
+def _parser() -> Any:
+    from sttcbf_gym.cli import ArgumentParser
+
+    parser = ArgumentParser(
+        prog="reproduce_paper.py",
+        description="Reproduce the STT-CBF paper's case studies. The case's files are written "
+        "into a temporary folder beside --out and replace their namesakes in --out only when "
+        "the run succeeded; other files in --out (e.g. the other case's) stay.",
     )
     parser.add_argument("--case", choices=sorted(CASES), default="robot")
     parser.add_argument("--out", default="out/paper", help="output directory (default out/paper)")
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--x0", type=float, nargs=2, default=None,
-                        help="initial position (default: the centre of S)")
-    parser.add_argument("--theta0", type=float, default=0.0)
-    parser.add_argument("--disturbance", choices=("default", "zero"), default="default")
-    parser.add_argument("--baseline-dt", type=float, default=1e-3,
-                        help="control period of the STT baseline run (s)")
-    parser.add_argument("--no-sweep", action="store_true", help="skip the x0 sweep")
-    parser.add_argument("--no-random", action="store_true",
+                        help="robot: initial position in S (default: the centre of S)")
+    parser.add_argument("--theta0", type=float, default=None, help="robot: initial heading")
+    parser.add_argument("--disturbance", choices=("default", "zero"), default=None,
+                        help="robot (default: default)")
+    parser.add_argument("--baseline-dt", type=float, default=None,
+                        help="robot: control period of the STT baseline run (s, default 1e-3)")
+    parser.add_argument("--no-sweep", action="store_true", default=None,
+                        help="robot: skip the x0 sweep")
+    parser.add_argument("--no-random", action="store_true", default=None,
                         help="uav: skip the random policy under the shield")
-    parser.add_argument("--tracking-duration", type=float, default=20.0,
-                        help="uav: seconds of each measure_tracking run (0: skip)")
-    args = parser.parse_args(argv)
-    try:
+    parser.add_argument("--tracking-duration", type=float, default=None,
+                        help="uav: seconds of each measure_tracking run (0: skip; default 20)")
+    return parser
+
+
+def _check_args(args: Any) -> None:
+    """Fill the case's defaults; UsageError for an option of the other case or a bad value."""
+    from sttcbf_gym.cli import UsageError
+    from sttcbf_gym.envs.layouts import default_spec
+
+    for case, options in _CASE_OPTIONS.items():
+        for key, default in options.items():
+            if getattr(args, key) is None:
+                setattr(args, key, default)
+            elif case != args.case:
+                raise UsageError(
+                    f"--{key.replace('_', '-')} applies to --case {case} only, not "
+                    f"--case {args.case}"
+                )
+    if args.case == "uav" and UAV_ENV_ID not in gym.registry:
+        raise UsageError(
+            f"--case uav needs the Gymnasium environment {UAV_ENV_ID!r}, which is not registered"
+        )
+    if not (math.isfinite(args.baseline_dt) and args.baseline_dt > 0.0):
+        raise UsageError(f"--baseline-dt must be a positive time in s, got {args.baseline_dt}")
+    if not (math.isfinite(args.tracking_duration) and args.tracking_duration >= 0.0):
+        raise UsageError(f"--tracking-duration must be >= 0 s, got {args.tracking_duration}")
+    S = default_spec().initial_set
+    if args.x0 is not None and not S.contains(args.x0):
+        raise UsageError(
+            f"--x0 {args.x0[0]:g} {args.x0[1]:g} is outside the initial set S = "
+            f"[{S.lower[0]:g}, {S.upper[0]:g}] x [{S.lower[1]:g}, {S.upper[1]:g}]"
+        )
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    """``scripts/reproduce_paper.py``: run one case study, print its summary JSON."""
+    from sttcbf_gym.cli import staged_output
+
+    args = _parser().parse_args(argv)
+    _check_args(args)
+    with staged_output(args.out, merge=True) as stage:
         if args.case == "robot":
             result = reproduce_robot(
-                args.out,
+                stage,
                 x0=args.x0,
                 theta0=args.theta0,
                 seed=args.seed,
@@ -1562,17 +1614,12 @@ def main(argv: Sequence[str] | None = None) -> int:
                 baseline_dt=args.baseline_dt,
                 sweep=not args.no_sweep,
             )
-        elif args.case == "uav":
+        else:
             result = reproduce_uav(
-                args.out,
+                stage,
                 seed=args.seed,
                 random_policy=not args.no_random,
                 tracking_duration=args.tracking_duration,
             )
-        else:
-            result = reproduce(args.case, args.out)
-    except CaseUnavailableError as exc:
-        print(f"error: {exc}", file=sys.stderr)
-        return 2
     print(json.dumps(_summary_view(result), indent=1))
     return 0

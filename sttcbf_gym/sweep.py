@@ -57,6 +57,7 @@ from sttcbf_gym.evaluation import (
     compute_metrics,
     config_path,
     evaluate_policy,
+    find_sb3_model,
     format_table,
     result_config,
     write_report,
@@ -579,13 +580,7 @@ def _policy_files(policy: str) -> dict[str, bytes]:
     """The model zip of ``policy`` and its ``config.json``/``vecnormalize.pkl`` siblings."""
     from sttcbf_gym.evaluation import _vecnormalize_candidates
 
-    p = Path(policy)
-    if p.is_dir():
-        p = p / "model.zip"
-    if not p.is_file():
-        raise FileNotFoundError(
-            f"policy {policy!r} is neither a built-in {BUILTIN_POLICIES} nor an SB3 zip"
-        )
+    p = find_sb3_model(policy)
     files = {"model.zip": p.read_bytes()}
     for cand in _vecnormalize_candidates(p):
         if cand.is_file():
@@ -645,18 +640,19 @@ def run_sweep(
     say = log or (lambda _msg: None)
     out = Path(out_dir)
     chunk_dir, train_dir = out / "chunks", out / "train"
-    chunk_dir.mkdir(parents=True, exist_ok=True)
     t0 = time.perf_counter()
     cells = config.cells()
     chunks = config.chunks(cells)
 
     # policies given as files: shipped to the workers as bytes, keyed by their digest
+    # (read before the store is created: an unknown policy leaves no folder behind)
     models: dict[str, dict[str, bytes]] = {}
     digests: dict[str, str] = {}
     for pol in config.policies:
         if pol not in BUILTIN_POLICIES:
             files = _policy_files(pol)
             models[pol], digests[pol] = files, _files_digest(files)
+    chunk_dir.mkdir(parents=True, exist_ok=True)
 
     ex: _SerialExecutor | _RayExecutor = (
         _SerialExecutor() if executor == "serial" else _RayExecutor(address, workers, max_retries)
@@ -768,8 +764,12 @@ def run_sweep(
         "failures": failures,
         "missing_cells": missing,
     }
-    write_report(results, out, plots=plots)
-    _write_atomic(out / "sweep.json", json.dumps(summary, indent=2, default=str).encode())
+    from sttcbf_gym.cli import staged_output
+
+    # the table files replace those of an earlier run together, once all are written
+    with staged_output(out, merge=True) as stage:
+        write_report(results, stage, plots=plots)
+        (stage / "sweep.json").write_text(json.dumps(summary, indent=2, default=str))
     if results:
         say(format_table(results))
     if retried:
@@ -837,14 +837,15 @@ def _cell_result(
 # ------------------------------------------------------------------------------------------
 # command line (scripts/sweep.py)
 # ------------------------------------------------------------------------------------------
-def main(argv: Sequence[str] | None = None) -> int:
-    """``scripts/sweep.py``: build the grid from ``--config`` and/or flags, run, report."""
-    import argparse
+def _parser() -> Any:
+    """The argument parser of ``scripts/sweep.py``."""
+    from sttcbf_gym.cli import ArgumentParser
 
-    ap = argparse.ArgumentParser(
+    ap = ArgumentParser(
         description="Evaluation (and PPO training) sweeps over envs, specs, policies, shield "
         "settings and seeds, as Ray tasks (local Ray by default, --address for a cluster) or "
-        "serially. Resumable: finished chunks in --out are not redone.",
+        "serially. Resumable: finished chunks in --out are not redone. Every env, option set, "
+        "spec and policy of the grid is checked before the first task starts.",
     )
     ap.add_argument("--config", help="JSON file with the grid (SweepConfig fields)")
     ap.add_argument("--env", action="append", help="env id; repeatable")
@@ -852,6 +853,13 @@ def main(argv: Sequence[str] | None = None) -> int:
         "--env-kwargs",
         action="append",
         help="JSON dict of gym.make options; repeatable (one option set each)",
+    )
+    ap.add_argument(
+        "--spec",
+        action="append",
+        metavar="FILE.json",
+        help="custom task spec (Spec.to_dict JSON); repeatable: every option set is run with "
+        "every spec",
     )
     ap.add_argument(
         "--random-specs",
@@ -872,27 +880,45 @@ def main(argv: Sequence[str] | None = None) -> int:
     ap.add_argument("--chunk", type=int, help="episodes per task")
     ap.add_argument("--train-seeds", type=int, nargs="+", help="train PPO with these seeds")
     ap.add_argument("--train-timesteps", type=int, help="timesteps of each PPO run")
-    ap.add_argument("--out", default="runs/sweep")
+    ap.add_argument(
+        "--out",
+        default="runs/sweep",
+        help="sweep folder (default runs/sweep): a resumable store, so finished chunks stay in "
+        "it when a run fails and a rerun does only the missing ones; the table files are "
+        "replaced only when a run ends. A non-empty folder that is not a sweep's is refused.",
+    )
     ap.add_argument("--serial", action="store_true", help="run in this process, without Ray")
     ap.add_argument("--address", help="connect to this Ray cluster (default: start a local Ray)")
     ap.add_argument("--workers", type=int, help="tasks at a time (default: all CPUs)")
     ap.add_argument("--max-retries", type=int, default=3)
     ap.add_argument("--fresh", action="store_true", help="ignore stored results in --out")
     ap.add_argument("--plots", action="store_true")
-    args = ap.parse_args(argv)
+    return ap
 
-    d: dict[str, Any] = json.loads(Path(args.config).read_text()) if args.config else {}
+
+def _cli_config(args: Any) -> SweepConfig:
+    """The grid of ``--config`` and the flags (UsageError for a bad file or value)."""
+    from sttcbf_gym import cli
+
+    d: Any = cli.read_json_file(args.config, "--config") if args.config else {}
+    if not isinstance(d, dict):
+        raise cli.UsageError(f"--config {args.config!r}: must hold a JSON object (SweepConfig)")
     if args.env:
         d["env_ids"] = args.env
-    kws = [json.loads(s) for s in args.env_kwargs or []]
+    kws = [cli.mapping_arg(s, "--env-kwargs") for s in args.env_kwargs or []]
     if args.random_specs:
         kws.append({"random_layout": True})
+    if args.spec:
+        specs = [cli.read_spec_file(f) for f in args.spec]
+        base = kws or list(d.get("env_kwargs") or [{}])
+        kws = [{**dict(k), "spec": sp} for k in base for sp in specs]
     if kws:
         d["env_kwargs"] = kws
     if args.policy:
         d["policies"] = args.policy
     if args.shield is not None or args.shield_kwargs:
-        on = [{"shield": True, **json.loads(s)} for s in args.shield_kwargs or ["{}"]]
+        sks = [cli.mapping_arg(s, "--shield-kwargs") for s in args.shield_kwargs or ["{}"]]
+        on = [{"shield": True, **sk} for sk in sks]
         mode = args.shield or "on"
         d["shields"] = (on if mode != "off" else []) + ([{"shield": False}] if mode != "on" else [])
     if args.seed:
@@ -914,7 +940,76 @@ def main(argv: Sequence[str] | None = None) -> int:
         d["train"] = train
         if "policies" not in d:
             d["policies"] = []
-    config = SweepConfig.from_dict(d)
+    with cli.validating(f"--config {args.config!r}" if args.config else None):
+        return SweepConfig.from_dict(d)
+
+
+def check_config(config: SweepConfig) -> None:
+    """Build every (env, option set, shield setting) of the grid once and set up every
+    policy on it (SB3 models checked against the env's spaces), and check the training
+    options: a bad grid raises here (the error names the cell) before any task runs."""
+    import gymnasium as gym
+
+    import sttcbf_gym  # noqa: F401  (registers the environments)
+    from sttcbf_gym.evaluation import find_sb3_model, make_eval_env, plan_evaluation
+    from sttcbf_gym.training import TrainConfig
+
+    for env_id in config.env_ids:
+        if env_id not in gym.registry:
+            raise gym.error.UnregisteredEnv(f"env id {env_id!r} is not registered")
+    for pol in config.policies:
+        if pol not in BUILTIN_POLICIES:
+            find_sb3_model(pol)
+    for _, _, run in config.train_runs():
+        TrainConfig.from_dict({**run.options, "out": "unused"})
+    for env_id, kw in itertools.product(config.env_ids, config.env_kwargs):
+        for sh in config.shields:
+            where = f"{env_id}, env_kwargs {_canonical(kw)}, shield {_canonical(sh)}"
+            try:
+                opts = {k: v for k, v in sh.items() if k != "shield"}
+                on = bool(sh.get("shield", True))
+                env = make_eval_env(env_id, on, opts, kw)
+                try:
+                    for pol in config.policies:
+                        plan_evaluation(
+                            pol, env_id, n_episodes=1, seed=config.seeds[0], shield=on,
+                            shield_kwargs=opts, env_kwargs=kw, intersample=config.intersample,
+                            deterministic=config.deterministic, env=env,
+                        )  # fmt: skip
+                finally:
+                    env.close()
+            except (ValueError, TypeError, gym.error.Error) as exc:
+                raise ValueError(f"{where}: {exc}") from exc
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    """``scripts/sweep.py``: build the grid from ``--config`` and/or flags, check it, run,
+    report (exit 1 if a chunk failed)."""
+    from sttcbf_gym import cli
+
+    args = _parser().parse_args(argv)
+    config = _cli_config(args)
+    out = Path(args.out)
+    if out.exists() and not out.is_dir():
+        raise cli.UsageError(f"--out {args.out!r} is a file; give a folder")
+    if out.is_dir() and any(out.iterdir()):
+        if not ((out / "chunks").is_dir() or (out / "sweep.json").is_file()):
+            raise cli.UsageError(
+                f"--out {args.out!r} is not empty and holds no sweep (no chunks/ or sweep.json);"
+                " choose another --out"
+            )
+    with cli.validating():
+        if args.spec:
+            for env_id in config.env_ids:
+                cli.check_spec_option(env_id)
+        for name in ("workers", "max_retries"):
+            v = getattr(args, name)
+            if v is not None and v < (0 if name == "max_retries" else 1):
+                raise ValueError(f"--{name.replace('_', '-')} must be >= "
+                                 f"{0 if name == 'max_retries' else 1}, got {v}")  # fmt: skip
+        if args.serial and args.address:
+            raise ValueError("--address joins a Ray cluster; it cannot be combined with --serial")
+        check_config(config)
     res = run_sweep(
         config,
         args.out,

@@ -14,6 +14,7 @@ import gymnasium as gym
 import pytest
 
 from sttcbf_gym import reproduce
+from sttcbf_gym.cli import run_main
 
 ROOT = Path(__file__).resolve().parent.parent
 PNG_MAGIC = b"\x89PNG\r\n\x1a\n"
@@ -232,7 +233,7 @@ def test_reproduce_uav_case_is_a_clear_error(
 ) -> None:
     if "MultiUAVPayload-v0" in gym.registry:
         pytest.skip("MultiUAVPayload-v0 is registered: the uav case has its own tests")
-    code = reproduce.main(["--case", "uav", "--out", str(tmp_path)])
+    code = run_main(reproduce.main, ["--case", "uav", "--out", str(tmp_path)])
     assert code == 2
     assert "MultiUAVPayload-v0" in capsys.readouterr().err
     with pytest.raises(reproduce.CaseUnavailableError):
