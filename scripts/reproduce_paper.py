@@ -5,6 +5,9 @@
 
 Writes PNG figures and a JSON of the figures' data into ``--out``; the logic lives in
 :mod:`sttcbf_gym.reproduce` (see its docstring for what each figure shows).
+The case's files replace their namesakes in --out only when the run succeeded.
+Usage errors (bad values, unknown names, missing or malformed files, a model that does not fit
+the env) print one line and exit 2 before any work starts; ``--debug`` adds the traceback.
 """
 
 from __future__ import annotations

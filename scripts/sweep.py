@@ -10,6 +10,9 @@ takes the whole grid (:class:`sttcbf_gym.sweep.SweepConfig`, including a ``train
 Rerunning with the same ``--out`` skips finished chunks. Writes ``evaluation.json``,
 ``evaluation.csv``, ``episodes.csv`` (the schema of ``scripts/evaluate.py``) and ``sweep.json``.
 The logic lives in :mod:`sttcbf_gym.sweep`.
+``--spec FILE.json`` (repeatable) runs the grid on custom specs.
+Usage errors (bad values, unknown names, missing or malformed files, a model that does not fit
+the env) print one line and exit 2 before any work starts; ``--debug`` adds the traceback.
 """
 
 from __future__ import annotations

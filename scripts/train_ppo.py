@@ -9,6 +9,11 @@
 Writes model.zip, vecnormalize.pkl, config.json, training_summary.json (violations counted
 from info["cost"], throughput, wall clock), checkpoints/, monitor/, tb/ and eval/ into --out.
 The logic lives in :mod:`sttcbf_gym.training`.
+``--spec FILE.json`` trains on a custom spec. --out is written in a temporary folder beside
+it and moved into place when training and evaluation succeeded (``--overwrite`` replaces an
+existing one).
+Usage errors (bad values, unknown names, missing or malformed files, a model that does not fit
+the env) print one line and exit 2 before any work starts; ``--debug`` adds the traceback.
 """
 
 from __future__ import annotations

@@ -1377,6 +1377,8 @@ def _cli_plans(args: Any) -> list[EvaluationPlan]:
             raise ValueError(f"--confidence must be in (0, 1), got {args.confidence}")
     if args.env is not None:
         cli.check_env_id(args.env)
+    if args.vecnormalize is not None and not Path(args.vecnormalize).is_file():
+        raise cli.UsageError(f"--vecnormalize {args.vecnormalize!r}: no such file")
     env_kwargs = cli.mapping_arg(args.env_kwargs, "--env-kwargs") if args.env_kwargs else {}
     policies = args.policy or ["zero", "random"]
     if args.spec:
