@@ -367,3 +367,19 @@ def test_spec_on_an_env_without_spec_option(
     line = _one_error_line(err, "tool")
     assert f"{UAV} takes no spec= option" in line and "OmniRobotPTRAS-v0" in line
 
+
+
+def test_out_of_the_wrong_kind_is_refused(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    afile = tmp_path / "notes.txt"
+    afile.write_text("x")
+    code, err = _run(evaluation.main, ["--out", str(afile)], capsys)
+    assert code == 2 and "is a file; give a folder" in _one_error_line(err, "tool")
+    other = tmp_path / "run"
+    other.mkdir()
+    (other / "model.zip").write_text("not a sweep")
+    code, err = _run(sweep.main, ["--serial", "--out", str(other)], capsys)
+    assert code == 2 and "holds no sweep" in _one_error_line(err, "tool")
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["notes.txt", "run"]
+    assert [p.name for p in other.iterdir()] == ["model.zip"]
