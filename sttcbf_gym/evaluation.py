@@ -1353,7 +1353,8 @@ def main(argv: Sequence[str] | None = None) -> int:
                     res = run_evaluation(plan, progress=progress or False)
                 results.append(res)
                 if not args.quiet:
-                    print(f"{label}: {res.metrics.n_steps} steps in {res.wall_time:.1f} s")
+                    steps = res.metrics.n_steps
+                    print(f"{label}: {steps} steps in {res.wall_time:.1f} s", flush=True)
             print(format_table(results), flush=True)
             files = write_report(results, stage, plots=not args.no_plots)
     finally:
