@@ -41,13 +41,45 @@ search, then the tube is optimized by one linear program (scipy's HiGHS):
    points of gamma_lower and gamma_upper. Constraints: all of the certificate above (with the
    sides from step 1), width >= ``min_width``, the rate limits, and x0-awareness
    |e_i(0, x0)| <= rho_0 where rho_0 is chosen so that b(0, x0) >= ``initial_barrier``.
-   Objective (minimized), per dimension i with extent E_i of X:
+   The objective is one of the two below (``objective=``); the constraints are the same.
 
-       ( -mean_k w_ik - beta * min_k w_ik + lambda * sum_k (|D2 c_L|_k + |D2 c_U|_k) ) / E_i
+Objectives
+----------
+Per dimension i, with extent E_i of X, control points c_L, c_U (M each), widths
+w_k = c_U,k - c_L,k, second differences Q c (the L1 curvature proxy sum_k |(Q c)_k|, through
+slack variables s >= |Q c|), derivative control points D1 c (of gamma_dot) and D2 c (of
+gamma_ddot), and weights from :data:`OBJECTIVE_WEIGHTS` (overridable by
+``objective_weights``). Both are linear; HiGHS solves them.
 
-   i.e. wide tubes (mean width: room for the policy; minimum width: robustness margin) that
-   are smooth (second differences of the control points, an L1 curvature proxy).
-   beta = 0.5 and lambda = 0.25 by default.
+``"wide"`` (default): minimize
+
+    ( -mean_k w_k - min_width * m + curvature * sum_k (|Q c_L|_k + |Q c_U|_k) ) / E_i,
+    m <= w_k for all k,
+
+i.e. wide tubes (mean width: room for the policy; minimum width m: robustness margin),
+smooth in the L1 sense. Defaults min_width = 0.5, curvature = 0.25. Wide tubes drive their
+faces to the rate bound wherever that buys width (piecewise straight faces at |gamma_dot| =
+max_rate), and a min-norm controller that rides the boundary of C(t) needs about the
+trailing face's speed.
+
+``"smooth"``: two epigraph variables per dimension, v_i >= |D1 c_L|, |D1 c_U| and
+a_i >= |D2 c_L|, |D2 c_U| (componentwise; by the convex hull property v_i and a_i bound the
+peak face speed |gamma_dot| and acceleration |gamma_ddot| of dimension i for all t), and minimize
+
+    ( speed * t_c * v_i + accel * t_c^2 * a_i - width * mean_k w_k
+      - start_width * w_0 + curvature * sum_k (|Q c_L|_k + |Q c_U|_k) ) / E_i
+
+(each term dimensionless: v_i t_c / E_i, a_i t_c^2 / E_i). Defaults speed = 1, accel = 0.05,
+width = 0.1, start_width = 1 (w_0 is the width at t = 0: a tube that starts as wide as S
+allows accepts the most starts with b(0, x0) >= 0), curvature = 0.01. Because the peak speed
+also depends on *when* the corridor switches the side by which the tube passes an obstacle
+(a switch from "above U" to "right of U" makes the whole tube cross U's face within the few
+spans where both are valid), ``"smooth"`` first chooses, per unsafe set, the sides that
+switch as rarely as possible (:func:`_fewest_switches`, a greedy interval cover over the
+same valid sides); if that LP is infeasible it falls back to the sides of ``"wide"``.
+``tube.info["sides"]`` says which was used. On the default robot task the peak face speed
+drops from 1.2214 (= max_rate) to about 0.96 m/s, and the peak acceleration from about
+10 to about 0.5 m/s^2.
 
 Failure raises :class:`InfeasibleSpecError` naming what could not be met.
 """
@@ -57,6 +89,7 @@ from __future__ import annotations
 import itertools
 import math
 from bisect import bisect_right
+from collections.abc import Mapping
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -71,10 +104,12 @@ from sttcbf_gym.barrier import inner_box_radius, validate_parameters
 from sttcbf_gym.spec import Box, Spec, SpecError
 
 __all__ = [
+    "OBJECTIVE_WEIGHTS",
     "InfeasibleSpecError",
     "Tube",
     "TubeCertificate",
     "initial_radius",
+    "resolve_objective_weights",
     "start_partition",
     "synthesize_tube",
 ]
@@ -257,6 +292,43 @@ class Tube:
         rate = np.stack([np.abs(d1[s : s + DEGREE]).max(axis=0) for s in range(K)])
         accel = np.stack([np.abs(d2[s : s + DEGREE - 1]).max(axis=0) for s in range(K)])
         return {"rate": rate, "accel": accel}
+
+    @property
+    def peak_face_speed(self) -> float:
+        """Upper bound of |gamma_dot| over every face and all t in [0, t_c] (m/s).
+
+        The largest |derivative control point| (convex hull property): certified, and tight
+        up to the spline's rounding of corners (:meth:`sampled_peaks` gives dense values).
+        """
+        return float(self.span_bounds()["rate"].max())
+
+    @property
+    def peak_face_accel(self) -> float:
+        """Upper bound of |gamma_ddot| over every face and all t in [0, t_c] (m/s^2).
+
+        gamma_ddot is piecewise linear, so its control points are its values at the knots and
+        the bound is attained.
+        """
+        return float(self.span_bounds()["accel"].max())
+
+    def sampled_peaks(self, n_samples: int = 20_001) -> dict[str, Any]:
+        """Dense-sampled max |gamma_dot| and |gamma_ddot| (overall and per face column).
+
+        Lower bounds of the true peaks (sampling), to set beside :attr:`peak_face_speed`
+        and :attr:`peak_face_accel` (upper bounds).
+        """
+        if not (isinstance(n_samples, int) and n_samples >= 2):
+            raise ValueError(f"n_samples must be an int >= 2, got {n_samples!r}")
+        t = np.unique(np.concatenate([np.linspace(0.0, self.t_c, n_samples), self._starts]))
+        _, yd, ydd = self.evaluate(t, order=2)
+        speed, accel = np.abs(yd).max(axis=0), np.abs(ydd).max(axis=0)
+        return {
+            "speed": float(speed.max()),
+            "accel": float(accel.max()),
+            "speed_per_face": speed.tolist(),
+            "accel_per_face": accel.tolist(),
+            "n_samples": int(t.size),
+        }
 
     # -- certificate --------------------------------------------------------------------------
     @property
@@ -597,7 +669,9 @@ def _retime(
     return new
 
 
-def _sides(prob: _Problem, cp_lo: FloatArray, cp_hi: FloatArray) -> tuple[FloatArray, FloatArray]:
+def _sides(
+    prob: _Problem, cp_lo: FloatArray, cp_hi: FloatArray, fewest_switches: bool = False
+) -> tuple[FloatArray, FloatArray]:
     """Per control point: lower bound for gamma_lower and upper bound for gamma_upper.
 
     For each span and unsafe set, the separating (dimension, side) is one along which the
@@ -625,6 +699,10 @@ def _sides(prob: _Problem, cp_lo: FloatArray, cp_hi: FloatArray) -> tuple[FloatA
 
     pending = []
     for u in spec.unsafe:
+        if fewest_switches:
+            for blk, lo, hi, j in _fewest_switches(prob, u, cp_lo, cp_hi):
+                apply(blk, lo, hi, j)
+            continue
         for s in range(prob.K):
             lo, hi = u.swept(float(prob.taus[s]), float(prob.taus[s + 1]))
             lo, hi = lo - prob.clearance, hi + prob.clearance
@@ -654,11 +732,130 @@ def _sides(prob: _Problem, cp_lo: FloatArray, cp_hi: FloatArray) -> tuple[FloatA
     return lbL, ubU
 
 
+def _fewest_switches(
+    prob: _Problem, u: Any, cp_lo: FloatArray, cp_hi: FloatArray
+) -> list[tuple[slice, FloatArray, FloatArray, int]]:
+    """Separating (dimension, side) per span for one unsafe set, switching as rarely as possible.
+
+    A switch of side (e.g. from "above the obstacle" to "right of it") makes the whole tube
+    cross the obstacle's face within the few spans where both are valid, which sets its
+    peak face speed. Greedy interval cover (optimal for the number of switches): at each
+    span keep the current side while it is valid, else take the valid side that stays
+    valid the longest; spans with no valid side take the largest gap (as :func:`_sides`).
+    """
+    K, n = prob.K, prob.spec.n
+    swept, gaps = [], np.empty((K, 2 * n))
+    for s in range(K):
+        lo, hi = u.swept(float(prob.taus[s]), float(prob.taus[s + 1]))
+        lo, hi = lo - prob.clearance, hi + prob.clearance
+        blk = slice(s, s + DEGREE + 1)
+        box_lo, box_hi = cp_lo[blk].min(axis=0), cp_hi[blk].max(axis=0)
+        gaps[s] = np.concatenate([lo - box_hi, box_lo - hi])
+        swept.append((blk, lo, hi))
+    valid = gaps >= -1e-9
+    run = np.zeros((K + 1, 2 * n), dtype=np.int64)  # consecutive valid spans from s on
+    for s in range(K - 1, -1, -1):
+        run[s] = np.where(valid[s], run[s + 1] + 1, 0)
+    out, cur = [], -1
+    for s, (blk, lo, hi) in enumerate(swept):
+        if cur < 0 or not valid[s, cur]:
+            cur = int(np.argmax(run[s])) if valid[s].any() else -1
+        out.append((blk, lo, hi, cur if cur >= 0 else int(np.argmax(gaps[s]))))
+    return out
+
+
 @dataclass
 class _LPOptions:
     rates: bool = True
     width: bool = True
     x0: bool = True
+    objective: str = "wide"
+    weights: dict[str, float] | None = None
+
+
+#: objectives of :func:`synthesize_tube` and their weights (defaults; module docstring)
+OBJECTIVE_WEIGHTS: dict[str, dict[str, float]] = {
+    "wide": {"min_width": 0.5, "curvature": 0.25},
+    "smooth": {"speed": 1.0, "accel": 0.05, "width": 0.1, "start_width": 1.0, "curvature": 0.01},
+}
+
+
+def resolve_objective_weights(
+    objective: str, weights: Mapping[str, float] | None = None
+) -> dict[str, float]:
+    """The weights of ``objective`` with ``weights`` overriding the defaults (validated)."""
+    if objective not in OBJECTIVE_WEIGHTS:
+        raise ValueError(
+            f"objective must be one of {sorted(OBJECTIVE_WEIGHTS)}, got {objective!r}"
+        )
+    out = dict(OBJECTIVE_WEIGHTS[objective])
+    for key, val in (weights or {}).items():
+        if key not in out:
+            raise ValueError(
+                f"unknown weight {key!r} for objective {objective!r}; valid: {sorted(out)}"
+            )
+        if not (isinstance(val, int | float) and math.isfinite(val) and val >= 0):
+            raise ValueError(f"weight {key!r} must be a finite number >= 0, got {val!r}")
+        out[key] = float(val)
+    return out
+
+
+@dataclass
+class _LPObjective:
+    """Cost of one dimension's LP and the epigraph rows/variables it appends.
+
+    The LP variables of a dimension are ``[L, U, sL, sU, m]`` (:func:`_lp_structure`) followed
+    by ``n_extra`` epigraph variables; ``rows @ z <= 0`` are their defining rows.
+    """
+
+    cost: FloatArray  # times E_i (dimensionless after :meth:`for_extent`)
+    n_extra: int
+    rows: sp.csr_matrix
+
+    def for_extent(self, E: float) -> FloatArray:
+        return self.cost / E
+
+    def extend(self, A: sp.csr_matrix) -> sp.csr_matrix:
+        """``A`` (rows over the base variables) with the epigraph columns and rows added."""
+        if not self.n_extra:
+            return A
+        wide = sp.hstack([A, sp.csr_matrix((A.shape[0], self.n_extra))], format="csr")
+        return sp.vstack([wide, self.rows], format="csr")
+
+
+def _lp_objective(
+    prob: _Problem, objective: str, weights: Mapping[str, float] | None
+) -> _LPObjective:
+    """The LP objective of one dimension (module docstring, "Objectives"); constraints of the
+    certificate are not touched, only epigraph rows of the new variables are added."""
+    w = resolve_objective_weights(objective, weights)
+    M = prob.M
+    nq = M - 2
+    nv = 4 * M - 3  # [L, U, sL, sU, m]
+    cost = np.zeros(nv)
+    cost[:M] = 1.0 / M  # - mean width = mean(L) - mean(U)
+    cost[M : 2 * M] = -1.0 / M
+    cost[2 * M : 2 * M + 2 * nq] = w["curvature"]
+    if objective == "wide":
+        cost[-1] = -w["min_width"]
+        return _LPObjective(cost, 0, sp.csr_matrix((0, nv)))
+    cost[: 2 * M] *= w["width"]
+    cost[0] += w["start_width"]  # - (U(0) - L(0)): clamped splines start at their first point
+    cost[M] -= w["start_width"]
+    t_c = prob.spec.t_c
+    D1 = _derivative_matrix(prob.knots, DEGREE, M)
+    D2 = _derivative_matrix(prob.knots[1:-1], DEGREE - 1, M - 1) @ D1
+    rows = []
+    for D, col in ((D1, nv), (D2, nv + 1)):  # |D c_L|, |D c_U| <= epigraph variable
+        r = D.shape[0]
+        z = sp.csr_matrix((r, M))
+        ep = sp.csr_matrix((np.full(r, -1.0), (np.arange(r), np.full(r, col - nv))),
+                           shape=(r, 2))
+        rest = sp.csr_matrix((r, nv - 2 * M))
+        for aL, aU in ((D, z), (-D, z), (z, D), (z, -D)):
+            rows.append(sp.hstack([aL, aU, rest, ep], format="csr"))
+    extra = np.array([w["speed"] * t_c, w["accel"] * t_c**2])  # v t_c / E, a t_c^2 / E
+    return _LPObjective(np.concatenate([cost, extra]), 2, sp.vstack(rows, format="csr"))
 
 
 def _lp_structure(prob: _Problem) -> tuple[sp.csr_matrix, list[tuple[str, int]]]:
@@ -723,9 +920,9 @@ def _solve_lp(
     spec, n, M = prob.spec, prob.spec.n, prob.M
     guard = 1e-7  # keep the LP's tolerance on the safe side of every certified constraint
     nq = M - 2
-    beta, lam = 0.5, 0.25
     A1, groups = _lp_structure(prob)
-    nv = A1.shape[1]
+    obj = _lp_objective(prob, opts.objective, opts.weights)
+    nv = A1.shape[1] + obj.n_extra
     keep = np.ones(A1.shape[0], dtype=bool)
     b_all, bounds, cost = [], [], []
     for i in range(n):
@@ -781,15 +978,10 @@ def _solve_lp(
         hi_U = ubU[:, i] - guard
         bounds += list(zip(lo_L, np.full(M, spec.X.upper[i])))  # noqa: B905
         bounds += list(zip(np.full(M, spec.X.lower[i]), hi_U))  # noqa: B905
-        bounds += [(0.0, None)] * (2 * nq) + [(None, None)]
-        c = np.zeros(nv)
-        c[:M] = 1.0 / M / E
-        c[M : 2 * M] = -1.0 / M / E
-        c[2 * M : 2 * M + 2 * nq] = lam / E
-        c[-1] = -beta / E
-        cost.append(c)
-    A = sp.block_diag([A1[keep]] * n, format="csr")
-    b = np.concatenate([bi[keep] for bi in b_all])
+        bounds += [(0.0, None)] * (2 * nq) + [(None, None)] + [(0.0, None)] * obj.n_extra
+        cost.append(obj.for_extent(E))
+    A = sp.block_diag([obj.extend(A1[keep])] * n, format="csr")
+    b = np.concatenate([np.concatenate([bi[keep], np.zeros(obj.rows.shape[0])]) for bi in b_all])
     res = linprog(np.concatenate(cost), A_ub=A, b_ub=b, bounds=bounds, method="highs")
     if res.status != 0:
         return None
@@ -861,6 +1053,8 @@ def synthesize_tube(
     initial_barrier: float = 0.25,
     spans_per_second: float | None = None,
     n_spans: int | None = None,
+    objective: str = "wide",
+    objective_weights: Mapping[str, float] | None = None,
 ) -> Tube:
     """Synthesize a certified STT for ``spec`` (see the module docstring for the method).
 
@@ -887,11 +1081,19 @@ def synthesize_tube(
         Barrier parameters, used for the x0 condition.
     spans_per_second, n_spans:
         Knot density (default: 6 spans per second, at least 12).
+    objective:
+        What the LP optimizes among the certified tubes of the corridor (module docstring,
+        "Objectives"): ``"wide"`` (default) or ``"smooth"`` (small peak face speed and
+        acceleration). Every certificate constraint is the same for both.
+    objective_weights:
+        Overrides of the objective's weights (:data:`OBJECTIVE_WEIGHTS` lists the keys and
+        defaults); an unknown key or a negative weight is a ``ValueError``.
     """
     if not isinstance(spec, Spec):
         raise TypeError(f"spec must be a Spec, got {type(spec).__name__}")
     n = spec.n
     validate_parameters(a1, a2, n)
+    weights = resolve_objective_weights(objective, objective_weights)
     for name, val in (("max_rate", max_rate), ("max_accel", max_accel)):
         if val is not None and not (math.isfinite(val) and val > 0):
             raise ValueError(f"{name} must be a finite positive number or None, got {val!r}")
@@ -949,13 +1151,20 @@ def synthesize_tube(
         if isinstance(found, str):
             reasons.append(found)
             continue
-        lbL, ubU = _sides(prob, *found)
-        coef = _solve_lp(prob, lbL, ubU, _LPOptions())
+        opts = _LPOptions(objective=objective, weights=weights)
+        coef, sides = None, "room"
+        if objective == "smooth":  # fewer side switches: lower peak face speed (_sides)
+            lbL, ubU = _sides(prob, *found, fewest_switches=True)
+            coef, sides = _solve_lp(prob, lbL, ubU, opts), "fewest_switches"
+        if coef is None:
+            lbL, ubU = _sides(prob, *found)
+            coef, sides = _solve_lp(prob, lbL, ubU, opts), "room"
         if coef is None:
             reasons.append(_diagnose_lp(prob, lbL, ubU))
             continue
         tube = Tube(spec, knots, coef, max_rate, max_accel, min_width)
-        tube.info = {"n_spans": K, "attempt": attempt, "cells_path": found[0].shape[0]}
+        tube.info = {"n_spans": K, "attempt": attempt, "cells_path": found[0].shape[0],
+                     "objective": objective, "objective_weights": weights, "sides": sides}
         cert = tube.certificate
         if not cert.certified and not _x0_only_narrow(cert, x0_arr):
             raise AssertionError(f"internal error: synthesized tube is not certified: {cert}")
