@@ -1,33 +1,50 @@
 """Reproduce the STT-CBF paper's case-study figures (the logic of ``scripts/reproduce_paper.py``).
 
 ``python scripts/reproduce_paper.py --case robot --out DIR`` runs the mobile-robot case study
-(paper, Sec. 5.1) on the default task of ``OmniRobotPTRAS-v0`` and writes, into DIR:
+(paper, Sec. 5.1, and its effort comparison, Sec. 6) on the default task of
+``OmniRobotPTRAS-v0``. The paper leaves the tube, the obstacles, x0, alpha, K, k, the
+integration step and the disturbance open, so its exact numbers cannot be reproduced; the
+values chosen here are in ``robot.json["assumptions"]``.
 
-* ``robot_tubes.png``       - gamma_lower, gamma_upper of x1 and x2 over [0, t_c] with the
-  trajectory x_i(t) of the min-norm STT-CBF controller inside (paper, Fig. "STTs");
-* ``robot_barrier.png``     - b(t, x(t)) along the (densely sampled) trajectory;
-* ``robot_trajectory.png``  - the plane: X, the unsafe boxes U (red), S, T, tube
-  cross-sections at a few instants and the trajectories;
-* ``robot_superlevel.png``  - the 0-superlevel set C(t) of b(t, .) at one instant
-  (a1 = a2 = 2) inside the tube box: C(t) is a strict subset of the box (REFERENCE.md 1a);
-* ``robot_effort.png``      - ||(v1, v2)|| over time of the STT baseline controller
-  (REFERENCE.md 2) and of the min-norm STT-CBF controller, on the same tube, with suprema;
-* ``robot.json``            - the summary numbers and the figures' data.
+Set-up (as in the paper: one tube, any start in C(0))
+----------------------------------------------------
+* Two fixed tubes for the task (:func:`robot_tubes`), both made without x0 (they start inside
+  S) with the robot env's min_width, rate bound and clearance: ``wide`` (the LP maximizes
+  width: faces at the rate bound) and ``smooth`` (the LP minimizes peak face speed and
+  acceleration; :mod:`sttcbf_gym.tube`, "Objectives"). Every start with b(0, x0) > 0 is
+  accepted on them; no tube is re-synthesized for a start.
+* Starts (:func:`table_starts`): the tube's centre at t = 0 and x0 = c(0) + e0 r(0) with
+  e0 = (-l, -l) and (+l, +l), l = 0.4, 0.6, 0.7.
+* Three controllers from each start, theta0 = 0:
+  - the paper's plain QP, eq. (7) (:func:`run_plain_qp`): min u^T u subject to the CBF row
+    only (K = I, alpha(b) = 2 b, no input bounds, no robust term, w = 0), held for 1 ms and
+    for 10 ms;
+  - the STT baseline u = -k g^+ Xi eps, k = 1 (:func:`run_stt_baseline`), same plant, same
+    steps; its effort at t = 0 is (4 k / w_i)(1 - e0_i^2)^-1 |ln((1 + e0_i)/(1 - e0_i))| per
+    axis (:func:`baseline_initial_effort`), zero at the centre;
+  - this project's shield (:func:`run_stt_cbf`): ZeroPolicy under STTCBFShield (verified
+    steps) on the env at 0.05 s with |v_i| <= 2 m/s, the robust term and the seeded
+    disturbance.
+* Effort = sup ||(v1, v2)|| over t >= 0 and over t >= ``T0_TRANSIENT`` (0.25 s: four time
+  constants of the baseline's error dynamics at the centre of a unit-width tube), per row
+  with the tube's peak face speed (certified bound and dense-sampled value).
 
-Controllers
------------
-* STT-CBF: :class:`~sttcbf_gym.controllers.ZeroPolicy` under
-  :class:`~sttcbf_gym.shields.STTCBFShield` with K = I (the paper's min-norm controller, eq. (7)),
-  on ``gym.make("OmniRobotPTRAS-v0", stay_until_tc=True)`` so that the episode runs to t_c.
-* STT baseline: :class:`~sttcbf_gym.controllers.STTBaselinePolicy` (u = -k g^+ Xi eps, k = 1).
-  It ignores input bounds and is a continuous-time law, so it runs on a second
-  :class:`~sttcbf_gym.envs.omni_robot.OmniRobotPTRASEnv` with wide input bounds
-  (``v_max = 1000``) and a fine control period (1 ms by default), stepped by that env's own
-  integrator. The environment's tube depends on ``v_max`` and the control period (through its
-  rate bound), and the environment takes no ``tube=`` argument, so the baseline reads the
-  STT-CBF run's tube through :class:`_TubeView` (a read-only view of the second env whose
-  ``tube`` is the first env's); nothing inside either env is modified. Both runs use the same
-  x0, theta0 and seed, hence the same disturbance realization (checked and reported).
+Outputs in DIR:
+
+* ``robot_effort_table.md`` / ``robot.json["table"]`` - the effort table (:func:`effort_table`);
+  ``robot.json["acceptance"]`` checks the smooth tube at |e0| = 0.6 (ratio >= 10, plain-QP
+  effort within 20 % of the peak face speed);
+* ``robot_tubes.png``       - both tubes (x1, x2 over t) with the plain-QP trajectory;
+* ``robot_barrier.png``     - b(t, x(t)) of the three controllers on the smooth tube;
+* ``robot_trajectory.png``  - the plane: X, U (red), S, T, smooth-tube cross-sections, paths;
+* ``robot_superlevel.png``  - C(t) = {b(t, .) >= 0} inside the tube box at six instants with
+  the plain-QP state (it rides the boundary of C(t)); C(t) is a strict subset of the box;
+* ``robot_effort.png`` / ``robot_effort_wide.png`` - effort on one tube (smooth / wide):
+  STT vs plain QP at the same step on a linear axis (full range and zoom, with the peak face
+  speed) and the shield vs the plain QP;
+* ``robot.json`` - the table, the tubes (coefficients, certificates, peaks), the figures' runs.
+
+Every figure names its tube and start. ``--quick`` runs the 10 ms step and two starts only.
 
 ``python scripts/reproduce_paper.py --case uav --out DIR`` runs the multi-UAV payload case
 study (paper, Sec. 5.2, figure "STTs, barrier function and thrust, controlled trajectory") on
@@ -52,6 +69,10 @@ same shield, both from the same seed. The environment does not keep the rotor th
 applies; they are recorded by wrapping its controller's ``thrusts`` method on the instance
 (:class:`_ThrustRecorder`; results unchanged). If the environment is not registered the case
 raises :class:`CaseUnavailableError` and ``main`` exits with 2.
+
+Waypoint timing: the env's default puts the waypoints 7 s apart; the paper prescribes 25 s per
+waypoint. ``--paper-timing`` runs with ``segment_time = 25`` (:data:`PAPER_UAV_SEGMENT_TIME`;
+``uav.json["paper"]["paper_timing"]`` says which was used).
 """
 
 from __future__ import annotations
@@ -78,25 +99,33 @@ from sttcbf_gym.controllers import STTBaselinePolicy, ZeroPolicy
 from sttcbf_gym.envs.omni_robot import OmniRobotPTRASEnv
 from sttcbf_gym.shields import STTCBFShield
 from sttcbf_gym.spec import Spec
-from sttcbf_gym.tube import Tube
+from sttcbf_gym.tube import Tube, synthesize_tube
 
 __all__ = [
     "PAPER_ROBOT",
+    "PAPER_UAV_SEGMENT_TIME",
     "CaseUnavailableError",
     "ControllerRun",
     "UAVRun",
+    "baseline_initial_effort",
+    "effort_markdown",
+    "effort_table",
     "main",
+    "peak_face_velocity_norm",
     "quiet_stdout",
     "reproduce",
     "reproduce_robot",
     "reproduce_uav",
+    "robot_tubes",
+    "run_plain_qp",
     "run_stt_baseline",
     "run_stt_cbf",
     "run_uav_episode",
+    "start_of_error",
+    "table_starts",
 ]
 
 FloatArray = NDArray[np.float64]
-
 ROBOT_ENV_ID = "OmniRobotPTRAS-v0"
 UAV_ENV_ID = "MultiUAVPayload-v0"
 
@@ -104,18 +133,25 @@ UAV_ENV_ID = "MultiUAVPayload-v0"
 PAPER_ROBOT: dict[str, float] = {"sup_effort_stt": 13.0211, "sup_effort_stt_cbf": 0.7880}
 #: target of the issue: STT-CBF's sup effort at least this many times below the baseline's
 EFFORT_RATIO_TARGET = 10.0
-#: second start shown in the effort figure (off the tube centre, where the baseline's
-#: initial transient dominates its effort)
-OFF_CENTRE_X0: tuple[float, float] = (0.15, 0.15)
-#: starts of the x0 sweep (fractions of S's extent along each axis)
-SWEEP_FRACTIONS: tuple[tuple[float, float], ...] = (
-    (0.5, 0.5),
-    (0.3, 0.3),
-    (0.15, 0.15),
-    (0.85, 0.15),
-    (0.15, 0.85),
-    (0.85, 0.85),
-)
+#: the tubes of the effort table (LP objectives of :func:`sttcbf_gym.tube.synthesize_tube`)
+TUBE_OBJECTIVES: tuple[str, ...] = ("wide", "smooth")
+#: |e0| of the off-centre starts (the same on both axes, both signs)
+E0_LEVELS: tuple[float, ...] = (0.4, 0.6, 0.7)
+#: the fine steps at which the STT baseline and the plain QP run (s)
+FINE_STEPS: tuple[float, ...] = (1e-3, 1e-2)
+#: start of the "after the transient" suprema (s): 4 time constants 1 / (k Xi^2) of the
+#: baseline's linearized error dynamics at the centre of a unit-width tube (Xi = 4)
+T0_TRANSIENT = 0.25
+#: the plain QP and the baseline: "no input bounds" (never reached by either)
+PLAIN_V_MAX = 1000.0
+#: class-K gain of the CBF row, alpha(b) = ALPHA b (the shield's default; the paper gives none)
+ALPHA = 2.0
+#: gain of the STT baseline (the authors' omni-robot code)
+BASELINE_K = 1.0
+#: the start of the figures
+FIGURE_START = "e0 = -0.6"
+#: the paper's prescribed time per UAV waypoint (s; the env's default is 7 s)
+PAPER_UAV_SEGMENT_TIME = 25.0
 
 
 class CaseUnavailableError(RuntimeError):
@@ -151,26 +187,6 @@ def _round_series(x: ArrayLike, digits: int = 6) -> list[Any]:
     return np.round(arr, digits).tolist()
 
 
-class _TubeView:
-    """Read-only view of an environment whose ``tube`` is replaced by another one.
-
-    Everything except ``tube`` (and ``unwrapped``, the view itself) is read from the wrapped
-    environment, so a policy built on the view uses that env's state, dynamics and input maps
-    with the given tube. The environment itself is not modified.
-    """
-
-    def __init__(self, env: gym.Env, tube: Tube) -> None:
-        self._env = env.unwrapped
-        self.tube = tube
-
-    @property
-    def unwrapped(self) -> _TubeView:
-        return self
-
-    def __getattr__(self, name: str) -> Any:
-        return getattr(self._env, name)
-
-
 def _spec_check(spec: Spec, times: FloatArray, pos: FloatArray) -> dict[str, Any]:
     """PT-RAS check on a densely sampled trajectory: in X, out of U, in T by t_c."""
     X, T = spec.X, spec.target_set
@@ -191,21 +207,20 @@ def _spec_check(spec: Spec, times: FloatArray, pos: FloatArray) -> dict[str, Any
         "met": inside_X and not hit and reach_time is not None,
     }
 
-
 # --------------------------------------------------------------------------------------------
-# the two controllers on the robot
+# the controllers on the robot
 # --------------------------------------------------------------------------------------------
 @dataclass
 class ControllerRun:
-    """One closed-loop run: per-step inputs and a dense trajectory."""
+    """One closed-loop run: per-step inputs and a (dense) trajectory."""
 
     name: str
     control_period: float
     step_times: FloatArray  # (K,) start of each control period
     inputs: FloatArray  # (K, 3) physical input (v1, v2, omega) held on each period
-    times: FloatArray  # (N,) dense sample times
-    states: FloatArray  # (N, 3) dense states (x1, x2, theta)
-    b: FloatArray  # (N,) b(t, x(t)) on the dense samples (the run's tube)
+    times: FloatArray  # (N,) sample times
+    states: FloatArray  # (N, 3) states (x1, x2, theta)
+    b: FloatArray  # (N,) b(t, x(t)) on the samples (the run's tube)
     env_success: bool | None
     env_reach_time: float | None
     failure: str | None = None
@@ -220,108 +235,143 @@ class ControllerRun:
 
     @property
     def sup_effort(self) -> float:
+        return self.sup_effort_after(0.0)
+
+    def sup_effort_after(self, t0: float) -> float:
+        """sup of ||(v1, v2)|| over t >= t0 (every held period that reaches past t0)."""
         e = self.effort
-        return float(e.max()) if e.size else math.nan
+        keep = self.step_times + self.control_period > t0 + 1e-12
+        return float(e[keep].max()) if np.any(keep) else math.nan
+
+
+class _Recorder:
+    """Collects the inputs and the trajectory of one episode of the robot env."""
+
+    def __init__(self, base: OmniRobotPTRASEnv, n_sub: int) -> None:
+        self.base, self.n_sub = base, n_sub
+        self.times: list[float] = [float(base.t)]
+        self.states: list[FloatArray] = [base.state]
+        self.step_times: list[float] = []
+        self.inputs: list[FloatArray] = []
+
+    def record(self, t0: float, u: ArrayLike) -> None:
+        self.step_times.append(t0)
+        self.inputs.append(np.asarray(u, dtype=np.float64).copy())
+        if self.n_sub > 1:
+            ts, xs = self.base.trajectory(self.n_sub)
+            self.times.extend(ts[1:].tolist())
+            self.states.extend(xs[1:])
+        else:
+            self.times.append(float(self.base.t))
+            self.states.append(self.base.state)
+
+    def finish(
+        self, name: str, tube: Tube, info: dict[str, Any], failure: str | None,
+        extra: dict[str, Any],
+    ) -> ControllerRun:
+        t_arr, x_arr = np.asarray(self.times), np.asarray(self.states)
+        barrier = STTBarrier(tube, self.base.a1, self.base.a2)
+        return ControllerRun(
+            name=name,
+            control_period=float(self.base.control_period),
+            step_times=np.asarray(self.step_times),
+            inputs=np.asarray(self.inputs).reshape(-1, 3),
+            times=t_arr,
+            states=x_arr,
+            b=np.asarray(barrier.value(t_arr, x_arr[:, :2]), dtype=np.float64),
+            env_success=None if failure else bool(info["is_success"]),
+            env_reach_time=None if failure else info["spec"]["reach_time"],
+            failure=failure,
+            extra={**extra, "env_violation": None if failure else info["spec"]["violation"]},
+        )
+
+
+def _shielded_run(
+    name: str, shield: STTCBFShield, tube: Tube, x0: ArrayLike, seed: int, n_sub: int
+) -> ControllerRun:
+    """ZeroPolicy under ``shield`` (the min-norm STT-CBF controller, K = I), theta0 = 0."""
+    base = shield.unwrapped
+    policy = ZeroPolicy(shield.action_space)  # type: ignore[arg-type]
+    obs, info = shield.reset(seed=seed, options={"x0": list(map(float, x0)), "theta0": 0.0})
+    rec = _Recorder(base, n_sub)
+    done = False
+    while not done:
+        t0 = float(base.t)
+        obs, _, terminated, truncated, info = shield.step(policy(obs))
+        assert shield.last_decision is not None
+        rec.record(t0, shield.last_decision.u_executed)
+        done = bool(terminated or truncated)
+    extra = {"shield_stats": dict(shield.stats), "verify": shield.verify, "alpha": shield.alpha,
+             "v_max": base.v_max, "disturbance_bound_w_bar": base.w_bar}
+    return rec.finish(name, tube, info, None, extra)
+
+
+def run_plain_qp(
+    tube: Tube, x0: ArrayLike, control_period: float = 1e-3, *, alpha: float = ALPHA
+) -> ControllerRun:
+    """The paper's controller, eq. (7), as printed: min u^T u s.t. the CBF row, nothing else.
+
+    K = I, no input bounds (``v_max`` = :data:`PLAIN_V_MAX`, never reached), no robust term
+    and no disturbance (w = 0), theta0 = 0, no sampled-data verification; the input is held
+    for ``control_period``. It is :class:`STTCBFShield` with ``verify=False`` around
+    :class:`ZeroPolicy` on a robot env with those settings and the given ``tube``.
+    """
+    env = OmniRobotPTRASEnv(
+        spec=tube.spec, control_period=control_period, v_max=PLAIN_V_MAX,
+        disturbance_bound=0.0, stay_until_tc=True, tube=tube,
+    )
+    shield = STTCBFShield(env, K=np.eye(3), alpha=alpha, verify=False)
+    try:
+        return _shielded_run(f"STT-CBF plain QP ({1e3 * control_period:g} ms)", shield, tube,
+                             x0, 0, 1)
+    finally:
+        env.close()
 
 
 def run_stt_cbf(
-    x0: Sequence[float],
-    theta0: float = 0.0,
+    tube: Tube,
+    x0: ArrayLike,
     *,
     seed: int = 0,
     disturbance_bound: float | None = None,
     n_sub: int = 10,
     backend: str = "fast",
-) -> tuple[ControllerRun, gym.Env]:
-    """Min-norm STT-CBF (ZeroPolicy under STTCBFShield, K = I) on the default robot task.
-
-    Returns the run and the (closed-over) gym env, whose ``unwrapped.tube`` is the tube used.
-    """
-    kwargs: dict[str, Any] = {"stay_until_tc": True}
+) -> ControllerRun:
+    """This project's shield: ZeroPolicy under :class:`STTCBFShield` (K = I, verified steps)
+    on ``gym.make("OmniRobotPTRAS-v0", tube=tube, stay_until_tc=True)``: input bounds
+    |v1|, |v2| <= 2 m/s, 0.05 s hold, the seeded disturbance (``disturbance_bound``: the env
+    default when None), theta0 = 0."""
+    kwargs: dict[str, Any] = {"stay_until_tc": True, "tube": tube}
     if disturbance_bound is not None:
         kwargs["disturbance_bound"] = disturbance_bound
     env = gym.make(ROBOT_ENV_ID, **kwargs)
     shield = STTCBFShield(env, K=np.eye(3), backend=backend)
-    policy = ZeroPolicy(env.action_space)  # type: ignore[arg-type]
-    obs, info = shield.reset(seed=seed, options={"x0": list(x0), "theta0": theta0})
-    base = env.unwrapped
-    tube: Tube = base.tube
-    barrier = STTBarrier(tube, base.a1, base.a2)
-    times: list[float] = [0.0]
-    states: list[FloatArray] = [base.state]
-    step_times: list[float] = []
-    inputs: list[FloatArray] = []
-    done = False
-    while not done:
-        t0 = float(base.t)
-        obs, _, terminated, truncated, info = shield.step(policy(obs))
-        decision = shield.last_decision
-        assert decision is not None
-        step_times.append(t0)
-        inputs.append(np.asarray(decision.u_executed, dtype=np.float64).copy())
-        ts, xs = base.trajectory(n_sub)
-        times.extend(ts[1:].tolist())
-        states.extend(xs[1:])
-        done = bool(terminated or truncated)
-    t_arr, x_arr = np.asarray(times), np.asarray(states)
-    b = np.asarray(barrier.value(t_arr, x_arr[:, :2]), dtype=np.float64)
-    run = ControllerRun(
-        name="STT-CBF (min-norm, K = I)",
-        control_period=float(base.control_period),
-        step_times=np.asarray(step_times),
-        inputs=np.asarray(inputs),
-        times=t_arr,
-        states=x_arr,
-        b=b,
-        env_success=bool(info["is_success"]),
-        env_reach_time=info["spec"]["reach_time"],
-        extra={
-            "tube_resynthesized_at_reset": bool(base.tube_resynthesized),
-            "shield_stats": dict(shield.stats),
-            "env_violation": info["spec"]["violation"],
-        },
-    )
-    return run, env
+    try:
+        return _shielded_run("STT-CBF shield (0.05 s, bounds, disturbance)", shield, tube, x0,
+                             seed, n_sub)
+    finally:
+        env.close()
 
 
 def run_stt_baseline(
-    tube: Tube,
-    x0: Sequence[float],
-    theta0: float = 0.0,
-    *,
-    seed: int = 0,
-    disturbance_bound: float | None = None,
-    control_period: float = 1e-3,
-    v_max: float = 1000.0,
-    omega_max: float = 1.5,
-    k: float = 1.0,
-) -> tuple[ControllerRun, OmniRobotPTRASEnv]:
-    """The STT baseline (REFERENCE.md 2) on ``tube``, integrated by the robot env's own step.
+    tube: Tube, x0: ArrayLike, control_period: float = 1e-3, *, k: float = BASELINE_K
+) -> ControllerRun:
+    """The STT baseline u = -k g^+ Xi eps (:class:`STTBaselinePolicy`) on ``tube``.
 
-    The env has input bounds ``v_max``/``omega_max`` wide enough for the baseline and the
-    given control period; the policy reads ``tube`` (not the env's own) through a view.
-    A failure (|e_i| >= 1, or an input beyond the bounds) ends the run and is reported.
+    Same plant settings as :func:`run_plain_qp` (w = 0, theta0 = 0, ``v_max`` =
+    :data:`PLAIN_V_MAX`), integrated by the robot env's own step with the input held for
+    ``control_period``. A failure (|e_i| >= 1, or an input beyond ``v_max``) ends the run
+    and is reported.
     """
-    kwargs: dict[str, Any] = {
-        "spec": tube.spec,
-        "control_period": control_period,
-        "v_max": v_max,
-        "omega_max": omega_max,
-        "stay_until_tc": True,
-    }
-    if disturbance_bound is not None:
-        kwargs["disturbance_bound"] = disturbance_bound
-    env = OmniRobotPTRASEnv(**kwargs)
-    env.reset(seed=seed, options={"x0": list(x0), "theta0": theta0})
-    view = _TubeView(env, tube)
-    policy = STTBaselinePolicy(view, k=k)  # type: ignore[arg-type]
-    barrier = STTBarrier(tube, env.a1, env.a2)
-    times: list[float] = [0.0]
-    states: list[FloatArray] = [env.state]
-    step_times: list[float] = []
-    inputs: list[FloatArray] = []
+    env = OmniRobotPTRASEnv(
+        spec=tube.spec, control_period=control_period, v_max=PLAIN_V_MAX,
+        disturbance_bound=0.0, stay_until_tc=True, tube=tube,
+    )
+    env.reset(seed=0, options={"x0": list(map(float, x0)), "theta0": 0.0})
+    policy = STTBaselinePolicy(env, k=k)
+    rec = _Recorder(env, 1)
     failure: str | None = None
-    info: dict[str, Any] = {"is_success": False, "spec": {"reach_time": None, "violation": None}}
+    info: dict[str, Any] = {}
     done = False
     while not done:
         t0 = float(env.t)
@@ -331,78 +381,30 @@ def run_stt_baseline(
         except ValueError as exc:  # |e| >= 1, or the input left the (wide) bounds
             failure = f"t = {t0:.4f} s: {exc}"
             break
-        step_times.append(t0)
-        inputs.append(np.asarray(u, dtype=np.float64).copy())
-        times.append(float(env.t))
-        states.append(env.state)
+        rec.record(t0, u)
         done = bool(terminated or truncated)
-    t_arr, x_arr = np.asarray(times), np.asarray(states)
-    b = np.asarray(barrier.value(t_arr, x_arr[:, :2]), dtype=np.float64)
-    e = np.asarray(barrier.error(t_arr, x_arr[:, :2]), dtype=np.float64)
-    run = ControllerRun(
-        name=f"STT baseline (k = {k})",
-        control_period=float(env.control_period),
-        step_times=np.asarray(step_times),
-        inputs=np.asarray(inputs).reshape(-1, 3),
-        times=t_arr,
-        states=x_arr,
-        b=b,
-        env_success=None if failure else bool(info["is_success"]),
-        env_reach_time=None if failure else info["spec"]["reach_time"],
-        failure=failure,
-        extra={
-            "max_abs_e": float(np.abs(e).max()),
-            "v_max": v_max,
-            "omega_max": omega_max,
-            "env_violation": None if failure else info["spec"]["violation"],
-        },
-    )
-    return run, env
-
-
-def _same_disturbance(env_a: gym.Env, env_b: OmniRobotPTRASEnv, t_c: float) -> bool:
-    ts = np.linspace(0.0, t_c, 101)
-    wa = env_a.unwrapped.disturbance(ts)
-    wb = env_b.disturbance(ts)
-    return bool(np.array_equal(wa, wb))
-
-
-def _comparison(
-    x0: Sequence[float],
-    theta0: float,
-    seed: int,
-    disturbance_bound: float | None,
-    baseline_dt: float,
-    n_sub: int = 10,
-) -> dict[str, Any]:
-    """Run both controllers from the same start on the same tube."""
-    cbf, env = run_stt_cbf(x0, theta0, seed=seed, disturbance_bound=disturbance_bound, n_sub=n_sub)
-    tube: Tube = env.unwrapped.tube
-    base, benv = run_stt_baseline(
-        tube, x0, theta0, seed=seed, disturbance_bound=disturbance_bound, control_period=baseline_dt
-    )
-    ratio = base.sup_effort / cbf.sup_effort if cbf.sup_effort > 0 else math.inf
-    out = {
-        "x0": list(map(float, x0)),
-        "theta0": float(theta0),
-        "cbf": cbf,
-        "baseline": base,
-        "tube": tube,
-        "env": env,
-        "same_disturbance": _same_disturbance(env, benv, tube.t_c),
-        "ratio": ratio,
-    }
+    run = rec.finish(f"STT baseline k = {k:g} ({1e3 * control_period:g} ms)", tube, info,
+                     failure, {"k": k, "v_max": PLAIN_V_MAX})
     env.close()
-    benv.close()
-    return out
+    return run
 
 
-def _run_summary(run: ControllerRun, spec: Spec) -> dict[str, Any]:
+def baseline_initial_effort(tube: Tube, e0: ArrayLike, k: float = BASELINE_K) -> float:
+    """||u(0)|| of the STT baseline from the error e0 (theta0 = 0, g = I): per axis
+    k Xi_i |eps_i| = (4 k / w_i) (1 - e0_i^2)^-1 |ln((1 + e0_i) / (1 - e0_i))|."""
+    e = np.asarray(e0, dtype=np.float64)
+    gl, gu = tube.gamma(0.0)
+    per_axis = 4.0 * k / ((gu - gl) * (1.0 - e * e)) * np.abs(np.log((1.0 + e) / (1.0 - e)))
+    return float(np.linalg.norm(per_axis))
+
+
+def _run_summary(run: ControllerRun, spec: Spec, t0: float) -> dict[str, Any]:
     check = _spec_check(spec, run.times, run.states[:, :2])
     return {
         "controller": run.name,
         "control_period_s": run.control_period,
         "sup_effort_m_per_s": run.sup_effort,
+        f"sup_effort_after_{t0:g}s_m_per_s": run.sup_effort_after(t0),
         "time_of_sup_effort_s": float(run.step_times[int(np.argmax(run.effort))])
         if run.effort.size
         else None,
@@ -418,56 +420,229 @@ def _run_summary(run: ControllerRun, spec: Spec) -> dict[str, Any]:
 
 
 # --------------------------------------------------------------------------------------------
+# tubes, starts and the effort table
+# --------------------------------------------------------------------------------------------
+def robot_tubes(objectives: Sequence[str] = TUBE_OBJECTIVES) -> dict[str, Tube]:
+    """One fixed tube per objective for the default robot task, made without x0 (so it
+    starts inside S and serves every x0 with b(0, x0) > 0), with the robot env's
+    min_width, rate bound and clearance."""
+    probe = OmniRobotPTRASEnv()
+    kw = {"min_width": probe.tube_min_width, "max_rate": probe.tube_max_rate,
+          "clearance": probe.tube_clearance, "a1": probe.a1, "a2": probe.a2}
+    spec = probe.task_spec
+    probe.close()
+    return {obj: synthesize_tube(spec, objective=obj, **kw) for obj in objectives}
+
+
+def peak_face_velocity_norm(tube: Tube, n_samples: int = 20_001) -> float:
+    """Dense-sampled max over t of ||(max(|gamma_dot_L,i|, |gamma_dot_U,i|))_i||.
+
+    A min-norm controller that rides the boundary of C(t) moves with the tube's faces, so
+    its sup ||u|| is near this (both axes at once), not near the peak of a single face.
+    """
+    t = np.linspace(0.0, tube.t_c, n_samples)
+    yd = np.abs(tube.evaluate(t, order=1)[1])
+    per_axis = np.maximum(yd[:, : tube.n], yd[:, tube.n :])
+    return float(np.sqrt((per_axis**2).sum(axis=1)).max())
+
+
+def start_of_error(tube: Tube, e0: ArrayLike) -> FloatArray:
+    """x0 = c(0) + e0 r(0): the start with normalized error e0 in the tube at t = 0."""
+    c, r = tube.center_radius(0.0, order=0)[:2]
+    return np.asarray(c + np.asarray(e0, dtype=np.float64) * r, dtype=np.float64)
+
+
+def table_starts(levels: Sequence[float] = E0_LEVELS) -> list[tuple[str, FloatArray]]:
+    """(label, e0): the tube centre, then e0 = (-l, -l) and (+l, +l) for every level l."""
+    out = [("centre", np.zeros(2))]
+    for lv in levels:
+        out += [(f"e0 = -{lv:g}", np.full(2, -lv)), (f"e0 = +{lv:g}", np.full(2, lv))]
+    return out
+
+
+def _sup_pair(run: ControllerRun, t0: float) -> dict[str, Any]:
+    return {"sup": run.sup_effort, "sup_after_t0": run.sup_effort_after(t0),
+            "failure": run.failure, "min_b": float(run.b.min())}
+
+
+def _table_row(
+    tube_name: str, tube: Tube, label: str, e0: FloatArray, steps: Sequence[float], t0: float,
+    seed: int, disturbance_bound: float | None, keep: dict[tuple[str, str], Any],
+) -> dict[str, Any]:
+    x0 = start_of_error(tube, e0)
+    runs: dict[str, ControllerRun] = {}
+    for dt in steps:
+        runs[f"stt_{dt:g}"] = run_stt_baseline(tube, x0, dt)
+        runs[f"qp_{dt:g}"] = run_plain_qp(tube, x0, dt)
+    runs["shield"] = run_stt_cbf(tube, x0, seed=seed, disturbance_bound=disturbance_bound)
+    keep[(tube_name, label)] = runs
+    sampled = tube.sampled_peaks()
+    row: dict[str, Any] = {
+        "tube": tube_name, "start": label, "e0": e0, "x0": x0,
+        "b0": float(STTBarrier(tube).value(0.0, x0)),
+        "peak_face_speed": tube.peak_face_speed, "peak_face_speed_sampled": sampled["speed"],
+        "peak_face_accel": tube.peak_face_accel,
+        "peak_face_velocity_norm": peak_face_velocity_norm(tube),
+        "stt_effort_at_t0_formula": baseline_initial_effort(tube, e0),
+        "stt": {f"{dt:g}": _sup_pair(runs[f"stt_{dt:g}"], t0) for dt in steps},
+        "plain_qp": {f"{dt:g}": _sup_pair(runs[f"qp_{dt:g}"], t0) for dt in steps},
+        "shield": {**_sup_pair(runs["shield"], t0),
+                   "unverified": runs["shield"].extra["shield_stats"]["unverified"]},
+    }
+    row["ratio"] = {
+        f"{dt:g}": {
+            "sup": row["stt"][f"{dt:g}"]["sup"] / row["plain_qp"][f"{dt:g}"]["sup"],
+            "sup_after_t0": row["stt"][f"{dt:g}"]["sup_after_t0"]
+            / row["plain_qp"][f"{dt:g}"]["sup_after_t0"],
+        }
+        for dt in steps
+    }
+    return row
+
+
+def effort_table(
+    tubes: dict[str, Tube], starts: Sequence[tuple[str, FloatArray]], steps: Sequence[float],
+    t0: float = T0_TRANSIENT, seed: int = 0, disturbance_bound: float | None = None,
+) -> tuple[list[dict[str, Any]], dict[tuple[str, str], dict[str, ControllerRun]]]:
+    """The table of item 2: a row per (tube, start); also returns every run by row key."""
+    keep: dict[tuple[str, str], dict[str, ControllerRun]] = {}
+    rows = [
+        _table_row(name, tube, label, e0, steps, t0, seed, disturbance_bound, keep)
+        for name, tube in tubes.items()
+        for label, e0 in starts
+    ]
+    return rows, keep
+
+
+def _fmt(x: Any, failure: str | None = None) -> str:
+    if failure:
+        return "fails"
+    return "-" if x is None or not math.isfinite(x) else f"{x:.3f}"
+
+
+def effort_markdown(rows: Sequence[dict[str, Any]], steps: Sequence[float], t0: float) -> str:
+    """The effort table as markdown (sup ||(v1, v2)|| in m/s; "a / b" = over t >= 0 / t >= t0)."""
+    head = ["tube", "start", "b(0, x0)", "peak face speed (bound / sampled)",
+            "peak face velocity norm"]
+    for dt in steps:
+        ms = f"{1e3 * dt:g} ms"
+        head += [f"STT {ms}", f"STT-CBF QP {ms}", f"ratio {ms}"]
+    head += ["shield 50 ms"]
+    lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
+    for r in rows:
+        cells = [r["tube"], r["start"], f"{r['b0']:.3f}",
+                 f"{r['peak_face_speed']:.3f} / {r['peak_face_speed_sampled']:.3f}",
+                 f"{r['peak_face_velocity_norm']:.3f}"]
+        for dt in steps:
+            s, q, ra = r["stt"][f"{dt:g}"], r["plain_qp"][f"{dt:g}"], r["ratio"][f"{dt:g}"]
+            cells += [f"{_fmt(s['sup'], s['failure'])} / {_fmt(s['sup_after_t0'], s['failure'])}",
+                      f"{_fmt(q['sup'], q['failure'])} / {_fmt(q['sup_after_t0'], q['failure'])}",
+                      f"{_fmt(ra['sup'], s['failure'])} / "
+                      f"{_fmt(ra['sup_after_t0'], s['failure'])}"]
+        sh = r["shield"]
+        cells.append(f"{_fmt(sh['sup'])} / {_fmt(sh['sup_after_t0'])}")
+        lines.append("| " + " | ".join(cells) + " |")
+    note = (
+        f"\nsup ||(v1, v2)|| in m/s, as `over t >= 0 / over t >= t0` with t0 = {t0:g} s "
+        "(after the STT baseline's initial transient). STT: u = -k Xi eps, k = 1; STT-CBF QP: "
+        "the paper's min u^T u s.t. the CBF row (K = I, alpha = 2, no input bounds, no robust "
+        "term, w = 0, theta0 = 0); both held for the step shown. Shield: this project's "
+        "STT-CBF shield at 0.05 s with |v_i| <= 2 m/s, the robust term and the seeded "
+        "disturbance (w_bar = 0.05). Ratio = STT / STT-CBF QP at the same step. "
+        "\"fails\": the baseline left the tube (|e| >= 1) or exceeded 1000 m/s. Peak face "
+        "speed: max over faces and t of |gamma_dot| (certified bound from the derivative "
+        "control points / dense samples); peak face velocity norm: max over t of the norm, "
+        "over the axes, of the faster face's speed (dense samples).\n"
+    )
+    return "\n".join(lines) + "\n" + note
+
+
+def _acceptance(rows: Sequence[dict[str, Any]], step: float) -> dict[str, Any]:
+    """Issue acceptance on the smooth tube at |e0| = 0.6 (every sign), at ``step``."""
+    out: dict[str, Any] = {"step_s": step, "ratio_target": EFFORT_RATIO_TARGET,
+                           "face_speed_tolerance": 0.2, "rows": []}
+    for r in rows:
+        if r["tube"] != "smooth" or not np.allclose(np.abs(r["e0"]), 0.6):
+            continue
+        ratio = r["ratio"][f"{step:g}"]["sup"]
+        qp = r["plain_qp"][f"{step:g}"]["sup"]
+        rel = abs(qp - r["peak_face_speed"]) / r["peak_face_speed"]
+        out["rows"].append({"start": r["start"], "ratio": ratio, "qp_sup": qp,
+                            "peak_face_speed": r["peak_face_speed"], "relative_gap": rel,
+                            "ratio_met": bool(ratio >= EFFORT_RATIO_TARGET),
+                            "face_speed_met": bool(rel <= 0.2)})
+    out["met"] = bool(out["rows"]) and all(
+        x["ratio_met"] and x["face_speed_met"] for x in out["rows"])
+    return out
+
+# --------------------------------------------------------------------------------------------
 # figures (matplotlib, Agg canvas; no global pyplot state)
 # --------------------------------------------------------------------------------------------
 def _figure(figsize: tuple[float, float]) -> Any:
     from matplotlib.backends.backend_agg import FigureCanvasAgg
     from matplotlib.figure import Figure
 
-    fig = Figure(figsize=figsize, dpi=120, layout="constrained")
+    fig = Figure(figsize=figsize, dpi=100, layout="constrained")
     FigureCanvasAgg(fig)
     return fig
 
 
-def _plot_tubes(path: Path, tube: Tube, run: ControllerRun) -> None:
-    ts = np.linspace(0.0, tube.t_c, 801)
-    lo, hi = tube.gamma(ts)
-    fig = _figure((7.0, 5.5))
-    axes = fig.subplots(2, 1, sharex=True)
-    spec = tube.spec
-    for i, ax in enumerate(axes):
-        ax.fill_between(ts, lo[:, i], hi[:, i], color="tab:blue", alpha=0.15, label="STT")
-        k = i + 1
-        ax.plot(ts, lo[:, i], color="tab:blue", lw=1.2, label=rf"$\gamma_{{L,{k}}}$")
-        ax.plot(ts, hi[:, i], color="tab:blue", lw=1.2, ls="--", label=rf"$\gamma_{{U,{k}}}$")
-        ax.plot(run.times, run.states[:, i], color="black", lw=1.4, label=rf"$x_{k}(t)$")
-        for w, col in ((spec.windows[0], "tab:green"), (spec.windows[-1], "tab:green")):
-            ax.plot([w.t_start, w.t_end], [w.box.lower[i]] * 2, color=col, lw=4, alpha=0.7)
-            ax.plot([w.t_start, w.t_end], [w.box.upper[i]] * 2, color=col, lw=4, alpha=0.7)
-        ax.set_ylabel(f"x{i + 1} [m]")
-        ax.set_ylim(spec.X.lower[i] - 0.2, spec.X.upper[i] + 0.2)
-        ax.legend(loc="best", fontsize=8)
-        ax.grid(alpha=0.3)
-    axes[0].set_title("Spatiotemporal tubes and the min-norm STT-CBF trajectory")
-    axes[-1].set_xlabel("t [s]")
+_CTRL_STYLE: dict[str, dict[str, Any]] = {
+    "qp": {"color": "black", "lw": 1.4},
+    "stt": {"color": "tab:orange", "lw": 1.1, "ls": "--"},
+    "shield": {"color": "tab:purple", "lw": 1.0, "ls": "-."},
+}
+
+
+def _plot_tubes(
+    path: Path, tubes: dict[str, Tube], runs: dict[str, ControllerRun], start: str
+) -> None:
+    ts = np.linspace(0.0, next(iter(tubes.values())).t_c, 801)
+    fig = _figure((10.0, 5.5))
+    axes = np.atleast_2d(fig.subplots(2, len(tubes), sharex=True, squeeze=False))
+    for col, (name, tube) in enumerate(tubes.items()):
+        lo, hi = tube.gamma(ts)
+        spec, run = tube.spec, runs[name]
+        for i in range(2):
+            ax = axes[i, col]
+            ax.fill_between(ts, lo[:, i], hi[:, i], color="tab:blue", alpha=0.15, label="STT")
+            ax.plot(ts, lo[:, i], color="tab:blue", lw=1.1, label=rf"$\gamma_{{L,{i + 1}}}$")
+            ax.plot(ts, hi[:, i], color="tab:blue", lw=1.1, ls="--",
+                    label=rf"$\gamma_{{U,{i + 1}}}$")
+            ax.plot(run.times, run.states[:, i], **_CTRL_STYLE["qp"], label=rf"$x_{i + 1}(t)$")
+            for w in (spec.windows[0], spec.windows[-1]):
+                for v in (w.box.lower[i], w.box.upper[i]):
+                    ax.plot([w.t_start, w.t_end], [v, v], color="tab:green", lw=4, alpha=0.7)
+            ax.set_ylabel(f"x{i + 1} [m]")
+            ax.set_ylim(spec.X.lower[i] - 0.2, spec.X.upper[i] + 0.2)
+            ax.grid(alpha=0.3)
+        axes[0, col].set_title(f"{name} tube (peak face speed {tube.peak_face_speed:.3f} m/s)",
+                               fontsize=9)
+        axes[-1, col].set_xlabel("t [s]")
+    axes[0, 0].legend(loc="upper left", fontsize=7)
+    fig.suptitle(f"STTs with the STT-CBF plain-QP trajectory (1 ms) from x0 at {start}",
+                 fontsize=10)
     fig.savefig(path)
 
 
-def _plot_barrier(path: Path, run: ControllerRun) -> None:
-    fig = _figure((7.0, 3.5))
+def _plot_barrier(path: Path, runs: dict[str, ControllerRun], title: str) -> None:
+    fig = _figure((7.0, 3.4))
     ax = fig.subplots()
-    ax.plot(run.times, run.b, color="tab:purple", lw=1.4, label=r"$b(t, x(t))$")
+    for (label, run), col in zip(runs.items(), ("black", "tab:purple", "tab:gray")):  # noqa: B905
+        ax.plot(run.times, run.b, color=col, lw=1.2,
+                label=f"{label}: min b = {run.b.min():.4f}")
     ax.axhline(0.0, color="black", lw=0.8)
     ax.set_xlabel("t [s]")
-    ax.set_ylabel("b")
-    ax.set_title(f"Barrier along the STT-CBF trajectory (min b = {run.b.min():.4f} > 0)")
+    ax.set_ylabel("b(t, x(t))")
+    ax.set_title(title, fontsize=9)
     ax.grid(alpha=0.3)
-    ax.legend()
+    ax.legend(fontsize=8)
     fig.savefig(path)
 
 
 def _plot_plane(
-    path: Path, tube: Tube, run: ControllerRun, baseline: ControllerRun, instants: FloatArray
+    path: Path, tube: Tube, runs: dict[str, tuple[str, ControllerRun]], instants: FloatArray,
+    title: str,
 ) -> None:
     from matplotlib.patches import Rectangle
 
@@ -478,30 +653,26 @@ def _plot_plane(
     ax.add_patch(Rectangle(tuple(X.lower), *X.size, fill=False, ec="black", lw=1.5))
     for j, u in enumerate(spec.unsafe):
         b = u.at(0.0)
-        ax.add_patch(
-            Rectangle(tuple(b.lower), *b.size, fc="tab:red", alpha=0.6, ec="darkred",
-                      label="U" if j == 0 else None)
-        )
+        ax.add_patch(Rectangle(tuple(b.lower), *b.size, fc="tab:red", alpha=0.6, ec="darkred",
+                               label="U" if j == 0 else None))
     for box, name in ((spec.initial_set, "S"), (spec.target_set, "T")):
         ax.add_patch(Rectangle(tuple(box.lower), *box.size, fc="tab:green", alpha=0.3, ec="green"))
         ax.text(*box.center, name, ha="center", va="center", fontsize=13, color="darkgreen")
     lo, hi = tube.gamma(instants)
     for k, t in enumerate(instants):
-        ax.add_patch(
-            Rectangle((lo[k, 0], lo[k, 1]), hi[k, 0] - lo[k, 0], hi[k, 1] - lo[k, 1], fill=False,
-                      ec="tab:blue", lw=1.0, ls="--", label="tube at t_k" if k == 0 else None)
-        )
+        ax.add_patch(Rectangle((lo[k, 0], lo[k, 1]), hi[k, 0] - lo[k, 0], hi[k, 1] - lo[k, 1],
+                               fill=False, ec="tab:blue", lw=1.0, ls="--",
+                               label="tube at t_k" if k == 0 else None))
         ax.annotate(f"{t:g}s", (hi[k, 0], hi[k, 1]), fontsize=7, color="tab:blue")
-    ax.plot(run.states[:, 0], run.states[:, 1], color="black", lw=1.6, label="STT-CBF")
-    ax.plot(baseline.states[:, 0], baseline.states[:, 1], color="tab:orange", lw=1.0, ls=":",
-            label="STT baseline")
+    for key, (label, run) in runs.items():
+        ax.plot(run.states[:, 0], run.states[:, 1], **_CTRL_STYLE[key], label=label)
     ax.set_xlim(X.lower[0] - 0.2, X.upper[0] + 0.2)
     ax.set_ylim(X.lower[1] - 0.2, X.upper[1] + 0.2)
     ax.set_aspect("equal")
     ax.set_xlabel("x1 [m]")
     ax.set_ylabel("x2 [m]")
-    ax.set_title("Controlled trajectory (mobile robot)")
-    ax.legend(loc="upper left", fontsize=8)
+    ax.set_title(title, fontsize=9)
+    ax.legend(loc="upper left", fontsize=7)
     fig.savefig(path)
 
 
@@ -518,14 +689,8 @@ def _superlevel_data(tube: Tube, t: float, a1: float, a2: float, n_grid: int) ->
     be = barrier_of_error(E, a1, a2)[0]
     inside = be >= 0.0
     return {
-        "t": t,
-        "a1": a1,
-        "a2": a2,
-        "box_lower": lo,
-        "box_upper": hi,
-        "grid_x1": g1,
-        "grid_x2": g2,
-        "b": b,
+        "t": t, "a1": a1, "a2": a2, "box_lower": lo, "box_upper": hi,
+        "grid_x1": g1, "grid_x2": g2, "b": b,
         "max_b": 1.0 - math.log(tube.n) / a1,
         "area_fraction_of_box": float(inside.mean()),
         "max_abs_e_in_C": float(np.abs(E[inside]).max()) if inside.any() else None,
@@ -534,246 +699,224 @@ def _superlevel_data(tube: Tube, t: float, a1: float, a2: float, n_grid: int) ->
     }
 
 
-def _squarest_instant(tube: Tube) -> float:
-    """An instant in [0.1 t_c, 0.9 t_c] where the tube box is closest to a square."""
-    ts = np.linspace(0.1 * tube.t_c, 0.9 * tube.t_c, 81)
-    lo, hi = tube.gamma(ts)
-    w = hi - lo
-    return float(np.round(ts[int(np.argmin(np.abs(np.log(w[:, 0] / w[:, 1]))))], 3))
-
-
-def _plot_superlevel(path: Path, d: dict[str, Any]) -> None:
+def _plot_superlevel_panel(
+    path: Path, tube: Tube, run: ControllerRun, snaps: Sequence[dict[str, Any]], title: str
+) -> None:
+    """C(t) = {b(t, .) >= 0} inside the tube box at several instants, with x(t)."""
     from matplotlib.patches import Rectangle
 
-    fig = _figure((5.5, 5.0))
-    ax = fig.subplots()
-    g1, g2, b = d["grid_x1"], d["grid_x2"], d["b"]
-    cs = ax.contourf(g1, g2, b, levels=np.linspace(0.0, d["max_b"], 12), cmap="viridis")
-    ax.contour(g1, g2, b, levels=[0.0], colors="black", linewidths=1.8)
-    lo, hi = d["box_lower"], d["box_upper"]
-    ax.add_patch(Rectangle(tuple(lo), *(hi - lo), fill=False, ec="tab:red", lw=1.5, ls="--"))
-    c, r = 0.5 * (hi + lo), 0.5 * (hi - lo)
-    rho = d["inner_cube_radius"]
-    ax.add_patch(Rectangle(tuple(c - rho * r), *(2 * rho * r), fill=False, ec="white", lw=1.0,
-                           ls=":"))
-    from matplotlib.lines import Line2D
-
-    handles = [
-        Line2D([], [], color="black", lw=1.8, label="boundary of C(t) (b = 0)"),
-        Line2D([], [], color="tab:red", lw=1.5, ls="--", label="tube box"),
-        Line2D([], [], color="gray", lw=1.0, ls=":", label=f"cube |e_i| <= {rho:.3f} inside C(t)"),
-    ]
-    ax.legend(handles=handles, loc="upper center", bbox_to_anchor=(0.5, -0.12), fontsize=7,
-              ncol=2, frameon=False)
-    fig.colorbar(cs, ax=ax, label="b(t, x) >= 0")
-    ax.set_aspect("equal")
-    ax.set_xlabel("x1 [m]")
-    ax.set_ylabel("x2 [m]")
-    ax.set_title(
-        f"C(t) at t = {d['t']:g} s, a1 = a2 = {d['a1']:g}: {100 * d['area_fraction_of_box']:.1f}% "
-        "of the tube box",
-        fontsize=9,
-    )
+    ncol = 3
+    nrow = math.ceil(len(snaps) / ncol)
+    fig = _figure((10.0, 3.3 * nrow + 0.4))
+    axes = np.atleast_1d(fig.subplots(nrow, ncol)).ravel()
+    cs = None
+    for ax, d in zip(axes, snaps):  # noqa: B905
+        levels = np.linspace(0.0, d["max_b"], 10)
+        cs = ax.contourf(d["grid_x1"], d["grid_x2"], d["b"], levels=levels, cmap="viridis")
+        ax.contour(d["grid_x1"], d["grid_x2"], d["b"], levels=[0.0], colors="black",
+                   linewidths=1.5)
+        lo, hi = d["box_lower"], d["box_upper"]
+        ax.add_patch(Rectangle(tuple(lo), *(hi - lo), fill=False, ec="tab:red", lw=1.3, ls="--"))
+        x = np.array([np.interp(d["t"], run.times, run.states[:, i]) for i in range(2)])
+        ax.plot(*x, marker="o", color="white", mec="black", ms=6)
+        ax.set_aspect("equal")
+        ax.set_title(f"t = {d['t']:g} s", fontsize=9)
+        ax.tick_params(labelsize=7)
+    for ax in axes[len(snaps):]:
+        ax.set_visible(False)
+    if cs is not None:
+        fig.colorbar(cs, ax=axes.tolist(), label="b(t, x) >= 0", shrink=0.8)
+    fig.suptitle(title, fontsize=10)
     fig.savefig(path)
 
 
-def _plot_effort(path: Path, comparisons: Sequence[dict[str, Any]]) -> None:
-    fig = _figure((7.0, 3.2 * len(comparisons)))
-    axes = np.atleast_1d(fig.subplots(len(comparisons), 1, sharex=True))
-    for ax, cmp_ in zip(axes, comparisons):  # noqa: B905
-        base, cbf = cmp_["baseline"], cmp_["cbf"]
-        ax.step(base.step_times, base.effort, where="post", color="tab:orange", lw=1.2,
-                label=f"STT baseline, sup = {base.sup_effort:.4f} m/s")
-        ax.step(cbf.step_times, cbf.effort, where="post", color="black", lw=1.4,
-                label=f"STT-CBF (min-norm), sup = {cbf.sup_effort:.4f} m/s")
-        ax.set_yscale("log")
-        ax.set_ylabel("||u(t)|| [m/s]")
-        ax.set_title(
-            f"x0 = ({cmp_['x0'][0]:g}, {cmp_['x0'][1]:g}), theta0 = {cmp_['theta0']:g}: "
-            f"ratio {cmp_['ratio']:.2f}",
-            fontsize=9,
-        )
-        ax.grid(alpha=0.3, which="both")
-        ax.legend(fontsize=8, loc="upper right")
+def _plot_effort(
+    path: Path, tube_name: str, tube: Tube, runs: dict[str, ControllerRun], start: str,
+    t0: float,
+) -> None:
+    """Effort on one tube: STT vs the plain QP at the same step (linear axis, full range and a
+    zoom), and the shield at 0.05 s against the plain QP."""
+    stt, qp, sh = runs["stt"], runs["qp"], runs["shield"]
+    fig = _figure((8.0, 8.0))
+    axes = fig.subplots(3, 1, sharex=True)
+    for ax in axes[:2]:
+        ax.plot(stt.step_times, stt.effort, **_CTRL_STYLE["stt"],
+                label=f"{stt.name}: sup {stt.sup_effort:.3f}, "
+                f"t >= {t0:g} s: {stt.sup_effort_after(t0):.3f} m/s")
+        ax.plot(qp.step_times, qp.effort, **_CTRL_STYLE["qp"],
+                label=f"{qp.name}: sup {qp.sup_effort:.3f}, "
+                f"t >= {t0:g} s: {qp.sup_effort_after(t0):.3f} m/s")
+    top = 2.0 * max(tube.peak_face_speed, qp.sup_effort)
+    axes[1].set_ylim(0.0, top)
+    axes[1].axhline(tube.peak_face_speed, color="tab:blue", lw=0.9, ls=":",
+                    label=f"tube's peak face speed {tube.peak_face_speed:.3f} m/s")
+    axes[2].step(sh.step_times, sh.effort, where="post", **_CTRL_STYLE["shield"],
+                 label=f"{sh.name}: sup {sh.sup_effort:.3f} m/s")
+    axes[2].plot(qp.step_times, qp.effort, **_CTRL_STYLE["qp"], label=qp.name)
+    axes[2].set_ylim(0.0, top)
+    titles = ("same step, full range", "same step, zoom (linear)",
+              "the shield at 0.05 s (input bounds, robust term, disturbance) vs the plain QP")
+    for ax, sub in zip(axes, titles):  # noqa: B905
+        ax.set_ylabel("||(v1, v2)|| [m/s]")
+        ax.set_title(sub, fontsize=9)
+        ax.grid(alpha=0.3)
+        ax.legend(fontsize=7, loc="upper right")
     axes[-1].set_xlabel("t [s]")
+    fig.suptitle(f"Control effort on the {tube_name} tube, x0 at {start}", fontsize=10)
     fig.savefig(path)
 
+# --------------------------------------------------------------------------------------------
+# the robot case
+# --------------------------------------------------------------------------------------------
+def _tube_summary(tube: Tube) -> dict[str, Any]:
+    y0 = tube.evaluate(0.0, order=0)[0]
+    return {
+        "objective": tube.info.get("objective"),
+        "objective_weights": tube.info.get("objective_weights"),
+        "sides": tube.info.get("sides"),
+        "certificate": tube.certificate.as_dict(),
+        "peak_face_speed_bound": tube.peak_face_speed,
+        "peak_face_accel_bound": tube.peak_face_accel,
+        "sampled_peaks": tube.sampled_peaks(),
+        "max_rate": tube.max_rate,
+        "min_width": tube.min_width,
+        "n_spans": tube.n_spans,
+        "box_at_t0": {"lower": y0[: tube.n], "upper": y0[tube.n :]},
+        "tube": tube.to_dict(),
+    }
 
-# --------------------------------------------------------------------------------------------
-# the cases
-# --------------------------------------------------------------------------------------------
+
+def _series(run: ControllerRun, every: float = 0.01) -> dict[str, Any]:
+    stride = max(1, round(every / run.control_period))
+    return {"stride": stride, "step_t": _round_series(run.step_times[::stride]),
+            "effort": _round_series(run.effort[::stride]),
+            "t": _round_series(run.times[::stride]), "x": _round_series(run.states[::stride]),
+            "b": _round_series(run.b[::stride])}
+
+
+def _assumptions(w_bar: float, steps: Sequence[float], t0: float) -> dict[str, Any]:
+    probe = OmniRobotPTRASEnv()
+    out = {
+        "paper_gives": "X = [0,5]^2, S = [0,1]^2, T = [4,5]^2, t_c = 8 s, a1 = a2 = 2 "
+        "(illustration), the dynamics, and the two suprema 13.0211 / 0.7880 m/s",
+        "obstacles": [u.box.to_dict() for u in probe.task_spec.unsafe],
+        "tube": "cubic B-splines (48 spans), LP objective 'wide' or 'smooth', made without "
+        "x0 (starts inside S), min_width 0.3 m, |gamma_dot| <= "
+        f"{probe.tube_max_rate:.4f} m/s, clearance 0.05 m",
+        "x0": "centre of the tube at t = 0 and e0 = (+-l, +-l), l = 0.4, 0.6, 0.7",
+        "theta0": 0.0,
+        "alpha": ALPHA,
+        "K": "identity",
+        "stt_k": BASELINE_K,
+        "integration": "exact zero-order hold of the robot env; steps "
+        + ", ".join(f"{1e3 * s:g} ms" for s in steps) + " for STT and the plain QP, 50 ms "
+        "for the shield",
+        "disturbance": f"0 for STT and the plain QP; the shield: the env's seeded smooth "
+        f"disturbance, w_bar = {w_bar:g}",
+        "t0_transient_s": t0,
+    }
+    probe.close()
+    return out
+
+
 def reproduce_robot(
     out_dir: str | Path,
     *,
-    x0: Sequence[float] | None = None,
-    theta0: float = 0.0,
     seed: int = 0,
     disturbance: str = "default",
-    baseline_dt: float = 1e-3,
-    superlevel_time: float | None = None,
-    sweep: bool = True,
+    quick: bool = False,
+    figure_start: str = FIGURE_START,
 ) -> dict[str, Any]:
-    """The mobile-robot case study on the default task; writes the PNGs and ``robot.json``."""
+    """The mobile-robot case: the effort table (item 2 of the module docstring), figures and
+    ``robot.json`` / ``robot_effort_table.md`` in ``out_dir``. ``quick``: the 10 ms step and
+    the starts centre and ``figure_start`` only (for tests)."""
     t_start = time.perf_counter()
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     if disturbance not in ("default", "zero"):
         raise ValueError(f"disturbance must be 'default' or 'zero', got {disturbance!r}")
     w = None if disturbance == "default" else 0.0
+    tubes = robot_tubes()
+    steps = (1e-2,) if quick else FINE_STEPS
+    starts = table_starts()
+    labels = [label for label, _ in starts]
+    if figure_start not in labels:
+        raise ValueError(f"figure_start must be one of {labels}, got {figure_start!r}")
+    if quick:
+        starts = [s for s in starts if s[0] in ("centre", figure_start)]
+    rows, runs = effort_table(tubes, starts, steps, T0_TRANSIENT, seed, w)
     probe = OmniRobotPTRASEnv() if w is None else OmniRobotPTRASEnv(disturbance_bound=w)
-    spec: Spec = probe.task_spec
-    S = spec.initial_set
-    w_bar = float(probe.w_bar)
+    w_bar, a1, a2 = float(probe.w_bar), float(probe.a1), float(probe.a2)
     probe.close()
-    x0_main = np.asarray(S.center if x0 is None else x0, dtype=np.float64)
 
-    main_cmp = _comparison(x0_main, theta0, seed, w, baseline_dt)
-    off = np.asarray(OFF_CENTRE_X0, dtype=np.float64)
-    show = [main_cmp]
-    if not np.allclose(off, x0_main):
-        show.append(_comparison(off, theta0, seed, w, baseline_dt))
-    cbf, base, tube = main_cmp["cbf"], main_cmp["baseline"], main_cmp["tube"]
-    a1, a2 = float(main_cmp["env"].unwrapped.a1), float(main_cmp["env"].unwrapped.a2)
-
-    # the baseline at the shielded env's own control period (ZOH), for reference
-    coarse, _ = run_stt_baseline(
-        tube, x0_main, theta0, seed=seed, disturbance_bound=w, control_period=cbf.control_period
-    )
-
-    sweep_rows: list[dict[str, Any]] = []
-    if sweep:
-        for fx in SWEEP_FRACTIONS:
-            p = S.lower + np.asarray(fx) * S.size
-            known = [c for c in show if np.allclose(c["x0"], p)]
-            c = known[0] if known else _comparison(p, theta0, seed, w, baseline_dt)
-            sweep_rows.append(
-                {
-                    "x0": p,
-                    "e0": STTBarrier(c["tube"], a1, a2).error(0.0, p),
-                    "tube_resynthesized": c["cbf"].extra["tube_resynthesized_at_reset"],
-                    "sup_effort_stt_cbf": c["cbf"].sup_effort,
-                    "sup_effort_stt_baseline": c["baseline"].sup_effort,
-                    "ratio": c["ratio"],
-                    "ratio_target_met": c["ratio"] >= EFFORT_RATIO_TARGET,
-                    "stt_cbf_min_b": float(c["cbf"].b.min()),
-                    "stt_cbf_spec_met": _run_summary(c["cbf"], spec)["spec_met"],
-                    "baseline_spec_met": _run_summary(c["baseline"], spec)["spec_met"],
-                    "baseline_failure": c["baseline"].failure,
-                }
-            )
-
-    t_sl = _squarest_instant(tube) if superlevel_time is None else float(superlevel_time)
-    sl = _superlevel_data(tube, t_sl, a1, a2, n_grid=301)
-    instants = np.linspace(0.0, tube.t_c, 9)
-
+    dt = f"{steps[0]:g}"
+    fig_tube = "smooth"
+    tube = tubes[fig_tube]
+    fr = runs[(fig_tube, figure_start)]
+    qp, stt, sh = fr[f"qp_{dt}"], fr[f"stt_{dt}"], fr["shield"]
+    x0_fig = start_of_error(tube, dict(table_starts())[figure_start])
+    where = f"{figure_start}, x0 = ({x0_fig[0]:.3f}, {x0_fig[1]:.3f})"
     files = {
         "tubes": "robot_tubes.png",
         "barrier": "robot_barrier.png",
         "trajectory": "robot_trajectory.png",
         "superlevel_set": "robot_superlevel.png",
         "control_effort": "robot_effort.png",
+        "control_effort_wide": "robot_effort_wide.png",
+        "table": "robot_effort_table.md",
         "json": "robot.json",
     }
-    _plot_tubes(out / files["tubes"], tube, cbf)
-    _plot_barrier(out / files["barrier"], cbf)
-    _plot_plane(out / files["trajectory"], tube, cbf, base, instants)
-    _plot_superlevel(out / files["superlevel_set"], sl)
-    _plot_effort(out / files["control_effort"], show)
+    _plot_tubes(out / files["tubes"], tubes,
+                {n: runs[(n, figure_start)][f"qp_{dt}"] for n in tubes}, figure_start)
+    _plot_barrier(out / files["barrier"], {qp.name: qp, sh.name: sh, stt.name: stt},
+                  f"b(t, x(t)) on the {fig_tube} tube, x0 at {where}")
+    _plot_plane(out / files["trajectory"], tube,
+                {"qp": (qp.name, qp), "stt": (stt.name, stt), "shield": (sh.name, sh)},
+                np.linspace(0.0, tube.t_c, 9),
+                f"Trajectories on the {fig_tube} tube, x0 at {where}")
+    snaps = [_superlevel_data(tube, float(t), a1, a2, 121 if quick else 201)
+             for t in np.linspace(0.0, tube.t_c, 6)]
+    _plot_superlevel_panel(
+        out / files["superlevel_set"], tube, qp, snaps,
+        f"C(t) (b >= 0, black: b = 0) in the {fig_tube} tube box (red), a1 = a2 = {a1:g}; "
+        f"dot: the plain-QP state, x0 at {figure_start}")
+    for key, name in (("control_effort", "smooth"), ("control_effort_wide", "wide")):
+        r = runs[(name, figure_start)]
+        _plot_effort(out / files[key], name, tubes[name],
+                     {"stt": r[f"stt_{dt}"], "qp": r[f"qp_{dt}"], "shield": r["shield"]},
+                     figure_start, T0_TRANSIENT)
+    table_md = effort_markdown(rows, steps, T0_TRANSIENT)
+    (out / files["table"]).write_text(table_md)
 
-    cbf_sum = _run_summary(cbf, spec)
-    base_sum = _run_summary(base, spec)
-    ratio = main_cmp["ratio"]
-    ts = np.linspace(0.0, tube.t_c, 401)
-    glo, ghi = tube.gamma(ts)
-    # the baseline's series are stored every `stride` steps (its suprema use every step)
-    stride = max(1, round(0.01 / base.control_period))
+    spec = tube.spec
     result: dict[str, Any] = {
         "case": "robot",
         "env_id": ROBOT_ENV_ID,
+        "quick": quick,
         "spec": spec.to_dict(),
-        "x0": x0_main,
-        "theta0": theta0,
         "seed": seed,
-        "disturbance": {
-            "setting": disturbance,
-            "w_bar": w_bar,
-            "note": "env default: smooth bounded w(t) drawn at reset from the seed; both "
-            "controllers see the same realization"
-            if disturbance == "default"
-            else "no disturbance",
-            "same_realization_both_runs": main_cmp["same_disturbance"],
-        },
+        "assumptions": _assumptions(w_bar if w is None else 0.0, steps, T0_TRANSIENT),
         "barrier_parameters": {"a1": a1, "a2": a2},
-        "tube": {
-            "certificate": tube.certificate.as_dict(),
-            "max_rate": tube.max_rate,
-            "n_spans": tube.n_spans,
-            "resynthesized_for_x0": cbf.extra["tube_resynthesized_at_reset"],
-            "note": "the same Tube object drives both controllers",
-        },
-        "stt_cbf": cbf_sum,
-        "stt_baseline": base_sum,
-        "stt_baseline_at_env_control_period": {
-            "control_period_s": coarse.control_period,
-            "failure": coarse.failure,
-            "sup_effort_m_per_s": coarse.sup_effort if coarse.effort.size else None,
-            "spec_met": _run_summary(coarse, spec)["spec_met"] if not coarse.failure else False,
-        },
-        "effort": {
-            "sup_stt_baseline_m_per_s": base.sup_effort,
-            "sup_stt_cbf_m_per_s": cbf.sup_effort,
-            "ratio_baseline_over_cbf": ratio,
-            "target_ratio": EFFORT_RATIO_TARGET,
-            "target_met": bool(ratio >= EFFORT_RATIO_TARGET),
-            "paper": {**PAPER_ROBOT, "ratio": PAPER_ROBOT["sup_effort_stt"]
-                      / PAPER_ROBOT["sup_effort_stt_cbf"]},
-            "shown_starts": [
-                {
-                    "x0": c["x0"],
-                    "sup_stt_baseline_m_per_s": c["baseline"].sup_effort,
-                    "sup_stt_cbf_m_per_s": c["cbf"].sup_effort,
-                    "ratio": c["ratio"],
-                    "target_met": bool(c["ratio"] >= EFFORT_RATIO_TARGET),
-                }
-                for c in show
-            ],
-            "x0_sweep": sweep_rows,
-        },
-        "min_b": cbf_sum["min_b"],
-        "reach_time_s": cbf_sum["env_reach_time_s"],
-        "spec_met": cbf_sum["spec_met"],
-        "superlevel_set": {k: v for k, v in sl.items() if k not in ("grid_x1", "grid_x2", "b")},
+        "tubes": {n: _tube_summary(t) for n, t in tubes.items()},
+        "paper": {**PAPER_ROBOT,
+                  "ratio": PAPER_ROBOT["sup_effort_stt"] / PAPER_ROBOT["sup_effort_stt_cbf"]},
+        "t0_transient_s": T0_TRANSIENT,
+        "steps_s": list(steps),
+        "table": rows,
+        "acceptance": _acceptance(rows, steps[0]),
+        "figure_runs": {"tube": fig_tube, "start": figure_start,
+                        "summaries": {k: _run_summary(v, spec, T0_TRANSIENT)
+                                      for k, v in fr.items()}},
+        "superlevel_snapshots": [
+            {k: v for k, v in d.items() if k not in ("grid_x1", "grid_x2", "b")} for d in snaps
+        ],
         "files": files,
-        "figures": {
-            "tubes": {
-                "t": _round_series(ts),
-                "gamma_lower": _round_series(glo),
-                "gamma_upper": _round_series(ghi),
-            },
-            "stt_cbf": {
-                "t": _round_series(cbf.times),
-                "x": _round_series(cbf.states),
-                "b": _round_series(cbf.b),
-                "step_t": _round_series(cbf.step_times),
-                "u": _round_series(cbf.inputs),
-                "effort": _round_series(cbf.effort),
-            },
-            "stt_baseline": {
-                "stride": stride,
-                "t": _round_series(base.times[::stride]),
-                "x": _round_series(base.states[::stride]),
-                "b": _round_series(base.b[::stride]),
-                "step_t": _round_series(base.step_times[::stride]),
-                "effort": _round_series(base.effort[::stride]),
-            },
-            "trajectory_plane": {"tube_instants": _round_series(instants)},
-        },
+        "figures": {k: _series(v) for k, v in fr.items()},
         "runtime_s": time.perf_counter() - t_start,
     }
     safe = _json_safe(result)
     (out / files["json"]).write_text(json.dumps(safe, indent=1, allow_nan=False))
     return safe
-
 
 # --------------------------------------------------------------------------------------------
 # the multi-UAV payload case (MultiUAVPayload-v0)
@@ -1480,10 +1623,11 @@ def reproduce_uav(
             },
             "make_s": make_s,
             "paper": {
-                "segment_time_s": 25.0,
+                "segment_time_s": PAPER_UAV_SEGMENT_TIME,
+                "paper_timing": bool(base.segment_time == PAPER_UAV_SEGMENT_TIME),
                 "simulator": "Gazebo",
                 "note": "the paper gives figures only (no numbers) for this case; its "
-                "parameters, number of UAVs and waypoints are not public (REFERENCE.md 3)",
+                "parameters, number of UAVs and waypoints are not public",
             },
             # the min-norm STT-CBF run (the paper's figure)
             "reach_times_s": main_sum["reach_times_s"],
@@ -1528,8 +1672,12 @@ def reproduce(case: str, out_dir: str | Path, **kwargs: Any) -> dict[str, Any]:
 
 
 def _summary_view(result: dict[str, Any]) -> dict[str, Any]:
-    """The result without the bulky figure data (what ``main`` prints)."""
-    return {k: v for k, v in result.items() if k not in ("figures", "spec")}
+    """The result without the bulky figure data and tube coefficients (what ``main`` prints)."""
+    out = {k: v for k, v in result.items() if k not in ("figures", "spec")}
+    if "tubes" in out:
+        out["tubes"] = {n: {k: v for k, v in t.items() if k != "tube"}
+                        for n, t in out["tubes"].items()}
+    return out
 
 
 def main(argv: Sequence[str] | None = None) -> int:
@@ -1539,38 +1687,28 @@ def main(argv: Sequence[str] | None = None) -> int:
     parser.add_argument("--case", choices=sorted(CASES), default="robot")
     parser.add_argument("--out", default="out/paper", help="output directory (default out/paper)")
     parser.add_argument("--seed", type=int, default=0)
-    parser.add_argument("--x0", type=float, nargs=2, default=None,
-                        help="initial position (default: the centre of S)")
-    parser.add_argument("--theta0", type=float, default=0.0)
-    parser.add_argument("--disturbance", choices=("default", "zero"), default="default")
-    parser.add_argument("--baseline-dt", type=float, default=1e-3,
-                        help="control period of the STT baseline run (s)")
-    parser.add_argument("--no-sweep", action="store_true", help="skip the x0 sweep")
+    parser.add_argument("--disturbance", choices=("default", "zero"), default="default",
+                        help="robot: the shield run's disturbance")
+    parser.add_argument("--quick", action="store_true",
+                        help="robot: 10 ms step and two starts only (a smoke run)")
+    parser.add_argument("--figure-start", default=FIGURE_START,
+                        help=f"robot: the start the figures show (default {FIGURE_START!r})")
     parser.add_argument("--no-random", action="store_true",
                         help="uav: skip the random policy under the shield")
     parser.add_argument("--tracking-duration", type=float, default=20.0,
                         help="uav: seconds of each measure_tracking run (0: skip)")
+    parser.add_argument("--paper-timing", action="store_true",
+                        help=f"uav: waypoints {PAPER_UAV_SEGMENT_TIME:g} s apart as in the "
+                        "paper (default: the env's 7 s)")
     args = parser.parse_args(argv)
     try:
         if args.case == "robot":
-            result = reproduce_robot(
-                args.out,
-                x0=args.x0,
-                theta0=args.theta0,
-                seed=args.seed,
-                disturbance=args.disturbance,
-                baseline_dt=args.baseline_dt,
-                sweep=not args.no_sweep,
-            )
-        elif args.case == "uav":
-            result = reproduce_uav(
-                args.out,
-                seed=args.seed,
-                random_policy=not args.no_random,
-                tracking_duration=args.tracking_duration,
-            )
+            result = reproduce_robot(args.out, seed=args.seed, disturbance=args.disturbance,
+                                     quick=args.quick, figure_start=args.figure_start)
         else:
-            result = reproduce(args.case, args.out)
+            kwargs = {"segment_time": PAPER_UAV_SEGMENT_TIME} if args.paper_timing else None
+            result = reproduce_uav(args.out, seed=args.seed, random_policy=not args.no_random,
+                                   tracking_duration=args.tracking_duration, env_kwargs=kwargs)
     except CaseUnavailableError as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 2

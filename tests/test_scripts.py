@@ -181,50 +181,91 @@ def test_benchmark_targets(bench: dict[str, Any]) -> None:
 # reproduce_paper
 # ------------------------------------------------------------------------------------------
 @pytest.fixture(scope="module")
-def robot(tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, dict[str, Any]]:
+def robot(tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, dict[str, Any], dict[str, Any]]:
     out = tmp_path_factory.mktemp("paper")
-    res = reproduce.reproduce_robot(out, sweep=False)
-    return out, res
+    proc = subprocess.run(
+        [sys.executable, str(ROOT / "scripts" / "reproduce_paper.py"), "--case", "robot",
+         "--quick", "--out", str(out)],
+        capture_output=True,
+        text=True,
+        env=_env(),
+        cwd=ROOT,
+        timeout=300,
+        check=False,
+    )
+    assert proc.returncode == 0, proc.stderr
+    printed = json.loads(proc.stdout)
+    return out, json.loads((out / "robot.json").read_text()), printed
 
 
-def test_reproduce_files(robot: tuple[Path, dict[str, Any]]) -> None:
-    out, res = robot
+def test_reproduce_files(robot: tuple[Path, dict[str, Any], dict[str, Any]]) -> None:
+    out, res, printed = robot
     files = res["files"]
-    for key in ("tubes", "barrier", "trajectory", "superlevel_set", "control_effort"):
+    for key in ("tubes", "barrier", "trajectory", "superlevel_set", "control_effort",
+                "control_effort_wide"):
         p = out / files[key]
         assert p.exists() and p.read_bytes()[:8] == PNG_MAGIC, key
-    on_disk = json.loads((out / files["json"]).read_text())
-    assert on_disk["effort"] == res["effort"]
-    assert on_disk["figures"]["stt_cbf"]["b"]
+    assert printed["table"] == res["table"] and "figures" not in printed
+    table = (out / files["table"]).read_text().splitlines()
+    assert table[0].startswith("| tube | start |") and set(table[1]) <= set("|-")
+    body = [ln for ln in table[2:] if ln.startswith("|")]
+    assert len(body) == len(res["table"]) == 2 * 2  # quick: two tubes, two starts
+    for line, row in zip(body, res["table"], strict=True):
+        assert line.startswith(f"| {row['tube']} | {row['start']} |")
 
 
-def test_reproduce_numbers_consistent(robot: tuple[Path, dict[str, Any]]) -> None:
-    _, res = robot
-    cbf, base, eff = res["stt_cbf"], res["stt_baseline"], res["effort"]
-    # the STT-CBF run: b >= 0 on the dense trajectory, the spec is met, the tube is certified
-    assert res["min_b"] >= 0.0 and cbf["min_b"] == res["min_b"]
-    assert res["spec_met"] is True and cbf["spec_check_dense"]["met"] is True
-    assert cbf["shield_stats"]["unverified"] == 0
-    assert 0.0 < res["reach_time_s"] <= res["spec"]["windows"][-1]["t_end"] + 1e-9
-    assert res["tube"]["certificate"]["certified"] is True
-    # both controllers ran on the same tube, from the same start, under the same disturbance
-    assert res["disturbance"]["same_realization_both_runs"] is True
-    assert base["failure"] is None and base["spec_met"] is True
-    # reported numbers agree with each other
-    assert eff["sup_stt_cbf_m_per_s"] == cbf["sup_effort_m_per_s"] > 0
-    assert eff["sup_stt_baseline_m_per_s"] == base["sup_effort_m_per_s"] > 0
-    ratio = eff["sup_stt_baseline_m_per_s"] / eff["sup_stt_cbf_m_per_s"]
-    assert math.isclose(eff["ratio_baseline_over_cbf"], ratio, rel_tol=1e-12)
-    assert eff["target_met"] is (ratio >= eff["target_ratio"])
-    # from a start off the tube centre the baseline's effort is far above the min-norm one
-    # (from the centre of S both track the tube and their suprema are close: see the JSON)
-    off = [s for s in eff["shown_starts"] if s["x0"] == list(reproduce.OFF_CENTRE_X0)]
-    assert off, eff["shown_starts"]
-    assert off[0]["sup_stt_cbf_m_per_s"] < off[0]["sup_stt_baseline_m_per_s"]
-    # C(t) is a strict subset of the tube box
-    sl = res["superlevel_set"]
-    assert sl["strict_subset"] is True and 0.0 < sl["area_fraction_of_box"] < 1.0
-    assert sl["max_abs_e_in_C"] < 1.0
+def test_reproduce_table_sane(robot: tuple[Path, dict[str, Any], dict[str, Any]]) -> None:
+    _, res, _ = robot
+    (dt,) = [f"{s:g}" for s in res["steps_s"]]
+    assert {r["tube"] for r in res["table"]} == {"wide", "smooth"}
+    for name, tube in res["tubes"].items():
+        assert tube["certificate"]["certified"] is True, name
+        assert tube["objective"] == name
+        assert 0 < tube["sampled_peaks"]["speed"] <= tube["peak_face_speed_bound"] + 1e-12
+        assert tube["peak_face_speed_bound"] <= tube["max_rate"] + 1e-9
+    for r in res["table"]:
+        key = (r["tube"], r["start"])
+        assert r["b0"] > 0.0, key  # every start is in C(0) of the one fixed tube
+        assert r["peak_face_speed"] == res["tubes"][r["tube"]]["peak_face_speed_bound"]
+        for ctrl in ("stt", "plain_qp"):
+            c = r[ctrl][dt]
+            assert c["failure"] is None, (key, ctrl, c["failure"])
+            assert 0.0 < c["sup_after_t0"] <= c["sup"], (key, ctrl)
+        ratio = r["stt"][dt]["sup"] / r["plain_qp"][dt]["sup"]
+        assert math.isclose(r["ratio"][dt]["sup"], ratio, rel_tol=1e-12)
+        # the baseline's effort at t = 0 is the closed form; its sup is at least that
+        assert r["stt"][dt]["sup"] >= r["stt_effort_at_t0_formula"] * (1 - 1e-9), key
+        # the shield (0.05 s, bounds, disturbance): verified steps, b >= 0 on the dense path
+        assert r["shield"]["unverified"] == 0 and r["shield"]["min_b"] >= 0.0, key
+    # the first input of the figures' baseline run equals the closed form
+    fig = res["figure_runs"]
+    row = next(r for r in res["table"] if (r["tube"], r["start"]) == (fig["tube"], fig["start"]))
+    first = res["figures"][f"stt_{dt}"]["effort"][0]
+    assert first == pytest.approx(row["stt_effort_at_t0_formula"], rel=1e-5)
+    for summ in fig["summaries"].values():
+        assert summ["spec_met"] is True and summ["failure"] is None, summ["controller"]
+    acc = res["acceptance"]
+    for a in acc["rows"]:
+        assert a["ratio_met"] is (a["ratio"] >= acc["ratio_target"])
+        assert a["face_speed_met"] is (a["relative_gap"] <= acc["face_speed_tolerance"])
+    assert acc["met"] is all(a["ratio_met"] and a["face_speed_met"] for a in acc["rows"])
+    for snap in res["superlevel_snapshots"]:
+        assert snap["strict_subset"] is True and 0.0 < snap["area_fraction_of_box"] < 1.0
+
+
+def test_reproduce_paper_timing_option(monkeypatch: pytest.MonkeyPatch, tmp_path: Path) -> None:
+    seen: dict[str, Any] = {}
+
+    def fake(out_dir: Any, **kwargs: Any) -> dict[str, Any]:
+        seen.update(kwargs)
+        return {"case": "uav"}
+
+    monkeypatch.setattr(reproduce, "reproduce_uav", fake)
+    assert reproduce.main(["--case", "uav", "--paper-timing", "--out", str(tmp_path)]) == 0
+    assert seen["env_kwargs"] == {"segment_time": reproduce.PAPER_UAV_SEGMENT_TIME}
+    seen.clear()
+    assert reproduce.main(["--case", "uav", "--out", str(tmp_path)]) == 0
+    assert seen["env_kwargs"] is None
 
 
 def test_reproduce_uav_case_is_a_clear_error(
