@@ -827,9 +827,10 @@ def reproduce_robot(
     quick: bool = False,
     figure_start: str = FIGURE_START,
 ) -> dict[str, Any]:
-    """The mobile-robot case: the effort table (item 2 of the module docstring), figures and
-    ``robot.json`` / ``robot_effort_table.md`` in ``out_dir``. ``quick``: the 10 ms step and
-    the starts centre and ``figure_start`` only (for tests)."""
+    """The mobile-robot case (module docstring): the effort table, the figures and
+    ``robot.json`` / ``robot_effort_table.md`` in ``out_dir``. ``quick`` (for tests): the
+    10 ms step only, the smooth tube from the centre and ``figure_start``, the wide tube from
+    ``figure_start``."""
     t_start = time.perf_counter()
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
@@ -842,9 +843,15 @@ def reproduce_robot(
     labels = [label for label, _ in starts]
     if figure_start not in labels:
         raise ValueError(f"figure_start must be one of {labels}, got {figure_start!r}")
-    if quick:
-        starts = [s for s in starts if s[0] in ("centre", figure_start)]
-    rows, runs = effort_table(tubes, starts, steps, T0_TRANSIENT, seed, w)
+    plan = {name: starts for name in tubes}
+    if quick:  # the smooth tube from the centre and the figures' start, the wide one from that
+        plan = {name: [s for s in starts if s[0] == figure_start
+                       or (s[0] == "centre" and name == "smooth")] for name in tubes}
+    rows, runs = [], {}
+    for name, tube_starts in plan.items():
+        r, k = effort_table({name: tubes[name]}, tube_starts, steps, T0_TRANSIENT, seed, w)
+        rows += r
+        runs.update(k)
     probe = OmniRobotPTRASEnv() if w is None else OmniRobotPTRASEnv(disturbance_bound=w)
     w_bar, a1, a2 = float(probe.w_bar), float(probe.a1), float(probe.a2)
     probe.close()
@@ -874,7 +881,7 @@ def reproduce_robot(
                 {"qp": (qp.name, qp), "stt": (stt.name, stt), "shield": (sh.name, sh)},
                 np.linspace(0.0, tube.t_c, 9),
                 f"Trajectories on the {fig_tube} tube, x0 at {where}")
-    snaps = [_superlevel_data(tube, float(t), a1, a2, 121 if quick else 201)
+    snaps = [_superlevel_data(tube, float(t), a1, a2, 81 if quick else 201)
              for t in np.linspace(0.0, tube.t_c, 6)]
     _plot_superlevel_panel(
         out / files["superlevel_set"], tube, qp, snaps,

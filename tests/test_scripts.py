@@ -209,7 +209,7 @@ def test_reproduce_files(robot: tuple[Path, dict[str, Any], dict[str, Any]]) -> 
     table = (out / files["table"]).read_text().splitlines()
     assert table[0].startswith("| tube | start |") and set(table[1]) <= set("|-")
     body = [ln for ln in table[2:] if ln.startswith("|")]
-    assert len(body) == len(res["table"]) == 2 * 2  # quick: two tubes, two starts
+    assert len(body) == len(res["table"]) == 3  # quick: smooth from two starts, wide from one
     for line, row in zip(body, res["table"], strict=True):
         assert line.startswith(f"| {row['tube']} | {row['start']} |")
 
