@@ -819,6 +819,51 @@ def _assumptions(w_bar: float, steps: Sequence[float], t0: float) -> dict[str, A
     return out
 
 
+#: the robot case's output files
+ROBOT_FILES: dict[str, str] = {
+    "tubes": "robot_tubes.png",
+    "barrier": "robot_barrier.png",
+    "trajectory": "robot_trajectory.png",
+    "superlevel_set": "robot_superlevel.png",
+    "control_effort": "robot_effort.png",
+    "control_effort_wide": "robot_effort_wide.png",
+    "table": "robot_effort_table.md",
+    "json": "robot.json",
+}
+
+
+def _robot_figures(
+    out: Path, tubes: dict[str, Tube], runs: dict[tuple[str, str], dict[str, ControllerRun]],
+    start: str, dt: str, a1: float, a2: float, n_grid: int,
+) -> list[dict[str, Any]]:
+    """Every robot figure (smooth tube unless named otherwise); returns the C(t) snapshots."""
+    files, name = ROBOT_FILES, "smooth"
+    tube = tubes[name]
+    fr = runs[(name, start)]
+    qp, stt, sh = fr[f"qp_{dt}"], fr[f"stt_{dt}"], fr["shield"]
+    x0 = start_of_error(tube, dict(table_starts())[start])
+    where = f"{start}, x0 = ({x0[0]:.3f}, {x0[1]:.3f})"
+    _plot_tubes(out / files["tubes"], tubes, {n: runs[(n, start)][f"qp_{dt}"] for n in tubes},
+                start)
+    _plot_barrier(out / files["barrier"], {qp.name: qp, sh.name: sh, stt.name: stt},
+                  f"b(t, x(t)) on the {name} tube, x0 at {where}")
+    _plot_plane(out / files["trajectory"], tube,
+                {"qp": (qp.name, qp), "stt": (stt.name, stt), "shield": (sh.name, sh)},
+                np.linspace(0.0, tube.t_c, 9), f"Trajectories on the {name} tube, x0 at {where}")
+    snaps = [_superlevel_data(tube, float(t), a1, a2, n_grid)
+             for t in np.linspace(0.0, tube.t_c, 6)]
+    _plot_superlevel_panel(
+        out / files["superlevel_set"], tube, qp, snaps,
+        f"C(t) (b >= 0, black: b = 0) in the {name} tube box (red), a1 = {a1:g}, a2 = {a2:g}; "
+        f"dot: the plain-QP state, x0 at {start}")
+    for key, n in (("control_effort", "smooth"), ("control_effort_wide", "wide")):
+        r = runs[(n, start)]
+        _plot_effort(out / files[key], n, tubes[n],
+                     {"stt": r[f"stt_{dt}"], "qp": r[f"qp_{dt}"], "shield": r["shield"]},
+                     start, T0_TRANSIENT)
+    return snaps
+
+
 def reproduce_robot(
     out_dir: str | Path,
     *,
@@ -855,54 +900,18 @@ def reproduce_robot(
     probe = OmniRobotPTRASEnv() if w is None else OmniRobotPTRASEnv(disturbance_bound=w)
     w_bar, a1, a2 = float(probe.w_bar), float(probe.a1), float(probe.a2)
     probe.close()
-
     dt = f"{steps[0]:g}"
-    fig_tube = "smooth"
-    tube = tubes[fig_tube]
-    fr = runs[(fig_tube, figure_start)]
-    qp, stt, sh = fr[f"qp_{dt}"], fr[f"stt_{dt}"], fr["shield"]
-    x0_fig = start_of_error(tube, dict(table_starts())[figure_start])
-    where = f"{figure_start}, x0 = ({x0_fig[0]:.3f}, {x0_fig[1]:.3f})"
-    files = {
-        "tubes": "robot_tubes.png",
-        "barrier": "robot_barrier.png",
-        "trajectory": "robot_trajectory.png",
-        "superlevel_set": "robot_superlevel.png",
-        "control_effort": "robot_effort.png",
-        "control_effort_wide": "robot_effort_wide.png",
-        "table": "robot_effort_table.md",
-        "json": "robot.json",
-    }
-    _plot_tubes(out / files["tubes"], tubes,
-                {n: runs[(n, figure_start)][f"qp_{dt}"] for n in tubes}, figure_start)
-    _plot_barrier(out / files["barrier"], {qp.name: qp, sh.name: sh, stt.name: stt},
-                  f"b(t, x(t)) on the {fig_tube} tube, x0 at {where}")
-    _plot_plane(out / files["trajectory"], tube,
-                {"qp": (qp.name, qp), "stt": (stt.name, stt), "shield": (sh.name, sh)},
-                np.linspace(0.0, tube.t_c, 9),
-                f"Trajectories on the {fig_tube} tube, x0 at {where}")
-    snaps = [_superlevel_data(tube, float(t), a1, a2, 81 if quick else 201)
-             for t in np.linspace(0.0, tube.t_c, 6)]
-    _plot_superlevel_panel(
-        out / files["superlevel_set"], tube, qp, snaps,
-        f"C(t) (b >= 0, black: b = 0) in the {fig_tube} tube box (red), a1 = a2 = {a1:g}; "
-        f"dot: the plain-QP state, x0 at {figure_start}")
-    for key, name in (("control_effort", "smooth"), ("control_effort_wide", "wide")):
-        r = runs[(name, figure_start)]
-        _plot_effort(out / files[key], name, tubes[name],
-                     {"stt": r[f"stt_{dt}"], "qp": r[f"qp_{dt}"], "shield": r["shield"]},
-                     figure_start, T0_TRANSIENT)
-    table_md = effort_markdown(rows, steps, T0_TRANSIENT)
-    (out / files["table"]).write_text(table_md)
-
-    spec = tube.spec
+    snaps = _robot_figures(out, tubes, runs, figure_start, dt, a1, a2, 81 if quick else 201)
+    (out / ROBOT_FILES["table"]).write_text(effort_markdown(rows, steps, T0_TRANSIENT))
+    fr = runs[("smooth", figure_start)]
+    spec = tubes["smooth"].spec
     result: dict[str, Any] = {
         "case": "robot",
         "env_id": ROBOT_ENV_ID,
         "quick": quick,
         "spec": spec.to_dict(),
         "seed": seed,
-        "assumptions": _assumptions(w_bar if w is None else 0.0, steps, T0_TRANSIENT),
+        "assumptions": _assumptions(w_bar, steps, T0_TRANSIENT),
         "barrier_parameters": {"a1": a1, "a2": a2},
         "tubes": {n: _tube_summary(t) for n, t in tubes.items()},
         "paper": {**PAPER_ROBOT,
@@ -911,18 +920,18 @@ def reproduce_robot(
         "steps_s": list(steps),
         "table": rows,
         "acceptance": _acceptance(rows, steps[0]),
-        "figure_runs": {"tube": fig_tube, "start": figure_start,
+        "figure_runs": {"tube": "smooth", "start": figure_start,
                         "summaries": {k: _run_summary(v, spec, T0_TRANSIENT)
                                       for k, v in fr.items()}},
         "superlevel_snapshots": [
             {k: v for k, v in d.items() if k not in ("grid_x1", "grid_x2", "b")} for d in snaps
         ],
-        "files": files,
+        "files": dict(ROBOT_FILES),
         "figures": {k: _series(v) for k, v in fr.items()},
         "runtime_s": time.perf_counter() - t_start,
     }
     safe = _json_safe(result)
-    (out / files["json"]).write_text(json.dumps(safe, indent=1, allow_nan=False))
+    (out / ROBOT_FILES["json"]).write_text(json.dumps(safe, indent=1, allow_nan=False))
     return safe
 
 # --------------------------------------------------------------------------------------------
