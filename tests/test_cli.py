@@ -153,8 +153,9 @@ def test_interrupt_leaves_no_output(tmp_path: Path) -> None:
         (sweep.main, ["--serial", "--policy", "rand"], "did you mean 'random'?"),
         (sweep.main, ["--serial", "--shield-kwargs", '{"alpha": 0}'], "alpha must be"),
         (sweep.main, ["--serial", "--workers", "0"], "--workers must be >= 1"),
-        (reproduce.main, ["--case", "uav", "--x0", "0.5", "0.5"], "--x0 applies to --case robot"),
-        (reproduce.main, ["--x0", "3", "3"], "outside the initial set S"),
+        (reproduce.main, ["--case", "uav", "--quick"], "--quick applies to --case robot"),
+        (reproduce.main, ["--case", "robot", "--paper-timing"], "--paper-timing applies to"),
+        (reproduce.main, ["--figure-start", "e0 = 0.6"], "--figure-start must be one of"),
     ],
 )
 def test_bad_arguments_fail_first(
