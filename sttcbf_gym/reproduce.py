@@ -59,11 +59,9 @@ from __future__ import annotations
 import argparse
 import json
 import math
-import os
 import sys
 import time
-from collections.abc import Callable, Iterator, Sequence
-from contextlib import contextmanager
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -76,6 +74,7 @@ import sttcbf_gym  # noqa: F401 - registers the environments
 from sttcbf_gym.barrier import STTBarrier, barrier_of_error, inner_box_radius
 from sttcbf_gym.controllers import STTBaselinePolicy, ZeroPolicy
 from sttcbf_gym.envs.omni_robot import OmniRobotPTRASEnv
+from sttcbf_gym.quiet import quiet_stdout
 from sttcbf_gym.shields import STTCBFShield
 from sttcbf_gym.spec import Spec
 from sttcbf_gym.tube import Tube
@@ -778,29 +777,6 @@ def reproduce_robot(
 # --------------------------------------------------------------------------------------------
 # the multi-UAV payload case (MultiUAVPayload-v0)
 # --------------------------------------------------------------------------------------------
-@contextmanager
-def quiet_stdout() -> Iterator[None]:
-    """Silence file descriptor 1 for the block (pybullet prints ``argv[0]=`` to the C-level
-    stdout on every connect, which would corrupt JSON printed by the scripts)."""
-    sys.stdout.flush()
-    try:
-        fd = sys.stdout.fileno()
-    except (AttributeError, OSError, ValueError):  # no real stdout (e.g. captured)
-        yield
-        return
-    saved = os.dup(fd)
-    try:
-        with open(os.devnull, "w") as null:
-            os.dup2(null.fileno(), fd)
-            try:
-                yield
-            finally:
-                sys.stdout.flush()
-                os.dup2(saved, fd)
-    finally:
-        os.close(saved)
-
-
 class _ThrustRecorder:
     """Records the rotor thrusts of the environment's control stack at every physics step.
 

@@ -8,6 +8,7 @@ room. See :class:`MultiUAVPayloadEnv`; the vehicle model and its control stack l
 
 from __future__ import annotations
 
+import copy
 import json
 import math
 import os
@@ -18,10 +19,8 @@ from typing import Any
 
 import gymnasium as gym
 import numpy as np
-import pybullet as p
 from gymnasium import spaces
 from numpy.typing import ArrayLike, NDArray
-from pybullet_utils.bullet_client import BulletClient
 
 from sttcbf_gym.barrier import STTBarrier, validate_parameters
 from sttcbf_gym.envs.uav_model import (
@@ -32,9 +31,18 @@ from sttcbf_gym.envs.uav_model import (
     quat_to_rot,
     write_urdf,
 )
+from sttcbf_gym.quiet import drop_lines
 from sttcbf_gym.spec import Box, ReachWindow, Spec, SpecError, UnsafeBox
 from sttcbf_gym.tube import Tube, synthesize_tube
 from sttcbf_gym.validation import check_real as _real
+
+# pybullet's C code prints its build time to stderr on import and "argv[0]=" to stdout on
+# connect: drop exactly those lines, pass on anything else it says
+_BUILD_TIME = "pybullet build time:"
+_ARGV0 = "argv[0]="
+with drop_lines(2, _BUILD_TIME):
+    import pybullet as p
+    from pybullet_utils.bullet_client import BulletClient
 
 __all__ = [
     "DEFAULT_DISTURBANCE_BOUND",
@@ -560,15 +568,22 @@ class MultiUAVPayloadEnv(gym.Env):
                 os.environ.get("DISPLAY") or os.environ.get("WAYLAND_DISPLAY")
             ):
                 raise RuntimeError(
-                    "render_mode='human' opens the pybullet GUI, which needs a display "
-                    "(DISPLAY is not set); use render_mode='rgb_array' on a headless machine"
+                    "render_mode='human' opens the pybullet GUI, which needs a display, but "
+                    "neither DISPLAY nor WAYLAND_DISPLAY is set: use render_mode='rgb_array' "
+                    "(frames as arrays, e.g. for gymnasium.wrappers.RecordVideo) or None, or "
+                    "set DISPLAY"
                 )
             if MultiUAVPayloadEnv._gui_owner is not None:
-                raise RuntimeError("pybullet allows one GUI per process; close the other env")
-            c = BulletClient(connection_mode=p.GUI)
+                raise RuntimeError(
+                    "pybullet allows one GUI per process and another MultiUAVPayloadEnv holds "
+                    "it: close that env, or use render_mode='rgb_array' or None"
+                )
+            with drop_lines(1, _ARGV0):
+                c = BulletClient(connection_mode=p.GUI)
             MultiUAVPayloadEnv._gui_owner = id(self)
         else:
-            c = BulletClient(connection_mode=p.DIRECT)
+            with drop_lines(1, _ARGV0):
+                c = BulletClient(connection_mode=p.DIRECT)
         self._client = c
         cid = c._client
         self._cid = cid
@@ -1089,6 +1104,8 @@ class MultiUAVPayloadEnv(gym.Env):
     def close(self) -> None:
         if self._client is not None:
             client, self._client = self._client, None
+            # pybullet reuses freed client ids: a stale id would reach another env's world
+            self._cid = -1
             if MultiUAVPayloadEnv._gui_owner == id(self):
                 MultiUAVPayloadEnv._gui_owner = None
             try:
@@ -1104,6 +1121,55 @@ class MultiUAVPayloadEnv(gym.Env):
             self.close()
         except Exception:  # interpreter shutdown: modules may be gone
             pass
+
+    # =========================================================================================
+    # copy and pickle: every copy owns its own physics client
+    # =========================================================================================
+    #: attributes that belong to one pybullet connection (rebuilt by ``_connect``)
+    _CONNECTION_ATTRS = (
+        "_client", "_cid", "body", "floor", "obstacle_ids", "_collision_bodies", "_joints",
+        "_uav_links",
+    )
+
+    def _bullet_state(self) -> dict[str, Any]:
+        """The vehicle's full simulator state: base pose and velocity, every joint's position
+        and velocity (obstacles and floor are static and rebuilt from the course)."""
+        cid, body = self._cid, self.body
+        pos, orn = p.getBasePositionAndOrientation(body, physicsClientId=cid)
+        lin, ang = p.getBaseVelocity(body, physicsClientId=cid)
+        joints = [s[:2] for s in p.getJointStates(body, self._joints, physicsClientId=cid)]
+        return {"pos": pos, "orn": orn, "lin": lin, "ang": ang, "joints": joints}
+
+    def _set_bullet_state(self, state: dict[str, Any]) -> None:
+        cid, body = self._cid, self.body
+        p.resetBasePositionAndOrientation(body, state["pos"], state["orn"], physicsClientId=cid)
+        p.resetBaseVelocity(body, state["lin"], state["ang"], physicsClientId=cid)
+        for j, (q, qd) in zip(self._joints, state["joints"], strict=True):
+            p.resetJointState(body, j, q, qd, physicsClientId=cid)
+
+    def __getstate__(self) -> dict[str, Any]:
+        """Python state plus the simulator state; no connection (a copy opens its own)."""
+        state = {k: v for k, v in self.__dict__.items() if k not in self._CONNECTION_ATTRS}
+        state["_bullet"] = self._bullet_state() if self._client is not None else None
+        return state
+
+    def __setstate__(self, state: dict[str, Any]) -> None:
+        state = dict(state)
+        bullet = state.pop("_bullet")
+        self.__dict__.update(state)
+        self._client = None
+        self._cid = -1
+        if bullet is not None:
+            # a new client, built as in __init__, then the saved simulator state on top:
+            # pybullet's own saveState/restoreState work only within one client
+            self._connect()
+            self._set_bullet_state(bullet)
+
+    def __deepcopy__(self, memo: dict[int, Any]) -> MultiUAVPayloadEnv:
+        new = type(self).__new__(type(self))
+        memo[id(self)] = new
+        new.__setstate__(copy.deepcopy(self.__getstate__(), memo))
+        return new
 
 
 class TubeCentrePolicy:

@@ -1,0 +1,199 @@
+"""Copies and pickles of the environments, quiet pybullet start-up, and rendering.
+
+Copies: a copy of MultiUAVPayload-v0 owns its own pybullet client and continues from the same
+state; pybullet is deterministic given the same state, so original and copy fed the same
+actions produce bit-identical trajectories (asserted exactly). Closing or collecting one
+never affects the other.
+"""
+
+from __future__ import annotations
+
+import copy
+import ctypes
+import gc
+import pickle
+
+import gymnasium as gym
+import numpy as np
+import pybullet as p
+import pytest
+
+import sttcbf_gym  # noqa: F401 - registers the environments
+from sttcbf_gym.envs.multi_uav import MultiUAVPayloadEnv
+from sttcbf_gym.shields import STTCBFShield
+
+UAV_ID = "MultiUAVPayload-v0"
+ROBOT_ID = "OmniRobotPTRAS-v0"
+
+
+def _pickle_copy(env: gym.Env) -> gym.Env:
+    return pickle.loads(pickle.dumps(env))
+
+
+COPIERS = {"deepcopy": copy.deepcopy, "pickle": _pickle_copy}
+
+
+def _actions(n: int, seed: int = 1) -> np.ndarray:
+    # smooth-ish commands keep the vehicle in the room for the whole comparison
+    return np.random.default_rng(seed).uniform(-0.3, 0.3, (n, 3)).astype(np.float32)
+
+
+def _run(env: gym.Env, actions: np.ndarray) -> tuple[np.ndarray, list[float]]:
+    obs, rew = [], []
+    for a in actions:
+        o, r, term, trunc, _ = env.step(a)
+        obs.append(o)
+        rew.append(r)
+        assert not (term or trunc)
+    return np.array(obs), rew
+
+
+def _connected(cid: int) -> bool:
+    return bool(p.getConnectionInfo(physicsClientId=cid)["isConnected"])
+
+
+@pytest.fixture
+def uav():
+    env = gym.make(UAV_ID)
+    env.reset(seed=3)
+    _run(env, _actions(6, seed=0))  # mid-episode: velocities, gimbal angles, time all non-zero
+    yield env
+    env.close()
+
+
+# --------------------------------------------------------------------------------------------
+# item 4: copyable UAV env
+# --------------------------------------------------------------------------------------------
+@pytest.mark.parametrize("how", sorted(COPIERS))
+def test_uav_copy_continues_from_the_same_state_bit_identically(uav, how):
+    twin = COPIERS[how](uav)
+    try:
+        base, tb = uav.unwrapped, twin.unwrapped
+        assert tb is not base and tb._cid != base._cid
+        assert _connected(tb._cid) and _connected(base._cid)
+        assert tb.t == base.t > 0.0
+        acts = _actions(30)
+        obs_a, rew_a = _run(uav, acts)
+        obs_b, rew_b = _run(twin, acts)
+        np.testing.assert_array_equal(obs_a, obs_b)
+        assert rew_a == rew_b
+        np.testing.assert_array_equal(base.payload_position, tb.payload_position)
+        np.testing.assert_array_equal(base.uav_tilts(), tb.uav_tilts())
+        # the RNG is copied too: the next seeded-less reset draws the same start
+        np.testing.assert_array_equal(uav.reset()[0], twin.reset()[0])
+    finally:
+        twin.close()
+
+
+@pytest.mark.parametrize("how", sorted(COPIERS))
+def test_uav_copy_is_independent_of_the_original(uav, how):
+    """Stepping the copy leaves the original's world untouched, and vice versa."""
+    ref = copy.deepcopy(uav)  # the original's future without interference
+    twin = COPIERS[how](uav)
+    try:
+        _run(twin, _actions(10, seed=5))  # different actions on the copy
+        obs_a, _ = _run(uav, _actions(10))
+        obs_r, _ = _run(ref, _actions(10))
+        np.testing.assert_array_equal(obs_a, obs_r)
+    finally:
+        twin.close()
+        ref.close()
+
+
+@pytest.mark.parametrize("how", sorted(COPIERS))
+def test_uav_collecting_or_closing_one_never_affects_the_other(uav, how):
+    twin = COPIERS[how](uav)
+    cid = twin.unwrapped._cid
+    del twin
+    gc.collect()
+    assert not _connected(cid)  # the copy's own client went with it
+    uav.step(np.zeros(3, np.float32))  # before the fix: "Not connected to physics server"
+    twin = COPIERS[how](uav)
+    uav.close()
+    twin.step(np.zeros(3, np.float32))
+    assert _connected(twin.unwrapped._cid)
+    twin.close()
+
+
+def test_uav_copy_of_a_closed_env_reconnects_on_reset():
+    env = MultiUAVPayloadEnv()
+    env.close()
+    assert env._cid == -1  # a stale id could reach a later env's world (ids are reused)
+    twin = copy.deepcopy(env)
+    assert twin._client is None
+    twin.reset(seed=0)
+    twin.step(np.zeros(3))
+    twin.close()
+
+
+def test_shielded_uav_deepcopies_with_the_shield_on_the_copy(uav):
+    shielded = STTCBFShield(uav)
+    shielded.reset(seed=4)
+    acts = _actions(8)
+    twin = copy.deepcopy(shielded)
+    try:
+        assert twin.unwrapped is not uav.unwrapped
+        # the shield's bound protocol methods follow the copy
+        assert twin._base is twin.unwrapped
+        obs_a, _ = _run(shielded, acts)
+        obs_b, _ = _run(twin, acts)
+        np.testing.assert_array_equal(obs_a, obs_b)
+    finally:
+        twin.close()
+
+
+# --------------------------------------------------------------------------------------------
+# the robot env copies and pickles too, also after rendering
+# --------------------------------------------------------------------------------------------
+@pytest.mark.parametrize("how", sorted(COPIERS))
+@pytest.mark.parametrize("render_mode", [None, "rgb_array"])
+def test_robot_copies_and_pickles(how, render_mode):
+    env = gym.make(ROBOT_ID, render_mode=render_mode)
+    env.reset(seed=2)
+    env.step(np.array([0.2, 0.1, 0.0], np.float32))
+    if render_mode:
+        env.render()
+    twin = COPIERS[how](env)
+    acts = _actions(10)
+    obs_a, _ = _run(env, acts)
+    obs_b, _ = _run(twin, acts)
+    np.testing.assert_array_equal(obs_a, obs_b)
+    if render_mode:  # before the fix: the copied canvas had no renderer
+        np.testing.assert_array_equal(env.render(), twin.render())
+    env.close()
+    twin.close()
+
+
+# --------------------------------------------------------------------------------------------
+# item 8b: pybullet's start-up prints
+# --------------------------------------------------------------------------------------------
+def _flush_c_stdio() -> None:
+    # pybullet prints with C stdio; on a file (capfd) the text waits in the C buffer until it
+    # is flushed, so flush before reading or a print would go unseen
+    ctypes.CDLL(None).fflush(None)
+
+
+def test_make_prints_nothing(capfd):
+    capfd.readouterr()
+    env = gym.make(UAV_ID)
+    env.reset(seed=0)
+    twin = copy.deepcopy(env)  # a copy connects too
+    _flush_c_stdio()
+    out, err = capfd.readouterr()
+    env.close()
+    twin.close()
+    assert "argv[0]" not in out and out == ""
+    assert "pybullet build time" not in err
+
+
+def test_drop_lines_passes_other_output_on(capfd):
+    from sttcbf_gym.quiet import drop_lines
+
+    libc = ctypes.CDLL(None)
+    with drop_lines(1, "argv[0]="):
+        libc.printf(b"argv[0]=\n")
+        libc.printf(b"kept line\n")
+        print("python line")
+    _flush_c_stdio()
+    out, _ = capfd.readouterr()
+    assert sorted(out.splitlines()) == ["kept line", "python line"]
