@@ -680,9 +680,9 @@ def test_random_obstacles_sampler() -> None:
 # ------------------------------------------------------------------------------------------
 def test_render_rgb_array() -> None:
     e = OmniRobotPTRASEnv(render_mode="rgb_array")
-    assert e._fig is None
+    assert e._view is None
     e.reset(seed=0)
-    assert e._fig is None  # the figure is created lazily
+    assert e._view is None  # the figure is created lazily
     for _ in range(5):
         e.step(np.array([0.5, 0.5, 0.2], dtype=np.float32))
     img = e.render()

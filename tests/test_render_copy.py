@@ -197,3 +197,84 @@ def test_drop_lines_passes_other_output_on(capfd):
     _flush_c_stdio()
     out, _ = capfd.readouterr()
     assert sorted(out.splitlines()) == ["kept line", "python line"]
+
+
+# --------------------------------------------------------------------------------------------
+# item 7a: robot frames (blitted onto a cached background)
+# --------------------------------------------------------------------------------------------
+def test_robot_blitted_frame_equals_a_fresh_drawing():
+    """After many frames, the blitted frame shows no trace of earlier ones: it equals the
+    first frame drawn by a fresh view of the same state."""
+    env = gym.make(ROBOT_ID, render_mode="rgb_array")
+    env.reset(seed=5)
+    env.render()
+    for a in _actions(25, seed=2):
+        env.step(a)
+        frame = env.render()
+    twin = copy.deepcopy(env)  # same state, no picture yet
+    assert twin.unwrapped._view is None
+    fresh = twin.render()
+    assert frame.shape == (500, 500, 3) and frame.dtype == np.uint8
+    np.testing.assert_array_equal(frame, fresh)
+    env.step(np.zeros(3, np.float32))
+    assert not np.array_equal(env.render(), fresh)  # and the picture does move
+    env.close()
+    twin.close()
+
+
+def test_superlevel_boundary_is_the_zero_level_of_b():
+    from sttcbf_gym.barrier import barrier_of_error
+    from sttcbf_gym.envs.robot_view import superlevel_boundary
+
+    a1, a2 = 2.0, 2.0
+    pts = superlevel_boundary(a1, a2, 361)
+    np.testing.assert_allclose(barrier_of_error(pts, a1, a2)[0], 0.0, atol=1e-9)
+    assert np.all(np.abs(pts) < 1.0)  # C(t) inside the tube box
+    # enclosed area (shoelace) against a dense grid of [-1, 1]^2
+    x, y = pts[:, 0], pts[:, 1]
+    area = 0.5 * abs(np.dot(x[:-1], y[1:]) - np.dot(x[1:], y[:-1]))
+    g = np.linspace(-1.0, 1.0, 1001)
+    grid = np.stack(np.meshgrid(g, g), axis=-1)
+    frac = float((barrier_of_error(grid, a1, a2)[0] >= 0.0).mean())
+    assert area == pytest.approx(4.0 * frac, rel=5e-3)
+
+
+# --------------------------------------------------------------------------------------------
+# item 7c: render_mode="human" without a display is an error at make
+# --------------------------------------------------------------------------------------------
+def test_robot_human_mode_with_a_non_interactive_backend_raises():
+    import matplotlib.pyplot as plt
+
+    if plt.get_backend().lower() != "agg":
+        pytest.skip("needs the non-interactive agg backend (the test default without display)")
+    with pytest.raises(RuntimeError, match=r"non-interactive.*render_mode='rgb_array'"):
+        gym.make(ROBOT_ID, render_mode="human")
+
+
+def test_robot_human_mode_with_a_toolkit_backend_and_no_display_raises(monkeypatch):
+    import sys
+
+    import matplotlib.pyplot as plt
+
+    from sttcbf_gym.envs.robot_view import check_human_display
+
+    if not sys.platform.startswith("linux"):
+        pytest.skip("the display check is Linux-only")
+    monkeypatch.setattr(plt, "get_backend", lambda: "TkAgg")
+    monkeypatch.delenv("DISPLAY", raising=False)
+    monkeypatch.delenv("WAYLAND_DISPLAY", raising=False)
+    with pytest.raises(RuntimeError, match=r"needs a display.*set DISPLAY"):
+        check_human_display()
+    monkeypatch.setenv("DISPLAY", ":0")
+    check_human_display()  # a toolkit backend with a display is fine
+
+
+def test_uav_human_mode_without_display_names_the_choices(monkeypatch):
+    import sys
+
+    if not sys.platform.startswith("linux"):
+        pytest.skip("the display check is Linux-only")
+    monkeypatch.delenv("DISPLAY", raising=False)
+    monkeypatch.delenv("WAYLAND_DISPLAY", raising=False)
+    with pytest.raises(RuntimeError, match=r"display.*render_mode='rgb_array'.*set DISPLAY"):
+        gym.make(UAV_ID, render_mode="human")

@@ -20,6 +20,7 @@ from numpy.typing import ArrayLike, NDArray
 
 from sttcbf_gym.barrier import STTBarrier, validate_parameters
 from sttcbf_gym.envs.layouts import default_spec, random_obstacles, with_obstacles
+from sttcbf_gym.envs.robot_view import RobotView, check_human_display
 from sttcbf_gym.spec import Box, Spec
 from sttcbf_gym.tube import (
     DEGREE,
@@ -349,6 +350,8 @@ class OmniRobotPTRASEnv(gym.Env):
                 f"render_mode must be None or one of {self.metadata['render_modes']}, "
                 f"got {render_mode!r}"
             )
+        if render_mode == "human":
+            check_human_display()  # else the frames would silently go nowhere
         self.render_mode = render_mode
 
         # -- derived constants -----------------------------------------------------------
@@ -429,8 +432,7 @@ class OmniRobotPTRASEnv(gym.Env):
             np.zeros((3, _N_HARMONICS)), np.ones((3, _N_HARMONICS)), np.zeros((3, _N_HARMONICS))
         )
         self._history: list[tuple[float, float]] = []
-        self._fig: Any = None
-        self._render_static_dirty = True
+        self._view: RobotView | None = None
 
     # =================================================================================
     # setup helpers
@@ -471,7 +473,6 @@ class OmniRobotPTRASEnv(gym.Env):
                 (*u.box.lower.tolist(), *u.box.upper.tolist()) for u in spec.unsafe
             ]
         self._inv_t_c = 1.0 / spec.t_c
-        self._render_static_dirty = True
 
     def _set_disturbance(self, c: FloatArray, om: FloatArray, ph: FloatArray) -> None:
         """Store w_j = sum_m A_jm sin(om_jm t + ph_jm) and its integral coefficients."""
@@ -681,7 +682,6 @@ class OmniRobotPTRASEnv(gym.Env):
         self._d_prev = math.hypot(self._x1 - self._T_c[0], self._x2 - self._T_c[1])
         self._min_clear = self._clearance(self._x1, self._x2, 0.0)
         self._history = [(self._x1, self._x2)] if self.render_mode is not None else []
-        self._render_static_dirty = True
         obs, b = self._observe()
         info = self._info(False, 0.0, False, None, b)
         info["tube_resynthesized"] = resynth
@@ -1073,92 +1073,23 @@ class OmniRobotPTRASEnv(gym.Env):
                 "'human' to the constructor"
             )
             return None
-        fig = self._figure()
-        self._draw(fig)
+        if self._view is None:
+            self._view = RobotView(interactive=self.render_mode == "human")
+        self._view.draw(
+            self.task_spec, self.tube, self.t, (self._x1, self._x2, self._th), self._history,
+            self.barrier_value(), self.a1, self.a2,
+        )
         if self.render_mode == "rgb_array":
-            fig.canvas.draw()
-            return np.asarray(fig.canvas.buffer_rgba())[..., :3].copy()
-        import matplotlib.pyplot as plt
-
-        fig.canvas.draw_idle()
-        plt.pause(1.0 / self.metadata["render_fps"])
+            return self._view.rgb()
+        self._view.show(1.0 / self.metadata["render_fps"])
         return None
 
-    def _figure(self) -> Any:
-        if self._fig is None:
-            if self.render_mode == "human":
-                import matplotlib.pyplot as plt
-
-                plt.ion()
-                self._fig = plt.figure(figsize=(5, 5), dpi=100)
-            else:
-                from matplotlib.backends.backend_agg import FigureCanvasAgg
-                from matplotlib.figure import Figure
-
-                self._fig = Figure(figsize=(5, 5), dpi=100)
-                FigureCanvasAgg(self._fig)
-            self._ax = self._fig.add_axes((0.1, 0.08, 0.86, 0.84))
-            self._render_static_dirty = True
-        return self._fig
-
-    def _draw(self, fig: Any) -> None:
-        from matplotlib.patches import Circle, Rectangle
-
-        ax = self._ax
-        spec = self.task_spec
-        if self._render_static_dirty:
-            ax.clear()
-            X = spec.X
-            ax.add_patch(Rectangle(tuple(X.lower), *X.size, fill=False, ec="black", lw=1.5))
-            self._unsafe_patches = []
-            for u in spec.unsafe:
-                b = u.at(self.t)
-                p = Rectangle(tuple(b.lower), *b.size, fc="tab:red", alpha=0.6, ec="darkred")
-                ax.add_patch(p)
-                self._unsafe_patches.append((u, p))
-            for box, col, name in (
-                (spec.initial_set, "tab:blue", "S"),
-                (spec.target_set, "tab:green", "T"),
-            ):
-                ax.add_patch(Rectangle(tuple(box.lower), *box.size, fc=col, alpha=0.3, ec=col))
-                ax.text(*box.center, name, ha="center", va="center", color=col, fontsize=12)
-            pad = 0.05 * float(X.size.max())
-            ax.set_xlim(X.lower[0] - pad, X.upper[0] + pad)
-            ax.set_ylim(X.lower[1] - pad, X.upper[1] + pad)
-            ax.set_aspect("equal")
-            ax.set_xlabel("x1 [m]")
-            ax.set_ylabel("x2 [m]")
-            self._tube_patch = Rectangle((0, 0), 1, 1, fill=False, ec="tab:orange", lw=1.5)
-            ax.add_patch(self._tube_patch)
-            (self._traj_line,) = ax.plot([], [], "-", color="tab:purple", lw=1.2)
-            radius = 0.03 * float(X.size.max())
-            self._robot_radius = radius
-            self._robot = Circle((0, 0), radius, fc="tab:gray", ec="black", zorder=5)
-            ax.add_patch(self._robot)
-            (self._heading,) = ax.plot([], [], "-", color="black", lw=2, zorder=6)
-            self._title = ax.set_title("")
-            self._render_static_dirty = False
-        for u, p in self._unsafe_patches:
-            if not u.is_static:
-                p.set_xy(tuple(u.at(self.t).lower))
-        lo, hi = self.tube.gamma(self.t)
-        self._tube_patch.set_xy((float(lo[0]), float(lo[1])))
-        self._tube_patch.set_width(float(hi[0] - lo[0]))
-        self._tube_patch.set_height(float(hi[1] - lo[1]))
-        if self._history:
-            xs, ys = zip(*self._history)  # noqa: B905
-            self._traj_line.set_data(xs, ys)
-        x1, x2, th = self._x1, self._x2, self._th
-        self._robot.center = (x1, x2)
-        L = 2.0 * self._robot_radius
-        self._heading.set_data([x1, x1 + L * math.cos(th)], [x2, x2 + L * math.sin(th)])
-        self._title.set_text(f"t = {self.t:.2f} s   b = {self.barrier_value():.3f}")
-
     def close(self) -> None:
-        if self._fig is not None:
-            if self.render_mode == "human":
-                import matplotlib.pyplot as plt
-
-                plt.close(self._fig)
-            self._fig = None
+        if self._view is not None:
+            self._view.close()
+            self._view = None
         super().close()
+
+    # the picture is a cache of matplotlib objects: copies and pickles draw their own
+    def __getstate__(self) -> dict[str, Any]:
+        return {**self.__dict__, "_view": None}
