@@ -38,6 +38,8 @@ Sections (one function each; an environment that is not registered is reported a
   ``sttcbf_gym.sweep.run_sweep`` serially (the reference) and on a local Ray with 1 and 2
   workers: wall clock, Ray's overhead per episode, the 1 -> 2 worker scaling, and whether the
   three tables are identical.
+* ``render``             - ``rgb_array`` frame times (median ms): OmniRobotPTRAS-v0 over 50
+  frames against the 15 ms target, MultiUAVPayload-v0 over 20 frames.
 * ``targets``            - the issue's targets next to the measured values, each with "met".
 
 To add an environment: write a ``section_<name>(cfg)`` function returning a dict (or
@@ -900,6 +902,58 @@ def section_sweep(cfg: Config) -> dict[str, Any]:
     return out
 
 
+# --------------------------------------------------------------------------------------------
+# render: rgb_array frame times
+# --------------------------------------------------------------------------------------------
+#: issue 10: a robot rgb_array frame in at most this many milliseconds (median)
+ROBOT_FRAME_MS_TARGET = 15.0
+
+
+def _frame_ms(env: gym.Env, frames: int, seed: int) -> dict[str, Any] | None:
+    """Median/mean ms of ``env.render()`` after each of ``frames`` random steps (resets when
+    an episode ends are not timed); the first frame (figure set-up) is timed separately."""
+    env.reset(seed=seed)
+    t0 = time.perf_counter()
+    env.render()
+    first = time.perf_counter() - t0
+    acts = _random_actions(frames, seed)
+    samples = []
+    for a in acts:
+        _, _, term, trunc, _ = env.step(0.5 * a)
+        t0 = time.perf_counter()
+        env.render()
+        samples.append(time.perf_counter() - t0)
+        if term or trunc:
+            env.reset()
+    out = _stats_ms(samples)
+    assert out is not None
+    out["first_frame_ms"] = 1e3 * first
+    out["shape"] = list(np.shape(env.render()))
+    return out
+
+
+def section_render(cfg: Config) -> dict[str, Any]:
+    """``render_mode="rgb_array"`` frame times: OmniRobotPTRAS-v0 (matplotlib, cached
+    background + blitting), ~50 frames, against the 15 ms target; MultiUAVPayload-v0
+    (pybullet TinyRenderer), fewer frames."""
+    out: dict[str, Any] = {}
+    if not _registered(ROBOT_ID):
+        return _skipped(f"{ROBOT_ID} is not registered")
+    env = gym.make(ROBOT_ID, render_mode="rgb_array")
+    robot = _frame_ms(env, 20 if cfg.quick else 50, cfg.seed)
+    env.close()
+    assert robot is not None
+    med = robot["median"]
+    robot["target"] = {"bound_ms": ROBOT_FRAME_MS_TARGET, "met": med <= ROBOT_FRAME_MS_TARGET}
+    out["robot_rgb_array_ms"] = robot
+    if _registered(UAV_ID):
+        with quiet_stdout():
+            uav = gym.make(UAV_ID, render_mode="rgb_array")
+        out["uav_rgb_array_ms"] = _frame_ms(uav, 5 if cfg.quick else 20, cfg.seed)
+        uav.close()
+    return out
+
+
 SECTIONS: dict[str, Callable[[Config], dict[str, Any]]] = {
     "machine": section_machine,
     "shield_us_per_step": section_shield_us_per_step,
@@ -910,6 +964,7 @@ SECTIONS: dict[str, Callable[[Config], dict[str, Any]]] = {
     "multi_uav": section_multi_uav,
     "omni_vector": section_omni_vector,
     "sweep": section_sweep,
+    "render": section_render,
 }
 
 

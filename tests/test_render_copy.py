@@ -278,3 +278,83 @@ def test_uav_human_mode_without_display_names_the_choices(monkeypatch):
     monkeypatch.delenv("WAYLAND_DISPLAY", raising=False)
     with pytest.raises(RuntimeError, match=r"display.*render_mode='rgb_array'.*set DISPLAY"):
         gym.make(UAV_ID, render_mode="human")
+
+
+# --------------------------------------------------------------------------------------------
+# item 7b: UAV frames follow the payload, boxes are translucent, the path is drawn
+# --------------------------------------------------------------------------------------------
+@pytest.fixture(scope="module")
+def flying():
+    """A rendering UAV env 4 s into an episode of the tube-centre policy."""
+    from sttcbf_gym.envs.multi_uav import TubeCentrePolicy
+
+    env = MultiUAVPayloadEnv(render_mode="rgb_array")
+    pol = TubeCentrePolicy(env)
+    obs, _ = env.reset(seed=0)
+    for _ in range(80):
+        obs, *_ = env.step(pol(obs))
+    yield env
+    env.close()
+
+
+def _payload_pixels(env: MultiUAVPayloadEnv) -> np.ndarray:
+    """(row, col) of the pixels where the camera sees the payload (pybullet's segmentation)."""
+    cam = env._camera
+    view, proj = cam.matrices(env._client, env.payload_position)
+    seg = np.reshape(
+        env._client.getCameraImage(
+            cam.width, cam.height, view, proj, renderer=p.ER_TINY_RENDERER,
+            flags=p.ER_SEGMENTATION_MASK_OBJECT_AND_LINKINDEX,
+        )[4],
+        (cam.height, cam.width),
+    )
+    body, link = seg & ((1 << 24) - 1), (seg >> 24) - 1
+    return np.argwhere((seg >= 0) & (body == env.body) & (link == -1))
+
+
+def test_uav_frame_follows_the_payload_and_shows_it_large(flying):
+    frame = flying.render()
+    assert frame.shape == (360, 480, 3) and frame.dtype == np.uint8
+    px = _payload_pixels(flying)
+    assert len(px) > 1000  # before: about 20 px wide (~150 px in all), in opaque boxes
+    centre = px.mean(axis=0)
+    assert abs(centre[0] - 180) < 40 and abs(centre[1] - 240) < 40
+
+
+def test_uav_boxes_are_translucent_and_occluded_correctly(flying):
+    from sttcbf_gym.envs.uav_view import BoxStyle, TranslucentBox
+
+    cam, client, target = flying._camera, flying._client, flying.payload_position
+    none = np.zeros((0, 3))
+    plain = cam.frame(client, target, [], none).astype(float)
+    pay = _payload_pixels(flying)
+    style = BoxStyle((1.0, 0.0, 1.0), alpha=0.4, edge_alpha=0.4)
+    # a box between the camera and the payload: the payload shows through it, blended
+    view = np.asarray(cam.matrices(client, target)[0]).reshape(4, 4).T
+    eye = -view[:3, :3].T @ view[:3, 3]
+    mid = target + 0.5 * (eye - target)  # its edges lie outside the payload's pixels
+    front = TranslucentBox(tuple(mid - 0.6), tuple(mid + 0.6), style)
+    tinted = cam.frame(client, target, [front], none).astype(float)
+    expect = 0.6 * plain + 0.4 * 255.0 * np.array(style.rgb)
+    on = tinted[pay[:, 0], pay[:, 1]]
+    np.testing.assert_allclose(on, expect[pay[:, 0], pay[:, 1]], atol=1.5)
+    # a box behind the payload leaves the payload's pixels untouched
+    far = target - 1.5 * (eye - target) / np.linalg.norm(eye - target)
+    back = TranslucentBox(tuple(far - 0.5), tuple(far + 0.5), style)
+    behind = cam.frame(client, target, [back], none).astype(float)
+    np.testing.assert_array_equal(behind[pay[:, 0], pay[:, 1]], plain[pay[:, 0], pay[:, 1]])
+    assert np.any(behind != plain)  # but the box is drawn around it
+
+
+def test_uav_frame_draws_the_payload_path(flying):
+    purple = np.array([110, 40, 170])
+
+    def trail_pixels(img: np.ndarray) -> int:
+        return int((np.abs(img.astype(int) - purple).sum(axis=-1) < 10).sum())
+
+    assert len(flying._trail) == 81  # the start and every step
+    assert trail_pixels(flying.render()) > 100
+    twin = copy.deepcopy(flying)
+    twin.reset(seed=0)
+    assert trail_pixels(twin.render()) == 0  # a new episode starts a new path
+    twin.close()

@@ -11,8 +11,6 @@ from __future__ import annotations
 import copy
 import json
 import math
-import os
-import sys
 import time
 from dataclasses import dataclass, field
 from typing import Any
@@ -23,6 +21,7 @@ from gymnasium import spaces
 from numpy.typing import ArrayLike, NDArray
 
 from sttcbf_gym.barrier import STTBarrier, validate_parameters
+from sttcbf_gym.envs.frames import has_display
 from sttcbf_gym.envs.uav_model import (
     GRAVITY,
     ControllerGains,
@@ -31,6 +30,7 @@ from sttcbf_gym.envs.uav_model import (
     quat_to_rot,
     write_urdf,
 )
+from sttcbf_gym.envs.uav_view import BoxStyle, Floor, FollowCamera, TranslucentBox
 from sttcbf_gym.quiet import drop_lines
 from sttcbf_gym.spec import Box, ReachWindow, Spec, SpecError, UnsafeBox
 from sttcbf_gym.tube import Tube, synthesize_tube
@@ -90,6 +90,12 @@ _ACTION_TOL = 1e-6
 _VEL_BOUND = 10.0
 _OMEGA_BOUND = 20.0
 _E_BOUND = 5.0
+# colours of the task's boxes in frames (and in the GUI)
+_OBSTACLE_STYLE = BoxStyle((0.85, 0.2, 0.2), alpha=0.35)
+_START_STYLE = BoxStyle((0.2, 0.4, 0.9), alpha=0.2)
+_WAYPOINT_STYLE = BoxStyle((0.2, 0.75, 0.3), alpha=0.2, edge_alpha=0.6)
+_CURRENT_STYLE = BoxStyle((0.1, 0.6, 0.2), alpha=0.3, edge_alpha=1.0)
+_TUBE_STYLE = BoxStyle((1.0, 0.55, 0.0), alpha=0.12, edge_alpha=0.8)
 
 
 # --------------------------------------------------------------------------------------------
@@ -513,6 +519,8 @@ class MultiUAVPayloadEnv(gym.Env):
         self._Ru = np.tile(np.eye(3), (self.n_uavs, 1, 1))
         self._wu = np.zeros((self.n_uavs, 3))
         self.reset_count = 0
+        self._trail: list[FloatArray] = []  # payload positions for frames
+        self._camera: FollowCamera | None = None
 
     # =========================================================================================
     # construction helpers
@@ -564,9 +572,7 @@ class MultiUAVPayloadEnv(gym.Env):
     def _connect(self) -> None:
         if self.render_mode == "human":
             # pybullet ends the whole process when the GUI cannot open: check first
-            if sys.platform.startswith("linux") and not (
-                os.environ.get("DISPLAY") or os.environ.get("WAYLAND_DISPLAY")
-            ):
+            if not has_display():
                 raise RuntimeError(
                     "render_mode='human' opens the pybullet GUI, which needs a display, but "
                     "neither DISPLAY nor WAYLAND_DISPLAY is set: use render_mode='rgb_array' "
@@ -619,23 +625,28 @@ class MultiUAVPayloadEnv(gym.Env):
         floor_col = c.createCollisionShape(p.GEOM_PLANE)
         floor_vis = c.createVisualShape(
             p.GEOM_BOX, halfExtents=[0.5 * (ru[0] - rl[0]) + 1, 0.5 * (ru[1] - rl[1]) + 1, 0.001],
-            rgbaColor=[0.8, 0.8, 0.8, 1],
+            rgbaColor=[0.8, 0.8, 0.8, 1.0 if self.render_mode == "human" else 0.0],
         )
         self.floor = c.createMultiBody(
             0.0, floor_col, floor_vis, [0.5 * (rl[0] + ru[0]), 0.5 * (rl[1] + ru[1]), rl[2]]
         )
+        # the GUI blends translucent boxes; TinyRenderer draws them opaque and skips alpha 0,
+        # so off-screen the boxes are invisible to pybullet and composited by render()
+        gui = self.render_mode == "human"
         self.obstacle_ids: list[int] = []
         for lo, hi in self.obstacle_boxes:
             half = (0.5 * (hi - lo)).tolist()
             col = c.createCollisionShape(p.GEOM_BOX, halfExtents=half)
-            vis = c.createVisualShape(p.GEOM_BOX, halfExtents=half, rgbaColor=[0.8, 0.2, 0.2, 1])
+            rgba = [*_OBSTACLE_STYLE.rgb, _OBSTACLE_STYLE.alpha if gui else 0.0]
+            vis = c.createVisualShape(p.GEOM_BOX, halfExtents=half, rgbaColor=rgba)
             self.obstacle_ids.append(
                 c.createMultiBody(0.0, col, vis, (0.5 * (lo + hi)).tolist())
             )
         for k, w in enumerate(self.task_spec.windows):
             half = (0.5 * w.box.size).tolist()
-            col_rgba = [0.2, 0.4, 0.9, 0.3] if k == 0 else [0.2, 0.8, 0.3, 0.3]
-            vis = c.createVisualShape(p.GEOM_BOX, halfExtents=half, rgbaColor=col_rgba)
+            style = _START_STYLE if k == 0 else _WAYPOINT_STYLE
+            rgba = [*style.rgb, style.alpha if gui else 0.0]
+            vis = c.createVisualShape(p.GEOM_BOX, halfExtents=half, rgbaColor=rgba)
             c.createMultiBody(0.0, -1, vis, w.box.center.tolist())
         self._collision_bodies = {self.floor, *self.obstacle_ids}
 
@@ -754,6 +765,7 @@ class MultiUAVPayloadEnv(gym.Env):
         self._min_clear = self._clearance(self._p)
         self._phi = self._potential()
         self.reset_count += 1
+        self._trail = [self._p.copy()] if self.render_mode is not None else []
         obs, b = self._observe()
         info = self._info(False, 0.0, None, b)
         info["synthesis_time"] = self.synthesis_time
@@ -779,6 +791,8 @@ class MultiUAVPayloadEnv(gym.Env):
             raise RuntimeError("step() called after the episode ended; call reset() first")
         u = self.action_to_input(self._check_action(action))
         contact = self._hold(u)
+        if self.render_mode is not None:
+            self._trail.append(self._p.copy())
         self._k += 1
         k = self._k
         self.t = k * self.control_period
@@ -1078,6 +1092,10 @@ class MultiUAVPayloadEnv(gym.Env):
     # rendering and cleanup
     # =========================================================================================
     def render(self) -> NDArray[np.uint8] | None:
+        """``rgb_array``: a (360, 480, 3) frame from a camera that follows the payload, with
+        translucent obstacles (red), start box (blue), waypoint boxes (green; the current one
+        outlined darker), the current tube slice [gamma_lower(t), gamma_upper(t)] (orange),
+        a 1 m floor grid and the payload's path so far (purple)."""
         if self.render_mode is None:
             gym.logger.warn(
                 "render() called without a render_mode; pass render_mode='rgb_array' or "
@@ -1086,20 +1104,37 @@ class MultiUAVPayloadEnv(gym.Env):
             return None
         if self.render_mode == "human":
             return None  # the GUI draws itself
-        assert self._client is not None
-        rl = np.asarray(self.course.room_lower, dtype=np.float64)
-        ru = np.asarray(self.course.room_upper, dtype=np.float64)
-        mid = 0.5 * (rl + ru)
-        size = ru - rl
-        eye = [float(mid[0]), float(rl[1] - 0.9 * size[0]), float(ru[2] + 0.6 * size[0])]
-        view = p.computeViewMatrix(eye, mid.tolist(), [0, 0, 1], physicsClientId=self._cid)
-        proj = p.computeProjectionMatrixFOV(45.0, 4.0 / 3.0, 0.1, 100.0, physicsClientId=self._cid)
-        w, hgt = 480, 360
-        img = p.getCameraImage(
-            w, hgt, view, proj, renderer=p.ER_TINY_RENDERER, physicsClientId=self._cid
+        if self._client is None:
+            raise RuntimeError("render() after close(): call reset() first")
+        if self._camera is None:
+            self._camera = FollowCamera()
+        t = min(self.t, self.tube.t_c)
+        i = getattr(self, "_wp_index", 0)
+        text = (
+            f"t = {self.t:5.2f} s   b = {self.barrier_value():6.3f}   "
+            f"waypoint {i + 1}/{len(self._window_steps)}"
         )
-        rgba = np.reshape(np.asarray(img[2], dtype=np.uint8), (hgt, w, 4))
-        return rgba[..., :3].copy()
+        rl, ru = self.course.room_lower, self.course.room_upper
+        floor = Floor(  # the extent of the floor body of _connect
+            float(rl[2]), (rl[0] - 1.0, rl[1] - 1.0), (ru[0] + 1.0, ru[1] + 1.0),
+            shadow_xy=(float(self._p[0]), float(self._p[1])),
+        )
+        return self._camera.frame(
+            self._client, self._p, self._scene_boxes(t, i), np.array(self._trail).reshape(-1, 3),
+            floor=floor, text=text,
+        )
+
+    def _scene_boxes(self, t: float, current: int) -> list[TranslucentBox]:
+        boxes = [TranslucentBox(tuple(lo), tuple(hi), _OBSTACLE_STYLE)
+                 for lo, hi in self.obstacle_boxes]
+        for k, w in enumerate(self.task_spec.windows):
+            style = _START_STYLE if k == 0 else (
+                _CURRENT_STYLE if k - 1 == current else _WAYPOINT_STYLE
+            )
+            boxes.append(TranslucentBox(tuple(w.box.lower), tuple(w.box.upper), style))
+        y = self.tube.evaluate_scalar(t)[0]
+        boxes.append(TranslucentBox(tuple(y[:3]), tuple(y[3:]), _TUBE_STYLE))
+        return boxes
 
     def close(self) -> None:
         if self._client is not None:

@@ -13,8 +13,6 @@ the robot with its heading, moving obstacles, and the time and b(t, x) in the ti
 from __future__ import annotations
 
 import math
-import os
-import sys
 from collections.abc import Sequence
 from typing import Any
 
@@ -22,6 +20,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from sttcbf_gym.barrier import barrier_of_error
+from sttcbf_gym.envs.frames import has_display, label_font
 from sttcbf_gym.spec import Spec
 from sttcbf_gym.tube import Tube
 
@@ -44,12 +43,6 @@ def _non_interactive_backends() -> tuple[str, ...]:
     return tuple(backend_registry.list_builtin(BackendFilter.NON_INTERACTIVE))
 
 
-def _has_display() -> bool:
-    if not sys.platform.startswith("linux"):
-        return True  # macOS and Windows always have a window system
-    return bool(os.environ.get("DISPLAY") or os.environ.get("WAYLAND_DISPLAY"))
-
-
 def check_human_display() -> None:
     """Raise ``RuntimeError`` if ``render_mode='human'`` cannot show a matplotlib window:
     the backend is non-interactive (e.g. 'agg', which pyplot falls back to without a
@@ -57,10 +50,10 @@ def check_human_display() -> None:
     import matplotlib.pyplot as plt
 
     backend = str(plt.get_backend()).lower()
-    where = "" if _has_display() else " (neither DISPLAY nor WAYLAND_DISPLAY is set)"
+    where = "" if has_display() else " (neither DISPLAY nor WAYLAND_DISPLAY is set)"
     if backend in _non_interactive_backends():
         problem = f"matplotlib's backend {backend!r} is non-interactive{where}"
-    elif not _has_display() and any(backend.startswith(k) for k in _TOOLKITS):
+    elif not has_display() and any(backend.startswith(k) for k in _TOOLKITS):
         problem = f"matplotlib's backend {backend!r} needs a display{where}"
     else:
         return
@@ -125,7 +118,6 @@ class RobotView:
         self._key: tuple[Any, ...] | None = None
         self._background: Any = None
         self._c_curve: FloatArray = np.zeros((0, 2))
-        self._font_obj: Any = None
 
     # ------------------------------------------------------------------------------------
     def _build(self, spec: Spec, a1: float, a2: float, t: float) -> None:
@@ -244,17 +236,8 @@ class RobotView:
         img = Image.frombuffer("RGBA", (self.px, self.px), canvas.buffer_rgba(), "raw", "RGBA",
                                0, 1).convert("RGB")
         ImageDraw.Draw(img).text(self._title_xy, self._title.get_text(), fill="black",
-                                 font=self._pil_font(), anchor="ms")
+                                 font=label_font(round(self._font * 100 / 72)), anchor="ms")
         return np.array(img)
-
-    def _pil_font(self) -> Any:
-        if self._font_obj is None:
-            from matplotlib import font_manager
-            from PIL import ImageFont
-
-            path = font_manager.findfont(self._title.get_fontproperties())
-            self._font_obj = ImageFont.truetype(path, round(self._font * 100 / 72))
-        return self._font_obj
 
     def show(self, pause: float) -> None:
         """Redraw the window (interactive views) and let the GUI process events."""
