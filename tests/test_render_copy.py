@@ -124,6 +124,8 @@ def test_uav_copy_of_a_closed_env_reconnects_on_reset():
     twin.reset(seed=0)
     twin.step(np.zeros(3))
     twin.close()
+    env.measure_tracking(0.2, settle=0.0)  # reconnects too, instead of using a stale id
+    env.close()
 
 
 def test_shielded_uav_deepcopies_with_the_shield_on_the_copy(uav):
@@ -358,3 +360,87 @@ def test_uav_frame_draws_the_payload_path(flying):
     twin.reset(seed=0)
     assert trail_pixels(twin.render()) == 0  # a new episode starts a new path
     twin.close()
+
+
+# --------------------------------------------------------------------------------------------
+# item 7d: the README's RecordVideo snippet writes an mp4 (the "video" extra)
+# --------------------------------------------------------------------------------------------
+def test_record_video_snippet_writes_an_mp4(tmp_path, monkeypatch):
+    pytest.importorskip("moviepy", reason="the 'video' extra (moviepy) is not installed")
+    import imageio.v3 as iio  # a moviepy dependency
+
+    monkeypatch.chdir(tmp_path)
+    # --- the README snippet ("Recording videos"), verbatim but for the noqa ----------------
+    from gymnasium.wrappers import RecordVideo
+
+    from sttcbf_gym import STTCBFShield
+
+    # the shield goes directly around the environment; RecordVideo (and any other wrapper) outside
+    env = STTCBFShield(gym.make("OmniRobotPTRAS-v0", render_mode="rgb_array"))
+    env = RecordVideo(env, video_folder="videos", name_prefix="shielded",
+                      episode_trigger=lambda episode: episode == 0)
+    obs, info = env.reset(seed=0)
+    done = False
+    while not done:
+        obs, reward, terminated, truncated, info = env.step(env.action_space.sample())  # noqa: RUF059
+        done = terminated or truncated
+    env.close()  # writes videos/shielded-episode-0.mp4
+    # --- end of snippet -------------------------------------------------------------------
+    path = tmp_path / "videos" / "shielded-episode-0.mp4"
+    assert path.is_file() and path.stat().st_size > 10_000
+    frames = iio.imread(path)
+    assert frames.ndim == 4 and frames.shape[1:] == (500, 500, 3)
+    steps = round(info["t"] / env.unwrapped.control_period)
+    # a frame at reset and after every step (the encoder may merge the last one)
+    assert steps <= len(frames) <= steps + 1
+
+
+# --------------------------------------------------------------------------------------------
+# item 7e: the animated GIF of a shielded episode
+# --------------------------------------------------------------------------------------------
+def test_shielded_robot_gif(tmp_path):
+    from PIL import Image
+
+    from sttcbf_gym.animation import main, shielded_robot_gif
+
+    path = tmp_path / "ep.gif"
+    s = shielded_robot_gif(path, frames=6, px=128, seed=1)
+    assert s["frames"] == 6 and s["bytes"] == path.stat().st_size
+    assert not s["violated"] and s["min_b"] >= 0.0  # the adversary is shielded
+    with Image.open(path) as im:
+        assert im.format == "GIF" and im.n_frames == 6 and im.size == (128, 128)
+        im.seek(5)
+        last = np.asarray(im.convert("RGB"))
+    assert last.std() > 5
+    assert main([str(tmp_path / "x.gif"), "--frames", "1"]) == 2  # a clear error, no traceback
+
+
+def test_shipped_gif_is_small_and_animated():
+    from pathlib import Path
+
+    from PIL import Image
+
+    gif = Path(__file__).resolve().parent.parent / "docs" / "figures" / "robot_shielded_episode.gif"
+    assert gif.stat().st_size < 2_000_000
+    with Image.open(gif) as im:
+        assert im.n_frames >= 40 and max(im.size) <= 400
+
+
+def test_benchmark_render_section():
+    import importlib.util
+    import sys
+    from pathlib import Path
+
+    script = Path(__file__).resolve().parent.parent / "scripts" / "benchmark.py"
+    spec = importlib.util.spec_from_file_location("sttcbf_benchmark", script)
+    bench = importlib.util.module_from_spec(spec)
+    sys.modules[spec.name] = bench  # dataclasses look their module up there
+    try:
+        spec.loader.exec_module(bench)
+    finally:
+        del sys.modules[spec.name]
+    out = bench.section_render(bench.QUICK)
+    robot = out["robot_rgb_array_ms"]
+    assert robot["n"] == 20 and robot["median"] > 0 and robot["shape"] == [500, 500, 3]
+    assert robot["target"]["bound_ms"] == 15.0 and isinstance(robot["target"]["met"], bool)
+    assert out["uav_rgb_array_ms"]["shape"] == [360, 480, 3]

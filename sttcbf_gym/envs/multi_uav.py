@@ -1030,6 +1030,8 @@ class MultiUAVPayloadEnv(gym.Env):
         rl = np.asarray(self.course.room_lower, dtype=np.float64)
         ru = np.asarray(self.course.room_upper, dtype=np.float64)
         c0 = 0.5 * (rl + ru) if center is None else np.asarray(center, dtype=np.float64)
+        if self._client is None:  # closed (or a copy of a closed env): as reset() does
+            self._connect()
         cid, body = self._cid, self.body
         p.resetBasePositionAndOrientation(body, c0.tolist(), [0, 0, 0, 1], physicsClientId=cid)
         p.resetBaseVelocity(body, [0, 0, 0], [0, 0, 0], physicsClientId=cid)

@@ -157,7 +157,7 @@ class RobotView:
         (self._c_line,) = ax.plot([], [], "--", color="darkorange", lw=1.2)
         self._c_curve = superlevel_boundary(a1, a2)
         (self._path,) = ax.plot([], [], "-", color="tab:purple", lw=1.2)
-        radius = 0.03 * float(X.size.max())
+        radius = 0.022 * float(X.size.max())
         self._radius = radius
         self._robot = Circle((0, 0), radius, fc="tab:gray", ec="black", zorder=5)
         ax.add_patch(self._robot)
