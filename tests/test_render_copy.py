@@ -444,3 +444,22 @@ def test_benchmark_render_section():
     assert robot["n"] == 20 and robot["median"] > 0 and robot["shape"] == [500, 500, 3]
     assert robot["target"]["bound_ms"] == 15.0 and isinstance(robot["target"]["met"], bool)
     assert out["uav_rgb_array_ms"]["shape"] == [360, 480, 3]
+
+
+@pytest.mark.parametrize("env_id", [ROBOT_ID, UAV_ID])
+def test_headless_metadata_lists_only_usable_render_modes(env_id, monkeypatch):
+    """gymnasium's check_env makes every listed render mode: without a display "human" is
+    not listed (making it is the clear error above), so the checker passes headless."""
+    import warnings
+
+    from gymnasium.utils.env_checker import check_env
+
+    monkeypatch.delenv("DISPLAY", raising=False)
+    monkeypatch.delenv("WAYLAND_DISPLAY", raising=False)
+    env = gym.make(env_id)
+    assert env.unwrapped.metadata["render_modes"] == ["rgb_array"]
+    assert "human" in type(env.unwrapped).metadata["render_modes"]
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        check_env(env.unwrapped)  # includes the render check of every listed mode
+    env.close()

@@ -407,7 +407,13 @@ class MultiUAVPayloadEnv(gym.Env):
         self.physics_dt = 1.0 / hz
         self.n_substeps = int(n_sub)
         self.control_period = self.n_substeps * self.physics_dt
-        self.metadata = {**type(self).metadata, "render_fps": round(1.0 / self.control_period)}
+        # "human" is listed only where the GUI can open (checkers try every listed mode)
+        modes = [m for m in type(self).metadata["render_modes"]
+                 if m != "human" or render_mode == "human" or has_display()]
+        self.metadata = {
+            **type(self).metadata, "render_fps": round(1.0 / self.control_period),
+            "render_modes": modes,
+        }
         self.course = course if course is not None else default_course()
         if not isinstance(self.course, PayloadCourse):
             raise ValueError(f"course must be a PayloadCourse, got {type(course).__name__}")

@@ -20,7 +20,7 @@ from numpy.typing import ArrayLike, NDArray
 
 from sttcbf_gym.barrier import STTBarrier, validate_parameters
 from sttcbf_gym.envs.layouts import default_spec, random_obstacles, with_obstacles
-from sttcbf_gym.envs.robot_view import RobotView, check_human_display
+from sttcbf_gym.envs.robot_view import RobotView, check_human_display, human_mode_available
 from sttcbf_gym.spec import Box, Spec
 from sttcbf_gym.tube import (
     DEGREE,
@@ -381,7 +381,12 @@ class OmniRobotPTRASEnv(gym.Env):
         self.input_lower = -self._scale.copy()
         self.input_upper = self._scale.copy()
         self._b_threshold = 0.25 * (1.0 - math.log(2.0) / self.a1)
-        self.metadata = {**type(self).metadata, "render_fps": round(1.0 / h)}
+        # "human" is listed only where a window can open (checkers try every listed mode)
+        modes = [m for m in type(self).metadata["render_modes"]
+                 if m != "human" or render_mode == "human" or human_mode_available()]
+        self.metadata = {
+            **type(self).metadata, "render_fps": round(1.0 / h), "render_modes": modes
+        }
 
         self.action_space = spaces.Box(-1.0, 1.0, (3,), dtype=np.float32)
         self.observation_space = spaces.Box(_OBS_LOW, _OBS_HIGH, dtype=np.float32)

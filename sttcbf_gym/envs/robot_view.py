@@ -13,6 +13,8 @@ the robot with its heading, moving obstacles, and the time and b(t, x) in the ti
 from __future__ import annotations
 
 import math
+import os
+import sys
 from collections.abc import Sequence
 from typing import Any
 
@@ -24,7 +26,7 @@ from sttcbf_gym.envs.frames import has_display, label_font
 from sttcbf_gym.spec import Spec
 from sttcbf_gym.tube import Tube
 
-__all__ = ["RobotView", "check_human_display", "superlevel_boundary"]
+__all__ = ["RobotView", "check_human_display", "human_mode_available", "superlevel_boundary"]
 
 FloatArray = NDArray[np.float64]
 
@@ -41,6 +43,25 @@ def _non_interactive_backends() -> tuple[str, ...]:
     except ImportError:  # matplotlib < 3.9
         return _NON_INTERACTIVE
     return tuple(backend_registry.list_builtin(BackendFilter.NON_INTERACTIVE))
+
+
+def _backend_if_known() -> str | None:
+    """matplotlib's backend if it is already decided, without importing pyplot (which would
+    probe GUI toolkits): pyplot's if imported, else $MPLBACKEND, else None."""
+    plt = sys.modules.get("matplotlib.pyplot")
+    if plt is not None:
+        return str(plt.get_backend()).lower()
+    env = os.environ.get("MPLBACKEND")
+    return env.lower() if env else None
+
+
+def human_mode_available() -> bool:
+    """A cheap guess whether ``check_human_display`` would pass (no pyplot import): used to
+    list ``"human"`` in an env's ``metadata["render_modes"]`` only where it can work."""
+    if not has_display():
+        return False
+    backend = _backend_if_known()
+    return backend is None or backend not in _non_interactive_backends()
 
 
 def check_human_display() -> None:
