@@ -76,6 +76,8 @@ class FollowCamera:
         ray_len = np.linalg.norm(d, axis=-1)
         self._ray_len = ray_len.astype(np.float32)  # length of the ray with unit view depth
         self._rays_cam = (d / ray_len[..., None]).astype(np.float32)
+        self._rays_for: FloatArray | None = None
+        self._rays_world: tuple[tuple[Any, ...], tuple[Any, ...]] = ((), ())
 
     # ------------------------------------------------------------------------------------
     def matrices(self, client: Any, target: Sequence[float]) -> tuple[list, list]:
@@ -102,28 +104,49 @@ class FollowCamera:
         corner; returns (height, width, 3) uint8."""
         w, h = self.width, self.height
         view, proj = self.matrices(client, target)
-        img = client.getCameraImage(w, h, view, proj, renderer=client.ER_TINY_RENDERER)
+        img = client.getCameraImage(
+            w, h, view, proj, renderer=client.ER_TINY_RENDERER,
+            flags=client.ER_NO_SEGMENTATION_MASK,
+        )
         rgb = np.reshape(np.asarray(img[2], dtype=np.uint8), (h, w, 4))
         depth = np.reshape(np.asarray(img[3], dtype=np.float32), (h, w))
         V = np.asarray(view, dtype=np.float64).reshape(4, 4).T  # pybullet: column-major
         R, tvec = V[:3, :3], V[:3, 3]
         eye = -R.T @ tvec
-        # world ray directions R^T d per pixel, one 2-D array per axis (fast elementwise work)
-        rays = tuple(self._rays_cam @ R[:, a].astype(np.float32) for a in range(3))
+        rays, inv = self._world_rays(R)
         # distance along each ray to the surface pybullet drew (inf where it drew nothing)
         n, f = self.near, self.far
         z_eye = 2.0 * n * f / (f + n - (2.0 * depth - 1.0) * (f - n))
         scene = np.where(depth < 1.0, z_eye * self._ray_len, np.float32(np.inf))
-        shot = _Shot(eye, rays, scene, rgb[..., :3].astype(np.float32) / 255.0,
-                     math.radians(self.fov) / h)
+        # colour planes, one contiguous (h, w) array per channel: numpy is slow on (h, w, 3)
+        planes = tuple(rgb[..., c].astype(np.float32) * np.float32(1.0 / 255.0)
+                       for c in range(3))
+        shot = _Shot(eye, rays, inv, scene, planes, math.radians(self.fov) / h)
         if floor is not None:
             _draw_floor(shot, floor)
         for box in sorted(boxes, key=lambda b: -_centre_distance(b, eye)):
             win = self._window(view, proj, box)
             if win is not None:
                 _composite(shot, box, win)
-        frame = (np.clip(shot.out, 0.0, 1.0) * 255.0 + 0.5).astype(np.uint8)
+        frame = np.stack(
+            [(np.clip(pl, 0.0, 1.0) * 255.0 + 0.5).astype(np.uint8) for pl in shot.out], axis=-1
+        )
         return _overlay(frame, self._project(view, proj, trail), trail, eye, scene, text)
+
+    def _world_rays(self, R: FloatArray) -> tuple[tuple[Any, ...], tuple[Any, ...]]:
+        """World ray directions R^T d per pixel (one 2-D array per axis, for fast elementwise
+        work) and their inverses (slab tests). The camera only translates while it follows
+        its target, so they are computed once per orientation."""
+        if self._rays_for is None or not np.array_equal(self._rays_for, R):
+            rays = tuple(
+                np.ascontiguousarray(self._rays_cam @ R[:, a].astype(np.float32))
+                for a in range(3)
+            )
+            tiny = np.float32(1e-9)  # an axis-parallel ray never crosses that axis' slabs
+            inv = tuple(1.0 / np.where(np.abs(r) < tiny, tiny, r) for r in rays)
+            self._rays_world = (rays, inv)
+            self._rays_for = R.copy()
+        return self._rays_world
 
     def _window(self, view: list, proj: list, box: TranslucentBox) -> tuple[slice, slice] | None:
         """Pixel rows and columns that the box can cover (None: off-screen)."""
@@ -162,9 +185,10 @@ class _Shot:
     """One frame being composited: camera position, per-pixel rays and scene distances."""
 
     eye: FloatArray
-    rays: tuple[NDArray[np.float32], NDArray[np.float32], NDArray[np.float32]]
+    rays: tuple[NDArray[np.float32], ...]  # world directions, one (h, w) array per axis
+    inv_rays: tuple[NDArray[np.float32], ...]  # their inverses
     scene: NDArray[np.float32]
-    out: NDArray[np.float32]  # (h, w, 3) colours in [0, 1]
+    out: tuple[NDArray[np.float32], ...]  # red, green, blue planes (h, w) in [0, 1]
     pix: float  # angle of one pixel (rad)
 
 
@@ -173,7 +197,7 @@ def _centre_distance(box: TranslucentBox, eye: FloatArray) -> float:
     return float(np.linalg.norm(c - eye))
 
 
-def _on_edge(pts: list[Any], lo: FloatArray, hi: FloatArray, tol: Any) -> Any:
+def _on_edge(pts: list[Any], lo: list[float], hi: list[float], tol: Any) -> Any:
     """Points on the box surface within ``tol`` of two faces at once: on an edge."""
     count = 0
     for a in range(3):
@@ -183,13 +207,15 @@ def _on_edge(pts: list[Any], lo: FloatArray, hi: FloatArray, tol: Any) -> Any:
 
 def _composite(shot: _Shot, box: TranslucentBox, win: tuple[slice, slice]) -> None:
     """Tint the pixels of ``win`` whose rays pass through the box in front of the scene."""
-    lo, hi = np.asarray(box.lower, dtype=np.float64), np.asarray(box.upper, dtype=np.float64)
+    # Python floats keep the float32 arrays float32 (numpy scalars would promote them)
+    lo, hi = [float(v) for v in box.lower], [float(v) for v in box.upper]
+    eye = [float(v) for v in shot.eye]
     rays = [r[win] for r in shot.rays]
     scene = shot.scene[win]
     t_in = t_out = None
     for a in range(3):
-        d = np.where(np.abs(rays[a]) < 1e-9, np.float32(1e-9), rays[a])
-        t1, t2 = (lo[a] - shot.eye[a]) / d, (hi[a] - shot.eye[a]) / d
+        inv = shot.inv_rays[a][win]
+        t1, t2 = (lo[a] - eye[a]) * inv, (hi[a] - eye[a]) * inv
         near, far = np.minimum(t1, t2), np.maximum(t1, t2)
         t_in = near if t_in is None else np.maximum(t_in, near)
         t_out = far if t_out is None else np.minimum(t_out, far)
@@ -201,17 +227,17 @@ def _composite(shot: _Shot, box: TranslucentBox, win: tuple[slice, slice]) -> No
     ti, to = t_in[hit], t_out[hit]
     rh = [r[hit] for r in rays]
     # about one pixel wide at the hit's distance
-    edge = _on_edge([shot.eye[a] + ti * rh[a] for a in range(3)], lo, hi, 1.2 * shot.pix * ti)
+    edge = _on_edge([eye[a] + ti * rh[a] for a in range(3)], lo, hi, 1.2 * shot.pix * ti)
     back = to < scene[hit]  # the far side is visible through the box
-    edge_back = back & _on_edge([shot.eye[a] + to * rh[a] for a in range(3)], lo, hi,
+    edge_back = back & _on_edge([eye[a] + to * rh[a] for a in range(3)], lo, hi,
                                 1.2 * shot.pix * to)
     st = box.style
     a = np.where(edge, st.edge_alpha, np.where(edge_back, 0.6 * st.edge_alpha, st.alpha))
-    a = a.astype(np.float32)[:, None]
-    shade = np.where(edge | edge_back, 0.6, 1.0).astype(np.float32)[:, None]  # dark edges
-    tint = shade * np.asarray(st.rgb, dtype=np.float32)[None, :]
-    out = shot.out[win]
-    out[hit] = (1.0 - a) * out[hit] + a * tint
+    a = a.astype(np.float32)
+    a_shade = a * np.where(edge | edge_back, np.float32(0.6), np.float32(1.0))  # dark edges
+    for plane, c in zip(shot.out, st.rgb, strict=True):
+        sub = plane[win]
+        sub[hit] = (1.0 - a) * sub[hit] + a_shade * float(c)
 
 
 @dataclass(frozen=True)
@@ -231,32 +257,28 @@ class Floor:
 def _draw_floor(shot: _Shot, floor: Floor) -> None:
     """Paint the floor where it is nearer than anything pybullet drew; it becomes the scene
     surface there (so boxes and the trail are occluded by it correctly)."""
-    rx, ry, rz = shot.rays
-    with np.errstate(divide="ignore", invalid="ignore"):
-        t = ((floor.z - shot.eye[2]) / rz).astype(np.float32)
-    vis = (t > 0.0) & (t < shot.scene)
-    if not vis.any():
+    # Python floats keep the float32 arrays float32 (numpy scalars would promote them)
+    ex, ey, ez = (float(v) for v in shot.eye)
+    rx, ry, _ = shot.rays
+    inv_z = shot.inv_rays[2]
+    t = (float(floor.z) - ez) * inv_z
+    x = ex + t * rx
+    y = ey + t * ry
+    on = (t > 0.0) & (t < shot.scene) & (x >= floor.lower[0]) & (x <= floor.upper[0]) & (
+        y >= floor.lower[1]) & (y <= floor.upper[1])
+    if not on.any():
         return
-    tv = t[vis]
-    x = shot.eye[0] + tv * rx[vis]
-    y = shot.eye[1] + tv * ry[vis]
-    on = (x >= floor.lower[0]) & (x <= floor.upper[0]) & (y >= floor.lower[1]) & (
-        y <= floor.upper[1]
-    )
-    idx = np.flatnonzero(vis)[on]
-    tv, x, y = tv[on], x[on], y[on]
-    shade = np.ones_like(tv)
     # grid lines about one pixel wide: the ground one pixel covers grows at grazing angles
-    tol = np.minimum(0.8 * shot.pix * tv / np.maximum(np.abs(rz.ravel()[idx]), 0.05), 0.1)
-    shade[(np.abs(x - np.round(x)) < tol) | (np.abs(y - np.round(y)) < tol)] = 0.8
+    tol = np.minimum((0.8 * shot.pix) * t * np.minimum(np.abs(inv_z), 20.0), 0.1)
+    line = (np.abs(x - np.rint(x)) < tol) | (np.abs(y - np.rint(y)) < tol)
+    shade = np.where(line, np.float32(0.8), np.float32(1.0))
     if floor.shadow_xy is not None:
-        d2 = ((x - floor.shadow_xy[0]) ** 2 + (y - floor.shadow_xy[1]) ** 2) / (
-            floor.shadow_radius**2
-        )
-        shade *= 1.0 - 0.35 * np.exp(-2.0 * d2)
-    out = shot.out.reshape(-1, 3)
-    out[idx] = shade[:, None] * np.asarray(floor.rgb, dtype=np.float32)[None, :]
-    shot.scene.ravel()[idx] = tv
+        sx, sy = (float(v) for v in floor.shadow_xy)
+        d2 = ((x - sx) ** 2 + (y - sy) ** 2) * (1.0 / float(floor.shadow_radius) ** 2)
+        shade *= 1.0 - 0.35 * np.exp(-2.0 * np.minimum(d2, 20.0))
+    for plane, c in zip(shot.out, floor.rgb, strict=True):
+        np.copyto(plane, shade * float(c), where=on)
+    np.copyto(shot.scene, t, where=on)
 
 
 def _overlay(
