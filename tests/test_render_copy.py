@@ -31,6 +31,7 @@ def _pickle_copy(env: gym.Env) -> gym.Env:
 
 
 COPIERS = {"deepcopy": copy.deepcopy, "pickle": _pickle_copy}
+UAV_COPIERS = {**COPIERS, "copy": lambda env: copy.copy(env.unwrapped)}
 
 
 def _actions(n: int, seed: int = 1) -> np.ndarray:
@@ -64,9 +65,9 @@ def uav():
 # --------------------------------------------------------------------------------------------
 # item 4: copyable UAV env
 # --------------------------------------------------------------------------------------------
-@pytest.mark.parametrize("how", sorted(COPIERS))
+@pytest.mark.parametrize("how", sorted(UAV_COPIERS))
 def test_uav_copy_continues_from_the_same_state_bit_identically(uav, how):
-    twin = COPIERS[how](uav)
+    twin = UAV_COPIERS[how](uav)
     try:
         base, tb = uav.unwrapped, twin.unwrapped
         assert tb is not base and tb._cid != base._cid

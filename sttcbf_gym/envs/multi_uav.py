@@ -1208,6 +1208,11 @@ class MultiUAVPayloadEnv(gym.Env):
             self._connect()
             self._set_bullet_state(bullet)
 
+    def __copy__(self) -> MultiUAVPayloadEnv:
+        # a shallow copy would share the episode's lists and arrays with the original while
+        # simulating in its own world: copies of a simulator are deep
+        return copy.deepcopy(self)
+
     def __deepcopy__(self, memo: dict[int, Any]) -> MultiUAVPayloadEnv:
         new = type(self).__new__(type(self))
         memo[id(self)] = new
