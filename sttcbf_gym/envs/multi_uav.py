@@ -314,8 +314,12 @@ class MultiUAVPayloadEnv(gym.Env):
     * Truncated at t_c otherwise. Calling ``step`` after the end raises ``RuntimeError``.
 
     ## Arguments
-    * ``render_mode``: ``None``, ``"rgb_array"`` (pybullet TinyRenderer, DIRECT mode) or
-      ``"human"`` (pybullet GUI; needs a display; one per process).
+    * ``render_mode``: ``None``, ``"rgb_array"`` (480 x 360 frames from a camera that
+      follows the payload: pybullet's TinyRenderer for the vehicle, translucent obstacle,
+      waypoint and tube-slice boxes, floor grid and the payload's path composited by
+      :mod:`sttcbf_gym.envs.uav_view`) or ``"human"`` (pybullet GUI; needs a display, else
+      a ``RuntimeError`` at construction; one per process). ``metadata["render_modes"]``
+      lists ``"human"`` only where a display is available.
     * ``n_uavs`` (4), ``params`` (:class:`UAVPayloadParams`, overrides ``n_uavs``),
       ``gains`` (:class:`ControllerGains`).
     * ``a_max`` (2.0 m/s^2), ``control_period`` (0.05 s), ``physics_hz`` (240): the control
@@ -348,6 +352,13 @@ class MultiUAVPayloadEnv(gym.Env):
     ``task_spec`` (``env.spec`` is Gymnasium's ``EnvSpec``, set by ``gymnasium.make``); the
     time is ``t``. :class:`TubeCentrePolicy` is a reference controller that tracks the tube
     centre; :meth:`measure_tracking` measures the control stack.
+
+    ## Copies
+    ``copy.copy``, ``copy.deepcopy`` and ``pickle`` give an independent environment with its
+    own physics client, continuing from the same state (base pose and velocity, every joint
+    position and velocity, and the Python state: time, task progress, RNG); fed the same
+    actions, original and copy produce bit-identical trajectories. Closing or collecting
+    one never affects the other.
     """
 
     metadata = {"render_modes": ["human", "rgb_array"], "render_fps": 20}  # noqa: RUF012

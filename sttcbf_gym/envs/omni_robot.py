@@ -253,7 +253,11 @@ class OmniRobotPTRASEnv(gym.Env):
       start-cell tubes; sampled starts are drawn where b(0, x0) >= the threshold, and a
       start given in ``reset`` options must have b(0, x0) > 0 (else ``ValueError``).
       Not combinable with ``random_layout``.
-    * ``render_mode``: ``None``, ``"human"`` or ``"rgb_array"``.
+    * ``render_mode``: ``None``, ``"human"`` (a matplotlib window: needs a display and an
+      interactive backend, else a ``RuntimeError`` at construction) or ``"rgb_array"``
+      (500 x 500 frames: X, S, T, obstacles, the tube slice, C(t), the path and the robot;
+      see :mod:`sttcbf_gym.envs.robot_view`). ``metadata["render_modes"]`` lists
+      ``"human"`` only where a window can open. Copies and pickles draw their own picture.
 
     The tube's rate bound is ``0.9 (v_max / sqrt(2) - disturbance_bound_eff)`` per axis:
     whatever theta is, the robot can realize any world-frame velocity of norm <= v_max.
