@@ -28,7 +28,7 @@ def _flush_all() -> None:
             stream.flush()
     try:
         ctypes.CDLL(None).fflush(None)
-    except (OSError, AttributeError):  # no C runtime reachable this way (e.g. Windows)
+    except (OSError, AttributeError, TypeError):  # no C runtime reachable so (e.g. Windows)
         pass
 
 
