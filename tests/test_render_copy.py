@@ -189,6 +189,23 @@ def test_make_prints_nothing(capfd):
     assert "pybullet build time" not in err
 
 
+def test_fresh_process_make_prints_nothing():
+    """In a fresh process, where pybullet is first imported by the env module (its build-time
+    line goes to stderr on import) and connected on make."""
+    import os
+    import subprocess
+    import sys
+
+    code = (
+        "import gymnasium as gym, sttcbf_gym\n"
+        "env = gym.make('MultiUAVPayload-v0'); env.reset(seed=0); env.close()\n"
+    )
+    proc = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
+                          timeout=300, check=True, env={**os.environ, "PYTHONWARNINGS": "ignore"})
+    assert proc.stdout == ""
+    assert "pybullet build time" not in proc.stderr and "argv[0]" not in proc.stderr
+
+
 def test_drop_lines_passes_other_output_on(capfd):
     from sttcbf_gym.quiet import drop_lines
 
