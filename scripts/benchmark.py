@@ -910,23 +910,27 @@ ROBOT_FRAME_MS_TARGET = 15.0
 
 
 def _frame_ms(env: gym.Env, frames: int, seed: int) -> dict[str, Any] | None:
-    """Median/mean ms of ``env.render()`` after each of ``frames`` random steps (resets when
-    an episode ends are not timed); the first frame (figure set-up) is timed separately."""
+    """Median/mean wall ms (and median CPU ms) of ``env.render()`` after each of ``frames``
+    random steps (resets when an episode ends are not timed); the first frame (figure set-up)
+    is timed separately."""
     env.reset(seed=seed)
     t0 = time.perf_counter()
     env.render()
     first = time.perf_counter() - t0
     acts = _random_actions(frames, seed)
-    samples = []
+    samples, cpu = [], []
     for a in acts:
         _, _, term, trunc, _ = env.step(0.5 * a)
-        t0 = time.perf_counter()
+        t0, c0 = time.perf_counter(), time.process_time()
         env.render()
         samples.append(time.perf_counter() - t0)
+        cpu.append(time.process_time() - c0)
         if term or trunc:
             env.reset()
     out = _stats_ms(samples)
     assert out is not None
+    # this process's CPU time per frame: what the frame costs on a machine shared with others
+    out["cpu_median_ms"] = 1e3 * float(np.median(cpu))
     out["first_frame_ms"] = 1e3 * first
     out["shape"] = list(np.shape(env.render()))
     return out
