@@ -8,22 +8,20 @@ room. See :class:`MultiUAVPayloadEnv`; the vehicle model and its control stack l
 
 from __future__ import annotations
 
+import copy
 import json
 import math
-import os
-import sys
 import time
 from dataclasses import dataclass, field
 from typing import Any
 
 import gymnasium as gym
 import numpy as np
-import pybullet as p
 from gymnasium import spaces
 from numpy.typing import ArrayLike, NDArray
-from pybullet_utils.bullet_client import BulletClient
 
 from sttcbf_gym.barrier import STTBarrier, validate_parameters
+from sttcbf_gym.envs.frames import has_display
 from sttcbf_gym.envs.uav_model import (
     GRAVITY,
     ControllerGains,
@@ -32,9 +30,19 @@ from sttcbf_gym.envs.uav_model import (
     quat_to_rot,
     write_urdf,
 )
+from sttcbf_gym.envs.uav_view import BoxStyle, Floor, FollowCamera, TranslucentBox
+from sttcbf_gym.quiet import drop_lines
 from sttcbf_gym.spec import Box, ReachWindow, Spec, SpecError, UnsafeBox
 from sttcbf_gym.tube import Tube, synthesize_tube
 from sttcbf_gym.validation import check_real as _real
+
+# pybullet's C code prints its build time to stderr on import and "argv[0]=" to stdout on
+# connect: drop exactly those lines, pass on anything else it says
+_BUILD_TIME = "pybullet build time:"
+_ARGV0 = "argv[0]="
+with drop_lines(2, _BUILD_TIME):
+    import pybullet as p
+    from pybullet_utils.bullet_client import BulletClient
 
 __all__ = [
     "DEFAULT_DISTURBANCE_BOUND",
@@ -82,6 +90,12 @@ _ACTION_TOL = 1e-6
 _VEL_BOUND = 10.0
 _OMEGA_BOUND = 20.0
 _E_BOUND = 5.0
+# colours of the task's boxes in frames (and in the GUI)
+_OBSTACLE_STYLE = BoxStyle((0.85, 0.2, 0.2), alpha=0.35)
+_START_STYLE = BoxStyle((0.2, 0.4, 0.9), alpha=0.2)
+_WAYPOINT_STYLE = BoxStyle((0.2, 0.75, 0.3), alpha=0.2, edge_alpha=0.6)
+_CURRENT_STYLE = BoxStyle((0.1, 0.6, 0.2), alpha=0.3, edge_alpha=1.0)
+_TUBE_STYLE = BoxStyle((1.0, 0.55, 0.0), alpha=0.12, edge_alpha=0.8)
 
 
 # --------------------------------------------------------------------------------------------
@@ -300,8 +314,12 @@ class MultiUAVPayloadEnv(gym.Env):
     * Truncated at t_c otherwise. Calling ``step`` after the end raises ``RuntimeError``.
 
     ## Arguments
-    * ``render_mode``: ``None``, ``"rgb_array"`` (pybullet TinyRenderer, DIRECT mode) or
-      ``"human"`` (pybullet GUI; needs a display; one per process).
+    * ``render_mode``: ``None``, ``"rgb_array"`` (480 x 360 frames from a camera that
+      follows the payload: pybullet's TinyRenderer for the vehicle, translucent obstacle,
+      waypoint and tube-slice boxes, floor grid and the payload's path composited by
+      :mod:`sttcbf_gym.envs.uav_view`) or ``"human"`` (pybullet GUI; needs a display, else
+      a ``RuntimeError`` at construction; one per process). ``metadata["render_modes"]``
+      lists ``"human"`` only where a display is available.
     * ``n_uavs`` (4), ``params`` (:class:`UAVPayloadParams`, overrides ``n_uavs``),
       ``gains`` (:class:`ControllerGains`).
     * ``a_max`` (2.0 m/s^2), ``control_period`` (0.05 s), ``physics_hz`` (240): the control
@@ -334,6 +352,13 @@ class MultiUAVPayloadEnv(gym.Env):
     ``task_spec`` (``env.spec`` is Gymnasium's ``EnvSpec``, set by ``gymnasium.make``); the
     time is ``t``. :class:`TubeCentrePolicy` is a reference controller that tracks the tube
     centre; :meth:`measure_tracking` measures the control stack.
+
+    ## Copies
+    ``copy.copy``, ``copy.deepcopy`` and ``pickle`` give an independent environment with its
+    own physics client, continuing from the same state (base pose and velocity, every joint
+    position and velocity, and the Python state: time, task progress, RNG); fed the same
+    actions, original and copy produce bit-identical trajectories. Closing or collecting
+    one never affects the other.
     """
 
     metadata = {"render_modes": ["human", "rgb_array"], "render_fps": 20}  # noqa: RUF012
@@ -393,7 +418,13 @@ class MultiUAVPayloadEnv(gym.Env):
         self.physics_dt = 1.0 / hz
         self.n_substeps = int(n_sub)
         self.control_period = self.n_substeps * self.physics_dt
-        self.metadata = {**type(self).metadata, "render_fps": round(1.0 / self.control_period)}
+        # "human" is listed only where the GUI can open (checkers try every listed mode)
+        modes = [m for m in type(self).metadata["render_modes"]
+                 if m != "human" or render_mode == "human" or has_display()]
+        self.metadata = {
+            **type(self).metadata, "render_fps": round(1.0 / self.control_period),
+            "render_modes": modes,
+        }
         self.course = course if course is not None else default_course()
         if not isinstance(self.course, PayloadCourse):
             raise ValueError(f"course must be a PayloadCourse, got {type(course).__name__}")
@@ -505,6 +536,8 @@ class MultiUAVPayloadEnv(gym.Env):
         self._Ru = np.tile(np.eye(3), (self.n_uavs, 1, 1))
         self._wu = np.zeros((self.n_uavs, 3))
         self.reset_count = 0
+        self._trail: list[FloatArray] = []  # payload positions for frames
+        self._camera: FollowCamera | None = None
 
     # =========================================================================================
     # construction helpers
@@ -556,19 +589,24 @@ class MultiUAVPayloadEnv(gym.Env):
     def _connect(self) -> None:
         if self.render_mode == "human":
             # pybullet ends the whole process when the GUI cannot open: check first
-            if sys.platform.startswith("linux") and not (
-                os.environ.get("DISPLAY") or os.environ.get("WAYLAND_DISPLAY")
-            ):
+            if not has_display():
                 raise RuntimeError(
-                    "render_mode='human' opens the pybullet GUI, which needs a display "
-                    "(DISPLAY is not set); use render_mode='rgb_array' on a headless machine"
+                    "render_mode='human' opens the pybullet GUI, which needs a display, but "
+                    "neither DISPLAY nor WAYLAND_DISPLAY is set: use render_mode='rgb_array' "
+                    "(frames as arrays, e.g. for gymnasium.wrappers.RecordVideo) or None, or "
+                    "set DISPLAY"
                 )
             if MultiUAVPayloadEnv._gui_owner is not None:
-                raise RuntimeError("pybullet allows one GUI per process; close the other env")
-            c = BulletClient(connection_mode=p.GUI)
+                raise RuntimeError(
+                    "pybullet allows one GUI per process and another MultiUAVPayloadEnv holds "
+                    "it: close that env, or use render_mode='rgb_array' or None"
+                )
+            with drop_lines(1, _ARGV0):
+                c = BulletClient(connection_mode=p.GUI)
             MultiUAVPayloadEnv._gui_owner = id(self)
         else:
-            c = BulletClient(connection_mode=p.DIRECT)
+            with drop_lines(1, _ARGV0):
+                c = BulletClient(connection_mode=p.DIRECT)
         self._client = c
         cid = c._client
         self._cid = cid
@@ -604,23 +642,28 @@ class MultiUAVPayloadEnv(gym.Env):
         floor_col = c.createCollisionShape(p.GEOM_PLANE)
         floor_vis = c.createVisualShape(
             p.GEOM_BOX, halfExtents=[0.5 * (ru[0] - rl[0]) + 1, 0.5 * (ru[1] - rl[1]) + 1, 0.001],
-            rgbaColor=[0.8, 0.8, 0.8, 1],
+            rgbaColor=[0.8, 0.8, 0.8, 1.0 if self.render_mode == "human" else 0.0],
         )
         self.floor = c.createMultiBody(
             0.0, floor_col, floor_vis, [0.5 * (rl[0] + ru[0]), 0.5 * (rl[1] + ru[1]), rl[2]]
         )
+        # the GUI blends translucent boxes; TinyRenderer draws them opaque and skips alpha 0,
+        # so off-screen the boxes are invisible to pybullet and composited by render()
+        gui = self.render_mode == "human"
         self.obstacle_ids: list[int] = []
         for lo, hi in self.obstacle_boxes:
             half = (0.5 * (hi - lo)).tolist()
             col = c.createCollisionShape(p.GEOM_BOX, halfExtents=half)
-            vis = c.createVisualShape(p.GEOM_BOX, halfExtents=half, rgbaColor=[0.8, 0.2, 0.2, 1])
+            rgba = [*_OBSTACLE_STYLE.rgb, _OBSTACLE_STYLE.alpha if gui else 0.0]
+            vis = c.createVisualShape(p.GEOM_BOX, halfExtents=half, rgbaColor=rgba)
             self.obstacle_ids.append(
                 c.createMultiBody(0.0, col, vis, (0.5 * (lo + hi)).tolist())
             )
         for k, w in enumerate(self.task_spec.windows):
             half = (0.5 * w.box.size).tolist()
-            col_rgba = [0.2, 0.4, 0.9, 0.3] if k == 0 else [0.2, 0.8, 0.3, 0.3]
-            vis = c.createVisualShape(p.GEOM_BOX, halfExtents=half, rgbaColor=col_rgba)
+            style = _START_STYLE if k == 0 else _WAYPOINT_STYLE
+            rgba = [*style.rgb, style.alpha if gui else 0.0]
+            vis = c.createVisualShape(p.GEOM_BOX, halfExtents=half, rgbaColor=rgba)
             c.createMultiBody(0.0, -1, vis, w.box.center.tolist())
         self._collision_bodies = {self.floor, *self.obstacle_ids}
 
@@ -739,6 +782,7 @@ class MultiUAVPayloadEnv(gym.Env):
         self._min_clear = self._clearance(self._p)
         self._phi = self._potential()
         self.reset_count += 1
+        self._trail = [self._p.copy()] if self.render_mode is not None else []
         obs, b = self._observe()
         info = self._info(False, 0.0, None, b)
         info["synthesis_time"] = self.synthesis_time
@@ -764,6 +808,8 @@ class MultiUAVPayloadEnv(gym.Env):
             raise RuntimeError("step() called after the episode ended; call reset() first")
         u = self.action_to_input(self._check_action(action))
         contact = self._hold(u)
+        if self.render_mode is not None:
+            self._trail.append(self._p.copy())
         self._k += 1
         k = self._k
         self.t = k * self.control_period
@@ -1001,6 +1047,8 @@ class MultiUAVPayloadEnv(gym.Env):
         rl = np.asarray(self.course.room_lower, dtype=np.float64)
         ru = np.asarray(self.course.room_upper, dtype=np.float64)
         c0 = 0.5 * (rl + ru) if center is None else np.asarray(center, dtype=np.float64)
+        if self._client is None:  # closed (or a copy of a closed env): as reset() does
+            self._connect()
         cid, body = self._cid, self.body
         p.resetBasePositionAndOrientation(body, c0.tolist(), [0, 0, 0, 1], physicsClientId=cid)
         p.resetBaseVelocity(body, [0, 0, 0], [0, 0, 0], physicsClientId=cid)
@@ -1063,6 +1111,10 @@ class MultiUAVPayloadEnv(gym.Env):
     # rendering and cleanup
     # =========================================================================================
     def render(self) -> NDArray[np.uint8] | None:
+        """``rgb_array``: a (360, 480, 3) frame from a camera that follows the payload, with
+        translucent obstacles (red), start box (blue), waypoint boxes (green; the current one
+        outlined darker), the current tube slice [gamma_lower(t), gamma_upper(t)] (orange),
+        a 1 m floor grid and the payload's path so far (purple)."""
         if self.render_mode is None:
             gym.logger.warn(
                 "render() called without a render_mode; pass render_mode='rgb_array' or "
@@ -1071,24 +1123,43 @@ class MultiUAVPayloadEnv(gym.Env):
             return None
         if self.render_mode == "human":
             return None  # the GUI draws itself
-        assert self._client is not None
-        rl = np.asarray(self.course.room_lower, dtype=np.float64)
-        ru = np.asarray(self.course.room_upper, dtype=np.float64)
-        mid = 0.5 * (rl + ru)
-        size = ru - rl
-        eye = [float(mid[0]), float(rl[1] - 0.9 * size[0]), float(ru[2] + 0.6 * size[0])]
-        view = p.computeViewMatrix(eye, mid.tolist(), [0, 0, 1], physicsClientId=self._cid)
-        proj = p.computeProjectionMatrixFOV(45.0, 4.0 / 3.0, 0.1, 100.0, physicsClientId=self._cid)
-        w, hgt = 480, 360
-        img = p.getCameraImage(
-            w, hgt, view, proj, renderer=p.ER_TINY_RENDERER, physicsClientId=self._cid
+        if self._client is None:
+            raise RuntimeError("render() after close(): call reset() first")
+        if self._camera is None:
+            self._camera = FollowCamera()
+        t = min(self.t, self.tube.t_c)
+        i = getattr(self, "_wp_index", 0)
+        text = (
+            f"t = {self.t:5.2f} s   b = {self.barrier_value():6.3f}   "
+            f"waypoint {i + 1}/{len(self._window_steps)}"
         )
-        rgba = np.reshape(np.asarray(img[2], dtype=np.uint8), (hgt, w, 4))
-        return rgba[..., :3].copy()
+        rl, ru = self.course.room_lower, self.course.room_upper
+        floor = Floor(  # the extent of the floor body of _connect
+            float(rl[2]), (rl[0] - 1.0, rl[1] - 1.0), (ru[0] + 1.0, ru[1] + 1.0),
+            shadow_xy=(float(self._p[0]), float(self._p[1])),
+        )
+        return self._camera.frame(
+            self._client, self._p, self._scene_boxes(t, i), np.array(self._trail).reshape(-1, 3),
+            floor=floor, text=text,
+        )
+
+    def _scene_boxes(self, t: float, current: int) -> list[TranslucentBox]:
+        boxes = [TranslucentBox(tuple(lo), tuple(hi), _OBSTACLE_STYLE)
+                 for lo, hi in self.obstacle_boxes]
+        for k, w in enumerate(self.task_spec.windows):
+            style = _START_STYLE if k == 0 else (
+                _CURRENT_STYLE if k - 1 == current else _WAYPOINT_STYLE
+            )
+            boxes.append(TranslucentBox(tuple(w.box.lower), tuple(w.box.upper), style))
+        y = self.tube.evaluate_scalar(t)[0]
+        boxes.append(TranslucentBox(tuple(y[:3]), tuple(y[3:]), _TUBE_STYLE))
+        return boxes
 
     def close(self) -> None:
         if self._client is not None:
             client, self._client = self._client, None
+            # pybullet reuses freed client ids: a stale id would reach another env's world
+            self._cid = -1
             if MultiUAVPayloadEnv._gui_owner == id(self):
                 MultiUAVPayloadEnv._gui_owner = None
             try:
@@ -1104,6 +1175,60 @@ class MultiUAVPayloadEnv(gym.Env):
             self.close()
         except Exception:  # interpreter shutdown: modules may be gone
             pass
+
+    # =========================================================================================
+    # copy and pickle: every copy owns its own physics client
+    # =========================================================================================
+    #: attributes that belong to one pybullet connection (rebuilt by ``_connect``)
+    _CONNECTION_ATTRS = (
+        "_client", "_cid", "body", "floor", "obstacle_ids", "_collision_bodies", "_joints",
+        "_uav_links",
+    )
+
+    def _bullet_state(self) -> dict[str, Any]:
+        """The vehicle's full simulator state: base pose and velocity, every joint's position
+        and velocity (obstacles and floor are static and rebuilt from the course)."""
+        cid, body = self._cid, self.body
+        pos, orn = p.getBasePositionAndOrientation(body, physicsClientId=cid)
+        lin, ang = p.getBaseVelocity(body, physicsClientId=cid)
+        joints = [s[:2] for s in p.getJointStates(body, self._joints, physicsClientId=cid)]
+        return {"pos": pos, "orn": orn, "lin": lin, "ang": ang, "joints": joints}
+
+    def _set_bullet_state(self, state: dict[str, Any]) -> None:
+        cid, body = self._cid, self.body
+        p.resetBasePositionAndOrientation(body, state["pos"], state["orn"], physicsClientId=cid)
+        p.resetBaseVelocity(body, state["lin"], state["ang"], physicsClientId=cid)
+        for j, (q, qd) in zip(self._joints, state["joints"], strict=True):
+            p.resetJointState(body, j, q, qd, physicsClientId=cid)
+
+    def __getstate__(self) -> dict[str, Any]:
+        """Python state plus the simulator state; no connection (a copy opens its own)."""
+        state = {k: v for k, v in self.__dict__.items() if k not in self._CONNECTION_ATTRS}
+        state["_bullet"] = self._bullet_state() if self._client is not None else None
+        return state
+
+    def __setstate__(self, state: dict[str, Any]) -> None:
+        state = dict(state)
+        bullet = state.pop("_bullet")
+        self.__dict__.update(state)
+        self._client = None
+        self._cid = -1
+        if bullet is not None:
+            # a new client, built as in __init__, then the saved simulator state on top:
+            # pybullet's own saveState/restoreState work only within one client
+            self._connect()
+            self._set_bullet_state(bullet)
+
+    def __copy__(self) -> MultiUAVPayloadEnv:
+        # a shallow copy would share the episode's lists and arrays with the original while
+        # simulating in its own world: copies of a simulator are deep
+        return copy.deepcopy(self)
+
+    def __deepcopy__(self, memo: dict[int, Any]) -> MultiUAVPayloadEnv:
+        new = type(self).__new__(type(self))
+        memo[id(self)] = new
+        new.__setstate__(copy.deepcopy(self.__getstate__(), memo))
+        return new
 
 
 class TubeCentrePolicy:
