@@ -21,12 +21,14 @@ from __future__ import annotations
 import itertools
 import json
 import math
-from collections.abc import Sequence
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
 from typing import Any
 
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
+
+from sttcbf_gym.validation import check_keys
 
 __all__ = ["Box", "ReachWindow", "Spec", "SpecError", "UnsafeBox"]
 
@@ -47,6 +49,35 @@ def _vector(name: str, value: ArrayLike, n: int | None = None) -> FloatArray:
         raise SpecError(f"{name} must be finite, got {arr.tolist()}")
     arr.setflags(write=False)
     return arr
+
+
+def _fields(
+    what: str, d: object, required: tuple[str, ...], optional: tuple[str, ...] = ()
+) -> Mapping[str, Any]:
+    """``d`` as a mapping with every required key and no unknown one (a typo such as
+    ``"unsafe_sets"`` must not silently drop the obstacles), else :class:`SpecError`."""
+    if not isinstance(d, Mapping):
+        raise SpecError(f"{what} must be a dictionary, got {type(d).__name__}")
+    check_keys(f"{what} key", d, (*required, *optional), error=SpecError)
+    missing = [k for k in required if k not in d]
+    if missing:
+        raise SpecError(f"{what} dictionary is missing key {missing[0]!r}")
+    return d
+
+
+def _items(what: str, d: Mapping[str, Any], key: str) -> list[Any]:
+    seq = d.get(key, [])
+    if not isinstance(seq, Sequence) or isinstance(seq, str):
+        raise SpecError(f"{what} {key!r} must be a list, got {type(seq).__name__}")
+    return list(seq)
+
+
+def _nested(where: str, build: Any, item: Any) -> Any:
+    """``build(item)``; a :class:`SpecError` names the item's place (``windows[1].box: ...``)."""
+    try:
+        return build(item)
+    except SpecError as exc:
+        raise SpecError(f"{where}: {exc}") from None
 
 
 def _time(name: str, value: float) -> float:
@@ -109,8 +140,10 @@ class Box:
         return {"lower": self.lower.tolist(), "upper": self.upper.tolist()}
 
     @classmethod
-    def from_dict(cls, d: dict[str, Any]) -> Box:
-        return cls(d["lower"], d["upper"])
+    def from_dict(cls, d: Mapping[str, Any]) -> Box:
+        """From ``{"lower": [...], "upper": [...]}``; unknown or missing keys raise."""
+        f = _fields("box", d, ("lower", "upper"))
+        return cls(f["lower"], f["upper"])
 
     def __eq__(self, other: object) -> bool:
         if not isinstance(other, Box):
@@ -165,8 +198,10 @@ class ReachWindow(_DictEq):
         return {"box": self.box.to_dict(), "t_start": self.t_start, "t_end": self.t_end}
 
     @classmethod
-    def from_dict(cls, d: dict[str, Any]) -> ReachWindow:
-        return cls(Box.from_dict(d["box"]), d["t_start"], d["t_end"])
+    def from_dict(cls, d: Mapping[str, Any]) -> ReachWindow:
+        """From ``{"box", "t_start", "t_end"}``; unknown or missing keys raise."""
+        f = _fields("reach window", d, ("box", "t_start", "t_end"))
+        return cls(_nested("box", Box.from_dict, f["box"]), f["t_start"], f["t_end"])
 
 
 @dataclass(frozen=True, eq=False)
@@ -250,12 +285,16 @@ class UnsafeBox(_DictEq):
         }
 
     @classmethod
-    def from_dict(cls, d: dict[str, Any]) -> UnsafeBox:
+    def from_dict(cls, d: Mapping[str, Any]) -> UnsafeBox:
+        """From ``{"box", "velocity", "t_start", "t_end"}`` (all but ``box`` optional: static);
+        unknown keys raise."""
+        f = _fields("unsafe set", d, ("box",), ("velocity", "t_start", "t_end"))
+        box = _nested("box", Box.from_dict, f["box"])
         return cls(
-            Box.from_dict(d["box"]),
-            np.asarray(d.get("velocity", np.zeros(len(d["box"]["lower"])))),
-            d.get("t_start", 0.0),
-            d.get("t_end", 0.0),
+            box,
+            np.asarray(f.get("velocity", np.zeros(box.n))),
+            f.get("t_start", 0.0),
+            f.get("t_end", 0.0),
         )
 
 
@@ -384,15 +423,19 @@ class Spec(_DictEq):
         }
 
     @classmethod
-    def from_dict(cls, d: dict[str, Any]) -> Spec:
-        try:
-            return cls(
-                Box.from_dict(d["X"]),
-                tuple(ReachWindow.from_dict(w) for w in d["windows"]),
-                tuple(UnsafeBox.from_dict(u) for u in d.get("unsafe", ())),
-            )
-        except KeyError as exc:
-            raise SpecError(f"spec dictionary is missing key {exc.args[0]!r}") from None
+    def from_dict(cls, d: Mapping[str, Any]) -> Spec:
+        """From the form of :meth:`to_dict` (``unsafe`` optional). Unknown keys raise
+        :class:`SpecError` naming the key, its place and the nearest valid name."""
+        f = _fields("spec", d, ("X", "windows"), ("unsafe",))
+        windows = _items("spec", f, "windows")
+        unsafe = _items("spec", f, "unsafe")
+        return cls(
+            _nested("X", Box.from_dict, f["X"]),
+            tuple(
+                _nested(f"windows[{i}]", ReachWindow.from_dict, w) for i, w in enumerate(windows)
+            ),
+            tuple(_nested(f"unsafe[{i}]", UnsafeBox.from_dict, u) for i, u in enumerate(unsafe)),
+        )
 
     def to_json(self, **kwargs: Any) -> str:
         return json.dumps(self.to_dict(), **kwargs)

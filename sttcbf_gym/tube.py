@@ -69,6 +69,7 @@ from scipy.sparse.csgraph import dijkstra
 
 from sttcbf_gym.barrier import inner_box_radius, validate_parameters
 from sttcbf_gym.spec import Box, Spec, SpecError
+from sttcbf_gym.validation import check_keys
 
 __all__ = [
     "InfeasibleSpecError",
@@ -144,6 +145,10 @@ class TubeCertificate:
             "accel": self.accel,
             "certified": self.certified,
         }
+
+
+# the keys of Tube.to_dict / Tube.from_dict
+_TUBE_KEYS = ("spec", "knots", "coef", "max_rate", "max_accel", "min_width")
 
 
 @dataclass
@@ -278,6 +283,11 @@ class Tube:
 
     @classmethod
     def from_dict(cls, d: dict[str, Any]) -> Tube:
+        """From the form of :meth:`to_dict`; unknown or missing keys raise ``ValueError``."""
+        check_keys("tube key", d, _TUBE_KEYS)
+        missing = [k for k in ("spec", "knots", "coef") if k not in d]
+        if missing:
+            raise ValueError(f"tube dictionary is missing key {missing[0]!r}")
         return cls(
             Spec.from_dict(d["spec"]),
             np.asarray(d["knots"], dtype=np.float64),

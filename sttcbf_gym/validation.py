@@ -1,13 +1,20 @@
-"""Argument checks shared by the environments: errors name the argument and the problem."""
+"""Argument checks shared by the package: errors name the argument and the problem."""
 
 from __future__ import annotations
 
+import difflib
+import functools
+import inspect
 import math
 import numbers
+from collections.abc import Callable, Iterable, Sequence
+from typing import Any, TypeVar
 
 import numpy as np
 
-__all__ = ["check_bool", "check_real", "is_real"]
+__all__ = ["check_bool", "check_keys", "check_real", "is_real", "strict_keywords"]
+
+F = TypeVar("F", bound=Callable[..., Any])
 
 
 def is_real(v: object) -> bool:
@@ -34,3 +41,43 @@ def check_bool(name: str, v: object) -> bool:
     if not isinstance(v, bool | np.bool_):
         raise ValueError(f"{name} must be a bool, got {v!r}")
     return bool(v)
+
+
+def check_keys(
+    what: str,
+    given: Iterable[object],
+    allowed: Sequence[str],
+    *,
+    error: type[Exception] = ValueError,
+) -> None:
+    """Raise ``error`` if ``given`` holds a key not in ``allowed``.
+
+    The message names the unknown key(s) as ``unknown <what> 'key'``, the nearest valid name
+    (``difflib.get_close_matches``) and every valid one: a typo must never be ignored.
+    """
+    unknown = [k for k in given if k not in allowed]
+    if not unknown:
+        return
+    valid = ", ".join(repr(a) for a in allowed) or "none"
+    parts = []
+    for k in unknown:
+        near = difflib.get_close_matches(str(k), list(allowed), n=1)
+        parts.append(f"{k!r}" + (f" (did you mean {near[0]!r}?)" if near else ""))
+    plural = "s" if len(unknown) > 1 else ""
+    raise error(f"unknown {what}{plural} {', '.join(parts)}; valid: {valid}")
+
+
+def strict_keywords(init: F) -> F:
+    """Decorate an ``__init__`` so that an unknown keyword argument (``gym.make`` kwargs) raises
+    ``TypeError`` naming it and the nearest valid name; the signature stays visible."""
+    params = list(inspect.signature(init).parameters.values())[1:]  # without self
+    names = [p.name for p in params if p.kind in (p.POSITIONAL_OR_KEYWORD, p.KEYWORD_ONLY)]
+    if any(p.kind is p.VAR_KEYWORD for p in params):
+        raise TypeError(f"{init.__qualname__} takes **kwargs: nothing to check")
+
+    @functools.wraps(init)
+    def wrapper(self: object, *args: Any, **kwargs: Any) -> Any:
+        check_keys(f"{type(self).__name__} keyword argument", kwargs, names, error=TypeError)
+        return init(self, *args, **kwargs)
+
+    return wrapper  # type: ignore[return-value]

@@ -267,10 +267,13 @@ def test_info_keys_and_types() -> None:
     _, _, _, _, info = env.step(np.zeros(3))
     sh = info["shield"]
     for key in ("policy_action", "executed_action", "intervened", "correction_norm", "b",
-                "slack", "status", "verified", "backend", "solve_time"):
+                "slack", "status", "verified", "backend"):
         assert key in sh
+    # wall-clock time is not deterministic: it is accumulated in shield.timing, not in info
+    assert "solve_time" not in sh
     assert sh["status"] in ("optimal", "relaxed", "backup")
-    assert isinstance(sh["intervened"], bool) and sh["solve_time"] > 0
+    assert isinstance(sh["intervened"], bool)
+    assert env.timing["env_steps"] == 1 and env.timing["filter_s"] > 0
 
 
 @pytest.mark.parametrize(

@@ -34,6 +34,7 @@ from sttcbf_gym.envs.uav_model import (
 )
 from sttcbf_gym.spec import Box, ReachWindow, Spec, SpecError, UnsafeBox
 from sttcbf_gym.tube import Tube, synthesize_tube
+from sttcbf_gym.validation import check_keys, strict_keywords
 from sttcbf_gym.validation import check_real as _real
 
 __all__ = [
@@ -341,6 +342,7 @@ class MultiUAVPayloadEnv(gym.Env):
     relative_degree: int = 2
     _gui_owner: int | None = None
 
+    @strict_keywords
     def __init__(
         self,
         render_mode: str | None = None,
@@ -709,6 +711,7 @@ class MultiUAVPayloadEnv(gym.Env):
         self, *, seed: int | None = None, options: dict[str, Any] | None = None
     ) -> tuple[NDArray[np.float32], dict[str, Any]]:
         super().reset(seed=seed)
+        check_keys("reset option", options or {}, ("x0",))
         if self._client is None:
             self._connect()
         S = self.task_spec.initial_set

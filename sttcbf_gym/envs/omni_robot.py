@@ -30,6 +30,7 @@ from sttcbf_gym.tube import (
     synthesize_tube,
 )
 from sttcbf_gym.validation import check_bool as _check_bool
+from sttcbf_gym.validation import check_keys, strict_keywords
 from sttcbf_gym.validation import check_real as _check_real
 
 __all__ = ["OBS_NAMES", "OmniRobotPTRASEnv", "default_spec"]
@@ -128,6 +129,10 @@ class _TubeTable:
         else:
             cd1 = cd2 = 0.0
         return c1, c2, rr1, rr2, cd1, cd2
+
+
+# the options of reset(options=...) (the vector env adds "reset_mask")
+RESET_OPTIONS: tuple[str, ...] = ("x0", "theta0")
 
 
 class OmniRobotPTRASEnv(gym.Env):
@@ -282,6 +287,7 @@ class OmniRobotPTRASEnv(gym.Env):
 
     relative_degree: int = 1
 
+    @strict_keywords
     def __init__(
         self,
         spec: Spec | None = None,
@@ -606,9 +612,7 @@ class OmniRobotPTRASEnv(gym.Env):
         x0_opt: FloatArray | None = None
         th_opt: float | None = None
         if options:
-            unknown = sorted(set(options) - {"x0", "theta0"})
-            if unknown:
-                raise ValueError(f"unknown reset option(s) {unknown}; allowed: 'x0', 'theta0'")
+            check_keys("reset option", options, RESET_OPTIONS)
             if options.get("theta0") is not None:
                 th_opt = _check_real("options['theta0']", options["theta0"])
             if options.get("x0") is not None:

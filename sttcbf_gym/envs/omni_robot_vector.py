@@ -108,6 +108,7 @@ from sttcbf_gym.envs import omni_robot as _single
 from sttcbf_gym.envs.omni_robot import OmniRobotPTRASEnv
 from sttcbf_gym.spec import Spec
 from sttcbf_gym.tube import InfeasibleSpecError, Tube
+from sttcbf_gym.validation import check_keys
 
 __all__ = ["OmniRobotPTRASVectorEnv", "TubePool", "benchmark_vector"]
 
@@ -972,6 +973,7 @@ class OmniRobotPTRASVectorEnv(VectorEnv):
                     f"length={len(seeds)}."
                 )
         opts = dict(options) if options else {}
+        check_keys("reset option", opts, (*_single.RESET_OPTIONS, "reset_mask"))
         mask = opts.pop("reset_mask", None)
         if mask is not None:
             if not isinstance(mask, np.ndarray) or mask.dtype != np.bool_ or mask.shape != (N,):
@@ -984,11 +986,6 @@ class OmniRobotPTRASVectorEnv(VectorEnv):
             rows = np.flatnonzero(mask)
         else:
             rows = np.arange(N)
-        unknown = sorted(set(opts) - {"x0", "theta0"})
-        if unknown:
-            raise ValueError(
-                f"unknown reset option(s) {unknown}; allowed: 'x0', 'theta0', 'reset_mask'"
-            )
         x0_all = self._option_rows("x0", opts.get("x0"), (2,))
         th_all = self._option_rows("theta0", opts.get("theta0"), ())
         self._obs = self._obs.copy()  # the last returned array is the caller's: do not write it

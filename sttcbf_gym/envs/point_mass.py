@@ -18,6 +18,7 @@ from numpy.typing import NDArray
 from sttcbf_gym.barrier import STTBarrier
 from sttcbf_gym.spec import Spec
 from sttcbf_gym.tube import Tube, synthesize_tube
+from sttcbf_gym.validation import check_keys, strict_keywords
 
 __all__ = ["PointMassEnv"]
 
@@ -47,6 +48,7 @@ class PointMassEnv(gym.Env):
     relative_degree: int
     tube: Tube | None = None
 
+    @strict_keywords
     def __init__(
         self,
         spec: Spec,
@@ -144,6 +146,7 @@ class PointMassEnv(gym.Env):
         self, *, seed: int | None = None, options: dict[str, Any] | None = None
     ) -> tuple[FloatArray, dict[str, Any]]:
         super().reset(seed=seed)
+        check_keys("reset option", options or {}, ("x0",))
         S = self.task_spec.initial_set
         if options and "x0" in options:
             self.y = np.asarray(options["x0"], dtype=np.float64).copy()

@@ -49,14 +49,15 @@ libm's tanh, absolute error a few 1e-16); |(v1, v2)| is sqrt(v1^2 + v2^2) instea
 ``math.hypot``; the QP evaluates g at all breakpoints instead of walking them sorted (same
 bracketing breakpoints); the backup input is the closed-form minimum-norm solution instead
 of ``lstsq``. A decision could differ only where a margin is within ~1e-15 of 0 (never seen
-in the tests). ``info["shield"]["solve_time"]`` is the batch's wall time divided by the
-number of filtered sub-envs.
+in the tests). The wall time of each batch is ``BatchDecision.solve_time`` and accumulates in
+``timing``; it is not in the step info, which is a deterministic function of seeds and actions.
 """
 
 from __future__ import annotations
 
 import time
 from bisect import bisect_right
+from collections.abc import Sequence
 from dataclasses import dataclass
 from typing import Any
 
@@ -68,6 +69,7 @@ from numpy.typing import ArrayLike, NDArray
 from sttcbf_gym.barrier import validate_parameters
 from sttcbf_gym.shields import _kernels
 from sttcbf_gym.shields.stt_cbf import phi_prime_sup, phi_second_sup, validate_shield_options
+from sttcbf_gym.shields.wrapper_order import check_action_path
 from sttcbf_gym.tube import Tube
 
 __all__ = ["BatchDecision", "BatchedSTTCBFShield", "solve_row_box_soa"]
@@ -227,7 +229,6 @@ class BatchDecision:
     def as_info(self, num_envs: int) -> dict[str, Any]:
         """Info dict of arrays over all ``num_envs`` sub-envs (masks True on ``rows``)."""
         rows = self.rows
-        M = rows.size
         N = num_envs
 
         def full(vals: NDArray[Any], fill: Any) -> NDArray[Any]:
@@ -258,7 +259,6 @@ class BatchDecision:
             "tightening": full(self.tightening, 0.0),
             "rounds": full(self.rounds, 0),
             "backend": backend,
-            "solve_time": np.where(mask, self.solve_time / max(M, 1), 0.0),
         }
         for key in list(info):
             info[f"_{key}"] = mask.copy()
@@ -273,9 +273,10 @@ class BatchedSTTCBFShield(VectorWrapper):
 
     Args: as :class:`~sttcbf_gym.shields.STTCBFShield` (``alpha``, ``k1``, ``k2``, ``K``,
     ``backend``, ``rho``, ``a1``, ``a2``, ``verify``, ``n_verify``, ``b_margin``,
-    ``max_tightening``, ``correction_penalty``). ``backend`` must be ``"fast"`` (the exact
-    batched solver) and ``K`` diagonal; only relative degree 1 is batched (``k1``, ``k2`` are
-    accepted and unused, as in the single shield for relative degree 1).
+    ``max_tightening``, ``correction_penalty``, ``allow_wrappers``). ``backend`` must be
+    ``"fast"`` (the exact batched solver) and ``K`` diagonal; only relative degree 1 is
+    batched (``k1``, ``k2`` are accepted and unused, as in the single shield for relative
+    degree 1).
 
     ``step(actions)`` filters the sub-envs that are not being autoreset (NEXT_STEP: their
     actions are ignored by the env) and adds ``info["shield"]`` (dict of arrays with the single
@@ -284,7 +285,8 @@ class BatchedSTTCBFShield(VectorWrapper):
     relaxed and unverified steps over all sub-envs; ``timing`` the time spent in ``filter``.
 
     Raises:
-        TypeError: the env does not implement the batched shield protocol.
+        TypeError: the env does not implement the batched shield protocol, or a vector
+            wrapper between the shield and the base env may change actions.
         ValueError: invalid parameters, or (in ``step``) actions of the wrong shape or not finite.
     """
 
@@ -306,6 +308,7 @@ class BatchedSTTCBFShield(VectorWrapper):
         max_tightening: int = 8,
         correction_penalty: float = 0.0,
         max_error_rate: float | None = None,
+        allow_wrappers: Sequence[type] = (),
     ) -> None:
         super().__init__(env)
         base = env.unwrapped
@@ -315,6 +318,7 @@ class BatchedSTTCBFShield(VectorWrapper):
                 f"{type(base).__name__} does not implement the batched shield protocol "
                 f"(missing {missing}); use a native vector env such as OmniRobotPTRASVectorEnv"
             )
+        check_action_path(type(self).__name__, env, allow_wrappers)
         if int(getattr(base, "relative_degree", 0)) != 1:
             raise ValueError("BatchedSTTCBFShield supports relative degree 1 only")
         if getattr(base, "input_rate_limit", None) is not None:

@@ -82,6 +82,7 @@ from __future__ import annotations
 import math
 import time
 from bisect import bisect_right
+from collections.abc import Sequence
 from dataclasses import dataclass
 from typing import Any, SupportsFloat
 
@@ -93,6 +94,7 @@ from scipy.optimize import minimize_scalar
 from sttcbf_gym.barrier import STTBarrier, barrier_of_error, validate_parameters
 from sttcbf_gym.protocol import check_protocol
 from sttcbf_gym.qp import QPResult, RowBoxSolver, make_backend
+from sttcbf_gym.shields.wrapper_order import check_action_path
 from sttcbf_gym.tube import Tube
 
 __all__ = [
@@ -167,7 +169,12 @@ def validate_shield_options(
 
 @dataclass(frozen=True)
 class ShieldDecision:
-    """What the shield decided for one control step (also exposed as ``info["shield"]``)."""
+    """What the shield decided for one control step (also exposed as ``info["shield"]``).
+
+    ``solve_time`` (wall clock of :meth:`STTCBFShield.filter`) is not part of the info: the
+    info must be a deterministic function of seed and actions (Gymnasium's ``check_env``), so
+    timing is accumulated in ``STTCBFShield.timing`` instead.
+    """
 
     policy_action: FloatArray
     executed_action: FloatArray
@@ -201,7 +208,6 @@ class ShieldDecision:
             "tightening": self.tightening,
             "rounds": self.rounds,
             "backend": self.backend,
-            "solve_time": self.solve_time,
         }
 
 
@@ -227,9 +233,12 @@ class STTCBFShield(gym.Wrapper):
             (``None``: from the input bounds and the tube width; ``0``: off).
         correction_penalty: reward -= correction_penalty * ||a_exec - a_policy||^2, added
             here so that a Monitor wrapped *around* the shield records the penalized return.
+        allow_wrappers: wrapper classes allowed between the shield and the base env besides
+            the known action-preserving ones (:mod:`sttcbf_gym.shields.wrapper_order`).
 
     Raises:
-        TypeError: the env does not implement the protocol.
+        TypeError: the env does not implement the protocol, or a wrapper between the shield
+            and the base env may change actions (action wrappers go outside the shield).
         ValueError: invalid parameters, or (in ``step``) an action of wrong shape, NaN or inf.
     """
 
@@ -251,10 +260,12 @@ class STTCBFShield(gym.Wrapper):
         max_tightening: int = 8,
         correction_penalty: float = 0.0,
         max_error_rate: float | None = None,
+        allow_wrappers: Sequence[type] = (),
     ) -> None:
         super().__init__(env)
         base = env.unwrapped
         check_protocol(base)
+        check_action_path(type(self).__name__, env, allow_wrappers)
         self._base = base
         self.relative_degree = int(base.relative_degree)
         dt = float(base.control_period)
@@ -297,6 +308,9 @@ class STTCBFShield(gym.Wrapper):
         self.barrier: STTBarrier | None = None
         self.last_decision: ShieldDecision | None = None
         self.stats = {"steps": 0, "interventions": 0, "relaxed": 0, "unverified": 0}
+        # wall clock spent in filter (as the batched shield's): kept out of the step info,
+        # which must be deterministic
+        self.timing: dict[str, float] = {"filter_s": 0.0, "env_steps": 0}
 
     # -- tube bookkeeping ---------------------------------------------------------------------
     def _sync_tube(self) -> None:
@@ -471,6 +485,8 @@ class STTCBFShield(gym.Wrapper):
         st["interventions"] += decision.intervened
         st["relaxed"] += status == "relaxed"
         st["unverified"] += not verified
+        self.timing["filter_s"] += decision.solve_time
+        self.timing["env_steps"] += 1
         self.last_decision = decision
         return decision
 
