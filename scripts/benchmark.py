@@ -38,6 +38,10 @@ Sections (one function each; an environment that is not registered is reported a
   ``sttcbf_gym.sweep.run_sweep`` serially (the reference) and on a local Ray with 1 and 2
   workers: wall clock, Ray's overhead per episode, the 1 -> 2 worker scaling, and whether the
   three tables are identical.
+* ``first_shielded_step`` - seconds from launching a fresh Python process to its first shielded
+  step returning (imports, ``gym.make``, tube, reset, step), with the numba cache warm (one
+  untimed launch first): the batched shield on the native vector env (numba kernels) and the
+  single ``STTCBFShield``; per phase, and whether numba compiled in the timed process.
 * ``targets``            - the issue's targets next to the measured values, each with "met".
 
 To add an environment: write a ``section_<name>(cfg)`` function returning a dict (or
@@ -97,6 +101,7 @@ TARGETS: dict[str, dict[str, Any]] = {
     "vector_unshielded_steps_per_s_at_4096": {"bound": 2e6, "op": ">="},
     "vector_shielded_steps_per_s_at_4096": {"bound": 1e6, "op": ">="},
     "batched_shield_us_per_env_at_4096": {"bound": 0.2, "op": "<="},
+    "first_shielded_step_s_warm_cache": {"bound": 3.0, "op": "<="},
 }
 
 
@@ -900,6 +905,86 @@ def section_sweep(cfg: Config) -> dict[str, Any]:
     return out
 
 
+# --------------------------------------------------------------------------------------------
+# first shielded step in a fresh process (numba cache warm)
+# --------------------------------------------------------------------------------------------
+_FIRST_STEP_CHILD = """
+import sys, time
+t_launch, kind = float(sys.argv[1]), sys.argv[2]
+t_start = time.time()
+import json
+import gymnasium as gym
+import numpy as np
+import sttcbf_gym
+from sttcbf_gym import compile_notice
+if kind == "batched":
+    from sttcbf_gym.shields.batched import BatchedSTTCBFShield
+t_import = time.time()
+if kind == "batched":
+    env = BatchedSTTCBFShield(
+        gym.make_vec("OmniRobotPTRAS-v0", num_envs=4, vectorization_mode="vector_entry_point")
+    )
+    action = np.zeros((4, 3), dtype=np.float32)
+else:
+    env = sttcbf_gym.STTCBFShield(gym.make("OmniRobotPTRAS-v0"))
+    action = np.zeros(3, dtype=np.float32)
+t_make = time.time()
+env.reset(seed=0)
+t_reset = time.time()
+env.step(action)
+t_step = time.time()
+print(json.dumps({
+    "seconds_to_first_step": t_step - t_launch,
+    "interpreter_start_s": t_start - t_launch, "import_s": t_import - t_start,
+    "make_s": t_make - t_import, "reset_s": t_reset - t_make, "step_s": t_step - t_reset,
+    "numba_compiled": compile_notice.announced(),
+}))
+"""
+
+
+def _first_step_run(kind: str) -> dict[str, Any]:
+    import subprocess
+
+    env = dict(os.environ)
+    root = str(Path(__file__).resolve().parent.parent)
+    env["PYTHONPATH"] = root + os.pathsep + env.get("PYTHONPATH", "")
+    env["MPLBACKEND"] = "Agg"
+    proc = subprocess.run(
+        [sys.executable, "-c", _FIRST_STEP_CHILD, repr(time.time()), kind],
+        capture_output=True, text=True, env=env, timeout=900, check=False,
+    )  # fmt: skip
+    if proc.returncode != 0:
+        raise RuntimeError(f"first-step child ({kind}) failed: {proc.stderr[-2000:]}")
+    return json.loads(proc.stdout.strip().splitlines()[-1])
+
+
+def section_first_shielded_step(cfg: Config) -> dict[str, Any]:
+    """First shielded step in a fresh process, numba cache warm (issue 10: <= 3 s)."""
+    reps = 1 if cfg.quick else 3
+    load = os.getloadavg() if hasattr(os, "getloadavg") else None
+    # the machine may be shared: imports dominate and slow down with the load
+    out: dict[str, Any] = {"runs_per_kind": reps, "load_average_1_5_15min_start": load}
+    for kind in ("batched", "single"):
+        warm = _first_step_run(kind)  # fills the numba cache if it is cold (not timed)
+        runs = [_first_step_run(kind) for _ in range(reps)]
+        med = statistics.median(r["seconds_to_first_step"] for r in runs)
+        out[kind] = {
+            "median_seconds_to_first_step": med,
+            "runs": runs,
+            "warm_up_run_compiled": warm["numba_compiled"],
+            "cache_warm_in_timed_runs": not any(r["numba_compiled"] for r in runs),
+        }
+    out["targets"] = {
+        "first_shielded_step_s_warm_cache": _target(
+            out["batched"]["median_seconds_to_first_step"], "first_shielded_step_s_warm_cache",
+            "median s from process launch to the first BatchedSTTCBFShield step (N = 4), "
+            "numba cache warm",
+            single_shield_median_s=out["single"]["median_seconds_to_first_step"],
+        )
+    }
+    return out
+
+
 SECTIONS: dict[str, Callable[[Config], dict[str, Any]]] = {
     "machine": section_machine,
     "shield_us_per_step": section_shield_us_per_step,
@@ -910,6 +995,7 @@ SECTIONS: dict[str, Callable[[Config], dict[str, Any]]] = {
     "multi_uav": section_multi_uav,
     "omni_vector": section_omni_vector,
     "sweep": section_sweep,
+    "first_shielded_step": section_first_shielded_step,
 }
 
 

@@ -104,6 +104,7 @@ from gymnasium.vector.utils import batch_space
 from numba import njit
 from numpy.typing import ArrayLike, NDArray
 
+from sttcbf_gym import compile_notice
 from sttcbf_gym.envs import omni_robot as _single
 from sttcbf_gym.envs.omni_robot import OmniRobotPTRASEnv
 from sttcbf_gym.spec import Spec
@@ -111,6 +112,8 @@ from sttcbf_gym.tube import InfeasibleSpecError, Tube
 from sttcbf_gym.validation import check_keys
 
 __all__ = ["OmniRobotPTRASVectorEnv", "TubePool", "benchmark_vector"]
+
+compile_notice.install()  # one line on stderr when the step kernels compile (not on a cache hit)
 
 FloatArray = NDArray[np.float64]
 IntArray = NDArray[np.int64]

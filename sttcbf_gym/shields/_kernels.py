@@ -58,6 +58,10 @@ import numpy as np
 from numba import njit
 from numpy.typing import NDArray
 
+from sttcbf_gym import compile_notice
+
+compile_notice.install()  # one line on stderr when these kernels compile (not on a cache hit)
+
 F1 = NDArray[np.float64]  # (annotations only: numba types the arguments at the call)
 F2 = NDArray[np.float64]
 F4 = NDArray[np.float64]
