@@ -211,7 +211,7 @@ class ShieldDecision:
         }
 
 
-class STTCBFShield(gym.Wrapper):
+class STTCBFShield(gym.Wrapper, gym.utils.RecordConstructorArgs):
     """Replace any policy's action by the closest one that keeps the STT-CBF b >= 0.
 
     Args:
@@ -262,7 +262,14 @@ class STTCBFShield(gym.Wrapper):
         max_error_rate: float | None = None,
         allow_wrappers: Sequence[type] = (),
     ) -> None:
-        super().__init__(env)
+        # recorded so that env.spec (gym.make(env.spec), the env checkers) recreates the shield
+        gym.utils.RecordConstructorArgs.__init__(
+            self, alpha=alpha, k1=k1, k2=k2, K=K, backend=backend, rho=rho, a1=a1, a2=a2,
+            verify=verify, n_verify=n_verify, b_margin=b_margin, max_tightening=max_tightening,
+            correction_penalty=correction_penalty, max_error_rate=max_error_rate,
+            allow_wrappers=allow_wrappers,
+        )  # fmt: skip
+        gym.Wrapper.__init__(self, env)
         base = env.unwrapped
         check_protocol(base)
         check_action_path(type(self).__name__, env, allow_wrappers)
