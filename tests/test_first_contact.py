@@ -41,6 +41,7 @@ from sttcbf_gym.spec import Box
 
 ROOT = Path(__file__).resolve().parent.parent
 ROBOT, UAV = "OmniRobotPTRAS-v0", "MultiUAVPayload-v0"
+_LO, _HI = np.full(3, -2.0, dtype=np.float32), np.full(3, 2.0, dtype=np.float32)
 
 
 def _subprocess_env() -> dict[str, str]:
@@ -225,12 +226,12 @@ class _CountSteps(gym.Wrapper):
     ("wrap", "name"),
     [
         (lambda e: TransformAction(e, lambda a: -a, e.action_space), "TransformAction"),
-        (lambda e: RescaleAction(e, -2.0, 2.0), "RescaleAction"),
+        (lambda e: RescaleAction(e, _LO, _HI), "RescaleAction"),
         (lambda e: ClipAction(e), "ClipAction"),
         (lambda e: StickyAction(e, 0.5), "StickyAction"),
         (lambda e: RepeatAction(e, 2), "RepeatAction"),
         (lambda e: _Negate(e), "_Negate"),
-        (lambda e: TimeLimit(RescaleAction(e, -2.0, 2.0), 50), "RescaleAction"),
+        (lambda e: TimeLimit(RescaleAction(e, _LO, _HI), 50), "RescaleAction"),
     ],
 )
 def test_shield_refuses_action_changing_wrappers_below_it(wrap: Any, name: str) -> None:
@@ -303,7 +304,7 @@ def test_changed_action_space_below_the_shield_is_refused() -> None:
 
 
 def test_action_wrapper_outside_the_shield_keeps_the_spec() -> None:
-    env = RescaleAction(STTCBFShield(gym.make(ROBOT)), -2.0, 2.0)
+    env = RescaleAction(STTCBFShield(gym.make(ROBOT)), _LO, _HI)
     env.reset(seed=1)
     rng = np.random.default_rng(0)
     while True:
@@ -322,7 +323,7 @@ def test_batched_shield_refuses_vector_action_wrappers() -> None:
     venv = OmniRobotPTRASVectorEnv(2)
     for wrapped in (
         vw.TransformAction(venv, lambda a: -a),
-        vw.RescaleAction(venv, -2.0, 2.0),
+        vw.RescaleAction(venv, _LO, _HI),
         vw.ClipAction(venv),
     ):
         with pytest.raises(TypeError, match=rf"{type(wrapped).__name__}.*outside the shield"):

@@ -710,8 +710,8 @@ class MultiUAVPayloadEnv(gym.Env):
     def reset(
         self, *, seed: int | None = None, options: dict[str, Any] | None = None
     ) -> tuple[NDArray[np.float32], dict[str, Any]]:
+        check_keys("reset option", options or {}, ("x0",))  # before anything changes
         super().reset(seed=seed)
-        check_keys("reset option", options or {}, ("x0",))
         if self._client is None:
             self._connect()
         S = self.task_spec.initial_set

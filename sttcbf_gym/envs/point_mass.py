@@ -145,8 +145,8 @@ class PointMassEnv(gym.Env):
     def reset(
         self, *, seed: int | None = None, options: dict[str, Any] | None = None
     ) -> tuple[FloatArray, dict[str, Any]]:
+        check_keys("reset option", options or {}, ("x0",))  # before anything changes
         super().reset(seed=seed)
-        check_keys("reset option", options or {}, ("x0",))
         S = self.task_spec.initial_set
         if options and "x0" in options:
             self.y = np.asarray(options["x0"], dtype=np.float64).copy()
