@@ -41,7 +41,7 @@ Sections (one function each; an environment that is not registered is reported a
 * ``first_shielded_step`` - seconds from launching a fresh Python process to its first shielded
   step returning (imports, ``gym.make``, tube, reset, step), with the numba cache warm (one
   untimed launch first): the batched shield on the native vector env (numba kernels) and the
-  single ``STTCBFShield``; per phase, and whether numba compiled in the timed process.
+  single ``STTCBFShield``; per phase, and whether numba compiled in the timed processes.
 * ``targets``            - the issue's targets next to the measured values, each with "met".
 
 To add an environment: write a ``section_<name>(cfg)`` function returning a dict (or
@@ -964,16 +964,17 @@ def section_first_shielded_step(cfg: Config) -> dict[str, Any]:
     load = os.getloadavg() if hasattr(os, "getloadavg") else None
     # the machine may be shared: imports dominate and slow down with the load
     out: dict[str, Any] = {"runs_per_kind": reps, "load_average_1_5_15min_start": load}
+    # one untimed launch fills the numba cache if it is cold (the single shield has no kernels)
+    warm = _first_step_run("batched")
     for kind in ("batched", "single"):
-        warm = _first_step_run(kind)  # fills the numba cache if it is cold (not timed)
         runs = [_first_step_run(kind) for _ in range(reps)]
         med = statistics.median(r["seconds_to_first_step"] for r in runs)
         out[kind] = {
             "median_seconds_to_first_step": med,
             "runs": runs,
-            "warm_up_run_compiled": warm["numba_compiled"],
             "cache_warm_in_timed_runs": not any(r["numba_compiled"] for r in runs),
         }
+    out["warm_up_run_compiled"] = warm["numba_compiled"]
     out["targets"] = {
         "first_shielded_step_s_warm_cache": _target(
             out["batched"]["median_seconds_to_first_step"], "first_shielded_step_s_warm_cache",
