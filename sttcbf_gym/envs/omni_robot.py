@@ -7,6 +7,7 @@ disturbance w(t). See :class:`OmniRobotPTRASEnv`.
 
 from __future__ import annotations
 
+import itertools
 import math
 import numbers
 from bisect import bisect_right
@@ -19,7 +20,15 @@ from numpy.polynomial.legendre import leggauss
 from numpy.typing import ArrayLike, NDArray
 
 from sttcbf_gym.barrier import STTBarrier, validate_parameters
+from sttcbf_gym.disturbance import (
+    DisturbanceFn,
+    check_disturbance_mode,
+    checked_user_disturbance,
+    hold_times,
+    worst_case,
+)
 from sttcbf_gym.envs.layouts import default_spec, random_obstacles, with_obstacles
+from sttcbf_gym.envs.motion_check import MotionCheck, check_motion
 from sttcbf_gym.spec import Box, Spec
 from sttcbf_gym.tube import (
     DEGREE,
@@ -300,6 +309,7 @@ class OmniRobotPTRASEnv(gym.Env):
         x0_margin: float | None = None,
         tube: Tube | None = None,
         render_mode: str | None = None,
+        disturbance: str | DisturbanceFn = "random",
     ) -> None:
         super().__init__()
         # -- arguments -------------------------------------------------------------------
@@ -325,6 +335,8 @@ class OmniRobotPTRASEnv(gym.Env):
         self.v_max = _check_real("v_max", v_max, positive=True)
         self.omega_max = _check_real("omega_max", omega_max, positive=True)
         self.w_bar = _check_real("disturbance_bound", disturbance_bound, nonneg=True)
+        self.disturbance_mode = check_disturbance_mode(disturbance)
+        self._held = self.disturbance_mode != "random"
         self.random_layout = _check_bool("random_layout", random_layout)
         if not (isinstance(n_obstacles, numbers.Integral) and not isinstance(n_obstacles, bool)):
             raise ValueError(f"n_obstacles must be an int, got {n_obstacles!r}")
@@ -490,6 +502,19 @@ class OmniRobotPTRASEnv(gym.Env):
             for v in (self._w_int[j][m], self._w_om[j][m], self._w_ph[j][m])
         )
         self._w_cos = self._harmonic_cos(0.0)
+
+    def disturbance_state(self) -> tuple[Any, ...]:
+        """The random disturbance's stored coefficients (for :meth:`set_disturbance_state`)."""
+        return (
+            self._w_on, self._w_amp, self._w_om, self._w_ph, self._w_int, self._w_flat,
+            self._w_cos,
+        )
+
+    def set_disturbance_state(self, state: tuple[Any, ...]) -> None:
+        (
+            self._w_on, self._w_amp, self._w_om, self._w_ph, self._w_int, self._w_flat,
+            self._w_cos,
+        ) = state
 
     def _harmonic_cos(self, t: float) -> tuple[float, ...]:
         """cos(om_jm t + ph_jm) for the 9 harmonics (the disturbance integral's end terms)."""
@@ -787,9 +812,16 @@ class OmniRobotPTRASEnv(gym.Env):
         k1 = self._k + 1
         t0 = self.t
         t1 = self._time_of(k1)
-        x1, x2, th = self._x1, self._x2, self._th
-        self._last = (x1, x2, th, t0, t1, v1, v2, om)
-        x1, x2, th, self._w_cos = self._propagate_k(x1, x2, th, t0, t1, v1, v2, om, self._w_cos)
+        x0_1, x0_2, th = self._x1, self._x2, self._th
+        if self._held:
+            knots = self._held_plan(x0_1, x0_2, th, t0, t1, v1, v2, om)
+            x1, x2, th = knots[-1][1:4]
+        else:
+            knots = None
+            x1, x2, th, self._w_cos = self._propagate_k(
+                x0_1, x0_2, th, t0, t1, v1, v2, om, self._w_cos
+            )
+        self._last = (x0_1, x0_2, self._th, t0, t1, v1, v2, om, knots)
         self._x1, self._x2, self._th = x1, x2, th
         self._k = k1
         self.t = t1
@@ -807,6 +839,10 @@ class OmniRobotPTRASEnv(gym.Env):
                 self._min_clear = d
             if inside and violation is None:
                 violation = "unsafe"
+        if violation is None:
+            violation = self.between_instant_violation(self._last, x1, x2)
+            if violation == "unsafe":
+                self._min_clear = 0.0
         T = self._T
         in_T = T[0] <= x1 <= T[2] and T[1] <= x2 <= T[3]
         if in_T and not self._reached:
@@ -825,8 +861,9 @@ class OmniRobotPTRASEnv(gym.Env):
             reward -= 10.0
             terminated = True
         elif self.stay_until_tc:
+            # the spec: in T at t_c (staying in T since the first arrival is reported apart)
             terminated = False
-            success = at_tc and in_T and not self._left_T
+            success = at_tc and in_T
         else:
             success = in_T
             terminated = in_T
@@ -842,6 +879,148 @@ class OmniRobotPTRASEnv(gym.Env):
         if self.render_mode == "human":
             self.render()
         return obs, reward, terminated, truncated, info
+
+    # =================================================================================
+    # the motion between control instants
+    # =================================================================================
+    def _speed_bound(self, th: float, v1: float, v2: float, om: float) -> tuple[float, float]:
+        """Per-axis bound on |x_i_dot| over the hold: ||(v1, v2)|| + w_bar; without turning
+        and disturbance the velocity is constant, so it is exact (the chord is the motion)."""
+        if om == 0.0 and self.w_bar == 0.0:
+            c, s = math.cos(th), math.sin(th)
+            return abs(c * v1 - s * v2), abs(s * v1 + c * v2)
+        sp = math.hypot(v1, v2) + self.w_bar
+        return sp, sp
+
+    def _envelope_near(
+        self, last: tuple[Any, ...], x1: float, x2: float, V: tuple[float, float]
+    ) -> bool:
+        """Whether the chord-and-margin envelope of the whole period (see
+        :mod:`sttcbf_gym.envs.motion_check`) leaves X or meets an unsafe box's swept box."""
+        x1a, x2a = last[0], last[1]
+        h = last[4] - last[3]
+        V1, V2 = V
+        d1, d2 = x1 - x1a, x2 - x2a
+        # m_i = h (V_i^2 - (d_i / h)^2) / (2 V_i) = ((V_i h)^2 - d_i^2) / (2 V_i h)
+        m1 = max(((V1 * h) ** 2 - d1 * d1) / (2.0 * V1 * h), 0.0) if V1 > 0.0 else 0.0
+        m2 = max(((V2 * h) ** 2 - d2 * d2) / (2.0 * V2 * h), 0.0) if V2 > 0.0 else 0.0
+        lo1, hi1 = (x1a, x1) if d1 >= 0.0 else (x1, x1a)
+        lo2, hi2 = (x2a, x2) if d2 >= 0.0 else (x2, x2a)
+        lo1 -= m1
+        hi1 += m1
+        lo2 -= m2
+        hi2 += m2
+        X = self._X
+        if lo1 < X[0] or lo2 < X[1] or hi1 > X[2] or hi2 > X[3]:
+            return True
+        if self._static_boxes is not None:
+            for a1, a2, b1, b2 in self._static_boxes:
+                if lo1 < b1 and a1 < hi1 and lo2 < b2 and a2 < hi2:
+                    return True
+            return False
+        for (a1, a2, b1, b2), (c1, c2, e1, e2) in zip(  # noqa: B905
+            self._boxes_at(last[3]), self._boxes_at(last[4])
+        ):
+            if (
+                lo1 < max(b1, e1) and min(a1, c1) < hi1
+                and lo2 < max(b2, e2) and min(a2, c2) < hi2
+            ):
+                return True
+        return False
+
+    def between_instant_violation(
+        self, last: tuple[Any, ...], x1: float, x2: float
+    ) -> str | None:
+        """Violation of X or an unsafe box by the motion of the period ``last`` (the tuple
+        :meth:`step` stores: start state, t0, t1, input, held-disturbance knots) ending at
+        (x1, x2): None, "outside_X" or "unsafe".
+
+        Rigorous (:func:`~sttcbf_gym.envs.motion_check.check_motion`): the env's own
+        integrator gives the exact position at any time of the period (the bisection's
+        samples) and :meth:`_speed_bound` bounds the velocity between samples.
+        """
+        V = self._speed_bound(last[2], last[5], last[6], last[7])
+        if not self._envelope_near(last, x1, x2, V):
+            return None  # (then motion_violation finds none either: same envelope, tighter)
+        return self.motion_violation(self.task_spec, last, x1, x2)
+
+    def motion_violation(
+        self, spec: Spec, last: tuple[Any, ...], x1: float, x2: float
+    ) -> str | None:
+        """:meth:`between_instant_violation` against ``spec`` without the envelope shortcut
+        (the vector env calls it for its sub-envs, on their own specs and disturbances)."""
+        x1a, x2a, th, t0, t1, v1, v2, om, _ = last
+        V = self._speed_bound(th, v1, v2, om)
+        chk: MotionCheck = check_motion(
+            spec.X, spec.unsafe, (), t0, t1, (x1a, x2a), (x1, x2), V,
+            position=lambda t: self._state_in_period(last, t)[:2],
+        )
+        if chk.outside_X:
+            return "outside_X"
+        return "unsafe" if chk.unsafe else None
+
+    def _state_in_period(self, last: tuple[Any, ...], t: float) -> FloatArray:
+        """(x1, x2, theta) at time t of the period ``last`` (same integrator as step)."""
+        x1, x2, th, t0, _, v1, v2, om, knots = last
+        if knots is None:
+            return np.array(self._propagate(x1, x2, th, t0, t, v1, v2, om))
+        j = len(knots) - 2
+        while j > 0 and knots[j][0] > t:
+            j -= 1
+        ta, y1, y2, yth, w = knots[j]
+        return np.array(self._held_motion(y1, y2, yth, v1, v2, om, w, t - ta))
+
+    # =================================================================================
+    # held disturbances ("worst", callables)
+    # =================================================================================
+    @staticmethod
+    def _held_motion(
+        x1: float, x2: float, th: float, v1: float, v2: float, om: float,
+        w: tuple[float, float, float], tau: float,
+    ) -> tuple[float, float, float]:
+        """Exact motion over tau under the input and a constant disturbance w: theta is
+        linear, int_0^tau e^{i(th + k s)} ds = tau sinc(k tau / 2) e^{i(th + k tau / 2)}."""
+        k = om + w[2]
+        half = 0.5 * k * tau
+        sinc = math.sin(half) / half if abs(half) > 1e-8 else 1.0 - half * half / 6.0
+        C = tau * sinc * math.cos(th + half)
+        S = tau * sinc * math.sin(th + half)
+        return (
+            x1 + (C * v1 - S * v2) + w[0] * tau,
+            x2 + (S * v1 + C * v2) + w[1] * tau,
+            th + k * tau,
+        )
+
+    def _held_w(
+        self, t: float, x1: float, x2: float, th: float, v1: float, v2: float
+    ) -> tuple[float, float, float]:
+        """The held disturbance at (t, state): "worst" pushes against b (w_i = -w_bar
+        sign(db/dx_i); the heading's w3 = -w_bar sign(b_x . R(theta + pi/2) (v1, v2)), the sign
+        of its effect on b_dot), or the user's callable (validated)."""
+        wb = self.w_bar
+        if self.disturbance_mode == "worst":
+            b_x = self.barrier.derivatives(min(t, self.task_spec.t_c), (x1, x2), order=1).b_x
+            c, s = math.cos(th), math.sin(th)
+            turn = float(b_x[0]) * (-s * v1 - c * v2) + float(b_x[1]) * (c * v1 - s * v2)
+            w12 = worst_case(b_x, wb)
+            return float(w12[0]), float(w12[1]), float(worst_case([turn], wb)[0])
+        fn = self.disturbance_mode
+        w = checked_user_disturbance(fn, t, np.array((x1, x2, th)), 3, wb)  # type: ignore[arg-type]
+        return float(w[0]), float(w[1]), float(w[2])
+
+    def _held_plan(
+        self, x1: float, x2: float, th: float, t0: float, t1: float,
+        v1: float, v2: float, om: float,
+    ) -> list[tuple[Any, ...]]:
+        """Knots (t_j, x1, x2, theta, w_j) of the period, w_j held on [t_j, t_j+1]."""
+        times = hold_times(t0, t1)
+        knots: list[tuple[Any, ...]] = []
+        for ta, tb in itertools.pairwise(times):
+            w = self._held_w(ta, x1, x2, th, v1, v2)
+            knots.append((ta, x1, x2, th, w))
+            x1, x2, th = self._held_motion(x1, x2, th, v1, v2, om, w, tb - ta)
+        knots.append((t1, x1, x2, th, None))
+        return knots
 
     def _parse_action(self, action: Any) -> tuple[float, float, float]:
         if type(action) is np.ndarray and action.shape == (3,) and action.dtype.kind == "f":
@@ -931,6 +1110,7 @@ class OmniRobotPTRASEnv(gym.Env):
                 "min_clearance": self._min_clear,
                 "b": b,
             },
+            "stayed_in_target": self._reached and not self._left_T,
             "t": self.t,
             "x": np.array((self._x1, self._x2, self._th)),
         }
@@ -994,13 +1174,15 @@ class OmniRobotPTRASEnv(gym.Env):
             raise RuntimeError("trajectory() needs at least one step() since the last reset()")
         if not (isinstance(n_sub, numbers.Integral) and n_sub >= 1):
             raise ValueError(f"n_sub must be a positive int, got {n_sub!r}")
-        x1, x2, th, t0, t1, v1, v2, om = self._last
+        last = self._last
+        t0, t1 = last[3], last[4]
         h = t1 - t0
-        times = [t0 + h * j / n_sub for j in range(n_sub)] + [t1]
-        states = [(x1, x2, th)]
+        times = [t0 + h * j / n_sub for j in range(n_sub)]
+        states = [tuple(last[:3])]
         for tj in times[1:]:
-            states.append(self._propagate(x1, x2, th, t0, tj, v1, v2, om))
-        return np.array(times), np.array(states)
+            states.append(tuple(self._state_in_period(last, tj)))
+        states.append((self._x1, self._x2, self._th))
+        return np.array([*times, t1]), np.array(states)
 
     def barrier_value(self) -> float:
         """b(t, x) at the current time and position (fast scalar path)."""

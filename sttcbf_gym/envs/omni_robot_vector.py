@@ -486,6 +486,7 @@ def _step_kernel(
     obs_lo: NDArray[np.float32], obs_hi: NDArray[np.float32], obs: NDArray[np.float32],
     b_out: FloatArray, reward: FloatArray, terminated: BoolArray, truncated: BoolArray,
     success: BoolArray, violated: BoolArray, outside_o: BoolArray, unsafe_o: BoolArray,
+    near: BoolArray, old: FloatArray,
 ) -> None:  # fmt: skip
     """One step of every sub-env (the single env's step, the formulas of the module
     docstring), fused into one compiled loop: integrator (5-node Gauss-Legendre, phasor
@@ -493,15 +494,20 @@ def _step_kernel(
     end, observation and b at t_{k+1}. ``ts`` holds t_k on entry (not written).
 
     ``fp``: v_max, omega_max, series bound, a1, a2, T_c (2), X (4), T (4), X centre (2),
-    1 / X half-width (2), 1 / X width (2), 1 / t_c, 1 / v_max; ``ip``: w_on, use_series,
-    n_steps, stay_until_tc, max_episode_steps (-1: none).
+    1 / X half-width (2), 1 / X width (2), 1 / t_c, 1 / v_max, w_bar; ``ip``: w_on,
+    use_series, n_steps, stay_until_tc, max_episode_steps (-1: none).
+
+    ``near`` flags the sub-envs whose motion over the period may have left X or met an
+    unsafe box between the instants (the envelope of the chord inflated by V h / 2, V =
+    ||(v1, v2)|| + w_bar, which contains the single env's tighter envelope); ``old`` gets
+    the state (x1, x2, theta) at t_k, for the exact check of those sub-envs in Python.
     """
     v_max, om_max, bound, a1, a2 = fp[0], fp[1], fp[2], fp[3], fp[4]
     tc0, tc1 = fp[5], fp[6]
     X0, X1, X2, X3 = fp[7], fp[8], fp[9], fp[10]
     T0, T1, T2, T3 = fp[11], fp[12], fp[13], fp[14]
     xc0, xc1, xih0, xih1, xi0, xi1 = fp[15], fp[16], fp[17], fp[18], fp[19], fp[20]
-    inv_tc, iv = fp[21], fp[22]
+    inv_tc, iv, w_bar = fp[21], fp[22], fp[23]
     w_on, use = ip[0] != 0, ip[1] != 0
     n_steps, stay, max_ep = ip[2], ip[3] != 0, ip[4]
     nb = boxes.shape[1]
@@ -545,6 +551,8 @@ def _step_kernel(
         mc, ms = mcs[i], mss[i]
         W1, W2, W3 = W[0, i], W[1, i], W[2, i]
         cth, sth = cths[i], sths[i]
+        x1o, x2o = x1s[i], x2s[i]
+        old[0, i], old[1, i], old[2, i] = x1o, x2o, ths[i]
         C = (mc * cth - ms * sth) * h
         S = (mc * sth + ms * cth) * h
         x1 = x1s[i] + (C * v1 - S * v2)
@@ -564,7 +572,25 @@ def _step_kernel(
         inside = False
         best = math.inf
         mv = moving[i]
+        # envelope of the period (see the docstring); the slack covers rounding
+        vb = math.sqrt(v1 * v1 + v2 * v2) + w_bar
+        mg = 0.5 * vb * h + 1e-12 * (1.0 + vb)
+        el1, eh1 = min(x1o, x1) - mg, max(x1o, x1) + mg
+        el2, eh2 = min(x2o, x2) - mg, max(x2o, x2) + mg
+        nr = el1 < X0 or el2 < X1 or eh1 > X2 or eh2 > X3
         for jb in range(nb):
+            if not nr:
+                bl1, bl2 = boxes[0, jb, i], boxes[1, jb, i]
+                bh1, bh2 = boxes[2, jb, i], boxes[3, jb, i]
+                if mv:  # hull of the box at t_k and t_{k+1} (it moves linearly)
+                    t_s, t_e = boxes[6, jb, i], boxes[7, jb, i]
+                    for tq in (ts[i], tt):
+                        sq = (t_s if tq < t_s else (t_e if tq > t_e else tq)) - t_s
+                        bl1 = min(bl1, boxes[0, jb, i] + sq * boxes[4, jb, i])
+                        bh1 = max(bh1, boxes[2, jb, i] + sq * boxes[4, jb, i])
+                        bl2 = min(bl2, boxes[1, jb, i] + sq * boxes[5, jb, i])
+                        bh2 = max(bh2, boxes[3, jb, i] + sq * boxes[5, jb, i])
+                nr = el1 < bh1 and bl1 < eh1 and el2 < bh2 and bl2 < eh2
             lo1, lo2, hi1, hi2 = boxes[0, jb, i], boxes[1, jb, i], boxes[2, jb, i], boxes[3, jb, i]
             if mv:  # _boxes_at(t_{k+1})
                 t_s, t_e = boxes[6, jb, i], boxes[7, jb, i]
@@ -596,8 +622,9 @@ def _step_kernel(
         d_now = math.sqrt(dx * dx + dy * dy)
         rew = (d_prev[i] - d_now) - 0.01 * (v1 * v1 + v2 * v2 + om * om) * h
         d_prev[i] = d_now
-        if stay:
-            succ = not viol and at_tc and in_T and not left_T[i]
+        near[i] = nr and not viol
+        if stay:  # the spec: in T at t_c (staying since the first arrival is reported apart)
+            succ = not viol and at_tc and in_T
         else:
             succ = not viol and in_T
         if viol:
@@ -769,6 +796,12 @@ class OmniRobotPTRASVectorEnv(VectorEnv):
         # the template single env: validates the arguments, synthesizes the cached tube once
         # and provides the reset building blocks (tube choice, layouts); it is never stepped
         self.single_env = base = OmniRobotPTRASEnv(**kwargs)
+        if base.disturbance_mode != "random":
+            raise ValueError(
+                f"the native vector env supports only disturbance='random', got "
+                f"{base.disturbance_mode!r}; for 'worst' or a callable use the single env, e.g. "
+                "gym.make_vec('OmniRobotPTRAS-v0', num_envs=N, vectorization_mode='sync', ...)"
+            )
         self.render_mode = None
         self.single_observation_space = base.observation_space
         self.single_action_space = base.action_space
@@ -863,10 +896,11 @@ class OmniRobotPTRASVectorEnv(VectorEnv):
                 *self._X_inv,
                 self._inv_t_c,
                 self._inv_v_max,
+                self.w_bar,
             ],
             dtype=np.float64,
         )
-        assert self._step_fp.size == 23
+        assert self._step_fp.size == 24
         self._step_ip = np.array(
             [
                 int(self._w_on),
@@ -1287,6 +1321,8 @@ class OmniRobotPTRASVectorEnv(VectorEnv):
         violated = np.empty(N, dtype=bool)
         outside = np.empty(N, dtype=bool)
         unsafe = np.empty(N, dtype=bool)
+        near = np.empty(N, dtype=bool)
+        old = np.empty((3, N))
         pool = self.tube_pool
         _step_kernel(
             np.ascontiguousarray(act), k1, t1, self._step_fp, self._step_ip, self._sm_c,
@@ -1294,8 +1330,15 @@ class OmniRobotPTRASVectorEnv(VectorEnv):
             self._x1, self._x2, self._th, self._cth, self._sth, self._t, self._boxes,
             self._moving, self._min_clear, self._reached, self._reach_time, self._left_T,
             self._d_prev, self._slot, pool.K1, pool.env_rows, self._obs_low, self._obs_high,
-            obs, b, reward, terminated, truncated, success, violated, outside, unsafe,
+            obs, b, reward, terminated, truncated, success, violated, outside, unsafe, near, old,
         )  # fmt: skip
+        if any_pending:
+            near[pending] = False
+        if near.any():
+            self._check_between(
+                np.flatnonzero(near), act, k1, t1, old,
+                (reward, terminated, truncated, success, violated, outside, unsafe),
+            )
         self._k = k1
         self._t = t1
         self._obs = obs
@@ -1311,6 +1354,46 @@ class OmniRobotPTRASVectorEnv(VectorEnv):
         self._ended = terminated | truncated
         self.timing["step_s"] += time.perf_counter() - t_start
         return obs, reward, terminated, truncated, info
+
+    def _check_between(
+        self,
+        rows: IntArray,
+        act: FloatArray,
+        k1: IntArray,
+        t1: FloatArray,
+        old: FloatArray,
+        out: tuple[FloatArray, BoolArray, BoolArray, BoolArray, BoolArray, BoolArray, BoolArray],
+    ) -> None:
+        """The single env's check of the motion between the instants for the flagged ``rows``
+        (:meth:`OmniRobotPTRASEnv.motion_violation` of the template env, loaded with each
+        row's disturbance and run on the row's spec); a violation found there turns the
+        step into the single env's violating step (cost, -10, termination, no success)."""
+        reward, terminated, truncated, success, violated, outside, unsafe = out
+        base = self.single_env
+        saved = base.disturbance_state()
+        w_bar = self.w_bar
+        max_ep = self._max_episode_steps
+        try:
+            for i in rows.tolist():
+                amp, om, ph = self._dist[i, 0], self._dist[i, 1], self._dist[i, 2]
+                c = amp / w_bar if w_bar > 0.0 else np.zeros_like(amp)
+                base._set_disturbance(c.reshape(3, -1), om.reshape(3, -1), ph.reshape(3, -1))
+                v1, v2, w = (act[i] * self._scale).tolist()
+                last = (*old[:, i].tolist(), float(self._t[i]), float(t1[i]), v1, v2, w, None)
+                spec = self.tube_pool.tube_of(int(self._slot[i])).spec
+                kind = base.motion_violation(spec, last, float(self._x1[i]), float(self._x2[i]))
+                if kind is None:
+                    continue
+                reward[i] -= 20.0 if success[i] else 10.0
+                success[i] = False
+                violated[i] = terminated[i] = True
+                truncated[i] = max_ep is not None and int(k1[i]) >= max_ep
+                outside[i] = kind == "outside_X"
+                unsafe[i] = kind == "unsafe"
+                if unsafe[i]:
+                    self._min_clear[i] = 0.0
+        finally:
+            base.set_disturbance_state(saved)
 
     def _check_actions(self, act: FloatArray) -> None:
         lim = 1.0 + _single._ACTION_TOL
@@ -1331,6 +1414,7 @@ class OmniRobotPTRASVectorEnv(VectorEnv):
     def _patch_reset_info(self, info: dict[str, Any], rows: IntArray, made: BoolArray) -> None:
         """Replace the step info of the autoreset ``rows`` by their reset info."""
         info["is_success"][rows] = False
+        info["stayed_in_target"][rows] = False
         info["cost"][rows] = 0.0
         info["t"][rows] = 0.0
         info["x"][rows, 0] = self._x1[rows]
@@ -1387,6 +1471,8 @@ class OmniRobotPTRASVectorEnv(VectorEnv):
         return {
             "is_success": success.copy(),
             "cost": cost,
+            "stayed_in_target": self._reached & ~self._left_T,
+            "_stayed_in_target": ones.copy(),
             "spec": spec,
             "t": self._t.copy(),
             "x": x,
