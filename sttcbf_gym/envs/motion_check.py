@@ -50,9 +50,11 @@ from sttcbf_gym.spec import Box, ReachWindow, UnsafeBox
 __all__ = ["MotionCheck", "check_motion", "chord_meets_moving_box"]
 
 FloatArray = NDArray[np.float64]
-PositionFn = Callable[[float], FloatArray]
+PositionFn = Callable[[float], ArrayLike]
+Vec = list[float]
 
 _CLEAR, _POSSIBLE, _CERTAIN = 0, 1, 2
+_FULL_SPEED_RTOL = 8.0 * float(np.finfo(float).eps)
 
 
 @dataclass(frozen=True)
@@ -103,75 +105,99 @@ def chord_meets_moving_box(
     return low < high and low < h and high > 0.0
 
 
-def _margin(h: float, p_a: FloatArray, p_b: FloatArray, V: FloatArray) -> FloatArray:
+def _margin(h: float, p_a: Vec, p_b: Vec, V: Vec) -> Vec:
     """m_i = h (V_i^2 - d_i^2) / (2 V_i) (0 where V_i = 0 or the chord is at full speed)."""
     if h <= 0.0:
-        return np.zeros_like(p_a)
-    d = (p_b - p_a) / h
-    with np.errstate(divide="ignore", invalid="ignore"):
-        m = np.where(V > 0.0, h * (V * V - d * d) / (2.0 * np.where(V > 0.0, V, 1.0)), 0.0)
-    # a chord at full speed up to rounding is the motion itself: no margin
-    return np.where(m > 8.0 * np.finfo(float).eps * V * h, m, 0.0)
+        return [0.0] * len(p_a)
+    out = []
+    for a, b, v in zip(p_a, p_b, V):  # noqa: B905
+        d = (b - a) / h
+        m = h * (v * v - d * d) / (2.0 * v) if v > 0.0 else 0.0
+        # a chord at full speed up to rounding is the motion itself: no margin
+        out.append(m if m > _FULL_SPEED_RTOL * v * h else 0.0)
+    return out
 
 
-def _in_closed(p: FloatArray, box: Box) -> bool:
-    return bool(np.all(p >= box.lower) and np.all(p <= box.upper))
+def _in_closed(p: Vec, lo: Vec, hi: Vec) -> bool:
+    return all(lo_i <= x <= hi_i for x, lo_i, hi_i in zip(p, lo, hi))  # noqa: B905
 
 
-def _in_open(p: FloatArray, lo: FloatArray, hi: FloatArray) -> bool:
-    return bool(np.all(p > lo) and np.all(p < hi))
+def _hull_inside(p_a: Vec, p_b: Vec, m: Vec, lo: Vec, hi: Vec) -> bool:
+    """Whether the chord's box [min - m, max + m] lies in the closed box [lo, hi]."""
+    for a, b, mi, lo_i, hi_i in zip(p_a, p_b, m, lo, hi):  # noqa: B905
+        if min(a, b) - mi < lo_i or max(a, b) + mi > hi_i:
+            return False
+    return True
 
 
-def _x_status(X: Box, p_a: FloatArray, p_b: FloatArray, m: FloatArray) -> int:
-    if not (_in_closed(p_a, X) and _in_closed(p_b, X)):
+class _Moving:
+    """An unsafe box as floats: box at time t = box + vel (clip(t, t_s, t_e) - t_s)."""
+
+    __slots__ = ("hi", "lo", "static", "t_e", "t_s", "vel")
+
+    def __init__(self, u: UnsafeBox) -> None:
+        self.lo, self.hi = u.box.lower.tolist(), u.box.upper.tolist()
+        self.vel, self.t_s, self.t_e = u.velocity.tolist(), u.t_start, u.t_end
+        self.static = u.is_static
+
+    def at(self, t: float) -> tuple[Vec, Vec]:
+        if self.static:
+            return self.lo, self.hi
+        s = min(max(t, self.t_s), self.t_e) - self.t_s
+        return (
+            [x + s * v for x, v in zip(self.lo, self.vel)],  # noqa: B905
+            [x + s * v for x, v in zip(self.hi, self.vel)],  # noqa: B905
+        )
+
+    def contains(self, p: Vec, t: float) -> bool:
+        lo, hi = self.at(t)
+        return all(lo_i < x < hi_i for x, lo_i, hi_i in zip(p, lo, hi))  # noqa: B905
+
+
+def _x_status(X: tuple[Vec, Vec], p_a: Vec, p_b: Vec, m: Vec) -> int:
+    lo, hi = X
+    if not (_in_closed(p_a, lo, hi) and _in_closed(p_b, lo, hi)):
         return _CERTAIN
-    lo, hi = np.minimum(p_a, p_b) - m, np.maximum(p_a, p_b) + m
-    return _CLEAR if bool(np.all(lo >= X.lower) and np.all(hi <= X.upper)) else _POSSIBLE
+    return _CLEAR if _hull_inside(p_a, p_b, m, lo, hi) else _POSSIBLE
 
 
-def _unsafe_status(
-    u: UnsafeBox, a: float, b: float, p_a: FloatArray, p_b: FloatArray, m: FloatArray
-) -> int:
-    box_a, box_b = u.at(a), u.at(b)
-    if _in_open(p_a, box_a.lower, box_a.upper) or _in_open(p_b, box_b.lower, box_b.upper):
+def _unsafe_status(u: _Moving, a: float, b: float, p_a: Vec, p_b: Vec, m: Vec) -> int:
+    if u.contains(p_a, a) or u.contains(p_b, b):
         return _CERTAIN
     h = b - a
     if h <= 0.0:
         return _CLEAR
-    d = (p_b - p_a) / h
-    dl = d.tolist()
+    d = [(y - x) / h for x, y in zip(p_a, p_b)]  # noqa: B905
     # the box moves at constant velocity between its motion's start and end times
-    inner = sorted(t for t in (u.t_start, u.t_end) if a < t < b)
-    ends = [a, *inner, b]
+    ends = [a, *sorted(t for t in (u.t_s, u.t_e) if a < t < b), b]
+    zero = [0.0] * len(p_a)
     for c0, c1 in itertools.pairwise(ends):
-        moving = u.t_start <= c0 and c1 <= u.t_end and not u.is_static
-        vel = u.velocity.tolist() if moving else [0.0] * u.box.n
-        box = u.at(c0)
-        p_c = (p_a + d * (c0 - a)).tolist()
-        if chord_meets_moving_box(
-            c0, c1, p_c, dl, box.lower.tolist(), box.upper.tolist(), vel, m.tolist()
-        ):
-            return _CERTAIN if not np.any(m) else _POSSIBLE
+        moving = not u.static and u.t_s <= c0 and c1 <= u.t_e
+        lo, hi = u.at(c0)
+        p_c = [x + di * (c0 - a) for x, di in zip(p_a, d)]  # noqa: B905
+        if chord_meets_moving_box(c0, c1, p_c, d, lo, hi, u.vel if moving else zero, m):
+            return _CERTAIN if not any(m) else _POSSIBLE
     return _CLEAR
 
 
 def _window_status(
-    w: ReachWindow, a: float, b: float, p_a: FloatArray, p_b: FloatArray, m: FloatArray
+    w: tuple[Vec, Vec, float, float], a: float, b: float, p_a: Vec, p_b: Vec, m: Vec
 ) -> int:
     """Window w on the piece [a, b]: the part [c, e] of the piece inside [t_start, t_end]."""
-    c, e = max(a, w.t_start), min(b, w.t_end)
+    lo, hi, t_s, t_e = w
+    c, e = max(a, t_s), min(b, t_e)
     if c > e:
         return _CLEAR
-    exact = [p for p, t in ((p_a, a), (p_b, b)) if c <= t <= e]
-    if any(not _in_closed(p, w.box) for p in exact):
-        return _CERTAIN
+    for p, t in ((p_a, a), (p_b, b)):
+        if c <= t <= e and not _in_closed(p, lo, hi):
+            return _CERTAIN
     h = b - a
-    d = (p_b - p_a) / h if h > 0.0 else np.zeros_like(p_a)
-    l_c, l_e = p_a + d * (c - a), p_a + d * (e - a)
-    lo, hi = np.minimum(l_c, l_e) - m, np.maximum(l_c, l_e) + m
-    if bool(np.all(lo >= w.box.lower) and np.all(hi <= w.box.upper)):
+    d = [(y - x) / h if h > 0.0 else 0.0 for x, y in zip(p_a, p_b)]  # noqa: B905
+    l_c = [x + di * (c - a) for x, di in zip(p_a, d)]  # noqa: B905
+    l_e = [x + di * (e - a) for x, di in zip(p_a, d)]  # noqa: B905
+    if _hull_inside(l_c, l_e, m, lo, hi):
         return _CLEAR
-    if not np.any(m) and not (_in_closed(l_c, w.box) and _in_closed(l_e, w.box)):
+    if not any(m) and not (_in_closed(l_c, lo, hi) and _in_closed(l_e, lo, hi)):
         return _CERTAIN
     return _POSSIBLE
 
@@ -204,48 +230,52 @@ def check_motion(
     the verdict rests on the chord and its margin alone (one piece). See the module
     docstring.
     """
-    V = np.asarray(speed_bound, dtype=np.float64)
-    pa0 = np.asarray(p0, dtype=np.float64)
-    pb0 = np.asarray(p1, dtype=np.float64)
+    V = np.asarray(speed_bound, dtype=np.float64).tolist()
+    Xs = (X.lower.tolist(), X.upper.tolist())
+    us = [_Moving(u) for u in unsafe]
+    ws = [(w.box.lower.tolist(), w.box.upper.tolist(), w.t_start, w.t_end) for w in windows]
+
+    def at(t: float) -> Vec:
+        assert position is not None
+        return np.asarray(position(t), dtype=np.float64).tolist()
+
     cuts = _cuts(t0, t1, windows, unsafe) if position is not None else [t0, t1]
-    pts = [pa0] + [np.asarray(position(t), dtype=np.float64) for t in cuts[1:-1]] + [pb0]
+    pa0 = np.asarray(p0, dtype=np.float64).tolist()
+    pb0 = np.asarray(p1, dtype=np.float64).tolist()
+    pts = [pa0] + [at(t) for t in cuts[1:-1]] + [pb0]
     stack = [(cuts[j], cuts[j + 1], pts[j], pts[j + 1]) for j in range(len(cuts) - 1)][::-1]
     out_x = False
-    hit_u = [False] * len(unsafe)
-    miss = [False] * len(windows)
+    hit_u = [False] * len(us)
+    miss = [False] * len(ws)
     resolved = True
     evals = 0
     while stack:
         a, b, p_a, p_b = stack.pop()
         m = _margin(b - a, p_a, p_b, V)
-        possible = False
-        if not out_x:
-            s = _x_status(X, p_a, p_b, m)
-            out_x = s == _CERTAIN
-            possible |= s == _POSSIBLE
-        for j, u in enumerate(unsafe):
-            if not hit_u[j]:
-                s = _unsafe_status(u, a, b, p_a, p_b, m)
-                hit_u[j] = s == _CERTAIN
-                possible |= s == _POSSIBLE
-        for k, w in enumerate(windows):
-            if not miss[k]:
-                s = _window_status(w, a, b, p_a, p_b, m)
-                miss[k] = s == _CERTAIN
-                possible |= s == _POSSIBLE
-        if not possible:
+        # per goal still open: its status on this piece
+        sx = _CLEAR if out_x else _x_status(Xs, p_a, p_b, m)
+        su = [
+            _CLEAR if hit_u[j] else _unsafe_status(u, a, b, p_a, p_b, m)
+            for j, u in enumerate(us)
+        ]
+        sw = [
+            _CLEAR if miss[k] else _window_status(w, a, b, p_a, p_b, m)
+            for k, w in enumerate(ws)
+        ]
+        final = position is None or b - a < time_tol or evals >= max_evals
+        # at the resolution limit a piece still possible counts (conservative verdict)
+        level = _POSSIBLE if final else _CERTAIN
+        out_x |= sx >= level
+        hit_u = [h or s >= level for h, s in zip(hit_u, su)]  # noqa: B905
+        miss = [h or s >= level for h, s in zip(miss, sw)]  # noqa: B905
+        open_ = [sx == _POSSIBLE, *(s == _POSSIBLE for s in su), *(s == _POSSIBLE for s in sw)]
+        if not any(open_):
             continue
-        if position is None or b - a < time_tol or evals >= max_evals:
-            # still possible at the resolution limit: conservative verdict for this piece
+        if final:
             resolved = False
-            out_x |= _x_status(X, p_a, p_b, m) == _POSSIBLE
-            for j, u in enumerate(unsafe):
-                hit_u[j] |= _unsafe_status(u, a, b, p_a, p_b, m) == _POSSIBLE
-            for k, w in enumerate(windows):
-                miss[k] |= _window_status(w, a, b, p_a, p_b, m) == _POSSIBLE
             continue
         mid = 0.5 * (a + b)
-        p_mid = np.asarray(position(mid), dtype=np.float64)
+        p_mid = at(mid)
         evals += 1
         stack.append((mid, b, p_mid, p_b))
         stack.append((a, mid, p_a, p_mid))

@@ -24,6 +24,7 @@ from numpy.typing import ArrayLike, NDArray
 from pybullet_utils.bullet_client import BulletClient
 
 from sttcbf_gym.barrier import STTBarrier, validate_parameters
+from sttcbf_gym.envs.motion_check import MotionCheck, check_motion
 from sttcbf_gym.envs.uav_model import (
     GRAVITY,
     ControllerGains,
@@ -33,7 +34,7 @@ from sttcbf_gym.envs.uav_model import (
     write_urdf,
 )
 from sttcbf_gym.spec import Box, ReachWindow, Spec, SpecError, UnsafeBox
-from sttcbf_gym.tube import Tube, synthesize_tube
+from sttcbf_gym.tube import InfeasibleSpecError, Tube, synthesize_tube
 from sttcbf_gym.validation import check_real as _real
 
 __all__ = [
@@ -138,6 +139,7 @@ class _CachedTube:
 
 
 _TUBE_CACHE: dict[str, _CachedTube] = {}
+_MAX_START_DRAWS = 20
 _TUBE_CACHE_MAX = 32
 
 
@@ -457,6 +459,17 @@ class MultiUAVPayloadEnv(gym.Env):
             opts["min_width"] = self.tube_min_width
         self.tube, self.synthesis_time, self.tube_cached = _tube_for(self.task_spec, x0, opts)
         self.barrier = STTBarrier(self.tube, self.a1, self.a2)
+        self._tube_opts = opts
+        self._base_tube, self._base_barrier = self.tube, self.barrier
+        # starts must have b(0, x0) >= this: the level synthesize_tube guarantees for its x0
+        self.x0_barrier_threshold = 0.25 * (1.0 - math.log(3) / self.a1)
+        self.tube_resynthesized = 0
+        # the windows on the control grid (the instants t_k = k control_period exactly)
+        cp = self.control_period
+        self._grid_windows = [
+            ReachWindow(w.box, ks * cp, ke * cp)
+            for w, (ks, ke) in zip(self.task_spec.windows[1:], self._window_steps)  # noqa: B905
+        ]
         wp = np.array([w.box.center for w in self.task_spec.windows[1:]])
         self._wp_centers = wp
         legs = np.linalg.norm(np.diff(wp, axis=0), axis=1)
@@ -718,10 +731,9 @@ class MultiUAVPayloadEnv(gym.Env):
                 raise ValueError(f"options['x0'] must be a finite 3-vector, got {options['x0']!r}")
             if not (np.all(x0 > S.lower) and np.all(x0 < S.upper)):
                 raise ValueError(f"options['x0'] = {x0.tolist()} is not inside the start box {S}")
-            if float(self.barrier.value(0.0, x0)) <= 0.0:
-                raise ValueError(f"options['x0'] = {x0.tolist()} has b(0, x0) <= 0 on the tube")
+            self._use_start_tube(x0, "options['x0']")
         else:
-            x0 = S.center + self.np_random.uniform(-self.init_noise, self.init_noise, 3)
+            x0 = self._sample_start(S)
         cid, body = self._cid, self.body
         p.resetBasePositionAndOrientation(body, x0.tolist(), [0, 0, 0, 1], physicsClientId=cid)
         p.resetBaseVelocity(body, [0, 0, 0], [0, 0, 0], physicsClientId=cid)
@@ -744,6 +756,44 @@ class MultiUAVPayloadEnv(gym.Env):
         info["synthesis_time"] = self.synthesis_time
         return obs, info
 
+    def _sample_start(self, S: Box) -> FloatArray:
+        """S's centre plus uniform noise, strictly inside S, with an x0-aware tube."""
+        for _ in range(_MAX_START_DRAWS):
+            x0 = S.center + self.np_random.uniform(-self.init_noise, self.init_noise, 3)
+            if not (np.all(x0 > S.lower) and np.all(x0 < S.upper)):
+                continue  # (init_noise reaches the boundary of S: draw again)
+            try:
+                self._use_start_tube(x0, "the sampled start")
+            except ValueError:
+                continue
+            return x0
+        raise RuntimeError(
+            f"reset: no start with a certified tube in {_MAX_START_DRAWS} draws of S's centre + "
+            f"U[-{self.init_noise}, {self.init_noise}]^3 inside {S}; reduce init_noise"
+        )
+
+    def _use_start_tube(self, x0: FloatArray, what: str) -> None:
+        """The episode's tube: the cached one if b(0, x0) >= the threshold on it, else a tube
+        synthesized for x0 (cached per start); ValueError when none exists."""
+        tube, barrier = self._base_tube, self._base_barrier
+        b0 = float(barrier.value(0.0, x0))
+        if b0 < self.x0_barrier_threshold:
+            try:
+                tube, _, cached = _tube_for(self.task_spec, x0, self._tube_opts)
+            except InfeasibleSpecError as exc:
+                raise ValueError(
+                    f"{what} x0 = {x0.tolist()} has b(0, x0) = {b0:.4g} < "
+                    f"{self.x0_barrier_threshold:.4g} on the cached tube and no certified tube "
+                    f"starts there ({exc})"
+                ) from exc
+            barrier = STTBarrier(tube, self.a1, self.a2)
+            self.tube_resynthesized += int(not cached)
+            b0 = float(barrier.value(0.0, x0))
+            if not b0 >= self.x0_barrier_threshold:  # pragma: no cover - synthesis guarantees it
+                raise ValueError(f"{what} x0 = {x0.tolist()}: tube for it has b(0, x0) = {b0}")
+        if tube is not self.tube:
+            self.tube, self.barrier = tube, barrier
+
     def _check_action(self, action: Any) -> FloatArray:
         try:
             a = np.asarray(action, dtype=np.float64)
@@ -763,12 +813,15 @@ class MultiUAVPayloadEnv(gym.Env):
         if self._done:
             raise RuntimeError("step() called after the episode ended; call reset() first")
         u = self.action_to_input(self._check_action(action))
-        contact = self._hold(u)
+        t_prev, p_prev, v_prev = self.t, self._p.copy(), self._v.copy()
+        record = _Hold()
+        contact = self._hold(u, record)
         self._k += 1
         k = self._k
         self.t = k * self.control_period
         pos = self._p
         reward = 0.0
+        chk = self._check_hold(record, t_prev, p_prev, v_prev)
 
         # -- reach windows (reach-and-stay: inside at every control instant of [ts, te]) ----
         reached_now = False
@@ -778,8 +831,8 @@ class MultiUAVPayloadEnv(gym.Env):
                 continue
             if k > ke:  # pragma: no cover - windows are visited in order
                 continue
-            inside = bool(np.all(pos >= self._wp_lo[i]) and np.all(pos <= self._wp_hi[i]))
-            if not inside:
+            # the whole motion of the period, at and between the physics steps
+            if i in chk.missed:
                 self._missed[i] = True
                 missed_now = True
             elif k == ke:
@@ -791,13 +844,12 @@ class MultiUAVPayloadEnv(gym.Env):
             self._wp_index += 1
 
         # -- violations -----------------------------------------------------------------------
-        X = self.task_spec.X
         violation: str | None = None
         terminal_violation = True
         tilt = math.acos(max(-1.0, min(1.0, float(self._R[2, 2]))))
         if contact:
             violation = "collision"
-        elif not X.contains(pos):
+        elif chk.outside_X:
             violation = "outside_X"
         elif tilt > self.tilt_limit:
             violation = "tilt"
@@ -805,7 +857,7 @@ class MultiUAVPayloadEnv(gym.Env):
             violation = "flip"
         else:
             terminal_violation = False
-            if self._in_unsafe(pos):
+            if chk.unsafe:
                 violation = "unsafe"
             elif missed_now:
                 violation = "missed_waypoint"
@@ -844,6 +896,50 @@ class MultiUAVPayloadEnv(gym.Env):
     # =========================================================================================
     # task helpers
     # =========================================================================================
+    def _check_hold(
+        self, record: _Hold, t_prev: float, p_prev: FloatArray, v_prev: FloatArray
+    ) -> MotionCheck:
+        """The spec on the motion of the hold: every physics step's chord, with the margin
+        of the speed bound max(|v_j|, |v_j+1|) per axis between the physics steps
+        (:mod:`sttcbf_gym.envs.motion_check`); windows on the control grid."""
+        spec = self.task_spec
+        ts = [t_prev + tau for tau in record.t[:-1]] + [self.t]
+        ps, vs = [p_prev, *record.p], [v_prev, *record.v]
+        if self._hold_clear(np.array(ps), np.abs(np.array(vs)).max(axis=0), t_prev):
+            return MotionCheck(False, False, (), True)
+        out_x = unsafe = False
+        missed: set[int] = set()
+        for j in range(len(ts)):
+            t0 = t_prev if j == 0 else ts[j - 1]
+            V = np.maximum(np.abs(vs[j]), np.abs(vs[j + 1]))
+            c = check_motion(
+                spec.X, spec.unsafe, self._grid_windows, t0, ts[j], ps[j], ps[j + 1], V
+            )
+            out_x |= c.outside_X
+            unsafe |= c.unsafe
+            missed.update(c.missed)
+        return MotionCheck(out_x, unsafe, tuple(sorted(missed)), True)
+
+    def _hold_clear(self, P: FloatArray, V: FloatArray, t_prev: float) -> bool:
+        """Shortcut: the box of all the hold's positions grown by V physics_dt / 2 (which
+        contains every physics step's envelope) is inside X, off every unsafe box and inside
+        every window active in the period; then no piece can violate."""
+        lo = P.min(axis=0) - 0.5 * V * self.physics_dt
+        hi = P.max(axis=0) + 0.5 * V * self.physics_dt
+        X = self.task_spec.X
+        if not (np.all(lo >= X.lower) and np.all(hi <= X.upper)):
+            return False
+        if self._unsafe_lo.size and bool(
+            np.any(np.all((lo < self._unsafe_hi) & (self._unsafe_lo < hi), axis=1))
+        ):
+            return False
+        for w in self._grid_windows:
+            if w.t_start <= self.t and w.t_end >= t_prev and not (
+                np.all(lo >= w.box.lower) and np.all(hi <= w.box.upper)
+            ):
+                return False
+        return True
+
     def _potential(self) -> float:
         i = self._wp_index
         return -float(np.linalg.norm(self._wp_centers[i] - self._p) + self._remaining[i])
