@@ -54,7 +54,7 @@ PositionFn = Callable[[float], ArrayLike]
 Vec = list[float]
 
 _CLEAR, _POSSIBLE, _CERTAIN = 0, 1, 2
-_FULL_SPEED_RTOL = 8.0 * float(np.finfo(float).eps)
+_FULL_SPEED_RTOL = 4.0 * float(np.finfo(float).eps)
 
 
 @dataclass(frozen=True)
@@ -112,9 +112,12 @@ def _margin(h: float, p_a: Vec, p_b: Vec, V: Vec) -> Vec:
     out = []
     for a, b, v in zip(p_a, p_b, V):  # noqa: B905
         d = (b - a) / h
-        m = h * (v * v - d * d) / (2.0 * v) if v > 0.0 else 0.0
-        # a chord at full speed up to rounding is the motion itself: no margin
-        out.append(m if m > _FULL_SPEED_RTOL * v * h else 0.0)
+        # a chord at full speed up to the rounding of b - a is the motion itself (the
+        # neglected margin is below h * that rounding, ~1e-15 m): no margin
+        if v - abs(d) <= _FULL_SPEED_RTOL * (abs(a) + abs(b)) / h:
+            out.append(0.0)
+        else:
+            out.append(h * (v * v - d * d) / (2.0 * v))
     return out
 
 

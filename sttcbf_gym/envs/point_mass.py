@@ -255,6 +255,8 @@ class PointMassEnv(gym.Env):
     def _plan(self, u: FloatArray) -> list[tuple[float, FloatArray, FloatArray, FloatArray]]:
         """Knots (t_j, y_j, v_j, w_j) of the coming period: w_j held on [t_j, t_j+1]."""
         t0, t1 = self.t, self.t + self.control_period
+        if abs(t1 - self.task_spec.t_c) <= 1e-9:
+            t1 = self.task_spec.t_c  # (the last step ends at t_c exactly: its windows count)
         if self.disturbance_mode == "random":
             return [(t0, self.y, self.v, np.zeros(self.n)), (t1, *self._random_at(u, t1), None)]  # type: ignore[list-item]
         knots = []
