@@ -290,13 +290,18 @@ class MultiUAVPayloadEnv(gym.Env):
 
     ## Episode end
     * Terminated with -10 and ``cost = 1`` on a collision (any pybullet contact of the vehicle
-      with the floor or an obstacle at any physics step of the hold), when p leaves X, when
-      the payload tilts beyond ``tilt_limit`` (30 deg) or when a UAV flips (its body z below
-      horizontal), checked at control instants (contacts: every physics step).
+      with the floor or an obstacle at any physics step of the hold), when p leaves X (at any
+      time of the hold, see below), when the payload tilts beyond ``tilt_limit`` (30 deg) or
+      when a UAV flips (its body z below horizontal), checked at control instants.
+    * X, the unsafe boxes and the windows are checked on the whole motion of p: at every
+      physics step and between them, on the chord of each physics step grown by the margin
+      of the speed bound max(|v_j|, |v_j+1|) per axis (:mod:`sttcbf_gym.envs.motion_check`;
+      rigorous for any motion with that speed bound, conservative by ~1e-5 m at 240 Hz).
     * Terminated with success (+10) when the last window is met with every earlier one met
       and no violation so far; the last window ends at t_c, so this is the step that reaches
       t_c (``stay_in_last`` adds ``stay_time`` s of staying in the last box).
-    * A waypoint missed in its window is a spec violation (``cost = 1`` on that step) that
+    * A waypoint missed in its window (p outside the box at any time of the window's
+      interval) is a spec violation (``cost = 1`` on that step) that
       does not end the episode (success is then impossible); p inside an unsafe box (the
       inflated obstacle) without physical contact is also a non-terminal violation.
     * Truncated at t_c otherwise. Calling ``step`` after the end raises ``RuntimeError``.
@@ -314,7 +319,14 @@ class MultiUAVPayloadEnv(gym.Env):
       ``tube_min_width`` (None: the synthesizer's default).
     * ``stay_in_last`` (False), ``stay_time`` (2 s), ``tilt_limit`` (pi/6), ``shaping`` (1).
     * ``init_noise`` (0.05 m): the start position is the start-box centre plus a uniform
-      offset in [-init_noise, init_noise]^3 (seeded), or ``reset(options={"x0": p0})``.
+      offset in [-init_noise, init_noise]^3 (seeded; drawn again if outside the start box),
+      or ``reset(options={"x0": p0})`` (strictly inside the start box). Every start must
+      have b(0, x0) >= ``x0_barrier_threshold`` = 0.25 (1 - ln(3) / a1): below it on the
+      cached tube, a tube is synthesized for that start (cached per start, ~1-2 s;
+      ``tube_resynthesized`` counts them; ``tube`` and ``barrier`` are the episode's), so the
+      start distribution is exactly the one asked for. A start no certified tube begins at
+      is drawn again (sampled; ``RuntimeError`` after 20 draws) or a ``ValueError`` (given).
+      With the default 0.05 m no start needs a new tube; with 0.25 m about half do.
     * ``disturbance_bound`` (None: :data:`DEFAULT_DISTURBANCE_BOUND`).
     * ``a1``, ``a2`` (2, 2): barrier parameters.
 

@@ -167,7 +167,15 @@ class OmniRobotPTRASEnv(gym.Env):
     The disturbance is smooth and bounded, drawn at every reset from ``np_random``:
     w_j(t) = w_bar * sum_{m=1..3} c_jm sin(om_jm t + ph_jm), c_j ~ Dirichlet(1, 1, 1)
     (so c_jm >= 0, sum_m c_jm = 1 and |w_j| <= w_bar), om_jm ~ U[0.5, 3] rad/s,
-    ph_jm ~ U[0, 2 pi). With ``disturbance_bound = 0`` it is exactly zero.
+    ph_jm ~ U[0, 2 pi). With ``disturbance_bound = 0`` it is exactly zero. That is the default
+    ``disturbance="random"``; ``disturbance="worst"`` is bang-bang at the bound against the
+    barrier (w_i = -w_bar sign(db/dx_i) for the position, w3 = -w_bar sign(b_x .
+    R(theta + pi/2) (v1, v2)), the sign of the heading's effect on b_dot), and a callable
+    ``w(t, state) -> 3 values`` (state = (x1, x2, theta)) is the user's, checked at every call
+    (shape, finite, every |w_j| <= w_bar; else ``ValueError``, never clipped). Those two are
+    held over :data:`sttcbf_gym.disturbance.HOLD_STEPS` equal sub-steps of each period and
+    integrated exactly (closed form under a constant disturbance); :meth:`disturbance`
+    describes the random signal only.
 
     Each action is held for one control period (zero-order hold). The step is integrated
     exactly up to quadrature: theta(s) is closed form (its disturbance integral too), and
@@ -217,15 +225,18 @@ class OmniRobotPTRASEnv(gym.Env):
     ``ValueError``.
 
     ## Episode end
-    * Terminated, with the -10 penalty and ``info["cost"] = 1``, when the position at the
-      end of a step is in the interior of an unsafe box or outside X.
-    * Terminated, with the +10 bonus, when the position is in T (at or before t_c), unless
-      ``stay_until_tc``: then the episode runs to t_c and succeeds iff there was no
-      violation and the position stayed in T from its first arrival through t_c (bonus on
-      the last step).
+    * Terminated, with the -10 penalty and ``info["cost"] = 1``, when the position is in the
+      interior of an unsafe box (at the same time) or outside X at ANY time of the step, at
+      or between the control instants (:meth:`between_instant_violation`: rigorous, from the
+      env's own integrator and the speed bound ||(v1, v2)|| + w_bar).
+    * Terminated, with the +10 bonus and ``is_success``, when the position is in T at a
+      control instant (at or before t_c: the paper's PT-RAS definition, "reach T within
+      t_c"), unless ``stay_until_tc``: then the episode runs to t_c and ``is_success`` is
+      exactly the spec: in T at t_c, never unsafe, never outside X (bonus on the last step).
+      The stricter variant "in T at every instant from the first arrival through t_c" is
+      ``info["stayed_in_target"]``; it does not change ``is_success``.
     * Truncated when t reaches t_c (after t_c / control_period steps).
     Calling ``step`` after the episode ended raises ``RuntimeError``.
-    Violations between control instants are not checked here; see :meth:`trajectory`.
 
     ## Arguments
     * ``spec``: a 2-D :class:`~sttcbf_gym.spec.Spec` with exactly two reach windows (S at
@@ -238,7 +249,9 @@ class OmniRobotPTRASEnv(gym.Env):
       at every reset (replacing the spec's unsafe sets; each at least
       max(5% of X's extent, 2 tube_clearance) from S and T) and synthesize their tube,
       resampling up to 20 layouts on infeasibility (then ``RuntimeError``).
-    * ``stay_until_tc`` (False): success needs being in T at t_c (see above).
+    * ``stay_until_tc`` (False): the episode runs to t_c; success is being in T at t_c
+      (see above).
+    * ``disturbance`` (``"random"``): ``"random"``, ``"worst"`` or a callable (see Dynamics).
     * ``a1``, ``a2`` (2.0, 2.0): barrier parameters (validated for n = 2).
     * ``tube_clearance`` (0.05 m): distance kept between the tube and every unsafe box.
     * ``tube_min_width`` (None): declared minimum tube width; ``None`` means 0.3 times the
@@ -267,11 +280,14 @@ class OmniRobotPTRASEnv(gym.Env):
     whatever theta is, the robot can realize any world-frame velocity of norm <= v_max.
 
     ## Info
-    Every step (and reset): ``is_success`` (bool), ``cost`` (1.0 on a violating step, else
-    0.0), ``t``, ``x`` (copy of the state (x1, x2, theta)), and ``spec``, a dict with
-    ``reached`` (bool), ``reach_time`` (first time in T, or None), ``violated`` (bool),
-    ``violation`` (None, "unsafe" or "outside_X"), ``min_clearance`` (running minimum of the
-    Euclidean distance to the unsafe boxes; inf without any) and ``b`` (b(t, x)).
+    Every step (and reset): ``is_success`` (bool, above), ``cost`` (1.0 on a step whose
+    motion violated X or an unsafe box at or between the instants, else 0.0),
+    ``stayed_in_target`` (reached T and in T at every instant since), ``t``, ``x`` (copy of
+    the state (x1, x2, theta)), and ``spec``, a dict with ``reached`` (bool), ``reach_time``
+    (first time in T at an instant, or None), ``violated`` (bool), ``violation`` (None,
+    "unsafe" or "outside_X"), ``min_clearance`` (running minimum of the Euclidean distance
+    to the unsafe boxes at the instants, 0 after an entry between them; inf without any)
+    and ``b`` (b(t, x)).
     Reset adds ``tube_resynthesized`` (bool).
 
     ## Shield protocol

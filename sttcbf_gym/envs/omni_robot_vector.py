@@ -77,6 +77,14 @@ Deviations from the single env
   batch a None/float mix). ``info["spec"]["violation"]`` is an object array of ``None`` /
   ``"unsafe"`` / ``"outside_X"`` as in the single env.
 * ``render_mode`` must be ``None`` (no rendering of the batch); there is no ``trajectory()``.
+* ``disturbance`` must be ``"random"`` (the compiled kernel integrates the smooth random
+  signal; "worst" and callables raise ``ValueError``: use the single env, e.g. through
+  ``gym.make_vec(..., vectorization_mode="sync")``).
+* Violations between control instants: the kernel flags the sub-envs whose period's
+  envelope (chord grown by V dt / 2, V = ||(v1, v2)|| + w_bar) leaves X or meets an unsafe
+  box, and those are checked by the single env's own
+  :meth:`~sttcbf_gym.envs.omni_robot.OmniRobotPTRASEnv.motion_violation` on their spec and
+  disturbance, so the verdicts (cost, violation, termination, reward) are the single env's.
 * Options of ``reset``: ``x0`` (shape (2,) or (N, 2)), ``theta0`` (scalar or (N,)) and
   ``reset_mask``; with a mask only the masked sub-envs are reset (the info masks say which).
 * The statistics counters (``reset_count``, ``tube_resynthesized``, ``x0_resampled``) are
