@@ -415,3 +415,18 @@ def test_robot_trajectory_follows_held_disturbance() -> None:
     ts, xs = env.trajectory(10)
     assert xs[-1] == pytest.approx(env.state, abs=1e-12)
     assert math.isclose(ts[-1], env.t)
+
+
+def test_robot_given_tube_refuses_starts_below_the_threshold() -> None:
+    tube = OmniRobotPTRASEnv(disturbance_bound=0.0).tube
+    env = OmniRobotPTRASEnv(disturbance_bound=0.0, tube=tube)
+    g = np.linspace(0.02, 0.98, 49)
+    pts = np.array([(a, b) for a in g for b in g])
+    bs = env.barrier.value(0.0, pts)
+    low = pts[(bs > 0.0) & (bs < env._b_threshold)]
+    assert low.size  # b > 0 but below the start threshold: accepted before, refused now
+    with pytest.raises(ValueError, match="start threshold"):
+        env.reset(options={"x0": low[0]})
+    for seed in range(5):  # sampled starts all meet the threshold
+        env.reset(seed=seed)
+        assert env.barrier_value() >= env._b_threshold

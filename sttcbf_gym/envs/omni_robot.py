@@ -272,7 +272,8 @@ class OmniRobotPTRASEnv(gym.Env):
     * ``tube`` (None): a ready tube for ``spec`` (e.g. to compare controllers with different
       input bounds on the SAME tube). It is used for every episode: no synthesis, no
       start-cell tubes; sampled starts are drawn where b(0, x0) >= the threshold, and a
-      start given in ``reset`` options must have b(0, x0) > 0 (else ``ValueError``).
+      start given in ``reset`` options must have b(0, x0) >= the threshold too (else
+      ``ValueError``).
       Not combinable with ``random_layout``.
     * ``render_mode``: ``None``, ``"human"`` or ``"rgb_array"``.
 
@@ -669,13 +670,13 @@ class OmniRobotPTRASEnv(gym.Env):
             if self._b_table(table, 0.0, float(x0[0]), float(x0[1])) >= self._b_threshold:
                 use_tube, use_table = tube, table
                 break
-            if self._fixed_tube:
-                if x0_opt is not None and self._b_table(table, 0.0, *map(float, x0)) <= 0.0:
-                    raise ValueError(
-                        f"options['x0'] = {x0.tolist()} has b(0, x0) <= 0 on the given tube"
-                    )
-                use_tube, use_table = tube, table
-                break
+            if self._fixed_tube:  # never replaced: the start must suit it
+                if x0_opt is not None:
+                    raise ValueError(self._low_start_message(x0, table))
+                self.x0_resampled += 1
+                if attempt == _MAX_X0_TRIES - 1:
+                    raise RuntimeError(f"reset: {self._low_start_message(x0, table)}")
+                continue
             if not self.random_layout:
                 cached, made = self._start_tube(x0)
                 if cached is not None:
@@ -729,6 +730,14 @@ class OmniRobotPTRASEnv(gym.Env):
         if self.render_mode == "human":
             self.render()
         return obs, info
+
+    def _low_start_message(self, x0: FloatArray, table: _TubeTable) -> str:
+        b0 = self._b_table(table, 0.0, float(x0[0]), float(x0[1]))
+        return (
+            f"start x0 = {x0.tolist()} has b(0, x0) = {b0:.4g} < {self._b_threshold:.4g} (the "
+            "start threshold 0.25 (1 - ln 2 / a1)) on the given tube=; starts must lie where it "
+            "certifies them"
+        )
 
     def _start_tube(self, x0: FloatArray) -> tuple[tuple[Tube, _TubeTable] | None, bool]:
         """The cached tube of x0's start cell (synthesized now if new); None outside cells."""

@@ -1183,13 +1183,14 @@ class OmniRobotPTRASVectorEnv(VectorEnv):
                 if b0 >= threshold:
                     use_tube, use_table = tube, table
                     break
-                if fixed_tube:  # the env's tube= option: always that tube
-                    if x0_opt is not None and b0 <= 0.0:
-                        raise ValueError(
-                            f"options['x0'] = {[x0a, x0b]} has b(0, x0) <= 0 on the given tube"
-                        )
-                    use_tube, use_table = tube, table
-                    break
+                if fixed_tube:  # the env's tube= option: always that tube, starts must suit it
+                    msg = base._low_start_message(np.array((x0a, x0b)), table)
+                    if x0_opt is not None:
+                        raise ValueError(msg)
+                    self.x0_resampled += 1
+                    if attempt == _single._MAX_X0_TRIES - 1:
+                        raise RuntimeError(f"reset: {msg}")
+                    continue
                 if not random_layout:
                     j0 = bisect_right(e0, x0a) - 1
                     j1 = bisect_right(e1, x0b) - 1
