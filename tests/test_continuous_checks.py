@@ -430,3 +430,30 @@ def test_robot_given_tube_refuses_starts_below_the_threshold() -> None:
     for seed in range(5):  # sampled starts all meet the threshold
         env.reset(seed=seed)
         assert env.barrier_value() >= env._b_threshold
+
+
+def test_uav_physics_step_chord_cutting_an_edge_is_unsafe() -> None:
+    """One physics step whose two samples are outside the low wall's unsafe box while the
+    motion between them crosses its top edge: the UAV's hold check reports it."""
+    pytest.importorskip("pybullet")
+    from sttcbf_gym.envs.multi_uav import MultiUAVPayloadEnv, _Hold
+
+    env = MultiUAVPayloadEnv()
+    try:
+        U = env.task_spec.unsafe[0].box
+        y = 0.5 * (env.task_spec.X.lower[1] + env.task_spec.X.upper[1])
+        p_a = np.array([U.lower[0] - 0.001, y, U.upper[2] - 0.002])
+        p_b = np.array([U.lower[0] + 0.002, y, U.upper[2] + 0.001])
+        assert not env.task_spec.in_unsafe(p_a, 0.0) and not env.task_spec.in_unsafe(p_b, 0.0)
+        h = env.physics_dt
+        v = (p_b - p_a) / h
+        env.t = h
+        rec = _Hold(t=[h], p=[p_b], v=[v])
+        chk = env._check_hold(rec, 0.0, p_a, v)
+        assert chk.unsafe and not chk.outside_X
+        # the same step shifted off the edge is clear
+        dz = np.array([0.0, 0.0, 0.01])
+        rec = _Hold(t=[h], p=[p_b + dz], v=[v])
+        assert not env._check_hold(rec, 0.0, p_a + dz, v).unsafe
+    finally:
+        env.close()

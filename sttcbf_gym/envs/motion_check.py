@@ -28,8 +28,9 @@ linearly with h. Pieces are first cut at every window and unsafe-motion time ins
 violation (conservative: the motion comes within about V time_tol of the set without a
 proof that it stays out). ``resolved`` in the result is False exactly then. Without
 ``position`` (physics sub-steps), a *possible* piece is a violation at once: the margin m
-is the declared speed bound's slack over the chord (for a semi-implicit Euler step it is
-(max(|v_k|, |v_k+1|) - |v_k+1|) h / 2 per axis, ~1e-5 m at 240 Hz).
+comes from the declared speed bound's slack over the chord (for a semi-implicit Euler
+physics step, V = max(|v_k|, |v_k+1|) and d = v_k+1 give m ~ h |v_k+1 - v_k|, a few 1e-5 m
+at 240 Hz).
 
 Conventions: X and window boxes are closed (a point on their boundary is inside), unsafe
 boxes are open (touching their boundary is not a violation), as in :mod:`sttcbf_gym.spec`.

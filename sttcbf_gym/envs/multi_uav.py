@@ -296,7 +296,8 @@ class MultiUAVPayloadEnv(gym.Env):
     * X, the unsafe boxes and the windows are checked on the whole motion of p: at every
       physics step and between them, on the chord of each physics step grown by the margin
       of the speed bound max(|v_j|, |v_j+1|) per axis (:mod:`sttcbf_gym.envs.motion_check`;
-      rigorous for any motion with that speed bound, conservative by ~1e-5 m at 240 Hz).
+      rigorous for any motion with that speed bound, conservative by a few 1e-5 m
+      at 240 Hz).
     * Terminated with success (+10) when the last window is met with every earlier one met
       and no violation so far; the last window ends at t_c, so this is the step that reaches
       t_c (``stay_in_last`` adds ``stay_time`` s of staying in the last box).
