@@ -67,10 +67,12 @@ def test_check_motion_never_misses_what_dense_sampling_sees(p0, v, A, om, lo, si
     U = UnsafeBox(Box(lo, np.array(lo) + size), np.array(uv), 0.2, 0.7)
     W = ReachWindow(Box(wlo, np.array(wlo) + 0.8), 0.3, 0.6)
     out, hit, missed, _, _ = _dense_verdict(f, 0.0, 1.0, X, [U], [W])
-    chk = check_motion(X, [U], [W], 0.0, 1.0, f(0.0), f(1.0), V, position=f)
-    assert chk.outside_X or not out
-    assert chk.unsafe or not hit
-    assert set(missed) <= set(chk.missed)
+    for acc in (None, np.abs(A) * om * om):  # speed bound alone, and with |p''| <= A om^2
+        chk = check_motion(X, [U], [W], 0.0, 1.0, f(0.0), f(1.0), V, position=f,
+                           accel_bound=acc)
+        assert chk.outside_X or not out
+        assert chk.unsafe or not hit
+        assert set(missed) <= set(chk.missed)
 
 
 @settings(max_examples=100)

@@ -12,7 +12,9 @@ x_i(s) <= min(p_a,i + V_i (s - a), p_b,i + V_i (b - s)) (and the mirror lower bo
 
     |x_i(s) - l_i(s)| <= m_i = h (V_i^2 - d_i^2) / (2 V_i)       for all s in [a, b]
 
-(the maximum over s of min((s - a)(V - d), (b - s)(V + d))). So x(s) lies in the box
+(the maximum over s of min((s - a)(V - d), (b - s)(V + d))); for a C^2 motion with
+|x_i_ddot| <= A_i also |x_i(s) - l_i(s)| <= A_i (s - a)(b - s) / 2 <= A_i h^2 / 8 (the
+linear interpolation error), and m_i is the smaller of the two. So x(s) lies in the box
 l(s) +- m, which moves linearly with s. Against a box moving at constant velocity, "l(s)
 is in the box inflated by m" is two linear inequalities per axis: the set of such s is an
 interval, computed exactly. Against a fixed convex box (X, a window box), l(s) +- m stays
@@ -106,19 +108,23 @@ def chord_meets_moving_box(
     return low < high and low < h and high > 0.0
 
 
-def _margin(h: float, p_a: Vec, p_b: Vec, V: Vec) -> Vec:
-    """m_i = h (V_i^2 - d_i^2) / (2 V_i) (0 where V_i = 0 or the chord is at full speed)."""
+def _margin(h: float, p_a: Vec, p_b: Vec, V: Vec, A: Vec | None = None) -> Vec:
+    """m_i = h (V_i^2 - d_i^2) / (2 V_i) (0 where V_i = 0 or the chord is at full speed),
+    and at most A_i h^2 / 8 when an acceleration bound A is given."""
     if h <= 0.0:
         return [0.0] * len(p_a)
     out = []
-    for a, b, v in zip(p_a, p_b, V):  # noqa: B905
+    for i, (a, b, v) in enumerate(zip(p_a, p_b, V)):  # noqa: B905
         d = (b - a) / h
         # a chord at full speed up to the rounding of b - a is the motion itself (the
         # neglected margin is below h * that rounding, ~1e-15 m): no margin
         if v - abs(d) <= _FULL_SPEED_RTOL * (abs(a) + abs(b)) / h:
-            out.append(0.0)
+            m = 0.0
         else:
-            out.append(h * (v * v - d * d) / (2.0 * v))
+            m = h * (v * v - d * d) / (2.0 * v)
+        if A is not None:
+            m = min(m, 0.125 * A[i] * h * h)
+        out.append(m)
     return out
 
 
@@ -225,16 +231,19 @@ def check_motion(
     speed_bound: ArrayLike,
     position: PositionFn | None = None,
     *,
+    accel_bound: ArrayLike | None = None,
     time_tol: float = 1e-9,
     max_evals: int = 4096,
 ) -> MotionCheck:
     """Check the motion on [t0, t1] from p0 = x(t0) to p1 = x(t1) with |x_i_dot| <= V_i.
 
     ``position(t)`` gives x(t) exactly for t in [t0, t1] and enables bisection; without it
-    the verdict rests on the chord and its margin alone (one piece). See the module
+    the verdict rests on the chord and its margin alone (one piece). ``accel_bound``
+    (|x_i_ddot| <= A_i, for C^2 motion) tightens the margin to A_i h^2 / 8. See the module
     docstring.
     """
     V = np.asarray(speed_bound, dtype=np.float64).tolist()
+    A = None if accel_bound is None else np.asarray(accel_bound, dtype=np.float64).tolist()
     Xs = (X.lower.tolist(), X.upper.tolist())
     us = [_Moving(u) for u in unsafe]
     ws = [(w.box.lower.tolist(), w.box.upper.tolist(), w.t_start, w.t_end) for w in windows]
@@ -255,7 +264,7 @@ def check_motion(
     evals = 0
     while stack:
         a, b, p_a, p_b = stack.pop()
-        m = _margin(b - a, p_a, p_b, V)
+        m = _margin(b - a, p_a, p_b, V, A)
         # per goal still open: its status on this piece
         sx = _CLEAR if out_x else _x_status(Xs, p_a, p_b, m)
         su = [

@@ -55,6 +55,8 @@ _GL: tuple[tuple[float, float], ...] = tuple(
 )
 _ACTION_TOL = 1e-6
 _N_HARMONICS = 3
+# largest harmonic frequency of the random disturbance (rad/s): |w_j_dot| <= it * w_bar
+_MAX_HARMONIC_OMEGA = 3.0
 _MAX_LAYOUT_TRIES = 20
 _MAX_X0_TRIES = 20
 _MAX_X0_DRAWS = 1000
@@ -703,7 +705,7 @@ class OmniRobotPTRASEnv(gym.Env):
             break
         th0 = th_opt if th_opt is not None else float(rng.uniform(-math.pi, math.pi))
         c = rng.dirichlet(np.ones(_N_HARMONICS), size=3)
-        om = rng.uniform(0.5, 3.0, size=(3, _N_HARMONICS))
+        om = rng.uniform(0.5, _MAX_HARMONIC_OMEGA, size=(3, _N_HARMONICS))
         ph = rng.uniform(0.0, _TWO_PI, size=(3, _N_HARMONICS))
         self._set_disturbance(c, om, ph)
         self.reset_count += 1
@@ -917,8 +919,21 @@ class OmniRobotPTRASEnv(gym.Env):
         sp = math.hypot(v1, v2) + self.w_bar
         return sp, sp
 
+    def _accel_bound(self, v1: float, v2: float, om: float) -> float | None:
+        """Bound on |x_i_ddot| under the random (smooth) disturbance, None when it is held:
+        x_ddot = theta_dot R(theta + pi/2) (v1, v2) + w_dot, |theta_dot| <= |om| + w_bar and
+        |w_j_dot| <= w_bar * _MAX_HARMONIC_OMEGA (the held modes jump: no bound)."""
+        if self._held:
+            return None
+        return (abs(om) + self.w_bar) * math.hypot(v1, v2) + self.w_bar * _MAX_HARMONIC_OMEGA
+
     def _envelope_near(
-        self, last: tuple[Any, ...], x1: float, x2: float, V: tuple[float, float]
+        self,
+        last: tuple[Any, ...],
+        x1: float,
+        x2: float,
+        V: tuple[float, float],
+        A: float | None,
     ) -> bool:
         """Whether the chord-and-margin envelope of the whole period (see
         :mod:`sttcbf_gym.envs.motion_check`) leaves X or meets an unsafe box's swept box."""
@@ -929,6 +944,9 @@ class OmniRobotPTRASEnv(gym.Env):
         # m_i = h (V_i^2 - (d_i / h)^2) / (2 V_i) = ((V_i h)^2 - d_i^2) / (2 V_i h)
         m1 = max(((V1 * h) ** 2 - d1 * d1) / (2.0 * V1 * h), 0.0) if V1 > 0.0 else 0.0
         m2 = max(((V2 * h) ** 2 - d2 * d2) / (2.0 * V2 * h), 0.0) if V2 > 0.0 else 0.0
+        if A is not None:  # (the interpolation error bound of a C^2 motion)
+            m1 = min(m1, 0.125 * A * h * h)
+            m2 = min(m2, 0.125 * A * h * h)
         lo1, hi1 = (x1a, x1) if d1 >= 0.0 else (x1, x1a)
         lo2, hi2 = (x2a, x2) if d2 >= 0.0 else (x2, x2a)
         lo1 -= m1
@@ -962,10 +980,11 @@ class OmniRobotPTRASEnv(gym.Env):
 
         Rigorous (:func:`~sttcbf_gym.envs.motion_check.check_motion`): the env's own
         integrator gives the exact position at any time of the period (the bisection's
-        samples) and :meth:`_speed_bound` bounds the velocity between samples.
+        samples), :meth:`_speed_bound` bounds the velocity and :meth:`_accel_bound` the
+        acceleration between samples.
         """
         V = self._speed_bound(last[2], last[5], last[6], last[7])
-        if not self._envelope_near(last, x1, x2, V):
+        if not self._envelope_near(last, x1, x2, V, self._accel_bound(*last[5:8])):
             return None  # (then motion_violation finds none either: same envelope, tighter)
         return self.motion_violation(self.task_spec, last, x1, x2)
 
@@ -976,9 +995,11 @@ class OmniRobotPTRASEnv(gym.Env):
         (the vector env calls it for its sub-envs, on their own specs and disturbances)."""
         x1a, x2a, th, t0, t1, v1, v2, om, _ = last
         V = self._speed_bound(th, v1, v2, om)
+        A = self._accel_bound(v1, v2, om)
         chk: MotionCheck = check_motion(
             spec.X, spec.unsafe, (), t0, t1, (x1a, x2a), (x1, x2), V,
             position=lambda t: self._state_in_period(last, t)[:2],
+            accel_bound=None if A is None else (A, A),
         )
         if chk.outside_X:
             return "outside_X"

@@ -81,8 +81,8 @@ Deviations from the single env
   signal; "worst" and callables raise ``ValueError``: use the single env, e.g. through
   ``gym.make_vec(..., vectorization_mode="sync")``).
 * Violations between control instants: the kernel flags the sub-envs whose period's
-  envelope (chord grown by V dt / 2, V = ||(v1, v2)|| + w_bar) leaves X or meets an unsafe
-  box, and those are checked by the single env's own
+  envelope (the chord grown by the single env's speed or acceleration margin) leaves X or
+  meets an unsafe box, and those are checked by the single env's own
   :meth:`~sttcbf_gym.envs.omni_robot.OmniRobotPTRASEnv.motion_violation` on their spec and
   disturbance, so the verdicts (cost, violation, termination, reward) are the single env's.
 * Options of ``reset``: ``x0`` (shape (2,) or (N, 2)), ``theta0`` (scalar or (N,)) and
@@ -502,12 +502,14 @@ def _step_kernel(
     end, observation and b at t_{k+1}. ``ts`` holds t_k on entry (not written).
 
     ``fp``: v_max, omega_max, series bound, a1, a2, T_c (2), X (4), T (4), X centre (2),
-    1 / X half-width (2), 1 / X width (2), 1 / t_c, 1 / v_max, w_bar; ``ip``: w_on,
+    1 / X half-width (2), 1 / X width (2), 1 / t_c, 1 / v_max, w_bar, bound on |w_dot|;
+    ``ip``: w_on,
     use_series, n_steps, stay_until_tc, max_episode_steps (-1: none).
 
     ``near`` flags the sub-envs whose motion over the period may have left X or met an
-    unsafe box between the instants (the envelope of the chord inflated by V h / 2, V =
-    ||(v1, v2)|| + w_bar, which contains the single env's tighter envelope); ``old`` gets
+    unsafe box between the instants (the envelope of the chord inflated by
+    min(V h / 2, A h^2 / 8), V = ||(v1, v2)|| + w_bar, A the single env's acceleration
+    bound, which contains the single env's envelope); ``old`` gets
     the state (x1, x2, theta) at t_k, for the exact check of those sub-envs in Python.
     """
     v_max, om_max, bound, a1, a2 = fp[0], fp[1], fp[2], fp[3], fp[4]
@@ -515,7 +517,7 @@ def _step_kernel(
     X0, X1, X2, X3 = fp[7], fp[8], fp[9], fp[10]
     T0, T1, T2, T3 = fp[11], fp[12], fp[13], fp[14]
     xc0, xc1, xih0, xih1, xi0, xi1 = fp[15], fp[16], fp[17], fp[18], fp[19], fp[20]
-    inv_tc, iv, w_bar = fp[21], fp[22], fp[23]
+    inv_tc, iv, w_bar, wd_bar = fp[21], fp[22], fp[23], fp[24]
     w_on, use = ip[0] != 0, ip[1] != 0
     n_steps, stay, max_ep = ip[2], ip[3] != 0, ip[4]
     nb = boxes.shape[1]
@@ -581,8 +583,10 @@ def _step_kernel(
         best = math.inf
         mv = moving[i]
         # envelope of the period (see the docstring); the slack covers rounding
-        vb = math.sqrt(v1 * v1 + v2 * v2) + w_bar
-        mg = 0.5 * vb * h + 1e-12 * (1.0 + vb)
+        sp = math.sqrt(v1 * v1 + v2 * v2)
+        vb = sp + w_bar
+        ab = (abs(om) + w_bar) * sp + wd_bar
+        mg = min(0.5 * vb * h, 0.125 * ab * h * h) + 1e-12 * (1.0 + vb)
         el1, eh1 = min(x1o, x1) - mg, max(x1o, x1) + mg
         el2, eh2 = min(x2o, x2) - mg, max(x2o, x2) + mg
         nr = el1 < X0 or el2 < X1 or eh1 > X2 or eh2 > X3
@@ -905,10 +909,11 @@ class OmniRobotPTRASVectorEnv(VectorEnv):
                 self._inv_t_c,
                 self._inv_v_max,
                 self.w_bar,
+                self.w_bar * _single._MAX_HARMONIC_OMEGA,
             ],
             dtype=np.float64,
         )
-        assert self._step_fp.size == 24
+        assert self._step_fp.size == 25
         self._step_ip = np.array(
             [
                 int(self._w_on),

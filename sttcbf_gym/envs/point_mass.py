@@ -33,6 +33,8 @@ __all__ = ["PointMassEnv"]
 FloatArray = NDArray[np.float64]
 # fraction of max b that a start must reach: the level synthesize_tube guarantees for its x0
 _INITIAL_BARRIER = 0.25
+# largest frequency of the random disturbance (rad/s): |w_i_dot| <= it * w_bar
+_MAX_OMEGA = 3.0
 
 
 class PointMassEnv(gym.Env):
@@ -64,7 +66,8 @@ class PointMassEnv(gym.Env):
     ## Spec checks (the continuous trajectory)
     Every step checks the whole motion over the period (:mod:`sttcbf_gym.envs.motion_check`:
     exact positions from the closed form, bisection with the speed bound
-    |y_dot_i| <= |u_i| + w_bar (degree 1) or |v_i(t_k)| + dt (|u_i| + w_bar) (degree 2)):
+    |y_dot_i| <= |u_i| + w_bar (degree 1) or |v_i(t_k)| + dt (|u_i| + w_bar) (degree 2) and
+    the acceleration bound 3 w_bar (degree 1, random disturbance) or |u_i| + w_bar (degree 2)):
     leaving X, entering an unsafe box (at the same time) and being outside a reach window
     at any time of its interval.
 
@@ -316,7 +319,7 @@ class PointMassEnv(gym.Env):
         self.y = x0
         self.v = np.zeros(self.n)
         self.t = 0.0
-        self._om = self.np_random.uniform(0.5, 3.0, self.n)
+        self._om = self.np_random.uniform(0.5, _MAX_OMEGA, self.n)
         self._ph = self.np_random.uniform(0.0, 2 * np.pi, self.n)
         self._violated = False
         self._missed: set[int] = set()
@@ -371,12 +374,17 @@ class PointMassEnv(gym.Env):
         wb = self.disturbance_bound
         if self.relative_degree == 1:
             V = np.abs(u) + wb
+            A = np.full(self.n, _MAX_OMEGA * wb)  # y_ddot = w_dot (random mode)
         else:
             V = np.abs(self.v) + self.control_period * (np.abs(u) + wb)
+            A = np.abs(u) + wb  # y_ddot = u + w
         spec = self.task_spec
         return check_motion(
             spec.X, spec.unsafe, spec.windows, t0, t1, knots[0][1], knots[-1][1], V,
             position=lambda t: self._position(knots, u, t),
+            # a held disturbance jumps (degree 1: y_dot jumps), so no acceleration bound then
+            accel_bound=A if (self.relative_degree == 2 or self.disturbance_mode == "random")
+            else None,
         )
 
     def substeps(self, action: Any, n_sub: int) -> FloatArray:
