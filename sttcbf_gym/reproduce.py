@@ -315,7 +315,7 @@ def run_plain_qp(
     """
     env = OmniRobotPTRASEnv(
         spec=tube.spec, control_period=control_period, v_max=PLAIN_V_MAX,
-        disturbance_bound=0.0, stay_until_tc=True, tube=tube,
+        disturbance_bound=0.0, stay_until_tc=True, tube=tube, x0_barrier_threshold=0.0,
     )
     shield = STTCBFShield(env, K=np.eye(3), alpha=alpha, verify=False)
     try:
@@ -338,7 +338,8 @@ def run_stt_cbf(
     on ``gym.make("OmniRobotPTRAS-v0", tube=tube, stay_until_tc=True)``: input bounds
     |v1|, |v2| <= 2 m/s, 0.05 s hold, the seeded disturbance (``disturbance_bound``: the env
     default when None), theta0 = 0."""
-    kwargs: dict[str, Any] = {"stay_until_tc": True, "tube": tube}
+    # as in the paper, every start in C(0) of the fixed tube is admitted
+    kwargs: dict[str, Any] = {"stay_until_tc": True, "tube": tube, "x0_barrier_threshold": 0.0}
     if disturbance_bound is not None:
         kwargs["disturbance_bound"] = disturbance_bound
     env = gym.make(ROBOT_ENV_ID, **kwargs)
@@ -362,7 +363,7 @@ def run_stt_baseline(
     """
     env = OmniRobotPTRASEnv(
         spec=tube.spec, control_period=control_period, v_max=PLAIN_V_MAX,
-        disturbance_bound=0.0, stay_until_tc=True, tube=tube,
+        disturbance_bound=0.0, stay_until_tc=True, tube=tube, x0_barrier_threshold=0.0,
     )
     env.reset(seed=0, options={"x0": list(map(float, x0)), "theta0": 0.0})
     policy = STTBaselinePolicy(env, k=k)

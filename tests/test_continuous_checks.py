@@ -434,6 +434,26 @@ def test_robot_given_tube_refuses_starts_below_the_threshold() -> None:
         assert env.barrier_value() >= env._b_threshold
 
 
+def test_robot_start_threshold_can_be_lowered_to_the_papers_condition() -> None:
+    """x0_barrier_threshold=0 admits every start in C(0) of a given tube (the paper's rule,
+    used by the reproduction); out-of-range thresholds are refused by name."""
+    tube = OmniRobotPTRASEnv(disturbance_bound=0.0).tube
+    strict = OmniRobotPTRASEnv(disturbance_bound=0.0, tube=tube)
+    env = OmniRobotPTRASEnv(disturbance_bound=0.0, tube=tube, x0_barrier_threshold=0.0)
+    g = np.linspace(0.02, 0.98, 49)
+    pts = np.array([(a, b) for a in g for b in g])
+    bs = env.barrier.value(0.0, pts)
+    low = pts[(bs > 0.0) & (bs < strict.x0_barrier_threshold)]
+    assert low.size
+    env.reset(options={"x0": low[0]})
+    assert 0.0 < env.barrier_value() < strict.x0_barrier_threshold
+    with pytest.raises(ValueError, match="start threshold"):
+        env.reset(options={"x0": pts[bs < 0.0][0]})
+    for bad in (-0.01, 0.5):
+        with pytest.raises(ValueError, match="x0_barrier_threshold must be in"):
+            OmniRobotPTRASEnv(tube=tube, x0_barrier_threshold=bad)
+
+
 def test_uav_physics_step_chord_cutting_an_edge_is_unsafe() -> None:
     """One physics step whose two samples are outside the low wall's unsafe box while the
     motion between them crosses its top edge: the UAV's hold check reports it."""

@@ -286,6 +286,10 @@ class OmniRobotPTRASEnv(gym.Env):
       start given in ``reset`` options must have b(0, x0) >= the threshold too (else
       ``ValueError``).
       Not combinable with ``random_layout``.
+    * ``x0_barrier_threshold`` (None = 0.25 (1 - ln 2 / a1), the level synthesized start
+      tubes guarantee): the smallest b(0, x0) a start may have. Lower it, down to 0 (the
+      paper's x0 in C(0)), to admit starts nearer the edge of C(0) on a given ``tube``; the
+      shield still asks b(0, x0) >= its ``b_margin``.
     * ``render_mode``: ``None``, ``"human"`` (a matplotlib window: needs a display and an
       interactive backend, else a ``RuntimeError`` at construction) or ``"rgb_array"``
       (500 x 500 frames: X, S, T, obstacles, the tube slice, C(t), the path and the robot;
@@ -343,6 +347,7 @@ class OmniRobotPTRASEnv(gym.Env):
         tube: Tube | None = None,
         render_mode: str | None = None,
         disturbance: str | DisturbanceFn = "random",
+        x0_barrier_threshold: float | None = None,
     ) -> None:
         super().__init__()
         # -- arguments -------------------------------------------------------------------
@@ -428,7 +433,20 @@ class OmniRobotPTRASEnv(gym.Env):
         self._scale = np.array([self.v_max, self.v_max, self.omega_max])
         self.input_lower = -self._scale.copy()
         self.input_upper = self._scale.copy()
-        self._b_threshold = 0.25 * (1.0 - math.log(2.0) / self.a1)
+        # the level synthesize_tube(x0=...) guarantees (docs/theory.md §3); a lower one (down
+        # to 0, the paper's x0 in C(0)) only admits more starts on a given tube=
+        default_threshold = 0.25 * (1.0 - math.log(2.0) / self.a1)
+        if x0_barrier_threshold is None:
+            self._b_threshold = default_threshold
+        else:
+            self._b_threshold = _check_real("x0_barrier_threshold", x0_barrier_threshold)
+            if not 0.0 <= self._b_threshold <= default_threshold:
+                raise ValueError(
+                    f"x0_barrier_threshold must be in [0, {default_threshold:.4g}] (0: the "
+                    "paper's b(0, x0) >= 0; the upper end is the level synthesized start tubes "
+                    f"guarantee, 0.25 (1 - ln 2 / a1)), got {x0_barrier_threshold!r}"
+                )
+        self.x0_barrier_threshold = self._b_threshold
         # "human" is listed only where a window can open (checkers try every listed mode)
         modes = [m for m in type(self).metadata["render_modes"]
                  if m != "human" or render_mode == "human" or human_mode_available()]
@@ -757,7 +775,7 @@ class OmniRobotPTRASEnv(gym.Env):
         b0 = self._b_table(table, 0.0, float(x0[0]), float(x0[1]))
         return (
             f"start x0 = {x0.tolist()} has b(0, x0) = {b0:.4g} < {self._b_threshold:.4g} (the "
-            "start threshold 0.25 (1 - ln 2 / a1)) on the given tube=; starts must lie where it "
+            "start threshold x0_barrier_threshold) on the given tube=; starts must lie where it "
             "certifies them"
         )
 
