@@ -62,10 +62,10 @@ from typing import Any
 
 import numpy as np
 import scipy.sparse as sp
+from numba import njit
 from numpy.typing import ArrayLike, NDArray
 from scipy.interpolate import BSpline
 from scipy.optimize import linprog
-from scipy.sparse.csgraph import dijkstra
 
 from sttcbf_gym.barrier import inner_box_radius, validate_parameters
 from sttcbf_gym.spec import Box, Spec, SpecError
@@ -415,6 +415,207 @@ def _tied_windows(prob: _Problem) -> list[list[int]]:
 HOLD = DEGREE  # control points a corridor cell is held, so one span sees at most two cells
 
 
+def _blocked_spans(prob: _Problem, coords: list[FloatArray], shape: tuple[int, ...]) -> Any:
+    """blocked[s] (shape (K,) + grid shape): cells met by an inflated unsafe box swept over
+    span s. The grid is rectilinear, so the cells met on each axis are one index range."""
+    spec, K, d, eps = prob.spec, prob.K, prob.clearance, 1e-9
+    blocked = np.zeros((K, *shape), dtype=bool)
+    taus = prob.taus
+    for u in spec.unsafe:
+        lo, hi = u.swept(taus[:-1], taus[1:])  # (K, n), exact for the piecewise-linear motion
+        lo, hi = lo - d, hi + d
+        # cell i of axis a is met iff cell_lo < hi - eps and lo + eps < cell_hi
+        first = [np.searchsorted(c[1:], lo[:, a] + eps, side="right") for a, c in enumerate(coords)]
+        stop = [np.searchsorted(c[:-1], hi[:, a] - eps, side="left") for a, c in enumerate(coords)]
+        spans = range(1) if u.is_static else range(K)
+        for s in spans:
+            idx = tuple(slice(int(f[s]), int(e[s])) for f, e in zip(first, stop))  # noqa: B905
+            if u.is_static:
+                blocked[(slice(None), *idx)] = True
+            else:
+                blocked[(s, *idx)] = True
+    return blocked.reshape(K, -1)
+
+
+def _window_mask(box: Box, coords: list[FloatArray], shape: tuple[int, ...]) -> Any:
+    """Cells inside ``box`` (up to 1e-9), as a flat boolean mask."""
+    eps = 1e-9
+    mask = np.zeros(shape, dtype=bool)
+    idx = tuple(
+        slice(int(np.searchsorted(c[:-1], box.lower[a] - eps, side="left")),
+              int(np.searchsorted(c[1:], box.upper[a] + eps, side="right")))
+        for a, c in enumerate(coords)
+    )
+    mask[idx] = True
+    return mask.ravel()
+
+
+@dataclass
+class _Moves:
+    """Moves of the corridor graph per (cell, offset): target, hold length, cost, corners."""
+
+    offsets: NDArray[np.int64]  # (J, n)
+    target: NDArray[np.int64]  # (C, J), -1 outside the grid
+    tau: NDArray[np.int64]  # (C, J) control points the source cell is held
+    cost: FloatArray  # (C, J)
+    corners: NDArray[np.int64]  # (C, J, 2^n - 2), other cells of the block of the move
+    n_corners: NDArray[np.int64]  # (J,)
+
+
+def _moves(prob: _Problem, shape: tuple[int, ...], centers: FloatArray, sizes: FloatArray,
+           tiny: float) -> _Moves:
+    """Every move to the 3^n - 1 neighbouring cells, with the cells of the block it crosses
+    (``subs``: the corners of the block other than source and target, per offset)."""
+    n = len(shape)
+    offsets = np.stack(np.meshgrid(*[[-1, 0, 1]] * n, indexing="ij"), -1).reshape(-1, n)
+    offsets = offsets[np.any(offsets != 0, axis=1)]
+    cube = np.stack(np.meshgrid(*[[0, 1]] * n, indexing="ij"), -1).reshape(-1, n)
+    J = offsets.shape[0]
+    subs = np.zeros((J, max(1, 2**n - 2), n), dtype=np.int64)
+    n_corners = np.zeros(J, dtype=np.int64)
+    for j, off in enumerate(offsets):
+        support = (off != 0).astype(np.int64)
+        for sub in cube:
+            if np.any(sub * support != sub) or not np.any(sub) or np.array_equal(sub, support):
+                continue
+            subs[j, n_corners[j]] = sub * off
+            n_corners[j] += 1
+    vmax_h = (prob.max_rate if prob.max_rate is not None else math.inf) * prob.spec.t_c / prob.K
+    target, tau, cost, corners = _move_table(
+        np.array(shape, dtype=np.int64), offsets, subs, n_corners, centers, sizes, vmax_h,
+        prob.M, HOLD, tiny,
+    )
+    return _Moves(offsets, target, tau, cost, corners, n_corners)
+
+
+@njit(cache=True, nogil=True)
+def _move_table(
+    shape: Any, offsets: Any, subs: Any, n_corners: Any, centers: Any, sizes: Any,
+    vmax_h: float, M: int, hold: int, tiny: float,
+) -> tuple[Any, Any, Any, Any]:  # pragma: no cover - compiled
+    C, n = centers.shape
+    J = offsets.shape[0]
+    target = np.full((C, J), -1, dtype=np.int64)
+    tau = np.zeros((C, J), dtype=np.int64)
+    cost = np.zeros((C, J))
+    corners = np.zeros((C, J, subs.shape[1]), dtype=np.int64)
+    strides = np.ones(n, dtype=np.int64)
+    for a in range(n - 2, -1, -1):
+        strides[a] = strides[a + 1] * shape[a + 1]
+    pos = np.zeros(n, dtype=np.int64)
+    for c in range(C):
+        rem = c
+        for a in range(n):
+            pos[a] = rem // strides[a]
+            rem -= pos[a] * strides[a]
+        for j in range(J):
+            inside = True
+            c2 = 0
+            for a in range(n):
+                p = pos[a] + offsets[j, a]
+                if p < 0 or p >= shape[a]:
+                    inside = False
+                    break
+                c2 += p * strides[a]
+            if not inside:
+                continue
+            target[c, j] = c2
+            delta, crossing, sq = 0.0, 0.0, 0.0
+            for a in range(n):
+                dc = centers[c2, a] - centers[c, a]
+                delta = max(delta, abs(dc))
+                crossing = max(crossing, 0.5 * (sizes[c, a] + sizes[c2, a]))
+                sq += dc * dc
+            # half of each cell is crossed at the rate bound
+            steps = min(np.ceil(min(delta, crossing) / vmax_h - 1e-9), float(M))
+            tau[c, j] = max(hold, int(steps))
+            cost[c, j] = math.sqrt(sq) + tiny
+            for q in range(n_corners[j]):
+                cq = 0
+                for a in range(n):
+                    cq += (pos[a] + subs[j, q, a]) * strides[a]
+                corners[c, j, q] = cq
+    return target, tau, cost, corners
+
+
+@njit(cache=True, nogil=True)
+def _corridor_dp(
+    allowed: Any, free: Any, start_cells: Any, target: Any, tau: Any, cost: Any,
+    corners: Any, n_corners: Any, hold: int, tiny: float,
+) -> tuple[Any, Any, Any]:  # pragma: no cover - compiled
+    """Shortest path through the time-expanded corridor graph, layer by layer.
+
+    Every edge goes from control point k to a later one, so relaxing the layers in order of
+    k is exact (the same distances as Dijkstra on the graph). dist keeps only the layers a
+    move can reach (a ring buffer); pred[k, c] records how (k, c) was reached: -2 from the
+    source, -3 by staying in c, j >= 0 by move j (the source cell follows from the offset).
+    """
+    M, C = allowed.shape
+    J = target.shape[1]
+    tmax = 1
+    for c in range(C):
+        for j in range(J):
+            if target[c, j] >= 0 and tau[c, j] > tmax:
+                tmax = tau[c, j]
+    B = tmax + 1
+    dist = np.full((B, C), np.inf)
+    pred = np.full((M, C), -1, dtype=np.int8)
+    reached = np.zeros(M, dtype=np.bool_)
+    # run[k, c]: consecutive allowed control points from k (capped: no move needs more)
+    run = np.zeros((M + 1, C), dtype=np.int32)
+    for k in range(M - 1, -1, -1):
+        for c in range(C):
+            if allowed[k, c]:
+                run[k, c] = min(run[k + 1, c] + 1, tmax)
+    for c in start_cells:
+        dist[0, c] = tiny
+        pred[0, c] = -2
+    last = np.full(C, np.inf)
+    pending = len(start_cells)  # finite labels in the ring buffer
+    for k in range(M):
+        if pending == 0:
+            break  # no later layer can be reached
+        row = k % B
+        for c in range(C):
+            d = dist[row, c]
+            if d == np.inf:
+                continue
+            pending -= 1
+            reached[k] = True
+            if k + 1 < M and run[k, c] >= 1 and allowed[k + 1, c]:
+                r1 = (k + 1) % B
+                if d + tiny < dist[r1, c]:
+                    pending += dist[r1, c] == np.inf
+                    dist[r1, c] = d + tiny
+                    pred[k + 1, c] = -3
+            r = run[k, c]
+            if r < hold:
+                continue
+            for j in range(J):
+                c2 = target[c, j]
+                t = tau[c, j]
+                if c2 < 0 or t > r or k + t >= M:
+                    continue
+                nd = d + cost[c, j]
+                r2 = (k + t) % B
+                # cheapest test first: most relaxations do not improve the label
+                if not nd < dist[r2, c2] or not allowed[k + t, c2]:
+                    continue
+                ok = True
+                for q in range(n_corners[j]):
+                    if not free[k + t - 1, corners[c, j, q]]:
+                        ok = False
+                        break
+                if ok:
+                    pending += dist[r2, c2] == np.inf
+                    dist[r2, c2] = nd
+                    pred[k + t, c2] = j
+        if k == M - 1:
+            last[:] = dist[row]
+        dist[row, :] = np.inf
+    return last, pred, reached
+
+
 def _search(prob: _Problem) -> tuple[FloatArray, FloatArray] | str:
     """Corridor search; returns per-control-point cell boxes (lo, hi) or a failure reason.
 
@@ -423,95 +624,25 @@ def _search(prob: _Problem) -> tuple[FloatArray, FloatArray] | str:
     large enough to cross at the rate bound; so any four consecutive control points lie in at
     most two neighbouring cells whose bounding box is free of every swept unsafe box.
     """
-    spec, n, M, K = prob.spec, prob.spec.n, prob.M, prob.K
+    spec, M, K = prob.spec, prob.M, prob.K
     coords, cell_lo, cell_hi = _grid(prob)
     C = cell_lo.shape[0]
     shape = tuple(len(c) - 1 for c in coords)
     eps = 1e-9
-    blocked_span = np.zeros((K, C), dtype=bool)
-    for u in spec.unsafe:
-        for s in range(K):
-            lo, hi = u.swept(float(prob.taus[s]), float(prob.taus[s + 1]))
-            lo, hi = lo - prob.clearance, hi + prob.clearance
-            hit = np.all(cell_lo < hi - eps, axis=1) & np.all(lo + eps < cell_hi, axis=1)
-            if u.is_static:
-                blocked_span |= hit
-                break
-            blocked_span[s] |= hit
-    # free[k, c]: no unsafe box meets cell c on any span of control point k
-    win = np.lib.stride_tricks.sliding_window_view(
-        np.concatenate([np.zeros((DEGREE, C), dtype=bool), blocked_span,
-                        np.zeros((DEGREE, C), dtype=bool)]), DEGREE + 1, axis=0
-    )  # (K + 3, C, 4): spans k-3 .. k for control point k
-    free = ~win.any(axis=-1)
+    blocked_span = _blocked_spans(prob, coords, shape)
+    # free[k, c]: no unsafe box meets cell c on any span of control point k (spans k-3 .. k)
+    hit = np.zeros((M, C), dtype=bool)
+    for d in range(DEGREE + 1):
+        hit[d : d + K] |= blocked_span
+    free = ~hit
     allowed = free.copy()
+    masks = [_window_mask(w.box, coords, shape) for w in spec.windows]
     for k, ms in enumerate(_tied_windows(prob)):
         for m in ms:
-            box = spec.windows[m].box
-            allowed[k] &= np.all(cell_lo >= box.lower - eps, axis=1) & np.all(
-                cell_hi <= box.upper + eps, axis=1
-            )
-    # run[k, c]: consecutive allowed control points starting at k
-    run = np.zeros((M + 1, C), dtype=np.int64)
-    for k in range(M - 1, -1, -1):
-        run[k] = np.where(allowed[k], run[k + 1] + 1, 0)
+            allowed[k] &= masks[m]
     centers = 0.5 * (cell_lo + cell_hi)
-    sizes = cell_hi - cell_lo
-    # moves to every cell of the 3^n neighbourhood
-    grid_idx = np.arange(C).reshape(shape)
-    pos = np.stack(np.unravel_index(np.arange(C), shape), axis=-1)
-    move_src, move_dst, move_block = [], [], []
-    offsets = np.stack(np.meshgrid(*[[-1, 0, 1]] * n, indexing="ij"), -1).reshape(-1, n)
-    offsets = offsets[np.any(offsets != 0, axis=1)]
-    for off in offsets:
-        tgt = pos + off
-        ok = np.all((tgt >= 0) & (tgt < np.array(shape)), axis=1)
-        src_c = np.flatnonzero(ok)
-        dst_c = grid_idx[tuple(tgt[ok].T)]
-        # the other cells of the block spanned by src and dst
-        corners = []
-        for sub in np.stack(np.meshgrid(*[[0, 1]] * n, indexing="ij"), -1).reshape(-1, n):
-            if np.any(sub * (off != 0) != sub):
-                continue
-            if not np.any(sub) or np.array_equal(sub, (off != 0).astype(int)):
-                continue
-            corners.append(grid_idx[tuple((pos[ok] + sub * off).T)])
-        move_src.append(src_c)
-        move_dst.append(dst_c)
-        move_block.append(np.stack(corners, axis=1) if corners else np.zeros((src_c.size, 0), int))
-    vmax = prob.max_rate if prob.max_rate is not None else math.inf
-    h = spec.t_c / K
-    rows: list[NDArray[np.int64]] = []
-    cols: list[NDArray[np.int64]] = []
-    wts: list[FloatArray] = []
     tiny = 1e-6
-    ks = np.arange(M)
-    for src_c, dst_c, blk in zip(move_src, move_dst, move_block):  # noqa: B905
-        delta = np.abs(centers[dst_c] - centers[src_c]).max(axis=1)
-        # half of each cell is crossed at the rate bound
-        crossing = 0.5 * (sizes[src_c] + sizes[dst_c]).max(axis=1)
-        tau = np.maximum(HOLD, np.ceil(np.minimum(delta, crossing) / (vmax * h) - 1e-9)).astype(int)
-        dist = np.linalg.norm(centers[dst_c] - centers[src_c], axis=1)
-        for t_val in np.unique(tau):
-            sel = tau == t_val
-            s_c, d_c, b_c = src_c[sel], dst_c[sel], blk[sel]
-            kk = ks[: max(0, M - t_val)]
-            if not kk.size:
-                continue
-            ok = run[kk][:, s_c] >= t_val  # (k, moves)
-            ok &= allowed[kk + t_val][:, d_c]
-            if b_c.shape[1]:
-                ok &= free[kk + t_val - 1][:, b_c].all(axis=-1)
-            ki, mi = np.nonzero(ok)
-            rows.append(ki * C + s_c[mi])
-            cols.append((ki + t_val) * C + d_c[mi])
-            wts.append(dist[sel][mi] + tiny)
-    ki, ci = np.nonzero(allowed[:-1] & allowed[1:])
-    rows.append(ki * C + ci)
-    cols.append((ki + 1) * C + ci)
-    wts.append(np.full(ki.size, tiny))
-    N = M * C + 1
-    src = N - 1
+    mv = _moves(prob, shape, centers, cell_hi - cell_lo, tiny)
     start_cells = np.flatnonzero(allowed[0])
     if prob.x0 is not None:
         inside = np.all(cell_lo[start_cells] <= prob.x0_upper + eps, axis=1) & np.all(
@@ -521,29 +652,40 @@ def _search(prob: _Problem) -> tuple[FloatArray, FloatArray] | str:
             start_cells = start_cells[inside]
     if not start_cells.size:
         return "no free cell of the initial set at t = 0"
-    rows.append(np.full(start_cells.size, src))
-    cols.append(start_cells)
-    wts.append(np.full(start_cells.size, tiny))
-    graph = sp.csr_matrix(
-        (np.concatenate(wts), (np.concatenate(rows), np.concatenate(cols))), shape=(N, N)
+    last, pred, reached = _corridor_dp(
+        allowed, free, start_cells.astype(np.int64), mv.target, mv.tau, mv.cost, mv.corners,
+        mv.n_corners, HOLD, tiny,
     )
-    dist, pred = dijkstra(graph, indices=src, return_predecessors=True)
-    last = np.arange((M - 1) * C, M * C)
-    best = int(last[np.argmin(dist[last])])
-    if not math.isfinite(dist[best]):
-        reach = np.isfinite(dist[: M * C].reshape(M, C)).any(axis=1)
-        kmax = int(np.flatnonzero(reach).max())
+    best = int(np.argmin(last))
+    if not math.isfinite(last[best]):
+        kmax = int(np.flatnonzero(reached).max())
         return f"corridor search reached control point {kmax} of {M - 1}"
-    cell_of = np.empty(M, dtype=np.int64)
-    v = best
-    nxt_k = M
-    while v != src:
-        k, c = divmod(v, C)
-        cell_of[k:nxt_k] = c
-        nxt_k = k
-        v = int(pred[v])
+    cell_of = _path_cells(pred, best, mv, shape)
+    pos = np.stack(np.unravel_index(np.arange(C), shape), axis=-1)
     cell_of = _retime(cell_of, centers, allowed, free, pos, shape)
     return cell_lo[cell_of], cell_hi[cell_of]
+
+
+def _path_cells(
+    pred: NDArray[np.int8], best: int, mv: _Moves, shape: tuple[int, ...]
+) -> NDArray[np.int64]:
+    """The cell of every control point on the path that ends in cell ``best`` at k = M - 1."""
+    M = pred.shape[0]
+    cell_of = np.empty(M, dtype=np.int64)
+    k, c, nxt_k = M - 1, best, M
+    while True:
+        cell_of[k:nxt_k] = c
+        nxt_k = k
+        how = int(pred[k, c])
+        if how == -2:
+            break
+        if how == -3:
+            k -= 1
+            continue
+        p = np.unravel_index(c, shape)
+        c = int(np.ravel_multi_index(tuple(np.subtract(p, mv.offsets[how])), shape))
+        k -= int(mv.tau[c, how])
+    return cell_of
 
 
 def _retime(
@@ -623,19 +765,32 @@ def _sides(prob: _Problem, cp_lo: FloatArray, cp_hi: FloatArray) -> tuple[FloatA
         else:
             lbL[blk, j - n] = np.maximum(lbL[blk, j - n], hi[j - n])
 
+    K = prob.K
+    # bounding box of the path's cells over each span (control points s .. s + 3)
+    box_lo = np.lib.stride_tricks.sliding_window_view(cp_lo, DEGREE + 1, axis=0).min(axis=-1)
+    box_hi = np.lib.stride_tricks.sliding_window_view(cp_hi, DEGREE + 1, axis=0).max(axis=-1)
     pending = []
     for u in spec.unsafe:
-        for s in range(prob.K):
-            lo, hi = u.swept(float(prob.taus[s]), float(prob.taus[s + 1]))
-            lo, hi = lo - prob.clearance, hi + prob.clearance
+        lo, hi = u.swept(prob.taus[:-1], prob.taus[1:])  # (K, n)
+        lo, hi = lo - prob.clearance, hi + prob.clearance
+        gaps = np.concatenate([lo - box_hi, box_lo - hi], axis=1)  # below (dims), above (dims)
+        valid = gaps >= -1e-9
+        n_valid = valid.sum(axis=1)
+        choice = np.where(n_valid == 1, np.argmax(valid, axis=1), np.argmax(gaps, axis=1))
+        single = n_valid <= 1
+        for j in range(2 * n):  # min/max commute: the single choices in any order
+            sel = single & (choice == j)
+            if not sel.any():
+                continue
+            face = np.where(sel, lo[:, j] if j < n else hi[:, j - n], np.inf if j < n else -np.inf)
+            for dk in range(DEGREE + 1):
+                if j < n:
+                    ubU[dk : dk + K, j] = np.minimum(ubU[dk : dk + K, j], face)
+                else:
+                    lbL[dk : dk + K, j - n] = np.maximum(lbL[dk : dk + K, j - n], face)
+        for s in np.flatnonzero(~single):
             blk = slice(s, s + DEGREE + 1)
-            box_lo, box_hi = cp_lo[blk].min(axis=0), cp_hi[blk].max(axis=0)
-            gaps = np.concatenate([lo - box_hi, box_lo - hi])  # below (dims), above (dims)
-            valid = np.flatnonzero(gaps >= -1e-9)
-            if valid.size <= 1:
-                apply(blk, lo, hi, int(valid[0]) if valid.size else int(np.argmax(gaps)))
-            else:
-                pending.append((blk, lo, hi, gaps, valid))
+            pending.append((blk, lo[s], hi[s], gaps[s], np.flatnonzero(valid[s])))
     for blk, lo, hi, gaps, valid in pending:
         room = np.array(
             [
@@ -952,7 +1107,9 @@ def synthesize_tube(
         lbL, ubU = _sides(prob, *found)
         coef = _solve_lp(prob, lbL, ubU, _LPOptions())
         if coef is None:
-            reasons.append(_diagnose_lp(prob, lbL, ubU))
+            # only the last attempt's reason is reported: diagnose (three more LPs) only then
+            last = attempt == 2
+            reasons.append(_diagnose_lp(prob, lbL, ubU) if last else "the corridor LP failed")
             continue
         tube = Tube(spec, knots, coef, max_rate, max_accel, min_width)
         tube.info = {"n_spans": K, "attempt": attempt, "cells_path": found[0].shape[0]}
