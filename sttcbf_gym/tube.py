@@ -465,14 +465,16 @@ class _Moves:
 def _moves(prob: _Problem, shape: tuple[int, ...], centers: FloatArray, sizes: FloatArray,
            tiny: float) -> _Moves:
     """Every move to the 3^n - 1 neighbouring cells, with the cells of the block it crosses
-    (``subs``: the corners of the block other than source and target, per offset)."""
+    (``subs``: the corners of the block other than source and target, per offset), and the
+    straight jumps over one cell along an axis (the middle cell must be free)."""
     n = len(shape)
     offsets = np.stack(np.meshgrid(*[[-1, 0, 1]] * n, indexing="ij"), -1).reshape(-1, n)
     offsets = offsets[np.any(offsets != 0, axis=1)]
+    jumps = np.concatenate([2 * np.eye(n, dtype=np.int64), -2 * np.eye(n, dtype=np.int64)])
     cube = np.stack(np.meshgrid(*[[0, 1]] * n, indexing="ij"), -1).reshape(-1, n)
     J = offsets.shape[0]
-    subs = np.zeros((J, max(1, 2**n - 2), n), dtype=np.int64)
-    n_corners = np.zeros(J, dtype=np.int64)
+    subs = np.zeros((J + jumps.shape[0], max(1, 2**n - 2), n), dtype=np.int64)
+    n_corners = np.zeros(J + jumps.shape[0], dtype=np.int64)
     for j, off in enumerate(offsets):
         support = (off != 0).astype(np.int64)
         for sub in cube:
@@ -480,7 +482,10 @@ def _moves(prob: _Problem, shape: tuple[int, ...], centers: FloatArray, sizes: F
                 continue
             subs[j, n_corners[j]] = sub * off
             n_corners[j] += 1
+    subs[J:, 0] = jumps // 2
+    n_corners[J:] = 1
     vmax_h = (prob.max_rate if prob.max_rate is not None else math.inf) * prob.spec.t_c / prob.K
+    offsets = np.concatenate([offsets, jumps])
     target, tau, cost, corners = _move_table(
         np.array(shape, dtype=np.int64), offsets, subs, n_corners, centers, sizes, vmax_h,
         prob.M, HOLD, tiny,
@@ -524,7 +529,10 @@ def _move_table(
             for a in range(n):
                 dc = centers[c2, a] - centers[c, a]
                 delta = max(delta, abs(dc))
-                crossing = max(crossing, 0.5 * (sizes[c, a] + sizes[c2, a]))
+                cross = 0.5 * (sizes[c, a] + sizes[c2, a])
+                if abs(offsets[j, a]) == 2:  # a jump also crosses the middle cell
+                    cross += sizes[c + (offsets[j, a] // 2) * strides[a], a]
+                crossing = max(crossing, cross)
                 sq += dc * dc
             # half of each cell is crossed at the rate bound
             steps = min(np.ceil(min(delta, crossing) / vmax_h - 1e-9), float(M))
@@ -541,7 +549,9 @@ def _move_table(
 @njit(cache=True, nogil=True)
 def _corridor_dp(
     allowed: Any, free: Any, start_cells: Any, target: Any, tau: Any, cost: Any,
-    corners: Any, n_corners: Any, hold: int, tiny: float,
+    corners: Any, n_corners: Any, hold: int, tiny: float, centers: Any, next_win: Any,
+    win_lo: Any, win_hi: Any, rest: Any, ub: float, shape: Any, due: Any, due_win: Any,
+    idx_lo: Any, idx_hi: Any,
 ) -> tuple[Any, Any, Any]:  # pragma: no cover - compiled
     """Shortest path through the time-expanded corridor graph, layer by layer.
 
@@ -549,7 +559,18 @@ def _corridor_dp(
     k is exact (the same distances as Dijkstra on the graph). dist keeps only the layers a
     move can reach (a ring buffer); pred[k, c] records how (k, c) was reached: -2 from the
     source, -3 by staying in c, j >= 0 by move j (the source cell follows from the offset).
+    A node whose distance plus a lower bound of the cost still to come exceeds ``ub`` is not
+    expanded: it lies on no path of cost <= ub. The bound: the distance from the cell centre
+    to the box of the centres of the next window's cells (``next_win[k]``, boxes ``win_lo``,
+    ``win_hi``), plus ``rest``, the box-to-box distances of the windows after it.
+    A node that cannot be in window ``due_win[k]`` (cell indices ``idx_lo`` .. ``idx_hi``
+    per axis) by its first tied control point ``due[k]`` is not expanded either: every move
+    holds its cell >= ``hold`` control points and advances <= 2 cells per axis.
     """
+    n = centers.shape[1]
+    strides = np.ones(n, dtype=np.int64)
+    for a in range(n - 2, -1, -1):
+        strides[a] = strides[a + 1] * shape[a + 1]
     M, C = allowed.shape
     J = target.shape[1]
     tmax = 1
@@ -582,6 +603,23 @@ def _corridor_dp(
                 continue
             pending -= 1
             reached[k] = True
+            if ub < np.inf:
+                m = next_win[k]
+                gap = 0.0
+                for a in range(n):
+                    e = max(win_lo[m, a] - centers[c, a], centers[c, a] - win_hi[m, a], 0.0)
+                    gap += e * e
+                if d + math.sqrt(gap) + rest[m] > ub:
+                    continue
+            m = due_win[k]
+            if m >= 0:
+                cells, rem = 0, c
+                for a in range(n):
+                    p = rem // strides[a]
+                    rem -= p * strides[a]
+                    cells = max(cells, idx_lo[m, a] - p, p - idx_hi[m, a])
+                if k + hold * ((cells + 1) // 2) > due[k]:
+                    continue
             if k + 1 < M and run[k, c] >= 1 and allowed[k + 1, c]:
                 r1 = (k + 1) % B
                 if d + tiny < dist[r1, c]:
@@ -616,6 +654,72 @@ def _corridor_dp(
     return last, pred, reached
 
 
+#: cost budgets of the corridor search, as multiples of a lower bound of the path cost (the
+#: last, unbounded, pass is the plain search: it runs only when no path fits the budget)
+CORRIDOR_BUDGET: tuple[float, ...] = (1.5, math.inf)
+
+
+@dataclass
+class _CostToGo:
+    """Lower bound of the corridor cost from a cell centre at control point k: distance to the
+    box of the centres of the next window's cells, plus the box-to-box distances after it."""
+
+    next_win: NDArray[np.int64]  # (M,) first window whose tied control points reach k
+    lo: FloatArray  # (W, n)
+    hi: FloatArray
+    rest: FloatArray  # (W,)
+    due: NDArray[np.int64]  # (M,) first tied control point of the next window not yet begun
+    due_win: NDArray[np.int64]  # (M,) that window, -1 after the last one has begun
+    idx_lo: NDArray[np.int64]  # (W, n) index range of each window's cells
+    idx_hi: NDArray[np.int64]
+
+    def at(self, k: int, x: FloatArray) -> float:
+        m = int(self.next_win[k])
+        gap = np.maximum(np.maximum(self.lo[m] - x, x - self.hi[m]), 0.0)
+        return float(np.linalg.norm(gap)) + float(self.rest[m])
+
+
+def _cost_to_go(
+    prob: _Problem, tied: list[list[int]], masks: list[Any], centers: FloatArray,
+    shape: tuple[int, ...],
+) -> _CostToGo:
+    W = len(prob.spec.windows)
+    lo = np.array([centers[mk].min(axis=0) if mk.any() else w.box.lower
+                   for mk, w in zip(masks, prob.spec.windows)])  # noqa: B905
+    hi = np.array([centers[mk].max(axis=0) if mk.any() else w.box.upper
+                   for mk, w in zip(masks, prob.spec.windows)])  # noqa: B905
+    last_cp = np.full(W, -1, dtype=np.int64)
+    for k, ms in enumerate(tied):
+        for m in ms:
+            last_cp[m] = max(last_cp[m], k)
+    # windows are in time order; a control point after every tied one belongs to the last
+    next_win = np.full(prob.M, W - 1, dtype=np.int64)
+    for k in range(prob.M):
+        later = np.flatnonzero(last_cp >= k)
+        if later.size:
+            next_win[k] = int(later.min())
+    step = np.zeros(W)
+    gaps = np.maximum(np.maximum(lo[1:] - hi[:-1], lo[:-1] - hi[1:]), 0.0)
+    step[:-1] = np.linalg.norm(gaps, axis=1)
+    rest = np.cumsum(step[::-1])[::-1]  # window m -> m + 1 -> ... -> the last window
+    first_cp = np.full(W, prob.M, dtype=np.int64)
+    for k in range(len(tied) - 1, -1, -1):
+        for m in tied[k]:
+            first_cp[m] = k
+    due = np.zeros(prob.M, dtype=np.int64)
+    due_win = np.full(prob.M, -1, dtype=np.int64)
+    for k in range(prob.M):
+        later = np.flatnonzero(first_cp > k)
+        if later.size:
+            due_win[k] = int(later[np.argmin(first_cp[later])])
+            due[k] = int(first_cp[due_win[k]])
+    idx = [np.stack(np.unravel_index(np.flatnonzero(mk), shape), axis=-1) for mk in masks]
+    idx_lo = np.array([i.min(axis=0) if i.size else np.zeros(len(shape), int) for i in idx])
+    idx_hi = np.array([i.max(axis=0) if i.size else np.full(len(shape), -1) for i in idx])
+    return _CostToGo(next_win, lo, hi, rest, due, due_win, idx_lo.astype(np.int64),
+                     idx_hi.astype(np.int64))
+
+
 def _search(prob: _Problem) -> tuple[FloatArray, FloatArray] | str:
     """Corridor search; returns per-control-point cell boxes (lo, hi) or a failure reason.
 
@@ -637,7 +741,8 @@ def _search(prob: _Problem) -> tuple[FloatArray, FloatArray] | str:
     free = ~hit
     allowed = free.copy()
     masks = [_window_mask(w.box, coords, shape) for w in spec.windows]
-    for k, ms in enumerate(_tied_windows(prob)):
+    tied = _tied_windows(prob)
+    for k, ms in enumerate(tied):
         for m in ms:
             allowed[k] &= masks[m]
     centers = 0.5 * (cell_lo + cell_hi)
@@ -652,12 +757,23 @@ def _search(prob: _Problem) -> tuple[FloatArray, FloatArray] | str:
             start_cells = start_cells[inside]
     if not start_cells.size:
         return "no free cell of the initial set at t = 0"
-    last, pred, reached = _corridor_dp(
-        allowed, free, start_cells.astype(np.int64), mv.target, mv.tau, mv.cost, mv.corners,
-        mv.n_corners, HOLD, tiny,
-    )
-    best = int(np.argmin(last))
-    if not math.isfinite(last[best]):
+    bound = _cost_to_go(prob, tied, masks, centers, shape)
+    start = start_cells.astype(np.int64)
+    lb = tiny + float(np.min([bound.at(0, centers[c]) for c in start]))
+    extent = float(spec.X.size.max())
+    for factor in CORRIDOR_BUDGET:
+        # first with a cost budget (exact whenever a path within it exists), then without
+        ub = factor * lb + 0.25 * extent if math.isfinite(factor) else math.inf
+        last, pred, reached = _corridor_dp(
+            allowed, free, start, mv.target, mv.tau, mv.cost, mv.corners, mv.n_corners, HOLD,
+            tiny, centers, bound.next_win, bound.lo, bound.hi, bound.rest, ub,
+            np.array(shape, dtype=np.int64), bound.due, bound.due_win, bound.idx_lo,
+            bound.idx_hi,
+        )
+        best = int(np.argmin(last))
+        if math.isfinite(last[best]):
+            break
+    else:
         kmax = int(np.flatnonzero(reached).max())
         return f"corridor search reached control point {kmax} of {M - 1}"
     cell_of = _path_cells(pred, best, mv, shape)
@@ -727,15 +843,12 @@ def _retime(
         return cell_of
     for k in np.flatnonzero(np.diff(new)) + 1:
         a, b = pos[new[k - 1]], pos[new[k]]
-        off = b - a
-        if np.count_nonzero(off) > 1:
-            for sub in np.stack(np.meshgrid(*[[0, 1]] * len(shape), indexing="ij"), -1).reshape(
-                -1, len(shape)
-            ):
-                corner = a + sub * off
-                c = int(np.ravel_multi_index(tuple(corner), shape))
-                if not free[k - 1, c]:
-                    return cell_of
+        if np.count_nonzero(b - a) > 1 or np.abs(b - a).max() > 1:
+            # every cell of the block between a and b (corners of a diagonal move, the
+            # middle cell of a jump)
+            block = np.ix_(*[np.arange(min(p, q), max(p, q) + 1) for p, q in zip(a, b)])  # noqa: B905
+            if not free[k - 1].reshape(shape)[block].all():
+                return cell_of
     return new
 
 
