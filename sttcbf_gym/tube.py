@@ -463,14 +463,15 @@ class _Moves:
 
 
 def _moves(prob: _Problem, shape: tuple[int, ...], centers: FloatArray, sizes: FloatArray,
-           tiny: float) -> _Moves:
+           tiny: float, with_jumps: bool = False) -> _Moves:
     """Every move to the 3^n - 1 neighbouring cells, with the cells of the block it crosses
-    (``subs``: the corners of the block other than source and target, per offset), and the
-    straight jumps over one cell along an axis (the middle cell must be free)."""
+    (``subs``: the corners of the block other than source and target, per offset), and with
+    ``with_jumps`` the straight jumps over one cell along an axis (the middle cell free)."""
     n = len(shape)
     offsets = np.stack(np.meshgrid(*[[-1, 0, 1]] * n, indexing="ij"), -1).reshape(-1, n)
     offsets = offsets[np.any(offsets != 0, axis=1)]
-    jumps = np.concatenate([2 * np.eye(n, dtype=np.int64), -2 * np.eye(n, dtype=np.int64)])
+    eye = np.eye(n, dtype=np.int64)
+    jumps = np.concatenate([2 * eye, -2 * eye]) if with_jumps else np.zeros((0, n), np.int64)
     cube = np.stack(np.meshgrid(*[[0, 1]] * n, indexing="ij"), -1).reshape(-1, n)
     J = offsets.shape[0]
     subs = np.zeros((J + jumps.shape[0], max(1, 2**n - 2), n), dtype=np.int64)
@@ -551,7 +552,7 @@ def _corridor_dp(
     allowed: Any, free: Any, start_cells: Any, target: Any, tau: Any, cost: Any,
     corners: Any, n_corners: Any, hold: int, tiny: float, centers: Any, next_win: Any,
     win_lo: Any, win_hi: Any, rest: Any, ub: float, shape: Any, due: Any, due_win: Any,
-    idx_lo: Any, idx_hi: Any,
+    idx_lo: Any, idx_hi: Any, reach: int,
 ) -> tuple[Any, Any, Any]:  # pragma: no cover - compiled
     """Shortest path through the time-expanded corridor graph, layer by layer.
 
@@ -565,7 +566,7 @@ def _corridor_dp(
     ``win_hi``), plus ``rest``, the box-to-box distances of the windows after it.
     A node that cannot be in window ``due_win[k]`` (cell indices ``idx_lo`` .. ``idx_hi``
     per axis) by its first tied control point ``due[k]`` is not expanded either: every move
-    holds its cell >= ``hold`` control points and advances <= 2 cells per axis.
+    holds its cell >= ``hold`` control points and advances <= ``reach`` cells per axis.
     """
     n = centers.shape[1]
     strides = np.ones(n, dtype=np.int64)
@@ -618,7 +619,7 @@ def _corridor_dp(
                     p = rem // strides[a]
                     rem -= p * strides[a]
                     cells = max(cells, idx_lo[m, a] - p, p - idx_hi[m, a])
-                if k + hold * ((cells + 1) // 2) > due[k]:
+                if k + hold * ((cells + reach - 1) // reach) > due[k]:
                     continue
             if k + 1 < M and run[k, c] >= 1 and allowed[k + 1, c]:
                 r1 = (k + 1) % B
@@ -720,7 +721,7 @@ def _cost_to_go(
                      idx_hi.astype(np.int64))
 
 
-def _search(prob: _Problem) -> tuple[FloatArray, FloatArray] | str:
+def _search(prob: _Problem, jumps: bool = False) -> tuple[FloatArray, FloatArray] | str:
     """Corridor search; returns per-control-point cell boxes (lo, hi) or a failure reason.
 
     Graph nodes are (control point k, cell c). A move c -> c' (face- or corner-adjacent, the
@@ -747,7 +748,7 @@ def _search(prob: _Problem) -> tuple[FloatArray, FloatArray] | str:
             allowed[k] &= masks[m]
     centers = 0.5 * (cell_lo + cell_hi)
     tiny = 1e-6
-    mv = _moves(prob, shape, centers, cell_hi - cell_lo, tiny)
+    mv = _moves(prob, shape, centers, cell_hi - cell_lo, tiny, jumps)
     start_cells = np.flatnonzero(allowed[0])
     if prob.x0 is not None:
         inside = np.all(cell_lo[start_cells] <= prob.x0_upper + eps, axis=1) & np.all(
@@ -768,7 +769,7 @@ def _search(prob: _Problem) -> tuple[FloatArray, FloatArray] | str:
             allowed, free, start, mv.target, mv.tau, mv.cost, mv.corners, mv.n_corners, HOLD,
             tiny, centers, bound.next_win, bound.lo, bound.hi, bound.rest, ub,
             np.array(shape, dtype=np.int64), bound.due, bound.due_win, bound.idx_lo,
-            bound.idx_hi,
+            bound.idx_hi, 2 if jumps else 1,
         )
         best = int(np.argmin(last))
         if math.isfinite(last[best]):
@@ -1214,18 +1215,26 @@ def synthesize_tube(
             max_accel, clearance, x0_arr, rho0, max(cell, 1e-6), x0_hi
         )
         found = _search(prob)
-        if isinstance(found, str):
-            reasons.append(found)
-            continue
+        jumps = isinstance(found, str)
+        if jumps:
+            reasons.append(str(found))
+            # No corridor keeps up at this knot density. Before doubling it, try the graph
+            # with straight jumps over one free cell (a superset of edges, tried only here,
+            # so every spec the plain graph solves is solved as before).
+            found = _search(prob, jumps=True)
+            if isinstance(found, str):
+                continue
         lbL, ubU = _sides(prob, *found)
         coef = _solve_lp(prob, lbL, ubU, _LPOptions())
         if coef is None:
-            # only the last attempt's reason is reported: diagnose (three more LPs) only then
-            last = attempt == 2
-            reasons.append(_diagnose_lp(prob, lbL, ubU) if last else "the corridor LP failed")
+            if not jumps:
+                # only the last attempt's reason is reported: diagnose (three more LPs) then
+                last = attempt == 2
+                reasons.append(_diagnose_lp(prob, lbL, ubU) if last else "the corridor LP failed")
             continue
         tube = Tube(spec, knots, coef, max_rate, max_accel, min_width)
-        tube.info = {"n_spans": K, "attempt": attempt, "cells_path": found[0].shape[0]}
+        tube.info = {"n_spans": K, "attempt": attempt, "cells_path": found[0].shape[0],
+                     "jumps": jumps}
         cert = tube.certificate
         if not cert.certified and not _x0_only_narrow(cert, x0_arr):
             raise AssertionError(f"internal error: synthesized tube is not certified: {cert}")
