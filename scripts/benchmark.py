@@ -38,6 +38,9 @@ Sections (one function each; an environment that is not registered is reported a
   ``sttcbf_gym.sweep.run_sweep`` serially (the reference) and on a local Ray with 1 and 2
   workers: wall clock, Ray's overhead per episode, the 1 -> 2 worker scaling, and whether the
   three tables are identical.
+* ``synthesis``          - tube synthesis time (median, p90, max; wall and CPU seconds) and
+  solved counts on the fixed seeded family of :func:`sttcbf_gym.random_specs.random_specs`,
+  2-D and 3-D (100 and 60 specs; 4 and 3 with ``--quick``), with issue 13's 3-D targets.
 * ``targets``            - the issue's targets next to the measured values, each with "met".
 
 To add an environment: write a ``section_<name>(cfg)`` function returning a dict (or
@@ -900,6 +903,78 @@ def section_sweep(cfg: Config) -> dict[str, Any]:
     return out
 
 
+#: synthesis section: specs per dimension of the fixed random family (full, quick runs)
+SYNTHESIS_SPECS: dict[int, tuple[int, int]] = {2: (100, 4), 3: (60, 3)}
+#: issue 13's targets for 3-D synthesis on the family (seconds)
+SYNTHESIS_TARGETS: dict[str, float] = {"p90": 1.0, "max": 5.0}
+
+
+def _spread_s(samples: Sequence[float]) -> dict[str, Any] | None:
+    if not samples:
+        return None
+    arr = np.asarray(samples, dtype=np.float64)
+    return {"median": float(np.median(arr)), "p90": float(np.percentile(arr, 90)),
+            "max": float(arr.max()), "mean": float(arr.mean()), "n": int(arr.size)}
+
+
+def section_synthesis(cfg: Config) -> dict[str, Any]:
+    """Tube synthesis time on the fixed seeded family of ``sttcbf_gym.random_specs`` (issue 13):
+    2-D and 3-D, 3-8 mostly moving obstacles, 1-4 waypoint windows, X from 3 m to 30 m.
+    Every spec is timed once (wall and CPU seconds of ``synthesize_tube``, failures
+    included: an infeasible spec costs every retry); every returned tube's certificate is
+    checked. The compiled corridor kernels are warmed up first."""
+    from sttcbf_gym.random_specs import random_specs
+
+    warm = random_specs(2, 1, seed=cfg.seed)[0]
+    try:
+        synthesize_tube(warm.spec, **warm.synthesis_kwargs())
+    except InfeasibleSpecError:
+        pass
+    out: dict[str, Any] = {
+        "family": "sttcbf_gym.random_specs.random_specs(dim, n, seed)",
+        "seed": cfg.seed,
+        "targets_3d_s": SYNTHESIS_TARGETS,
+    }
+    for dim, (n_full, n_quick) in SYNTHESIS_SPECS.items():
+        cases = random_specs(dim, n_quick if cfg.quick else n_full, seed=cfg.seed)
+        wall: list[float] = []
+        cpu: list[float] = []
+        solved_wall: list[float] = []
+        solved, infeasible, uncertified = [], [], []
+        retried = 0
+        for case in cases:
+            t0, c0 = time.perf_counter(), time.process_time()
+            try:
+                tube = synthesize_tube(case.spec, **case.synthesis_kwargs())
+            except InfeasibleSpecError:
+                tube = None
+            wall.append(time.perf_counter() - t0)
+            cpu.append(time.process_time() - c0)
+            if tube is None:
+                infeasible.append(case.index)
+                continue
+            solved.append(case.index)
+            solved_wall.append(wall[-1])
+            retried += int(tube.info.get("attempt", 0) > 0)
+            if not tube.certificate.certified:
+                uncertified.append(case.index)
+        out[f"{dim}d"] = {
+            "specs": len(cases),
+            "solved": len(solved),
+            "infeasible": infeasible,
+            "uncertified": uncertified,
+            "solved_after_retry": retried,
+            "wall_s": _spread_s(wall),
+            "cpu_s": _spread_s(cpu),
+            "solved_wall_s": _spread_s(solved_wall),
+        }
+    w3 = out["3d"]["wall_s"]
+    out["targets_3d_met"] = None if w3 is None else {
+        k: bool(w3[k] <= bound) for k, bound in SYNTHESIS_TARGETS.items()
+    }
+    return out
+
+
 SECTIONS: dict[str, Callable[[Config], dict[str, Any]]] = {
     "machine": section_machine,
     "shield_us_per_step": section_shield_us_per_step,
@@ -910,6 +985,7 @@ SECTIONS: dict[str, Callable[[Config], dict[str, Any]]] = {
     "multi_uav": section_multi_uav,
     "omni_vector": section_omni_vector,
     "sweep": section_sweep,
+    "synthesis": section_synthesis,
 }
 
 
