@@ -24,7 +24,7 @@ Sections (one function each; an environment that is not registered is reported a
   cached tube and resets that re-synthesize one (``info["tube_resynthesized"]``).
 * ``tube_synthesis_ms``  - the default spec with the env's synthesis options (with and without
   x0), a feasible 10-obstacle 2-D spec (certificate checked), and a spec comparable to the
-  authors' z3 tube of REFERENCE.md 2 (two reach windows, two obstacles, domain [0, 20]^2),
+  authors' z3 tube of docs/theory.md §A.1 (two reach windows, two obstacles, domain [0, 20]^2),
   next to the 950 ms reference.
 * ``cartpole``           - CartPole-v1 steps/s in the same run (``action_space.sample()`` in the
   loop and pre-sampled actions), the reference for the shielded env's step rate.
@@ -33,7 +33,7 @@ Sections (one function each; an environment that is not registered is reported a
   zero actions / min-norm), reset ms (URDF loaded once), first ``gym.make`` (tube synthesis)
   and cached ``gym.make`` times, direct tube synthesis, the acceleration tracking error of
   ``measure_tracking`` (RMS, max), and the issue's targets (>= 50x real time shielded,
-  reset <= 5 ms median) with "met" flags next to gym-pybullet-drones (REFERENCE.md 4).
+  reset <= 5 ms median) with "met" flags next to gym-pybullet-drones (docs/theory.md §A.2).
 * ``sweep``              - a shielded evaluation sweep (random policy, random specs) run by
   ``sttcbf_gym.sweep.run_sweep`` serially (the reference) and on a local Ray with 1 and 2
   workers: wall clock, Ray's overhead per episode, the 1 -> 2 worker scaling, and whether the
@@ -41,6 +41,8 @@ Sections (one function each; an environment that is not registered is reported a
 * ``synthesis``          - tube synthesis time (median, p90, max; wall and CPU seconds) and
   solved counts on the fixed seeded family of :func:`sttcbf_gym.random_specs.random_specs`,
   2-D and 3-D (100 and 60 specs; 4 and 3 with ``--quick``), with issue 13's 3-D targets.
+* ``render``             - ``rgb_array`` frame times (median ms): OmniRobotPTRAS-v0 over 50
+  frames against the 15 ms target, MultiUAVPayload-v0 over 20 frames.
 * ``targets``            - the issue's targets next to the measured values, each with "met".
 
 To add an environment: write a ``section_<name>(cfg)`` function returning a dict (or
@@ -49,7 +51,6 @@ To add an environment: write a ``section_<name>(cfg)`` function returning a dict
 
 from __future__ import annotations
 
-import argparse
 import json
 import math
 import os
@@ -72,6 +73,7 @@ except ImportError:  # run from a checkout without PYTHONPATH
     sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
     import sttcbf_gym  # noqa: F401
 
+from sttcbf_gym.cli import ArgumentParser, UsageError, run_main, write_text_atomic
 from sttcbf_gym.controllers import ZeroPolicy
 from sttcbf_gym.envs.layouts import default_spec
 from sttcbf_gym.qp import QPResult
@@ -86,7 +88,7 @@ ROBOT_ID = "OmniRobotPTRAS-v0"
 UAV_ID = "MultiUAVPayload-v0"
 CARTPOLE_ID = "CartPole-v1"
 BACKENDS: tuple[str, ...] = ("fast", "proxsuite", "qpsolvers:daqp")
-#: REFERENCE.md 2: the authors' z3 synthesis of the first tube takes about 0.95 s
+#: docs/theory.md §A.1: the authors' z3 synthesis of the first tube takes about 0.95 s
 Z3_REFERENCE_MS = 950.0
 
 #: the issue's targets: (section path, key, comparison, bound)
@@ -445,7 +447,7 @@ def ten_obstacle_spec() -> Spec:
 
 
 def z3_comparable_spec() -> Spec:
-    """The first tube of the authors' OmnidirectionalRobot.py (REFERENCE.md 2): domain
+    """The first tube of the authors' OmnidirectionalRobot.py (docs/theory.md §A.1): domain
     [0, 20]^2, reach [4, 5]^2 on [0, 1] s and [8, 9] x [14, 15] on [3, 4] s, avoid
     [5, 7] x [8, 10] and [15, 17] x [12, 14] at all times."""
     return Spec(
@@ -514,7 +516,7 @@ def section_tube_synthesis_ms(cfg: Config) -> dict[str, Any]:
     optsz = {"min_width": 0.32}
     st, tube, err = _time_synthesis(specz, cfg.tube_reps, **optsz)
     out["z3_comparable"] = {
-        "description": "REFERENCE.md 2: first tube of FocasLab/STL_STT OmnidirectionalRobot.py "
+        "description": "docs/theory.md A.1: first tube of FocasLab/STL_STT OmnidirectionalRobot.py "
         "(two reach windows, two static obstacles, domain [0,20]^2); z3 degree-5 polynomials, "
         "sampled constraints, no rate bound; ours: certified B-spline tube, min_width 0.32 "
         "(the z3 script's minimum thickness), no rate bound",
@@ -551,7 +553,7 @@ def section_cartpole(cfg: Config) -> dict[str, Any]:
     }
 
 
-#: REFERENCE.md 4: gym-pybullet-drones (DIRECT, 240 Hz physics, 48 Hz DSLPID) on a machine like
+#: docs/theory.md §A.2: gym-pybullet-drones (DIRECT, 240 Hz physics, 48 Hz DSLPID) on a machine like
 #: ours, times real time, and its HoverAviary.reset() milliseconds
 GPD_REFERENCE: dict[str, float] = {
     "one_drone_x_real_time": 21.6,
@@ -801,7 +803,7 @@ def section_multi_uav(cfg: Config) -> dict[str, Any]:
     rtf = rates["shield_random"]["real_time_factor"]
     out["reference_gym_pybullet_drones"] = {
         **GPD_REFERENCE,
-        "source": "REFERENCE.md 4 (DIRECT, 240 Hz physics, 48 Hz DSLPID, machine like ours)",
+        "source": "docs/theory.md A.2 (DIRECT, 240 Hz physics, 48 Hz DSLPID, machine like ours)",
         "ours_shielded_over_one_drone": rtf / GPD_REFERENCE["one_drone_x_real_time"],
         "ours_shielded_over_three_drones": rtf / GPD_REFERENCE["three_drones_x_real_time"],
     }
@@ -975,6 +977,62 @@ def section_synthesis(cfg: Config) -> dict[str, Any]:
     return out
 
 
+# --------------------------------------------------------------------------------------------
+# render: rgb_array frame times
+# --------------------------------------------------------------------------------------------
+#: issue 10: a robot rgb_array frame in at most this many milliseconds (median)
+ROBOT_FRAME_MS_TARGET = 15.0
+
+
+def _frame_ms(env: gym.Env, frames: int, seed: int) -> dict[str, Any] | None:
+    """Median/mean wall ms (and median CPU ms) of ``env.render()`` after each of ``frames``
+    random steps (resets when an episode ends are not timed); the first frame (figure set-up)
+    is timed separately."""
+    env.reset(seed=seed)
+    t0 = time.perf_counter()
+    env.render()
+    first = time.perf_counter() - t0
+    acts = _random_actions(frames, seed)
+    samples, cpu = [], []
+    for a in acts:
+        _, _, term, trunc, _ = env.step(0.5 * a)
+        t0, c0 = time.perf_counter(), time.process_time()
+        env.render()
+        samples.append(time.perf_counter() - t0)
+        cpu.append(time.process_time() - c0)
+        if term or trunc:
+            env.reset()
+    out = _stats_ms(samples)
+    assert out is not None
+    # this process's CPU time per frame: what the frame costs on a machine shared with others
+    out["cpu_median_ms"] = 1e3 * float(np.median(cpu))
+    out["first_frame_ms"] = 1e3 * first
+    out["shape"] = list(np.shape(env.render()))
+    return out
+
+
+def section_render(cfg: Config) -> dict[str, Any]:
+    """``render_mode="rgb_array"`` frame times: OmniRobotPTRAS-v0 (matplotlib, cached
+    background + blitting), ~50 frames, against the 15 ms target; MultiUAVPayload-v0
+    (pybullet TinyRenderer), fewer frames."""
+    out: dict[str, Any] = {}
+    if not _registered(ROBOT_ID):
+        return _skipped(f"{ROBOT_ID} is not registered")
+    env = gym.make(ROBOT_ID, render_mode="rgb_array")
+    robot = _frame_ms(env, 20 if cfg.quick else 50, cfg.seed)
+    env.close()
+    assert robot is not None
+    med = robot["median"]
+    robot["target"] = {"bound_ms": ROBOT_FRAME_MS_TARGET, "met": med <= ROBOT_FRAME_MS_TARGET}
+    out["robot_rgb_array_ms"] = robot
+    if _registered(UAV_ID):
+        with quiet_stdout():
+            uav = gym.make(UAV_ID, render_mode="rgb_array")
+        out["uav_rgb_array_ms"] = _frame_ms(uav, 5 if cfg.quick else 20, cfg.seed)
+        uav.close()
+    return out
+
+
 SECTIONS: dict[str, Callable[[Config], dict[str, Any]]] = {
     "machine": section_machine,
     "shield_us_per_step": section_shield_us_per_step,
@@ -986,6 +1044,7 @@ SECTIONS: dict[str, Callable[[Config], dict[str, Any]]] = {
     "omni_vector": section_omni_vector,
     "sweep": section_sweep,
     "synthesis": section_synthesis,
+    "render": section_render,
 }
 
 
@@ -1083,20 +1142,25 @@ def run(cfg: Config, sections: Sequence[str] | None = None) -> dict[str, Any]:
 
 
 def main(argv: Sequence[str] | None = None) -> int:
-    parser = argparse.ArgumentParser(prog="benchmark.py", description=__doc__.split("\n")[0])
+    parser = ArgumentParser(prog="benchmark.py", description=__doc__.split("\n")[0])
     parser.add_argument("--quick", action="store_true", help="fast smoke run (seconds)")
-    parser.add_argument("--out", default=None, help="also write the JSON to this file")
+    parser.add_argument(
+        "--out",
+        default=None,
+        help="also write the JSON to this file (replaced only when the run succeeded)",
+    )
     parser.add_argument("--sections", nargs="*", default=None, choices=sorted(SECTIONS),
                         help="run only these sections (default: all)")
     args = parser.parse_args(argv)
+    if args.out is not None and Path(args.out).is_dir():
+        raise UsageError(f"--out {args.out!r} is a folder; give the path of a JSON file")
     res = run(QUICK if args.quick else FULL, args.sections)
     text = json.dumps(res, indent=1, allow_nan=False)
     if args.out:
-        Path(args.out).parent.mkdir(parents=True, exist_ok=True)
-        Path(args.out).write_text(text + "\n")
+        write_text_atomic(args.out, text + "\n")
     print(text)
     return 0
 
 
 if __name__ == "__main__":
-    sys.exit(main())
+    sys.exit(run_main(main))

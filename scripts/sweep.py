@@ -10,6 +10,9 @@ takes the whole grid (:class:`sttcbf_gym.sweep.SweepConfig`, including a ``train
 Rerunning with the same ``--out`` skips finished chunks. Writes ``evaluation.json``,
 ``evaluation.csv``, ``episodes.csv`` (the schema of ``scripts/evaluate.py``) and ``sweep.json``.
 The logic lives in :mod:`sttcbf_gym.sweep`.
+``--spec FILE.json`` (repeatable) runs the grid on custom specs.
+Usage errors (bad values, unknown names, missing or malformed files, a model that does not fit
+the env) print one line and exit 2 before any work starts; ``--debug`` adds the traceback.
 """
 
 from __future__ import annotations
@@ -18,10 +21,11 @@ import sys
 from pathlib import Path
 
 try:
-    from sttcbf_gym.sweep import main
+    from sttcbf_gym.cli import run_main
 except ImportError:  # run from a checkout without PYTHONPATH
     sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
-    from sttcbf_gym.sweep import main
+    from sttcbf_gym.cli import run_main
+from sttcbf_gym.sweep import main
 
 if __name__ == "__main__":
-    sys.exit(main())
+    sys.exit(run_main(main))

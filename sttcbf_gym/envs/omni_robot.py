@@ -1,4 +1,4 @@
-"""Omnidirectional mobile robot under a prescribed-time reach-avoid-stay task (paper, Sec. 5.1).
+"""Omnidirectional mobile robot under a prescribed-time reach-avoid-stay task (paper, Sec. 4.1).
 
 The robot of the paper's "Mobile Robot" case study: planar position (x1, x2), heading
 x3 = theta, body-frame velocity inputs (v1, v2) and turn rate omega, and an unknown bounded
@@ -10,6 +10,7 @@ from __future__ import annotations
 import math
 import numbers
 from bisect import bisect_right
+from collections.abc import Mapping
 from typing import Any
 
 import gymnasium as gym
@@ -20,6 +21,7 @@ from numpy.typing import ArrayLike, NDArray
 
 from sttcbf_gym.barrier import STTBarrier, validate_parameters
 from sttcbf_gym.envs.layouts import default_spec, random_obstacles, with_obstacles
+from sttcbf_gym.envs.robot_view import RobotView, check_human_display, human_mode_available
 from sttcbf_gym.spec import Box, Spec
 from sttcbf_gym.tube import (
     DEGREE,
@@ -220,7 +222,9 @@ class OmniRobotPTRASEnv(gym.Env):
 
     ## Arguments
     * ``spec``: a 2-D :class:`~sttcbf_gym.spec.Spec` with exactly two reach windows (S at
-      t = 0, then T), or ``None`` for :func:`default_spec`.
+      t = 0, then T), its :meth:`~sttcbf_gym.spec.Spec.to_dict` (so that JSON option sets,
+      e.g. ``--spec FILE.json`` of the scripts, can carry it), or ``None`` for
+      :func:`default_spec`.
     * ``control_period`` (0.05 s): hold time of each action; t_c must be a whole multiple
       of it (within 1e-9 s). The stored value is t_c / round(t_c / control_period).
     * ``v_max`` (2.0 m/s), ``omega_max`` (1.5 rad/s): input bounds.
@@ -252,7 +256,11 @@ class OmniRobotPTRASEnv(gym.Env):
       start-cell tubes; sampled starts are drawn where b(0, x0) >= the threshold, and a
       start given in ``reset`` options must have b(0, x0) > 0 (else ``ValueError``).
       Not combinable with ``random_layout``.
-    * ``render_mode``: ``None``, ``"human"`` or ``"rgb_array"``.
+    * ``render_mode``: ``None``, ``"human"`` (a matplotlib window: needs a display and an
+      interactive backend, else a ``RuntimeError`` at construction) or ``"rgb_array"``
+      (500 x 500 frames: X, S, T, obstacles, the tube slice, C(t), the path and the robot;
+      see :mod:`sttcbf_gym.envs.robot_view`). ``metadata["render_modes"]`` lists
+      ``"human"`` only where a window can open. Copies and pickles draw their own picture.
 
     The tube's rate bound is ``0.9 (v_max / sqrt(2) - disturbance_bound_eff)`` per axis:
     whatever theta is, the robot can realize any world-frame velocity of norm <= v_max.
@@ -284,7 +292,7 @@ class OmniRobotPTRASEnv(gym.Env):
 
     def __init__(
         self,
-        spec: Spec | None = None,
+        spec: Spec | Mapping[str, Any] | None = None,
         control_period: float = 0.05,
         v_max: float = 2.0,
         omega_max: float = 1.5,
@@ -305,8 +313,12 @@ class OmniRobotPTRASEnv(gym.Env):
         # -- arguments -------------------------------------------------------------------
         if spec is None:
             spec = default_spec()
+        if isinstance(spec, Mapping):
+            spec = Spec.from_dict(dict(spec))
         if not isinstance(spec, Spec):
-            raise ValueError(f"spec must be a sttcbf_gym.spec.Spec or None, got {type(spec)!r}")
+            raise ValueError(
+                f"spec must be a sttcbf_gym.spec.Spec, its to_dict() or None, got {type(spec)!r}"
+            )
         if spec.n != 2:
             raise ValueError(f"spec must be 2-dimensional (x1, x2), got n = {spec.n}")
         if len(spec.windows) != 2:
@@ -349,6 +361,8 @@ class OmniRobotPTRASEnv(gym.Env):
                 f"render_mode must be None or one of {self.metadata['render_modes']}, "
                 f"got {render_mode!r}"
             )
+        if render_mode == "human":
+            check_human_display()  # else the frames would silently go nowhere
         self.render_mode = render_mode
 
         # -- derived constants -----------------------------------------------------------
@@ -378,7 +392,12 @@ class OmniRobotPTRASEnv(gym.Env):
         self.input_lower = -self._scale.copy()
         self.input_upper = self._scale.copy()
         self._b_threshold = 0.25 * (1.0 - math.log(2.0) / self.a1)
-        self.metadata = {**type(self).metadata, "render_fps": round(1.0 / h)}
+        # "human" is listed only where a window can open (checkers try every listed mode)
+        modes = [m for m in type(self).metadata["render_modes"]
+                 if m != "human" or render_mode == "human" or human_mode_available()]
+        self.metadata = {
+            **type(self).metadata, "render_fps": round(1.0 / h), "render_modes": modes
+        }
 
         self.action_space = spaces.Box(-1.0, 1.0, (3,), dtype=np.float32)
         self.observation_space = spaces.Box(_OBS_LOW, _OBS_HIGH, dtype=np.float32)
@@ -429,8 +448,7 @@ class OmniRobotPTRASEnv(gym.Env):
             np.zeros((3, _N_HARMONICS)), np.ones((3, _N_HARMONICS)), np.zeros((3, _N_HARMONICS))
         )
         self._history: list[tuple[float, float]] = []
-        self._fig: Any = None
-        self._render_static_dirty = True
+        self._view: RobotView | None = None
 
     # =================================================================================
     # setup helpers
@@ -471,7 +489,6 @@ class OmniRobotPTRASEnv(gym.Env):
                 (*u.box.lower.tolist(), *u.box.upper.tolist()) for u in spec.unsafe
             ]
         self._inv_t_c = 1.0 / spec.t_c
-        self._render_static_dirty = True
 
     def _set_disturbance(self, c: FloatArray, om: FloatArray, ph: FloatArray) -> None:
         """Store w_j = sum_m A_jm sin(om_jm t + ph_jm) and its integral coefficients."""
@@ -681,7 +698,6 @@ class OmniRobotPTRASEnv(gym.Env):
         self._d_prev = math.hypot(self._x1 - self._T_c[0], self._x2 - self._T_c[1])
         self._min_clear = self._clearance(self._x1, self._x2, 0.0)
         self._history = [(self._x1, self._x2)] if self.render_mode is not None else []
-        self._render_static_dirty = True
         obs, b = self._observe()
         info = self._info(False, 0.0, False, None, b)
         info["tube_resynthesized"] = resynth
@@ -1073,92 +1089,23 @@ class OmniRobotPTRASEnv(gym.Env):
                 "'human' to the constructor"
             )
             return None
-        fig = self._figure()
-        self._draw(fig)
+        if self._view is None:
+            self._view = RobotView(interactive=self.render_mode == "human")
+        self._view.draw(
+            self.task_spec, self.tube, self.t, (self._x1, self._x2, self._th), self._history,
+            self.barrier_value(), self.a1, self.a2,
+        )
         if self.render_mode == "rgb_array":
-            fig.canvas.draw()
-            return np.asarray(fig.canvas.buffer_rgba())[..., :3].copy()
-        import matplotlib.pyplot as plt
-
-        fig.canvas.draw_idle()
-        plt.pause(1.0 / self.metadata["render_fps"])
+            return self._view.rgb()
+        self._view.show(1.0 / self.metadata["render_fps"])
         return None
 
-    def _figure(self) -> Any:
-        if self._fig is None:
-            if self.render_mode == "human":
-                import matplotlib.pyplot as plt
-
-                plt.ion()
-                self._fig = plt.figure(figsize=(5, 5), dpi=100)
-            else:
-                from matplotlib.backends.backend_agg import FigureCanvasAgg
-                from matplotlib.figure import Figure
-
-                self._fig = Figure(figsize=(5, 5), dpi=100)
-                FigureCanvasAgg(self._fig)
-            self._ax = self._fig.add_axes((0.1, 0.08, 0.86, 0.84))
-            self._render_static_dirty = True
-        return self._fig
-
-    def _draw(self, fig: Any) -> None:
-        from matplotlib.patches import Circle, Rectangle
-
-        ax = self._ax
-        spec = self.task_spec
-        if self._render_static_dirty:
-            ax.clear()
-            X = spec.X
-            ax.add_patch(Rectangle(tuple(X.lower), *X.size, fill=False, ec="black", lw=1.5))
-            self._unsafe_patches = []
-            for u in spec.unsafe:
-                b = u.at(self.t)
-                p = Rectangle(tuple(b.lower), *b.size, fc="tab:red", alpha=0.6, ec="darkred")
-                ax.add_patch(p)
-                self._unsafe_patches.append((u, p))
-            for box, col, name in (
-                (spec.initial_set, "tab:blue", "S"),
-                (spec.target_set, "tab:green", "T"),
-            ):
-                ax.add_patch(Rectangle(tuple(box.lower), *box.size, fc=col, alpha=0.3, ec=col))
-                ax.text(*box.center, name, ha="center", va="center", color=col, fontsize=12)
-            pad = 0.05 * float(X.size.max())
-            ax.set_xlim(X.lower[0] - pad, X.upper[0] + pad)
-            ax.set_ylim(X.lower[1] - pad, X.upper[1] + pad)
-            ax.set_aspect("equal")
-            ax.set_xlabel("x1 [m]")
-            ax.set_ylabel("x2 [m]")
-            self._tube_patch = Rectangle((0, 0), 1, 1, fill=False, ec="tab:orange", lw=1.5)
-            ax.add_patch(self._tube_patch)
-            (self._traj_line,) = ax.plot([], [], "-", color="tab:purple", lw=1.2)
-            radius = 0.03 * float(X.size.max())
-            self._robot_radius = radius
-            self._robot = Circle((0, 0), radius, fc="tab:gray", ec="black", zorder=5)
-            ax.add_patch(self._robot)
-            (self._heading,) = ax.plot([], [], "-", color="black", lw=2, zorder=6)
-            self._title = ax.set_title("")
-            self._render_static_dirty = False
-        for u, p in self._unsafe_patches:
-            if not u.is_static:
-                p.set_xy(tuple(u.at(self.t).lower))
-        lo, hi = self.tube.gamma(self.t)
-        self._tube_patch.set_xy((float(lo[0]), float(lo[1])))
-        self._tube_patch.set_width(float(hi[0] - lo[0]))
-        self._tube_patch.set_height(float(hi[1] - lo[1]))
-        if self._history:
-            xs, ys = zip(*self._history)  # noqa: B905
-            self._traj_line.set_data(xs, ys)
-        x1, x2, th = self._x1, self._x2, self._th
-        self._robot.center = (x1, x2)
-        L = 2.0 * self._robot_radius
-        self._heading.set_data([x1, x1 + L * math.cos(th)], [x2, x2 + L * math.sin(th)])
-        self._title.set_text(f"t = {self.t:.2f} s   b = {self.barrier_value():.3f}")
-
     def close(self) -> None:
-        if self._fig is not None:
-            if self.render_mode == "human":
-                import matplotlib.pyplot as plt
-
-                plt.close(self._fig)
-            self._fig = None
+        if self._view is not None:
+            self._view.close()
+            self._view = None
         super().close()
+
+    # the picture is a cache of matplotlib objects: copies and pickles draw their own
+    def __getstate__(self) -> dict[str, Any]:
+        return {**self.__dict__, "_view": None}
