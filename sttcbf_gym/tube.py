@@ -40,10 +40,10 @@ search, then the tube is optimized by one linear program (scipy's HiGHS):
    the shortest path is computed layer by layer (a compiled dynamic program, exact like
    Dijkstra); nodes that cannot reach the next window in time (each move holds >= 3 control
    points) are skipped, and a first pass skips nodes whose distance plus a lower bound of
-   the remaining cost exceeds 1.5 times a lower bound of the whole path (the plain pass
-   runs only if that one finds nothing). If no corridor exists at a knot density, the graph
-   with straight jumps over one free cell (a row of three cells) is tried before the knot
-   density is doubled (three densities in all).
+   the remaining cost exceeds 1.5 times a lower bound of the whole path plus a quarter of
+   the extent of X (the plain pass runs only if that one finds nothing). If no corridor
+   exists at a knot density, the graph with straight jumps over one free cell (a row of
+   three cells) is tried before the knot density is doubled (three densities in all).
 2. Linear program, decoupled per dimension once the sides are fixed. Variables: the control
    points of gamma_lower and gamma_upper. Constraints: all of the certificate above (with the
    sides from step 1), width >= ``min_width``, the rate limits, and x0-awareness
