@@ -934,6 +934,7 @@ def section_synthesis(cfg: Config) -> dict[str, Any]:
         pass
     out: dict[str, Any] = {
         "family": "sttcbf_gym.random_specs.random_specs(dim, n, seed)",
+        "load_average_1min_at_start": os.getloadavg()[0] if hasattr(os, "getloadavg") else None,
         "seed": cfg.seed,
         "targets_3d_s": SYNTHESIS_TARGETS,
     }
@@ -943,7 +944,7 @@ def section_synthesis(cfg: Config) -> dict[str, Any]:
         cpu: list[float] = []
         solved_wall: list[float] = []
         solved, infeasible, uncertified = [], [], []
-        retried = 0
+        retried = jumped = 0
         for case in cases:
             t0, c0 = time.perf_counter(), time.process_time()
             try:
@@ -958,6 +959,7 @@ def section_synthesis(cfg: Config) -> dict[str, Any]:
             solved.append(case.index)
             solved_wall.append(wall[-1])
             retried += int(tube.info.get("attempt", 0) > 0)
+            jumped += int(bool(tube.info.get("jumps", False)))
             if not tube.certificate.certified:
                 uncertified.append(case.index)
         out[f"{dim}d"] = {
@@ -966,10 +968,12 @@ def section_synthesis(cfg: Config) -> dict[str, Any]:
             "infeasible": infeasible,
             "uncertified": uncertified,
             "solved_after_retry": retried,
+            "solved_with_jumps": jumped,
             "wall_s": _spread_s(wall),
             "cpu_s": _spread_s(cpu),
             "solved_wall_s": _spread_s(solved_wall),
         }
+    out["load_average_1min_at_end"] = os.getloadavg()[0] if hasattr(os, "getloadavg") else None
     w3 = out["3d"]["wall_s"]
     out["targets_3d_met"] = None if w3 is None else {
         k: bool(w3[k] <= bound) for k, bound in SYNTHESIS_TARGETS.items()

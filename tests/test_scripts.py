@@ -63,6 +63,7 @@ def test_benchmark_sections_and_machine(bench: dict[str, Any]) -> None:
         "cartpole",
         "multi_uav",
         "sweep",
+        "synthesis",
         "targets",
     ):
         assert key in bench, key
@@ -71,6 +72,20 @@ def test_benchmark_sections_and_machine(bench: dict[str, Any]) -> None:
     assert m["quick"] is True
     if "MultiUAVPayload-v0" not in gym.registry:
         assert bench["multi_uav"]["skipped"] is True
+
+
+def test_benchmark_synthesis(bench: dict[str, Any]) -> None:
+    syn = bench["synthesis"]
+    for dim in ("2d", "3d"):
+        d = syn[dim]
+        assert d["specs"] >= 1 and 0 <= d["solved"] <= d["specs"]
+        assert d["solved"] + len(d["infeasible"]) == d["specs"]
+        assert d["uncertified"] == []
+        for key in ("wall_s", "cpu_s"):
+            st = d[key]
+            assert st["n"] == d["specs"]
+            assert 0 < st["median"] <= st["p90"] <= st["max"]
+    assert set(syn["targets_3d_met"]) == {"p90", "max"}
 
 
 def test_benchmark_sweep(bench: dict[str, Any]) -> None:
