@@ -40,7 +40,7 @@ search, then the tube is optimized by one linear program (scipy's HiGHS):
    the shortest path is computed layer by layer (a compiled dynamic program, exact like
    Dijkstra); nodes that cannot reach the next window in time (each move holds >= 3 control
    points) are skipped, and a first pass skips nodes whose distance plus a lower bound of
-   the remaining cost exceeds 1.5 times a lower bound of the whole path plus a quarter of
+   the remaining cost exceeds 1.25 times a lower bound of the whole path plus 0.15 times
    the extent of X (the plain pass runs only if that one finds nothing). If no corridor
    exists at a knot density, the graph with straight jumps over one free cell (a row of
    three cells) is tried before the knot density is doubled (three densities in all).
@@ -734,9 +734,10 @@ def _corridor_dp(
     return last, pred, reached
 
 
-#: cost budgets of the corridor search, as multiples of a lower bound of the path cost (the
-#: last, unbounded, pass is the plain search: it runs only when no path fits the budget)
-CORRIDOR_BUDGET: tuple[float, ...] = (1.5, math.inf)
+#: cost budgets of the corridor search: (multiple of a lower bound of the path cost, plus a
+#: fraction of the extent of X); the last, unbounded, pass is the plain search: it runs only
+#: when no path fits the budget
+CORRIDOR_BUDGET: tuple[tuple[float, float], ...] = ((1.25, 0.15), (math.inf, 0.0))
 
 
 @dataclass
@@ -841,9 +842,9 @@ def _search(prob: _Problem, jumps: bool = False) -> tuple[FloatArray, FloatArray
     start = start_cells.astype(np.int64)
     lb = tiny + float(np.min([bound.at(0, centers[c]) for c in start]))
     extent = float(spec.X.size.max())
-    for factor in CORRIDOR_BUDGET:
+    for factor, slack in CORRIDOR_BUDGET:
         # first with a cost budget (exact whenever a path within it exists), then without
-        ub = factor * lb + 0.25 * extent if math.isfinite(factor) else math.inf
+        ub = factor * lb + slack * extent if math.isfinite(factor) else math.inf
         last, pred, reached = _corridor_dp(
             allowed, free, start, mv.target, mv.tau, mv.cost, mv.corners, mv.n_corners, HOLD,
             tiny, centers, bound.next_win, bound.lo, bound.hi, bound.rest, ub,
