@@ -943,7 +943,7 @@ def section_synthesis(cfg: Config) -> dict[str, Any]:
         wall: list[float] = []
         cpu: list[float] = []
         solved_wall: list[float] = []
-        solved, infeasible, uncertified = [], [], []
+        solved, infeasible, uncertified, narrow_start = [], [], [], []
         retried = jumped = 0
         for case in cases:
             t0, c0 = time.perf_counter(), time.process_time()
@@ -960,13 +960,23 @@ def section_synthesis(cfg: Config) -> dict[str, Any]:
             solved_wall.append(wall[-1])
             retried += int(tube.info.get("attempt", 0) > 0)
             jumped += int(bool(tube.info.get("jumps", False)))
-            if not tube.certificate.certified:
-                uncertified.append(case.index)
+            cert = tube.certificate
+            if not cert.certified:
+                # with x0 near the edge of S the tube may start narrower than min_width
+                # (documented); every other margin must still be >= 0
+                c = cert.as_dict()
+                others = [c["inside_X"], *c["unsafe"], *c["windows"]]
+                others += [v for v in (c["rate"], c["accel"]) if v is not None]
+                if "x0" in case.options and min(others) >= 0.0 and c["min_width"] > 0.0:
+                    narrow_start.append(case.index)
+                else:
+                    uncertified.append(case.index)
         out[f"{dim}d"] = {
             "specs": len(cases),
             "solved": len(solved),
             "infeasible": infeasible,
             "uncertified": uncertified,
+            "x0_narrow_start": narrow_start,
             "solved_after_retry": retried,
             "solved_with_jumps": jumped,
             "wall_s": _spread_s(wall),
