@@ -40,7 +40,7 @@ Sections (one function each; an environment that is not registered is reported a
   three tables are identical.
 * ``synthesis``          - tube synthesis time (median, p90, max; wall and CPU seconds) and
   solved counts on the fixed seeded family of :func:`sttcbf_gym.random_specs.random_specs`,
-  2-D and 3-D (100 and 60 specs; 4 and 3 with ``--quick``), with issue 13's 3-D targets.
+  2-D and 3-D (100 specs each; 4 and 3 with ``--quick``), with issue 13's 3-D targets.
 * ``render``             - ``rgb_array`` frame times (median ms): OmniRobotPTRAS-v0 over 50
   frames against the 15 ms target, MultiUAVPayload-v0 over 20 frames.
 * ``targets``            - the issue's targets next to the measured values, each with "met".
@@ -906,7 +906,7 @@ def section_sweep(cfg: Config) -> dict[str, Any]:
 
 
 #: synthesis section: specs per dimension of the fixed random family (full, quick runs)
-SYNTHESIS_SPECS: dict[int, tuple[int, int]] = {2: (100, 4), 3: (60, 3)}
+SYNTHESIS_SPECS: dict[int, tuple[int, int]] = {2: (100, 4), 3: (100, 3)}
 #: issue 13's targets for 3-D synthesis on the family (seconds)
 SYNTHESIS_TARGETS: dict[str, float] = {"p90": 1.0, "max": 5.0}
 

@@ -50,10 +50,11 @@ def _solve(dim: int, index: int):
     return case, kw, synthesize_tube(case.spec, **kw)
 
 
-#: specs of the family (dim, index) that the synthesis before issue 13 solved (a subset of
-#: the cheaper ones; the full comparison is in the issue's report)
-PREVIOUSLY_SOLVED_2D = [1, 2, 3, 4, 5, 6, 7, 11]
-PREVIOUSLY_SOLVED_3D = [5, 9]
+#: specs of the family (seed 0) that the synthesis before issue 13 solved (a subset of the
+#: cheaper ones, including ones it solved only at 2x or 4x the knot density: 2-D 16, 65 and
+#: 88; 3-D 28 and 81); the full comparison is in the issue's report
+PREVIOUSLY_SOLVED_2D = [1, 2, 3, 16, 65, 88]
+PREVIOUSLY_SOLVED_3D = [5, 28, 81]
 
 
 @pytest.mark.parametrize("index", PREVIOUSLY_SOLVED_2D)
@@ -68,6 +69,26 @@ def test_previously_solved_3d_still_solved_and_certified(index):
     _case, kw, tube = _solve(3, index)
     assert tube.certificate.certified or "x0" in kw
     dense_check(tube, n_t=4001, x0=kw.get("x0"))
+
+
+def test_jumps_only_when_the_plain_corridor_fails():
+    # 3-D case 28: no plain corridor at 6 spans/s (the old search needed 12); with straight
+    # jumps one is found at 6 spans/s
+    _case, _kw, tube = _solve(3, 28)
+    assert tube.info["jumps"] is True and tube.info["attempt"] == 0
+    _case, _kw, tube = _solve(2, 1)
+    assert tube.info["jumps"] is False
+
+
+@pytest.mark.parametrize(
+    ("index", "reason"),
+    [(29, "the corridor is narrower than min_width"),
+     (47, "no collision-free corridor of cells connects the reach windows")],
+)
+def test_previously_infeasible_2d_same_reason(index, reason):
+    case = random_case(2, 0, index)
+    with pytest.raises(InfeasibleSpecError, match=reason):
+        synthesize_tube(case.spec, **case.synthesis_kwargs())
 
 
 @pytest.mark.slow
