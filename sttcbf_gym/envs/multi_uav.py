@@ -34,6 +34,7 @@ from sttcbf_gym.envs.uav_view import BoxStyle, Floor, FollowCamera, TranslucentB
 from sttcbf_gym.quiet import drop_lines
 from sttcbf_gym.spec import Box, ReachWindow, Spec, SpecError, UnsafeBox
 from sttcbf_gym.tube import Tube, synthesize_tube
+from sttcbf_gym.validation import check_keys, strict_keywords
 from sttcbf_gym.validation import check_real as _real
 
 # pybullet's C code prints its build time to stderr on import and "argv[0]=" to stdout on
@@ -366,6 +367,7 @@ class MultiUAVPayloadEnv(gym.Env):
     relative_degree: int = 2
     _gui_owner: int | None = None
 
+    @strict_keywords
     def __init__(
         self,
         render_mode: str | None = None,
@@ -751,6 +753,7 @@ class MultiUAVPayloadEnv(gym.Env):
     def reset(
         self, *, seed: int | None = None, options: dict[str, Any] | None = None
     ) -> tuple[NDArray[np.float32], dict[str, Any]]:
+        check_keys("reset option", options or {}, ("x0",))  # before anything changes
         super().reset(seed=seed)
         if self._client is None:
             self._connect()

@@ -104,12 +104,16 @@ from gymnasium.vector.utils import batch_space
 from numba import njit
 from numpy.typing import ArrayLike, NDArray
 
+from sttcbf_gym import compile_notice
 from sttcbf_gym.envs import omni_robot as _single
 from sttcbf_gym.envs.omni_robot import OmniRobotPTRASEnv
 from sttcbf_gym.spec import Spec
 from sttcbf_gym.tube import InfeasibleSpecError, Tube
+from sttcbf_gym.validation import check_keys
 
 __all__ = ["OmniRobotPTRASVectorEnv", "TubePool", "benchmark_vector"]
+
+compile_notice.install()  # one line on stderr when the step kernels compile (not on a cache hit)
 
 FloatArray = NDArray[np.float64]
 IntArray = NDArray[np.int64]
@@ -972,6 +976,7 @@ class OmniRobotPTRASVectorEnv(VectorEnv):
                     f"length={len(seeds)}."
                 )
         opts = dict(options) if options else {}
+        check_keys("reset option", opts, (*_single.RESET_OPTIONS, "reset_mask"))
         mask = opts.pop("reset_mask", None)
         if mask is not None:
             if not isinstance(mask, np.ndarray) or mask.dtype != np.bool_ or mask.shape != (N,):
@@ -984,11 +989,6 @@ class OmniRobotPTRASVectorEnv(VectorEnv):
             rows = np.flatnonzero(mask)
         else:
             rows = np.arange(N)
-        unknown = sorted(set(opts) - {"x0", "theta0"})
-        if unknown:
-            raise ValueError(
-                f"unknown reset option(s) {unknown}; allowed: 'x0', 'theta0', 'reset_mask'"
-            )
         x0_all = self._option_rows("x0", opts.get("x0"), (2,))
         th_all = self._option_rows("theta0", opts.get("theta0"), ())
         self._obs = self._obs.copy()  # the last returned array is the caller's: do not write it

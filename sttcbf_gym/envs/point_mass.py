@@ -18,6 +18,7 @@ from numpy.typing import NDArray
 from sttcbf_gym.barrier import STTBarrier
 from sttcbf_gym.spec import Spec
 from sttcbf_gym.tube import Tube, synthesize_tube
+from sttcbf_gym.validation import check_keys, strict_keywords
 
 __all__ = ["PointMassEnv"]
 
@@ -47,6 +48,7 @@ class PointMassEnv(gym.Env):
     relative_degree: int
     tube: Tube | None = None
 
+    @strict_keywords
     def __init__(
         self,
         spec: Spec,
@@ -143,6 +145,7 @@ class PointMassEnv(gym.Env):
     def reset(
         self, *, seed: int | None = None, options: dict[str, Any] | None = None
     ) -> tuple[FloatArray, dict[str, Any]]:
+        check_keys("reset option", options or {}, ("x0",))  # before anything changes
         super().reset(seed=seed)
         S = self.task_spec.initial_set
         if options and "x0" in options:
