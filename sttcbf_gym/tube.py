@@ -107,6 +107,7 @@ from numpy.typing import ArrayLike, NDArray
 from scipy.interpolate import BSpline
 from scipy.optimize import linprog
 
+from sttcbf_gym import compile_notice
 from sttcbf_gym.barrier import inner_box_radius, validate_parameters
 from sttcbf_gym.spec import Box, Spec, SpecError
 from sttcbf_gym.validation import check_keys
@@ -124,6 +125,8 @@ __all__ = [
 
 FloatArray = NDArray[np.float64]
 DEGREE = 3
+
+compile_notice.install()  # one line on stderr when the corridor kernels compile (not on a hit)
 
 
 class InfeasibleSpecError(SpecError):
