@@ -552,6 +552,7 @@ class _Moves:
     cost: FloatArray  # (C, J)
     corners: NDArray[np.int64]  # (C, J, 2^n - 2), other cells of the block of the move
     n_corners: NDArray[np.int64]  # (J,)
+    vmax_h: float  # largest displacement per control point at the rate bound (inf: none)
 
 
 def _moves(prob: _Problem, shape: tuple[int, ...], centers: FloatArray, sizes: FloatArray,
@@ -583,7 +584,7 @@ def _moves(prob: _Problem, shape: tuple[int, ...], centers: FloatArray, sizes: F
         np.array(shape, dtype=np.int64), offsets, subs, n_corners, centers, sizes, vmax_h,
         prob.M, HOLD, tiny,
     )
-    return _Moves(offsets, target, tau, cost, corners, n_corners)
+    return _Moves(offsets, target, tau, cost, corners, n_corners, vmax_h)
 
 
 @njit(cache=True, nogil=True)
@@ -644,8 +645,8 @@ def _corridor_dp(
     allowed: Any, free: Any, start_cells: Any, target: Any, tau: Any, cost: Any,
     corners: Any, n_corners: Any, hold: int, tiny: float, centers: Any, next_win: Any,
     win_lo: Any, win_hi: Any, rest: Any, ub: float, shape: Any, due: Any, due_win: Any,
-    idx_lo: Any, idx_hi: Any, reach: int,
-) -> tuple[Any, Any, Any]:  # pragma: no cover - compiled
+    idx_lo: Any, idx_hi: Any, reach: int, vmax_h: float,
+) -> tuple[Any, Any, Any, bool]:  # pragma: no cover - compiled
     """Shortest path through the time-expanded corridor graph, layer by layer.
 
     Every edge goes from control point k to a later one, so relaxing the layers in order of
@@ -658,7 +659,10 @@ def _corridor_dp(
     ``win_hi``), plus ``rest``, the box-to-box distances of the windows after it.
     A node that cannot be in window ``due_win[k]`` (cell indices ``idx_lo`` .. ``idx_hi``
     per axis) by its first tied control point ``due[k]`` is not expanded either: every move
-    holds its cell >= ``hold`` control points and advances <= ``reach`` cells per axis.
+    holds its cell >= ``hold`` control points and advances <= ``reach`` cells per axis, and
+    holds it >= (Chebyshev displacement of the centre) / ``vmax_h`` control points (the
+    move's tau, :func:`_move_table`), so the moves to the window take >= the Chebyshev
+    distance to the box of its cell centres / ``vmax_h``.
     """
     n = centers.shape[1]
     strides = np.ones(n, dtype=np.int64)
@@ -686,6 +690,7 @@ def _corridor_dp(
         pred[0, c] = -2
     last = np.full(C, np.inf)
     pending = len(start_cells)  # finite labels in the ring buffer
+    cut = False  # whether ub skipped a node (else the result is that of the plain search)
     for k in range(M):
         if pending == 0:
             break  # no later layer can be reached
@@ -703,15 +708,19 @@ def _corridor_dp(
                     e = max(win_lo[m, a] - centers[c, a], centers[c, a] - win_hi[m, a], 0.0)
                     gap += e * e
                 if d + math.sqrt(gap) + rest[m] > ub:
+                    cut = True
                     continue
             m = due_win[k]
             if m >= 0:
-                cells, rem = 0, c
+                cells, cheb, rem = 0, 0.0, c
                 for a in range(n):
                     p = rem // strides[a]
                     rem -= p * strides[a]
                     cells = max(cells, idx_lo[m, a] - p, p - idx_hi[m, a])
-                if k + hold * ((cells + reach - 1) // reach) > due[k]:
+                    cheb = max(cheb, win_lo[m, a] - centers[c, a], centers[c, a] - win_hi[m, a])
+                # 1e-5: the moves round tau up from (displacement / vmax_h - 1e-9) each
+                need = max(hold * ((cells + reach - 1) // reach), cheb / vmax_h - 1e-5)
+                if k + need > due[k]:
                     continue
             if k + 1 < M and run[k, c] >= 1 and allowed[k + 1, c]:
                 r1 = (k + 1) % B
@@ -744,7 +753,7 @@ def _corridor_dp(
         if k == M - 1:
             last[:] = dist[row]
         dist[row, :] = np.inf
-    return last, pred, reached
+    return last, pred, reached, cut
 
 
 #: cost budgets of the corridor search: (multiple of a lower bound of the path cost, plus a
@@ -858,16 +867,16 @@ def _search(prob: _Problem, jumps: bool = False) -> tuple[FloatArray, FloatArray
     for factor, slack in CORRIDOR_BUDGET:
         # first with a cost budget (exact whenever a path within it exists), then without
         ub = factor * lb + slack * extent if math.isfinite(factor) else math.inf
-        last, pred, reached = _corridor_dp(
+        last, pred, reached, cut = _corridor_dp(
             allowed, free, start, mv.target, mv.tau, mv.cost, mv.corners, mv.n_corners, HOLD,
             tiny, centers, bound.next_win, bound.lo, bound.hi, bound.rest, ub,
             np.array(shape, dtype=np.int64), bound.due, bound.due_win, bound.idx_lo,
-            bound.idx_hi, 2 if jumps else 1,
+            bound.idx_hi, 2 if jumps else 1, mv.vmax_h,
         )
         best = int(np.argmin(last))
-        if math.isfinite(last[best]):
-            break
-    else:
+        if math.isfinite(last[best]) or not cut:
+            break  # found, or the budget skipped nothing: a larger one finds nothing either
+    if not math.isfinite(last[best]):
         kmax = int(np.flatnonzero(reached).max())
         return f"corridor search reached control point {kmax} of {M - 1}"
     cell_of = _path_cells(pred, best, mv, shape)
