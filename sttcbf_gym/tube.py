@@ -29,14 +29,21 @@ search, then the tube is optimized by one linear program (scipy's HiGHS):
 
 1. Corridor search. The faces of X, of the reach windows and of the (inflated) unsafe boxes cut
    X into a rectilinear grid of cells (long intervals are subdivided so a cell can be crossed
-   at the rate bound). A time-expanded graph has a node per (control point, cell, motion state);
-   a node exists if the cell is free of every unsafe box swept over the control point's spans
-   and inside every reach window the control point is tied to. Moves go to face-adjacent
-   cells; a turn is allowed only after the cell was held for three control points, so that any
-   four consecutive control points (one span) lie in a free box: two adjacent cells, or a
-   straight row. The shortest path (scipy.sparse.csgraph.dijkstra, cost = centre-to-centre
-   distance) fixes, for each span and unsafe set, the separating dimension and side with the
-   largest gap.
+   at the rate bound). A time-expanded graph has a node per (control point, cell); a node
+   exists if the cell is free of every unsafe box swept over the control point's spans and
+   inside every reach window the control point is tied to. A move goes to one of the 3^n - 1
+   neighbouring cells (the whole block between them free) after the cell was held for at
+   least three control points (more if the rate bound needs it), so that any four
+   consecutive control points (one span) lie in a free box of two neighbouring cells. The
+   shortest path (cost = centre-to-centre distance) fixes, for each span and unsafe set, the
+   separating dimension and side with the largest gap. Every edge goes forward in time, so
+   the shortest path is computed layer by layer (a compiled dynamic program, exact like
+   Dijkstra); nodes that cannot reach the next window in time (each move holds >= 3 control
+   points) are skipped, and a first pass skips nodes whose distance plus a lower bound of
+   the remaining cost exceeds 1.25 times a lower bound of the whole path plus 0.15 times
+   the extent of X (the plain pass runs only if that one finds nothing). If no corridor
+   exists at a knot density, the graph with straight jumps over one free cell (a row of
+   three cells) is tried before the knot density is doubled (three densities in all).
 2. Linear program, decoupled per dimension once the sides are fixed. Variables: the control
    points of gamma_lower and gamma_upper. Constraints: all of the certificate above (with the
    sides from step 1), width >= ``min_width``, the rate limits, and x0-awareness
@@ -95,11 +102,12 @@ from typing import Any
 
 import numpy as np
 import scipy.sparse as sp
+from numba import njit
 from numpy.typing import ArrayLike, NDArray
 from scipy.interpolate import BSpline
 from scipy.optimize import linprog
-from scipy.sparse.csgraph import dijkstra
 
+from sttcbf_gym import compile_notice
 from sttcbf_gym.barrier import inner_box_radius, validate_parameters
 from sttcbf_gym.spec import Box, Spec, SpecError
 from sttcbf_gym.validation import check_keys
@@ -117,6 +125,8 @@ __all__ = [
 
 FloatArray = NDArray[np.float64]
 DEGREE = 3
+
+compile_notice.install()  # one line on stderr when the corridor kernels compile (not on a hit)
 
 
 class InfeasibleSpecError(SpecError):
@@ -497,7 +507,323 @@ def _tied_windows(prob: _Problem) -> list[list[int]]:
 HOLD = DEGREE  # control points a corridor cell is held, so one span sees at most two cells
 
 
-def _search(prob: _Problem) -> tuple[FloatArray, FloatArray] | str:
+def _blocked_spans(prob: _Problem, coords: list[FloatArray], shape: tuple[int, ...]) -> Any:
+    """blocked[s] (shape (K,) + grid shape): cells met by an inflated unsafe box swept over
+    span s. The grid is rectilinear, so the cells met on each axis are one index range."""
+    spec, K, d, eps = prob.spec, prob.K, prob.clearance, 1e-9
+    blocked = np.zeros((K, *shape), dtype=bool)
+    taus = prob.taus
+    for u in spec.unsafe:
+        lo, hi = u.swept(taus[:-1], taus[1:])  # (K, n), exact for the piecewise-linear motion
+        lo, hi = lo - d, hi + d
+        # cell i of axis a is met iff cell_lo < hi - eps and lo + eps < cell_hi
+        first = [np.searchsorted(c[1:], lo[:, a] + eps, side="right") for a, c in enumerate(coords)]
+        stop = [np.searchsorted(c[:-1], hi[:, a] - eps, side="left") for a, c in enumerate(coords)]
+        spans = range(1) if u.is_static else range(K)
+        for s in spans:
+            idx = tuple(slice(int(f[s]), int(e[s])) for f, e in zip(first, stop))  # noqa: B905
+            if u.is_static:
+                blocked[(slice(None), *idx)] = True
+            else:
+                blocked[(s, *idx)] = True
+    return blocked.reshape(K, -1)
+
+
+def _window_mask(box: Box, coords: list[FloatArray], shape: tuple[int, ...]) -> Any:
+    """Cells inside ``box`` (up to 1e-9), as a flat boolean mask."""
+    eps = 1e-9
+    mask = np.zeros(shape, dtype=bool)
+    idx = tuple(
+        slice(int(np.searchsorted(c[:-1], box.lower[a] - eps, side="left")),
+              int(np.searchsorted(c[1:], box.upper[a] + eps, side="right")))
+        for a, c in enumerate(coords)
+    )
+    mask[idx] = True
+    return mask.ravel()
+
+
+@dataclass
+class _Moves:
+    """Moves of the corridor graph per (cell, offset): target, hold length, cost, corners."""
+
+    offsets: NDArray[np.int64]  # (J, n)
+    target: NDArray[np.int64]  # (C, J), -1 outside the grid
+    tau: NDArray[np.int64]  # (C, J) control points the source cell is held
+    cost: FloatArray  # (C, J)
+    corners: NDArray[np.int64]  # (C, J, 2^n - 2), other cells of the block of the move
+    n_corners: NDArray[np.int64]  # (J,)
+    vmax_h: float  # largest displacement per control point at the rate bound (inf: none)
+
+
+def _moves(prob: _Problem, shape: tuple[int, ...], centers: FloatArray, sizes: FloatArray,
+           tiny: float, with_jumps: bool = False) -> _Moves:
+    """Every move to the 3^n - 1 neighbouring cells, with the cells of the block it crosses
+    (``subs``: the corners of the block other than source and target, per offset), and with
+    ``with_jumps`` the straight jumps over one cell along an axis (the middle cell free)."""
+    n = len(shape)
+    offsets = np.stack(np.meshgrid(*[[-1, 0, 1]] * n, indexing="ij"), -1).reshape(-1, n)
+    offsets = offsets[np.any(offsets != 0, axis=1)]
+    eye = np.eye(n, dtype=np.int64)
+    jumps = np.concatenate([2 * eye, -2 * eye]) if with_jumps else np.zeros((0, n), np.int64)
+    cube = np.stack(np.meshgrid(*[[0, 1]] * n, indexing="ij"), -1).reshape(-1, n)
+    J = offsets.shape[0]
+    subs = np.zeros((J + jumps.shape[0], max(1, 2**n - 2), n), dtype=np.int64)
+    n_corners = np.zeros(J + jumps.shape[0], dtype=np.int64)
+    for j, off in enumerate(offsets):
+        support = (off != 0).astype(np.int64)
+        for sub in cube:
+            if np.any(sub * support != sub) or not np.any(sub) or np.array_equal(sub, support):
+                continue
+            subs[j, n_corners[j]] = sub * off
+            n_corners[j] += 1
+    subs[J:, 0] = jumps // 2
+    n_corners[J:] = 1
+    vmax_h = (prob.max_rate if prob.max_rate is not None else math.inf) * prob.spec.t_c / prob.K
+    offsets = np.concatenate([offsets, jumps])
+    target, tau, cost, corners = _move_table(
+        np.array(shape, dtype=np.int64), offsets, subs, n_corners, centers, sizes, vmax_h,
+        prob.M, HOLD, tiny,
+    )
+    return _Moves(offsets, target, tau, cost, corners, n_corners, vmax_h)
+
+
+@njit(cache=True, nogil=True)
+def _move_table(
+    shape: Any, offsets: Any, subs: Any, n_corners: Any, centers: Any, sizes: Any,
+    vmax_h: float, M: int, hold: int, tiny: float,
+) -> tuple[Any, Any, Any, Any]:  # pragma: no cover - compiled
+    C, n = centers.shape
+    J = offsets.shape[0]
+    target = np.full((C, J), -1, dtype=np.int64)
+    tau = np.zeros((C, J), dtype=np.int64)
+    cost = np.zeros((C, J))
+    corners = np.zeros((C, J, subs.shape[1]), dtype=np.int64)
+    strides = np.ones(n, dtype=np.int64)
+    for a in range(n - 2, -1, -1):
+        strides[a] = strides[a + 1] * shape[a + 1]
+    pos = np.zeros(n, dtype=np.int64)
+    for c in range(C):
+        rem = c
+        for a in range(n):
+            pos[a] = rem // strides[a]
+            rem -= pos[a] * strides[a]
+        for j in range(J):
+            inside = True
+            c2 = 0
+            for a in range(n):
+                p = pos[a] + offsets[j, a]
+                if p < 0 or p >= shape[a]:
+                    inside = False
+                    break
+                c2 += p * strides[a]
+            if not inside:
+                continue
+            target[c, j] = c2
+            delta, crossing, sq = 0.0, 0.0, 0.0
+            for a in range(n):
+                dc = centers[c2, a] - centers[c, a]
+                delta = max(delta, abs(dc))
+                cross = 0.5 * (sizes[c, a] + sizes[c2, a])
+                if abs(offsets[j, a]) == 2:  # a jump also crosses the middle cell
+                    cross += sizes[c + (offsets[j, a] // 2) * strides[a], a]
+                crossing = max(crossing, cross)
+                sq += dc * dc
+            # half of each cell is crossed at the rate bound
+            steps = min(np.ceil(min(delta, crossing) / vmax_h - 1e-9), float(M))
+            tau[c, j] = max(hold, int(steps))
+            cost[c, j] = math.sqrt(sq) + tiny
+            for q in range(n_corners[j]):
+                cq = 0
+                for a in range(n):
+                    cq += (pos[a] + subs[j, q, a]) * strides[a]
+                corners[c, j, q] = cq
+    return target, tau, cost, corners
+
+
+@njit(cache=True, nogil=True)
+def _corridor_dp(
+    allowed: Any, free: Any, start_cells: Any, target: Any, tau: Any, cost: Any,
+    corners: Any, n_corners: Any, hold: int, tiny: float, centers: Any, next_win: Any,
+    win_lo: Any, win_hi: Any, rest: Any, ub: float, shape: Any, due: Any, due_win: Any,
+    idx_lo: Any, idx_hi: Any, reach: int, vmax_h: float,
+) -> tuple[Any, Any, Any, bool]:  # pragma: no cover - compiled
+    """Shortest path through the time-expanded corridor graph, layer by layer.
+
+    Every edge goes from control point k to a later one, so relaxing the layers in order of
+    k is exact (the same distances as Dijkstra on the graph). dist keeps only the layers a
+    move can reach (a ring buffer); pred[k, c] records how (k, c) was reached: -2 from the
+    source, -3 by staying in c, j >= 0 by move j (the source cell follows from the offset).
+    A node whose distance plus a lower bound of the cost still to come exceeds ``ub`` is not
+    expanded: it lies on no path of cost <= ub. The bound: the distance from the cell centre
+    to the box of the centres of the next window's cells (``next_win[k]``, boxes ``win_lo``,
+    ``win_hi``), plus ``rest``, the box-to-box distances of the windows after it.
+    A node that cannot be in window ``due_win[k]`` (cell indices ``idx_lo`` .. ``idx_hi``
+    per axis) by its first tied control point ``due[k]`` is not expanded either: every move
+    holds its cell >= ``hold`` control points and advances <= ``reach`` cells per axis, and
+    holds it >= (Chebyshev displacement of the centre) / ``vmax_h`` control points (the
+    move's tau, :func:`_move_table`), so the moves to the window take >= the Chebyshev
+    distance to the box of its cell centres / ``vmax_h``.
+    """
+    n = centers.shape[1]
+    strides = np.ones(n, dtype=np.int64)
+    for a in range(n - 2, -1, -1):
+        strides[a] = strides[a + 1] * shape[a + 1]
+    M, C = allowed.shape
+    J = target.shape[1]
+    tmax = 1
+    for c in range(C):
+        for j in range(J):
+            if target[c, j] >= 0 and tau[c, j] > tmax:
+                tmax = tau[c, j]
+    B = tmax + 1
+    dist = np.full((B, C), np.inf)
+    pred = np.full((M, C), -1, dtype=np.int8)
+    reached = np.zeros(M, dtype=np.bool_)
+    # run[k, c]: consecutive allowed control points from k (capped: no move needs more)
+    run = np.zeros((M + 1, C), dtype=np.int32)
+    for k in range(M - 1, -1, -1):
+        for c in range(C):
+            if allowed[k, c]:
+                run[k, c] = min(run[k + 1, c] + 1, tmax)
+    for c in start_cells:
+        dist[0, c] = tiny
+        pred[0, c] = -2
+    last = np.full(C, np.inf)
+    pending = len(start_cells)  # finite labels in the ring buffer
+    cut = False  # whether ub skipped a node (else the result is that of the plain search)
+    for k in range(M):
+        if pending == 0:
+            break  # no later layer can be reached
+        row = k % B
+        for c in range(C):
+            d = dist[row, c]
+            if d == np.inf:
+                continue
+            pending -= 1
+            reached[k] = True
+            if ub < np.inf:
+                m = next_win[k]
+                gap = 0.0
+                for a in range(n):
+                    e = max(win_lo[m, a] - centers[c, a], centers[c, a] - win_hi[m, a], 0.0)
+                    gap += e * e
+                if d + math.sqrt(gap) + rest[m] > ub:
+                    cut = True
+                    continue
+            m = due_win[k]
+            if m >= 0:
+                cells, cheb, rem = 0, 0.0, c
+                for a in range(n):
+                    p = rem // strides[a]
+                    rem -= p * strides[a]
+                    cells = max(cells, idx_lo[m, a] - p, p - idx_hi[m, a])
+                    cheb = max(cheb, win_lo[m, a] - centers[c, a], centers[c, a] - win_hi[m, a])
+                # 1e-5: the moves round tau up from (displacement / vmax_h - 1e-9) each
+                need = max(hold * ((cells + reach - 1) // reach), cheb / vmax_h - 1e-5)
+                if k + need > due[k]:
+                    continue
+            if k + 1 < M and run[k, c] >= 1 and allowed[k + 1, c]:
+                r1 = (k + 1) % B
+                if d + tiny < dist[r1, c]:
+                    pending += dist[r1, c] == np.inf
+                    dist[r1, c] = d + tiny
+                    pred[k + 1, c] = -3
+            r = run[k, c]
+            if r < hold:
+                continue
+            for j in range(J):
+                c2 = target[c, j]
+                t = tau[c, j]
+                if c2 < 0 or t > r or k + t >= M:
+                    continue
+                nd = d + cost[c, j]
+                r2 = (k + t) % B
+                # cheapest test first: most relaxations do not improve the label
+                if not nd < dist[r2, c2] or not allowed[k + t, c2]:
+                    continue
+                ok = True
+                for q in range(n_corners[j]):
+                    if not free[k + t - 1, corners[c, j, q]]:
+                        ok = False
+                        break
+                if ok:
+                    pending += dist[r2, c2] == np.inf
+                    dist[r2, c2] = nd
+                    pred[k + t, c2] = j
+        if k == M - 1:
+            last[:] = dist[row]
+        dist[row, :] = np.inf
+    return last, pred, reached, cut
+
+
+#: cost budgets of the corridor search: (multiple of a lower bound of the path cost, plus a
+#: fraction of the extent of X); the last, unbounded, pass is the plain search: it runs only
+#: when no path fits the budget
+CORRIDOR_BUDGET: tuple[tuple[float, float], ...] = ((1.25, 0.15), (math.inf, 0.0))
+
+
+@dataclass
+class _CostToGo:
+    """Lower bound of the corridor cost from a cell centre at control point k: distance to the
+    box of the centres of the next window's cells, plus the box-to-box distances after it."""
+
+    next_win: NDArray[np.int64]  # (M,) first window whose tied control points reach k
+    lo: FloatArray  # (W, n)
+    hi: FloatArray
+    rest: FloatArray  # (W,)
+    due: NDArray[np.int64]  # (M,) first tied control point of the next window not yet begun
+    due_win: NDArray[np.int64]  # (M,) that window, -1 after the last one has begun
+    idx_lo: NDArray[np.int64]  # (W, n) index range of each window's cells
+    idx_hi: NDArray[np.int64]
+
+    def at(self, k: int, x: FloatArray) -> float:
+        m = int(self.next_win[k])
+        gap = np.maximum(np.maximum(self.lo[m] - x, x - self.hi[m]), 0.0)
+        return float(np.linalg.norm(gap)) + float(self.rest[m])
+
+
+def _cost_to_go(
+    prob: _Problem, tied: list[list[int]], masks: list[Any], centers: FloatArray,
+    shape: tuple[int, ...],
+) -> _CostToGo:
+    W = len(prob.spec.windows)
+    lo = np.array([centers[mk].min(axis=0) if mk.any() else w.box.lower
+                   for mk, w in zip(masks, prob.spec.windows)])  # noqa: B905
+    hi = np.array([centers[mk].max(axis=0) if mk.any() else w.box.upper
+                   for mk, w in zip(masks, prob.spec.windows)])  # noqa: B905
+    last_cp = np.full(W, -1, dtype=np.int64)
+    for k, ms in enumerate(tied):
+        for m in ms:
+            last_cp[m] = max(last_cp[m], k)
+    # windows are in time order; a control point after every tied one belongs to the last
+    next_win = np.full(prob.M, W - 1, dtype=np.int64)
+    for k in range(prob.M):
+        later = np.flatnonzero(last_cp >= k)
+        if later.size:
+            next_win[k] = int(later.min())
+    step = np.zeros(W)
+    gaps = np.maximum(np.maximum(lo[1:] - hi[:-1], lo[:-1] - hi[1:]), 0.0)
+    step[:-1] = np.linalg.norm(gaps, axis=1)
+    rest = np.cumsum(step[::-1])[::-1]  # window m -> m + 1 -> ... -> the last window
+    first_cp = np.full(W, prob.M, dtype=np.int64)
+    for k in range(len(tied) - 1, -1, -1):
+        for m in tied[k]:
+            first_cp[m] = k
+    due = np.zeros(prob.M, dtype=np.int64)
+    due_win = np.full(prob.M, -1, dtype=np.int64)
+    for k in range(prob.M):
+        later = np.flatnonzero(first_cp > k)
+        if later.size:
+            due_win[k] = int(later[np.argmin(first_cp[later])])
+            due[k] = int(first_cp[due_win[k]])
+    idx = [np.stack(np.unravel_index(np.flatnonzero(mk), shape), axis=-1) for mk in masks]
+    idx_lo = np.array([i.min(axis=0) if i.size else np.zeros(len(shape), int) for i in idx])
+    idx_hi = np.array([i.max(axis=0) if i.size else np.full(len(shape), -1) for i in idx])
+    return _CostToGo(next_win, lo, hi, rest, due, due_win, idx_lo.astype(np.int64),
+                     idx_hi.astype(np.int64))
+
+
+def _search(prob: _Problem, jumps: bool = False) -> tuple[FloatArray, FloatArray] | str:
     """Corridor search; returns per-control-point cell boxes (lo, hi) or a failure reason.
 
     Graph nodes are (control point k, cell c). A move c -> c' (face- or corner-adjacent, the
@@ -505,95 +831,26 @@ def _search(prob: _Problem) -> tuple[FloatArray, FloatArray] | str:
     large enough to cross at the rate bound; so any four consecutive control points lie in at
     most two neighbouring cells whose bounding box is free of every swept unsafe box.
     """
-    spec, n, M, K = prob.spec, prob.spec.n, prob.M, prob.K
+    spec, M, K = prob.spec, prob.M, prob.K
     coords, cell_lo, cell_hi = _grid(prob)
     C = cell_lo.shape[0]
     shape = tuple(len(c) - 1 for c in coords)
     eps = 1e-9
-    blocked_span = np.zeros((K, C), dtype=bool)
-    for u in spec.unsafe:
-        for s in range(K):
-            lo, hi = u.swept(float(prob.taus[s]), float(prob.taus[s + 1]))
-            lo, hi = lo - prob.clearance, hi + prob.clearance
-            hit = np.all(cell_lo < hi - eps, axis=1) & np.all(lo + eps < cell_hi, axis=1)
-            if u.is_static:
-                blocked_span |= hit
-                break
-            blocked_span[s] |= hit
-    # free[k, c]: no unsafe box meets cell c on any span of control point k
-    win = np.lib.stride_tricks.sliding_window_view(
-        np.concatenate([np.zeros((DEGREE, C), dtype=bool), blocked_span,
-                        np.zeros((DEGREE, C), dtype=bool)]), DEGREE + 1, axis=0
-    )  # (K + 3, C, 4): spans k-3 .. k for control point k
-    free = ~win.any(axis=-1)
+    blocked_span = _blocked_spans(prob, coords, shape)
+    # free[k, c]: no unsafe box meets cell c on any span of control point k (spans k-3 .. k)
+    hit = np.zeros((M, C), dtype=bool)
+    for d in range(DEGREE + 1):
+        hit[d : d + K] |= blocked_span
+    free = ~hit
     allowed = free.copy()
-    for k, ms in enumerate(_tied_windows(prob)):
+    masks = [_window_mask(w.box, coords, shape) for w in spec.windows]
+    tied = _tied_windows(prob)
+    for k, ms in enumerate(tied):
         for m in ms:
-            box = spec.windows[m].box
-            allowed[k] &= np.all(cell_lo >= box.lower - eps, axis=1) & np.all(
-                cell_hi <= box.upper + eps, axis=1
-            )
-    # run[k, c]: consecutive allowed control points starting at k
-    run = np.zeros((M + 1, C), dtype=np.int64)
-    for k in range(M - 1, -1, -1):
-        run[k] = np.where(allowed[k], run[k + 1] + 1, 0)
+            allowed[k] &= masks[m]
     centers = 0.5 * (cell_lo + cell_hi)
-    sizes = cell_hi - cell_lo
-    # moves to every cell of the 3^n neighbourhood
-    grid_idx = np.arange(C).reshape(shape)
-    pos = np.stack(np.unravel_index(np.arange(C), shape), axis=-1)
-    move_src, move_dst, move_block = [], [], []
-    offsets = np.stack(np.meshgrid(*[[-1, 0, 1]] * n, indexing="ij"), -1).reshape(-1, n)
-    offsets = offsets[np.any(offsets != 0, axis=1)]
-    for off in offsets:
-        tgt = pos + off
-        ok = np.all((tgt >= 0) & (tgt < np.array(shape)), axis=1)
-        src_c = np.flatnonzero(ok)
-        dst_c = grid_idx[tuple(tgt[ok].T)]
-        # the other cells of the block spanned by src and dst
-        corners = []
-        for sub in np.stack(np.meshgrid(*[[0, 1]] * n, indexing="ij"), -1).reshape(-1, n):
-            if np.any(sub * (off != 0) != sub):
-                continue
-            if not np.any(sub) or np.array_equal(sub, (off != 0).astype(int)):
-                continue
-            corners.append(grid_idx[tuple((pos[ok] + sub * off).T)])
-        move_src.append(src_c)
-        move_dst.append(dst_c)
-        move_block.append(np.stack(corners, axis=1) if corners else np.zeros((src_c.size, 0), int))
-    vmax = prob.max_rate if prob.max_rate is not None else math.inf
-    h = spec.t_c / K
-    rows: list[NDArray[np.int64]] = []
-    cols: list[NDArray[np.int64]] = []
-    wts: list[FloatArray] = []
     tiny = 1e-6
-    ks = np.arange(M)
-    for src_c, dst_c, blk in zip(move_src, move_dst, move_block):  # noqa: B905
-        delta = np.abs(centers[dst_c] - centers[src_c]).max(axis=1)
-        # half of each cell is crossed at the rate bound
-        crossing = 0.5 * (sizes[src_c] + sizes[dst_c]).max(axis=1)
-        tau = np.maximum(HOLD, np.ceil(np.minimum(delta, crossing) / (vmax * h) - 1e-9)).astype(int)
-        dist = np.linalg.norm(centers[dst_c] - centers[src_c], axis=1)
-        for t_val in np.unique(tau):
-            sel = tau == t_val
-            s_c, d_c, b_c = src_c[sel], dst_c[sel], blk[sel]
-            kk = ks[: max(0, M - t_val)]
-            if not kk.size:
-                continue
-            ok = run[kk][:, s_c] >= t_val  # (k, moves)
-            ok &= allowed[kk + t_val][:, d_c]
-            if b_c.shape[1]:
-                ok &= free[kk + t_val - 1][:, b_c].all(axis=-1)
-            ki, mi = np.nonzero(ok)
-            rows.append(ki * C + s_c[mi])
-            cols.append((ki + t_val) * C + d_c[mi])
-            wts.append(dist[sel][mi] + tiny)
-    ki, ci = np.nonzero(allowed[:-1] & allowed[1:])
-    rows.append(ki * C + ci)
-    cols.append((ki + 1) * C + ci)
-    wts.append(np.full(ki.size, tiny))
-    N = M * C + 1
-    src = N - 1
+    mv = _moves(prob, shape, centers, cell_hi - cell_lo, tiny, jumps)
     start_cells = np.flatnonzero(allowed[0])
     if prob.x0 is not None:
         inside = np.all(cell_lo[start_cells] <= prob.x0_upper + eps, axis=1) & np.all(
@@ -603,29 +860,51 @@ def _search(prob: _Problem) -> tuple[FloatArray, FloatArray] | str:
             start_cells = start_cells[inside]
     if not start_cells.size:
         return "no free cell of the initial set at t = 0"
-    rows.append(np.full(start_cells.size, src))
-    cols.append(start_cells)
-    wts.append(np.full(start_cells.size, tiny))
-    graph = sp.csr_matrix(
-        (np.concatenate(wts), (np.concatenate(rows), np.concatenate(cols))), shape=(N, N)
-    )
-    dist, pred = dijkstra(graph, indices=src, return_predecessors=True)
-    last = np.arange((M - 1) * C, M * C)
-    best = int(last[np.argmin(dist[last])])
-    if not math.isfinite(dist[best]):
-        reach = np.isfinite(dist[: M * C].reshape(M, C)).any(axis=1)
-        kmax = int(np.flatnonzero(reach).max())
+    bound = _cost_to_go(prob, tied, masks, centers, shape)
+    start = start_cells.astype(np.int64)
+    lb = tiny + float(np.min([bound.at(0, centers[c]) for c in start]))
+    extent = float(spec.X.size.max())
+    for factor, slack in CORRIDOR_BUDGET:
+        # first with a cost budget (exact whenever a path within it exists), then without
+        ub = factor * lb + slack * extent if math.isfinite(factor) else math.inf
+        last, pred, reached, cut = _corridor_dp(
+            allowed, free, start, mv.target, mv.tau, mv.cost, mv.corners, mv.n_corners, HOLD,
+            tiny, centers, bound.next_win, bound.lo, bound.hi, bound.rest, ub,
+            np.array(shape, dtype=np.int64), bound.due, bound.due_win, bound.idx_lo,
+            bound.idx_hi, 2 if jumps else 1, mv.vmax_h,
+        )
+        best = int(np.argmin(last))
+        if math.isfinite(last[best]) or not cut:
+            break  # found, or the budget skipped nothing: a larger one finds nothing either
+    if not math.isfinite(last[best]):
+        kmax = int(np.flatnonzero(reached).max())
         return f"corridor search reached control point {kmax} of {M - 1}"
-    cell_of = np.empty(M, dtype=np.int64)
-    v = best
-    nxt_k = M
-    while v != src:
-        k, c = divmod(v, C)
-        cell_of[k:nxt_k] = c
-        nxt_k = k
-        v = int(pred[v])
+    cell_of = _path_cells(pred, best, mv, shape)
+    pos = np.stack(np.unravel_index(np.arange(C), shape), axis=-1)
     cell_of = _retime(cell_of, centers, allowed, free, pos, shape)
     return cell_lo[cell_of], cell_hi[cell_of]
+
+
+def _path_cells(
+    pred: NDArray[np.int8], best: int, mv: _Moves, shape: tuple[int, ...]
+) -> NDArray[np.int64]:
+    """The cell of every control point on the path that ends in cell ``best`` at k = M - 1."""
+    M = pred.shape[0]
+    cell_of = np.empty(M, dtype=np.int64)
+    k, c, nxt_k = M - 1, best, M
+    while True:
+        cell_of[k:nxt_k] = c
+        nxt_k = k
+        how = int(pred[k, c])
+        if how == -2:
+            break
+        if how == -3:
+            k -= 1
+            continue
+        p = np.unravel_index(c, shape)
+        c = int(np.ravel_multi_index(tuple(np.subtract(p, mv.offsets[how])), shape))
+        k -= int(mv.tau[c, how])
+    return cell_of
 
 
 def _retime(
@@ -667,15 +946,12 @@ def _retime(
         return cell_of
     for k in np.flatnonzero(np.diff(new)) + 1:
         a, b = pos[new[k - 1]], pos[new[k]]
-        off = b - a
-        if np.count_nonzero(off) > 1:
-            for sub in np.stack(np.meshgrid(*[[0, 1]] * len(shape), indexing="ij"), -1).reshape(
-                -1, len(shape)
-            ):
-                corner = a + sub * off
-                c = int(np.ravel_multi_index(tuple(corner), shape))
-                if not free[k - 1, c]:
-                    return cell_of
+        if np.count_nonzero(b - a) > 1 or np.abs(b - a).max() > 1:
+            # every cell of the block between a and b (corners of a diagonal move, the
+            # middle cell of a jump)
+            block = np.ix_(*[np.arange(min(p, q), max(p, q) + 1) for p, q in zip(a, b)])  # noqa: B905
+            if not free[k - 1].reshape(shape)[block].all():
+                return cell_of
     return new
 
 
@@ -707,23 +983,36 @@ def _sides(
         else:
             lbL[blk, j - n] = np.maximum(lbL[blk, j - n], hi[j - n])
 
+    K = prob.K
+    # bounding box of the path's cells over each span (control points s .. s + 3)
+    box_lo = np.lib.stride_tricks.sliding_window_view(cp_lo, DEGREE + 1, axis=0).min(axis=-1)
+    box_hi = np.lib.stride_tricks.sliding_window_view(cp_hi, DEGREE + 1, axis=0).max(axis=-1)
     pending = []
     for u in spec.unsafe:
         if fewest_switches:
             for blk, lo, hi, j in _fewest_switches(prob, u, cp_lo, cp_hi):
                 apply(blk, lo, hi, j)
             continue
-        for s in range(prob.K):
-            lo, hi = u.swept(float(prob.taus[s]), float(prob.taus[s + 1]))
-            lo, hi = lo - prob.clearance, hi + prob.clearance
+        lo, hi = u.swept(prob.taus[:-1], prob.taus[1:])  # (K, n)
+        lo, hi = lo - prob.clearance, hi + prob.clearance
+        gaps = np.concatenate([lo - box_hi, box_lo - hi], axis=1)  # below (dims), above (dims)
+        valid = gaps >= -1e-9
+        n_valid = valid.sum(axis=1)
+        choice = np.where(n_valid == 1, np.argmax(valid, axis=1), np.argmax(gaps, axis=1))
+        single = n_valid <= 1
+        for j in range(2 * n):  # min/max commute: the single choices in any order
+            sel = single & (choice == j)
+            if not sel.any():
+                continue
+            face = np.where(sel, lo[:, j] if j < n else hi[:, j - n], np.inf if j < n else -np.inf)
+            for dk in range(DEGREE + 1):
+                if j < n:
+                    ubU[dk : dk + K, j] = np.minimum(ubU[dk : dk + K, j], face)
+                else:
+                    lbL[dk : dk + K, j - n] = np.maximum(lbL[dk : dk + K, j - n], face)
+        for s in np.flatnonzero(~single):
             blk = slice(s, s + DEGREE + 1)
-            box_lo, box_hi = cp_lo[blk].min(axis=0), cp_hi[blk].max(axis=0)
-            gaps = np.concatenate([lo - box_hi, box_lo - hi])  # below (dims), above (dims)
-            valid = np.flatnonzero(gaps >= -1e-9)
-            if valid.size <= 1:
-                apply(blk, lo, hi, int(valid[0]) if valid.size else int(np.argmax(gaps)))
-            else:
-                pending.append((blk, lo, hi, gaps, valid))
+            pending.append((blk, lo[s], hi[s], gaps[s], np.flatnonzero(valid[s])))
     for blk, lo, hi, gaps, valid in pending:
         room = np.array(
             [
@@ -1158,9 +1447,15 @@ def synthesize_tube(
             max_accel, clearance, x0_arr, rho0, max(cell, 1e-6), x0_hi
         )
         found = _search(prob)
-        if isinstance(found, str):
-            reasons.append(found)
-            continue
+        jumps = isinstance(found, str)
+        if jumps:
+            reasons.append(str(found))
+            # No corridor keeps up at this knot density. Before doubling it, try the graph
+            # with straight jumps over one free cell (a superset of edges, tried only here,
+            # so every spec the plain graph solves is solved as before).
+            found = _search(prob, jumps=True)
+            if isinstance(found, str):
+                continue
         opts = _LPOptions(objective=objective, weights=weights)
         coef, sides = None, "room"
         if objective == "smooth":  # fewer side switches: lower peak face speed (_sides)
@@ -1170,11 +1465,15 @@ def synthesize_tube(
             lbL, ubU = _sides(prob, *found)
             coef, sides = _solve_lp(prob, lbL, ubU, opts), "room"
         if coef is None:
-            reasons.append(_diagnose_lp(prob, lbL, ubU))
+            if not jumps:
+                # only the last attempt's reason is reported: diagnose (three more LPs) then
+                last = attempt == 2
+                reasons.append(_diagnose_lp(prob, lbL, ubU) if last else "the corridor LP failed")
             continue
         tube = Tube(spec, knots, coef, max_rate, max_accel, min_width)
         tube.info = {"n_spans": K, "attempt": attempt, "cells_path": found[0].shape[0],
-                     "objective": objective, "objective_weights": weights, "sides": sides}
+                     "objective": objective, "objective_weights": weights, "sides": sides,
+                     "jumps": jumps}
         cert = tube.certificate
         if not cert.certified and not _x0_only_narrow(cert, x0_arr):
             raise AssertionError(f"internal error: synthesized tube is not certified: {cert}")
