@@ -363,6 +363,7 @@ class _Problem:
     rho0: float
     cell_size: float
     x0_hi: FloatArray | None = None  # upper corner when x0-awareness covers a box of starts
+    min_half_width: float = 0.0  # hard floor of r for all t (never relaxed near x0)
 
     @property
     def x0_upper(self) -> FloatArray | None:
@@ -743,6 +744,10 @@ def _solve_lp(
                     # a box of starts needs r >= (room + its width) / (1 + rho_0)
                     w0 = min(wmin[0], 2.0 * (room + p_hi - p_lo) / (1.0 + prob.rho0)
                              if p_hi > p_lo else 2.0 * room)
+                    # the hard floor (shield viability) is never relaxed: a start too close
+                    # to the edge of S then has no tube (InfeasibleSpecError), not a thin one
+                    if opts.width:
+                        w0 = max(w0, 2.0 * prob.min_half_width)
                     wmin[0] = w0
                     # The width can grow only as fast as the rate/acceleration bounds allow:
                     # relax min_width while it grows from 2*room (generously: twice the time
@@ -756,6 +761,8 @@ def _solve_lp(
                             t_grow += 2.0 * math.sqrt(dw / prob.max_accel)
                         early = _greville(prob.knots, M) <= 2.0 * t_grow
                         wmin[early] = np.minimum(wmin[early], w0)
+                if opts.width:
+                    wmin = np.maximum(wmin, 2.0 * prob.min_half_width)
                 rhs.append(-(wmin + guard))
             elif name == "zero":
                 rhs.append(np.zeros(cnt))
@@ -856,6 +863,7 @@ def synthesize_tube(
     max_rate: float | None = None,
     max_accel: float | None = None,
     clearance: float = 0.0,
+    min_half_width: float = 0.0,
     a1: float = 2.0,
     a2: float = 2.0,
     initial_barrier: float = 0.25,
@@ -883,6 +891,11 @@ def synthesize_tube(
         Bounds on |gamma_dot| (relative degree 1) and |gamma_ddot| (relative degree 2).
     clearance:
         Extra distance kept from every unsafe box.
+    min_half_width:
+        Hard lower bound on every half-width r_i(t), for all t, never relaxed near x0
+        (unlike ``min_width``): the shield's viability conditions need it
+        (:func:`sttcbf_gym.viability.synthesis_bounds`). A start closer to the edge of S
+        than the tube can then be, or a corridor narrower, raises InfeasibleSpecError.
     a1, a2:
         Barrier parameters, used for the x0 condition.
     spans_per_second, n_spans:
@@ -901,6 +914,11 @@ def synthesize_tube(
         min_width = 0.2 * min(float(w.box.size.min()) for w in spec.windows)
     if not (math.isfinite(min_width) and min_width > 0):
         raise ValueError(f"min_width must be a finite positive number, got {min_width!r}")
+    if not (math.isfinite(min_half_width) and min_half_width >= 0):
+        raise ValueError(
+            f"min_half_width must be a finite non-negative number, got {min_half_width!r}"
+        )
+    min_width = max(min_width, 2.0 * min_half_width)
     if not 0.0 < initial_barrier < 1.0:
         raise ValueError(f"initial_barrier must be in (0, 1), got {initial_barrier!r}")
     x0_arr: FloatArray | None = None
@@ -943,7 +961,7 @@ def synthesize_tube(
         cell = extent / 4.0
         prob = _Problem(
             spec, K, knots, _span_times(knots, K), K + DEGREE, min_width, max_rate,
-            max_accel, clearance, x0_arr, rho0, max(cell, 1e-6), x0_hi
+            max_accel, clearance, x0_arr, rho0, max(cell, 1e-6), x0_hi, min_half_width
         )
         found = _search(prob)
         if isinstance(found, str):

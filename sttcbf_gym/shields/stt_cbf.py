@@ -88,12 +88,12 @@ from typing import Any, SupportsFloat
 import gymnasium as gym
 import numpy as np
 from numpy.typing import NDArray
-from scipy.optimize import minimize_scalar
 
 from sttcbf_gym.barrier import STTBarrier, barrier_of_error, validate_parameters
 from sttcbf_gym.protocol import check_protocol
 from sttcbf_gym.qp import QPResult, RowBoxSolver, make_backend
 from sttcbf_gym.tube import Tube
+from sttcbf_gym.viability import phi_prime_sup, phi_second_sup, verification_radii
 
 __all__ = [
     "STTCBFShield",
@@ -104,28 +104,6 @@ __all__ = [
 ]
 
 FloatArray = NDArray[np.float64]
-
-
-def phi_prime_sup(a2: float) -> float:
-    """sup over e of |phi'(e)|, phi(e) = e tanh(a2 e) (attained at a finite e, limit 1)."""
-
-    def neg(e: float) -> float:
-        th = math.tanh(a2 * e)
-        return -(th + a2 * e * (1.0 - th * th))
-
-    res = minimize_scalar(neg, bounds=(0.0, 5.0 / a2), method="bounded", options={"xatol": 1e-12})
-    # phi' is smooth with a single interior maximum; a relative safety factor covers the
-    # optimizer's tolerance so that L stays an upper bound.
-    return max(1.0, -float(res.fun)) * (1.0 + 1e-6)
-
-
-def phi_second_sup(a2: float) -> float:
-    """sup over e of |phi''(e)| = |2 a2 sech^2(a2 e) (1 - a2 e tanh(a2 e))| (it is 2 a2, at 0)."""
-    grid = np.linspace(0.0, 20.0 / a2, 200001)
-    th = np.tanh(a2 * grid)
-    vals = np.abs(2.0 * a2 * (1.0 - th * th) * (1.0 - a2 * grid * th))
-    # the maximum is at e = 0 (value 2 a2); the grid guards against a larger side lobe
-    return float(max(2.0 * a2, vals.max())) * (1.0 + 1e-6)
 
 
 def validate_shield_options(
@@ -650,8 +628,7 @@ class STTCBFShield(gym.Wrapper):
         R = self._ctx_R
         dtau = self.dt / (taus.size - 1)
         # lower bound of r_i on each sub-interval, and the e-speed bound E there
-        r_min = np.maximum(np.minimum(r[:-1], r[1:]) - 0.5 * dtau * R, self._ctx_rlo)
-        denom = r_min - 0.5 * dtau * R
+        r_min, denom = verification_radii(r, R, self._ctx_rlo, dtau)
         if np.any(denom <= 0.0):
             return -math.inf
         abs_e = np.abs(e)

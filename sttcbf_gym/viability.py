@@ -1,0 +1,554 @@
+"""Viability of the sampled-data shield: when the backup input always verifies.
+
+The sampled-data shield (:mod:`sttcbf_gym.shields.stt_cbf`) executes an input only if its
+verification bound certifies b >= 0 over the whole control period and b >= ``b_margin`` at
+its end. This module holds what makes that *always* possible for relative degree 1 (proof:
+``docs/theory.md``, section "Viability of the sampled-data shield"):
+
+* :func:`backup_velocity`, the backup law: from the normalized error e at t_k it moves
+  the output on the straight line that ends, at t_k + dt, at the normalized error
+  (1 - k dt) e of the tube *at t_k + dt* (secant feedforward of the tube plus a feedback
+  on e, with the gain k lowered until the velocity lies in the plant's authority ball);
+* :func:`check_viability`, the conditions of the theorem, evaluated per control period on
+  the actual tube (its per-span convex-hull bounds and its values at the verification's
+  finest sub-samples); each failure names the inequality, the time and the deficit;
+* :func:`synthesis_bounds`, the minimum half-width and the rate bound a tube needs for the
+  conditions to hold on every period, given the plant (used as synthesis constraints);
+* :func:`check_start` for b(0, x0) >= ``b_margin`` and, at relative degree 2,
+  :func:`check_start_rd2`, a braking condition on the initial velocity relative to the tube.
+
+Nothing here knows of Gymnasium: the plant enters only through numbers (the velocity
+authority v_auth, the disturbance bound w_bar, the control period dt).
+"""
+
+from __future__ import annotations
+
+import math
+from bisect import bisect_right
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+from numpy.typing import ArrayLike, NDArray
+from scipy.optimize import minimize_scalar
+
+from sttcbf_gym.barrier import barrier_of_error, validate_parameters
+from sttcbf_gym.spec import Spec
+from sttcbf_gym.tube import InfeasibleSpecError, Tube, synthesize_tube
+
+__all__ = [
+    "DEFAULT_B_MARGIN",
+    "DEFAULT_N_VERIFY",
+    "SpanTables",
+    "TubeNotViableError",
+    "UnverifiedStepError",
+    "UnverifiedStepWarning",
+    "ViabilityCondition",
+    "ViabilityError",
+    "ViabilityReport",
+    "backup_gain",
+    "backup_velocity",
+    "check_start",
+    "check_start_rd2",
+    "check_viability",
+    "error_bound",
+    "finest_subintervals",
+    "phi_prime_sup",
+    "phi_second_sup",
+    "start_barrier",
+    "synthesis_bounds",
+    "synthesize_viable_tube",
+    "verification_radii",
+]
+
+FloatArray = NDArray[np.float64]
+
+
+#: the shield's defaults (:class:`~sttcbf_gym.shields.STTCBFShield`), used where an
+#: environment synthesizes a tube before any shield exists
+DEFAULT_B_MARGIN = 0.02
+DEFAULT_N_VERIFY = 4
+
+
+class ViabilityError(ValueError):
+    """A condition of the viability theorem fails: the shield cannot guarantee every step."""
+
+
+class TubeNotViableError(InfeasibleSpecError, ViabilityError):
+    """A synthesized tube fails the viability check (an environment treats it as no tube)."""
+
+
+class UnverifiedStepError(RuntimeError):
+    """No candidate input verified (``on_unverified="raise"``): the guarantee is lost."""
+
+
+class UnverifiedStepWarning(RuntimeWarning):
+    """No candidate input verified (``on_unverified="warn"``); the backup input was executed."""
+
+
+# --------------------------------------------------------------------------------------------
+# tube bounds per span (the verification's convex-hull bounds; one home for both shields)
+# --------------------------------------------------------------------------------------------
+@dataclass(frozen=True)
+class SpanTables:
+    """Per knot span and axis: sup max(|gL_dot|, |gU_dot|) (``rate``, it bounds |c_dot| and
+    |r_dot|), the same for second derivatives (``accel``), and the smallest control-point
+    half-width (``r_low``, a lower bound of r on the span: B-spline convex hull)."""
+
+    rate: FloatArray
+    accel: FloatArray
+    r_low: FloatArray
+    starts: list[float]
+
+    @classmethod
+    def of(cls, tube: Tube) -> SpanTables:
+        n, K = tube.n, tube.n_spans
+        bounds = tube.span_bounds()
+        rate, accel = bounds["rate"], bounds["accel"]
+        half = 0.5 * (tube.coef[:, n:] - tube.coef[:, :n])
+        r_low = np.stack([half[s : s + 4].min(axis=0) for s in range(K)])
+        return cls(
+            np.maximum(rate[:, :n], rate[:, n:]),
+            np.maximum(accel[:, :n], accel[:, n:]),
+            r_low,
+            tube.knots[3 : 3 + K].tolist(),
+        )
+
+    def spans(self, t0: float, t1: float) -> slice:
+        """The spans that [t0, t1] touches."""
+        s0 = max(0, bisect_right(self.starts, t0) - 1)
+        s1 = max(s0, bisect_right(self.starts, t1) - 1)
+        return slice(s0, s1 + 1)
+
+    def over(self, t0: float, t1: float) -> tuple[FloatArray, FloatArray, FloatArray]:
+        """(R, Q, r_low) per axis on [t0, t1]: max rate, max acceleration, min half-width."""
+        sl = self.spans(t0, t1)
+        return self.rate[sl].max(axis=0), self.accel[sl].max(axis=0), self.r_low[sl].min(axis=0)
+
+
+def phi_prime_sup(a2: float) -> float:
+    """sup over e of |phi'(e)|, phi(e) = e tanh(a2 e) (attained at a finite e, limit 1)."""
+
+    def neg(e: float) -> float:
+        th = math.tanh(a2 * e)
+        return -(th + a2 * e * (1.0 - th * th))
+
+    res = minimize_scalar(neg, bounds=(0.0, 5.0 / a2), method="bounded", options={"xatol": 1e-12})
+    # phi' is smooth with a single interior maximum; a relative safety factor covers the
+    # optimizer's tolerance so that L stays an upper bound.
+    return max(1.0, -float(res.fun)) * (1.0 + 1e-6)
+
+
+def phi_second_sup(a2: float) -> float:
+    """sup over e of |phi''(e)| = |2 a2 sech^2(a2 e) (1 - a2 e tanh(a2 e))| (it is 2 a2, at 0)."""
+    grid = np.linspace(0.0, 20.0 / a2, 200001)
+    th = np.tanh(a2 * grid)
+    vals = np.abs(2.0 * a2 * (1.0 - th * th) * (1.0 - a2 * grid * th))
+    # the maximum is at e = 0 (value 2 a2); the grid guards against a larger side lobe
+    return float(max(2.0 * a2, vals.max())) * (1.0 + 1e-6)
+
+
+# --------------------------------------------------------------------------------------------
+# the backup law
+# --------------------------------------------------------------------------------------------
+def backup_gain(dt: float) -> float:
+    """Largest feedback gain k of the backup: k dt <= 1/2 keeps every axis contracting."""
+    return min(5.0, 0.5 / dt)
+
+
+def backup_velocity(
+    c: FloatArray,
+    r: FloatArray,
+    c_end: FloatArray,
+    r_end: FloatArray,
+    y: FloatArray,
+    dt: float,
+    v_auth: float | None,
+) -> FloatArray:
+    """Output velocity of the backup input at the current state (relative degree 1).
+
+    With e = (y - c) / r at t and the tube (c_end, r_end) at t + dt, the straight line
+    y + tau v ends at c_end + (1 - k dt) e r_end:
+
+        v = (c_end - c + e (r_end - r)) / dt  -  k e r_end,
+
+    the secant of the tube at constant e (feedforward) plus the feedback -k e r_end. The
+    gain k = min(k_b, (v_auth - |v_ff|) / |v_fb|) keeps |v|_2 <= v_auth (``None``: k = k_b).
+    """
+    e = (y - c) / r
+    ff = (c_end - c + e * (r_end - r)) / dt
+    fb = -e * r_end
+    k = backup_gain(dt)
+    if v_auth is not None:
+        nfb = math.sqrt(float(fb @ fb))
+        if nfb > 0.0:
+            nff = math.sqrt(float(ff @ ff))
+            k = min(k, max(0.0, (v_auth - nff) / nfb))
+    return ff + k * fb
+
+
+# --------------------------------------------------------------------------------------------
+# the conditions
+# --------------------------------------------------------------------------------------------
+def error_bound(a1: float, a2: float, n: int, level: float) -> float:
+    """Largest |e_i| on {b >= level}: phi(e_bar) = ln(exp(a1 (1 - level)) - (n - 1)) / a1.
+
+    (b >= level and z_j >= 0 for j != i give exp(a1 phi(e_i)) + n - 1 <= exp(a1 (1 - level)).)
+    """
+    x = a1 * (1.0 - level)
+    if not x > math.log(n):
+        raise ValueError(f"level {level} is not below the maximum of b, {1 - math.log(n) / a1}")
+    target = (x + (math.log1p(-(n - 1) * math.exp(-x)) if n > 1 else 0.0)) / a1
+    lo, hi = 0.0, 1.0
+    if hi * math.tanh(a2 * hi) <= target:
+        return 1.0
+    for _ in range(80):  # phi is increasing on [0, inf)
+        mid = 0.5 * (lo + hi)
+        lo, hi = (mid, hi) if mid * math.tanh(a2 * mid) <= target else (lo, mid)
+    return hi
+
+
+def finest_subintervals(n_verify: int) -> int:
+    """Sub-intervals of the verification's finest level (the shield refines x4 three times)."""
+    return n_verify * 4**3
+
+
+@dataclass(frozen=True)
+class ViabilityCondition:
+    """One inequality of the theorem: ``margin >= 0`` means it holds (worst over periods)."""
+
+    name: str
+    inequality: str
+    margin: float
+    t: float | None = None  # the control instant where the margin is smallest
+
+    @property
+    def holds(self) -> bool:
+        return self.margin >= 0.0
+
+    def describe(self) -> str:
+        where = "" if self.t is None else f" at t = {self.t:.6g} s"
+        state = "holds" if self.holds else "fails"
+        return f"{self.name} ({self.inequality}) {state}{where}: margin {self.margin:.6g}"
+
+
+@dataclass(frozen=True)
+class ViabilityReport:
+    """The conditions of the viability theorem for one tube, plant and shield setting."""
+
+    conditions: tuple[ViabilityCondition, ...]
+    params: dict[str, float] = field(default_factory=dict)
+
+    @property
+    def ok(self) -> bool:
+        return all(c.holds for c in self.conditions)
+
+    @property
+    def failures(self) -> tuple[ViabilityCondition, ...]:
+        return tuple(c for c in self.conditions if not c.holds)
+
+    def message(self, context: str = "") -> str:
+        """The failing inequalities, each with the time and the margin by which it fails."""
+        head = f"{context}: " if context else ""
+        lines = "; ".join(c.describe() for c in self.failures)
+        return (
+            f"{head}the shield cannot guarantee that every step verifies "
+            f"(docs/theory.md, 'Viability of the sampled-data shield'): {lines}"
+        )
+
+    def raise_if_failed(self, context: str = "") -> None:
+        """Raise :class:`ViabilityError` naming every failing inequality and its deficit."""
+        if self.failures:
+            raise ViabilityError(self.message(context))
+
+
+def _max_b(a1: float, n: int, b_margin: float) -> ViabilityCondition:
+    bmax = 1.0 - math.log(n) / a1
+    return ViabilityCondition(
+        "max_b", f"max b = 1 - ln(n)/a1 = {bmax:.6g} > b_margin = {b_margin:.6g}", bmax - b_margin
+    )
+
+
+def check_viability(
+    tube: Tube,
+    a1: float,
+    a2: float,
+    *,
+    v_auth: float,
+    w_bar: float,
+    dt: float,
+    b_margin: float,
+    n_verify: int = 4,
+    accel_bound: bool = True,
+) -> ViabilityReport:
+    """Evaluate the relative-degree-1 viability conditions on every control period of tube.
+
+    Args:
+        tube: the tube (the periods are [k dt, (k + 1) dt], k < t_c / dt).
+        a1, a2: barrier parameters.
+        v_auth: the plant's velocity authority (``shield_velocity_authority``).
+        w_bar: per-axis disturbance bound on y_dot.
+        dt: control period.
+        b_margin, n_verify: the shield's options.
+        accel_bound: whether the plant declares ``shield_accel_bound`` (second-order
+            bound between sub-samples) or not (first-order bound).
+
+    Returns the :class:`ViabilityReport`; :meth:`ViabilityReport.raise_if_failed` raises.
+    """
+    n = tube.n
+    validate_parameters(a1, a2, n)
+    for name, v in (("v_auth", v_auth), ("dt", dt)):
+        if not (math.isfinite(v) and v > 0.0):
+            raise ValueError(f"{name} must be a finite positive number, got {v!r}")
+    if not (math.isfinite(w_bar) and w_bar >= 0.0):
+        raise ValueError(f"w_bar must be a finite non-negative number, got {w_bar!r}")
+    first = _max_b(a1, n, b_margin)
+    if not first.holds:
+        return ViabilityReport((first,), {"a1": a1, "b_margin": b_margin})
+    L = phi_prime_sup(a2)
+    H = phi_second_sup(a2) + a1 * L * L
+    consts = _Consts(a1, a2, n, L, H, v_auth, w_bar, dt, b_margin, n_verify, accel_bound)
+    tables = SpanTables.of(tube)
+    n_per = max(1, round(tube.t_c / dt))
+    worst: dict[str, tuple[float, float]] = {}
+    for k in range(n_per):
+        t = k * dt
+        for name, m in _period_margins(tube, tables, t, consts).items():
+            if name not in worst or m < worst[name][0]:
+                worst[name] = (m, t)
+    conds = [first] + [
+        ViabilityCondition(name, _INEQ[name], m, t) for name, (m, t) in worst.items()
+    ]
+    params = {"L": L, "H": H, "e_bar": consts.e_bar, "b_max": consts.bmax, "k_b": consts.kb}
+    return ViabilityReport(tuple(conds), params)
+
+
+_INEQ = {
+    "authority": "|v_ff|_2 <= F < v_auth: the tube's secant velocity is realizable",
+    "contraction": "k_b tau r_i(t+dt) <= r_i(t+tau) and r_low_i > R_i dt / (8 n_verify)",
+    "end": "k_min dt (b_max - b_margin) >= L w_bar dt / r_min_J (gain beats the disturbance)",
+    "between": "min(G_j, G_j+1) >= between_j + L w_bar tau_j+1 / r_min_j on every sub-interval",
+}
+
+
+@dataclass(frozen=True)
+class _Consts:
+    a1: float
+    a2: float
+    n: int
+    L: float
+    H: float
+    v_auth: float
+    w_bar: float
+    dt: float
+    b_margin: float
+    n_verify: int
+    accel_bound: bool
+
+    @property
+    def bmax(self) -> float:
+        return 1.0 - math.log(self.n) / self.a1
+
+    @property
+    def e_bar(self) -> float:
+        return error_bound(self.a1, self.a2, self.n, self.b_margin)
+
+    @property
+    def kb(self) -> float:
+        return backup_gain(self.dt)
+
+
+def _period_margins(tube: Tube, tables: SpanTables, t: float, k: _Consts) -> dict[str, float]:
+    """Margins of the conditions on the period [t, t + dt] (docs/theory.md, Theorem V1)."""
+    dt, n, L = k.dt, k.n, k.L
+    R, Q, rlo = tables.over(t, t + dt)
+    J = finest_subintervals(k.n_verify)
+    taus = np.linspace(0.0, dt, J + 1)
+    gam = tube.values(t + taus)
+    c_s, r_s = 0.5 * (gam[:, n:] + gam[:, :n]), 0.5 * (gam[:, n:] - gam[:, :n])
+    r_end = r_s[-1]
+    e_bar = k.e_bar
+    # |v_ff_i| <= (|Delta c_i| + e_bar |Delta r_i|) / dt for every |e_i| <= e_bar
+    F = float(np.linalg.norm((np.abs(c_s[-1] - c_s[0]) + e_bar * np.abs(r_end - r_s[0])) / dt))
+    out = {"authority": k.v_auth - F}
+    k_min = min(k.kb, max(0.0, k.v_auth - F) / (e_bar * float(np.linalg.norm(r_end))))
+    ratio = taus[:, None] * r_end[None, :] / r_s  # tau r_i(t + dt) / r_i(t + tau)
+    thin = float(np.min(rlo - R * dt / (8.0 * k.n_verify)) / np.max(R + 1e-300))
+    out["contraction"] = min(1.0 - k.kb * float(ratio.max()), thin)
+    kappa = 1.0 - np.max(1.0 - k_min * ratio, axis=1)  # gain of the scaling lemma per tau
+    # secant interpolation error of the tube: |eps_i| <= Q_i tau (dt - tau) / 2
+    eps = (Q[None, :] * taus[:, None] * (dt - taus[:, None]) / 2.0) / r_s  # (J+1, n)
+    G = k.b_margin + kappa * (k.bmax - k.b_margin) - L * eps.max(axis=1)
+    dtau = dt / J
+    # the verification's own lower bounds of r per sub-interval (functions of the tube only)
+    r_min, denom = verification_radii(r_s, R, rlo, dtau)
+    if np.any(denom <= 0.0):
+        out["end"] = out["between"] = -math.inf
+        return out
+    dist = L * (k.w_bar * taus[1:, None] / r_min).max(axis=1)
+    out["end"] = float(G[-1] - dist[-1] - k.b_margin)
+    e_hat = 1.0 + np.maximum(eps[:-1], eps[1:])  # (J, n) bound of the sampled |e_i|
+    E = (k.v_auth + R * (1.0 + e_hat)) / denom
+    if k.accel_bound:
+        Ed = (Q * (1.0 + e_hat + 0.5 * dtau * E) + 2.0 * E * R) / r_min
+        between = (k.H * E.max(axis=1) ** 2 + L * Ed.max(axis=1)) * dtau * dtau / 8.0
+    else:
+        between = L * E.max(axis=1) * 0.5 * dtau
+    out["between"] = float(np.min(np.minimum(G[:-1], G[1:]) - between - dist))
+    return out
+
+
+def verification_radii(
+    r: FloatArray, R: FloatArray, r_low: FloatArray, dtau: float
+) -> tuple[FloatArray, FloatArray]:
+    """Lower bounds of r_i on each sub-interval of the verification and its e-speed
+    denominators: r_min = max(min(r_j, r_j+1) - R dtau / 2, r_low), denom = r_min - R dtau / 2
+    (r: half-widths at the J + 1 sub-samples, (J + 1, n); R, r_low: the period's bounds)."""
+    r_min = np.maximum(np.minimum(r[:-1], r[1:]) - 0.5 * dtau * R, r_low)
+    return r_min, r_min - 0.5 * dtau * R
+
+
+def synthesis_bounds(
+    a1: float,
+    a2: float,
+    n: int,
+    *,
+    v_auth: float,
+    w_bar: float,
+    dt: float,
+    b_margin: float = DEFAULT_B_MARGIN,
+    rate_fraction: float = 0.9,
+) -> tuple[float, float]:
+    """(min_half_width, max_rate) for tube synthesis from the plant (relative degree 1).
+
+    * max_rate = rate_fraction (v_auth / sqrt(n) - w_bar): the tube's own motion (at most
+      sqrt(n) max_rate in the 2-norm) leaves part of the authority ball to the backup's
+      feedback;
+    * min_half_width = max(L w_bar / (k_b (b_max - b_margin)), max_rate dt): below the first
+      the "end" inequality fails even at the largest backup gain k_b, below the second the
+      "contraction" inequality can fail (docs/theory.md). Both are necessary for
+      :func:`check_viability`, not sufficient: the check decides on the synthesized tube.
+    """
+    bmax = 1.0 - math.log(n) / a1
+    if not bmax > b_margin:
+        raise ViabilityError(_max_b(a1, n, b_margin).describe())
+    R = rate_fraction * (v_auth / math.sqrt(n) - w_bar)
+    if not R > 0.0:
+        raise ViabilityError(
+            f"authority: v_auth / sqrt(n) = {v_auth / math.sqrt(n):.6g} must exceed w_bar = "
+            f"{w_bar:.6g} so that a moving tube can be followed against the disturbance"
+        )
+    L = phi_prime_sup(a2)
+    r_min = max(L * w_bar / (backup_gain(dt) * (bmax - b_margin)), R * dt)
+    return float(r_min), float(R)
+
+
+def synthesize_viable_tube(
+    spec: Spec,
+    *,
+    v_auth: float,
+    w_bar: float,
+    dt: float,
+    a1: float = 2.0,
+    a2: float = 2.0,
+    b_margin: float = DEFAULT_B_MARGIN,
+    n_verify: int = DEFAULT_N_VERIFY,
+    accel_bound: bool = True,
+    max_rate: float | None = None,
+    rate_factors: tuple[float, ...] = (1.0, 0.85, 0.7, 0.55),
+    **kwargs: Any,
+) -> Tube:
+    """:func:`~sttcbf_gym.tube.synthesize_tube` with the viability conditions as constraints.
+
+    The tube gets ``min_half_width`` and ``max_rate`` from :func:`synthesis_bounds` (or the
+    given ``max_rate``); it is accepted only if :func:`check_viability` passes; otherwise
+    it is synthesized again with the rate bound scaled by the next of ``rate_factors``
+    (a slower tube leaves more authority to the backup's feedback). Raises
+    :class:`ViabilityError` (naming the failing inequality of the last try) if none passes,
+    :class:`~sttcbf_gym.tube.InfeasibleSpecError` if no tube exists under the constraints.
+    """
+    r_min, R = synthesis_bounds(a1, a2, spec.n, v_auth=v_auth, w_bar=w_bar, dt=dt,
+                                b_margin=b_margin)  # fmt: skip
+    R = R if max_rate is None else float(max_rate)
+    report: ViabilityReport | None = None
+    for f in rate_factors:
+        tube = synthesize_tube(
+            spec, min_half_width=max(r_min, R * f * dt), max_rate=R * f, a1=a1, a2=a2, **kwargs
+        )
+        report = check_viability(
+            tube, a1, a2, v_auth=v_auth, w_bar=w_bar, dt=dt, b_margin=b_margin,
+            n_verify=n_verify, accel_bound=accel_bound,
+        )  # fmt: skip
+        if report.ok:
+            tube.info["viability"] = report
+            return tube
+    assert report is not None
+    raise TubeNotViableError(report.message(f"tube (rate bound {R * rate_factors[-1]:.4g})"))
+
+
+# --------------------------------------------------------------------------------------------
+# the start
+# --------------------------------------------------------------------------------------------
+def check_start(b0: float, b_margin: float) -> ViabilityCondition:
+    """b(0, x0) >= b_margin: the induction's base case."""
+    return ViabilityCondition("start", f"b(0, x0) = {b0:.6g} >= b_margin", b0 - b_margin, 0.0)
+
+
+def check_start_rd2(
+    tube: Tube,
+    y0: ArrayLike,
+    v0: ArrayLike,
+    *,
+    u_max: ArrayLike,
+    w_bar: float,
+    a1: float,
+    a2: float,
+) -> ViabilityCondition:
+    """Relative degree 2 (y_ddot = u + w, |u_i| <= u_max_i): can the start stop in the tube?
+
+    Per axis, p = y - c and q = y_dot - c_dot obey p_ddot = u + w - c_ddot; with
+    a_i = u_max_i - w_bar - sup|c_ddot_i| > 0 (sup over the braking time) full braking stops
+    the relative motion after q^2 / (2 a_i). The condition: on every axis
+    sign(q_i) p_i + q_i^2 / (2 a_i) <= e_bar r_low_i, with e_bar the largest |e_i| inside
+    C(t) and r_low_i the smallest half-width over the braking time (docs/theory.md). It is
+    necessary in the sense that a start failing it by a wide margin cannot avoid leaving C
+    whatever the inputs do; that starts passing it stay safe under the shield is measured.
+    """
+    y0 = np.asarray(y0, dtype=np.float64)
+    v0 = np.asarray(v0, dtype=np.float64)
+    c, _, cd = tube.center_radius(0.0, order=1)[:3]
+    tables = SpanTables.of(tube)
+    p, q = y0 - c, v0 - cd
+    amax = np.asarray(u_max, dtype=np.float64) - w_bar
+    e_bar = error_bound(a1, a2, tube.n, 0.0)
+    worst = math.inf
+    for i in range(tube.n):
+        t_stop, a_i = 0.0, float(amax[i])
+        for _ in range(30):  # braking time <-> the tube's acceleration over it: fixed point
+            a_i = float(amax[i] - tables.over(0.0, t_stop)[1][i])
+            if a_i <= 0.0:
+                break
+            new = abs(float(q[i])) / a_i
+            if abs(new - t_stop) <= 1e-12:
+                break
+            t_stop = new
+        if a_i <= 0.0:
+            worst = -math.inf
+            break
+        travel = math.copysign(1.0, float(q[i])) * float(p[i]) + float(q[i]) ** 2 / (2.0 * a_i)
+        room = e_bar * float(tables.over(0.0, t_stop)[2][i])
+        worst = min(worst, room - travel)
+    return ViabilityCondition(
+        "start_velocity",
+        "sign(q_i) p_i + q_i^2 / (2 (u_max_i - w_bar - sup|c_ddot_i|)) <= e_bar r_low_i: the "
+        "start's velocity q = y_dot - c_dot relative to the tube can be stopped inside C",
+        worst,
+        0.0,
+    )
+
+
+def start_barrier(tube: Tube, a1: float, a2: float, x0: ArrayLike) -> float:
+    """b(0, x0) on tube (for :func:`check_start`)."""
+    c, r = tube.center_radius(0.0, order=0)[:2]
+    e = (np.asarray(x0, dtype=np.float64) - c) / r
+    return float(barrier_of_error(e, a1, a2)[0])
