@@ -27,10 +27,10 @@ from sttcbf_gym.tube import (
     Tube,
     initial_radius,
     start_partition,
-    synthesize_tube,
 )
 from sttcbf_gym.validation import check_bool as _check_bool
 from sttcbf_gym.validation import check_real as _check_real
+from sttcbf_gym.viability import synthesis_bounds, synthesize_viable_tube
 
 __all__ = ["OBS_NAMES", "OmniRobotPTRASEnv", "default_spec"]
 
@@ -255,7 +255,12 @@ class OmniRobotPTRASEnv(gym.Env):
     * ``render_mode``: ``None``, ``"human"`` or ``"rgb_array"``.
 
     The tube's rate bound is ``0.9 (v_max / sqrt(2) - disturbance_bound_eff)`` per axis:
-    whatever theta is, the robot can realize any world-frame velocity of norm <= v_max.
+    whatever theta is, the robot can realize any world-frame velocity of norm <= v_max
+    (``shield_velocity_authority = v_max``). Every tube the env synthesizes (task, layout,
+    start cell, single start) also has every half-width >= ``tube_min_half_width`` and
+    passes the shield's viability check (:func:`sttcbf_gym.viability.check_viability`, at the
+    shield's default ``b_margin``); a tube that fails counts as no tube (a sampled start or
+    layout is drawn again, a given start is refused with ``ValueError``).
 
     ## Info
     Every step (and reset): ``is_success`` (bool), ``cost`` (1.0 on a violating step, else
@@ -363,7 +368,12 @@ class OmniRobotPTRASEnv(gym.Env):
                 f"the effective disturbance {self.disturbance_bound:.6g} must stay below "
                 f"v_max / sqrt(2) = {self.v_max / _SQRT2:.6g}"
             )
-        self.tube_max_rate = 0.9 * room
+        # the shield's viability conditions (sttcbf_gym.viability): every world-frame
+        # velocity of norm <= v_max is realized with omega = 0 (a straight line) at any theta
+        self.shield_velocity_authority = self.v_max
+        self.tube_min_half_width, self.tube_max_rate = synthesis_bounds(
+            self.a1, self.a2, 2, v_auth=self.v_max, w_bar=self.disturbance_bound, dt=h
+        )  # max_rate = 0.9 (v_max / sqrt(2) - disturbance_bound_eff)
         S = spec.initial_set
         if x0_margin is None:
             self.x0_margin = self.disturbance_bound * h
@@ -435,15 +445,24 @@ class OmniRobotPTRASEnv(gym.Env):
     # =================================================================================
     # setup helpers
     # =================================================================================
-    def _synthesize(self, spec: Spec, x0: FloatArray | None) -> Tube:
-        return synthesize_tube(
+    def _synthesize(
+        self, spec: Spec, x0: FloatArray | None, x0_box: Box | None = None
+    ) -> Tube:
+        """A tube that meets the shield's viability conditions (TubeNotViableError, an
+        InfeasibleSpecError, otherwise)."""
+        return synthesize_viable_tube(
             spec,
-            x0=x0,
-            min_width=self.tube_min_width,
-            max_rate=self.tube_max_rate,
-            clearance=self.tube_clearance,
+            v_auth=self.v_max,
+            w_bar=self.disturbance_bound,
+            dt=self.control_period,
             a1=self.a1,
             a2=self.a2,
+            max_rate=self.tube_max_rate,
+            rate_factors=(1.0,),
+            x0=x0,
+            x0_box=x0_box,
+            min_width=self.tube_min_width,
+            clearance=self.tube_clearance,
         )
 
     def _set_task(self, spec: Spec, tube: Tube, table: _TubeTable) -> None:
@@ -705,15 +724,7 @@ class OmniRobotPTRASEnv(gym.Env):
             [self._start_edges[i][j + 1] for i, j in enumerate(idx)],
         )
         try:
-            tube = synthesize_tube(
-                self._base_spec,
-                x0_box=cell,
-                min_width=self.tube_min_width,
-                max_rate=self.tube_max_rate,
-                clearance=self.tube_clearance,
-                a1=self.a1,
-                a2=self.a2,
-            )
+            tube = self._synthesize(self._base_spec, None, cell)
             entry: tuple[Tube, _TubeTable] | None = (tube, _TubeTable(tube))
         except InfeasibleSpecError:
             entry = None  # fall back to a tube for this x0 alone

@@ -782,6 +782,7 @@ class OmniRobotPTRASVectorEnv(VectorEnv):
         self.v_max, self.omega_max = base.v_max, base.omega_max
         self.w_bar = base.w_bar
         self.disturbance_bound = base.disturbance_bound
+        self.shield_velocity_authority = base.shield_velocity_authority
         self.input_lower, self.input_upper = base.input_lower.copy(), base.input_upper.copy()
         self.a1, self.a2 = base.a1, base.a2
         self.stay_until_tc = base.stay_until_tc
@@ -925,6 +926,11 @@ class OmniRobotPTRASVectorEnv(VectorEnv):
     def autoreset_pending(self) -> BoolArray:
         """(N,) sub-envs whose episode ended at the last step (reset by the next ``step``)."""
         return self._ended.copy()
+
+    def end_episodes(self, rows: IntArray) -> None:
+        """End the episodes of sub-envs ``rows`` now (a wrapper terminated them, e.g. the
+        shield's ``on_unverified="terminate"``): the next ``step`` resets them."""
+        self._ended[np.asarray(rows, dtype=np.int64)] = True
 
     def tubes(self) -> list[Tube]:
         """The tube of each sub-env (list of N, shared objects)."""

@@ -68,7 +68,8 @@ B1 = NDArray[np.bool_]
 OPTIMAL, RELAXED, BACKUP = 0, 1, 2
 
 #: indices of the float parameters of :func:`filter_rows`
-(P_A1, P_A2, P_ALPHA, P_WBAR, P_L, P_H, P_DT, P_BMARGIN, P_RHO, P_TC, P_KBACK, P_SBOUND) = range(12)
+(P_A1, P_A2, P_ALPHA, P_WBAR, P_L, P_H, P_DT, P_BMARGIN, P_RHO, P_TC, P_KBACK, P_SBOUND,
+ P_VAUTH) = range(13)  # fmt: skip
 #: indices of the integer parameters
 I_MAXT, I_VERIFY, I_SERIES, I_REUSE, I_EXIT = range(5)
 
@@ -314,7 +315,8 @@ def filter_rows(
     Inputs: policy actions ``act`` (N, 3); the env's state arrays (N,); the pool's tables
     (rows ``slot * K1 + k``): ``row_tab`` (r1, r2, c1, c2, c1_dot, c2_dot, r1_dot, r2_dot,
     1/r1, 1/r2), ``mv_tab`` (R1, R2, rlo1, rlo2 of ``_may_violate``), ``sp_tab`` (R1, R2, Q1,
-    Q2, rlo1, rlo2: span bounds on [t, t + dt]), ``bk_tab`` (c, r, c_dot, r_dot at t_k),
+    Q2, rlo1, rlo2: span bounds on [t, t + dt]), ``bk_tab`` (c, r, c_dot, r_dot at t_k and
+    c, r at t_k + dt),
     ``lv0_tab`` (:func:`level0_table`, used where t is the pool's ``times[k]`` exactly);
     the span Taylor tables ``tay`` (slots, spans, 4, 4), ``tay_starts``, ``tay_K``; float and
     int parameters ``fp``, ``ip`` (indices P_*, I_*); the box, K's diagonal, action scale,
@@ -327,6 +329,7 @@ def filter_rows(
     a1, a2, alpha, wbar = fp[P_A1], fp[P_A2], fp[P_ALPHA], fp[P_WBAR]
     L, H, dt, b_margin, rho = fp[P_L], fp[P_H], fp[P_DT], fp[P_BMARGIN], fp[P_RHO]
     t_c, kb, bound = fp[P_TC], fp[P_KBACK], fp[P_SBOUND]
+    v_auth = fp[P_VAUTH]  # NaN: the plant declares no velocity authority
     max_t = ip[I_MAXT]
     verify = ip[I_VERIFY] != 0
     use_series = ip[I_SERIES] != 0
@@ -411,7 +414,7 @@ def filter_rows(
             e0a = e0b = e0c = 0.0  # |e| and b at tau = 0 (set with the level-0 tube part)
             cu0, cu1, cu2, cst, csl = u0, u1, u2, status, slack  # the candidate
             best_m = math.nan
-            bu0, bu1, bu2, best_st, best_sl, best_nu = cu0, cu1, cu2, cst, csl, 0.0
+            bu0, bu1, bu2 = cu0, cu1, cu2
             ul0, ul1, ul2 = u0, u1, u2  # the blends' start (the best QP candidate)
             bk0, bk1, bk2 = u0, u1, u2  # the backup input
             phase = 0  # 0: QP and tightening rounds; 1 + q: backup blend q
@@ -553,7 +556,7 @@ def filter_rows(
                 if phase == 0:
                     if math.isnan(best_m) or mg > best_m:
                         best_m = mg
-                        bu0, bu1, bu2, best_st, best_sl, best_nu = cu0, cu1, cu2, cst, csl, nu
+                        bu0, bu1, bu2 = cu0, cu1, cu2
                     if mg >= 0.0:
                         done = True
                         break
@@ -568,14 +571,28 @@ def filter_rows(
                         cu2 = u2
                         cst = RELAXED if rel else OPTIMAL
                         continue
-                    # _backup_input: towards the tube centre, y_dot = c_dot + e r_dot - k e r
+                    # _backup_input (sttcbf_gym.viability.backup_velocity): the straight line
+                    # to the normalized error (1 - k dt) e of the tube at t + dt, with k
+                    # lowered until |v| <= v_auth
                     ul0, ul1, ul2 = bu0, bu1, bu2
                     bc1, bc2 = bk_tab[col, 0], bk_tab[col, 1]
                     br1, br2 = bk_tab[col, 2], bk_tab[col, 3]
+                    ce1, ce2 = bk_tab[col, 8], bk_tab[col, 9]
+                    re1, re2 = bk_tab[col, 10], bk_tab[col, 11]
                     f1 = (x1 - bc1) / br1
                     f2 = (x2 - bc2) / br2
-                    tg1 = bk_tab[col, 4] + f1 * bk_tab[col, 6] - kb * f1 * br1
-                    tg2 = bk_tab[col, 5] + f2 * bk_tab[col, 7] - kb * f2 * br2
+                    ff1 = (ce1 - bc1 + f1 * (re1 - br1)) / dt
+                    ff2 = (ce2 - bc2 + f2 * (re2 - br2)) / dt
+                    fb1 = -f1 * re1
+                    fb2 = -f2 * re2
+                    kk = kb
+                    if not math.isnan(v_auth):
+                        nfb = math.sqrt(fb1 * fb1 + fb2 * fb2)
+                        if nfb > 0.0:
+                            nff = math.sqrt(ff1 * ff1 + ff2 * ff2)
+                            kk = min(kk, max(0.0, (v_auth - nff) / nfb))
+                    tg1 = ff1 + kk * fb1
+                    tg2 = ff2 + kk * fb2
                     # minimum-norm solution of g u = target (g g^T = (c^2 + s^2) I)
                     nrm = c * c + s * s
                     bk0 = (c * tg1 + s * tg2) / nrm
@@ -590,9 +607,6 @@ def filter_rows(
                         bk2 = mid[2] + (bk2 - mid[2]) / excess
                     bk0, bk1, bk2 = _clip(bk0, lo0, hi0), _clip(bk1, lo1, hi1), _clip(bk2, lo2, hi2)
                 else:
-                    if mg > best_m:
-                        best_m = mg
-                        bu0, bu1, bu2, best_st, best_sl, best_nu = cu0, cu1, cu2, BACKUP, 0.0, nu
                     if mg >= 0.0:
                         done = True
                         break
@@ -607,9 +621,9 @@ def filter_rows(
                 phase += 1
             if done:
                 u0, u1, u2, status, slack, margin = cu0, cu1, cu2, cst, csl, mg
-            else:  # nothing verified: the candidate with the best bound, flagged
-                u0, u1, u2 = bu0, bu1, bu2
-                status, slack, margin, nu = best_st, best_sl, best_m, best_nu
+            else:  # nothing verified: the backup input (the last blend, theta = 1), flagged
+                u0, u1, u2 = cu0, cu1, cu2
+                status, slack, margin = BACKUP, 0.0, mg
                 verified = False
         # -- outputs (u is in the box; the clip only removes rounding) ----------------------
         u0, u1, u2 = _clip(u0, lo0, hi0), _clip(u1, lo1, hi1), _clip(u2, lo2, hi2)

@@ -55,7 +55,9 @@ number of filtered sub-envs.
 
 from __future__ import annotations
 
+import math
 import time
+import warnings
 from bisect import bisect_right
 from dataclasses import dataclass
 from typing import Any
@@ -67,8 +69,18 @@ from numpy.typing import ArrayLike, NDArray
 
 from sttcbf_gym.barrier import validate_parameters
 from sttcbf_gym.shields import _kernels
-from sttcbf_gym.shields.stt_cbf import phi_prime_sup, phi_second_sup, validate_shield_options
+from sttcbf_gym.shields.stt_cbf import validate_shield_options
 from sttcbf_gym.tube import Tube
+from sttcbf_gym.viability import (
+    SpanTables,
+    UnverifiedStepError,
+    UnverifiedStepWarning,
+    ViabilityError,
+    backup_gain,
+    check_viability,
+    phi_prime_sup,
+    phi_second_sup,
+)
 
 __all__ = ["BatchDecision", "BatchedSTTCBFShield", "solve_row_box_soa"]
 
@@ -273,7 +285,9 @@ class BatchedSTTCBFShield(VectorWrapper):
 
     Args: as :class:`~sttcbf_gym.shields.STTCBFShield` (``alpha``, ``k1``, ``k2``, ``K``,
     ``backend``, ``rho``, ``a1``, ``a2``, ``verify``, ``n_verify``, ``b_margin``,
-    ``max_tightening``, ``correction_penalty``). ``backend`` must be ``"fast"`` (the exact
+    ``max_tightening``, ``correction_penalty``, ``on_unverified``, ``viability``; the
+    viability check runs on every tube that enters the env's pool).
+    ``backend`` must be ``"fast"`` (the exact
     batched solver) and ``K`` diagonal; only relative degree 1 is batched (``k1``, ``k2`` are
     accepted and unused, as in the single shield for relative degree 1).
 
@@ -306,6 +320,8 @@ class BatchedSTTCBFShield(VectorWrapper):
         max_tightening: int = 8,
         correction_penalty: float = 0.0,
         max_error_rate: float | None = None,
+        on_unverified: str = "terminate",
+        viability: bool = True,
     ) -> None:
         super().__init__(env)
         base = env.unwrapped
@@ -337,8 +353,13 @@ class BatchedSTTCBFShield(VectorWrapper):
             max_tightening=max_tightening,
             correction_penalty=correction_penalty,
             max_error_rate=max_error_rate,
+            on_unverified=on_unverified,
         )
         self.max_error_rate = max_error_rate  # relative degree 2 only: unused here
+        self.on_unverified = on_unverified
+        self.viability = bool(viability)
+        auth = getattr(base, "shield_velocity_authority", None)
+        self.velocity_authority = None if auth is None else float(auth)
         if backend != "fast":
             raise ValueError(
                 f"backend {backend!r}: the batched shield solves the QP exactly with its own "
@@ -361,6 +382,12 @@ class BatchedSTTCBFShield(VectorWrapper):
             a2 if a2 is not None else getattr(env_barrier, "a2", getattr(base, "a2", 2.0))
         )
         validate_parameters(self.a1, self.a2, 2)
+        bmax = 1.0 - math.log(2) / self.a1
+        if self.viability and not bmax > b_margin:
+            raise ViabilityError(
+                f"max_b: max b = 1 - ln(n)/a1 = {bmax:.6g} (a1 = {self.a1}, n = 2) must exceed "
+                f"b_margin = {b_margin}: no step can verify (lower b_margin or raise a1)"
+            )
         self.alpha, self.k1_default, self.k2 = float(alpha), float(k1), float(k2)
         self.k1 = self.k1_default
         self.K = Km
@@ -395,7 +422,8 @@ class BatchedSTTCBFShield(VectorWrapper):
         self._fp = np.array(
             [
                 self.a1, self.a2, self.alpha, self.wbar, self._L, self._H, dt, self.b_margin,
-                self.rho, float(base.task_spec.t_c), min(5.0, 0.5 / dt), bound,
+                self.rho, float(base.task_spec.t_c), backup_gain(dt), bound,
+                math.nan if self.velocity_authority is None else self.velocity_authority,
             ]
         )  # fmt: skip
         # the finer levels reuse the coarser levels' samples where the sub-samples coincide
@@ -411,7 +439,10 @@ class BatchedSTTCBFShield(VectorWrapper):
         self._ip_plain[_kernels.I_REUSE] = 0
         self._ip_plain[_kernels.I_EXIT] = 0
         self.last_decision: BatchDecision | None = None
-        self.stats = {"steps": 0, "interventions": 0, "relaxed": 0, "unverified": 0}
+        self.stats = {
+            "steps": 0, "interventions": 0, "relaxed": 0, "unverified": 0, "unverified_episodes": 0
+        }  # fmt: skip
+        self._flagged = np.zeros(self.num_envs, dtype=bool)  # episode already counted/warned
         self.timing: dict[str, float] = {"filter_s": 0.0, "env_steps": 0}
         # per-tube tables in the env's pool (shared by shields with the same table options)
         self._ext = f"stt_cbf:{n_verify}:{self._L!r}:{self.wbar!r}:{dt!r}"
@@ -427,19 +458,20 @@ class BatchedSTTCBFShield(VectorWrapper):
     # =========================================================================================
     def _span_data(self, tube: Tube) -> tuple[FloatArray, FloatArray, FloatArray, list[float]]:
         """As :meth:`STTCBFShield._sync_tube`: per span sup|rate|, sup|accel|, min r."""
-        n, K = tube.n, tube.n_spans
-        bounds = tube.span_bounds()
-        rate, accel = bounds["rate"], bounds["accel"]
-        span_R = np.maximum(rate[:, :n], rate[:, n:])
-        span_Q = np.maximum(accel[:, :n], accel[:, n:])
-        half = 0.5 * (tube.coef[:, n:] - tube.coef[:, :n])
-        span_rlo = np.stack([half[s : s + 4].min(axis=0) for s in range(K)])
-        return span_R, span_Q, span_rlo, tube.knots[3 : 3 + K].tolist()
+        tb = SpanTables.of(tube)
+        return tb.rate, tb.accel, tb.r_low, tb.starts
 
     def _build_tables(self, tube: Tube, table: Any) -> dict[str, FloatArray]:
         """Tables at every control instant t_k of the pool (columns) for one tube."""
         if tube.n != 2:
             raise ValueError(f"the batched shield needs a 2-D tube, got n = {tube.n}")
+        if self.viability and self.verify and self.velocity_authority is not None:
+            # every tube that enters the pool: the conditions of the viability theorem
+            check_viability(
+                tube, self.a1, self.a2, v_auth=self.velocity_authority, w_bar=self.wbar,
+                dt=self.dt, b_margin=self.b_margin, n_verify=self.n_verify,
+                accel_bound=True,
+            ).raise_if_failed("batched shield, tube of the pool")  # fmt: skip
         times = self._base.tube_pool.times
         dt = self.dt
         K1 = times.size
@@ -472,7 +504,9 @@ class BatchedSTTCBFShield(VectorWrapper):
         ag = np.abs(gdot)
         Rmv = np.minimum(np.maximum(ag[:, :2], ag[:, 2:]) + Qv * dt, Rv)
         mv = np.concatenate([Rmv.T, rlov.T])  # (4, K1)
-        bk = np.concatenate(list(tube.center_radius(times, order=2)[:4]), axis=1).T  # (8, K1)
+        # backup: c, r, c_dot, r_dot at t_k and c, r at t_k + dt (backup_velocity)
+        ends = list(tube.center_radius(times + dt, order=0)[:2])
+        bk = np.concatenate(list(tube.center_radius(times, order=2)[:4]) + ends, axis=1).T
         sp = np.concatenate([Rv.T, Qv.T, rlov.T])  # (6, K1)
         # level 0 of the verification's tube part at every t_k (the kernel's own code)
         lv0 = _kernels.level0_table(
@@ -495,8 +529,16 @@ class BatchedSTTCBFShield(VectorWrapper):
         N = self.num_envs
         act = self._check_actions(actions)
         pending = self._base.autoreset_pending
+        self._flagged[pending] = False  # these sub-envs start a new episode in this step
         rows = np.flatnonzero(~pending)
         dec = self.filter(act, rows)
+        bad = rows[~dec.verified]
+        if bad.size and self.on_unverified == "raise":
+            raise UnverifiedStepError(
+                f"no candidate input verified in sub-env(s) {bad.tolist()} (best bounds "
+                f"{dec.verified_margin[~dec.verified].tolist()}): the backup input would be "
+                "executed but b >= 0 over the period is not guaranteed"
+            )
         exec_all = np.zeros((N, act.shape[1]))
         _kernels.scatter_rows(rows, dec.executed_action, exec_all)
         obs, reward, terminated, truncated, info = self.env.step(exec_all)
@@ -507,7 +549,43 @@ class BatchedSTTCBFShield(VectorWrapper):
         mask = np.zeros(N, dtype=bool)
         mask[rows] = True
         info["_shield"] = mask
+        if bad.size:
+            terminated = self._flag_unverified(bad, np.asarray(terminated), info)
         return obs, reward, terminated, truncated, info
+
+    def _flag_unverified(
+        self, bad: IntArray, terminated: BoolArray, info: dict[str, Any]
+    ) -> BoolArray:
+        """``on_unverified`` ("terminate" or "warn") for the sub-envs ``bad`` (the single
+        shield's ``_flag_unverified``, per sub-env)."""
+        new = bad[~self._flagged[bad]]
+        self.stats["unverified_episodes"] += int(new.size)
+        self._flagged[bad] = True
+        if self.on_unverified == "warn":
+            if new.size:
+                warnings.warn(
+                    f"no candidate input verified in sub-env(s) {new.tolist()}: the backup "
+                    "input was executed; b >= 0 over the period is not guaranteed",
+                    UnverifiedStepWarning,
+                    stacklevel=3,
+                )
+            return terminated
+        terminated = terminated.copy()
+        terminated[bad] = True
+        self._base.end_episodes(bad)
+        cost = np.asarray(info["cost"], dtype=np.float64).copy()
+        cost[bad] = np.maximum(cost[bad], 1.0)
+        info["cost"] = cost
+        spec = dict(info["spec"])
+        violated = np.asarray(spec["violated"]).copy()
+        violation = np.asarray(spec["violation"], dtype=object).copy()
+        env_violation = violation.copy()
+        violated[bad] = True
+        violation[bad] = "unverified"
+        spec.update(violated=violated, violation=violation, env_violation=env_violation)
+        spec["_env_violation"] = np.ones(terminated.size, dtype=bool)
+        info["spec"] = spec
+        return terminated
 
     def _check_actions(self, actions: Any) -> FloatArray:
         shape = (self.num_envs, *self._base.single_action_space.shape)

@@ -64,13 +64,26 @@ form. It is what the relative-degree-2 tests rely on, not a proof.
 
 Candidates, in order: the QP solution; the QP with the row tightened by nu (a few rounds,
 nu grows with the deficit); then blends (1 - theta) u + theta u_backup towards a backup input
-that steers the output to the tube centre (relative degree 1: y_dot = c_dot + e r_dot -
-k e r; relative degree 2: a PD law on y - c). The first verified one is executed; a failed
-check is repeated with 4, 16 and 64 times more sub-intervals before a candidate is dropped
-(narrow tubes need it). The check is skipped (it cannot fail) when b exceeds the first-order
-worst-case drop over one period under the held input. If nothing verifies, the candidate with
-the best bound is executed and the step is flagged ``verified=False`` (counted in ``stats``;
-none occur in the property tests, about one per million steps in the vectorized benchmark).
+(relative degree 1: the straight line that ends at the normalized error (1 - k dt) e of the
+tube at t + dt, :func:`sttcbf_gym.viability.backup_velocity`; relative degree 2: a PD law on
+y - c). The first verified one is executed; a failed check is repeated with 4, 16 and 64
+times more sub-intervals before a candidate is dropped (narrow tubes need it). The check is
+skipped (it cannot fail) when b exceeds the first-order worst-case drop over one period
+under the held input.
+
+Viability (docs/theory.md, "Viability of the sampled-data shield"): for relative degree 1,
+if the plant declares ``shield_velocity_authority`` and the conditions of
+:func:`sttcbf_gym.viability.check_viability` hold on the tube, the backup input verifies
+from every state with b >= ``b_margin``, so by induction from b(0, x0) >= ``b_margin`` every
+step verifies. The shield checks those conditions at construction (max b > b_margin) and at
+every reset (per tube, cached; the start; at relative degree 2 a braking condition on the
+start velocity) and raises ``ViabilityError`` naming the inequality that fails and by how
+much. If nothing verifies all the same, the backup input is executed (never the policy's
+action, never a candidate whose bound may be -inf), the step is flagged ``verified=False``,
+counted in ``stats``, and ``on_unverified`` decides: ``"raise"``, ``"terminate"`` (default)
+or ``"warn"``. The default ends the episode with ``info["cost"] = 1`` and
+``info["spec"]["violation"] = "unverified"``: a lost guarantee is never silent, yet long
+training runs and sweeps keep going and count it as what it is, a possible violation.
 
 An environment may declare ``input_rate_limit`` (see :mod:`sttcbf_gym.protocol`): the input box
 of each step is then also limited to that distance from the previous input, because its
@@ -81,7 +94,7 @@ from __future__ import annotations
 
 import math
 import time
-from bisect import bisect_right
+import warnings
 from dataclasses import dataclass
 from typing import Any, SupportsFloat
 
@@ -93,9 +106,26 @@ from sttcbf_gym.barrier import STTBarrier, barrier_of_error, validate_parameters
 from sttcbf_gym.protocol import check_protocol
 from sttcbf_gym.qp import QPResult, RowBoxSolver, make_backend
 from sttcbf_gym.tube import Tube
-from sttcbf_gym.viability import phi_prime_sup, phi_second_sup, verification_radii
+from sttcbf_gym.viability import (
+    SpanTables,
+    UnverifiedStepError,
+    UnverifiedStepWarning,
+    ViabilityError,
+    ViabilityReport,
+    backup_velocity,
+    check_start,
+    check_start_rd2,
+    check_viability,
+    phi_prime_sup,
+    phi_second_sup,
+    verification_radii,
+)
+
+#: what the shield does when no candidate verifies (module docstring)
+ON_UNVERIFIED = ("raise", "terminate", "warn")
 
 __all__ = [
+    "ON_UNVERIFIED",
     "STTCBFShield",
     "ShieldDecision",
     "phi_prime_sup",
@@ -119,8 +149,11 @@ def validate_shield_options(
     max_tightening: int,
     correction_penalty: float,
     max_error_rate: float | None,
+    on_unverified: str = "terminate",
 ) -> None:
     """Raise ``ValueError`` naming the first invalid shield option (shared by all shields)."""
+    if on_unverified not in ON_UNVERIFIED:
+        raise ValueError(f"on_unverified must be one of {ON_UNVERIFIED}, got {on_unverified!r}")
     for name, val in (("alpha", alpha), ("k1", k1), ("k2", k2), ("rho", rho)):
         if not (math.isfinite(val) and val > 0):
             raise ValueError(f"{name} must be a finite positive number, got {val!r}")
@@ -205,10 +238,22 @@ class STTCBFShield(gym.Wrapper):
             (``None``: from the input bounds and the tube width; ``0``: off).
         correction_penalty: reward -= correction_penalty * ||a_exec - a_policy||^2, added
             here so that a Monitor wrapped *around* the shield records the penalized return.
+        on_unverified: what happens when no candidate verifies (the backup input is executed
+            in every mode, never the policy's action): ``"raise"`` (``UnverifiedStepError``
+            before the env is stepped), ``"terminate"`` (default: the step is executed, the
+            episode ends with ``info["cost"] = 1`` and ``info["spec"]["violation"] =
+            "unverified"``) or ``"warn"`` (one ``UnverifiedStepWarning`` per episode; the
+            step is flagged and counted in ``stats["unverified"]``).
+        viability: check the viability conditions (:mod:`sttcbf_gym.viability`) at
+            construction and at every reset and raise ``ViabilityError`` naming the failing
+            inequality. ``False`` skips the check; every step is then still verified or
+            handled by ``on_unverified``.
 
     Raises:
         TypeError: the env does not implement the protocol.
         ValueError: invalid parameters, or (in ``step``) an action of wrong shape, NaN or inf.
+        ViabilityError: (construction, reset) a viability condition fails.
+        UnverifiedStepError: (step, ``on_unverified="raise"``) no candidate verified.
     """
 
     def __init__(
@@ -229,6 +274,8 @@ class STTCBFShield(gym.Wrapper):
         max_tightening: int = 8,
         correction_penalty: float = 0.0,
         max_error_rate: float | None = None,
+        on_unverified: str = "terminate",
+        viability: bool = True,
     ) -> None:
         super().__init__(env)
         base = env.unwrapped
@@ -241,6 +288,7 @@ class STTCBFShield(gym.Wrapper):
             alpha=alpha, k1=k1, k2=k2, rho=rho, dt=dt, relative_degree=self.relative_degree,
             n_verify=n_verify, b_margin=b_margin, max_tightening=max_tightening,
             correction_penalty=correction_penalty, max_error_rate=max_error_rate,
+            on_unverified=on_unverified,
         )
         env_barrier = getattr(base, "barrier", None)
         self.a1 = float(a1 if a1 is not None else getattr(env_barrier, "a1", 2.0))
@@ -274,7 +322,29 @@ class STTCBFShield(gym.Wrapper):
         self._tube: Tube | None = None
         self.barrier: STTBarrier | None = None
         self.last_decision: ShieldDecision | None = None
-        self.stats = {"steps": 0, "interventions": 0, "relaxed": 0, "unverified": 0}
+        self.stats = {
+            "steps": 0, "interventions": 0, "relaxed": 0, "unverified": 0, "unverified_episodes": 0
+        }  # fmt: skip
+        self.on_unverified = on_unverified
+        self.viability = bool(viability)
+        # optional protocol member: the radius of the ball of output velocities the plant
+        # realizes at every state (the viability theorem and the backup law use it)
+        auth = getattr(base, "shield_velocity_authority", None)
+        self.velocity_authority = None if auth is None else float(auth)
+        self.viability_report: ViabilityReport | None = None
+        self._reports: dict[int, tuple[Tube, ViabilityReport]] = {}
+        self._episode_flagged = False
+        self._ended_unverified = False
+        tube0 = getattr(base, "tube", None)
+        if self.viability and tube0 is not None:
+            validate_parameters(self.a1, self.a2, tube0.n)
+            bmax = 1.0 - math.log(tube0.n) / self.a1
+            if not bmax > self.b_margin:
+                raise ViabilityError(
+                    f"max_b: max b = 1 - ln(n)/a1 = {bmax:.6g} (a1 = {self.a1}, n = {tube0.n}) "
+                    f"must exceed b_margin = {self.b_margin}: no state can end a step with "
+                    "b >= b_margin, so no step can verify (lower b_margin or raise a1)"
+                )
 
     # -- tube bookkeeping ---------------------------------------------------------------------
     def _sync_tube(self) -> None:
@@ -287,22 +357,12 @@ class STTCBFShield(gym.Wrapper):
         self._tube = tube
         self.n = tube.n
         self.barrier = STTBarrier(tube, self.a1, self.a2)
-        n, K = tube.n, tube.n_spans
-        bounds = tube.span_bounds()
-        rate, accel = bounds["rate"], bounds["accel"]
         # per span (convex hull): sup |c_dot|, |r_dot| <= max(sup |gL_dot|, sup |gU_dot|), the same
         # for second derivatives, and r >= min over the span's control points of (cU - cL) / 2
-        self._span_R = np.maximum(rate[:, :n], rate[:, n:])
-        self._span_Q = np.maximum(accel[:, :n], accel[:, n:])
-        half = 0.5 * (tube.coef[:, n:] - tube.coef[:, :n])
-        self._span_rlo = np.stack([half[s : s + 4].min(axis=0) for s in range(K)])
-        self._span_starts = tube.knots[3 : 3 + K]
-        self._span_starts_list = self._span_starts.tolist()
-
-    def _spans(self, t0: float, t1: float) -> slice:
-        s0 = max(0, bisect_right(self._span_starts_list, t0) - 1)
-        s1 = max(s0, bisect_right(self._span_starts_list, t1) - 1)
-        return slice(s0, s1 + 1)
+        self._tables = SpanTables.of(tube)
+        self._span_R = self._tables.rate
+        self._span_Q = self._tables.accel
+        self._span_rlo = self._tables.r_low
 
     # -- gymnasium API ------------------------------------------------------------------------
     def reset(
@@ -323,16 +383,102 @@ class STTCBFShield(gym.Wrapper):
             if b0 > 0 and bdot0 + self.k1 * b0 < 0:
                 # psi_1(0) >= 0 is needed for the HO-CBF guarantee
                 self.k1 = -bdot0 / b0 * 1.05
+        self._episode_flagged = False
+        self._ended_unverified = False
+        if self.viability:
+            self._check_reset()
         return obs, info
 
+    def _check_reset(self) -> None:
+        """The viability conditions for the current tube, plant and start (raises)."""
+        assert self._tube is not None and self.barrier is not None
+        base = self._base
+        tube = self._tube
+        bmax = 1.0 - math.log(tube.n) / self.a1
+        if not bmax > self.b_margin:
+            raise ViabilityError(
+                f"max_b: max b = 1 - ln(n)/a1 = {bmax:.6g} must exceed b_margin = {self.b_margin}"
+            )
+        t = float(base.shield_time())
+        y, ydot = base.shield_output()
+        b0 = float(self.barrier.value(t, y))
+        start = check_start(b0, self.b_margin)
+        if not start.holds:
+            raise ViabilityError(
+                f"start: {start.describe()}: the start is not in C(0) with room b_margin "
+                f"(x0 = {np.asarray(y).tolist()}; use an x0-aware tube or another start)"
+            )
+        if self.relative_degree == 2:
+            _, g = base.shield_dynamics()
+            if g.shape[0] == g.shape[1] and np.allclose(g, np.diag(np.diag(g))):
+                cond = check_start_rd2(
+                    tube, y, ydot, u_max=np.abs(np.diag(g)) * self._umax,
+                    w_bar=float(base.disturbance_bound), a1=self.a1, a2=self.a2,
+                )  # fmt: skip
+                if not cond.holds:
+                    raise ViabilityError(f"relative degree 2 start: {cond.describe()}")
+            return
+        if self.velocity_authority is None or not self.verify:
+            self.viability_report = None  # the plant declares no authority: not checked
+            return
+        cached = self._reports.get(id(tube))
+        if cached is None or cached[0] is not tube:
+            report = check_viability(
+                tube, self.a1, self.a2, v_auth=self.velocity_authority,
+                w_bar=float(base.disturbance_bound), dt=self.dt, b_margin=self.b_margin,
+                n_verify=self.n_verify, accel_bound=self._accel_fn is not None,
+            )  # fmt: skip
+            if len(self._reports) > 256:
+                self._reports.clear()
+            cached = self._reports[id(tube)] = (tube, report)
+        self.viability_report = cached[1]
+        cached[1].raise_if_failed("reset")
+
     def step(self, action: Any) -> tuple[Any, SupportsFloat, bool, bool, dict[str, Any]]:
+        if self._ended_unverified:
+            raise RuntimeError(
+                "the episode was ended by an unverified step (on_unverified='terminate'): "
+                "call reset()"
+            )
         decision = self.filter(action)
+        if not decision.verified and self.on_unverified == "raise":
+            raise UnverifiedStepError(self._unverified_text(decision))
         obs, reward, terminated, truncated, info = self.env.step(decision.executed_action)
         self._u_prev = decision.u_executed
         if self.correction_penalty:
             reward = float(reward) - self.correction_penalty * decision.correction_norm**2
         info["shield"] = decision.as_info()
+        if not decision.verified:
+            terminated = self._flag_unverified(decision, info) or terminated
         return obs, reward, terminated, truncated, info
+
+    def _unverified_text(self, decision: ShieldDecision) -> str:
+        return (
+            f"no candidate input verified at t = {float(self._base.shield_time()):.6g} "
+            f"(b = {decision.b:.6g}, best bound {decision.verified_margin:.6g} < 0): the "
+            "backup input is executed but b >= 0 over the period is not guaranteed"
+        )
+
+    def _flag_unverified(self, decision: ShieldDecision, info: dict[str, Any]) -> bool:
+        """Apply ``on_unverified`` ("terminate" or "warn") to an executed unverified step;
+        returns whether the episode ends."""
+        if not self._episode_flagged:
+            self.stats["unverified_episodes"] += 1
+        info["shield"]["on_unverified"] = self.on_unverified
+        if self.on_unverified == "warn":
+            if not self._episode_flagged:
+                warnings.warn(self._unverified_text(decision), UnverifiedStepWarning, stacklevel=3)
+            self._episode_flagged = True
+            return False
+        self._episode_flagged = True
+        self._ended_unverified = True
+        info["cost"] = max(float(info.get("cost", 0.0)), 1.0)
+        spec = dict(info.get("spec") or {})
+        spec["env_violation"] = spec.get("violation")
+        spec["violated"] = True
+        spec["violation"] = "unverified"
+        info["spec"] = spec
+        return True
 
     # -- the CBF row --------------------------------------------------------------------------
     def _check_action(self, action: Any) -> FloatArray:
@@ -477,12 +623,11 @@ class STTCBFShield(gym.Wrapper):
         for theta in (0.25, 0.5, 0.75, 1.0):
             u = (1.0 - theta) * u_last + theta * u_bk
             margin = self._verify_refined(u)
-            if margin > best[0]:
-                best = (margin, u, "backup", 0.0, nu)
             if margin >= 0.0:
                 return u, "backup", 0.0, nu, rounds, True, margin
-        margin, u, status, slack, nu = best
-        return u, status, slack, nu, rounds, False, margin
+        # nothing verified: the backup input (theta = 1, u = u_bk exactly), flagged; never
+        # a candidate whose bound may be -inf, never the policy's action
+        return u, "backup", 0.0, nu, rounds, False, margin
 
     def _backup_input(self) -> FloatArray:
         """Input that steers the output towards the tube centre (clipped to the box)."""
@@ -491,11 +636,14 @@ class STTCBFShield(gym.Wrapper):
         t = float(base.shield_time())
         y, ydot = base.shield_output()
         f, g = base.shield_dynamics()
-        c, r, cd, rd, cdd, _ = self._tube.center_radius(t, order=2)
-        e = (np.asarray(y) - c) / r
+        c, r, cd, _, cdd, _ = self._tube.center_radius(t, order=2)
         if self.relative_degree == 1:
-            k = min(5.0, 0.5 / self.dt)
-            target = cd + e * rd - k * e * r
+            # the viability theorem's law (sttcbf_gym.viability.backup_velocity)
+            c_end, r_end = self._tube.center_radius(t + self.dt, order=0)[:2]
+            target = backup_velocity(
+                c, r, c_end, r_end, np.asarray(y, dtype=np.float64), self.dt,
+                self.velocity_authority,
+            )  # fmt: skip
         else:
             assert ydot is not None
             wn = min(3.0, 0.3 / self.dt)
@@ -576,7 +724,7 @@ class STTCBFShield(gym.Wrapper):
     def _context(self) -> None:
         """Tube bounds on the coming period (B-spline convex hull), shared by the checks."""
         t = float(self._base.shield_time())
-        sl = self._spans(t, t + self.dt)
+        sl = self._tables.spans(t, t + self.dt)
         self._ctx_t = t
         self._ctx_R = self._span_R[sl].max(axis=0)
         self._ctx_Q = self._span_Q[sl].max(axis=0)
