@@ -456,6 +456,7 @@ def synthesize_viable_tube(
     accel_bound: bool = True,
     max_rate: float | None = None,
     rate_factors: tuple[float, ...] = (1.0, 0.85, 0.7, 0.55),
+    require: bool = True,
     **kwargs: Any,
 ) -> Tube:
     """:func:`~sttcbf_gym.tube.synthesize_tube` with the viability conditions as constraints.
@@ -464,8 +465,10 @@ def synthesize_viable_tube(
     given ``max_rate``); it is accepted only if :func:`check_viability` passes; otherwise
     it is synthesized again with the rate bound scaled by the next of ``rate_factors``
     (a slower tube leaves more authority to the backup's feedback). Raises
-    :class:`ViabilityError` (naming the failing inequality of the last try) if none passes,
-    :class:`~sttcbf_gym.tube.InfeasibleSpecError` if no tube exists under the constraints.
+    :class:`TubeNotViableError` (naming the failing inequality of the last try) if none
+    passes and ``require``, :class:`~sttcbf_gym.tube.InfeasibleSpecError` if no tube exists
+    under the constraints. The report is in ``tube.info["viability"]`` (also when
+    ``require=False`` returns a tube that fails it).
     """
     r_min, R = synthesis_bounds(a1, a2, spec.n, v_auth=v_auth, w_bar=w_bar, dt=dt,
                                 b_margin=b_margin)  # fmt: skip
@@ -479,10 +482,12 @@ def synthesize_viable_tube(
             tube, a1, a2, v_auth=v_auth, w_bar=w_bar, dt=dt, b_margin=b_margin,
             n_verify=n_verify, accel_bound=accel_bound,
         )  # fmt: skip
+        tube.info["viability"] = report
         if report.ok:
-            tube.info["viability"] = report
             return tube
     assert report is not None
+    if not require:
+        return tube
     raise TubeNotViableError(report.message(f"tube (rate bound {R * rate_factors[-1]:.4g})"))
 
 

@@ -443,8 +443,10 @@ def test_kernel_shortcuts_change_no_bit(kwargs: dict[str, Any]) -> None:
     level stops once it can neither pass nor raise the margin, level 0's tube part comes
     from a per-tube table) against the plain computation: every output bit for bit."""
     N = 256
-    fast = BatchedSTTCBFShield(OmniRobotPTRASVectorEnv(N, **kwargs))
-    plain = BatchedSTTCBFShield(OmniRobotPTRASVectorEnv(N, **kwargs))
+    # (bit equality of the kernel paths; control_period = 0.1 fails the viability check,
+    # which is not what this test is about)
+    fast = BatchedSTTCBFShield(OmniRobotPTRASVectorEnv(N, **kwargs), viability=False)
+    plain = BatchedSTTCBFShield(OmniRobotPTRASVectorEnv(N, **kwargs), viability=False)
     plain._shortcuts = False
     obs_f, _ = fast.reset(seed=31)
     obs_p, _ = plain.reset(seed=31)

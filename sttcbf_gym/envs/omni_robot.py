@@ -256,11 +256,13 @@ class OmniRobotPTRASEnv(gym.Env):
 
     The tube's rate bound is ``0.9 (v_max / sqrt(2) - disturbance_bound_eff)`` per axis:
     whatever theta is, the robot can realize any world-frame velocity of norm <= v_max
-    (``shield_velocity_authority = v_max``). Every tube the env synthesizes (task, layout,
-    start cell, single start) also has every half-width >= ``tube_min_half_width`` and
-    passes the shield's viability check (:func:`sttcbf_gym.viability.check_viability`, at the
-    shield's default ``b_margin``); a tube that fails counts as no tube (a sampled start or
-    layout is drawn again, a given start is refused with ``ValueError``).
+    (``shield_velocity_authority = v_max``). Every tube the env synthesizes has every
+    half-width >= ``tube_min_half_width``. If the task's tube passes the shield's viability
+    check (:func:`sttcbf_gym.viability.check_viability` at the shield's default
+    ``b_margin``), so must every later one (layout, start cell, single start): a tube that
+    fails counts as no tube (a sampled start or layout is drawn again, a given start is
+    refused with ``ValueError``). If the task's tube fails (e.g. ``control_period=0.1``),
+    the env still runs, and the shield refuses it at reset with ``ViabilityError``.
 
     ## Info
     Every step (and reset): ``is_success`` (bool), ``cost`` (1.0 on a violating step, else
@@ -401,7 +403,13 @@ class OmniRobotPTRASEnv(gym.Env):
                     raise ValueError("tube must be a Tube synthesized for this env's spec")
                 if self.random_layout:
                     raise ValueError("tube= cannot be combined with random_layout=True")
+            # the task's tube decides: if it meets the shield's viability conditions, so
+            # must every tube synthesized later (start cells, layouts); if not (e.g. a long
+            # control period), the shield refuses it at reset, naming the inequality
+            self._require_viable = False
             base_tube = tube if tube is not None else self._synthesize(spec, None)
+            report = base_tube.info.get("viability")
+            self._require_viable = bool(report is not None and report.ok)
         except InfeasibleSpecError as exc:
             raise InfeasibleSpecError(f"spec: {exc}") from exc
         self._base_tube = base_tube
@@ -459,6 +467,7 @@ class OmniRobotPTRASEnv(gym.Env):
             a2=self.a2,
             max_rate=self.tube_max_rate,
             rate_factors=(1.0,),
+            require=self._require_viable,
             x0=x0,
             x0_box=x0_box,
             min_width=self.tube_min_width,
