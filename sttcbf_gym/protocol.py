@@ -24,7 +24,12 @@ Optional members, used when present: ``shield_speed_bound(u)`` and ``shield_acce
 (per-axis bounds on |y_dot| and |y_ddot| of the nominal motion over a period, for tighter
 checks), ``input_rate_limit`` (per-axis bound on the change of the physical input between
 control steps that ``disturbance_bound`` relies on) with ``initial_input()`` (the input
-held before the first step).
+held before the first step), and ``shield_velocity_authority`` (relative degree 1: a radius
+v_auth such that at every state every output velocity v with |v|_2 <= v_auth is realized by
+the minimum-norm input u = g^+ (v - f), which lies in the input box, moves the nominal
+output on the straight line y + tau v over the period and has the speed bound of
+``shield_predict`` <= v_auth; the shield's viability check and backup law use it, see
+:mod:`sttcbf_gym.viability`).
 
 y is the part of the state that the tube constrains (the robot's position, the payload's
 position); f and g are those of y's relative-degree derivative, so that the barrier's

@@ -23,6 +23,7 @@ authority v_auth, the disturbance bound w_bar, the control period dt).
 
 from __future__ import annotations
 
+import functools
 import math
 from bisect import bisect_right
 from dataclasses import dataclass, field
@@ -126,6 +127,7 @@ class SpanTables:
         return self.rate[sl].max(axis=0), self.accel[sl].max(axis=0), self.r_low[sl].min(axis=0)
 
 
+@functools.lru_cache(maxsize=64)
 def phi_prime_sup(a2: float) -> float:
     """sup over e of |phi'(e)|, phi(e) = e tanh(a2 e) (attained at a finite e, limit 1)."""
 
@@ -139,6 +141,7 @@ def phi_prime_sup(a2: float) -> float:
     return max(1.0, -float(res.fun)) * (1.0 + 1e-6)
 
 
+@functools.lru_cache(maxsize=64)
 def phi_second_sup(a2: float) -> float:
     """sup over e of |phi''(e)| = |2 a2 sech^2(a2 e) (1 - a2 e tanh(a2 e))| (it is 2 a2, at 0)."""
     grid = np.linspace(0.0, 20.0 / a2, 200001)
@@ -309,16 +312,12 @@ def check_viability(
     H = phi_second_sup(a2) + a1 * L * L
     consts = _Consts(a1, a2, n, L, H, v_auth, w_bar, dt, b_margin, n_verify, accel_bound)
     tables = SpanTables.of(tube)
-    n_per = max(1, round(tube.t_c / dt))
-    worst: dict[str, tuple[float, float]] = {}
-    for k in range(n_per):
-        t = k * dt
-        for name, m in _period_margins(tube, tables, t, consts).items():
-            if name not in worst or m < worst[name][0]:
-                worst[name] = (m, t)
-    conds = [first] + [
-        ViabilityCondition(name, _INEQ[name], m, t) for name, (m, t) in worst.items()
-    ]
+    times = np.arange(max(1, round(tube.t_c / dt))) * dt
+    margins = _period_margins(tube, tables, times, consts)
+    conds = [first]
+    for name, m in margins.items():
+        j = int(np.argmin(m))
+        conds.append(ViabilityCondition(name, _INEQ[name], float(m[j]), float(times[j])))
     params = {"L": L, "H": H, "e_bar": consts.e_bar, "b_max": consts.bmax, "k_b": consts.kb}
     return ViabilityReport(tuple(conds), params)
 
@@ -358,43 +357,52 @@ class _Consts:
         return backup_gain(self.dt)
 
 
-def _period_margins(tube: Tube, tables: SpanTables, t: float, k: _Consts) -> dict[str, float]:
-    """Margins of the conditions on the period [t, t + dt] (docs/theory.md, Theorem V1)."""
+def _period_margins(
+    tube: Tube, tables: SpanTables, times: FloatArray, k: _Consts
+) -> dict[str, FloatArray]:
+    """Margins of the conditions on the periods [t, t + dt], t in times (docs/theory.md,
+    Theorem V); arrays over the periods. Axis order: (period, sub-sample, dimension)."""
     dt, n, L = k.dt, k.n, k.L
-    R, Q, rlo = tables.over(t, t + dt)
+    per = [tables.over(float(t), float(t) + dt) for t in times]
+    R = np.stack([p[0] for p in per])[:, None, :]  # (P, 1, n)
+    Q = np.stack([p[1] for p in per])[:, None, :]
+    rlo = np.stack([p[2] for p in per])[:, None, :]
     J = finest_subintervals(k.n_verify)
     taus = np.linspace(0.0, dt, J + 1)
-    gam = tube.values(t + taus)
-    c_s, r_s = 0.5 * (gam[:, n:] + gam[:, :n]), 0.5 * (gam[:, n:] - gam[:, :n])
-    r_end = r_s[-1]
+    gam = tube.values((times[:, None] + taus[None, :]).ravel()).reshape(times.size, J + 1, 2 * n)
+    c_s, r_s = 0.5 * (gam[..., n:] + gam[..., :n]), 0.5 * (gam[..., n:] - gam[..., :n])
+    r_end = r_s[:, -1:, :]  # (P, 1, n)
     e_bar = k.e_bar
     # |v_ff_i| <= (|Delta c_i| + e_bar |Delta r_i|) / dt for every |e_i| <= e_bar
-    F = float(np.linalg.norm((np.abs(c_s[-1] - c_s[0]) + e_bar * np.abs(r_end - r_s[0])) / dt))
+    dc, dr = np.abs(c_s[:, -1] - c_s[:, 0]), np.abs(r_s[:, -1] - r_s[:, 0])
+    F = np.linalg.norm((dc + e_bar * dr) / dt, axis=-1)  # (P,)
     out = {"authority": k.v_auth - F}
-    k_min = min(k.kb, max(0.0, k.v_auth - F) / (e_bar * float(np.linalg.norm(r_end))))
-    ratio = taus[:, None] * r_end[None, :] / r_s  # tau r_i(t + dt) / r_i(t + tau)
-    thin = float(np.min(rlo - R * dt / (8.0 * k.n_verify)) / np.max(R + 1e-300))
-    out["contraction"] = min(1.0 - k.kb * float(ratio.max()), thin)
-    kappa = 1.0 - np.max(1.0 - k_min * ratio, axis=1)  # gain of the scaling lemma per tau
+    room = np.maximum(0.0, k.v_auth - F)
+    k_min = np.minimum(k.kb, room / (e_bar * np.linalg.norm(r_end[:, 0], axis=-1)))
+    ratio = taus[None, :, None] * r_end / r_s  # tau r_i(t + dt) / r_i(t + tau)
+    thin = np.min((rlo - R * dt / (8.0 * k.n_verify)) / np.maximum(R, 1e-300), axis=(1, 2))
+    out["contraction"] = np.minimum(1.0 - k.kb * ratio.max(axis=(1, 2)), thin)
+    # gain of the scaling lemma per tau: 1 - max_i lambda_i, lambda_i = 1 - k_min ratio_i
+    kappa = 1.0 - np.max(1.0 - k_min[:, None, None] * ratio, axis=2)  # (P, J+1)
     # secant interpolation error of the tube: |eps_i| <= Q_i tau (dt - tau) / 2
-    eps = (Q[None, :] * taus[:, None] * (dt - taus[:, None]) / 2.0) / r_s  # (J+1, n)
-    G = k.b_margin + kappa * (k.bmax - k.b_margin) - L * eps.max(axis=1)
+    eps = Q * (taus * (dt - taus) / 2.0)[None, :, None] / r_s  # (P, J+1, n)
+    G = k.b_margin + kappa * (k.bmax - k.b_margin) - L * eps.max(axis=2)
     dtau = dt / J
     # the verification's own lower bounds of r per sub-interval (functions of the tube only)
     r_min, denom = verification_radii(r_s, R, rlo, dtau)
-    if np.any(denom <= 0.0):
-        out["end"] = out["between"] = -math.inf
-        return out
-    dist = L * (k.w_bar * taus[1:, None] / r_min).max(axis=1)
-    out["end"] = float(G[-1] - dist[-1] - k.b_margin)
-    e_hat = 1.0 + np.maximum(eps[:-1], eps[1:])  # (J, n) bound of the sampled |e_i|
+    bad = np.any(denom <= 0.0, axis=(1, 2))
+    dist = L * (k.w_bar * taus[None, 1:, None] / r_min).max(axis=2)  # (P, J)
+    out["end"] = np.where(bad, -math.inf, G[:, -1] - dist[:, -1] - k.b_margin)
+    e_hat = 1.0 + np.maximum(eps[:, :-1], eps[:, 1:])  # bound of the sampled |e_i|
+    denom = np.where(denom > 0.0, denom, np.nan)
     E = (k.v_auth + R * (1.0 + e_hat)) / denom
     if k.accel_bound:
         Ed = (Q * (1.0 + e_hat + 0.5 * dtau * E) + 2.0 * E * R) / r_min
-        between = (k.H * E.max(axis=1) ** 2 + L * Ed.max(axis=1)) * dtau * dtau / 8.0
+        between = (k.H * E.max(axis=2) ** 2 + L * Ed.max(axis=2)) * dtau * dtau / 8.0
     else:
-        between = L * E.max(axis=1) * 0.5 * dtau
-    out["between"] = float(np.min(np.minimum(G[:-1], G[1:]) - between - dist))
+        between = L * E.max(axis=2) * 0.5 * dtau
+    mid = np.min(np.minimum(G[:, :-1], G[:, 1:]) - between - dist, axis=1)
+    out["between"] = np.where(bad, -math.inf, mid)
     return out
 
 
@@ -403,8 +411,9 @@ def verification_radii(
 ) -> tuple[FloatArray, FloatArray]:
     """Lower bounds of r_i on each sub-interval of the verification and its e-speed
     denominators: r_min = max(min(r_j, r_j+1) - R dtau / 2, r_low), denom = r_min - R dtau / 2
-    (r: half-widths at the J + 1 sub-samples, (J + 1, n); R, r_low: the period's bounds)."""
-    r_min = np.maximum(np.minimum(r[:-1], r[1:]) - 0.5 * dtau * R, r_low)
+    (r: half-widths at the J + 1 sub-samples, (..., J + 1, n); R, r_low: the period's
+    bounds, broadcasting against r)."""
+    r_min = np.maximum(np.minimum(r[..., :-1, :], r[..., 1:, :]) - 0.5 * dtau * R, r_low)
     return r_min, r_min - 0.5 * dtau * R
 
 
@@ -430,14 +439,14 @@ def synthesis_bounds(
       :func:`check_viability`, not sufficient: the check decides on the synthesized tube.
     """
     bmax = 1.0 - math.log(n) / a1
-    if not bmax > b_margin:
-        raise ViabilityError(_max_b(a1, n, b_margin).describe())
     R = rate_fraction * (v_auth / math.sqrt(n) - w_bar)
     if not R > 0.0:
         raise ViabilityError(
             f"authority: v_auth / sqrt(n) = {v_auth / math.sqrt(n):.6g} must exceed w_bar = "
             f"{w_bar:.6g} so that a moving tube can be followed against the disturbance"
         )
+    if not bmax > b_margin:  # no tube is viable (check_viability says why): no floor
+        return float(R * dt), float(R)
     L = phi_prime_sup(a2)
     r_min = max(L * w_bar / (backup_gain(dt) * (bmax - b_margin)), R * dt)
     return float(r_min), float(R)

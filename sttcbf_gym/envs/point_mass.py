@@ -92,6 +92,12 @@ class PointMassEnv(gym.Env):
         self.v = np.zeros(self.n)
 
     # -- protocol -----------------------------------------------------------------------------
+    @property
+    def shield_velocity_authority(self) -> float | None:
+        """Relative degree 1: every velocity of norm <= u_max is the input itself (in the box,
+        a straight line); the shield's viability check uses it. None at degree 2."""
+        return self.u_max if self.relative_degree == 1 else None
+
     def shield_time(self) -> float:
         return self.t
 
