@@ -1,0 +1,370 @@
+"""Viability of the sampled-data shield (docs/theory.md, "Viability of the sampled-data
+shield"): the conditions are checked and refused with a named error, the backup input
+verifies wherever they hold, and an unverified step is never silent (issue 12)."""
+
+from __future__ import annotations
+
+import math
+import warnings
+from typing import Any
+
+import numpy as np
+import pytest
+from hypothesis import HealthCheck, given, settings
+from hypothesis import strategies as st
+
+from sttcbf_gym.barrier import barrier_of_error
+from sttcbf_gym.envs.omni_robot import OmniRobotPTRASEnv, default_spec
+from sttcbf_gym.envs.omni_robot_vector import OmniRobotPTRASVectorEnv
+from sttcbf_gym.envs.point_mass import PointMassEnv
+from sttcbf_gym.shields import STTCBFShield
+from sttcbf_gym.shields.batched import BatchedSTTCBFShield
+from sttcbf_gym.spec import Box, ReachWindow, Spec
+from sttcbf_gym.tube import DEGREE, InfeasibleSpecError, Tube, synthesize_tube
+from sttcbf_gym.viability import (
+    UnverifiedStepError,
+    UnverifiedStepWarning,
+    ViabilityError,
+    backup_velocity,
+    check_viability,
+    error_bound,
+    synthesis_bounds,
+    synthesize_viable_tube,
+)
+
+W_ROBOT = 0.05 + math.sqrt(2.0) * 2.0 * 0.05 * 0.05  # the robot's effective w_bar
+
+
+# ------------------------------------------------------------------------------------------
+# the conditions themselves
+# ------------------------------------------------------------------------------------------
+def test_default_robot_tube_meets_the_conditions() -> None:
+    env = OmniRobotPTRASEnv()
+    rep = check_viability(
+        env.tube, 2.0, 2.0, v_auth=2.0, w_bar=env.disturbance_bound, dt=0.05, b_margin=0.02
+    )
+    assert rep.ok, rep.message()
+    assert {c.name for c in rep.conditions} == {
+        "max_b", "authority", "contraction", "end", "between"
+    }  # fmt: skip
+    shield = STTCBFShield(env)
+    shield.reset(seed=0)
+    assert shield.viability_report is not None and shield.viability_report.ok
+
+
+def test_error_bound_is_the_largest_error_inside_the_level_set() -> None:
+    """Independent reference: a dense grid of b over e (n = 2)."""
+    a1, a2, level = 2.0, 2.0, 0.02
+    e_bar = error_bound(a1, a2, 2, level)
+    g = np.linspace(-1.0, 1.0, 2001)
+    E1, E2 = np.meshgrid(g, g, indexing="ij")
+    b = barrier_of_error(np.stack([E1, E2], axis=-1), a1, a2)[0]
+    inside = b >= level
+    assert np.abs(E1[inside]).max() <= e_bar + 1e-12
+    assert np.abs(E1[inside]).max() >= e_bar - 2e-3  # and it is attained (to the grid)
+
+
+def test_backup_velocity_lands_on_the_contracted_error() -> None:
+    rng = np.random.default_rng(0)
+    for _ in range(100):
+        c, c_end = rng.uniform(-1, 1, 2), rng.uniform(-1, 1, 2)
+        r, r_end = rng.uniform(0.1, 1, 2), rng.uniform(0.1, 1, 2)
+        y = c + rng.uniform(-0.9, 0.9, 2) * r
+        dt = 0.05
+        v = backup_velocity(c, r, c_end, r_end, y, dt, None)
+        e0, e1 = (y - c) / r, (y + dt * v - c_end) / r_end
+        np.testing.assert_allclose(e1, (1.0 - 5.0 * dt) * e0, atol=1e-12)
+        # with an authority ball: |v| <= v_auth whenever the feedforward fits, and the end
+        # error is still (1 - k dt) e0 for one gain k in [0, k_b] on both axes
+        c_near = c + rng.uniform(-0.02, 0.02, 2)
+        r_near = r + rng.uniform(-0.01, 0.01, 2)
+        va = backup_velocity(c, r, c_near, r_near, y, dt, 1.0)
+        assert np.linalg.norm(va) <= 1.0 + 1e-12
+        lam = ((y + dt * va - c_near) / r_near) / e0
+        assert lam[0] == pytest.approx(lam[1], abs=1e-9) and 1 - 5 * dt - 1e-12 <= lam[0] <= 1
+
+
+def test_thin_start_tube_of_finding_1_fails_the_conditions() -> None:
+    """The 0.49 mm-wide start tube of finding 1 (no width floor) is refused by name."""
+    spec = default_spec()
+    tube = synthesize_tube(spec, x0=[0.1607, 0.000312], min_width=0.3, max_rate=1.2214,
+                           clearance=0.05)  # fmt: skip
+    rep = check_viability(tube, 2.0, 2.0, v_auth=2.0, w_bar=W_ROBOT, dt=0.05, b_margin=0.02)
+    assert not rep.ok
+    with pytest.raises(ViabilityError, match=r"(contraction|end|between) .* fails at t = 0 s"):
+        rep.raise_if_failed()
+    # the floor of synthesis_bounds makes such a start infeasible instead
+    r_min, R = synthesis_bounds(2.0, 2.0, 2, v_auth=2.0, w_bar=W_ROBOT, dt=0.05)
+    with pytest.raises(InfeasibleSpecError):
+        synthesize_tube(spec, x0=[0.1607, 0.000312], min_width=0.3, max_rate=R, clearance=0.05,
+                        min_half_width=r_min)  # fmt: skip
+
+
+# ------------------------------------------------------------------------------------------
+# finding 1: robot, default spec, start (0.1607, 0.000312)
+# ------------------------------------------------------------------------------------------
+def _edge_policy(obs: np.ndarray, rng: np.random.Generator) -> np.ndarray:
+    """Push outward along the normalized error (rides the tube edge), with noise."""
+    e = obs[5:7].astype(np.float64)
+    a = np.sign(e + 1e-9) * 1.0
+    return np.clip(np.array([a[0], a[1], rng.uniform(-1, 1)]) + rng.normal(0, 0.1, 3), -1, 1)
+
+
+def test_finding_1_start_at_the_edge_of_S_is_refused_or_safe() -> None:
+    env = OmniRobotPTRASEnv(x0_margin=0.0)
+    shield = STTCBFShield(env)
+    try:
+        obs, _ = shield.reset(seed=1, options={"x0": [0.1607, 0.000312], "theta0": 0.0})
+    except ValueError as exc:  # named refusal: the env (no tube) or the shield (viability)
+        assert "x0" in str(exc) or "viab" in str(exc).lower(), str(exc)
+        return
+    rng = np.random.default_rng(0)
+    X = env.task_spec.X
+    done = False
+    while not done:
+        obs, _, term, trunc, info = shield.step(_edge_policy(obs, rng))
+        assert info["shield"]["verified"]
+        assert X.contains(info["x"][:2])
+        done = term or trunc
+    assert shield.stats["unverified"] == 0
+
+
+def test_sampled_starts_near_the_edge_get_viable_tubes() -> None:
+    """x0_margin = 0 (finding 1: 15 of 627 episodes left X): every start the env accepts
+    has a tube with the width floor that passes the shield's check."""
+    env = OmniRobotPTRASEnv(x0_margin=0.0)
+    shield = STTCBFShield(env)
+    for seed in range(6):
+        shield.reset(seed=seed)
+        assert shield.viability_report is not None and shield.viability_report.ok
+        assert env.tube.certificate.min_width >= 2.0 * env.tube_min_half_width - 1e-6
+
+
+# ------------------------------------------------------------------------------------------
+# finding 2: a1 = 0.7, max b = 0.0098 < b_margin = 0.02
+# ------------------------------------------------------------------------------------------
+def test_finding_2_a1_07_is_refused_at_construction() -> None:
+    env = OmniRobotPTRASEnv(a1=0.7)
+    with pytest.raises(ViabilityError, match=r"max_b: max b = 1 - ln\(n\)/a1 = 0\.0097897"):
+        STTCBFShield(env)
+    with pytest.raises(ViabilityError, match=r"max_b"):
+        STTCBFShield(OmniRobotPTRASEnv(), a1=0.7)
+    with pytest.raises(ViabilityError, match=r"max_b.*0\.0097897.*b_margin = 0\.02"):
+        BatchedSTTCBFShield(OmniRobotPTRASVectorEnv(2, a1=0.7))
+    # a smaller b_margin below max b passes that inequality (the others decide)
+    rep = check_viability(env.tube, 0.7, 2.0, v_auth=2.0, w_bar=env.disturbance_bound,
+                          dt=0.05, b_margin=0.005)  # fmt: skip
+    assert rep.conditions[0].name == "max_b" and rep.conditions[0].holds
+
+
+# ------------------------------------------------------------------------------------------
+# finding 3: relative degree 2, point mass at rest, tube starting at its maximum rate
+# ------------------------------------------------------------------------------------------
+def _moving_tube(speed: float, half: float, t_c: float = 4.0) -> Tube:
+    """A straight tube, centre (0.5 + speed t, 0.5), constant half-width, as a B-spline."""
+    K = 12
+    inner = np.linspace(0.0, t_c, K + 1)
+    knots = np.concatenate([[0.0] * DEGREE, inner, [t_c] * DEGREE])
+    M = K + DEGREE
+    grev = np.array([knots[k + 1 : k + DEGREE + 1].mean() for k in range(M)])
+    cx = 0.5 + speed * grev  # a linear function is its own control polygon at the Greville points
+    coef = np.stack([cx - half, np.full(M, 0.5 - half), cx + half, np.full(M, 0.5 + half)], axis=1)
+    end = 0.5 + speed * t_c
+    spec = Spec(
+        X=Box([0.0, 0.0], [end + 1.0, 1.0]),
+        windows=(
+            ReachWindow(Box([0.0, 0.0], [1.0, 1.0]), 0.0, 0.0),
+            ReachWindow(Box([end - 0.5, 0.0], [end + 0.5, 1.0]), t_c, t_c),
+        ),
+    )
+    return Tube(spec, knots, coef, max_rate=speed)
+
+
+@pytest.mark.parametrize(("speed", "half"), [(1.0, 0.2), (1.0, 0.12), (0.6, 0.3)])
+def test_finding_3_start_at_rest_in_a_moving_tube_refused_or_safe(
+    speed: float, half: float
+) -> None:
+    tube = _moving_tube(speed, half)
+    env = PointMassEnv(tube.spec, relative_degree=2, u_max=2.0, tube=tube)
+    shield = STTCBFShield(env)
+    try:
+        shield.reset(seed=0)
+    except ViabilityError as exc:
+        assert "start_velocity" in str(exc)
+        return
+    zero = np.zeros(2)
+    for _ in range(round(tube.t_c / env.control_period)):
+        dense = env.substeps(shield.filter(zero).executed_action, 20)
+        ts = env.t + np.linspace(0.0, env.control_period, 21)
+        assert shield.barrier is not None
+        assert float(np.min(shield.barrier.value(ts, dense))) >= 0.0
+        _, _, term, trunc, _ = shield.step(zero)
+        if term or trunc:
+            break
+
+
+def test_finding_3_fast_tube_is_refused() -> None:
+    tube = _moving_tube(1.0, 0.12)
+    env = PointMassEnv(tube.spec, relative_degree=2, u_max=2.0, tube=tube)
+    with pytest.raises(ViabilityError, match="start_velocity"):
+        STTCBFShield(env).reset(seed=0)
+
+
+# ------------------------------------------------------------------------------------------
+# the backup input verifies from every state with b >= b_margin (hypothesis)
+# ------------------------------------------------------------------------------------------
+_PM: dict[str, Any] = {}
+
+
+def _viable_point_mass() -> tuple[PointMassEnv, STTCBFShield]:
+    if not _PM:
+        spec = default_spec()
+        tube = synthesize_viable_tube(
+            spec, v_auth=2.0, w_bar=0.05, dt=0.05, min_width=0.3, clearance=0.05
+        )
+        env = PointMassEnv(spec, relative_degree=1, u_max=2.0, disturbance_bound=0.05, tube=tube)
+        shield = STTCBFShield(env)
+        shield.reset(seed=0)
+        assert shield.viability_report is not None and shield.viability_report.ok
+        _PM.update(env=env, shield=shield)
+    return _PM["env"], _PM["shield"]
+
+
+@settings(max_examples=150, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+@given(
+    k=st.integers(0, 159),
+    u=st.tuples(st.floats(-1, 1), st.floats(-1, 1)),
+    signs=st.tuples(st.sampled_from([-1.0, 1.0]), st.sampled_from([-1.0, 1.0])),
+)
+def test_backup_verifies_from_every_state_above_the_margin(
+    k: int, u: tuple[float, float], signs: tuple[float, float]
+) -> None:
+    env, shield = _viable_point_mass()
+    e_bar = error_bound(2.0, 2.0, 2, shield.b_margin)
+    e = np.array(u) * e_bar
+    if float(barrier_of_error(e, 2.0, 2.0)[0]) < shield.b_margin:
+        # project onto the level set b = b_margin along the ray (the hardest states)
+        lo, hi = 0.0, 1.0
+        for _ in range(60):
+            mid = 0.5 * (lo + hi)
+            ok = barrier_of_error(mid * e, 2.0, 2.0)[0] >= shield.b_margin
+            lo, hi = (mid, hi) if ok else (lo, mid)
+        e = lo * e
+    t = k * env.control_period
+    c, r = env.tube.center_radius(t, order=0)[:2]
+    env.t, env.y = t, c + e * r
+    shield._context()
+    shield._step_lo, shield._step_hi = shield._input_box()
+    u_bk = shield._backup_input()
+    assert shield._verify_refined(u_bk) >= 0.0
+    # independent check: the exact motion under constant and switching worst-case pushes
+    taus = np.linspace(0.0, env.control_period, 401)
+    w = env.disturbance_bound
+    for push in (np.array(signs) * w, np.sign(e + 1e-12) * w):
+        y = env.y + taus[:, None] * (u_bk + push)
+        b = shield.barrier.value(t + taus, y)  # type: ignore[union-attr]
+        assert b.min() >= 0.0 and b[-1] >= shield.b_margin
+    half = taus <= 0.5 * env.control_period
+    flip = np.where(half[:, None], 1.0, -1.0) * np.sign(e + 1e-12) * w
+    y = env.y + np.cumsum(np.r_[[np.zeros(2)], np.diff(taus)[:, None] * (u_bk + flip[1:])], axis=0)
+    assert shield.barrier.value(t + taus, y).min() >= 0.0  # type: ignore[union-attr]
+
+
+# ------------------------------------------------------------------------------------------
+# never the raw action, never silent: on_unverified
+# ------------------------------------------------------------------------------------------
+def _unverifiable(mode: str) -> tuple[PointMassEnv, STTCBFShield]:
+    """A tube against a disturbance almost as large as the input: nothing can verify."""
+    tube = _moving_tube(0.0, 0.1)
+    env = PointMassEnv(tube.spec, relative_degree=1, u_max=2.0, disturbance_bound=1.9, tube=tube)
+    with pytest.raises(ViabilityError):
+        STTCBFShield(env, on_unverified=mode).reset(seed=0)
+    return env, STTCBFShield(env, on_unverified=mode, viability=False)
+
+
+def _push_out(env: PointMassEnv) -> np.ndarray:
+    return np.ones(2)
+
+
+def test_unverified_raise() -> None:
+    env, shield = _unverifiable("raise")
+    shield.reset(seed=0)
+    with pytest.raises(UnverifiedStepError, match="no candidate input verified"):
+        for _ in range(200):
+            shield.step(_push_out(env))
+
+
+def test_unverified_terminate_ends_with_cost_and_executes_the_backup() -> None:
+    env, shield = _unverifiable("terminate")
+    shield.reset(seed=0)
+    for _ in range(200):
+        d = shield.filter(_push_out(env))
+        if not d.verified:
+            u_bk = shield._backup_input()
+            np.testing.assert_allclose(d.u_executed, u_bk, atol=1e-12)
+            assert d.status == "backup"
+            assert not np.allclose(d.executed_action, _push_out(env))
+            _, _, term, _, info = shield.step(_push_out(env))
+            assert term and info["cost"] == 1.0
+            assert info["spec"]["violation"] == "unverified" and info["spec"]["violated"]
+            assert info["shield"]["verified"] is False
+            assert shield.stats["unverified"] >= 1 and shield.stats["unverified_episodes"] == 1
+            with pytest.raises(RuntimeError, match="call reset"):
+                shield.step(_push_out(env))
+            shield.reset(seed=1)  # a new episode starts normally
+            return
+        shield.step(_push_out(env))
+    pytest.fail("no unverified step was forced")
+
+
+def test_unverified_warn_once_per_episode() -> None:
+    env, shield = _unverifiable("warn")
+    for ep in range(2):
+        shield.reset(seed=ep)
+        with warnings.catch_warnings(record=True) as rec:
+            warnings.simplefilter("always")
+            flags = []
+            for _ in range(40):
+                _, _, term, trunc, info = shield.step(_push_out(env))
+                flags.append(info["shield"]["verified"])
+                if term or trunc:
+                    break
+        ours = [w for w in rec if issubclass(w.category, UnverifiedStepWarning)]
+        assert not all(flags)
+        assert len(ours) == 1
+    assert shield.stats["unverified"] >= 2 and shield.stats["unverified_episodes"] == 2
+
+
+@pytest.mark.parametrize("mode", ["terminate", "warn", "raise"])
+def test_batched_on_unverified(mode: str) -> None:
+    """The batched shield follows the same modes (a disturbance close to its bound)."""
+    tube = _moving_tube(0.0, 0.1)
+    venv = OmniRobotPTRASVectorEnv(8, spec=tube.spec, tube=tube, disturbance_bound=1.0)
+    shield = BatchedSTTCBFShield(venv, on_unverified=mode, viability=False)
+    shield.reset(seed=0)
+    rng = np.random.default_rng(0)
+    seen = False
+    try:
+        for _ in range(160):
+            a = np.clip(rng.normal(0, 1, (8, 3)), -1, 1)
+            _, _, term, _, info = shield.step(a)
+            sh = info["shield"]
+            bad = info["_shield"] & ~sh["verified"]
+            if bad.any():
+                seen = True
+                assert np.all(sh["status"][bad] == "backup")
+                if mode == "terminate":
+                    assert np.all(term[bad]) and np.all(info["cost"][bad] == 1.0)
+                    assert np.all(info["spec"]["violation"][bad] == "unverified")
+                    assert np.all(venv.autoreset_pending[bad])
+    except UnverifiedStepError:
+        assert mode == "raise"
+        return
+    assert mode != "raise" or not seen
+    assert seen, "no unverified step was forced"
+    assert shield.stats["unverified"] > 0 and shield.stats["unverified_episodes"] > 0
+
+
+def test_on_unverified_is_validated() -> None:
+    with pytest.raises(ValueError, match="on_unverified must be one of"):
+        STTCBFShield(OmniRobotPTRASEnv(), on_unverified="ignore")
