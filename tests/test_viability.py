@@ -368,3 +368,28 @@ def test_batched_on_unverified(mode: str) -> None:
 def test_on_unverified_is_validated() -> None:
     with pytest.raises(ValueError, match="on_unverified must be one of"):
         STTCBFShield(OmniRobotPTRASEnv(), on_unverified="ignore")
+
+
+def test_control_group_backup_fails_on_a_tube_that_fails_the_check() -> None:
+    """The same probe as above on the finding-1 tube (fails the check at t = 0): the
+    backup's bound fails from some states above the margin, so the probe can fail."""
+    spec = default_spec()
+    tube = synthesize_tube(spec, x0=[0.1607, 0.000312], min_width=0.3, max_rate=1.2214,
+                           clearance=0.05)  # fmt: skip
+    env = PointMassEnv(spec, relative_degree=1, u_max=2.0, disturbance_bound=0.05, tube=tube)
+    shield = STTCBFShield(env, viability=False)
+    shield.reset(seed=0)
+    rng = np.random.default_rng(0)
+    e_bar = error_bound(2.0, 2.0, 2, shield.b_margin)
+    fails = 0
+    for _ in range(200):
+        e = rng.uniform(-1, 1, 2) * e_bar
+        if float(barrier_of_error(e, 2.0, 2.0)[0]) < shield.b_margin:
+            continue
+        t = int(rng.integers(0, 10)) * env.control_period
+        c, r = tube.center_radius(t, order=0)[:2]
+        env.t, env.y = t, c + e * r
+        shield._context()
+        shield._step_lo, shield._step_hi = shield._input_box()
+        fails += shield._verify_refined(shield._backup_input()) < 0.0
+    assert fails > 0
