@@ -524,9 +524,9 @@ def check_start_rd2(
     a_i = u_max_i - w_bar - sup|c_ddot_i| > 0 (sup over the braking time) full braking stops
     the relative motion after q^2 / (2 a_i). The condition: on every axis
     sign(q_i) p_i + q_i^2 / (2 a_i) <= e_bar r_low_i, with e_bar the largest |e_i| inside
-    C(t) and r_low_i the smallest half-width over the braking time (docs/theory.md). It is
-    necessary in the sense that a start failing it by a wide margin cannot avoid leaving C
-    whatever the inputs do; that starts passing it stay safe under the shield is measured.
+    C(t) and r_low_i the smallest half-width over the braking time (docs/theory.md). A
+    screen, proven neither necessary nor sufficient: that starts passing it stay safe under
+    the shield is measured (tests/test_viability.py), not proven.
     """
     y0 = np.asarray(y0, dtype=np.float64)
     v0 = np.asarray(v0, dtype=np.float64)
