@@ -23,8 +23,9 @@ single shield expression by expression.
 
 Hence the guarantee is the same: an executed input that verifies keeps b(t, y(t)) >= 0 for
 all t of the period and every admissible disturbance (and b >= ``b_margin`` at its end);
-unverified steps (none occur in the tests) are counted in ``stats["unverified"]`` and flagged
-in the info.
+the viability conditions (:mod:`sttcbf_gym.viability`) are checked on every tube that enters
+the env's pool; on an unverified step the backup input is executed, the step is counted in
+``stats["unverified"]``, flagged in the info, and ``on_unverified`` applies per sub-env.
 
 Speed also comes from the tube tables of the vector env's :class:`TubePool`: what the shield
 needs about the tube at a control instant t_k (centre, radius and their rates for the row,
