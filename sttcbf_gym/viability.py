@@ -100,6 +100,7 @@ class SpanTables:
     accel: FloatArray
     r_low: FloatArray
     starts: list[float]
+    r_high: FloatArray | None = None  # largest control-point half-width (an upper bound of r)
 
     @classmethod
     def of(cls, tube: Tube) -> SpanTables:
@@ -108,11 +109,13 @@ class SpanTables:
         rate, accel = bounds["rate"], bounds["accel"]
         half = 0.5 * (tube.coef[:, n:] - tube.coef[:, :n])
         r_low = np.stack([half[s : s + 4].min(axis=0) for s in range(K)])
+        r_high = np.stack([half[s : s + 4].max(axis=0) for s in range(K)])
         return cls(
             np.maximum(rate[:, :n], rate[:, n:]),
             np.maximum(accel[:, :n], accel[:, n:]),
             r_low,
             tube.knots[3 : 3 + K].tolist(),
+            r_high,
         )
 
     def spans(self, t0: float, t1: float) -> slice:
@@ -518,44 +521,42 @@ def check_start_rd2(
     a1: float,
     a2: float,
 ) -> ViabilityCondition:
-    """Relative degree 2 (y_ddot = u + w, |u_i| <= u_max_i): can the start stop in the tube?
+    """Relative degree 2 (y_ddot = u + w, |u_i| <= u_max_i): can the start be stopped in C?
 
-    Per axis, p = y - c and q = y_dot - c_dot obey p_ddot = u + w - c_ddot; with
-    a_i = u_max_i - w_bar - sup|c_ddot_i| > 0 (sup over the braking time) full braking stops
-    the relative motion after q^2 / (2 a_i). The condition: on every axis
-    sign(q_i) p_i + q_i^2 / (2 a_i) <= e_bar r_low_i, with e_bar the largest |e_i| inside
-    C(t) and r_low_i the smallest half-width over the braking time (docs/theory.md). A
-    screen, proven neither necessary nor sufficient: that starts passing it stay safe under
-    the shield is measured (tests/test_viability.py), not proven.
+    Per axis, p = y - c and q = y_dot - c_dot obey p_ddot = u + w - c_ddot, so
+    |p_ddot| <= a_i = u_max_i + w_bar + sup|c_i_ddot| whatever the inputs and the
+    disturbance do, and p travels at least q_i^2 / (2 a_i) towards sign(q_i) before q_i
+    can vanish. Staying in C(t) needs |p_i| <= e_bar r_i <= e_bar r_high_i (e_bar: the
+    largest |e_i| in C; r_high_i: the largest half-width over that braking time). Hence the
+    *necessary* condition sign(q_i) p_i + q_i^2 / (2 a_i) <= e_bar r_high_i on every axis
+    (docs/theory.md): a start that fails it leaves C under every input. That starts passing
+    it stay safe under the shield is measured, not proven.
     """
     y0 = np.asarray(y0, dtype=np.float64)
     v0 = np.asarray(v0, dtype=np.float64)
     c, _, cd = tube.center_radius(0.0, order=1)[:3]
     tables = SpanTables.of(tube)
+    assert tables.r_high is not None
     p, q = y0 - c, v0 - cd
-    amax = np.asarray(u_max, dtype=np.float64) - w_bar
+    amax = np.asarray(u_max, dtype=np.float64) + w_bar
     e_bar = error_bound(a1, a2, tube.n, 0.0)
     worst = math.inf
     for i in range(tube.n):
-        t_stop, a_i = 0.0, float(amax[i])
+        t_stop = 0.0
         for _ in range(30):  # braking time <-> the tube's acceleration over it: fixed point
-            a_i = float(amax[i] - tables.over(0.0, t_stop)[1][i])
-            if a_i <= 0.0:
-                break
+            a_i = float(amax[i] + tables.over(0.0, t_stop)[1][i])
             new = abs(float(q[i])) / a_i
             if abs(new - t_stop) <= 1e-12:
                 break
             t_stop = new
-        if a_i <= 0.0:
-            worst = -math.inf
-            break
+        a_i = float(amax[i] + tables.over(0.0, t_stop)[1][i])
         travel = math.copysign(1.0, float(q[i])) * float(p[i]) + float(q[i]) ** 2 / (2.0 * a_i)
-        room = e_bar * float(tables.over(0.0, t_stop)[2][i])
+        room = e_bar * float(tables.r_high[tables.spans(0.0, t_stop)].max(axis=0)[i])
         worst = min(worst, room - travel)
     return ViabilityCondition(
         "start_velocity",
-        "sign(q_i) p_i + q_i^2 / (2 (u_max_i - w_bar - sup|c_ddot_i|)) <= e_bar r_low_i: the "
-        "start's velocity q = y_dot - c_dot relative to the tube can be stopped inside C",
+        "sign(q_i) p_i + q_i^2 / (2 (u_max_i + w_bar + sup|c_ddot_i|)) <= e_bar r_high_i: even "
+        "the hardest braking of q = y_dot - c_dot relative to the tube must stop inside C",
         worst,
         0.0,
     )
