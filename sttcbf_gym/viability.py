@@ -49,6 +49,7 @@ __all__ = [
     "ViabilityReport",
     "backup_gain",
     "backup_velocity",
+    "cached_check",
     "check_start",
     "check_start_rd2",
     "check_viability",
@@ -60,6 +61,7 @@ __all__ = [
     "synthesis_bounds",
     "synthesize_viable_tube",
     "verification_radii",
+    "viability_key",
 ]
 
 FloatArray = NDArray[np.float64]
@@ -244,6 +246,9 @@ class ViabilityReport:
 
     conditions: tuple[ViabilityCondition, ...]
     params: dict[str, float] = field(default_factory=dict)
+    #: the arguments it was computed for (a1, a2, v_auth, w_bar, dt, b_margin, n_verify,
+    #: accel_bound): a shield reuses a tube's report only if they are its own
+    key: tuple[Any, ...] = ()
 
     @property
     def ok(self) -> bool:
@@ -308,9 +313,10 @@ def check_viability(
             raise ValueError(f"{name} must be a finite positive number, got {v!r}")
     if not (math.isfinite(w_bar) and w_bar >= 0.0):
         raise ValueError(f"w_bar must be a finite non-negative number, got {w_bar!r}")
+    key = viability_key(a1, a2, v_auth, w_bar, dt, b_margin, n_verify, accel_bound)
     first = _max_b(a1, n, b_margin)
     if not first.holds:
-        return ViabilityReport((first,), {"a1": a1, "b_margin": b_margin})
+        return ViabilityReport((first,), {"a1": a1, "b_margin": b_margin}, key)
     L = phi_prime_sup(a2)
     H = phi_second_sup(a2) + a1 * L * L
     consts = _Consts(a1, a2, n, L, H, v_auth, w_bar, dt, b_margin, n_verify, accel_bound)
@@ -322,7 +328,34 @@ def check_viability(
         j = int(np.argmin(m))
         conds.append(ViabilityCondition(name, _INEQ[name], float(m[j]), float(times[j])))
     params = {"L": L, "H": H, "e_bar": consts.e_bar, "b_max": consts.bmax, "k_b": consts.kb}
-    return ViabilityReport(tuple(conds), params)
+    return ViabilityReport(tuple(conds), params, key)
+
+
+def viability_key(
+    a1: float, a2: float, v_auth: float, w_bar: float, dt: float, b_margin: float,
+    n_verify: int, accel_bound: bool,
+) -> tuple[Any, ...]:  # fmt: skip
+    """The arguments of :func:`check_viability` that its report depends on (besides the tube)."""
+    return (float(a1), float(a2), float(v_auth), float(w_bar), float(dt), float(b_margin),
+            int(n_verify), bool(accel_bound))  # fmt: skip
+
+
+def cached_check(
+    tube: Tube, a1: float, a2: float, *, v_auth: float, w_bar: float, dt: float,
+    b_margin: float, n_verify: int, accel_bound: bool,
+) -> ViabilityReport:  # fmt: skip
+    """:func:`check_viability`, reusing the report kept in ``tube.info["viability"]`` when it
+    was computed for the same arguments (the environment's synthesis already checked it)."""
+    key = viability_key(a1, a2, v_auth, w_bar, dt, b_margin, n_verify, accel_bound)
+    old = tube.info.get("viability")
+    if isinstance(old, ViabilityReport) and old.key == key:
+        return old
+    report = check_viability(
+        tube, a1, a2, v_auth=v_auth, w_bar=w_bar, dt=dt, b_margin=b_margin,
+        n_verify=n_verify, accel_bound=accel_bound,
+    )  # fmt: skip
+    tube.info["viability"] = report
+    return report
 
 
 _INEQ = {

@@ -78,7 +78,7 @@ from sttcbf_gym.viability import (
     UnverifiedStepWarning,
     ViabilityError,
     backup_gain,
-    check_viability,
+    cached_check,
     phi_prime_sup,
     phi_second_sup,
 )
@@ -468,7 +468,7 @@ class BatchedSTTCBFShield(VectorWrapper):
             raise ValueError(f"the batched shield needs a 2-D tube, got n = {tube.n}")
         if self.viability and self.verify and self.velocity_authority is not None:
             # every tube that enters the pool: the conditions of the viability theorem
-            check_viability(
+            cached_check(
                 tube, self.a1, self.a2, v_auth=self.velocity_authority, w_bar=self.wbar,
                 dt=self.dt, b_margin=self.b_margin, n_verify=self.n_verify,
                 accel_bound=True,

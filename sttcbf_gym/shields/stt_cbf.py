@@ -113,9 +113,9 @@ from sttcbf_gym.viability import (
     ViabilityError,
     ViabilityReport,
     backup_velocity,
+    cached_check,
     check_start,
     check_start_rd2,
-    check_viability,
     phi_prime_sup,
     phi_second_sup,
     verification_radii,
@@ -332,7 +332,6 @@ class STTCBFShield(gym.Wrapper):
         auth = getattr(base, "shield_velocity_authority", None)
         self.velocity_authority = None if auth is None else float(auth)
         self.viability_report: ViabilityReport | None = None
-        self._reports: dict[int, tuple[Tube, ViabilityReport]] = {}
         self._episode_flagged = False
         self._ended_unverified = False
         tube0 = getattr(base, "tube", None)
@@ -421,18 +420,14 @@ class STTCBFShield(gym.Wrapper):
         if self.velocity_authority is None or not self.verify:
             self.viability_report = None  # the plant declares no authority: not checked
             return
-        cached = self._reports.get(id(tube))
-        if cached is None or cached[0] is not tube:
-            report = check_viability(
-                tube, self.a1, self.a2, v_auth=self.velocity_authority,
-                w_bar=float(base.disturbance_bound), dt=self.dt, b_margin=self.b_margin,
-                n_verify=self.n_verify, accel_bound=self._accel_fn is not None,
-            )  # fmt: skip
-            if len(self._reports) > 256:
-                self._reports.clear()
-            cached = self._reports[id(tube)] = (tube, report)
-        self.viability_report = cached[1]
-        cached[1].raise_if_failed("reset")
+        # per tube, kept in tube.info (an env that synthesized it may have checked it)
+        report = cached_check(
+            tube, self.a1, self.a2, v_auth=self.velocity_authority,
+            w_bar=float(base.disturbance_bound), dt=self.dt, b_margin=self.b_margin,
+            n_verify=self.n_verify, accel_bound=self._accel_fn is not None,
+        )  # fmt: skip
+        self.viability_report = report
+        report.raise_if_failed("reset")
 
     def step(self, action: Any) -> tuple[Any, SupportsFloat, bool, bool, dict[str, Any]]:
         if self._ended_unverified:
