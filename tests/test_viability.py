@@ -393,3 +393,33 @@ def test_control_group_backup_fails_on_a_tube_that_fails_the_check() -> None:
         shield._step_lo, shield._step_hi = shield._input_box()
         fails += shield._verify_refined(shield._backup_input()) < 0.0
     assert fails > 0
+
+
+# ------------------------------------------------------------------------------------------
+# finding 6: UAV payload at control_period = 0.1, tube-edge policy
+# ------------------------------------------------------------------------------------------
+@pytest.mark.slow
+def test_finding_6_uav_coarse_period_edge_policy_refused_or_safe() -> None:
+    """Relative degree 2 (no viability theorem): each episode is refused by name at reset,
+    or runs with zero unverified steps and b >= 0 at every control instant (finding 6: 2 of
+    6 episodes missed a waypoint, b down to -0.98). Instants only: the UAV env exposes no
+    dense trajectory to the shield side."""
+    from sttcbf_gym.envs.multi_uav import MultiUAVPayloadEnv
+
+    env = MultiUAVPayloadEnv(control_period=0.1)
+    shield = STTCBFShield(env, on_unverified="raise")
+    base = env.unwrapped
+    for ep in range(6):
+        try:
+            shield.reset(seed=ep)
+        except ViabilityError:
+            continue
+        done = False
+        while not done:
+            y, _ = base.shield_output()
+            c, r = base.tube.center_radius(base.shield_time(), order=0)[:2]
+            _, _, term, trunc, info = shield.step(np.sign((y - c) / r + 1e-9))
+            assert info["shield"]["verified"]
+            assert shield.barrier is not None
+            assert float(shield.barrier.value(base.shield_time(), base.shield_output()[0])) >= 0
+            done = term or trunc
