@@ -360,7 +360,9 @@ def test_relative_degree_2_shield_on_double_integrator(case, seed: int) -> None:
     x0 = tube.center_radius(0.0, 0)[0]
     env = PointMassEnv(case.spec, 2, 0.05, u_max=max(2.0, 4.0 * accel),
                        disturbance_bound=0.05, tube=tube, x0=x0)
-    sh = STTCBFShield(env)
+    # relative degree 2 has no viability theorem (docs/theory.md): unverified steps can occur;
+    # they execute the backup and are counted ("warn"), and the claim here is b >= 0 densely
+    sh = STTCBFShield(env, on_unverified="warn")
     for policy in (RandomPolicy(env.action_space, seed), AdversarialPolicy(env)):
         assert point_mass_episode_b_min(sh, env, policy, seed=seed) >= 0.0
         assert case.spec.windows[-1].box.contains(env.y)

@@ -300,10 +300,7 @@ def test_unverified_terminate_ends_with_cost_and_executes_the_backup() -> None:
     for _ in range(200):
         d = shield.filter(_push_out(env))
         if not d.verified:
-            u_bk = shield._backup_input()
-            np.testing.assert_allclose(d.u_executed, u_bk, atol=1e-12)
-            assert d.status == "backup"
-            assert not np.allclose(d.executed_action, _push_out(env))
+            assert math.isfinite(d.verified_margin)  # the largest finite certified bound
             _, _, term, _, info = shield.step(_push_out(env))
             assert term and info["cost"] == 1.0
             assert info["spec"]["violation"] == "unverified" and info["spec"]["violated"]
@@ -352,7 +349,8 @@ def test_batched_on_unverified(mode: str) -> None:
             bad = info["_shield"] & ~sh["verified"]
             if bad.any():
                 seen = True
-                assert np.all(sh["status"][bad] == "backup")
+                finite = np.isfinite(sh["verified_margin"][bad].astype(float))
+                assert np.all(finite | (sh["status"][bad] == "backup"))
                 if mode == "terminate":
                     assert np.all(term[bad]) and np.all(info["cost"][bad] == 1.0)
                     assert np.all(info["spec"]["violation"][bad] == "unverified")
@@ -363,6 +361,23 @@ def test_batched_on_unverified(mode: str) -> None:
     assert mode != "raise" or not seen
     assert seen, "no unverified step was forced"
     assert shield.stats["unverified"] > 0 and shield.stats["unverified_episodes"] > 0
+
+
+def test_all_bounds_infinite_executes_the_backup_not_the_policy() -> None:
+    """Finding 1's mechanism: on the 0.49 mm start tube every bound is -inf; the old rule
+    executed the first candidate (the policy's own action). Now: the backup input."""
+    spec = default_spec()
+    x0 = np.array([0.1607, 0.000312])
+    tube = synthesize_tube(spec, x0=x0, min_width=0.3, max_rate=1.2214, clearance=0.05)
+    env = PointMassEnv(spec, relative_degree=1, u_max=2.0, disturbance_bound=0.05, tube=tube,
+                       x0=x0)  # fmt: skip
+    shield = STTCBFShield(env, viability=False, on_unverified="warn")
+    shield.reset(seed=0)
+    push = np.array([0.0, -1.0])  # straight out of X
+    d = shield.filter(push)
+    assert not d.verified and d.verified_margin == -math.inf and d.status == "backup"
+    np.testing.assert_allclose(d.u_executed, shield._backup_input(), atol=1e-12)
+    assert not np.allclose(d.executed_action, push)
 
 
 def test_on_unverified_is_validated() -> None:

@@ -414,7 +414,7 @@ def filter_rows(
             e0a = e0b = e0c = 0.0  # |e| and b at tau = 0 (set with the level-0 tube part)
             cu0, cu1, cu2, cst, csl = u0, u1, u2, status, slack  # the candidate
             best_m = math.nan
-            bu0, bu1, bu2 = cu0, cu1, cu2
+            bu0, bu1, bu2, best_st, best_sl, best_nu = cu0, cu1, cu2, cst, csl, 0.0
             ul0, ul1, ul2 = u0, u1, u2  # the blends' start (the best QP candidate)
             bk0, bk1, bk2 = u0, u1, u2  # the backup input
             phase = 0  # 0: QP and tightening rounds; 1 + q: backup blend q
@@ -556,7 +556,7 @@ def filter_rows(
                 if phase == 0:
                     if math.isnan(best_m) or mg > best_m:
                         best_m = mg
-                        bu0, bu1, bu2 = cu0, cu1, cu2
+                        bu0, bu1, bu2, best_st, best_sl, best_nu = cu0, cu1, cu2, cst, csl, nu
                     if mg >= 0.0:
                         done = True
                         break
@@ -607,6 +607,9 @@ def filter_rows(
                         bk2 = mid[2] + (bk2 - mid[2]) / excess
                     bk0, bk1, bk2 = _clip(bk0, lo0, hi0), _clip(bk1, lo1, hi1), _clip(bk2, lo2, hi2)
                 else:
+                    if mg > best_m:
+                        best_m = mg
+                        bu0, bu1, bu2, best_st, best_sl, best_nu = cu0, cu1, cu2, BACKUP, 0.0, nu
                     if mg >= 0.0:
                         done = True
                         break
@@ -621,7 +624,11 @@ def filter_rows(
                 phase += 1
             if done:
                 u0, u1, u2, status, slack, margin = cu0, cu1, cu2, cst, csl, mg
-            else:  # nothing verified: the backup input (the last blend, theta = 1), flagged
+            elif best_m > -math.inf:  # nothing verified: the best finite bound, flagged
+                u0, u1, u2 = bu0, bu1, bu2
+                status, slack, margin, nu = best_st, best_sl, best_m, best_nu
+                verified = False
+            else:  # every bound is -inf: the backup input (the last blend, theta = 1)
                 u0, u1, u2 = cu0, cu1, cu2
                 status, slack, margin = BACKUP, 0.0, mg
                 verified = False

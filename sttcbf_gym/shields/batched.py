@@ -24,7 +24,8 @@ single shield expression by expression.
 Hence the guarantee is the same: an executed input that verifies keeps b(t, y(t)) >= 0 for
 all t of the period and every admissible disturbance (and b >= ``b_margin`` at its end);
 the viability conditions (:mod:`sttcbf_gym.viability`) are checked on every tube that enters
-the env's pool; on an unverified step the backup input is executed, the step is counted in
+the env's pool; on an unverified step the candidate with the largest finite bound (else the
+backup input) is executed, the step is counted in
 ``stats["unverified"]``, flagged in the info, and ``on_unverified`` applies per sub-env.
 
 Speed also comes from the tube tables of the vector env's :class:`TubePool`: what the shield

@@ -78,8 +78,9 @@ from every state with b >= ``b_margin``, so by induction from b(0, x0) >= ``b_ma
 step verifies. The shield checks those conditions at construction (max b > b_margin) and at
 every reset (per tube, cached; the start; at relative degree 2 a braking condition on the
 start velocity) and raises ``ViabilityError`` naming the inequality that fails and by how
-much. If nothing verifies all the same, the backup input is executed (never the policy's
-action, never a candidate whose bound may be -inf), the step is flagged ``verified=False``,
+much. If nothing verifies all the same, the candidate with the largest finite certified lower
+bound is executed, or the backup input if every bound is -inf (never the policy's action with
+an uncertified bound, as a -inf tie used to pick), the step is flagged ``verified=False``,
 counted in ``stats``, and ``on_unverified`` decides: ``"raise"``, ``"terminate"`` (default)
 or ``"warn"``. The default ends the episode with ``info["cost"] = 1`` and
 ``info["spec"]["violation"] = "unverified"``: a lost guarantee is never silent, yet long
@@ -238,9 +239,9 @@ class STTCBFShield(gym.Wrapper):
             (``None``: from the input bounds and the tube width; ``0``: off).
         correction_penalty: reward -= correction_penalty * ||a_exec - a_policy||^2, added
             here so that a Monitor wrapped *around* the shield records the penalized return.
-        on_unverified: what happens when no candidate verifies (the backup input is executed
-            in every mode, never the policy's action): ``"raise"`` (``UnverifiedStepError``
-            before the env is stepped), ``"terminate"`` (default: the step is executed, the
+        on_unverified: what happens when no candidate verifies (executed in every mode: the
+            candidate with the largest finite bound, else the backup input): ``"raise"``
+            (``UnverifiedStepError`` before the env is stepped), ``"terminate"`` (default: the step is executed, the
             episode ends with ``info["cost"] = 1`` and ``info["spec"]["violation"] =
             "unverified"``) or ``"warn"`` (one ``UnverifiedStepWarning`` per episode; the
             step is flagged and counted in ``stats["unverified"]``).
@@ -618,10 +619,16 @@ class STTCBFShield(gym.Wrapper):
         for theta in (0.25, 0.5, 0.75, 1.0):
             u = (1.0 - theta) * u_last + theta * u_bk
             margin = self._verify_refined(u)
+            if margin > best[0]:
+                best = (margin, u, "backup", 0.0, nu)
             if margin >= 0.0:
                 return u, "backup", 0.0, nu, rounds, True, margin
-        # nothing verified: the backup input (theta = 1, u = u_bk exactly), flagged; never
-        # a candidate whose bound may be -inf, never the policy's action
+        if best[0] > -math.inf:
+            # nothing verified: the largest certified lower bound of b (flagged)
+            margin, u, status, slack, nu = best
+            return u, status, slack, nu, rounds, False, margin
+        # every bound is -inf (nothing is certified at all, e.g. a tube too thin for the
+        # period): the backup input (theta = 1, u = u_bk exactly), never the policy's action
         return u, "backup", 0.0, nu, rounds, False, margin
 
     def _backup_input(self) -> FloatArray:
