@@ -243,8 +243,9 @@ class STTCBFShield(gym.Wrapper):
             candidate with the largest finite bound, else the backup input): ``"raise"``
             (``UnverifiedStepError`` before the env is stepped), ``"terminate"`` (default:
             the step is executed, the episode ends with ``info["cost"] = 1`` and
-            ``info["spec"]["violation"] = "unverified"``) or ``"warn"`` (one ``UnverifiedStepWarning`` per episode; the
-            step is flagged and counted in ``stats["unverified"]``).
+            ``info["spec"]["violation"] = "unverified"``) or ``"warn"`` (one
+            ``UnverifiedStepWarning`` per episode; the step is flagged and counted in
+            ``stats["unverified"]``).
         viability: check the viability conditions (:mod:`sttcbf_gym.viability`) at
             construction and at every reset and raise ``ViabilityError`` naming the failing
             inequality. ``False`` skips the check; every step is then still verified or
