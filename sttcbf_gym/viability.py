@@ -264,7 +264,7 @@ class ViabilityReport:
         lines = "; ".join(c.describe() for c in self.failures)
         return (
             f"{head}the shield cannot guarantee that every step verifies "
-            f"(docs/theory.md, 'Viability of the sampled-data shield'): {lines}"
+            f"(docs/theory.md §10): {lines}"
         )
 
     def raise_if_failed(self, context: str = "") -> None:

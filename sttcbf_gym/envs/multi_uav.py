@@ -1,6 +1,6 @@
-"""Multi-UAV payload transport: temporal waypoint navigation in pybullet (paper, Sec. 5.2).
+"""Multi-UAV payload transport: temporal waypoint navigation in pybullet (paper, Sec. 4.2).
 
-A rigid payload carried by N quadrotors on passive 2-DOF gimbals (REFERENCE.md 3) must visit
+A rigid payload carried by N quadrotors on passive 2-DOF gimbals (docs/theory.md §9) must visit
 a sequence of waypoint boxes at prescribed times while avoiding box obstacles, flying in a
 room. See :class:`MultiUAVPayloadEnv`; the vehicle model and its control stack live in
 :mod:`sttcbf_gym.envs.uav_model`.
@@ -8,22 +8,21 @@ room. See :class:`MultiUAVPayloadEnv`; the vehicle model and its control stack l
 
 from __future__ import annotations
 
+import copy
 import json
 import math
-import os
-import sys
 import time
 from dataclasses import dataclass, field
 from typing import Any
 
 import gymnasium as gym
 import numpy as np
-import pybullet as p
 from gymnasium import spaces
 from numpy.typing import ArrayLike, NDArray
-from pybullet_utils.bullet_client import BulletClient
 
 from sttcbf_gym.barrier import STTBarrier, validate_parameters
+from sttcbf_gym.envs.frames import has_display
+from sttcbf_gym.envs.motion_check import MotionCheck, check_motion
 from sttcbf_gym.envs.uav_model import (
     GRAVITY,
     ControllerGains,
@@ -32,9 +31,20 @@ from sttcbf_gym.envs.uav_model import (
     quat_to_rot,
     write_urdf,
 )
+from sttcbf_gym.envs.uav_view import BoxStyle, Floor, FollowCamera, TranslucentBox
+from sttcbf_gym.quiet import drop_lines
 from sttcbf_gym.spec import Box, ReachWindow, Spec, SpecError, UnsafeBox
-from sttcbf_gym.tube import Tube, synthesize_tube
+from sttcbf_gym.tube import InfeasibleSpecError, Tube, synthesize_tube
+from sttcbf_gym.validation import check_keys, strict_keywords
 from sttcbf_gym.validation import check_real as _real
+
+# pybullet's C code prints its build time to stderr on import and "argv[0]=" to stdout on
+# connect: drop exactly those lines, pass on anything else it says
+_BUILD_TIME = "pybullet build time:"
+_ARGV0 = "argv[0]="
+with drop_lines(2, _BUILD_TIME):
+    import pybullet as p
+    from pybullet_utils.bullet_client import BulletClient
 
 __all__ = [
     "DEFAULT_DISTURBANCE_BOUND",
@@ -82,6 +92,12 @@ _ACTION_TOL = 1e-6
 _VEL_BOUND = 10.0
 _OMEGA_BOUND = 20.0
 _E_BOUND = 5.0
+# colours of the task's boxes in frames (and in the GUI)
+_OBSTACLE_STYLE = BoxStyle((0.85, 0.2, 0.2), alpha=0.35)
+_START_STYLE = BoxStyle((0.2, 0.4, 0.9), alpha=0.2)
+_WAYPOINT_STYLE = BoxStyle((0.2, 0.75, 0.3), alpha=0.2, edge_alpha=0.6)
+_CURRENT_STYLE = BoxStyle((0.1, 0.6, 0.2), alpha=0.3, edge_alpha=1.0)
+_TUBE_STYLE = BoxStyle((1.0, 0.55, 0.0), alpha=0.12, edge_alpha=0.8)
 
 
 # --------------------------------------------------------------------------------------------
@@ -138,6 +154,7 @@ class _CachedTube:
 
 
 _TUBE_CACHE: dict[str, _CachedTube] = {}
+_MAX_START_DRAWS = 20
 _TUBE_CACHE_MAX = 32
 
 
@@ -288,20 +305,30 @@ class MultiUAVPayloadEnv(gym.Env):
 
     ## Episode end
     * Terminated with -10 and ``cost = 1`` on a collision (any pybullet contact of the vehicle
-      with the floor or an obstacle at any physics step of the hold), when p leaves X, when
-      the payload tilts beyond ``tilt_limit`` (30 deg) or when a UAV flips (its body z below
-      horizontal), checked at control instants (contacts: every physics step).
+      with the floor or an obstacle at any physics step of the hold), when p leaves X (at any
+      time of the hold, see below), when the payload tilts beyond ``tilt_limit`` (30 deg) or
+      when a UAV flips (its body z below horizontal), checked at control instants.
+    * X, the unsafe boxes and the windows are checked on the whole motion of p: at every
+      physics step and between them, on the chord of each physics step grown by the margin
+      of the speed bound max(|v_j|, |v_j+1|) per axis (:mod:`sttcbf_gym.envs.motion_check`;
+      rigorous for any motion with that speed bound, conservative by a few 1e-5 m
+      at 240 Hz).
     * Terminated with success (+10) when the last window is met with every earlier one met
       and no violation so far; the last window ends at t_c, so this is the step that reaches
       t_c (``stay_in_last`` adds ``stay_time`` s of staying in the last box).
-    * A waypoint missed in its window is a spec violation (``cost = 1`` on that step) that
+    * A waypoint missed in its window (p outside the box at any time of the window's
+      interval) is a spec violation (``cost = 1`` on that step) that
       does not end the episode (success is then impossible); p inside an unsafe box (the
       inflated obstacle) without physical contact is also a non-terminal violation.
     * Truncated at t_c otherwise. Calling ``step`` after the end raises ``RuntimeError``.
 
     ## Arguments
-    * ``render_mode``: ``None``, ``"rgb_array"`` (pybullet TinyRenderer, DIRECT mode) or
-      ``"human"`` (pybullet GUI; needs a display; one per process).
+    * ``render_mode``: ``None``, ``"rgb_array"`` (480 x 360 frames from a camera that
+      follows the payload: pybullet's TinyRenderer for the vehicle, translucent obstacle,
+      waypoint and tube-slice boxes, floor grid and the payload's path composited by
+      :mod:`sttcbf_gym.envs.uav_view`) or ``"human"`` (pybullet GUI; needs a display, else
+      a ``RuntimeError`` at construction; one per process). ``metadata["render_modes"]``
+      lists ``"human"`` only where a display is available.
     * ``n_uavs`` (4), ``params`` (:class:`UAVPayloadParams`, overrides ``n_uavs``),
       ``gains`` (:class:`ControllerGains`).
     * ``a_max`` (2.0 m/s^2), ``control_period`` (0.05 s), ``physics_hz`` (240): the control
@@ -312,7 +339,14 @@ class MultiUAVPayloadEnv(gym.Env):
       ``tube_min_width`` (None: the synthesizer's default).
     * ``stay_in_last`` (False), ``stay_time`` (2 s), ``tilt_limit`` (pi/6), ``shaping`` (1).
     * ``init_noise`` (0.05 m): the start position is the start-box centre plus a uniform
-      offset in [-init_noise, init_noise]^3 (seeded), or ``reset(options={"x0": p0})``.
+      offset in [-init_noise, init_noise]^3 (seeded; drawn again if outside the start box),
+      or ``reset(options={"x0": p0})`` (strictly inside the start box). Every start must
+      have b(0, x0) >= ``x0_barrier_threshold`` = 0.25 (1 - ln(3) / a1): below it on the
+      cached tube, a tube is synthesized for that start (cached per start, ~1-2 s;
+      ``tube_resynthesized`` counts them; ``tube`` and ``barrier`` are the episode's), so the
+      start distribution is exactly the one asked for. A start no certified tube begins at
+      is drawn again (sampled; ``RuntimeError`` after 20 draws) or a ``ValueError`` (given).
+      With the default 0.05 m no start needs a new tube; with 0.25 m about half do.
     * ``disturbance_bound`` (None: :data:`DEFAULT_DISTURBANCE_BOUND`).
     * ``a1``, ``a2`` (2, 2): barrier parameters.
 
@@ -334,6 +368,13 @@ class MultiUAVPayloadEnv(gym.Env):
     ``task_spec`` (``env.spec`` is Gymnasium's ``EnvSpec``, set by ``gymnasium.make``); the
     time is ``t``. :class:`TubeCentrePolicy` is a reference controller that tracks the tube
     centre; :meth:`measure_tracking` measures the control stack.
+
+    ## Copies
+    ``copy.copy``, ``copy.deepcopy`` and ``pickle`` give an independent environment with its
+    own physics client, continuing from the same state (base pose and velocity, every joint
+    position and velocity, and the Python state: time, task progress, RNG); fed the same
+    actions, original and copy produce bit-identical trajectories. Closing or collecting
+    one never affects the other.
     """
 
     metadata = {"render_modes": ["human", "rgb_array"], "render_fps": 20}  # noqa: RUF012
@@ -341,6 +382,7 @@ class MultiUAVPayloadEnv(gym.Env):
     relative_degree: int = 2
     _gui_owner: int | None = None
 
+    @strict_keywords
     def __init__(
         self,
         render_mode: str | None = None,
@@ -393,7 +435,13 @@ class MultiUAVPayloadEnv(gym.Env):
         self.physics_dt = 1.0 / hz
         self.n_substeps = int(n_sub)
         self.control_period = self.n_substeps * self.physics_dt
-        self.metadata = {**type(self).metadata, "render_fps": round(1.0 / self.control_period)}
+        # "human" is listed only where the GUI can open (checkers try every listed mode)
+        modes = [m for m in type(self).metadata["render_modes"]
+                 if m != "human" or render_mode == "human" or has_display()]
+        self.metadata = {
+            **type(self).metadata, "render_fps": round(1.0 / self.control_period),
+            "render_modes": modes,
+        }
         self.course = course if course is not None else default_course()
         if not isinstance(self.course, PayloadCourse):
             raise ValueError(f"course must be a PayloadCourse, got {type(course).__name__}")
@@ -457,6 +505,17 @@ class MultiUAVPayloadEnv(gym.Env):
             opts["min_width"] = self.tube_min_width
         self.tube, self.synthesis_time, self.tube_cached = _tube_for(self.task_spec, x0, opts)
         self.barrier = STTBarrier(self.tube, self.a1, self.a2)
+        self._tube_opts = opts
+        self._base_tube, self._base_barrier = self.tube, self.barrier
+        # starts must have b(0, x0) >= this: the level synthesize_tube guarantees for its x0
+        self.x0_barrier_threshold = 0.25 * (1.0 - math.log(3) / self.a1)
+        self.tube_resynthesized = 0
+        # the windows on the control grid (the instants t_k = k control_period exactly)
+        cp = self.control_period
+        self._grid_windows = [
+            ReachWindow(w.box, ks * cp, ke * cp)
+            for w, (ks, ke) in zip(self.task_spec.windows[1:], self._window_steps)  # noqa: B905
+        ]
         wp = np.array([w.box.center for w in self.task_spec.windows[1:]])
         self._wp_centers = wp
         legs = np.linalg.norm(np.diff(wp, axis=0), axis=1)
@@ -505,6 +564,8 @@ class MultiUAVPayloadEnv(gym.Env):
         self._Ru = np.tile(np.eye(3), (self.n_uavs, 1, 1))
         self._wu = np.zeros((self.n_uavs, 3))
         self.reset_count = 0
+        self._trail: list[FloatArray] = []  # payload positions for frames
+        self._camera: FollowCamera | None = None
 
     # =========================================================================================
     # construction helpers
@@ -556,19 +617,24 @@ class MultiUAVPayloadEnv(gym.Env):
     def _connect(self) -> None:
         if self.render_mode == "human":
             # pybullet ends the whole process when the GUI cannot open: check first
-            if sys.platform.startswith("linux") and not (
-                os.environ.get("DISPLAY") or os.environ.get("WAYLAND_DISPLAY")
-            ):
+            if not has_display():
                 raise RuntimeError(
-                    "render_mode='human' opens the pybullet GUI, which needs a display "
-                    "(DISPLAY is not set); use render_mode='rgb_array' on a headless machine"
+                    "render_mode='human' opens the pybullet GUI, which needs a display, but "
+                    "neither DISPLAY nor WAYLAND_DISPLAY is set: use render_mode='rgb_array' "
+                    "(frames as arrays, e.g. for gymnasium.wrappers.RecordVideo) or None, or "
+                    "set DISPLAY"
                 )
             if MultiUAVPayloadEnv._gui_owner is not None:
-                raise RuntimeError("pybullet allows one GUI per process; close the other env")
-            c = BulletClient(connection_mode=p.GUI)
+                raise RuntimeError(
+                    "pybullet allows one GUI per process and another MultiUAVPayloadEnv holds "
+                    "it: close that env, or use render_mode='rgb_array' or None"
+                )
+            with drop_lines(1, _ARGV0):
+                c = BulletClient(connection_mode=p.GUI)
             MultiUAVPayloadEnv._gui_owner = id(self)
         else:
-            c = BulletClient(connection_mode=p.DIRECT)
+            with drop_lines(1, _ARGV0):
+                c = BulletClient(connection_mode=p.DIRECT)
         self._client = c
         cid = c._client
         self._cid = cid
@@ -604,23 +670,28 @@ class MultiUAVPayloadEnv(gym.Env):
         floor_col = c.createCollisionShape(p.GEOM_PLANE)
         floor_vis = c.createVisualShape(
             p.GEOM_BOX, halfExtents=[0.5 * (ru[0] - rl[0]) + 1, 0.5 * (ru[1] - rl[1]) + 1, 0.001],
-            rgbaColor=[0.8, 0.8, 0.8, 1],
+            rgbaColor=[0.8, 0.8, 0.8, 1.0 if self.render_mode == "human" else 0.0],
         )
         self.floor = c.createMultiBody(
             0.0, floor_col, floor_vis, [0.5 * (rl[0] + ru[0]), 0.5 * (rl[1] + ru[1]), rl[2]]
         )
+        # the GUI blends translucent boxes; TinyRenderer draws them opaque and skips alpha 0,
+        # so off-screen the boxes are invisible to pybullet and composited by render()
+        gui = self.render_mode == "human"
         self.obstacle_ids: list[int] = []
         for lo, hi in self.obstacle_boxes:
             half = (0.5 * (hi - lo)).tolist()
             col = c.createCollisionShape(p.GEOM_BOX, halfExtents=half)
-            vis = c.createVisualShape(p.GEOM_BOX, halfExtents=half, rgbaColor=[0.8, 0.2, 0.2, 1])
+            rgba = [*_OBSTACLE_STYLE.rgb, _OBSTACLE_STYLE.alpha if gui else 0.0]
+            vis = c.createVisualShape(p.GEOM_BOX, halfExtents=half, rgbaColor=rgba)
             self.obstacle_ids.append(
                 c.createMultiBody(0.0, col, vis, (0.5 * (lo + hi)).tolist())
             )
         for k, w in enumerate(self.task_spec.windows):
             half = (0.5 * w.box.size).tolist()
-            col_rgba = [0.2, 0.4, 0.9, 0.3] if k == 0 else [0.2, 0.8, 0.3, 0.3]
-            vis = c.createVisualShape(p.GEOM_BOX, halfExtents=half, rgbaColor=col_rgba)
+            style = _START_STYLE if k == 0 else _WAYPOINT_STYLE
+            rgba = [*style.rgb, style.alpha if gui else 0.0]
+            vis = c.createVisualShape(p.GEOM_BOX, halfExtents=half, rgbaColor=rgba)
             c.createMultiBody(0.0, -1, vis, w.box.center.tolist())
         self._collision_bodies = {self.floor, *self.obstacle_ids}
 
@@ -708,6 +779,7 @@ class MultiUAVPayloadEnv(gym.Env):
     def reset(
         self, *, seed: int | None = None, options: dict[str, Any] | None = None
     ) -> tuple[NDArray[np.float32], dict[str, Any]]:
+        check_keys("reset option", options or {}, ("x0",))  # before anything changes
         super().reset(seed=seed)
         if self._client is None:
             self._connect()
@@ -718,10 +790,9 @@ class MultiUAVPayloadEnv(gym.Env):
                 raise ValueError(f"options['x0'] must be a finite 3-vector, got {options['x0']!r}")
             if not (np.all(x0 > S.lower) and np.all(x0 < S.upper)):
                 raise ValueError(f"options['x0'] = {x0.tolist()} is not inside the start box {S}")
-            if float(self.barrier.value(0.0, x0)) <= 0.0:
-                raise ValueError(f"options['x0'] = {x0.tolist()} has b(0, x0) <= 0 on the tube")
+            self._use_start_tube(x0, "options['x0']")
         else:
-            x0 = S.center + self.np_random.uniform(-self.init_noise, self.init_noise, 3)
+            x0 = self._sample_start(S)
         cid, body = self._cid, self.body
         p.resetBasePositionAndOrientation(body, x0.tolist(), [0, 0, 0, 1], physicsClientId=cid)
         p.resetBaseVelocity(body, [0, 0, 0], [0, 0, 0], physicsClientId=cid)
@@ -739,10 +810,49 @@ class MultiUAVPayloadEnv(gym.Env):
         self._min_clear = self._clearance(self._p)
         self._phi = self._potential()
         self.reset_count += 1
+        self._trail = [self._p.copy()] if self.render_mode is not None else []
         obs, b = self._observe()
         info = self._info(False, 0.0, None, b)
         info["synthesis_time"] = self.synthesis_time
         return obs, info
+
+    def _sample_start(self, S: Box) -> FloatArray:
+        """S's centre plus uniform noise, strictly inside S, with an x0-aware tube."""
+        for _ in range(_MAX_START_DRAWS):
+            x0 = S.center + self.np_random.uniform(-self.init_noise, self.init_noise, 3)
+            if not (np.all(x0 > S.lower) and np.all(x0 < S.upper)):
+                continue  # (init_noise reaches the boundary of S: draw again)
+            try:
+                self._use_start_tube(x0, "the sampled start")
+            except ValueError:
+                continue
+            return x0
+        raise RuntimeError(
+            f"reset: no start with a certified tube in {_MAX_START_DRAWS} draws of S's centre + "
+            f"U[-{self.init_noise}, {self.init_noise}]^3 inside {S}; reduce init_noise"
+        )
+
+    def _use_start_tube(self, x0: FloatArray, what: str) -> None:
+        """The episode's tube: the cached one if b(0, x0) >= the threshold on it, else a tube
+        synthesized for x0 (cached per start); ValueError when none exists."""
+        tube, barrier = self._base_tube, self._base_barrier
+        b0 = float(barrier.value(0.0, x0))
+        if b0 < self.x0_barrier_threshold:
+            try:
+                tube, _, cached = _tube_for(self.task_spec, x0, self._tube_opts)
+            except InfeasibleSpecError as exc:
+                raise ValueError(
+                    f"{what} x0 = {x0.tolist()} has b(0, x0) = {b0:.4g} < "
+                    f"{self.x0_barrier_threshold:.4g} on the cached tube and no certified tube "
+                    f"starts there ({exc})"
+                ) from exc
+            barrier = STTBarrier(tube, self.a1, self.a2)
+            self.tube_resynthesized += int(not cached)
+            b0 = float(barrier.value(0.0, x0))
+            if not b0 >= self.x0_barrier_threshold:  # pragma: no cover - synthesis guarantees it
+                raise ValueError(f"{what} x0 = {x0.tolist()}: tube for it has b(0, x0) = {b0}")
+        if tube is not self.tube:
+            self.tube, self.barrier = tube, barrier
 
     def _check_action(self, action: Any) -> FloatArray:
         try:
@@ -763,12 +873,17 @@ class MultiUAVPayloadEnv(gym.Env):
         if self._done:
             raise RuntimeError("step() called after the episode ended; call reset() first")
         u = self.action_to_input(self._check_action(action))
-        contact = self._hold(u)
+        t_prev, p_prev, v_prev = self.t, self._p.copy(), self._v.copy()
+        record = _Hold()
+        contact = self._hold(u, record)
+        if self.render_mode is not None:
+            self._trail.append(self._p.copy())
         self._k += 1
         k = self._k
         self.t = k * self.control_period
         pos = self._p
         reward = 0.0
+        chk = self._check_hold(record, t_prev, p_prev, v_prev)
 
         # -- reach windows (reach-and-stay: inside at every control instant of [ts, te]) ----
         reached_now = False
@@ -778,8 +893,8 @@ class MultiUAVPayloadEnv(gym.Env):
                 continue
             if k > ke:  # pragma: no cover - windows are visited in order
                 continue
-            inside = bool(np.all(pos >= self._wp_lo[i]) and np.all(pos <= self._wp_hi[i]))
-            if not inside:
+            # the whole motion of the period, at and between the physics steps
+            if i in chk.missed:
                 self._missed[i] = True
                 missed_now = True
             elif k == ke:
@@ -791,13 +906,12 @@ class MultiUAVPayloadEnv(gym.Env):
             self._wp_index += 1
 
         # -- violations -----------------------------------------------------------------------
-        X = self.task_spec.X
         violation: str | None = None
         terminal_violation = True
         tilt = math.acos(max(-1.0, min(1.0, float(self._R[2, 2]))))
         if contact:
             violation = "collision"
-        elif not X.contains(pos):
+        elif chk.outside_X:
             violation = "outside_X"
         elif tilt > self.tilt_limit:
             violation = "tilt"
@@ -805,7 +919,7 @@ class MultiUAVPayloadEnv(gym.Env):
             violation = "flip"
         else:
             terminal_violation = False
-            if self._in_unsafe(pos):
+            if chk.unsafe:
                 violation = "unsafe"
             elif missed_now:
                 violation = "missed_waypoint"
@@ -844,6 +958,50 @@ class MultiUAVPayloadEnv(gym.Env):
     # =========================================================================================
     # task helpers
     # =========================================================================================
+    def _check_hold(
+        self, record: _Hold, t_prev: float, p_prev: FloatArray, v_prev: FloatArray
+    ) -> MotionCheck:
+        """The spec on the motion of the hold: every physics step's chord, with the margin
+        of the speed bound max(|v_j|, |v_j+1|) per axis between the physics steps
+        (:mod:`sttcbf_gym.envs.motion_check`); windows on the control grid."""
+        spec = self.task_spec
+        ts = [t_prev + tau for tau in record.t[:-1]] + [self.t]
+        ps, vs = [p_prev, *record.p], [v_prev, *record.v]
+        if self._hold_clear(np.array(ps), np.abs(np.array(vs)).max(axis=0), t_prev):
+            return MotionCheck(False, False, (), True)
+        out_x = unsafe = False
+        missed: set[int] = set()
+        for j in range(len(ts)):
+            t0 = t_prev if j == 0 else ts[j - 1]
+            V = np.maximum(np.abs(vs[j]), np.abs(vs[j + 1]))
+            c = check_motion(
+                spec.X, spec.unsafe, self._grid_windows, t0, ts[j], ps[j], ps[j + 1], V
+            )
+            out_x |= c.outside_X
+            unsafe |= c.unsafe
+            missed.update(c.missed)
+        return MotionCheck(out_x, unsafe, tuple(sorted(missed)), True)
+
+    def _hold_clear(self, P: FloatArray, V: FloatArray, t_prev: float) -> bool:
+        """Shortcut: the box of all the hold's positions grown by V physics_dt / 2 (which
+        contains every physics step's envelope) is inside X, off every unsafe box and inside
+        every window active in the period; then no piece can violate."""
+        lo = P.min(axis=0) - 0.5 * V * self.physics_dt
+        hi = P.max(axis=0) + 0.5 * V * self.physics_dt
+        X = self.task_spec.X
+        if not (np.all(lo >= X.lower) and np.all(hi <= X.upper)):
+            return False
+        if self._unsafe_lo.size and bool(
+            np.any(np.all((lo < self._unsafe_hi) & (self._unsafe_lo < hi), axis=1))
+        ):
+            return False
+        for w in self._grid_windows:
+            if w.t_start <= self.t and w.t_end >= t_prev and not (
+                np.all(lo >= w.box.lower) and np.all(hi <= w.box.upper)
+            ):
+                return False
+        return True
+
     def _potential(self) -> float:
         i = self._wp_index
         return -float(np.linalg.norm(self._wp_centers[i] - self._p) + self._remaining[i])
@@ -1001,6 +1159,8 @@ class MultiUAVPayloadEnv(gym.Env):
         rl = np.asarray(self.course.room_lower, dtype=np.float64)
         ru = np.asarray(self.course.room_upper, dtype=np.float64)
         c0 = 0.5 * (rl + ru) if center is None else np.asarray(center, dtype=np.float64)
+        if self._client is None:  # closed (or a copy of a closed env): as reset() does
+            self._connect()
         cid, body = self._cid, self.body
         p.resetBasePositionAndOrientation(body, c0.tolist(), [0, 0, 0, 1], physicsClientId=cid)
         p.resetBaseVelocity(body, [0, 0, 0], [0, 0, 0], physicsClientId=cid)
@@ -1063,6 +1223,10 @@ class MultiUAVPayloadEnv(gym.Env):
     # rendering and cleanup
     # =========================================================================================
     def render(self) -> NDArray[np.uint8] | None:
+        """``rgb_array``: a (360, 480, 3) frame from a camera that follows the payload, with
+        translucent obstacles (red), start box (blue), waypoint boxes (green; the current one
+        outlined darker), the current tube slice [gamma_lower(t), gamma_upper(t)] (orange),
+        a 1 m floor grid and the payload's path so far (purple)."""
         if self.render_mode is None:
             gym.logger.warn(
                 "render() called without a render_mode; pass render_mode='rgb_array' or "
@@ -1071,24 +1235,43 @@ class MultiUAVPayloadEnv(gym.Env):
             return None
         if self.render_mode == "human":
             return None  # the GUI draws itself
-        assert self._client is not None
-        rl = np.asarray(self.course.room_lower, dtype=np.float64)
-        ru = np.asarray(self.course.room_upper, dtype=np.float64)
-        mid = 0.5 * (rl + ru)
-        size = ru - rl
-        eye = [float(mid[0]), float(rl[1] - 0.9 * size[0]), float(ru[2] + 0.6 * size[0])]
-        view = p.computeViewMatrix(eye, mid.tolist(), [0, 0, 1], physicsClientId=self._cid)
-        proj = p.computeProjectionMatrixFOV(45.0, 4.0 / 3.0, 0.1, 100.0, physicsClientId=self._cid)
-        w, hgt = 480, 360
-        img = p.getCameraImage(
-            w, hgt, view, proj, renderer=p.ER_TINY_RENDERER, physicsClientId=self._cid
+        if self._client is None:
+            raise RuntimeError("render() after close(): call reset() first")
+        if self._camera is None:
+            self._camera = FollowCamera()
+        t = min(self.t, self.tube.t_c)
+        i = getattr(self, "_wp_index", 0)
+        text = (
+            f"t = {self.t:5.2f} s   b = {self.barrier_value():6.3f}   "
+            f"waypoint {i + 1}/{len(self._window_steps)}"
         )
-        rgba = np.reshape(np.asarray(img[2], dtype=np.uint8), (hgt, w, 4))
-        return rgba[..., :3].copy()
+        rl, ru = self.course.room_lower, self.course.room_upper
+        floor = Floor(  # the extent of the floor body of _connect
+            float(rl[2]), (rl[0] - 1.0, rl[1] - 1.0), (ru[0] + 1.0, ru[1] + 1.0),
+            shadow_xy=(float(self._p[0]), float(self._p[1])),
+        )
+        return self._camera.frame(
+            self._client, self._p, self._scene_boxes(t, i), np.array(self._trail).reshape(-1, 3),
+            floor=floor, text=text,
+        )
+
+    def _scene_boxes(self, t: float, current: int) -> list[TranslucentBox]:
+        boxes = [TranslucentBox(tuple(lo), tuple(hi), _OBSTACLE_STYLE)
+                 for lo, hi in self.obstacle_boxes]
+        for k, w in enumerate(self.task_spec.windows):
+            style = _START_STYLE if k == 0 else (
+                _CURRENT_STYLE if k - 1 == current else _WAYPOINT_STYLE
+            )
+            boxes.append(TranslucentBox(tuple(w.box.lower), tuple(w.box.upper), style))
+        y = self.tube.evaluate_scalar(t)[0]
+        boxes.append(TranslucentBox(tuple(y[:3]), tuple(y[3:]), _TUBE_STYLE))
+        return boxes
 
     def close(self) -> None:
         if self._client is not None:
             client, self._client = self._client, None
+            # pybullet reuses freed client ids: a stale id would reach another env's world
+            self._cid = -1
             if MultiUAVPayloadEnv._gui_owner == id(self):
                 MultiUAVPayloadEnv._gui_owner = None
             try:
@@ -1104,6 +1287,60 @@ class MultiUAVPayloadEnv(gym.Env):
             self.close()
         except Exception:  # interpreter shutdown: modules may be gone
             pass
+
+    # =========================================================================================
+    # copy and pickle: every copy owns its own physics client
+    # =========================================================================================
+    #: attributes that belong to one pybullet connection (rebuilt by ``_connect``)
+    _CONNECTION_ATTRS = (
+        "_client", "_cid", "body", "floor", "obstacle_ids", "_collision_bodies", "_joints",
+        "_uav_links",
+    )
+
+    def _bullet_state(self) -> dict[str, Any]:
+        """The vehicle's full simulator state: base pose and velocity, every joint's position
+        and velocity (obstacles and floor are static and rebuilt from the course)."""
+        cid, body = self._cid, self.body
+        pos, orn = p.getBasePositionAndOrientation(body, physicsClientId=cid)
+        lin, ang = p.getBaseVelocity(body, physicsClientId=cid)
+        joints = [s[:2] for s in p.getJointStates(body, self._joints, physicsClientId=cid)]
+        return {"pos": pos, "orn": orn, "lin": lin, "ang": ang, "joints": joints}
+
+    def _set_bullet_state(self, state: dict[str, Any]) -> None:
+        cid, body = self._cid, self.body
+        p.resetBasePositionAndOrientation(body, state["pos"], state["orn"], physicsClientId=cid)
+        p.resetBaseVelocity(body, state["lin"], state["ang"], physicsClientId=cid)
+        for j, (q, qd) in zip(self._joints, state["joints"], strict=True):
+            p.resetJointState(body, j, q, qd, physicsClientId=cid)
+
+    def __getstate__(self) -> dict[str, Any]:
+        """Python state plus the simulator state; no connection (a copy opens its own)."""
+        state = {k: v for k, v in self.__dict__.items() if k not in self._CONNECTION_ATTRS}
+        state["_bullet"] = self._bullet_state() if self._client is not None else None
+        return state
+
+    def __setstate__(self, state: dict[str, Any]) -> None:
+        state = dict(state)
+        bullet = state.pop("_bullet")
+        self.__dict__.update(state)
+        self._client = None
+        self._cid = -1
+        if bullet is not None:
+            # a new client, built as in __init__, then the saved simulator state on top:
+            # pybullet's own saveState/restoreState work only within one client
+            self._connect()
+            self._set_bullet_state(bullet)
+
+    def __copy__(self) -> MultiUAVPayloadEnv:
+        # a shallow copy would share the episode's lists and arrays with the original while
+        # simulating in its own world: copies of a simulator are deep
+        return copy.deepcopy(self)
+
+    def __deepcopy__(self, memo: dict[int, Any]) -> MultiUAVPayloadEnv:
+        new = type(self).__new__(type(self))
+        memo[id(self)] = new
+        new.__setstate__(copy.deepcopy(self.__getstate__(), memo))
+        return new
 
 
 class TubeCentrePolicy:

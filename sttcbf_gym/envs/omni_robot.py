@@ -1,4 +1,4 @@
-"""Omnidirectional mobile robot under a prescribed-time reach-avoid-stay task (paper, Sec. 5.1).
+"""Omnidirectional mobile robot under a prescribed-time reach-avoid-stay task (paper, Sec. 4.1).
 
 The robot of the paper's "Mobile Robot" case study: planar position (x1, x2), heading
 x3 = theta, body-frame velocity inputs (v1, v2) and turn rate omega, and an unknown bounded
@@ -7,9 +7,11 @@ disturbance w(t). See :class:`OmniRobotPTRASEnv`.
 
 from __future__ import annotations
 
+import itertools
 import math
 import numbers
 from bisect import bisect_right
+from collections.abc import Mapping
 from typing import Any
 
 import gymnasium as gym
@@ -19,7 +21,16 @@ from numpy.polynomial.legendre import leggauss
 from numpy.typing import ArrayLike, NDArray
 
 from sttcbf_gym.barrier import STTBarrier, validate_parameters
+from sttcbf_gym.disturbance import (
+    DisturbanceFn,
+    check_disturbance_mode,
+    checked_user_disturbance,
+    hold_times,
+    worst_case,
+)
 from sttcbf_gym.envs.layouts import default_spec, random_obstacles, with_obstacles
+from sttcbf_gym.envs.motion_check import MotionCheck, check_motion
+from sttcbf_gym.envs.robot_view import RobotView, check_human_display, human_mode_available
 from sttcbf_gym.spec import Box, Spec
 from sttcbf_gym.tube import (
     DEGREE,
@@ -29,6 +40,7 @@ from sttcbf_gym.tube import (
     start_partition,
 )
 from sttcbf_gym.validation import check_bool as _check_bool
+from sttcbf_gym.validation import check_keys, strict_keywords
 from sttcbf_gym.validation import check_real as _check_real
 from sttcbf_gym.viability import synthesis_bounds, synthesize_viable_tube
 
@@ -46,6 +58,8 @@ _GL: tuple[tuple[float, float], ...] = tuple(
 )
 _ACTION_TOL = 1e-6
 _N_HARMONICS = 3
+# largest harmonic frequency of the random disturbance (rad/s): |w_j_dot| <= it * w_bar
+_MAX_HARMONIC_OMEGA = 3.0
 _MAX_LAYOUT_TRIES = 20
 _MAX_X0_TRIES = 20
 _MAX_X0_DRAWS = 1000
@@ -130,6 +144,10 @@ class _TubeTable:
         return c1, c2, rr1, rr2, cd1, cd2
 
 
+# the options of reset(options=...) (the vector env adds "reset_mask")
+RESET_OPTIONS: tuple[str, ...] = ("x0", "theta0")
+
+
 class OmniRobotPTRASEnv(gym.Env):
     r"""Omnidirectional robot that must reach a target box by a prescribed time, avoiding obstacles.
 
@@ -158,7 +176,15 @@ class OmniRobotPTRASEnv(gym.Env):
     The disturbance is smooth and bounded, drawn at every reset from ``np_random``:
     w_j(t) = w_bar * sum_{m=1..3} c_jm sin(om_jm t + ph_jm), c_j ~ Dirichlet(1, 1, 1)
     (so c_jm >= 0, sum_m c_jm = 1 and |w_j| <= w_bar), om_jm ~ U[0.5, 3] rad/s,
-    ph_jm ~ U[0, 2 pi). With ``disturbance_bound = 0`` it is exactly zero.
+    ph_jm ~ U[0, 2 pi). With ``disturbance_bound = 0`` it is exactly zero. That is the default
+    ``disturbance="random"``; ``disturbance="worst"`` is bang-bang at the bound against the
+    barrier (w_i = -w_bar sign(db/dx_i) for the position, w3 = -w_bar sign(b_x .
+    R(theta + pi/2) (v1, v2)), the sign of the heading's effect on b_dot), and a callable
+    ``w(t, state) -> 3 values`` (state = (x1, x2, theta)) is the user's, checked at every call
+    (shape, finite, every |w_j| <= w_bar; else ``ValueError``, never clipped). Those two are
+    held over :data:`sttcbf_gym.disturbance.HOLD_STEPS` equal sub-steps of each period and
+    integrated exactly (closed form under a constant disturbance); :meth:`disturbance`
+    describes the random signal only.
 
     Each action is held for one control period (zero-order hold). The step is integrated
     exactly up to quadrature: theta(s) is closed form (its disturbance integral too), and
@@ -208,19 +234,24 @@ class OmniRobotPTRASEnv(gym.Env):
     ``ValueError``.
 
     ## Episode end
-    * Terminated, with the -10 penalty and ``info["cost"] = 1``, when the position at the
-      end of a step is in the interior of an unsafe box or outside X.
-    * Terminated, with the +10 bonus, when the position is in T (at or before t_c), unless
-      ``stay_until_tc``: then the episode runs to t_c and succeeds iff there was no
-      violation and the position stayed in T from its first arrival through t_c (bonus on
-      the last step).
+    * Terminated, with the -10 penalty and ``info["cost"] = 1``, when the position is in the
+      interior of an unsafe box (at the same time) or outside X at ANY time of the step, at
+      or between the control instants (:meth:`between_instant_violation`: rigorous, from the
+      env's own integrator and the speed bound ||(v1, v2)|| + w_bar).
+    * Terminated, with the +10 bonus and ``is_success``, when the position is in T at a
+      control instant (at or before t_c: the paper's PT-RAS definition, "reach T within
+      t_c"), unless ``stay_until_tc``: then the episode runs to t_c and ``is_success`` is
+      exactly the spec: in T at t_c, never unsafe, never outside X (bonus on the last step).
+      The stricter variant "in T at every instant from the first arrival through t_c" is
+      ``info["stayed_in_target"]``; it does not change ``is_success``.
     * Truncated when t reaches t_c (after t_c / control_period steps).
     Calling ``step`` after the episode ended raises ``RuntimeError``.
-    Violations between control instants are not checked here; see :meth:`trajectory`.
 
     ## Arguments
     * ``spec``: a 2-D :class:`~sttcbf_gym.spec.Spec` with exactly two reach windows (S at
-      t = 0, then T), or ``None`` for :func:`default_spec`.
+      t = 0, then T), its :meth:`~sttcbf_gym.spec.Spec.to_dict` (so that JSON option sets,
+      e.g. ``--spec FILE.json`` of the scripts, can carry it), or ``None`` for
+      :func:`default_spec`.
     * ``control_period`` (0.05 s): hold time of each action; t_c must be a whole multiple
       of it (within 1e-9 s). The stored value is t_c / round(t_c / control_period).
     * ``v_max`` (2.0 m/s), ``omega_max`` (1.5 rad/s): input bounds.
@@ -229,7 +260,9 @@ class OmniRobotPTRASEnv(gym.Env):
       at every reset (replacing the spec's unsafe sets; each at least
       max(5% of X's extent, 2 tube_clearance) from S and T) and synthesize their tube,
       resampling up to 20 layouts on infeasibility (then ``RuntimeError``).
-    * ``stay_until_tc`` (False): success needs being in T at t_c (see above).
+    * ``stay_until_tc`` (False): the episode runs to t_c; success is being in T at t_c
+      (see above).
+    * ``disturbance`` (``"random"``): ``"random"``, ``"worst"`` or a callable (see Dynamics).
     * ``a1``, ``a2`` (2.0, 2.0): barrier parameters (validated for n = 2).
     * ``tube_clearance`` (0.05 m): distance kept between the tube and every unsafe box.
     * ``tube_min_width`` (None): declared minimum tube width; ``None`` means 0.3 times the
@@ -250,9 +283,14 @@ class OmniRobotPTRASEnv(gym.Env):
     * ``tube`` (None): a ready tube for ``spec`` (e.g. to compare controllers with different
       input bounds on the SAME tube). It is used for every episode: no synthesis, no
       start-cell tubes; sampled starts are drawn where b(0, x0) >= the threshold, and a
-      start given in ``reset`` options must have b(0, x0) > 0 (else ``ValueError``).
+      start given in ``reset`` options must have b(0, x0) >= the threshold too (else
+      ``ValueError``).
       Not combinable with ``random_layout``.
-    * ``render_mode``: ``None``, ``"human"`` or ``"rgb_array"``.
+    * ``render_mode``: ``None``, ``"human"`` (a matplotlib window: needs a display and an
+      interactive backend, else a ``RuntimeError`` at construction) or ``"rgb_array"``
+      (500 x 500 frames: X, S, T, obstacles, the tube slice, C(t), the path and the robot;
+      see :mod:`sttcbf_gym.envs.robot_view`). ``metadata["render_modes"]`` lists
+      ``"human"`` only where a window can open. Copies and pickles draw their own picture.
 
     The tube's rate bound is ``0.9 (v_max / sqrt(2) - disturbance_bound_eff)`` per axis:
     whatever theta is, the robot can realize any world-frame velocity of norm <= v_max
@@ -265,11 +303,14 @@ class OmniRobotPTRASEnv(gym.Env):
     the env still runs, and the shield refuses it at reset with ``ViabilityError``.
 
     ## Info
-    Every step (and reset): ``is_success`` (bool), ``cost`` (1.0 on a violating step, else
-    0.0), ``t``, ``x`` (copy of the state (x1, x2, theta)), and ``spec``, a dict with
-    ``reached`` (bool), ``reach_time`` (first time in T, or None), ``violated`` (bool),
-    ``violation`` (None, "unsafe" or "outside_X"), ``min_clearance`` (running minimum of the
-    Euclidean distance to the unsafe boxes; inf without any) and ``b`` (b(t, x)).
+    Every step (and reset): ``is_success`` (bool, above), ``cost`` (1.0 on a step whose
+    motion violated X or an unsafe box at or between the instants, else 0.0),
+    ``stayed_in_target`` (reached T and in T at every instant since), ``t``, ``x`` (copy of
+    the state (x1, x2, theta)), and ``spec``, a dict with ``reached`` (bool), ``reach_time``
+    (first time in T at an instant, or None), ``violated`` (bool), ``violation`` (None,
+    "unsafe" or "outside_X"), ``min_clearance`` (running minimum of the Euclidean distance
+    to the unsafe boxes at the instants, 0 after an entry between them; inf without any)
+    and ``b`` (b(t, x)).
     Reset adds ``tube_resynthesized`` (bool).
 
     ## Shield protocol
@@ -289,9 +330,10 @@ class OmniRobotPTRASEnv(gym.Env):
 
     relative_degree: int = 1
 
+    @strict_keywords
     def __init__(
         self,
-        spec: Spec | None = None,
+        spec: Spec | Mapping[str, Any] | None = None,
         control_period: float = 0.05,
         v_max: float = 2.0,
         omega_max: float = 1.5,
@@ -307,13 +349,18 @@ class OmniRobotPTRASEnv(gym.Env):
         x0_margin: float | None = None,
         tube: Tube | None = None,
         render_mode: str | None = None,
+        disturbance: str | DisturbanceFn = "random",
     ) -> None:
         super().__init__()
         # -- arguments -------------------------------------------------------------------
         if spec is None:
             spec = default_spec()
+        if isinstance(spec, Mapping):
+            spec = Spec.from_dict(dict(spec))
         if not isinstance(spec, Spec):
-            raise ValueError(f"spec must be a sttcbf_gym.spec.Spec or None, got {type(spec)!r}")
+            raise ValueError(
+                f"spec must be a sttcbf_gym.spec.Spec, its to_dict() or None, got {type(spec)!r}"
+            )
         if spec.n != 2:
             raise ValueError(f"spec must be 2-dimensional (x1, x2), got n = {spec.n}")
         if len(spec.windows) != 2:
@@ -332,6 +379,8 @@ class OmniRobotPTRASEnv(gym.Env):
         self.v_max = _check_real("v_max", v_max, positive=True)
         self.omega_max = _check_real("omega_max", omega_max, positive=True)
         self.w_bar = _check_real("disturbance_bound", disturbance_bound, nonneg=True)
+        self.disturbance_mode = check_disturbance_mode(disturbance)
+        self._held = self.disturbance_mode != "random"
         self.random_layout = _check_bool("random_layout", random_layout)
         if not (isinstance(n_obstacles, numbers.Integral) and not isinstance(n_obstacles, bool)):
             raise ValueError(f"n_obstacles must be an int, got {n_obstacles!r}")
@@ -356,6 +405,8 @@ class OmniRobotPTRASEnv(gym.Env):
                 f"render_mode must be None or one of {self.metadata['render_modes']}, "
                 f"got {render_mode!r}"
             )
+        if render_mode == "human":
+            check_human_display()  # else the frames would silently go nowhere
         self.render_mode = render_mode
 
         # -- derived constants -----------------------------------------------------------
@@ -390,7 +441,12 @@ class OmniRobotPTRASEnv(gym.Env):
         self.input_lower = -self._scale.copy()
         self.input_upper = self._scale.copy()
         self._b_threshold = 0.25 * (1.0 - math.log(2.0) / self.a1)
-        self.metadata = {**type(self).metadata, "render_fps": round(1.0 / h)}
+        # "human" is listed only where a window can open (checkers try every listed mode)
+        modes = [m for m in type(self).metadata["render_modes"]
+                 if m != "human" or render_mode == "human" or human_mode_available()]
+        self.metadata = {
+            **type(self).metadata, "render_fps": round(1.0 / h), "render_modes": modes
+        }
 
         self.action_space = spaces.Box(-1.0, 1.0, (3,), dtype=np.float32)
         self.observation_space = spaces.Box(_OBS_LOW, _OBS_HIGH, dtype=np.float32)
@@ -447,8 +503,7 @@ class OmniRobotPTRASEnv(gym.Env):
             np.zeros((3, _N_HARMONICS)), np.ones((3, _N_HARMONICS)), np.zeros((3, _N_HARMONICS))
         )
         self._history: list[tuple[float, float]] = []
-        self._fig: Any = None
-        self._render_static_dirty = True
+        self._view: RobotView | None = None
 
     # =================================================================================
     # setup helpers
@@ -499,7 +554,6 @@ class OmniRobotPTRASEnv(gym.Env):
                 (*u.box.lower.tolist(), *u.box.upper.tolist()) for u in spec.unsafe
             ]
         self._inv_t_c = 1.0 / spec.t_c
-        self._render_static_dirty = True
 
     def _set_disturbance(self, c: FloatArray, om: FloatArray, ph: FloatArray) -> None:
         """Store w_j = sum_m A_jm sin(om_jm t + ph_jm) and its integral coefficients."""
@@ -518,6 +572,19 @@ class OmniRobotPTRASEnv(gym.Env):
             for v in (self._w_int[j][m], self._w_om[j][m], self._w_ph[j][m])
         )
         self._w_cos = self._harmonic_cos(0.0)
+
+    def disturbance_state(self) -> tuple[Any, ...]:
+        """The random disturbance's stored coefficients (for :meth:`set_disturbance_state`)."""
+        return (
+            self._w_on, self._w_amp, self._w_om, self._w_ph, self._w_int, self._w_flat,
+            self._w_cos,
+        )
+
+    def set_disturbance_state(self, state: tuple[Any, ...]) -> None:
+        (
+            self._w_on, self._w_amp, self._w_om, self._w_ph, self._w_int, self._w_flat,
+            self._w_cos,
+        ) = state
 
     def _harmonic_cos(self, t: float) -> tuple[float, ...]:
         """cos(om_jm t + ph_jm) for the 9 harmonics (the disturbance integral's end terms)."""
@@ -634,9 +701,7 @@ class OmniRobotPTRASEnv(gym.Env):
         x0_opt: FloatArray | None = None
         th_opt: float | None = None
         if options:
-            unknown = sorted(set(options) - {"x0", "theta0"})
-            if unknown:
-                raise ValueError(f"unknown reset option(s) {unknown}; allowed: 'x0', 'theta0'")
+            check_keys("reset option", options, RESET_OPTIONS)
             if options.get("theta0") is not None:
                 th_opt = _check_real("options['theta0']", options["theta0"])
             if options.get("x0") is not None:
@@ -656,13 +721,13 @@ class OmniRobotPTRASEnv(gym.Env):
             if self._b_table(table, 0.0, float(x0[0]), float(x0[1])) >= self._b_threshold:
                 use_tube, use_table = tube, table
                 break
-            if self._fixed_tube:
-                if x0_opt is not None and self._b_table(table, 0.0, *map(float, x0)) <= 0.0:
-                    raise ValueError(
-                        f"options['x0'] = {x0.tolist()} has b(0, x0) <= 0 on the given tube"
-                    )
-                use_tube, use_table = tube, table
-                break
+            if self._fixed_tube:  # never replaced: the start must suit it
+                if x0_opt is not None:
+                    raise ValueError(self._low_start_message(x0, table))
+                self.x0_resampled += 1
+                if attempt == _MAX_X0_TRIES - 1:
+                    raise RuntimeError(f"reset: {self._low_start_message(x0, table)}")
+                continue
             if not self.random_layout:
                 cached, made = self._start_tube(x0)
                 if cached is not None:
@@ -689,7 +754,7 @@ class OmniRobotPTRASEnv(gym.Env):
             break
         th0 = th_opt if th_opt is not None else float(rng.uniform(-math.pi, math.pi))
         c = rng.dirichlet(np.ones(_N_HARMONICS), size=3)
-        om = rng.uniform(0.5, 3.0, size=(3, _N_HARMONICS))
+        om = rng.uniform(0.5, _MAX_HARMONIC_OMEGA, size=(3, _N_HARMONICS))
         ph = rng.uniform(0.0, _TWO_PI, size=(3, _N_HARMONICS))
         self._set_disturbance(c, om, ph)
         self.reset_count += 1
@@ -709,13 +774,20 @@ class OmniRobotPTRASEnv(gym.Env):
         self._d_prev = math.hypot(self._x1 - self._T_c[0], self._x2 - self._T_c[1])
         self._min_clear = self._clearance(self._x1, self._x2, 0.0)
         self._history = [(self._x1, self._x2)] if self.render_mode is not None else []
-        self._render_static_dirty = True
         obs, b = self._observe()
         info = self._info(False, 0.0, False, None, b)
         info["tube_resynthesized"] = resynth
         if self.render_mode == "human":
             self.render()
         return obs, info
+
+    def _low_start_message(self, x0: FloatArray, table: _TubeTable) -> str:
+        b0 = self._b_table(table, 0.0, float(x0[0]), float(x0[1]))
+        return (
+            f"start x0 = {x0.tolist()} has b(0, x0) = {b0:.4g} < {self._b_threshold:.4g} (the "
+            "start threshold 0.25 (1 - ln 2 / a1)) on the given tube=; starts must lie where it "
+            "certifies them"
+        )
 
     def _start_tube(self, x0: FloatArray) -> tuple[tuple[Tube, _TubeTable] | None, bool]:
         """The cached tube of x0's start cell (synthesized now if new); None outside cells."""
@@ -807,9 +879,16 @@ class OmniRobotPTRASEnv(gym.Env):
         k1 = self._k + 1
         t0 = self.t
         t1 = self._time_of(k1)
-        x1, x2, th = self._x1, self._x2, self._th
-        self._last = (x1, x2, th, t0, t1, v1, v2, om)
-        x1, x2, th, self._w_cos = self._propagate_k(x1, x2, th, t0, t1, v1, v2, om, self._w_cos)
+        x0_1, x0_2, th = self._x1, self._x2, self._th
+        if self._held:
+            knots = self._held_plan(x0_1, x0_2, th, t0, t1, v1, v2, om)
+            x1, x2, th = knots[-1][1:4]
+        else:
+            knots = None
+            x1, x2, th, self._w_cos = self._propagate_k(
+                x0_1, x0_2, th, t0, t1, v1, v2, om, self._w_cos
+            )
+        self._last = (x0_1, x0_2, self._th, t0, t1, v1, v2, om, knots)
         self._x1, self._x2, self._th = x1, x2, th
         self._k = k1
         self.t = t1
@@ -827,6 +906,10 @@ class OmniRobotPTRASEnv(gym.Env):
                 self._min_clear = d
             if inside and violation is None:
                 violation = "unsafe"
+        if violation is None:
+            violation = self.between_instant_violation(self._last, x1, x2)
+            if violation == "unsafe":
+                self._min_clear = 0.0
         T = self._T
         in_T = T[0] <= x1 <= T[2] and T[1] <= x2 <= T[3]
         if in_T and not self._reached:
@@ -845,8 +928,9 @@ class OmniRobotPTRASEnv(gym.Env):
             reward -= 10.0
             terminated = True
         elif self.stay_until_tc:
+            # the spec: in T at t_c (staying in T since the first arrival is reported apart)
             terminated = False
-            success = at_tc and in_T and not self._left_T
+            success = at_tc and in_T
         else:
             success = in_T
             terminated = in_T
@@ -862,6 +946,167 @@ class OmniRobotPTRASEnv(gym.Env):
         if self.render_mode == "human":
             self.render()
         return obs, reward, terminated, truncated, info
+
+    # =================================================================================
+    # the motion between control instants
+    # =================================================================================
+    def _speed_bound(self, th: float, v1: float, v2: float, om: float) -> tuple[float, float]:
+        """Per-axis bound on |x_i_dot| over the hold: ||(v1, v2)|| + w_bar; without turning
+        and disturbance the velocity is constant, so it is exact (the chord is the motion)."""
+        if om == 0.0 and self.w_bar == 0.0:
+            c, s = math.cos(th), math.sin(th)
+            return abs(c * v1 - s * v2), abs(s * v1 + c * v2)
+        sp = math.hypot(v1, v2) + self.w_bar
+        return sp, sp
+
+    def _accel_bound(self, v1: float, v2: float, om: float) -> float | None:
+        """Bound on |x_i_ddot| under the random (smooth) disturbance, None when it is held:
+        x_ddot = theta_dot R(theta + pi/2) (v1, v2) + w_dot, |theta_dot| <= |om| + w_bar and
+        |w_j_dot| <= w_bar * _MAX_HARMONIC_OMEGA (the held modes jump: no bound)."""
+        if self._held:
+            return None
+        return (abs(om) + self.w_bar) * math.hypot(v1, v2) + self.w_bar * _MAX_HARMONIC_OMEGA
+
+    def _envelope_near(
+        self,
+        last: tuple[Any, ...],
+        x1: float,
+        x2: float,
+        V: tuple[float, float],
+        A: float | None,
+    ) -> bool:
+        """Whether the chord-and-margin envelope of the whole period (see
+        :mod:`sttcbf_gym.envs.motion_check`) leaves X or meets an unsafe box's swept box."""
+        x1a, x2a = last[0], last[1]
+        h = last[4] - last[3]
+        V1, V2 = V
+        d1, d2 = x1 - x1a, x2 - x2a
+        # m_i = h (V_i^2 - (d_i / h)^2) / (2 V_i) = ((V_i h)^2 - d_i^2) / (2 V_i h)
+        m1 = max(((V1 * h) ** 2 - d1 * d1) / (2.0 * V1 * h), 0.0) if V1 > 0.0 else 0.0
+        m2 = max(((V2 * h) ** 2 - d2 * d2) / (2.0 * V2 * h), 0.0) if V2 > 0.0 else 0.0
+        if A is not None:  # (the interpolation error bound of a C^2 motion)
+            m1 = min(m1, 0.125 * A * h * h)
+            m2 = min(m2, 0.125 * A * h * h)
+        lo1, hi1 = (x1a, x1) if d1 >= 0.0 else (x1, x1a)
+        lo2, hi2 = (x2a, x2) if d2 >= 0.0 else (x2, x2a)
+        lo1 -= m1
+        hi1 += m1
+        lo2 -= m2
+        hi2 += m2
+        X = self._X
+        if lo1 < X[0] or lo2 < X[1] or hi1 > X[2] or hi2 > X[3]:
+            return True
+        if self._static_boxes is not None:
+            for a1, a2, b1, b2 in self._static_boxes:
+                if lo1 < b1 and a1 < hi1 and lo2 < b2 and a2 < hi2:
+                    return True
+            return False
+        for (a1, a2, b1, b2), (c1, c2, e1, e2) in zip(  # noqa: B905
+            self._boxes_at(last[3]), self._boxes_at(last[4])
+        ):
+            if (
+                lo1 < max(b1, e1) and min(a1, c1) < hi1
+                and lo2 < max(b2, e2) and min(a2, c2) < hi2
+            ):
+                return True
+        return False
+
+    def between_instant_violation(
+        self, last: tuple[Any, ...], x1: float, x2: float
+    ) -> str | None:
+        """Violation of X or an unsafe box by the motion of the period ``last`` (the tuple
+        :meth:`step` stores: start state, t0, t1, input, held-disturbance knots) ending at
+        (x1, x2): None, "outside_X" or "unsafe".
+
+        Rigorous (:func:`~sttcbf_gym.envs.motion_check.check_motion`): the env's own
+        integrator gives the exact position at any time of the period (the bisection's
+        samples), :meth:`_speed_bound` bounds the velocity and :meth:`_accel_bound` the
+        acceleration between samples.
+        """
+        V = self._speed_bound(last[2], last[5], last[6], last[7])
+        if not self._envelope_near(last, x1, x2, V, self._accel_bound(*last[5:8])):
+            return None  # (then motion_violation finds none either: same envelope, tighter)
+        return self.motion_violation(self.task_spec, last, x1, x2)
+
+    def motion_violation(
+        self, spec: Spec, last: tuple[Any, ...], x1: float, x2: float
+    ) -> str | None:
+        """:meth:`between_instant_violation` against ``spec`` without the envelope shortcut
+        (the vector env calls it for its sub-envs, on their own specs and disturbances)."""
+        x1a, x2a, th, t0, t1, v1, v2, om, _ = last
+        V = self._speed_bound(th, v1, v2, om)
+        A = self._accel_bound(v1, v2, om)
+        chk: MotionCheck = check_motion(
+            spec.X, spec.unsafe, (), t0, t1, (x1a, x2a), (x1, x2), V,
+            position=lambda t: self._state_in_period(last, t)[:2],
+            accel_bound=None if A is None else (A, A),
+        )
+        if chk.outside_X:
+            return "outside_X"
+        return "unsafe" if chk.unsafe else None
+
+    def _state_in_period(self, last: tuple[Any, ...], t: float) -> FloatArray:
+        """(x1, x2, theta) at time t of the period ``last`` (same integrator as step)."""
+        x1, x2, th, t0, _, v1, v2, om, knots = last
+        if knots is None:
+            return np.array(self._propagate(x1, x2, th, t0, t, v1, v2, om))
+        j = len(knots) - 2
+        while j > 0 and knots[j][0] > t:
+            j -= 1
+        ta, y1, y2, yth, w = knots[j]
+        return np.array(self._held_motion(y1, y2, yth, v1, v2, om, w, t - ta))
+
+    # =================================================================================
+    # held disturbances ("worst", callables)
+    # =================================================================================
+    @staticmethod
+    def _held_motion(
+        x1: float, x2: float, th: float, v1: float, v2: float, om: float,
+        w: tuple[float, float, float], tau: float,
+    ) -> tuple[float, float, float]:
+        """Exact motion over tau under the input and a constant disturbance w: theta is
+        linear, int_0^tau e^{i(th + k s)} ds = tau sinc(k tau / 2) e^{i(th + k tau / 2)}."""
+        k = om + w[2]
+        half = 0.5 * k * tau
+        sinc = math.sin(half) / half if abs(half) > 1e-8 else 1.0 - half * half / 6.0
+        C = tau * sinc * math.cos(th + half)
+        S = tau * sinc * math.sin(th + half)
+        return (
+            x1 + (C * v1 - S * v2) + w[0] * tau,
+            x2 + (S * v1 + C * v2) + w[1] * tau,
+            th + k * tau,
+        )
+
+    def _held_w(
+        self, t: float, x1: float, x2: float, th: float, v1: float, v2: float
+    ) -> tuple[float, float, float]:
+        """The held disturbance at (t, state): "worst" pushes against b (w_i = -w_bar
+        sign(db/dx_i); the heading's w3 = -w_bar sign(b_x . R(theta + pi/2) (v1, v2)), the sign
+        of its effect on b_dot), or the user's callable (validated)."""
+        wb = self.w_bar
+        if self.disturbance_mode == "worst":
+            b_x = self.barrier.derivatives(min(t, self.task_spec.t_c), (x1, x2), order=1).b_x
+            c, s = math.cos(th), math.sin(th)
+            turn = float(b_x[0]) * (-s * v1 - c * v2) + float(b_x[1]) * (c * v1 - s * v2)
+            w12 = worst_case(b_x, wb)
+            return float(w12[0]), float(w12[1]), float(worst_case([turn], wb)[0])
+        fn = self.disturbance_mode
+        w = checked_user_disturbance(fn, t, np.array((x1, x2, th)), 3, wb)  # type: ignore[arg-type]
+        return float(w[0]), float(w[1]), float(w[2])
+
+    def _held_plan(
+        self, x1: float, x2: float, th: float, t0: float, t1: float,
+        v1: float, v2: float, om: float,
+    ) -> list[tuple[Any, ...]]:
+        """Knots (t_j, x1, x2, theta, w_j) of the period, w_j held on [t_j, t_j+1]."""
+        times = hold_times(t0, t1)
+        knots: list[tuple[Any, ...]] = []
+        for ta, tb in itertools.pairwise(times):
+            w = self._held_w(ta, x1, x2, th, v1, v2)
+            knots.append((ta, x1, x2, th, w))
+            x1, x2, th = self._held_motion(x1, x2, th, v1, v2, om, w, tb - ta)
+        knots.append((t1, x1, x2, th, None))
+        return knots
 
     def _parse_action(self, action: Any) -> tuple[float, float, float]:
         if type(action) is np.ndarray and action.shape == (3,) and action.dtype.kind == "f":
@@ -951,6 +1196,7 @@ class OmniRobotPTRASEnv(gym.Env):
                 "min_clearance": self._min_clear,
                 "b": b,
             },
+            "stayed_in_target": self._reached and not self._left_T,
             "t": self.t,
             "x": np.array((self._x1, self._x2, self._th)),
         }
@@ -1014,13 +1260,15 @@ class OmniRobotPTRASEnv(gym.Env):
             raise RuntimeError("trajectory() needs at least one step() since the last reset()")
         if not (isinstance(n_sub, numbers.Integral) and n_sub >= 1):
             raise ValueError(f"n_sub must be a positive int, got {n_sub!r}")
-        x1, x2, th, t0, t1, v1, v2, om = self._last
+        last = self._last
+        t0, t1 = last[3], last[4]
         h = t1 - t0
-        times = [t0 + h * j / n_sub for j in range(n_sub)] + [t1]
-        states = [(x1, x2, th)]
+        times = [t0 + h * j / n_sub for j in range(n_sub)]
+        states = [tuple(last[:3])]
         for tj in times[1:]:
-            states.append(self._propagate(x1, x2, th, t0, tj, v1, v2, om))
-        return np.array(times), np.array(states)
+            states.append(tuple(self._state_in_period(last, tj)))
+        states.append((self._x1, self._x2, self._th))
+        return np.array([*times, t1]), np.array(states)
 
     def barrier_value(self) -> float:
         """b(t, x) at the current time and position (fast scalar path)."""
@@ -1093,92 +1341,23 @@ class OmniRobotPTRASEnv(gym.Env):
                 "'human' to the constructor"
             )
             return None
-        fig = self._figure()
-        self._draw(fig)
+        if self._view is None:
+            self._view = RobotView(interactive=self.render_mode == "human")
+        self._view.draw(
+            self.task_spec, self.tube, self.t, (self._x1, self._x2, self._th), self._history,
+            self.barrier_value(), self.a1, self.a2,
+        )
         if self.render_mode == "rgb_array":
-            fig.canvas.draw()
-            return np.asarray(fig.canvas.buffer_rgba())[..., :3].copy()
-        import matplotlib.pyplot as plt
-
-        fig.canvas.draw_idle()
-        plt.pause(1.0 / self.metadata["render_fps"])
+            return self._view.rgb()
+        self._view.show(1.0 / self.metadata["render_fps"])
         return None
 
-    def _figure(self) -> Any:
-        if self._fig is None:
-            if self.render_mode == "human":
-                import matplotlib.pyplot as plt
-
-                plt.ion()
-                self._fig = plt.figure(figsize=(5, 5), dpi=100)
-            else:
-                from matplotlib.backends.backend_agg import FigureCanvasAgg
-                from matplotlib.figure import Figure
-
-                self._fig = Figure(figsize=(5, 5), dpi=100)
-                FigureCanvasAgg(self._fig)
-            self._ax = self._fig.add_axes((0.1, 0.08, 0.86, 0.84))
-            self._render_static_dirty = True
-        return self._fig
-
-    def _draw(self, fig: Any) -> None:
-        from matplotlib.patches import Circle, Rectangle
-
-        ax = self._ax
-        spec = self.task_spec
-        if self._render_static_dirty:
-            ax.clear()
-            X = spec.X
-            ax.add_patch(Rectangle(tuple(X.lower), *X.size, fill=False, ec="black", lw=1.5))
-            self._unsafe_patches = []
-            for u in spec.unsafe:
-                b = u.at(self.t)
-                p = Rectangle(tuple(b.lower), *b.size, fc="tab:red", alpha=0.6, ec="darkred")
-                ax.add_patch(p)
-                self._unsafe_patches.append((u, p))
-            for box, col, name in (
-                (spec.initial_set, "tab:blue", "S"),
-                (spec.target_set, "tab:green", "T"),
-            ):
-                ax.add_patch(Rectangle(tuple(box.lower), *box.size, fc=col, alpha=0.3, ec=col))
-                ax.text(*box.center, name, ha="center", va="center", color=col, fontsize=12)
-            pad = 0.05 * float(X.size.max())
-            ax.set_xlim(X.lower[0] - pad, X.upper[0] + pad)
-            ax.set_ylim(X.lower[1] - pad, X.upper[1] + pad)
-            ax.set_aspect("equal")
-            ax.set_xlabel("x1 [m]")
-            ax.set_ylabel("x2 [m]")
-            self._tube_patch = Rectangle((0, 0), 1, 1, fill=False, ec="tab:orange", lw=1.5)
-            ax.add_patch(self._tube_patch)
-            (self._traj_line,) = ax.plot([], [], "-", color="tab:purple", lw=1.2)
-            radius = 0.03 * float(X.size.max())
-            self._robot_radius = radius
-            self._robot = Circle((0, 0), radius, fc="tab:gray", ec="black", zorder=5)
-            ax.add_patch(self._robot)
-            (self._heading,) = ax.plot([], [], "-", color="black", lw=2, zorder=6)
-            self._title = ax.set_title("")
-            self._render_static_dirty = False
-        for u, p in self._unsafe_patches:
-            if not u.is_static:
-                p.set_xy(tuple(u.at(self.t).lower))
-        lo, hi = self.tube.gamma(self.t)
-        self._tube_patch.set_xy((float(lo[0]), float(lo[1])))
-        self._tube_patch.set_width(float(hi[0] - lo[0]))
-        self._tube_patch.set_height(float(hi[1] - lo[1]))
-        if self._history:
-            xs, ys = zip(*self._history)  # noqa: B905
-            self._traj_line.set_data(xs, ys)
-        x1, x2, th = self._x1, self._x2, self._th
-        self._robot.center = (x1, x2)
-        L = 2.0 * self._robot_radius
-        self._heading.set_data([x1, x1 + L * math.cos(th)], [x2, x2 + L * math.sin(th)])
-        self._title.set_text(f"t = {self.t:.2f} s   b = {self.barrier_value():.3f}")
-
     def close(self) -> None:
-        if self._fig is not None:
-            if self.render_mode == "human":
-                import matplotlib.pyplot as plt
-
-                plt.close(self._fig)
-            self._fig = None
+        if self._view is not None:
+            self._view.close()
+            self._view = None
         super().close()
+
+    # the picture is a cache of matplotlib objects: copies and pickles draw their own
+    def __getstate__(self) -> dict[str, Any]:
+        return {**self.__dict__, "_view": None}
