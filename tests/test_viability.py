@@ -391,7 +391,8 @@ def test_control_group_backup_fails_on_a_tube_that_fails_the_check() -> None:
     spec = default_spec()
     tube = synthesize_tube(spec, x0=[0.1607, 0.000312], min_width=0.3, max_rate=1.2214,
                            clearance=0.05)  # fmt: skip
-    env = PointMassEnv(spec, relative_degree=1, u_max=2.0, disturbance_bound=0.05, tube=tube)
+    env = PointMassEnv(spec, relative_degree=1, u_max=2.0, disturbance_bound=0.05, tube=tube,
+                       x0=[0.1607, 0.000312])  # fmt: skip
     shield = STTCBFShield(env, viability=False)
     shield.reset(seed=0)
     rng = np.random.default_rng(0)
