@@ -90,7 +90,8 @@ def _dense_min_b(sh: STTCBFShield, base, u: np.ndarray, relative_degree: int) ->
 def _check_margins(env, relative_degree: int, steps: int) -> int:
     """Run the adversarial policy; wherever the shield verified a step, its margin (with
     b_margin = 0) must not exceed the dense minimum of b. Returns the number of checks."""
-    sh = STTCBFShield(env, b_margin=0.0)
+    # (b_margin = 0 fails the viability conditions of §10, which this test is not about)
+    sh = STTCBFShield(env, b_margin=0.0, viability=False)
     sh.reset(seed=0)
     pol = AdversarialPolicy(sh)
     base = env.unwrapped

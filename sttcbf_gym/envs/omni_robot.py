@@ -480,6 +480,8 @@ class OmniRobotPTRASEnv(gym.Env):
         self._start_key = (
             spec.to_json(), self.tube_min_width, self.tube_max_rate, self.tube_clearance,
             self.a1, self.a2,
+            # what the viability check of a cell tube depends on
+            self.v_max, self.disturbance_bound, self.control_period, self._require_viable,
         )
         self._layout_spec = spec
         self._layout_tube = base_tube
@@ -734,6 +736,16 @@ class OmniRobotPTRASEnv(gym.Env):
                     use_tube, use_table = cached
                     resynth = made
                     break
+                if x0_opt is None and self._require_viable and self._cell_has_no_tube(x0):
+                    # no viable tube holds this start cell: draw again rather than
+                    # synthesize (and check) a tube for this one start at every reset
+                    self.x0_resampled += 1
+                    if attempt == _MAX_X0_TRIES - 1:
+                        raise RuntimeError(
+                            f"reset: {_MAX_X0_TRIES} sampled starts fell in cells of S without "
+                            "a tube that meets the shield's viability conditions"
+                        )
+                    continue
             try:
                 use_tube = self._synthesize(spec, x0)
             except InfeasibleSpecError as exc:
@@ -788,6 +800,17 @@ class OmniRobotPTRASEnv(gym.Env):
             "start threshold 0.25 (1 - ln 2 / a1)) on the given tube=; starts must lie where it "
             "certifies them"
         )
+
+    def _cell_has_no_tube(self, x0: FloatArray) -> bool:
+        """x0's start cell was tried and has no (viable) tube."""
+        idx = []
+        for i, edges in enumerate(self._start_edges):
+            j = bisect_right(edges, float(x0[i])) - 1
+            if not 0 <= j < len(edges) - 1:
+                return False
+            idx.append(j)
+        key = (*self._start_key, tuple(idx))
+        return key in _START_TUBES and _START_TUBES[key] is None
 
     def _start_tube(self, x0: FloatArray) -> tuple[tuple[Tube, _TubeTable] | None, bool]:
         """The cached tube of x0's start cell (synthesized now if new); None outside cells."""
