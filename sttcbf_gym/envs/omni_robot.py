@@ -298,8 +298,9 @@ class OmniRobotPTRASEnv(gym.Env):
     half-width >= ``tube_min_half_width``. If the task's tube passes the shield's viability
     check (:func:`sttcbf_gym.viability.check_viability` at the shield's default
     ``b_margin``), so must every later one (layout, start cell, single start): a tube that
-    fails counts as no tube (a sampled start or layout is drawn again, a given start is
-    refused with ``ValueError``). If the task's tube fails (e.g. ``control_period=0.1``),
+    fails counts as no tube (a sampled start or layout is drawn again — a sampled start in
+    a start cell without a viable tube at once, with no tube tried for that start alone —
+    and a given start is refused with ``ValueError``). If the task's tube fails (e.g. ``control_period=0.1``),
     the env still runs, and the shield refuses it at reset with ``ViabilityError``.
 
     ## Info
