@@ -300,8 +300,9 @@ class OmniRobotPTRASEnv(gym.Env):
     ``b_margin``), so must every later one (layout, start cell, single start): a tube that
     fails counts as no tube (a sampled start or layout is drawn again — a sampled start in
     a start cell without a viable tube at once, with no tube tried for that start alone —
-    and a given start is refused with ``ValueError``). If the task's tube fails (e.g. ``control_period=0.1``),
-    the env still runs, and the shield refuses it at reset with ``ViabilityError``.
+    and a given start is refused with ``ValueError``). If the task's tube fails (e.g.
+    ``control_period=0.1``), the env still runs, and the shield refuses it at reset with
+    ``ViabilityError``.
 
     ## Info
     Every step (and reset): ``is_success`` (bool, above), ``cost`` (1.0 on a step whose
