@@ -484,6 +484,8 @@ class OmniRobotPTRASEnv(gym.Env):
             self.a1, self.a2,
             # what the viability check of a cell tube depends on
             self.v_max, self.disturbance_bound, self.control_period, self._require_viable,
+            # the cells themselves (x0_margin moves them): an index means nothing without them
+            tuple(tuple(e) for e in self._start_edges),
         )
         self._layout_spec = spec
         self._layout_tube = base_tube

@@ -1213,6 +1213,16 @@ class OmniRobotPTRASVectorEnv(VectorEnv):
                     if cached is not None:
                         use_tube, use_table = cached
                         break
+                    if (x0_opt is None and base._require_viable
+                            and base._cell_has_no_tube(np.array((x0a, x0b)))):
+                        # as the single env: no viable tube for this start cell, draw again
+                        self.x0_resampled += 1
+                        if attempt == _single._MAX_X0_TRIES - 1:
+                            raise RuntimeError(
+                                f"reset: {_single._MAX_X0_TRIES} sampled starts fell in cells "
+                                "of S without a tube that meets the shield's viability conditions"
+                            )
+                        continue
                 x0 = np.array((x0a, x0b))
                 try:
                     use_tube = base._synthesize(spec, x0)
