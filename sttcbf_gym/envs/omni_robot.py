@@ -38,11 +38,11 @@ from sttcbf_gym.tube import (
     Tube,
     initial_radius,
     start_partition,
-    synthesize_tube,
 )
 from sttcbf_gym.validation import check_bool as _check_bool
 from sttcbf_gym.validation import check_keys, strict_keywords
 from sttcbf_gym.validation import check_real as _check_real
+from sttcbf_gym.viability import synthesis_bounds, synthesize_viable_tube
 
 __all__ = ["OBS_NAMES", "OmniRobotPTRASEnv", "default_spec"]
 
@@ -297,7 +297,16 @@ class OmniRobotPTRASEnv(gym.Env):
       ``"human"`` only where a window can open. Copies and pickles draw their own picture.
 
     The tube's rate bound is ``0.9 (v_max / sqrt(2) - disturbance_bound_eff)`` per axis:
-    whatever theta is, the robot can realize any world-frame velocity of norm <= v_max.
+    whatever theta is, the robot can realize any world-frame velocity of norm <= v_max
+    (``shield_velocity_authority = v_max``). Every tube the env synthesizes has every
+    half-width >= ``tube_min_half_width``. If the task's tube passes the shield's viability
+    check (:func:`sttcbf_gym.viability.check_viability` at the shield's default
+    ``b_margin``), so must every later one (layout, start cell, single start): a tube that
+    fails counts as no tube (a sampled start or layout is drawn again — a sampled start in
+    a start cell without a viable tube at once, with no tube tried for that start alone —
+    and a given start is refused with ``ValueError``). If the task's tube fails (e.g.
+    ``control_period=0.1``), the env still runs, and the shield refuses it at reset with
+    ``ViabilityError``.
 
     ## Info
     Every step (and reset): ``is_success`` (bool, above), ``cost`` (1.0 on a step whose
@@ -419,7 +428,12 @@ class OmniRobotPTRASEnv(gym.Env):
                 f"the effective disturbance {self.disturbance_bound:.6g} must stay below "
                 f"v_max / sqrt(2) = {self.v_max / _SQRT2:.6g}"
             )
-        self.tube_max_rate = 0.9 * room
+        # the shield's viability conditions (sttcbf_gym.viability): every world-frame
+        # velocity of norm <= v_max is realized with omega = 0 (a straight line) at any theta
+        self.shield_velocity_authority = self.v_max
+        self.tube_min_half_width, self.tube_max_rate = synthesis_bounds(
+            self.a1, self.a2, 2, v_auth=self.v_max, w_bar=self.disturbance_bound, dt=h
+        )  # max_rate = 0.9 (v_max / sqrt(2) - disturbance_bound_eff)
         S = spec.initial_set
         if x0_margin is None:
             self.x0_margin = self.disturbance_bound * h
@@ -465,7 +479,13 @@ class OmniRobotPTRASEnv(gym.Env):
                     raise ValueError("tube must be a Tube synthesized for this env's spec")
                 if self.random_layout:
                     raise ValueError("tube= cannot be combined with random_layout=True")
+            # the task's tube decides: if it meets the shield's viability conditions, so
+            # must every tube synthesized later (start cells, layouts); if not (e.g. a long
+            # control period), the shield refuses it at reset, naming the inequality
+            self._require_viable = False
             base_tube = tube if tube is not None else self._synthesize(spec, None)
+            report = base_tube.info.get("viability")
+            self._require_viable = bool(report is not None and report.ok)
         except InfeasibleSpecError as exc:
             raise InfeasibleSpecError(f"spec: {exc}") from exc
         self._base_tube = base_tube
@@ -480,6 +500,10 @@ class OmniRobotPTRASEnv(gym.Env):
         self._start_key = (
             spec.to_json(), self.tube_min_width, self.tube_max_rate, self.tube_clearance,
             self.a1, self.a2,
+            # what the viability check of a cell tube depends on
+            self.v_max, self.disturbance_bound, self.control_period, self._require_viable,
+            # the cells themselves (x0_margin moves them): an index means nothing without them
+            tuple(tuple(e) for e in self._start_edges),
         )
         self._layout_spec = spec
         self._layout_tube = base_tube
@@ -508,15 +532,25 @@ class OmniRobotPTRASEnv(gym.Env):
     # =================================================================================
     # setup helpers
     # =================================================================================
-    def _synthesize(self, spec: Spec, x0: FloatArray | None) -> Tube:
-        return synthesize_tube(
+    def _synthesize(
+        self, spec: Spec, x0: FloatArray | None, x0_box: Box | None = None
+    ) -> Tube:
+        """A tube that meets the shield's viability conditions (TubeNotViableError, an
+        InfeasibleSpecError, otherwise)."""
+        return synthesize_viable_tube(
             spec,
-            x0=x0,
-            min_width=self.tube_min_width,
-            max_rate=self.tube_max_rate,
-            clearance=self.tube_clearance,
+            v_auth=self.v_max,
+            w_bar=self.disturbance_bound,
+            dt=self.control_period,
             a1=self.a1,
             a2=self.a2,
+            max_rate=self.tube_max_rate,
+            rate_factors=(1.0,),
+            require=self._require_viable,
+            x0=x0,
+            x0_box=x0_box,
+            min_width=self.tube_min_width,
+            clearance=self.tube_clearance,
         )
 
     def _set_task(self, spec: Spec, tube: Tube, table: _TubeTable) -> None:
@@ -724,6 +758,16 @@ class OmniRobotPTRASEnv(gym.Env):
                     use_tube, use_table = cached
                     resynth = made
                     break
+                if x0_opt is None and self._require_viable and self._cell_has_no_tube(x0):
+                    # no viable tube holds this start cell: draw again rather than
+                    # synthesize (and check) a tube for this one start at every reset
+                    self.x0_resampled += 1
+                    if attempt == _MAX_X0_TRIES - 1:
+                        raise RuntimeError(
+                            f"reset: {_MAX_X0_TRIES} sampled starts fell in cells of S without "
+                            "a tube that meets the shield's viability conditions"
+                        )
+                    continue
             try:
                 use_tube = self._synthesize(spec, x0)
             except InfeasibleSpecError as exc:
@@ -779,6 +823,17 @@ class OmniRobotPTRASEnv(gym.Env):
             "certifies them"
         )
 
+    def _cell_has_no_tube(self, x0: FloatArray) -> bool:
+        """x0's start cell was tried and has no (viable) tube."""
+        idx = []
+        for i, edges in enumerate(self._start_edges):
+            j = bisect_right(edges, float(x0[i])) - 1
+            if not 0 <= j < len(edges) - 1:
+                return False
+            idx.append(j)
+        key = (*self._start_key, tuple(idx))
+        return key in _START_TUBES and _START_TUBES[key] is None
+
     def _start_tube(self, x0: FloatArray) -> tuple[tuple[Tube, _TubeTable] | None, bool]:
         """The cached tube of x0's start cell (synthesized now if new); None outside cells."""
         idx = []
@@ -795,15 +850,7 @@ class OmniRobotPTRASEnv(gym.Env):
             [self._start_edges[i][j + 1] for i, j in enumerate(idx)],
         )
         try:
-            tube = synthesize_tube(
-                self._base_spec,
-                x0_box=cell,
-                min_width=self.tube_min_width,
-                max_rate=self.tube_max_rate,
-                clearance=self.tube_clearance,
-                a1=self.a1,
-                a2=self.a2,
-            )
+            tube = self._synthesize(self._base_spec, None, cell)
             entry: tuple[Tube, _TubeTable] | None = (tube, _TubeTable(tube))
         except InfeasibleSpecError:
             entry = None  # fall back to a tube for this x0 alone
