@@ -25,7 +25,11 @@ small geometry helpers for the barrier tests.
 
 from __future__ import annotations
 
+import os
+import subprocess
+import sys
 from dataclasses import dataclass, field
+from pathlib import Path
 
 import numpy as np
 from hypothesis import strategies as st
@@ -328,3 +332,32 @@ def face_grid(n: int, m: int = 41) -> np.ndarray:
             p = np.insert(rest, i, s, axis=1)
             out.append(p)
     return np.concatenate(out)
+
+
+# ------------------------------------------------------------------------------------------
+# running the scripts in a subprocess (shared by the script and command-line tests)
+# ------------------------------------------------------------------------------------------
+REPO_ROOT = Path(__file__).resolve().parent.parent
+
+
+def script_env() -> dict[str, str]:
+    """The environment of a script subprocess: this checkout first on PYTHONPATH, no display."""
+    env = dict(os.environ)
+    env["PYTHONPATH"] = str(REPO_ROOT) + os.pathsep + env.get("PYTHONPATH", "")
+    env["MPLBACKEND"] = "Agg"
+    return env
+
+
+def run_script(
+    name: str, *args: str, cwd: Path = REPO_ROOT, timeout: float = 300
+) -> subprocess.CompletedProcess[str]:
+    """Run ``scripts/<name>`` with ``args`` in a fresh interpreter; output captured as text."""
+    return subprocess.run(
+        [sys.executable, str(REPO_ROOT / "scripts" / name), *args],
+        capture_output=True,
+        text=True,
+        env=script_env(),
+        cwd=cwd,
+        timeout=timeout,
+        check=False,
+    )

@@ -6,7 +6,6 @@ checked before any work, SB3 models checked against the env, staged ``--out``, p
 from __future__ import annotations
 
 import json
-import os
 import signal
 import subprocess
 import sys
@@ -15,6 +14,7 @@ from typing import Any
 
 import gymnasium as gym
 import pytest
+from strategies import run_script, script_env
 
 from sttcbf_gym import cli, evaluation, reproduce, sweep, training
 from sttcbf_gym.envs.layouts import default_spec
@@ -29,23 +29,8 @@ TRAIN_TINY = (
 ).split()
 
 
-def _env() -> dict[str, str]:
-    env = dict(os.environ)
-    env["PYTHONPATH"] = str(ROOT) + os.pathsep + env.get("PYTHONPATH", "")
-    env["MPLBACKEND"] = "Agg"
-    return env
-
-
 def _script(name: str, *args: str, cwd: Path) -> subprocess.CompletedProcess[str]:
-    return subprocess.run(
-        [sys.executable, str(SCRIPTS / name), *args],
-        capture_output=True,
-        text=True,
-        env=_env(),
-        cwd=cwd,
-        timeout=300,
-        check=False,
-    )
+    return run_script(name, *args, cwd=cwd)
 
 
 def _lines(stderr: str) -> list[str]:
@@ -119,7 +104,7 @@ def test_interrupt_leaves_no_output(tmp_path: Path) -> None:
     proc = subprocess.Popen(
         [sys.executable, str(SCRIPTS / "evaluate.py"), "--policy", "zero", "--episodes", "100",
          "--no-plots", "--out", "ev"],
-        cwd=tmp_path, env=_env(), stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+        cwd=tmp_path, env=script_env(), stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
     )  # fmt: skip
     assert proc.stderr is not None
     # the first progress line (after 10 episodes) shows the run is under way

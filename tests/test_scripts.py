@@ -4,27 +4,18 @@ from __future__ import annotations
 
 import json
 import math
-import os
-import subprocess
-import sys
 from pathlib import Path
 from typing import Any
 
 import gymnasium as gym
 import pytest
+from strategies import run_script
 
 from sttcbf_gym import reproduce
 from sttcbf_gym.cli import run_main
 
 ROOT = Path(__file__).resolve().parent.parent
 PNG_MAGIC = b"\x89PNG\r\n\x1a\n"
-
-
-def _env() -> dict[str, str]:
-    env = dict(os.environ)
-    env["PYTHONPATH"] = str(ROOT) + os.pathsep + env.get("PYTHONPATH", "")
-    env["MPLBACKEND"] = "Agg"
-    return env
 
 
 def _positive(x: Any) -> bool:
@@ -37,15 +28,7 @@ def _positive(x: Any) -> bool:
 @pytest.fixture(scope="module")
 def bench(tmp_path_factory: pytest.TempPathFactory) -> dict[str, Any]:
     out = tmp_path_factory.mktemp("bench") / "bench.json"
-    proc = subprocess.run(
-        [sys.executable, str(ROOT / "scripts" / "benchmark.py"), "--quick", "--out", str(out)],
-        capture_output=True,
-        text=True,
-        env=_env(),
-        cwd=ROOT,
-        timeout=300,
-        check=False,
-    )
+    proc = run_script("benchmark.py", "--quick", "--out", str(out))
     assert proc.returncode == 0, proc.stderr
     printed = json.loads(proc.stdout)  # exactly one JSON object on stdout
     written = json.loads(out.read_text())
@@ -199,16 +182,7 @@ def test_benchmark_targets(bench: dict[str, Any]) -> None:
 @pytest.fixture(scope="module")
 def robot(tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, dict[str, Any], dict[str, Any]]:
     out = tmp_path_factory.mktemp("paper")
-    proc = subprocess.run(
-        [sys.executable, str(ROOT / "scripts" / "reproduce_paper.py"), "--case", "robot",
-         "--quick", "--out", str(out)],
-        capture_output=True,
-        text=True,
-        env=_env(),
-        cwd=ROOT,
-        timeout=300,
-        check=False,
-    )
+    proc = run_script("reproduce_paper.py", "--case", "robot", "--quick", "--out", str(out))
     assert proc.returncode == 0, proc.stderr
     printed = json.loads(proc.stdout)
     return out, json.loads((out / "robot.json").read_text()), printed
@@ -304,15 +278,8 @@ def uav(tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, dict[str, Any],
     if "MultiUAVPayload-v0" not in gym.registry:
         pytest.skip("MultiUAVPayload-v0 is not registered")
     out = tmp_path_factory.mktemp("paper_uav")
-    proc = subprocess.run(
-        [sys.executable, str(ROOT / "scripts" / "reproduce_paper.py"), "--case", "uav",
-         "--out", str(out), "--tracking-duration", "2"],
-        capture_output=True,
-        text=True,
-        env=_env(),
-        cwd=ROOT,
-        timeout=300,
-        check=False,
+    proc = run_script(
+        "reproduce_paper.py", "--case", "uav", "--out", str(out), "--tracking-duration", "2"
     )
     assert proc.returncode == 0, proc.stderr
     printed = json.loads(proc.stdout)  # the summary, and nothing else (pybullet is silenced)
