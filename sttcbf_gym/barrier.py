@@ -29,7 +29,10 @@ from dataclasses import dataclass
 from typing import TYPE_CHECKING
 
 import numpy as np
+from numba import njit
 from numpy.typing import ArrayLike, NDArray
+
+from sttcbf_gym.tube_eval import tube_eval
 
 if TYPE_CHECKING:
     from sttcbf_gym.tube import Tube
@@ -44,6 +47,114 @@ __all__ = [
 ]
 
 FloatArray = NDArray[np.float64]
+F1 = NDArray[np.float64]  # (annotations of the compiled functions: numba types at the call)
+F2 = NDArray[np.float64]
+F3 = NDArray[np.float64]
+
+
+# --------------------------------------------------------------------------------------------
+# the compiled formulas (the only place b and its derivatives are written; docs/theory.md §2)
+# --------------------------------------------------------------------------------------------
+@njit(cache=True, nogil=True)
+def b_of_error(e: F1, a1: float, a2: float, order: int, de: F1, dee: F2) -> float:
+    """b(e) of one normalized error e (n,); order >= 1 fills db/de into ``de``, order 2 also
+    d2b/de2 into ``dee`` (n, n). The log-sum-exp is taken with its maximum factored out."""
+    n = e.size
+    zm = -np.inf
+    for i in range(n):
+        z = a1 * e[i] * np.tanh(a2 * e[i])
+        if z > zm:
+            zm = z
+    s = 0.0
+    for i in range(n):
+        s += np.exp(a1 * e[i] * np.tanh(a2 * e[i]) - zm)
+    b = 1.0 - (zm + np.log(s)) / a1
+    if order == 0:
+        return b
+    for i in range(n):
+        th = np.tanh(a2 * e[i])
+        w = np.exp(a1 * e[i] * th - zm) / s
+        sech2 = 1.0 - th * th
+        dphi = th + a2 * e[i] * sech2
+        de[i] = -w * dphi
+        if order == 2:
+            dee[i, i] = -w * 2.0 * a2 * sech2 * (1.0 - a2 * e[i] * th) - a1 * w * dphi * dphi
+    if order == 2:
+        # off-diagonal (and the rank-one part of the diagonal): a1 (w_i phi'_i)(w_j phi'_j)
+        for i in range(n):
+            for j in range(n):
+                dee[i, j] = (dee[i, j] if i == j else 0.0) + a1 * de[i] * de[j]
+    return b
+
+
+@njit(cache=True, nogil=True)
+def barrier_at(gam: F2, y: F1, a1: float, a2: float, order: int, work: F2,
+               b_x: F1, b_xx: F2, b_tx: F1) -> tuple[float, float, float]:  # fmt: skip
+    """(b, b_t, b_tt) at (t, y) from the tube values ``gam`` (order + 1, 2n) at t
+    (:func:`sttcbf_gym.tube_eval.tube_eval`); fills b_x (n,) for order >= 1 and b_xx (n, n),
+    b_tx (n,) for order 2. ``work`` is scratch of shape (6, n) (docs/theory.md §2.3, §4.2).
+
+    With e_i = (y_i - c_i) / r_i: b_x = b_e / r, b_t = b_e . e_t, e_t = -(c_dot + e r_dot) / r,
+    b_xx = b_ee / (r r^T), b_tx_i = (b_ee e_t)_i / r_i - b_e_i r_dot_i / r_i^2,
+    b_tt = e_t^T b_ee e_t + b_e . e_tt, e_tt = -(c_ddot + e r_ddot) / r - 2 e_t r_dot / r.
+    """
+    n = y.size
+    e, de, e_t, inv_r = work[0], work[1], work[2], work[3]
+    for i in range(n):
+        lo, hi = gam[0, i], gam[0, n + i]
+        inv_r[i] = 2.0 / (hi - lo)
+        e[i] = (y[i] - 0.5 * (hi + lo)) * inv_r[i]
+    b = b_of_error(e, a1, a2, order, de, b_xx)
+    if order == 0:
+        return b, 0.0, 0.0
+    b_t = 0.0
+    for i in range(n):
+        cd = 0.5 * (gam[1, n + i] + gam[1, i])
+        rd = 0.5 * (gam[1, n + i] - gam[1, i])
+        e_t[i] = -(cd + e[i] * rd) * inv_r[i]
+        b_x[i] = de[i] * inv_r[i]
+        b_t += de[i] * e_t[i]
+    if order == 1:
+        return b, b_t, 0.0
+    he_t = work[4]
+    b_tt = 0.0
+    for i in range(n):
+        acc = 0.0
+        for j in range(n):
+            acc += b_xx[i, j] * e_t[j]
+        he_t[i] = acc
+        rd = 0.5 * (gam[1, n + i] - gam[1, i])
+        cdd = 0.5 * (gam[2, n + i] + gam[2, i])
+        rdd = 0.5 * (gam[2, n + i] - gam[2, i])
+        b_tx[i] = acc * inv_r[i] - de[i] * rd * inv_r[i] * inv_r[i]
+        e_tt = -(cdd + e[i] * rdd) * inv_r[i] - 2.0 * e_t[i] * rd * inv_r[i]
+        b_tt += e_t[i] * acc + de[i] * e_tt
+    for i in range(n):  # b_ee -> b_xx in place (b_ee was needed above)
+        for j in range(n):
+            b_xx[i, j] *= inv_r[i] * inv_r[j]
+    return b, b_t, b_tt
+
+
+@njit(cache=True, nogil=True)
+def barrier_rows(starts: F1, taylor: F3, n_spans: int, t_c: float, ts: F1, ys: F2,
+                 a1: float, a2: float, order: int, b: F1, b_t: F1, b_tt: F1, b_x: F2,
+                 b_xx: F3, b_tx: F2, e_out: F2) -> None:  # fmt: skip
+    """:func:`barrier_at` for every row (ts[k], ys[k]) of a batch (the numpy API's engine)."""
+    n = ys.shape[1]
+    gam = np.empty((3, 2 * n))
+    work = np.empty((6, n))
+    for k in range(ts.size):
+        tube_eval(starts, taylor, n_spans, t_c, ts[k], order, gam)
+        b[k], b_t[k], b_tt[k] = barrier_at(gam, ys[k], a1, a2, order, work, b_x[k], b_xx[k],
+                                           b_tx[k])  # fmt: skip
+        e_out[k] = work[0]
+
+
+@njit(cache=True, nogil=True)
+def b_of_error_rows(es: F2, a1: float, a2: float, order: int, b: F1, de: F2, dee: F3) -> None:
+    """:func:`b_of_error` for every row of ``es`` (the numpy API's engine)."""
+    for k in range(es.shape[0]):
+        b[k] = b_of_error(es[k], a1, a2, order, de[k], dee[k])
 
 
 def _log_gap(a1: float, n: int) -> float:
@@ -121,32 +232,26 @@ def inner_box_radius(a1: float, a2: float, n: int, level: float = 0.0) -> float:
 def barrier_of_error(
     e: ArrayLike, a1: float, a2: float, order: int = 0
 ) -> tuple[FloatArray, FloatArray | None, FloatArray | None]:
-    """b as a function of the normalized error e (last axis = n).
+    """b as a function of the normalized error e (last axis = n), through :func:`b_of_error`.
 
     Returns ``(b, db_de, d2b_de2)``; the derivatives are ``None`` below the requested order.
     """
     e = np.asarray(e, dtype=np.float64)
-    th = np.tanh(a2 * e)
-    z = a1 * e * th
-    m = np.max(z, axis=-1, keepdims=True)
-    ez = np.exp(z - m)
-    s = np.sum(ez, axis=-1, keepdims=True)
-    b = 1.0 - (m[..., 0] + np.log(s[..., 0])) / a1
-    if order == 0:
-        return b, None, None
-    w = ez / s
-    sech2 = 1.0 - th * th
-    dphi = th + a2 * e * sech2
-    db = -w * dphi
-    if order == 1:
-        return b, db, None
-    ddphi = 2.0 * a2 * sech2 * (1.0 - a2 * e * th)
-    wd = w * dphi
-    hess = a1 * wd[..., :, None] * wd[..., None, :]
-    diag = -w * ddphi - a1 * w * dphi * dphi
-    idx = np.arange(e.shape[-1])
-    hess[..., idx, idx] += diag
-    return b, db, hess
+    if order not in (0, 1, 2):
+        raise ValueError(f"order must be 0, 1 or 2, got {order}")
+    n = e.shape[-1]
+    flat = np.ascontiguousarray(e.reshape(-1, n))
+    k = flat.shape[0]
+    b = np.empty(k)
+    de = np.empty((k, n))
+    dee = np.empty((k, n, n) if order == 2 else (k, 1, 1))
+    b_of_error_rows(flat, float(a1), float(a2), order, b, de, dee)
+    lead = e.shape[:-1]
+    return (
+        b.reshape(lead),
+        de.reshape(e.shape) if order >= 1 else None,
+        dee.reshape((*e.shape, n)) if order == 2 else None,
+    )
 
 
 @dataclass(frozen=True)
@@ -173,33 +278,39 @@ class STTBarrier:
         self.n = tube.n
 
     def error(self, t: ArrayLike, x: ArrayLike) -> FloatArray:
-        c, r = self.tube.center_radius(t, order=0)[:2]
-        return (np.asarray(x, dtype=np.float64) - c) / r
+        return self._rows(t, x, 0).e
 
     def value(self, t: ArrayLike, x: ArrayLike) -> FloatArray:
         """b(t, x); t broadcasts against the batch axes of x (last axis of x = n)."""
-        return barrier_of_error(self.error(t, x), self.a1, self.a2)[0]
+        return self._rows(t, x, 0).b
 
     def derivatives(self, t: ArrayLike, x: ArrayLike, order: int = 1) -> BarrierDerivatives:
         """b with first (order=1) or also second (order=2) partial derivatives in (t, x)."""
         if order not in (1, 2):
             raise ValueError(f"order must be 1 or 2, got {order}")
-        x = np.asarray(x, dtype=np.float64)
-        c, r, cd, rd, cdd, rdd = self.tube.center_radius(t, order=order)
-        inv_r = 1.0 / r
-        e = (x - c) * inv_r
-        b, db, hess = barrier_of_error(e, self.a1, self.a2, order=order)
-        assert db is not None
-        e_t = -(cd + e * rd) * inv_r  # partial t of e_i
-        b_x = db * inv_r
-        b_t = np.sum(db * e_t, axis=-1)
-        if order == 1:
-            return BarrierDerivatives(b, b_x, b_t, None, None, None, e)
-        assert hess is not None and cdd is not None and rdd is not None
-        b_xx = hess * inv_r[..., :, None] * inv_r[..., None, :]
-        # d/dt (db/de_i / r_i) = (sum_j H_ij e_t_j) / r_i - db_i rdot_i / r_i^2
-        he_t = np.einsum("...ij,...j->...i", hess, e_t)
-        b_tx = he_t * inv_r - db * rd * inv_r * inv_r
-        e_tt = -(cdd + e * rdd) * inv_r - 2.0 * e_t * rd * inv_r
-        b_tt = np.sum(e_t * he_t, axis=-1) + np.sum(db * e_tt, axis=-1)
-        return BarrierDerivatives(b, b_x, b_t, b_xx, b_tx, b_tt, e)
+        return self._rows(t, x, order)
+
+    def _rows(self, t: ArrayLike, x: ArrayLike, order: int) -> BarrierDerivatives:
+        """Broadcast (t, x) to rows and run :func:`barrier_rows` on them."""
+        n = self.n
+        xa = np.asarray(x, dtype=np.float64)
+        if xa.shape[-1:] != (n,):
+            raise ValueError(f"x must have last axis of length n = {n}, got shape {xa.shape}")
+        ta = np.asarray(t, dtype=np.float64)
+        lead = np.broadcast_shapes(ta.shape, xa.shape[:-1])
+        ts = np.ascontiguousarray(np.broadcast_to(ta, lead).reshape(-1))
+        ys = np.ascontiguousarray(np.broadcast_to(xa, (*lead, n)).reshape(-1, n))
+        k = ts.size
+        b, b_t, b_tt = np.empty(k), np.empty(k), np.empty(k)
+        b_x, b_tx, e = np.zeros((k, n)), np.zeros((k, n)), np.empty((k, n))
+        b_xx = np.zeros((k, n, n))
+        tb = self.tube
+        barrier_rows(tb.span_starts, tb.span_taylor, tb.n_spans, tb.t_c, ts, ys, self.a1,
+                     self.a2, order, b, b_t, b_tt, b_x, b_xx, b_tx, e)  # fmt: skip
+        second = order == 2
+        return BarrierDerivatives(
+            b.reshape(lead), b_x.reshape((*lead, n)), b_t.reshape(lead),
+            b_xx.reshape((*lead, n, n)) if second else None,
+            b_tx.reshape((*lead, n)) if second else None,
+            b_tt.reshape(lead) if second else None, e.reshape((*lead, n)),
+        )  # fmt: skip

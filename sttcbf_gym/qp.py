@@ -70,11 +70,12 @@ from __future__ import annotations
 
 import math
 import sys
-from collections.abc import Mapping, Sequence
+from collections.abc import Mapping
 from dataclasses import dataclass
 from typing import Any, Literal, Protocol, runtime_checkable
 
 import numpy as np
+from numba import njit
 from numpy.typing import ArrayLike, NDArray
 
 __all__ = [
@@ -98,6 +99,9 @@ __all__ = [
 ]
 
 FloatArray = NDArray[np.float64]
+F1 = NDArray[np.float64]  # (annotations of the compiled functions)
+F2 = NDArray[np.float64]
+B1 = NDArray[np.bool_]
 Status = Literal["optimal", "relaxed", "failed"]
 
 DEFAULT_RHO: float = 1e6
@@ -125,10 +129,6 @@ Three equilibration passes instead of ten: the preconditioner is recomputed at e
 (see ``update_preconditioner`` of :class:`ProxsuiteRowBoxQP`), which then costs about 10 us
 instead of 18 us, with the same answers on the test problems."""
 
-#: Largest m for which the pure-Python fast path is used, numpy above. Measured (CPython 3.11):
-#: pure Python 2-4 us at m = 3-6 and still faster than the numpy single-row path (about 50 us of
-#: fixed overhead) at m = 64 (26-210 us against 240-550 us); its general case is O(m^2).
-_PY_MAX_M = 64
 
 
 @dataclass(frozen=True, slots=True)
@@ -269,7 +269,9 @@ def _diagonal_of(K: ArrayLike) -> FloatArray:
 def max_row_value(a: ArrayLike, lo: ArrayLike, hi: ArrayLike) -> float:
     """``max_{lo <= u <= hi} a^T u = sum_j max(a_j lo_j, a_j hi_j)``."""
     total = 0.0  # same summation order as the solvers' own feasibility decision
-    for aj, lj, hj in zip(_as_list(a), _as_list(lo), _as_list(hi), strict=True):
+    for aj, lj, hj in zip(np.asarray(a, dtype=np.float64).tolist(),
+                          np.asarray(lo, dtype=np.float64).tolist(),
+                          np.asarray(hi, dtype=np.float64).tolist(), strict=True):  # fmt: skip
         total += aj * hj if aj > 0.0 else aj * lj
     return total
 
@@ -313,211 +315,139 @@ def row_box_objective(
     return val
 
 
-def _as_list(x: ArrayLike) -> list[float]:
-    """Python floats (fast for float64 arrays, the shield's case)."""
-    if type(x) is np.ndarray and x.dtype == np.float64:
-        return x.tolist()  # type: ignore[no-any-return]
-    return np.asarray(x, dtype=np.float64).tolist()  # type: ignore[no-any-return]
-
-
 # --------------------------------------------------------------------------------------------
-# exact fast path (diagonal K)
-
-
-def _row_box_core(
-    ur: list[float],
-    a: list[float],
-    beta: float,
-    lo: list[float],
-    hi: list[float],
-    k: list[float],
-    rho: float,
-    hard_first: bool,
-) -> tuple[list[float], float, bool, float]:
-    """Pure-Python exact solve of a row of moderate scale. Returns ``(u, lam, relaxed, slack)``."""
-    m = len(k)
-    u0 = [0.0] * m
-    g0 = 0.0
-    gmax = 0.0
-    for j in range(m):
-        aj = a[j]
-        x = ur[j]
-        lj = lo[j]
-        hj = hi[j]
-        if x < lj:
-            x = lj
-        elif x > hj:
-            x = hj
-        u0[j] = x
-        g0 += aj * x
-        gmax += aj * hj if aj > 0.0 else aj * lj
-    if not (math.isfinite(g0) and math.isfinite(gmax) and math.isfinite(beta)):
-        raise ValueError(
-            f"QP data must be finite (NaN/inf in u_ref, a or beta): u_ref={ur}, a={a}, beta={beta}"
-        )
-    # exact hard-feasibility decision (same summation order as max_row_value)
-    feasible = gmax >= beta
-    if feasible and (hard_first or rho == math.inf):
-        inv_rho = 0.0
-        relaxed = False
-    elif rho == math.inf:
-        raise ValueError(
-            f"hard row infeasible over the box: max a^T u = {gmax!r} < beta = {beta!r}; "
-            "solve the slack-relaxed QP (finite rho)"
-        )
-    else:
-        inv_rho = 1.0 / rho if rho > 0.0 else math.inf
-        relaxed = True
-    if g0 >= beta:
-        return u0, 0.0, relaxed, 0.0
-    if inv_rho == math.inf:  # rho underflowed after rescaling a tiny row: the slack is free
-        return u0, 0.0, relaxed, beta - g0
-
-    # breakpoints lam > 0 at which a component of u(lam) enters or leaves (lo, hi); the slope of
-    # g on (0, first breakpoint)
-    d = [0.0] * m
-    bps: list[float] = []
-    slope0 = inv_rho
-    t_first = math.inf
-    for j in range(m):
-        aj = a[j]
-        dj = aj / k[j]
-        if dj != 0.0:  # (a_j = 0, or a_j / k_j below the smallest double: u_j does not move)
-            d[j] = dj
-            x = ur[j]
-            t_lo = (lo[j] - x) / dj
-            t_hi = (hi[j] - x) / dj
-            t_in, t_out = (t_lo, t_hi) if aj > 0.0 else (t_hi, t_lo)
-            if t_out > 0.0:
-                if t_in > 0.0:
-                    if t_in < math.inf:  # (an overflowed t_in: u_j never leaves its bound)
-                        bps.append(t_in)
-                        if t_out < math.inf:
-                            bps.append(t_out)
-                        if t_in < t_first:
-                            t_first = t_in
-                else:
-                    slope0 += aj * dj
-                    if t_out < math.inf:
-                        bps.append(t_out)
-                        if t_out < t_first:
-                            t_first = t_out
-    # common case: the root lies before the first breakpoint, where g is g0 + slope0 * lam
-    lam = (beta - g0) / slope0 if slope0 > 0.0 else math.inf
-    if lam > t_first:
-        # general case: g at the sorted breakpoints, then one linear interpolation
-        bps.sort()
-        t_prev = 0.0
-        g_prev = g0
-        for t in bps:
-            g = t * inv_rho
-            for j in range(m):
-                x = ur[j] + t * d[j]
-                if x < lo[j]:
-                    x = lo[j]
-                elif x > hi[j]:
-                    x = hi[j]
-                g += a[j] * x
-            if g >= beta:
-                lam = t_prev + (beta - g_prev) * ((t - t_prev) / (g - g_prev))
-                break
-            t_prev = t
-            g_prev = g
-        else:
-            if inv_rho == 0.0:
-                # hard feasible, root at the last breakpoint up to rounding: the box corner
-                # maximising a^T u, exactly
-                u = [(hi[j] if a[j] > 0.0 else lo[j]) if a[j] != 0.0 else u0[j] for j in range(m)]
-                return u, t_prev, relaxed, 0.0
-            lam = t_prev + (beta - g_prev) / inv_rho  # only s moves past the last breakpoint
-    u = u0
-    for j in range(m):
-        dj = d[j]
-        x = ur[j] + lam * dj if dj else ur[j]
-        if x < lo[j]:
-            x = lo[j]
-        elif x > hi[j]:
-            x = hi[j]
-        u[j] = x
-    return u, lam, relaxed, lam * inv_rho
-
-
+# the exact solver (diagonal K): the only implementation of the row-plus-box QP
+# --------------------------------------------------------------------------------------------
+#: return codes of :func:`row_box_exact`
+QP_OK, QP_NONFINITE, QP_HARD_INFEASIBLE = 0, 1, 2
 #: Rows with max |a_j| outside [2^-64, 2^64] are rescaled by a power of two (exact) first.
 _ROW_SCALE_LO = 2.0**-64
 _ROW_SCALE_HI = 2.0**64
-
-
-def _row_box_py(
-    ur: list[float],
-    a: list[float],
-    beta: float,
-    lo: list[float],
-    hi: list[float],
-    k: list[float],
-    rho: float,
-    hard_first: bool,
-) -> tuple[list[float], float, bool, float]:
-    """Pure-Python exact solve. Returns ``(u, lam, relaxed, slack)``.
-
-    The problem is invariant under ``(a, beta, s, lam, rho) -> (c a, c beta, c s, lam / c,
-    rho / c^2)``; with ``c`` a power of two the rescaling is exact, so rows of extreme scale
-    (where ``a_j^2 / k_j`` or the breakpoints would under/overflow) are solved at unit scale.
-    """
-    m = len(k)
-    if len(ur) != m or len(a) != m or len(lo) != m or len(hi) != m:
-        raise ValueError(
-            f"u_ref, a, lo, hi must all have length m = {m}; got "
-            f"{len(ur)}, {len(a)}, {len(lo)}, {len(hi)}"
-        )
-    amax = 0.0
-    for x in a:
-        if x > amax:
-            amax = x
-        elif -x > amax:
-            amax = -x
-    if amax == 0.0 or _ROW_SCALE_LO <= amax <= _ROW_SCALE_HI or amax == math.inf:
-        return _row_box_core(ur, a, beta, lo, hi, k, rho, hard_first)
-    e = math.frexp(amax)[1]
-    beta_s = _ldexp(beta, -e)
-    if math.isinf(beta_s):  # |beta| far beyond anything a^T u reaches: the row is negligible
-        return _row_box_core(ur, [0.0] * m, beta, lo, hi, k, rho, hard_first)
-    a_s = [math.ldexp(x, -e) for x in a]
-    rho_s = min(_ldexp(rho, 2 * e), _FLOAT_MAX) if rho != math.inf else rho
-    u, lam, relaxed, slack = _row_box_core(ur, a_s, beta_s, lo, hi, k, rho_s, hard_first)
-    if relaxed:  # the row is active: s = beta - a^T u (rescaled rho may be at its limits)
-        g = 0.0
-        for j in range(m):
-            g += a_s[j] * u[j]
-        slack = _ldexp(max(beta_s - g, 0.0), e)
-        lam = rho * slack
-    else:
-        lam = _ldexp(lam, -e)
-    return u, lam, relaxed, slack
-
-
 _FLOAT_MAX = sys.float_info.max
 
 
-def _ldexp(x: float, n: int) -> float:
-    """``x * 2**n`` with overflow to +-inf instead of OverflowError."""
-    try:
-        return math.ldexp(x, n)
-    except OverflowError:
-        return math.copysign(math.inf, x)
+@njit(cache=True, nogil=True)
+def _g_at(lam: float, ur: F1, a: F1, d: F1, lo: F1, hi: F1, inv_rho: float) -> float:
+    """g(lam) = a^T clip(u_ref + lam d, lo, hi) + lam / rho (nondecreasing in lam)."""
+    g = lam * inv_rho
+    for j in range(a.size):
+        x = ur[j] + lam * d[j] if d[j] != 0.0 else ur[j]
+        g += a[j] * min(max(x, lo[j]), hi[j])
+    return g
 
 
-def _result_from(
-    u: list[float] | FloatArray, lam: float, relaxed: bool, slack: float, backend: str
-) -> QPResult:
-    return QPResult(
-        np.array(u, dtype=np.float64),
-        slack if relaxed else 0.0,
-        "relaxed" if relaxed else "optimal",
-        lam > 0.0,
-        None,
-        backend,
-        lam,
-    )
+@njit(cache=True, nogil=True)
+def _breakpoints(ur: F1, a: F1, k: F1, lo: F1, hi: F1, d: F1, bps: F1) -> tuple[int, float, float]:
+    """Fill d = a / k and the positive breakpoints of u(lam); returns (count, slope of g on
+    (0, first breakpoint) without the slack term, first breakpoint)."""
+    nb, slope, t_first = 0, 0.0, np.inf
+    for j in range(a.size):
+        dj = a[j] / k[j]
+        d[j] = dj
+        if dj == 0.0:  # (a_j = 0, or a_j / k_j below the smallest double: u_j does not move)
+            continue
+        t_lo, t_hi = (lo[j] - ur[j]) / dj, (hi[j] - ur[j]) / dj
+        t_in, t_out = (t_lo, t_hi) if a[j] > 0.0 else (t_hi, t_lo)
+        if t_out <= 0.0:
+            continue
+        if t_in > 0.0:
+            if t_in < np.inf:  # (an overflowed t_in: u_j never leaves its bound)
+                bps[nb] = t_in
+                nb += 1
+                if t_out < np.inf:
+                    bps[nb] = t_out
+                    nb += 1
+                t_first = min(t_first, t_in)
+        else:
+            slope += a[j] * dj
+            if t_out < np.inf:
+                bps[nb] = t_out
+                nb += 1
+                t_first = min(t_first, t_out)
+    return nb, slope, t_first
+
+
+@njit(cache=True, nogil=True)
+def _solve_unit(ur: F1, a: F1, beta: float, lo: F1, hi: F1, k: F1, inv_rho: float, u: F1,
+                d: F1, bps: F1) -> float:  # fmt: skip
+    """The multiplier lam of the row at unit scale, u = u(lam) filled (module docstring)."""
+    m = a.size
+    g0 = 0.0
+    for j in range(m):
+        u[j] = min(max(ur[j], lo[j]), hi[j])
+        g0 += a[j] * u[j]
+    if g0 >= beta:
+        return 0.0
+    if inv_rho == np.inf:  # rho underflowed after rescaling a tiny row: the slack is free
+        return 0.0
+    nb, slope, t_first = _breakpoints(ur, a, k, lo, hi, d, bps)
+    slope += inv_rho
+    lam = (beta - g0) / slope if slope > 0.0 else np.inf
+    if lam > t_first:  # the root is past the first breakpoint: g at the sorted breakpoints
+        ts = np.sort(bps[:nb])
+        t_prev, g_prev, found = 0.0, g0, False
+        for t in ts:
+            g = _g_at(t, ur, a, d, lo, hi, inv_rho)
+            if g >= beta:
+                lam = t_prev + (beta - g_prev) * ((t - t_prev) / (g - g_prev))
+                found = True
+                break
+            t_prev, g_prev = t, g
+        if not found:
+            if inv_rho == 0.0:  # hard feasible, root at the last breakpoint up to rounding:
+                for j in range(m):  # the box corner maximising a^T u, exactly
+                    if a[j] != 0.0:
+                        u[j] = hi[j] if a[j] > 0.0 else lo[j]
+                return t_prev
+            lam = t_prev + (beta - g_prev) / inv_rho  # only s moves past the last breakpoint
+    for j in range(m):
+        x = ur[j] + lam * d[j] if d[j] != 0.0 else ur[j]
+        u[j] = min(max(x, lo[j]), hi[j])
+    return lam
+
+
+@njit(cache=True, nogil=True)
+def row_box_exact(ur: F1, a: F1, beta: float, lo: F1, hi: F1, k: F1, rho: float,
+                  hard_first: bool, u: F1, work: F2) -> tuple[float, bool, float, int]:  # fmt: skip
+    """Exact solve of min 1/2 sum k_j (u_j - ur_j)^2 + rho s^2 / 2, a^T u + s >= beta,
+    s >= 0, lo <= u <= hi (module docstring). Fills u; returns (lam, relaxed, slack, code)
+    with code :data:`QP_OK`, :data:`QP_NONFINITE` or :data:`QP_HARD_INFEASIBLE` (rho = inf
+    and max_box a^T u < beta). ``work``: scratch of shape (3, 2m)."""
+    m = a.size
+    g0, gmax, amax = 0.0, 0.0, 0.0
+    for j in range(m):
+        x = min(max(ur[j], lo[j]), hi[j])
+        g0 += a[j] * x
+        gmax += a[j] * hi[j] if a[j] > 0.0 else a[j] * lo[j]
+        amax = max(amax, abs(a[j]))
+    if not (np.isfinite(g0) and np.isfinite(gmax) and np.isfinite(beta)):
+        return 0.0, False, 0.0, QP_NONFINITE
+    feasible = gmax >= beta  # the exact hard-feasibility decision
+    if rho == np.inf and not feasible:
+        return 0.0, False, 0.0, QP_HARD_INFEASIBLE
+    relaxed = not (feasible and (hard_first or rho == np.inf))
+    e = 0
+    if amax != 0.0 and (amax < _ROW_SCALE_LO or amax > _ROW_SCALE_HI):
+        e = math.frexp(amax)[1]  # exact power-of-two rescaling of (a, beta, s, lam, rho)
+    a_s = work[2, :m]
+    for j in range(m):
+        a_s[j] = math.ldexp(a[j], -e)
+    beta_s = math.ldexp(beta, -e)
+    if np.isinf(beta_s):  # |beta| far beyond anything a^T u reaches: the row is negligible
+        a_s[:] = 0.0
+        beta_s, e = beta, 0
+    rho_s = min(math.ldexp(rho, 2 * e), _FLOAT_MAX) if rho != np.inf else rho
+    inv_rho = 0.0 if not relaxed else (1.0 / rho_s if rho_s > 0.0 else np.inf)
+    lam = _solve_unit(ur, a_s, beta_s, lo, hi, k, inv_rho, u, work[0, :m], work[1])
+    if lam == 0.0:
+        return 0.0, relaxed, 0.0, QP_OK
+    if relaxed:  # the row is active: s = beta - a^T u (exact at any scale)
+        g = 0.0
+        for j in range(m):
+            g += a_s[j] * u[j]
+        slack = math.ldexp(max(beta_s - g, 0.0), e) if e != 0 else lam * inv_rho
+        return (rho * slack if e != 0 else lam), True, slack, QP_OK
+    return math.ldexp(lam, -e), False, 0.0, QP_OK
 
 
 def solve_row_box(
@@ -557,202 +487,52 @@ def solve_row_box(
     This function does not check ``lo < hi`` or ``k > 0`` (see :func:`validate_qp_inputs`, or
     build a :class:`FastRowBoxQP` which validates once).
     """
-    ur = _as_list(u_ref)
-    av = _as_list(a)
-    lov = _as_list(lo)
-    hiv = _as_list(hi)
-    kv = _as_list(k_diag)
-    m = len(kv)
-    if m > _PY_MAX_M:
-        return _solve_np_single(ur, av, beta, lov, hiv, kv, rho, hard_first)
-    u, lam, relaxed, slack = _row_box_py(ur, av, float(beta), lov, hiv, kv, rho, hard_first)
-    if relaxed and not hard_first:
-        relaxed = slack > 0.0
-    return _result_from(u, lam, relaxed, slack, "fast")
-
-
-def _solve_np_single(
-    ur: Sequence[float],
-    a: Sequence[float],
-    beta: float,
-    lo: Sequence[float],
-    hi: Sequence[float],
-    k: Sequence[float],
-    rho: float,
-    hard_first: bool,
-) -> QPResult:
-    m = len(k)
-    if len(ur) != m or len(a) != m or len(lo) != m or len(hi) != m:
+    ur, av, lov, hiv, kv = (np.ascontiguousarray(x, dtype=np.float64).reshape(-1)
+                            for x in (u_ref, a, lo, hi, k_diag))  # fmt: skip
+    m = kv.size
+    if not (ur.size == av.size == lov.size == hiv.size == m):
         raise ValueError(
             f"u_ref, a, lo, hi must all have length m = {m}; got "
-            f"{len(ur)}, {len(a)}, {len(lo)}, {len(hi)}"
+            f"{ur.size}, {av.size}, {lov.size}, {hiv.size}"
         )
-    if not (np.all(np.isfinite(ur)) and np.all(np.isfinite(a)) and math.isfinite(beta)):
+    u = np.empty(m)
+    lam, relaxed, slack, code = row_box_exact(ur, av, float(beta), lov, hiv, kv, float(rho),
+                                              hard_first, u, np.empty((3, 2 * m)))  # fmt: skip
+    _raise_for(code, ur, av, float(beta), lov, hiv)
+    if relaxed and not hard_first:
+        relaxed = slack > 0.0
+    return QPResult(u, slack if relaxed else 0.0, "relaxed" if relaxed else "optimal",
+                    lam > 0.0, None, "fast", lam)  # fmt: skip
+
+
+def _raise_for(code: int, ur: FloatArray, av: FloatArray, beta: float, lo: FloatArray,
+               hi: FloatArray) -> None:  # fmt: skip
+    """The ``ValueError`` of a :func:`row_box_exact` return code."""
+    if code == QP_NONFINITE:
         raise ValueError(
-            f"QP data must be finite (NaN/inf in u_ref, a or beta): u_ref={ur}, a={a}, beta={beta}"
+            f"QP data must be finite (NaN/inf in u_ref, a or beta): u_ref={ur.tolist()}, "
+            f"a={av.tolist()}, beta={beta}"
         )
-    u, slack, relaxed, lam = _batch_core(
-        np.asarray(ur, dtype=np.float64)[None, :],
-        np.asarray(a, dtype=np.float64)[None, :],
-        np.array([beta], dtype=np.float64),
-        np.asarray(lo, dtype=np.float64),
-        np.asarray(hi, dtype=np.float64),
-        np.asarray(k, dtype=np.float64),
-        rho,
-        hard_first,
-    )
-    lam0 = float(lam[0])
-    rel = bool(relaxed[0])
-    if rel and not hard_first:
-        rel = float(slack[0]) > 0.0
-    return QPResult(
-        u[0].copy(),
-        float(slack[0]) if rel else 0.0,
-        "relaxed" if rel else "optimal",
-        lam0 > 0.0,
-        None,
-        "fast",
-        lam0,
-    )
+    if code == QP_HARD_INFEASIBLE:
+        raise ValueError(
+            f"hard row infeasible over the box: max a^T u = {max_row_value(av, lo, hi)!r} < "
+            f"beta = {beta!r}; solve the slack-relaxed QP (finite rho)"
+        )
 
 
-def _batch_core(
-    ur: FloatArray,
-    a: FloatArray,
-    beta: FloatArray,
-    lo: FloatArray,
-    hi: FloatArray,
-    k: FloatArray,
-    rho: float,
-    hard_first: bool,
-) -> tuple[FloatArray, FloatArray, NDArray[np.bool_], FloatArray]:
-    """Vectorised exact solve (same steps as :func:`_row_box_py`); ``(u, slack, relaxed, lam)``.
-
-    Works on transposed ``(m, N)`` copies so that every reduction over the short ``m`` axis is
-    an elementwise operation over contiguous rows (numpy reduces short inner axes slowly).
-    """
-    n_rows, m = ur.shape
-    urT = np.ascontiguousarray(ur.T)
-    aT = np.ascontiguousarray(a.T)
-    loT = np.ascontiguousarray(np.broadcast_to(lo, ur.shape).T)
-    hiT = np.ascontiguousarray(np.broadcast_to(hi, ur.shape).T)
-    kT = k[:, None]
-    # rows of extreme scale: exact power-of-two rescaling, as in _row_box_py
-    amax = np.abs(aT).max(axis=0)
-    scaled = (amax != 0.0) & (amax < np.inf) & ((amax < _ROW_SCALE_LO) | (amax > _ROW_SCALE_HI))
-    e: NDArray[np.int_] | None = None
-    if scaled.any():
-        e = np.where(scaled, np.frexp(amax)[1], 0)
-        with np.errstate(over="ignore", under="ignore"):
-            beta_s = np.ldexp(beta, -e)
-            a_s = np.ldexp(aT, -e)
-        negligible = np.isinf(beta_s)  # |beta| far beyond anything a^T u reaches
-        aT = np.where(negligible, 0.0, a_s)
-        beta = np.where(negligible, beta, beta_s)
-        scaled &= ~negligible
-        e = np.where(scaled, e, 0)
-    u0 = np.minimum(np.maximum(urT, loT), hiT)
-    pos = aT > 0.0
-    fav = np.where(pos, hiT, loT)  # the bound that maximises a_j u_j
-    au0 = aT * u0
-    afav = aT * fav
-    # row-by-row sums: the same rounding as the scalar path (exact feasibility decision)
-    g0 = au0[0].copy()
-    gmax = afav[0].copy()
-    for j in range(1, m):
-        g0 += au0[j]
-        gmax += afav[j]
-    feasible = gmax >= beta
-    if rho == math.inf:
-        if not np.all(feasible):
-            bad = np.flatnonzero(~feasible)
-            raise ValueError(
-                f"hard row infeasible over the box for rows {bad[:10].tolist()}"
-                f"{' ...' if bad.size > 10 else ''}; solve the slack-relaxed QP (finite rho)"
-            )
-        inv_rho = np.zeros(n_rows)
-        relaxed = np.zeros(n_rows, dtype=bool)
-    else:
-        inv_full: float | FloatArray = 1.0 / rho
-        if e is not None:
-            with np.errstate(over="ignore", under="ignore", divide="ignore"):
-                rho_s = np.minimum(np.ldexp(rho, 2 * e), _FLOAT_MAX)
-                inv_full = np.where(rho_s > 0.0, 1.0 / rho_s, np.inf)
-        if hard_first:
-            relaxed = ~feasible
-            inv_rho = np.where(relaxed, inv_full, 0.0)
-        else:
-            relaxed = np.ones(n_rows, dtype=bool)
-            inv_rho = np.broadcast_to(inv_full, (n_rows,)).copy()
-
-    d = aT / kT  # du/dlam
-    nz = d != 0.0  # (a_j = 0, or a_j / k_j below the smallest double: u_j does not move)
-    with np.errstate(divide="ignore", invalid="ignore", over="ignore"):
-        t_lo = (loT - urT) / d
-        t_hi = (hiT - urT) / d
-    t_in = np.where(pos, t_lo, t_hi)
-    t_out = np.where(pos, t_hi, t_lo)
-    live = nz & (t_out > 0.0)
-    free0 = live & (t_in <= 0.0)
-    slope_terms = np.where(free0, aT * d, 0.0)
-    first = np.where(live, np.where(free0, t_out, t_in), np.inf)
-    slope0 = inv_rho + slope_terms[0]
-    t_first = first[0].copy()
-    for j in range(1, m):
-        slope0 += slope_terms[j]
-        np.minimum(t_first, first[j], out=t_first)
-    below0 = g0 < beta
-    with np.errstate(divide="ignore", invalid="ignore"):
-        lam = np.where(below0, (beta - g0) / slope0, 0.0)
-    # rows whose root is past the first breakpoint: g at every breakpoint of those rows, then one
-    # interpolation (no sort: g is nondecreasing, so the bracketing breakpoints are the largest
-    # with g < beta and the smallest with g >= beta)
-    rows = np.flatnonzero(below0 & ~(lam <= t_first))
-    if rows.size:
-        urr, ar, dr, lor, hir = urT[:, rows], aT[:, rows], d[:, rows], loT[:, rows], hiT[:, rows]
-        br, ir = beta[rows], inv_rho[rows]
-        nzr = nz[:, rows]
-        t = np.concatenate((t_lo[:, rows], t_hi[:, rows]))  # (2m, R)
-        t = np.where(np.concatenate((nzr, nzr)) & (t > 0.0) & (t < np.inf), t, 0.0)
-        G = t * ir  # (2m, R): g at each breakpoint
-        for j in range(m):
-            x = np.minimum(np.maximum(urr[j] + t * dr[j], lor[j]), hir[j])
-            G += ar[j] * x
-        below = G < br
-        t_prev = np.where(below, t, 0.0).max(axis=0)
-        g_prev = np.maximum(np.where(below, G, -np.inf).max(axis=0), g0[rows])
-        above = ~below
-        has_next = above.any(axis=0)
-        t_next = np.where(above, t, np.inf).min(axis=0)
-        g_next = np.where(above, G, np.inf).min(axis=0)
-        with np.errstate(divide="ignore", invalid="ignore"):
-            lam_in = t_prev + (br - g_prev) * ((t_next - t_prev) / (g_next - g_prev))
-            lam_tail = np.where(ir > 0.0, t_prev + (br - g_prev) / ir, t_prev)
-        lam[rows] = np.where(has_next, lam_in, lam_tail)
-        corner_rows = rows[~has_next & (ir == 0.0)]
-    else:
-        corner_rows = rows
-    with np.errstate(invalid="ignore"):
-        step = np.where(nz, lam * d, 0.0)
-    uT = np.minimum(np.maximum(urT + step, loT), hiT)
-    if corner_rows.size:
-        # hard feasible, root at the last breakpoint up to rounding: the exact maximising corner
-        c = corner_rows
-        uT[:, c] = np.where(aT[:, c] != 0.0, fav[:, c], u0[:, c])
-    with np.errstate(invalid="ignore"):
-        slack = lam * inv_rho
-    slack = np.where(lam == 0.0, 0.0, slack)
-    if e is not None:  # back to the original scale; relaxed: s = beta - a^T u
-        sr = scaled & relaxed
-        g = aT[0] * uT[0]
-        for j in range(1, m):
-            g += aT[j] * uT[j]
-        with np.errstate(over="ignore", under="ignore"):
-            s_orig = np.ldexp(np.maximum(beta - g, 0.0), e)
-            lam_orig = np.ldexp(lam, -e)
-        slack = np.where(sr, s_orig, slack)
-        lam = np.where(sr, rho * s_orig, np.where(scaled, lam_orig, lam))
-    return np.ascontiguousarray(uT.T), slack, relaxed, lam
+@njit(cache=True, nogil=True)
+def _solve_rows(ur: F2, a: F2, beta: F1, lo: F2, hi: F2, k: F1, rho: float, hard_first: bool,
+                u: F2, slack: F1, relaxed: B1, lam: F1) -> int:  # fmt: skip
+    """:func:`row_box_exact` for every row; returns -1, or the first row whose code is not OK
+    (as row * 4 + code)."""
+    work = np.empty((3, 2 * k.size))
+    for i in range(ur.shape[0]):
+        lam[i], relaxed[i], slack[i], code = row_box_exact(
+            ur[i], a[i], beta[i], lo[i], hi[i], k, rho, hard_first, u[i], work
+        )
+        if code != QP_OK:
+            return i * 4 + code
+    return -1
 
 
 def solve_row_box_batch(
@@ -802,11 +582,25 @@ def solve_row_box_batch(
             raise ValueError(f"{name} must have shape ({m},) or {ur.shape}, got {arr.shape}")
     if not (np.all(np.isfinite(ur)) and np.all(np.isfinite(av)) and np.all(np.isfinite(bv))):
         raise ValueError("QP data must be finite (NaN/inf in u_ref, a or beta)")
-    u, slack, relaxed, _ = _batch_core(ur, av, bv, lov, hiv, kv, rho, hard_first)
+    n = ur.shape[0]
+    u, slack, lam = np.empty((n, m)), np.empty(n), np.empty(n)
+    relaxed = np.empty(n, dtype=np.bool_)
+    lo2 = np.ascontiguousarray(np.broadcast_to(lov, ur.shape))
+    hi2 = np.ascontiguousarray(np.broadcast_to(hiv, ur.shape))
+    bad = _solve_rows(np.ascontiguousarray(ur), np.ascontiguousarray(av), np.ascontiguousarray(bv),
+                      lo2, hi2, kv, float(rho), hard_first, u, slack, relaxed, lam)  # fmt: skip
+    if bad >= 0:
+        row = bad // 4
+        if bad % 4 == QP_HARD_INFEASIBLE:
+            raise ValueError(
+                f"hard row infeasible over the box for rows [{row}] (the first); solve the "
+                "slack-relaxed QP "
+                "(finite rho)"
+            )
+        _raise_for(bad % 4, ur[row], av[row], float(bv[row]), lo2[row], hi2[row])
     if not hard_first and rho != math.inf:
         relaxed = slack > 0.0
-    slack = np.where(relaxed, slack, 0.0)
-    return u, slack, relaxed
+    return u, np.where(relaxed, slack, 0.0), relaxed
 
 
 class FastRowBoxQP:
@@ -836,10 +630,8 @@ class FastRowBoxQP:
         self.m: int = kd.shape[0]
         self.rho: float = float(rho)
         self.k_diag: FloatArray = kd
-        self._k = kd.tolist()
-        self._lo = None if lo_a is None else lo_a.tolist()
-        self._hi = None if hi_a is None else hi_a.tolist()
-        self._py = self.m <= _PY_MAX_M
+        self._lo = lo_a
+        self._hi = hi_a
 
     def solve(
         self,
@@ -850,26 +642,11 @@ class FastRowBoxQP:
         hi: ArrayLike | None = None,
     ) -> QPResult:
         """Solve (hard first; slack QP if the hard row is infeasible). See :func:`solve_row_box`."""
-        lov = self._lo if lo is None else _as_list(lo)
-        hiv = self._hi if hi is None else _as_list(hi)
+        lov = self._lo if lo is None else lo
+        hiv = self._hi if hi is None else hi
         if lov is None or hiv is None:
             raise ValueError("no box: pass lo and hi to solve() or to the constructor")
-        if not self._py:
-            return _solve_np_single(
-                _as_list(u_ref), _as_list(a), float(beta), lov, hiv, self._k, self.rho, True
-            )
-        ur = _as_list(u_ref)
-        av = _as_list(a)
-        u, lam, relaxed, slack = _row_box_py(ur, av, float(beta), lov, hiv, self._k, self.rho, True)
-        return QPResult(
-            np.array(u),
-            slack,
-            "relaxed" if relaxed else "optimal",
-            lam > 0.0,
-            None,
-            "fast",
-            lam,
-        )
+        return solve_row_box(u_ref, a, beta, lov, hiv, self.k_diag, self.rho)
 
 
 # --------------------------------------------------------------------------------------------

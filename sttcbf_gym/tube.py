@@ -95,7 +95,6 @@ from __future__ import annotations
 
 import itertools
 import math
-from bisect import bisect_right
 from collections.abc import Mapping
 from dataclasses import dataclass, field
 from typing import Any
@@ -110,6 +109,7 @@ from scipy.optimize import linprog
 from sttcbf_gym import compile_notice
 from sttcbf_gym.barrier import inner_box_radius, validate_parameters
 from sttcbf_gym.spec import Box, Spec, SpecError
+from sttcbf_gym.tube_eval import tube_eval, tube_eval_many, tube_values
 from sttcbf_gym.validation import check_keys
 
 __all__ = [
@@ -228,57 +228,40 @@ class Tube:
                 self._spline(mids, nu=3) / 6.0,
             ]
         )  # (4, K, 2n)
-        self._taylor = np.ascontiguousarray(taylor.transpose(1, 0, 2))  # (K, 4, 2n)
-        self._starts = starts
-        self._starts_list = starts.tolist()
+        #: the span table of :mod:`sttcbf_gym.tube_eval`: span starts (K,) and Taylor
+        #: coefficients (K, 4, 2n); every evaluation of the tube goes through it
+        self.span_taylor = np.ascontiguousarray(taylor.transpose(1, 0, 2))
+        self.span_starts = np.ascontiguousarray(starts, dtype=np.float64)
         self._cert: TubeCertificate | None = None
 
     # -- evaluation ---------------------------------------------------------------------------
     def evaluate(self, t: ArrayLike, order: int = 2) -> tuple[FloatArray, ...]:
         """(gamma, gamma_dot, gamma_ddot)[: order + 1], each of shape ``t.shape + (2n,)``.
 
-        Columns 0..n-1 belong to gamma_lower, n..2n-1 to gamma_upper.
+        Columns 0..n-1 belong to gamma_lower, n..2n-1 to gamma_upper
+        (:func:`sttcbf_gym.tube_eval.tube_eval_many`).
         """
+        if order not in (0, 1, 2):
+            raise ValueError(f"order must be 0, 1 or 2, got {order}")
         tt = np.asarray(t, dtype=np.float64)
-        inside = (tt >= 0.0) & (tt <= self.t_c)
-        tc = np.clip(tt, 0.0, self.t_c)
-        s = np.clip(np.searchsorted(self._starts, tc, side="right") - 1, 0, self.n_spans - 1)
-        u = (tc - self._starts[s])[..., None]
-        a = self._taylor[s]  # (..., 4, 2n)
-        y = a[..., 0, :] + u * (a[..., 1, :] + u * (a[..., 2, :] + u * a[..., 3, :]))
-        out = [y]
-        if order >= 1:
-            d = a[..., 1, :] + u * (2.0 * a[..., 2, :] + 3.0 * u * a[..., 3, :])
-            out.append(np.where(inside[..., None], d, 0.0))
-        if order >= 2:
-            dd = 2.0 * a[..., 2, :] + 6.0 * u * a[..., 3, :]
-            out.append(np.where(inside[..., None], dd, 0.0))
-        return tuple(out)
+        flat = np.ascontiguousarray(tt.reshape(-1))
+        out = np.empty((flat.size, order + 1, 2 * self.n))
+        tube_eval_many(self.span_starts, self.span_taylor, self.n_spans, self.t_c, flat,
+                       order, out)  # fmt: skip
+        return tuple(out[:, q].reshape((*tt.shape, 2 * self.n)) for q in range(order + 1))
 
     def values(self, t: FloatArray) -> FloatArray:
-        """gamma at a 1-D array of instants, shape (len(t), 2n) (lean path of :meth:`evaluate`)."""
-        tc = np.clip(t, 0.0, self.t_c)
-        s = np.searchsorted(self._starts, tc, side="right") - 1
-        np.clip(s, 0, self.n_spans - 1, out=s)
-        u = (tc - self._starts[s])[:, None]
-        a = self._taylor[s]
-        return a[:, 0] + u * (a[:, 1] + u * (a[:, 2] + u * a[:, 3]))
+        """gamma at a 1-D array of instants, shape (len(t), 2n) (:func:`tube_values`)."""
+        ts = np.ascontiguousarray(t, dtype=np.float64).reshape(-1)
+        out = np.empty((ts.size, 2 * self.n))
+        tube_values(self.span_starts, self.span_taylor, self.n_spans, self.t_c, ts, out)
+        return out
 
     def evaluate_scalar(self, t: float) -> tuple[FloatArray, FloatArray, FloatArray]:
-        """Fast path of :meth:`evaluate` for one instant (used every control step)."""
-        if t <= 0.0:
-            s, u, inside = 0, 0.0, t == 0.0
-        elif t >= self.t_c:
-            s, u, inside = self.n_spans - 1, self.t_c - self._starts_list[-1], t == self.t_c
-        else:
-            s = bisect_right(self._starts_list, t) - 1
-            u, inside = t - self._starts_list[s], True
-        a0, a1, a2, a3 = self._taylor[s]
-        y = a0 + u * (a1 + u * (a2 + u * a3))
-        if not inside:
-            z = np.zeros_like(y)
-            return y, z, z
-        return y, a1 + u * (2.0 * a2 + 3.0 * u * a3), 2.0 * a2 + 6.0 * u * a3
+        """(gamma, gamma_dot, gamma_ddot) at one instant (:func:`tube_eval`)."""
+        out = np.empty((3, 2 * self.n))
+        tube_eval(self.span_starts, self.span_taylor, self.n_spans, self.t_c, float(t), 2, out)
+        return out[0], out[1], out[2]
 
     def gamma(self, t: ArrayLike) -> tuple[FloatArray, FloatArray]:
         """(gamma_lower, gamma_upper) at t, each of shape ``t.shape + (n,)``."""
@@ -334,7 +317,7 @@ class Tube:
         """
         if not (isinstance(n_samples, int) and n_samples >= 2):
             raise ValueError(f"n_samples must be an int >= 2, got {n_samples!r}")
-        t = np.unique(np.concatenate([np.linspace(0.0, self.t_c, n_samples), self._starts]))
+        t = np.unique(np.concatenate([np.linspace(0.0, self.t_c, n_samples), self.span_starts]))
         _, yd, ydd = self.evaluate(t, order=2)
         speed, accel = np.abs(yd).max(axis=0), np.abs(ydd).max(axis=0)
         return {

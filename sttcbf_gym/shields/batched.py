@@ -515,7 +515,7 @@ class BatchedSTTCBFShield(VectorWrapper):
         sp = np.concatenate([Rv.T, Qv.T, rlov.T])  # (6, K1)
         # level 0 of the verification's tube part at every t_k (the kernel's own code)
         lv0 = _kernels.level0_table(
-            np.ascontiguousarray(tube._taylor)[None], np.ascontiguousarray(tube._starts)[None],
+            np.ascontiguousarray(tube.span_taylor)[None], np.ascontiguousarray(tube.span_starts)[None],
             int(tube.n_spans), np.ascontiguousarray(times, dtype=np.float64),
             np.ascontiguousarray(sp.T), self._taus, int(self._ntaus[0]),
             float(self._base.task_spec.t_c), dt, self.wbar, self._L,
@@ -707,8 +707,8 @@ class BatchedSTTCBFShield(VectorWrapper):
                 st = np.full((self._tay_starts.shape[0], extra), np.inf)
                 self._tay_starts = np.concatenate([self._tay_starts, st], axis=1)
             self._tay[s] = 0.0
-            self._tay[s, :K] = tube._taylor
+            self._tay[s, :K] = tube.span_taylor
             self._tay_starts[s] = np.inf
-            self._tay_starts[s, :K] = tube._starts
+            self._tay_starts[s, :K] = tube.span_starts
             self._tay_K[s] = K
             self._tay_gen[s] = pool.gen[s]
