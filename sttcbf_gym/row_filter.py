@@ -1,0 +1,148 @@
+"""The Python side of the shield core: a plant, the shield's options and tubes packed into the
+arrays of :func:`sttcbf_gym.shield_core.filter_rows`, and one call per control step.
+
+:class:`RowFilter` is shared by the single shield (one row) and the batched shield (N rows);
+it knows nothing of Gymnasium. The arrays are allocated once; a call fills the per-row inputs
+and runs the plant's compiled entry on the selected rows.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Sequence
+from dataclasses import dataclass
+
+import numpy as np
+from numpy.typing import ArrayLike, NDArray
+
+from sttcbf_gym import shield_core as core
+from sttcbf_gym.plant import Plant
+from sttcbf_gym.tube import Tube
+from sttcbf_gym.viability import SpanTables, phi_prime_sup, phi_second_sup
+
+__all__ = ["FilterOptions", "RowFilter", "STATUS_NAMES"]
+
+FloatArray = NDArray[np.float64]
+IntArray = NDArray[np.int64]
+
+#: names of the status codes of :mod:`sttcbf_gym.shield_core`
+STATUS_NAMES: tuple[str, ...] = ("optimal", "relaxed", "backup")
+
+
+@dataclass(frozen=True)
+class FilterOptions:
+    """The shield's parameters (see :class:`sttcbf_gym.shields.STTCBFShield` for each)."""
+
+    alpha: float = 2.0
+    k1: float = 2.0
+    k2: float = 2.0
+    a1: float = 2.0
+    a2: float = 2.0
+    rho: float = 1e6
+    verify: bool = True
+    n_verify: int = 4
+    b_margin: float = 0.02
+    max_tightening: int = 8
+    max_error_rate: float | None = None
+
+
+def _levels(dt: float, n_verify: int) -> tuple[FloatArray, IntArray]:
+    """Sub-sample offsets of the four verification levels (n_verify * 4^k sub-intervals)."""
+    counts = np.array([n_verify * 4**k + 1 for k in range(4)], dtype=np.int64)
+    levels = np.zeros((4, int(counts[-1])))
+    for k, c in enumerate(counts):
+        levels[k, :c] = np.linspace(0.0, dt, int(c))
+    return levels, counts
+
+
+def pack_tubes(tubes: Sequence[Tube]) -> tuple[FloatArray, ...]:
+    """The ``tubes`` tuple of :func:`sttcbf_gym.shield_core.filter_rows` (padded to the
+    largest number of spans)."""
+    n = tubes[0].n
+    K = max(t.n_spans for t in tubes)
+    S = len(tubes)
+    starts = np.zeros((S, K))
+    taylor = np.zeros((S, K, 4, 2 * n))
+    rate, accel, r_low = np.zeros((S, K, n)), np.zeros((S, K, n)), np.ones((S, K, n))
+    for s, tube in enumerate(tubes):
+        if tube.n != n:
+            raise ValueError(f"all tubes must have the same n; got {tube.n} and {n}")
+        k = tube.n_spans
+        tab = SpanTables.of(tube)
+        starts[s, :k] = tube.span_starts
+        taylor[s, :k] = tube.span_taylor
+        rate[s, :k], accel[s, :k], r_low[s, :k] = tab.rate, tab.accel, tab.r_low
+    n_spans = np.array([t.n_spans for t in tubes], dtype=np.int64)
+    t_c = np.array([t.t_c for t in tubes])
+    return (starts, taylor, n_spans, t_c, rate, accel, r_low)
+
+
+class RowFilter:
+    """The shield core for one plant, its options and N rows (module docstring).
+
+    Args:
+        plant: the declared plant.
+        options: the shield's parameters.
+        dt: control period; w_bar: per-axis disturbance bound.
+        lo, hi: physical input bounds (m,); k_diag: diagonal of the QP weight K (m,).
+        rate_limit: per-axis bound on input changes between steps (m,) or None.
+        n_rows: number of rows.
+    """
+
+    def __init__(self, plant: Plant, options: FilterOptions, *, dt: float, w_bar: float,
+                 lo: ArrayLike, hi: ArrayLike, k_diag: ArrayLike,
+                 rate_limit: ArrayLike | None = None, n_rows: int = 1) -> None:  # fmt: skip
+        m = plant.m
+        self.plant, self.options, self.n_rows = plant, options, int(n_rows)
+        self.cf = np.zeros(core.N_CF)
+        self.cf[[core.C_A1, core.C_A2, core.C_ALPHA, core.C_K2]] = (
+            options.a1, options.a2, options.alpha, options.k2)  # fmt: skip
+        L = phi_prime_sup(options.a2)
+        # sup |phi''| + a1 L^2 bounds the curvature of B along a curve (docs/theory.md §2.6)
+        H = phi_second_sup(options.a2) + options.a1 * L**2
+        va = plant.velocity_authority
+        rate = options.max_error_rate
+        self.cf[[core.C_WBAR, core.C_L, core.C_H, core.C_DT, core.C_BMARGIN, core.C_RHO,
+                 core.C_VAUTH, core.C_MAXRATE]] = (
+            w_bar, L, H, dt, options.b_margin, options.rho, math.nan if va is None else va,
+            math.nan if rate is None else rate)  # fmt: skip
+        self.ci = np.array([plant.relative_degree, int(options.verify), options.max_tightening,
+                            core.MODE_FILTER], dtype=np.int64)  # fmt: skip
+        self.box = np.full((4, m), math.nan)
+        self.box[core.BOX_LO] = np.asarray(lo, dtype=np.float64)
+        self.box[core.BOX_HI] = np.asarray(hi, dtype=np.float64)
+        self.box[core.BOX_K] = np.asarray(k_diag, dtype=np.float64)
+        if rate_limit is not None:
+            self.box[core.BOX_RATE] = np.asarray(rate_limit, dtype=np.float64)
+        self.levels, self.nlev = _levels(dt, options.n_verify)
+        N = self.n_rows
+        self.X = np.zeros((N, plant.state_size))
+        self.P = np.zeros((N, plant.param_size))
+        self.rowf = np.zeros((N, core.N_ROWF))
+        self.rowf[:, core.R_K1] = options.k1
+        self.UR = np.zeros((N, m))
+        self.UP = np.zeros((N, m))
+        self.slot = np.zeros(N, dtype=np.int64)
+        self.U = np.zeros((N, m))
+        self.outf = np.zeros((N, core.N_OUTF))
+        self.outi = np.zeros((N, core.N_OUTI), dtype=np.int64)
+        self.all_rows = np.arange(N, dtype=np.int64)
+        self._tubes: tuple[FloatArray, ...] | None = None
+        self._tube_ids: tuple[int, ...] = ()
+
+    def set_tubes(self, tubes: Sequence[Tube]) -> None:
+        """The tubes the rows refer to through ``slot`` (repacked only when they change)."""
+        ids = tuple(id(t) for t in tubes)
+        if ids != self._tube_ids:
+            self._tubes = pack_tubes(tubes)
+            self._tube_ids = ids
+            self._tube_refs = list(tubes)  # (keeps the ids valid)
+
+    def run(self, rows: IntArray | None = None, mode: int = core.MODE_FILTER) -> None:
+        """Run the compiled entry on ``rows`` (default: all) with the current inputs."""
+        if self._tubes is None:
+            raise RuntimeError("no tube: call set_tubes() first")
+        self.ci[core.I_MODE] = mode
+        self.plant.entry(self.all_rows if rows is None else rows, self.X, self.P, self.rowf,
+                         self.UR, self.UP, self.slot, self._tubes, self.cf, self.ci, self.box,
+                         self.levels, self.nlev, self.U, self.outf, self.outi)  # fmt: skip

@@ -1,0 +1,559 @@
+"""The STT-CBF shield algorithm, written once: compiled, generic in n and m, on rows.
+
+Every shield of the package runs these functions: :class:`~sttcbf_gym.shields.STTCBFShield`
+on one row, :class:`~sttcbf_gym.shields.BatchedSTTCBFShield` on N rows. A row is one plant
+state (x, p) at a time t with a reference input u_ref; the plant (:mod:`sttcbf_gym.plant`)
+enters through three compiled functions, ``dynamics``, ``output`` and ``predict``, passed to
+:func:`filter_rows` by the plant's compiled entry. Per row, in this order (docs/theory.md):
+
+1. the CBF row (a, beta) of relative degree 1 or 2 (§4; the HO-CBF row with the mixed term
+   2 b_tx . y_dot), robust to the disturbance bound w_bar (|b_x|_1 w_bar);
+2. the input box of the step: the physical bounds, the input-rate limit around the previous
+   input (§7.9) and, at relative degree 2, the error-rate box (§7.10);
+3. the exact row-plus-box QP with its slack relaxation (§6, :func:`sttcbf_gym.qp.row_box_exact`);
+4. the cheap "cannot fail" test (§7.7) and otherwise the sampled-data verification of the held
+   input over the whole period (§7.2-7.5, refined x4, x16, x64), tightening rounds and blends
+   towards the backup input (§7.8, §10), never the policy's input with an uncertified bound.
+
+The functions that receive the plant's functions are inlined into the plant's entry
+(``inline="always"``): numba would otherwise store a compiled function passed through a loop as
+a process-specific address, which its on-disk cache refuses. Nothing here knows an
+environment or Gymnasium; the float and integer parameters are packed in
+``cf`` and ``ci`` (indices ``C_*``, ``I_*``); per-row floats in ``rowf`` (``R_*``); results in
+``u_out``, ``outf`` (``O_*``) and ``outi`` (``OI_*``).
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+from numba import njit
+from numpy.typing import NDArray
+
+from sttcbf_gym import compile_notice
+from sttcbf_gym.barrier import b_of_error, barrier_at
+from sttcbf_gym.qp import row_box_exact
+from sttcbf_gym.tube_eval import span_at, tube_eval, tube_values
+
+compile_notice.install()
+
+__all__ = [
+    "BACKUP", "C_A1", "C_A2", "C_ALPHA", "C_BMARGIN", "C_DT", "C_H", "C_K2", "C_L",
+    "C_MAXRATE", "C_RHO", "C_VAUTH", "C_WBAR", "I_MAXT", "I_RD", "I_VERIFY", "N_CF", "N_CI",
+    "I_MODE", "MODE_BACKUP", "MODE_FILTER", "MODE_ROW", "MODE_VERIFY", "N_OUTF", "N_OUTI",
+    "N_ROWF", "OPTIMAL", "O_BETA", "OI_STATUS", "OI_VERIFIED", "O_B", "O_MARGIN",
+    "O_NU", "O_ROUNDS", "O_SLACK", "RELAXED", "R_HASPREV", "R_K1", "R_T", "backup_velocity_row",
+    "filter_rows",
+]  # fmt: skip
+
+F1 = NDArray[np.float64]  # (annotations only: numba types the arguments at the call)
+F2 = NDArray[np.float64]
+F3 = NDArray[np.float64]
+F4 = NDArray[np.float64]
+I1 = NDArray[np.int64]
+
+#: float parameters (cf): barrier a1, a2; alpha (rd 1); k2 (rd 2); disturbance bound w_bar;
+#: L = sup |phi'|, H = sup |phi''| + a1 L^2 (§2.6); control period; b_margin; slack weight;
+#: velocity authority (NaN: none); max error rate (rd 2; NaN: from the inputs, 0: off)
+(C_A1, C_A2, C_ALPHA, C_K2, C_WBAR, C_L, C_H, C_DT, C_BMARGIN, C_RHO, C_VAUTH,
+ C_MAXRATE) = range(12)  # fmt: skip
+N_CF = 12
+#: integer parameters (ci): relative degree, verify (0/1), tightening rounds, mode
+I_RD, I_VERIFY, I_MAXT, I_MODE = range(4)
+N_CI = 4
+#: modes: the shield's decision; or, for inspection and tests, only the CBF row (a into U,
+#: beta into outf[O_BETA]), the backup input, or the verification margin of the input UR
+MODE_FILTER, MODE_ROW, MODE_BACKUP, MODE_VERIFY = range(4)
+#: per-row floats (rowf): time, k1 (rd 2), previous input held (1.0) or none (0.0)
+R_T, R_K1, R_HASPREV = range(3)
+N_ROWF = 3
+#: per-row float results (outf) and integer results (outi)
+O_B, O_SLACK, O_MARGIN, O_NU, O_ROUNDS, O_BETA = range(6)
+N_OUTF = 6
+OI_STATUS, OI_VERIFIED = range(2)
+N_OUTI = 2
+#: status codes
+OPTIMAL, RELAXED, BACKUP = 0, 1, 2
+#: box rows: lower bound, upper bound, K's diagonal, input-rate limit (NaN: none)
+BOX_LO, BOX_HI, BOX_K, BOX_RATE = range(4)
+
+
+# --------------------------------------------------------------------------------------------
+# the CBF row (docs/theory.md §4)
+# --------------------------------------------------------------------------------------------
+@njit(cache=True, nogil=True)
+def cbf_row(gam: F2, y: F1, ydot: F1, f: F1, g: F2, cf: F1, rd: int, k1: float, ws: F2,
+            a_out: F1) -> tuple[float, float]:  # fmt: skip
+    """Fill a = g^T b_x into ``a_out``; return (beta with nu = 0, b).
+
+    rd 1: beta = -alpha b - b_t - b_x . f + w_bar |b_x|_1;
+    rd 2: beta = -(b_tt + 2 b_tx . y_dot + y_dot^T b_xx y_dot + b_x . f) - (k1 + k2) b_dot
+          - k1 k2 b + w_bar |b_x|_1, b_dot = b_t + b_x . y_dot.
+    ``ws``: scratch (10 + n, n)."""
+    n = y.size
+    b_x, b_tx, b_xx = ws[6], ws[7], ws[10 : 10 + n]
+    b, b_t, b_tt = barrier_at(gam, y, cf[C_A1], cf[C_A2], rd, ws[:6], b_x, b_xx, b_tx)
+    robust, drift = 0.0, 0.0
+    for i in range(n):
+        robust += abs(b_x[i])
+        drift += b_x[i] * f[i]
+    for j in range(g.shape[1]):
+        acc = 0.0
+        for i in range(n):
+            acc += g[i, j] * b_x[i]
+        a_out[j] = acc
+    if rd == 1:
+        return -cf[C_ALPHA] * b - b_t - drift + cf[C_WBAR] * robust, b
+    bdot = b_t
+    for i in range(n):
+        bdot += b_x[i] * ydot[i]
+        drift += 2.0 * b_tx[i] * ydot[i]
+        for j in range(n):
+            drift += ydot[i] * b_xx[i, j] * ydot[j]
+    k2 = cf[C_K2]
+    return -(b_tt + drift) - (k1 + k2) * bdot - k1 * k2 * b + cf[C_WBAR] * robust, b
+
+
+# --------------------------------------------------------------------------------------------
+# the tube on the coming period, and the input box
+# --------------------------------------------------------------------------------------------
+@njit(cache=True, nogil=True)
+def period_bounds(starts: F1, n_spans: int, t_c: float, rate: F2, accel: F2, r_low: F2,
+                  t: float, dt: float, out: F2) -> None:  # fmt: skip
+    """Per axis on [t, t + dt] (B-spline convex hull, docs/theory.md §7.1): out[0] = R (max
+    of |c_dot|, |r_dot|), out[1] = Q (the same for second derivatives), out[2] = r_low."""
+    s0 = span_at(starts, n_spans, t_c, t)[0]
+    s1 = max(s0, span_at(starts, n_spans, t_c, t + dt)[0])
+    for i in range(rate.shape[1]):
+        R, Q, rl = 0.0, 0.0, np.inf
+        for s in range(s0, s1 + 1):
+            R = max(R, rate[s, i])
+            Q = max(Q, accel[s, i])
+            rl = min(rl, r_low[s, i])
+        out[0, i], out[1, i], out[2, i] = R, Q, rl
+
+
+@njit(cache=True, nogil=True)
+def rate_limit_box(box: F2, u_prev: F1, lo: F1, hi: F1) -> None:
+    """|u - u_prev| <= rate limit intersected with [lo, hi] in place (§7.9); where they do not
+    meet, the rate limit wins (its point nearest the box's centre)."""
+    for j in range(lo.size):
+        lim = box[BOX_RATE, j]
+        if not np.isfinite(lim):
+            continue
+        r_lo = max(u_prev[j] - lim, box[BOX_LO, j])
+        r_hi = min(u_prev[j] + lim, box[BOX_HI, j])
+        l2, h2 = max(lo[j], r_lo), min(hi[j], r_hi)
+        if l2 > h2:
+            near = min(max(0.5 * (lo[j] + hi[j]), r_lo), r_hi)
+            l2 = h2 = near
+        lo[j], hi[j] = l2, h2
+
+
+@njit(cache=True, nogil=True)
+def error_rate_box(gam0: F2, gam1: F2, y: F1, ydot: F1, f: F1, g: F2, cf: F1, box: F2,
+                   lo: F1, hi: F1) -> None:  # fmt: skip
+    """Relative degree 2, diagonal square g: |e_i_dot| <= rate at the end of the period
+    through the input box (a heuristic, docs/theory.md §7.10). gam0: tube at t (order 0),
+    gam1: tube at t + dt (order 1)."""
+    n = y.size
+    if g.shape[1] != n:
+        return
+    for i in range(n):
+        for j in range(n):
+            if i != j and g[i, j] != 0.0:
+                return
+    rate, dt = cf[C_MAXRATE], cf[C_DT]
+    if rate == 0.0:
+        return
+    if not np.isfinite(rate):  # from |b_x| u ~ u / r against (2 a2 + a1 L^2) e_dot^2
+        umin, rmin = np.inf, np.inf
+        for j in range(n):
+            umin = min(umin, max(abs(box[BOX_LO, j]), abs(box[BOX_HI, j])))
+            rmin = min(rmin, 0.5 * (gam1[0, n + j] - gam1[0, j]))
+        rate = 0.5 * math.sqrt(umin / (rmin * cf[C_H]))
+    for i in range(n):
+        c0 = 0.5 * (gam0[0, n + i] + gam0[0, i])
+        r0 = 0.5 * (gam0[0, n + i] - gam0[0, i])
+        r1 = 0.5 * (gam1[0, n + i] - gam1[0, i])
+        cd = 0.5 * (gam1[1, n + i] + gam1[1, i])
+        rd = 0.5 * (gam1[1, n + i] - gam1[1, i])
+        centre_speed = cd + (y[i] - c0) / r0 * rd
+        u1 = ((centre_speed - rate * r1 - ydot[i]) / dt - f[i]) / g[i, i]
+        u2 = ((centre_speed + rate * r1 - ydot[i]) / dt - f[i]) / g[i, i]
+        lo_i = max(box[BOX_LO, i], min(u1, u2))
+        hi_i = min(box[BOX_HI, i], max(u1, u2))
+        if lo_i > hi_i:  # already too fast: brake as hard as the bounds allow
+            lo_i = hi_i = min(max(0.5 * (u1 + u2), box[BOX_LO, i]), box[BOX_HI, i])
+        lo[i], hi[i] = lo_i, hi_i
+
+
+# --------------------------------------------------------------------------------------------
+# sampled-data verification (docs/theory.md §7)
+# --------------------------------------------------------------------------------------------
+@njit(cache=True, nogil=True)
+def cannot_fail(b: float, V: F1, gdot: F1, per: F2, cf: F1, rd: int) -> bool:
+    """True when the held input cannot bring b below b_margin within one period: the
+    first-order worst-case drop L max_i (V_i + w + 2 R_i) dt / r_low_i (docs/theory.md (7.8))
+    is smaller than b - b_margin. V: the plant's bound on the nominal |y_dot| over the hold;
+    w = w_bar (rd 1) or w_bar dt (rd 2); gdot: |gamma_dot| at t (2n,)."""
+    n = V.size
+    dt = cf[C_DT]
+    w = cf[C_WBAR] if rd == 1 else cf[C_WBAR] * dt
+    drop = 0.0
+    for i in range(n):
+        R = min(max(abs(gdot[i]), abs(gdot[n + i])) + per[1, i] * dt, per[0, i])
+        drop = max(drop, (V[i] + w + 2.0 * R) * dt / per[2, i])
+    return b - cf[C_L] * drop >= cf[C_BMARGIN]
+
+
+@njit(cache=True, nogil=True)
+def verify_level(Y: F2, gam: F2, taus: F1, npts: int, V: F1, A: F1, has_accel: bool,
+                 per: F2, cf: F1, rd: int, ws: F2) -> float:  # fmt: skip
+    """Lower bound of b over the period minus the requirements (>= 0: safe), on ``npts - 1``
+    sub-intervals: the margin (7.7) of docs/theory.md §7.2-7.5.
+
+    Y: nominal outputs at t + taus (npts, n); gam: tube values there (npts, 2n); V, A: the
+    plant's bounds on |y_dot|, |y_ddot| of the nominal motion; per: :func:`period_bounds`.
+    ``ws``: scratch (3 + n, max(npts, n)) (rows: b at the samples, |e| per axis...)."""
+    n = V.size
+    a1, a2, L, H = cf[C_A1], cf[C_A2], cf[C_L], cf[C_H]
+    dt, wbar = cf[C_DT], cf[C_WBAR]
+    Bs, e = ws[0], ws[1]
+    abs_e = ws[3 : 3 + n]  # (n, npts)
+    for k in range(npts):
+        for i in range(n):
+            lo, hi = gam[k, i], gam[k, n + i]
+            e[i] = (Y[k, i] - 0.5 * (hi + lo)) / (0.5 * (hi - lo))
+            abs_e[i, k] = abs(e[i])
+        Bs[k] = b_of_error(e[:n], a1, a2, 0, e[:n], ws[2:3, :1])
+    dtau = dt / (npts - 1)
+    lowest = np.inf
+    dist_end = 0.0
+    for k in range(npts - 1):
+        Emax, Edmax, dist = 0.0, 0.0, 0.0
+        tau = taus[k + 1]
+        shift = wbar * tau if rd == 1 else 0.5 * wbar * tau * tau
+        for i in range(n):
+            R, Q = per[0, i], per[1, i]
+            r_a = 0.5 * (gam[k, n + i] - gam[k, i])
+            r_b = 0.5 * (gam[k + 1, n + i] - gam[k + 1, i])
+            r_min = max(min(r_a, r_b) - 0.5 * dtau * R, per[2, i])  # (7.2)
+            denom = r_min - 0.5 * dtau * R
+            if denom <= 0.0:
+                return -np.inf  # the tube is too thin for this resolution
+            e_hat = max(abs_e[i, k], abs_e[i, k + 1])
+            E = (V[i] + R * (1.0 + e_hat)) / denom  # (7.3)
+            Emax = max(Emax, E)
+            if has_accel:
+                Ed = (A[i] + Q * (1.0 + e_hat + 0.5 * dtau * E) + 2.0 * E * R) / r_min
+                Edmax = max(Edmax, Ed)
+            dist = max(dist, shift / r_min)
+        if has_accel:
+            between = (H * Emax * Emax + L * Edmax) * (dtau * dtau / 8.0)
+        else:
+            between = L * Emax * 0.5 * dtau
+        dist *= L
+        lowest = min(lowest, min(Bs[k], Bs[k + 1]) - between - dist)
+        dist_end = dist
+    return min(lowest, Bs[npts - 1] - dist_end - cf[C_BMARGIN])
+
+
+@njit(cache=True, nogil=True, inline="always")
+def verify_input(predict, x: F1, p: F1, u: F1, t: float, tube: tuple, levels: F2, nlev: I1,
+                 per: F2, cf: F1, rd: int, ws: tuple) -> float:  # fmt: skip
+    """:func:`verify_level` of the held input u at increasing resolution until it passes
+    (levels: sub-sample offsets per level, (n_levels, P_max); narrow tubes need the finer
+    ones); a level after the first that is -inf stops the search."""
+    starts, taylor, n_spans, t_c = tube[0], tube[1], tube[2], tube[3]
+    Y, G, ts, V, A, scratch = ws
+    margin = -np.inf
+    for lev in range(nlev.size):
+        npts = nlev[lev]
+        taus = levels[lev, :npts]
+        has_accel = predict(x, p, u, cf[C_DT], taus, Y, V, A)
+        for k in range(npts):
+            ts[k] = t + taus[k]
+        tube_values(starts, taylor, n_spans, t_c, ts[:npts], G)
+        m_lev = verify_level(Y, G, taus, npts, V, A, has_accel, per, cf, rd, scratch)
+        margin = max(margin, m_lev)
+        if margin >= 0.0 or (margin == -np.inf and lev > 0):
+            break
+    return margin
+
+
+# --------------------------------------------------------------------------------------------
+# the backup input (docs/theory.md §7.8, §10)
+# --------------------------------------------------------------------------------------------
+@njit(cache=True, nogil=True)
+def backup_velocity_row(c: F1, r: F1, c_end: F1, r_end: F1, y: F1, dt: float, v_auth: float,
+                        out: F1) -> None:  # fmt: skip
+    """Output velocity of the relative-degree-1 backup (docs/theory.md §10.2): with
+    e = (y - c) / r now and (c_end, r_end) at t + dt, the straight line y + tau v ends at
+    c_end + (1 - k dt) e r_end: v = (c_end - c + e (r_end - r)) / dt - k e r_end, with
+    k = min(k_b, (v_auth - |v_ff|) / |v_fb|) so that |v|_2 <= v_auth (v_auth NaN: k = k_b),
+    k_b = min(5, 1 / (2 dt))."""
+    n = y.size
+    nff, nfb = 0.0, 0.0
+    for i in range(n):
+        e = (y[i] - c[i]) / r[i]
+        ff = (c_end[i] - c[i] + e * (r_end[i] - r[i])) / dt
+        fb = -e * r_end[i]
+        out[i] = ff
+        nff += ff * ff
+        nfb += fb * fb
+    k = min(5.0, 0.5 / dt)
+    if np.isfinite(v_auth) and nfb > 0.0:
+        k = min(k, max(0.0, (v_auth - math.sqrt(nff)) / math.sqrt(nfb)))
+    for i in range(n):
+        out[i] += k * (-(y[i] - c[i]) / r[i] * r_end[i])
+
+
+@njit(cache=True, nogil=True)
+def min_norm_solve(g: F2, v: F1) -> F1:
+    """The least-squares, minimum-norm u of g u = v for g of full rank (n x m): through the
+    normal equations of the smaller side, solved by Gaussian elimination with partial pivoting.
+    (numba's np.linalg calls LAPACK through pointers that its on-disk cache cannot store.)"""
+    n, m = g.shape
+    wide = n <= m
+    k = n if wide else m
+    M = np.empty((k, k))
+    r = np.empty(k)
+    for i in range(k):
+        for j in range(k):
+            acc = 0.0
+            for q in range(m if wide else n):
+                acc += g[i, q] * g[j, q] if wide else g[q, i] * g[q, j]
+            M[i, j] = acc
+        if wide:
+            r[i] = v[i]
+        else:
+            acc = 0.0
+            for q in range(n):
+                acc += g[q, i] * v[q]
+            r[i] = acc
+    for c in range(k):
+        piv = c
+        for i in range(c + 1, k):
+            if abs(M[i, c]) > abs(M[piv, c]):
+                piv = i
+        if piv != c:
+            for j in range(k):
+                M[c, j], M[piv, j] = M[piv, j], M[c, j]
+            r[c], r[piv] = r[piv], r[c]
+        for i in range(c + 1, k):
+            fac = M[i, c] / M[c, c]
+            for j in range(c, k):
+                M[i, j] -= fac * M[c, j]
+            r[i] -= fac * r[c]
+    z = np.empty(k)
+    for i in range(k - 1, -1, -1):
+        acc = r[i]
+        for j in range(i + 1, k):
+            acc -= M[i, j] * z[j]
+        z[i] = acc / M[i, i]
+    if not wide:
+        return z
+    u = np.zeros(m)
+    for j in range(m):
+        for i in range(n):
+            u[j] += g[i, j] * z[i]
+    return u
+
+
+@njit(cache=True, nogil=True)
+def backup_input(y: F1, ydot: F1, f: F1, g: F2, gam0: F2, gam_end: F2, cf: F1, rd: int,
+                 box: F2, lo: F1, hi: F1, u_out: F1) -> None:  # fmt: skip
+    """The input that steers the output towards the tube centre: rd 1 the viability law
+    (:func:`backup_velocity_row`), rd 2 a PD law on y - c; u = g^+ (target - f), scaled
+    (not clipped) into the physical box so that it still points the same way, then clipped
+    to the step box [lo, hi]. gam0: tube at t (order 2), gam_end: at t + dt (order 0)."""
+    n = y.size
+    dt = cf[C_DT]
+    c, r = np.empty(n), np.empty(n)
+    target = np.empty(n)
+    for i in range(n):
+        c[i] = 0.5 * (gam0[0, n + i] + gam0[0, i])
+        r[i] = 0.5 * (gam0[0, n + i] - gam0[0, i])
+    if rd == 1:
+        c_end, r_end = np.empty(n), np.empty(n)
+        for i in range(n):
+            c_end[i] = 0.5 * (gam_end[0, n + i] + gam_end[0, i])
+            r_end[i] = 0.5 * (gam_end[0, n + i] - gam_end[0, i])
+        backup_velocity_row(c, r, c_end, r_end, y, dt, cf[C_VAUTH], target)
+    else:
+        wn = min(3.0, 0.3 / dt)
+        for i in range(n):
+            cd = 0.5 * (gam0[1, n + i] + gam0[1, i])
+            cdd = 0.5 * (gam0[2, n + i] + gam0[2, i])
+            target[i] = cdd - wn * wn * (y[i] - c[i]) - 2.0 * wn * (ydot[i] - cd)
+    u = min_norm_solve(g, target - f)
+    excess = 0.0
+    for j in range(u.size):
+        mid = 0.5 * (box[BOX_LO, j] + box[BOX_HI, j])
+        half = 0.5 * (box[BOX_HI, j] - box[BOX_LO, j])
+        excess = max(excess, abs(u[j] - mid) / half)
+    for j in range(u.size):
+        mid = 0.5 * (box[BOX_LO, j] + box[BOX_HI, j])
+        uj = mid + (u[j] - mid) / excess if excess > 1.0 else u[j]
+        u_out[j] = min(max(uj, lo[j]), hi[j])
+
+
+# --------------------------------------------------------------------------------------------
+# one row: the QP, then the candidates (docs/theory.md §7.8)
+# --------------------------------------------------------------------------------------------
+@njit(cache=True, nogil=True)
+def solve_qp(ur: F1, a_s: F1, beta_s: float, lo: F1, hi: F1, box: F2, cf: F1, u: F1,
+             qpw: F2) -> tuple[bool, float]:  # fmt: skip
+    """The exact row-plus-box QP ("hard first"); returns (relaxed, slack) in row units."""
+    _, relaxed, slack, code = row_box_exact(ur, a_s, beta_s, lo, hi, box[BOX_K], cf[C_RHO],
+                                            True, u, qpw)  # fmt: skip
+    if code != 0:
+        raise ValueError("shield: non-finite QP data (NaN or inf in the state, tube or action)")
+    return relaxed, slack
+
+
+@njit(cache=True, nogil=True, inline="always")
+def search(predict, x: F1, p: F1, t: float, ur: F1, a_s: F1, beta0: float, scale: float,
+           relaxed: bool, slack: float, lo: F1, hi: F1, bk: tuple, tube: tuple, per: F2,
+           cf: F1, ci: I1, box: F2, levels: F2, nlev: I1, ws: tuple, u: F1,
+           u_best: F1, qpw: F2) -> tuple[int, float, float, int, bool, float]:  # fmt: skip
+    """Search the candidates for one that verifies: the QP solution ``u``, the QP with the
+    row tightened by nu (``max_tightening`` rounds), then blends towards the backup input
+    (:func:`backup_input` of ``bk`` = (y, y_dot, f, g, tube at t, tube at t + dt)). Leaves the executed input in ``u``; returns (status, slack, nu, rounds,
+    verified, margin). When none verifies: the candidate with the largest finite certified
+    bound, or the backup input itself if every bound is -inf (never an uncertified input)."""
+    rd, dt = ci[I_RD], cf[C_DT]
+    status = RELAXED if relaxed else OPTIMAL
+    best_m, best_st, best_sl, best_nu = -np.inf, BACKUP, 0.0, 0.0
+    nu, rounds = 0.0, 0
+    have_best = False
+    while True:
+        margin = verify_input(predict, x, p, u, t, tube, levels, nlev, per, cf, rd, ws)
+        if not have_best or margin > best_m:
+            best_m, best_st, best_sl, best_nu, have_best = margin, status, slack, nu, True
+            u_best[:] = u
+        if margin >= 0.0:
+            return status, slack, nu, rounds, True, margin
+        if rounds >= ci[I_MAXT] or status == RELAXED or not np.isfinite(margin):
+            break
+        rounds += 1
+        nu += max(2.0 * (-margin) / dt, 1e-3 * (1.0 + abs(beta0)))
+        relaxed, slack = solve_qp(ur, a_s, (beta0 + nu) / scale, lo, hi, box, cf, u, qpw)
+        status = RELAXED if relaxed else OPTIMAL
+    u_last = u_best.copy()
+    u_bk = np.empty(u.size)
+    backup_input(bk[0], bk[1], bk[2], bk[3], bk[4], bk[5], cf, rd, box, lo, hi, u_bk)
+    for q in range(1, 5):
+        theta = 0.25 * q
+        for j in range(u.size):
+            u[j] = (1.0 - theta) * u_last[j] + theta * u_bk[j] if q < 4 else u_bk[j]
+        margin = verify_input(predict, x, p, u, t, tube, levels, nlev, per, cf, rd, ws)
+        if margin > best_m:
+            best_m, best_st, best_sl, best_nu = margin, BACKUP, 0.0, nu
+            u_best[:] = u
+        if margin >= 0.0:
+            return BACKUP, 0.0, nu, rounds, True, margin
+    if best_m > -np.inf:
+        u[:] = u_best
+        return best_st, best_sl, best_nu, rounds, False, best_m
+    return BACKUP, 0.0, nu, rounds, False, margin  # u is u_bk (theta = 1)
+
+
+@njit(cache=True, nogil=True)
+def step_box(gam0: F2, gam_end: F2, y: F1, ydot: F1, f: F1, g: F2, rowf: F1, u_prev: F1,
+             cf: F1, rd: int, box: F2, lo: F1, hi: F1) -> None:  # fmt: skip
+    """The input box of this step into lo, hi: physical bounds, the error-rate box (rd 2)
+    and the rate limit around the previous input (when one is held)."""
+    lo[:] = box[BOX_LO]
+    hi[:] = box[BOX_HI]
+    if rd == 2:
+        error_rate_box(gam0, gam_end, y, ydot, f, g, cf, box, lo, hi)
+    if rowf[R_HASPREV] != 0.0:
+        rate_limit_box(box, u_prev, lo, hi)
+
+
+@njit(cache=True, nogil=True, inline="always")
+def inspect(predict, x: F1, p: F1, t: float, ur: F1, a: F1, lo: F1, hi: F1, bk: tuple,
+            tube: tuple, per: F2, cf: F1, ci: I1, box: F2, levels: F2, nlev: I1, vws: tuple,
+            u: F1, outf: F1) -> None:  # fmt: skip
+    """The modes other than :data:`MODE_FILTER` (module constants)."""
+    mode, rd = ci[I_MODE], ci[I_RD]
+    if mode == MODE_ROW:
+        u[:] = a
+    elif mode == MODE_BACKUP:
+        backup_input(bk[0], bk[1], bk[2], bk[3], bk[4], bk[5], cf, rd, box, lo, hi, u)
+    else:
+        u[:] = ur
+        outf[O_MARGIN] = verify_input(predict, x, p, u, t, tube, levels, nlev, per, cf, rd, vws)
+
+
+@njit(cache=True, nogil=True, inline="always")
+def filter_one(dynamics, output, predict, x: F1, p: F1, rowf: F1, ur: F1, u_prev: F1,
+               tube: tuple, cf: F1, ci: I1, box: F2, levels: F2, nlev: I1, ws: tuple,
+               u: F1, outf: F1, outi: I1) -> None:  # fmt: skip
+    """The shield's decision for one row (module docstring): executed input into ``u``,
+    b, slack, margin, nu, rounds into ``outf`` and status, verified into ``outi``."""
+    (y, ydot, f, g, gam0, gam_end, per, a, a_s, lo, hi, u_best, qpw, roww, vws) = ws
+    rd, t, dt = ci[I_RD], rowf[R_T], cf[C_DT]
+    starts, taylor, n_spans, t_c = tube[0], tube[1], tube[2], tube[3]
+    output(x, p, y, ydot)
+    dynamics(x, p, f, g)
+    tube_eval(starts, taylor, n_spans, t_c, t, 2, gam0)
+    tube_eval(starts, taylor, n_spans, t_c, t + dt, 1, gam_end)
+    beta0, b = cbf_row(gam0, y, ydot, f, g, cf, rd, rowf[R_K1], roww, a)
+    period_bounds(starts, n_spans, t_c, tube[4], tube[5], tube[6], t, dt, per)
+    step_box(gam0, gam_end, y, ydot, f, g, rowf, u_prev, cf, rd, box, lo, hi)
+    outf[O_B], outf[O_BETA] = b, beta0
+    if ci[I_MODE] != MODE_FILTER:
+        inspect(predict, x, p, t, ur, a, lo, hi, (y, ydot, f, g, gam0, gam_end), tube, per, cf,
+                ci, box, levels, nlev, vws, u, outf)  # fmt: skip
+        return
+    scale = 1e-12
+    for j in range(a.size):
+        scale = max(scale, abs(a[j]))
+    for j in range(a.size):
+        a_s[j] = a[j] / scale
+    relaxed, slack = solve_qp(ur, a_s, beta0 / scale, lo, hi, box, cf, u, qpw)
+    status, nu, rounds, verified, margin = RELAXED if relaxed else OPTIMAL, 0.0, 0, True, np.inf
+    if ci[I_VERIFY] != 0:
+        V, A = vws[3], vws[4]
+        predict(x, p, u, dt, levels[0, :1], vws[0], V, A)
+        if not cannot_fail(b, V, gam0[1], per, cf, rd):
+            bk = (y, ydot, f, g, gam0, gam_end)
+            status, slack, nu, rounds, verified, margin = search(
+                predict, x, p, t, ur, a_s, beta0, scale, relaxed, slack, lo, hi, bk, tube,
+                per, cf, ci, box, levels, nlev, (vws[0], vws[1], vws[2], V, A, vws[5]),
+                u, u_best, qpw,
+            )
+    for j in range(u.size):  # rounding only
+        u[j] = min(max(u[j], lo[j]), hi[j])
+    outf[O_B], outf[O_SLACK], outf[O_MARGIN] = b, slack * scale, margin
+    outf[O_NU], outf[O_ROUNDS] = nu, rounds
+    outi[OI_STATUS], outi[OI_VERIFIED] = status, 1 if verified else 0
+
+
+@njit(cache=True, nogil=True, inline="always")
+def filter_rows(dynamics, output, predict, rows: I1, X: F2, P: F2, rowf: F2, UR: F2, UP: F2,
+                slot: I1, tubes: tuple, cf: F1, ci: I1, box: F2, levels: F2, nlev: I1,
+                U: F2, outf: F2, outi: I1) -> None:  # fmt: skip
+    """:func:`filter_one` for the rows ``rows`` (indices into X, P, rowf, UR, UP, slot and
+    the outputs U (N, m), outf (N, N_OUTF), outi (N, N_OUTI)).
+
+    ``tubes`` = (starts (S, K), taylor (S, K, 4, 2n), n_spans (S,), t_c (S,), rate, accel,
+    r_low (S, K, n)): row i uses tube ``slot[i]`` (span tables of
+    :class:`sttcbf_gym.viability.SpanTables`, padded to the largest K)."""
+    n, m = tubes[6].shape[2], UR.shape[1]
+    pmax = levels.shape[1]
+    vws = (np.empty((pmax, n)), np.empty((pmax, 2 * n)), np.empty(pmax), np.empty(n),
+           np.empty(n), np.empty((3 + n, max(pmax, n))))  # fmt: skip
+    ws = (np.empty(n), np.zeros(n), np.empty(n), np.empty((n, m)), np.empty((3, 2 * n)),
+          np.empty((3, 2 * n)), np.empty((3, n)), np.empty(m), np.empty(m), np.empty(m),
+          np.empty(m), np.empty(m), np.empty((3, 2 * m)), np.empty((10 + n, n)), vws)
+    for i in rows:
+        s = slot[i]
+        tube = (tubes[0][s], tubes[1][s], tubes[2][s], tubes[3][s], tubes[4][s], tubes[5][s],
+                tubes[6][s])  # fmt: skip
+        filter_one(dynamics, output, predict, X[i], P[i], rowf[i], UR[i], UP[i], tube, cf,
+                   ci, box, levels, nlev, ws, U[i], outf[i], outi[i])  # fmt: skip
