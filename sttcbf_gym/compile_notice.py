@@ -1,7 +1,7 @@
 """One line when numba compiles this package's kernels, so that a first use never waits silently.
 
 The vector env (:mod:`sttcbf_gym.envs.omni_robot_vector`), the batched shield
-(:mod:`sttcbf_gym.shields._kernels`) and the corridor search of tube synthesis
+(:mod:`sttcbf_gym.shield_core`, :mod:`sttcbf_gym.plants`) and the corridor search of tube synthesis
 (:mod:`sttcbf_gym.tube`) are numba functions with ``cache=True``: the first call
 after an install or an upgrade compiles them (about 30 s on 2 cores), every later process loads
 them from the on-disk cache (well under a second). The notice is logged (logger ``sttcbf_gym``,
@@ -22,7 +22,7 @@ __all__ = ["MESSAGE", "announced", "install"]
 
 LOGGER = logging.getLogger("sttcbf_gym")
 MESSAGE = (
-    "sttcbf_gym: compiling the numba kernels of the vector env, batched shield and tube synthesis "
+    "sttcbf_gym: compiling the numba kernels of the shield core, vector env and tube synthesis "
     "(first use after install or upgrade, about 30 s; cached on disk afterwards)"
 )
 

@@ -20,7 +20,7 @@ from sttcbf_gym.plant import Plant
 from sttcbf_gym.tube import Tube
 from sttcbf_gym.viability import SpanTables, phi_prime_sup, phi_second_sup
 
-__all__ = ["FilterOptions", "RowFilter", "STATUS_NAMES"]
+__all__ = ["STATUS_NAMES", "FilterOptions", "RowFilter"]
 
 FloatArray = NDArray[np.float64]
 IntArray = NDArray[np.int64]
@@ -123,7 +123,7 @@ class RowFilter:
         self.UR = np.zeros((N, m))
         self.UP = np.zeros((N, m))
         self.slot = np.zeros(N, dtype=np.int64)
-        self.U = np.zeros((N, m))
+        self.U = np.zeros((N, 3, m))  # executed input, step box lower, upper
         self.outf = np.zeros((N, core.N_OUTF))
         self.outi = np.zeros((N, core.N_OUTI), dtype=np.int64)
         self.all_rows = np.arange(N, dtype=np.int64)

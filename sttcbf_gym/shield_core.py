@@ -39,11 +39,46 @@ from sttcbf_gym.tube_eval import span_at, tube_eval, tube_values
 compile_notice.install()
 
 __all__ = [
-    "BACKUP", "C_A1", "C_A2", "C_ALPHA", "C_BMARGIN", "C_DT", "C_H", "C_K2", "C_L",
-    "C_MAXRATE", "C_RHO", "C_VAUTH", "C_WBAR", "I_MAXT", "I_RD", "I_VERIFY", "N_CF", "N_CI",
-    "I_MODE", "MODE_BACKUP", "MODE_FILTER", "MODE_ROW", "MODE_VERIFY", "N_OUTF", "N_OUTI",
-    "N_ROWF", "OPTIMAL", "O_BETA", "OI_STATUS", "OI_VERIFIED", "O_B", "O_MARGIN",
-    "O_NU", "O_ROUNDS", "O_SLACK", "RELAXED", "R_HASPREV", "R_K1", "R_T", "backup_velocity_row",
+    "BACKUP",
+    "C_A1",
+    "C_A2",
+    "C_ALPHA",
+    "C_BMARGIN",
+    "C_DT",
+    "C_H",
+    "C_K2",
+    "C_L",
+    "C_MAXRATE",
+    "C_RHO",
+    "C_VAUTH",
+    "C_WBAR",
+    "I_MAXT",
+    "I_MODE",
+    "I_RD",
+    "I_VERIFY",
+    "MODE_BACKUP",
+    "MODE_FILTER",
+    "MODE_ROW",
+    "MODE_VERIFY",
+    "N_CF",
+    "N_CI",
+    "N_OUTF",
+    "N_OUTI",
+    "N_ROWF",
+    "OI_STATUS",
+    "OI_VERIFIED",
+    "OPTIMAL",
+    "O_B",
+    "O_BETA",
+    "O_MARGIN",
+    "O_NU",
+    "O_ROUNDS",
+    "O_SLACK",
+    "RELAXED",
+    "R_HASPREV",
+    "R_K1",
+    "R_T",
+    "backup_velocity_row",
     "filter_rows",
 ]  # fmt: skip
 
@@ -421,9 +456,10 @@ def search(predict, x: F1, p: F1, t: float, ur: F1, a_s: F1, beta0: float, scale
            u_best: F1, qpw: F2) -> tuple[int, float, float, int, bool, float]:  # fmt: skip
     """Search the candidates for one that verifies: the QP solution ``u``, the QP with the
     row tightened by nu (``max_tightening`` rounds), then blends towards the backup input
-    (:func:`backup_input` of ``bk`` = (y, y_dot, f, g, tube at t, tube at t + dt)). Leaves the executed input in ``u``; returns (status, slack, nu, rounds,
-    verified, margin). When none verifies: the candidate with the largest finite certified
-    bound, or the backup input itself if every bound is -inf (never an uncertified input)."""
+    (:func:`backup_input` of ``bk`` = (y, y_dot, f, g, tube at t, tube at t + dt)). Leaves
+    the executed input in ``u``; returns (status, slack, nu, rounds, verified, margin).
+    When none verifies: the candidate with the largest finite certified bound, or the backup
+    input itself if every bound is -inf (never an uncertified input)."""
     rd, dt = ci[I_RD], cf[C_DT]
     status = RELAXED if relaxed else OPTIMAL
     best_m, best_st, best_sl, best_nu = -np.inf, BACKUP, 0.0, 0.0
@@ -492,10 +528,12 @@ def inspect(predict, x: F1, p: F1, t: float, ur: F1, a: F1, lo: F1, hi: F1, bk: 
 @njit(cache=True, nogil=True, inline="always")
 def filter_one(dynamics, output, predict, x: F1, p: F1, rowf: F1, ur: F1, u_prev: F1,
                tube: tuple, cf: F1, ci: I1, box: F2, levels: F2, nlev: I1, ws: tuple,
-               u: F1, outf: F1, outi: I1) -> None:  # fmt: skip
-    """The shield's decision for one row (module docstring): executed input into ``u``,
-    b, slack, margin, nu, rounds into ``outf`` and status, verified into ``outi``."""
-    (y, ydot, f, g, gam0, gam_end, per, a, a_s, lo, hi, u_best, qpw, roww, vws) = ws
+               uo: F2, outf: F1, outi: I1) -> None:  # fmt: skip
+    """The shield's decision for one row (module docstring): the executed input and the
+    step's input box into ``uo`` (3, m) = (u, lo, hi), b, slack, margin, nu, rounds, beta
+    into ``outf`` and status, verified into ``outi``."""
+    (y, ydot, f, g, gam0, gam_end, per, a, a_s, u_best, qpw, roww, vws) = ws
+    u, lo, hi = uo[0], uo[1], uo[2]
     rd, t, dt = ci[I_RD], rowf[R_T], cf[C_DT]
     starts, taylor, n_spans, t_c = tube[0], tube[1], tube[2], tube[3]
     output(x, p, y, ydot)
@@ -537,9 +575,9 @@ def filter_one(dynamics, output, predict, x: F1, p: F1, rowf: F1, ur: F1, u_prev
 @njit(cache=True, nogil=True, inline="always")
 def filter_rows(dynamics, output, predict, rows: I1, X: F2, P: F2, rowf: F2, UR: F2, UP: F2,
                 slot: I1, tubes: tuple, cf: F1, ci: I1, box: F2, levels: F2, nlev: I1,
-                U: F2, outf: F2, outi: I1) -> None:  # fmt: skip
+                U: F3, outf: F2, outi: I1) -> None:  # fmt: skip
     """:func:`filter_one` for the rows ``rows`` (indices into X, P, rowf, UR, UP, slot and
-    the outputs U (N, m), outf (N, N_OUTF), outi (N, N_OUTI)).
+    the outputs U (N, 3, m): executed input and step box, outf (N, N_OUTF), outi (N, N_OUTI)).
 
     ``tubes`` = (starts (S, K), taylor (S, K, 4, 2n), n_spans (S,), t_c (S,), rate, accel,
     r_low (S, K, n)): row i uses tube ``slot[i]`` (span tables of
@@ -550,7 +588,7 @@ def filter_rows(dynamics, output, predict, rows: I1, X: F2, P: F2, rowf: F2, UR:
            np.empty(n), np.empty((3 + n, max(pmax, n))))  # fmt: skip
     ws = (np.empty(n), np.zeros(n), np.empty(n), np.empty((n, m)), np.empty((3, 2 * n)),
           np.empty((3, 2 * n)), np.empty((3, n)), np.empty(m), np.empty(m), np.empty(m),
-          np.empty(m), np.empty(m), np.empty((3, 2 * m)), np.empty((10 + n, n)), vws)
+          np.empty((3, 2 * m)), np.empty((10 + n, n)), vws)
     for i in rows:
         s = slot[i]
         tube = (tubes[0][s], tubes[1][s], tubes[2][s], tubes[3][s], tubes[4][s], tubes[5][s],

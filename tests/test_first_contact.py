@@ -448,12 +448,18 @@ def test_strict_keywords_keeps_the_signature() -> None:
 # 8a. numba: cache=True everywhere and one line when (and only when) kernels compile
 # ------------------------------------------------------------------------------------------
 def test_every_numba_kernel_caches() -> None:
-    for rel in ("sttcbf_gym/shields/_kernels.py", "sttcbf_gym/envs/omni_robot_vector.py",
-                "sttcbf_gym/tube.py"):
-        text = (ROOT / rel).read_text()
+    """Every compiled function of the package is cached on disk, except the entry that
+    sttcbf_gym.plant.compile_filter builds for a user's plant (numba cannot cache closures)."""
+    seen = 0
+    for path in sorted((ROOT / "sttcbf_gym").rglob("*.py")):
+        text = path.read_text()
         decorators = re.findall(r"@njit\(([^)]*)\)|@njit\s*$", text, flags=re.M)
-        assert decorators, rel
-        assert all("cache=True" in d for d in decorators), rel
+        if path.name == "plant.py":
+            assert decorators == ["nogil=True"], decorators
+            continue
+        seen += len(decorators)
+        assert all("cache=True" in d for d in decorators), path
+    assert seen > 40
 
 
 _NOTICE_CHILD = """

@@ -19,7 +19,7 @@ from sttcbf_gym.barrier import STTBarrier
 from sttcbf_gym.envs.layouts import random_obstacles
 from sttcbf_gym.envs.omni_robot import OBS_NAMES, OmniRobotPTRASEnv
 from sttcbf_gym.envs.omni_robot import default_spec as omni_default_spec
-from sttcbf_gym.protocol import ShieldableEnv, check_protocol
+from sttcbf_gym.protocol import check_protocol
 from sttcbf_gym.spec import Box, ReachWindow, Spec
 from sttcbf_gym.tube import InfeasibleSpecError
 
@@ -548,7 +548,6 @@ def test_fast_tube_table_matches_tube(env: OmniRobotPTRASEnv) -> None:
 # ------------------------------------------------------------------------------------------
 def test_protocol_members(env: OmniRobotPTRASEnv) -> None:
     check_protocol(env)
-    assert isinstance(env, ShieldableEnv)
     env.reset(seed=0)
     assert env.relative_degree == 1
     assert np.array_equal(env.input_upper, [2.0, 2.0, 1.5])
@@ -586,10 +585,13 @@ def test_shield_predict_consistent_with_step(env_nodist: OmniRobotPTRASEnv) -> N
         xs = e.trajectory(200)[1][:, :2]
         vel = np.diff(xs, axis=0) / h
         assert np.all(np.abs(vel) <= bound + 1e-9)
-        assert np.array_equal(e.shield_speed_bound(u), bound)
+        Y, V, A = np.empty((1, 2)), np.empty(2), np.empty(2)
+        x, p = e.shield_state()
+        assert e.plant.predict(x, p, u, e.control_period, np.zeros(1), Y, V, A)
+        assert np.array_equal(V, bound)
         acc = np.diff(xs, 2, axis=0) / (h * h)
-        assert np.all(np.abs(acc) <= e.shield_accel_bound(u) + 1e-5)
-        assert np.allclose(e.shield_accel_bound(u), abs(u[2]) * math.hypot(u[0], u[1]))
+        assert np.all(np.abs(acc) <= A + 1e-5)
+        assert np.allclose(A, abs(u[2]) * math.hypot(u[0], u[1]))
 
 
 def test_dynamics_g_matches_finite_differences(env_nodist: OmniRobotPTRASEnv) -> None:

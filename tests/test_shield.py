@@ -208,9 +208,8 @@ def test_relaxed_when_inputs_too_weak_and_flagged() -> None:
     """Input bounds too tight for the row: slack QP, executed, flagged, never raw."""
     env = STTCBFShield(OmniRobotPTRASEnv(v_max=2.0), verify=False)
     env.reset(seed=0)
-    env.lo = env.lo * 1e-3  # shrink the shield's input box only
-    env.hi = env.hi * 1e-3
-    env.solver = type(env.solver)(env.K, env.rho, env.lo, env.hi)
+    # shrink the shield's input box only (the core's box rows: lower, upper)
+    env._rf.box[:2] *= 1e-3
     seen = 0
     for _ in range(40):
         _, _, term, trunc, info = env.step(np.ones(3))

@@ -20,8 +20,8 @@ import sttcbf_gym  # noqa: F401 - registers OmniRobotPTRAS-v0 (with its vector e
 from sttcbf_gym.envs.omni_robot import OmniRobotPTRASEnv
 from sttcbf_gym.envs.omni_robot_vector import OmniRobotPTRASVectorEnv, TubePool, benchmark_vector
 from sttcbf_gym.qp import solve_row_box
-from sttcbf_gym.shields import STTCBFShield, _kernels
-from sttcbf_gym.shields.batched import BatchedSTTCBFShield, solve_row_box_soa
+from sttcbf_gym.shields import STTCBFShield
+from sttcbf_gym.shields.batched import BatchedSTTCBFShield
 
 TOL = 1e-12
 OBS_TOL = 1e-6  # observations are float32: one rounding of values up to 3
@@ -437,84 +437,6 @@ def test_batched_shield_keeps_b_nonnegative(policy: str) -> None:
     assert min_b >= 0.0
 
 
-@pytest.mark.parametrize("kwargs", [{}, {"control_period": 0.1, "disturbance_bound": 0.04}])
-def test_kernel_shortcuts_change_no_bit(kwargs: dict[str, Any]) -> None:
-    """The compiled filter's shortcuts (finer levels reuse the coarser levels' sub-samples, a
-    level stops once it can neither pass nor raise the margin, level 0's tube part comes
-    from a per-tube table) against the plain computation: every output bit for bit."""
-    N = 256
-    # (bit equality of the kernel paths; control_period = 0.1 fails the viability check,
-    # which is not what this test is about)
-    fast = BatchedSTTCBFShield(OmniRobotPTRASVectorEnv(N, **kwargs), viability=False)
-    plain = BatchedSTTCBFShield(OmniRobotPTRASVectorEnv(N, **kwargs), viability=False)
-    plain._shortcuts = False
-    obs_f, _ = fast.reset(seed=31)
-    obs_p, _ = plain.reset(seed=31)
-    rng = np.random.default_rng(2)
-    fields = (
-        "executed_action", "u_executed", "b", "slack", "status", "verified",
-        "verified_margin", "tightening", "rounds", "correction_norm",
-    )  # fmt: skip
-    rounds = 0
-    for _ in range(200):
-        a = rng.uniform(-1, 1, (N, 3))
-        obs_f, *_ = fast.step(a)
-        obs_p, *_ = plain.step(a)
-        df, dp = fast.last_decision, plain.last_decision
-        assert df is not None and dp is not None
-        np.testing.assert_array_equal(df.rows, dp.rows)
-        for key in fields:
-            assert np.array_equal(getattr(df, key), getattr(dp, key)), key
-        np.testing.assert_array_equal(obs_f, obs_p)
-        rounds += int(df.rounds.sum())
-    assert fast.stats == plain.stats
-    assert rounds > 0  # tightening rounds: the finer levels were evaluated
-
-
-def test_solve_row_box_soa_matches_the_single_solver() -> None:
-    rng = np.random.default_rng(4)
-    M, m = 3000, 3
-    lo = np.array([-2.0, -1.0, -1.5])
-    hi = np.array([2.0, 3.0, 1.5])
-    k = np.array([1.0, 0.5, 2.0])
-    u_ref = rng.uniform(-4, 4, (m, M))
-    a = rng.normal(size=(m, M))
-    a[2, : M // 3] = 0.0  # zero entries, as the omni robot's omega column
-    a[:, -5:] = 0.0  # zero rows
-    beta = rng.normal(scale=3.0, size=M)  # feasible, active, inactive and infeasible rows
-    u, slack, relaxed, _ = solve_row_box_soa(u_ref, a, beta, lo, hi, k, 1e6)
-    for i in range(M):
-        res = solve_row_box(u_ref[:, i], a[:, i], beta[i], lo, hi, k, 1e6)
-        np.testing.assert_allclose(u[:, i], res.u, rtol=0, atol=TOL)
-        assert relaxed[i] == (res.status == "relaxed")
-        assert slack[i] == pytest.approx(res.slack, rel=1e-9, abs=TOL)
-    assert 0 < relaxed.sum() < M
-
-
-def test_compiled_row_qp_matches_the_single_solver() -> None:
-    """The shield's compiled QP (a row on v1, v2; omega's column is 0) against the exact
-    single fast path, on feasible, active, inactive, infeasible (relaxed) and zero rows."""
-    rng = np.random.default_rng(5)
-    M = 3000
-    lo = np.array([-2.0, -1.0])
-    hi = np.array([2.0, 3.0])
-    k = np.array([1.0, 0.5])
-    u_ref = rng.uniform(-4, 4, (M, 2))
-    a = rng.normal(size=(M, 2))
-    a[: M // 4, 1] = 0.0
-    a[-5:] = 0.0
-    beta = rng.normal(scale=3.0, size=M)
-    u, slack, lam = np.empty((M, 2)), np.empty(M), np.empty(M)
-    relaxed = np.empty(M, dtype=bool)
-    _kernels.qp_row2_batch(u_ref, a, beta, lo, hi, k, 1e6, u, slack, lam, relaxed)
-    for i in range(M):
-        res = solve_row_box(u_ref[i], a[i], beta[i], lo, hi, k, 1e6)
-        np.testing.assert_allclose(u[i], res.u, rtol=0, atol=TOL)
-        assert relaxed[i] == (res.status == "relaxed")
-        assert slack[i] == pytest.approx(res.slack, rel=1e-9, abs=TOL)
-    assert 0 < relaxed.sum() < M
-
-
 def test_batched_shield_api_and_errors() -> None:
     venv = OmniRobotPTRASVectorEnv(4)
     shield = BatchedSTTCBFShield(venv)
@@ -538,7 +460,7 @@ def test_batched_shield_api_and_errors() -> None:
     with pytest.raises(ValueError, match="diagonal"):
         BatchedSTTCBFShield(OmniRobotPTRASVectorEnv(2), K=np.ones((3, 3)))
     sync = gym.vector.SyncVectorEnv([lambda: OmniRobotPTRASEnv()])
-    with pytest.raises(TypeError, match="batched shield protocol"):
+    with pytest.raises(TypeError, match="shield protocol"):
         BatchedSTTCBFShield(sync)
 
 

@@ -253,10 +253,8 @@ def test_backup_verifies_from_every_state_above_the_margin(
     t = k * env.control_period
     c, r = env.tube.center_radius(t, order=0)[:2]
     env.t, env.y = t, c + e * r
-    shield._context()
-    shield._step_lo, shield._step_hi = shield._input_box()
-    u_bk = shield._backup_input()
-    assert shield._verify_refined(u_bk) >= 0.0
+    u_bk = shield.backup_input()
+    assert shield.verify_input(u_bk) >= 0.0
     # independent check: the exact motion under constant and switching worst-case pushes
     taus = np.linspace(0.0, env.control_period, 401)
     w = env.disturbance_bound
@@ -376,7 +374,7 @@ def test_all_bounds_infinite_executes_the_backup_not_the_policy() -> None:
     push = np.array([0.0, -1.0])  # straight out of X
     d = shield.filter(push)
     assert not d.verified and d.verified_margin == -math.inf and d.status == "backup"
-    np.testing.assert_allclose(d.u_executed, shield._backup_input(), atol=1e-12)
+    np.testing.assert_allclose(d.u_executed, shield.backup_input(), atol=1e-12)
     assert not np.allclose(d.executed_action, push)
 
 
@@ -405,9 +403,7 @@ def test_control_group_backup_fails_on_a_tube_that_fails_the_check() -> None:
         t = int(rng.integers(0, 10)) * env.control_period
         c, r = tube.center_radius(t, order=0)[:2]
         env.t, env.y = t, c + e * r
-        shield._context()
-        shield._step_lo, shield._step_hi = shield._input_box()
-        fails += shield._verify_refined(shield._backup_input()) < 0.0
+        fails += shield.verify_input(shield.backup_input()) < 0.0
     assert fails > 0
 
 

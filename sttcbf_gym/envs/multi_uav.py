@@ -20,6 +20,7 @@ import numpy as np
 from gymnasium import spaces
 from numpy.typing import ArrayLike, NDArray
 
+from sttcbf_gym import plants
 from sttcbf_gym.barrier import STTBarrier, validate_parameters
 from sttcbf_gym.envs.frames import has_display
 from sttcbf_gym.envs.motion_check import MotionCheck, check_motion
@@ -57,6 +58,7 @@ __all__ = [
 ]
 
 FloatArray = NDArray[np.float64]
+_NO_PARAMS = np.zeros(0)
 
 #: Per-axis bound w_bar (m/s^2) on the mismatch between the commanded and the achieved payload
 #: acceleration, used as ``disturbance_bound`` by default: the measured pointwise maximum
@@ -424,6 +426,8 @@ class MultiUAVPayloadEnv(gym.Env):
         self.gains = gains if gains is not None else ControllerGains()
         self.n_uavs = params.n_uavs
         self.a_max = _real("a_max", a_max, positive=True)
+        #: the plant the shield sees: the feedback-linearized payload (a double integrator)
+        self.plant = plants.double_integrator(3)
         hz = _real("physics_hz", physics_hz, positive=True)
         dt = _real("control_period", control_period, positive=True)
         n_sub = round(dt * hz)
@@ -1092,6 +1096,10 @@ class MultiUAVPayloadEnv(gym.Env):
     def shield_output(self) -> tuple[FloatArray, FloatArray | None]:
         return self._p.copy(), self._v.copy()
 
+    def shield_state(self) -> tuple[FloatArray, FloatArray]:
+        """The plant state row (payload position, velocity); no parameters."""
+        return np.concatenate([self._p, self._v]), _NO_PARAMS
+
     def shield_dynamics(self) -> tuple[FloatArray, FloatArray]:
         return np.zeros(3), np.eye(3)
 
@@ -1102,17 +1110,20 @@ class MultiUAVPayloadEnv(gym.Env):
         return np.asarray(u, dtype=np.float64) / self.a_max
 
     def shield_predict(self, u: FloatArray, taus: FloatArray) -> tuple[FloatArray, FloatArray]:
-        """Nominal double integrator p + v tau + u tau^2 / 2 at ``taus``, and the per-axis bound
-        max(|v|, |v + u dt|) on the nominal |p_dot| over the hold (it is linear in tau)."""
-        uu = np.asarray(u, dtype=np.float64)
-        tt = np.asarray(taus, dtype=np.float64)[:, None]
-        pred = self._p + tt * self._v + 0.5 * tt * tt * uu
-        speed = np.maximum(np.abs(self._v), np.abs(self._v + self.control_period * uu))
-        return pred, speed
+        """Nominal double integrator at ``taus`` and its |p_dot| bound (the plant's predict)."""
+        return self._predict(u, taus)[:2]
 
     def shield_accel_bound(self, u: FloatArray) -> FloatArray:
-        """Per-axis bound |u| on the nominal |p_ddot| over the hold (optional protocol member)."""
-        return np.abs(np.asarray(u, dtype=np.float64))
+        """Per-axis bound |u| on the nominal |p_ddot| over the hold (the plant's predict)."""
+        return self._predict(u, np.zeros(1))[2]
+
+    def _predict(self, u: FloatArray, taus: FloatArray) -> tuple[FloatArray, ...]:
+        tau = np.ascontiguousarray(taus, dtype=np.float64).reshape(-1)
+        Y, V, A = np.empty((tau.size, 3)), np.empty(3), np.empty(3)
+        plants.double_integrator_predict(self.shield_state()[0], _NO_PARAMS,
+                                         np.asarray(u, dtype=np.float64), self.control_period,
+                                         tau, Y, V, A)  # fmt: skip
+        return Y, V, A
 
     #: Per-axis bound (m/s^2 per control step) on command changes for which
     #: ``disturbance_bound`` was measured; the shield enforces it (optional protocol member).

@@ -20,6 +20,7 @@ from gymnasium import spaces
 from numpy.polynomial.legendre import leggauss
 from numpy.typing import ArrayLike, NDArray
 
+from sttcbf_gym import plants
 from sttcbf_gym.barrier import STTBarrier, validate_parameters
 from sttcbf_gym.disturbance import (
     DisturbanceFn,
@@ -49,6 +50,7 @@ __all__ = ["OBS_NAMES", "OmniRobotPTRASEnv", "default_spec"]
 FloatArray = NDArray[np.float64]
 
 _SQRT2 = math.sqrt(2.0)
+_NO_PARAMS = np.zeros(0)
 _TWO_PI = 2.0 * math.pi
 # Gauss-Legendre rule mapped to [0, 1]: (node, weight) pairs (5 nodes, exact to degree 9).
 _GL_X, _GL_W = leggauss(5)
@@ -431,6 +433,8 @@ class OmniRobotPTRASEnv(gym.Env):
         # the shield's viability conditions (sttcbf_gym.viability): every world-frame
         # velocity of norm <= v_max is realized with omega = 0 (a straight line) at any theta
         self.shield_velocity_authority = self.v_max
+        #: the plant the shield sees (sttcbf_gym.plants.omni_robot)
+        self.plant = plants.omni_robot(self.v_max)
         self.tube_min_half_width, self.tube_max_rate = synthesis_bounds(
             self.a1, self.a2, 2, v_auth=self.v_max, w_bar=self.disturbance_bound, dt=h
         )  # max_rate = 0.9 (v_max / sqrt(2) - disturbance_bound_eff)
@@ -1328,9 +1332,15 @@ class OmniRobotPTRASEnv(gym.Env):
     def shield_output(self) -> tuple[FloatArray, None]:
         return np.array((self._x1, self._x2)), None
 
+    def shield_state(self) -> tuple[FloatArray, FloatArray]:
+        """The plant state row (x1, x2, theta) and its (empty) parameter row."""
+        return np.array((self._x1, self._x2, self._th)), _NO_PARAMS
+
     def shield_dynamics(self) -> tuple[FloatArray, FloatArray]:
-        c, s = math.cos(self._th), math.sin(self._th)
-        return np.zeros(2), np.array([[c, -s, 0.0], [s, c, 0.0]])
+        """(f, g) of y_dot = f + g u (:func:`sttcbf_gym.plants.omni_robot_dynamics`)."""
+        f, g = np.zeros(2), np.zeros((2, 3))
+        plants.omni_robot_dynamics(self.shield_state()[0], _NO_PARAMS, f, g)
+        return f, g
 
     def action_to_input(self, action: FloatArray) -> FloatArray:
         return np.asarray(action, dtype=np.float64) * self._scale
@@ -1339,42 +1349,17 @@ class OmniRobotPTRASEnv(gym.Env):
         return np.asarray(u, dtype=np.float64) / self._scale
 
     def shield_predict(self, u: FloatArray, taus: FloatArray) -> tuple[FloatArray, FloatArray]:
-        """Nominal (w = 0) positions at offsets ``taus`` under the held input u = (v1, v2, omega).
-
-        Closed form: int_0^tau e^{i(theta + omega s)} ds = tau sinc(omega tau / 2)
-        e^{i(theta + omega tau / 2)}, which is exact and well conditioned as omega -> 0.
-        The bound on |x_i_dot| over the hold is ||(v1, v2)||_2 for both axes.
-        """
+        """Nominal (w = 0) positions at offsets ``taus`` under the held input u = (v1, v2,
+        omega) and the per-axis bound on |x_i_dot|
+        (:func:`sttcbf_gym.plants.omni_robot_predict`)."""
         uu = np.asarray(u, dtype=np.float64).reshape(-1)
         if uu.shape != (3,):
             raise ValueError(f"u must have shape (3,), got {np.shape(u)}")
-        tau = np.asarray(taus, dtype=np.float64).reshape(-1)
-        v1, v2, om = float(uu[0]), float(uu[1]), float(uu[2])
-        half = 0.5 * om * tau
-        mag = tau * np.sinc(half / math.pi)
-        ang = self._th + half
-        C = mag * np.cos(ang)
-        S = mag * np.sin(ang)
-        pos = np.empty((tau.size, 2))
-        pos[:, 0] = self._x1 + (C * v1 - S * v2)
-        pos[:, 1] = self._x2 + (S * v1 + C * v2)
-        speed = math.hypot(v1, v2)
-        return pos, np.array([speed, speed])
-
-    def shield_speed_bound(self, u: FloatArray) -> FloatArray:
-        """Optional protocol extension: per-axis bound on |x_i_dot| (w = 0) under the held u."""
-        uu = np.asarray(u, dtype=np.float64).reshape(-1)
-        speed = math.hypot(float(uu[0]), float(uu[1]))
-        return np.array([speed, speed])
-
-    def shield_accel_bound(self, u: FloatArray) -> FloatArray:
-        """Optional protocol extension: per-axis bound on |x_i_ddot| (w = 0) under the held u.
-
-        x_ddot = omega R(theta + pi/2) (v1, v2), so |x_i_ddot| <= |omega| ||(v1, v2)||.
-        """
-        uu = np.asarray(u, dtype=np.float64).reshape(-1)
-        acc = abs(float(uu[2])) * math.hypot(float(uu[0]), float(uu[1]))
-        return np.array([acc, acc])
+        tau = np.ascontiguousarray(taus, dtype=np.float64).reshape(-1)
+        pos, V, A = np.empty((tau.size, 2)), np.empty(2), np.empty(2)
+        plants.omni_robot_predict(self.shield_state()[0], _NO_PARAMS, uu, self.control_period,
+                                  tau, pos, V, A)  # fmt: skip
+        return pos, V
 
     # =================================================================================
     # rendering

@@ -482,7 +482,7 @@ def _setup_kernel(
 @njit(cache=True, nogil=True, inline="always")
 def _tanh(x: float) -> float:
     """tanh(x) = 1 - 2 / (exp(2 x) + 1): one exp (libm's tanh costs ~3x more; absolute
-    error a few 1e-16, as in :func:`sttcbf_gym.shields._kernels._tanh`)."""
+    error a few 1e-16)."""
     return 1.0 - 2.0 / (math.exp(2.0 * x) + 1.0)
 
 
@@ -832,6 +832,8 @@ class OmniRobotPTRASVectorEnv(VectorEnv):
         self.w_bar = base.w_bar
         self.disturbance_bound = base.disturbance_bound
         self.shield_velocity_authority = base.shield_velocity_authority
+        self.plant = base.plant
+        self._no_params = np.zeros((N, 0))
         self.input_lower, self.input_upper = base.input_lower.copy(), base.input_upper.copy()
         self.a1, self.a2 = base.a1, base.a2
         self.stay_until_tc = base.stay_until_tc
@@ -1528,6 +1530,18 @@ class OmniRobotPTRASVectorEnv(VectorEnv):
             "t": self._t,
             "slot": self._slot,
         }
+
+    def shield_states(self) -> tuple[FloatArray, FloatArray]:
+        """The plant state rows (x1, x2, theta) (N, 3) and the (empty) parameter rows."""
+        return np.stack([self._x1, self._x2, self._th], axis=1), self._no_params
+
+    def shield_times(self) -> FloatArray:
+        """The time of every sub-env (N,)."""
+        return self._t
+
+    def shield_tubes(self) -> tuple[list[Tube | None], IntArray]:
+        """The pool's tubes (None: a free slot) and each sub-env's slot in it."""
+        return self.tube_pool.tubes, self._slot
 
     @property
     def shield_small_angle(self) -> tuple[float, bool, FloatArray, FloatArray]:

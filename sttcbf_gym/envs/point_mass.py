@@ -16,6 +16,7 @@ import numpy as np
 from gymnasium import spaces
 from numpy.typing import NDArray
 
+from sttcbf_gym import plants
 from sttcbf_gym.barrier import STTBarrier
 from sttcbf_gym.disturbance import (
     DisturbanceFn,
@@ -117,6 +118,9 @@ class PointMassEnv(gym.Env):
         self.relative_degree = relative_degree
         self.control_period = float(control_period)
         self.u_max = float(u_max)
+        #: the plant the shield sees (sttcbf_gym.plants)
+        self.plant = (plants.integrator(self.n, self.u_max) if relative_degree == 1
+                      else plants.double_integrator(self.n))  # fmt: skip
         self.disturbance_bound = float(disturbance_bound)
         self.disturbance_mode = check_disturbance_mode(disturbance)
         self.input_lower = np.full(self.n, -self.u_max)
@@ -211,6 +215,11 @@ class PointMassEnv(gym.Env):
     def shield_output(self) -> tuple[FloatArray, FloatArray | None]:
         return self.y, (self.v if self.relative_degree == 2 else None)
 
+    def shield_state(self) -> tuple[FloatArray, FloatArray]:
+        """The plant state row: y (degree 1) or (y, y_dot) (degree 2); no parameters."""
+        x = self.y if self.relative_degree == 1 else np.concatenate([self.y, self.v])
+        return np.asarray(x, dtype=np.float64), np.zeros(0)
+
     def shield_dynamics(self) -> tuple[FloatArray, FloatArray]:
         return np.zeros(self.n), np.eye(self.n)
 
@@ -221,18 +230,20 @@ class PointMassEnv(gym.Env):
         return np.asarray(u, dtype=np.float64) / self.u_max
 
     def shield_predict(self, u: FloatArray, taus: FloatArray) -> tuple[FloatArray, FloatArray]:
-        tt = np.asarray(taus, dtype=np.float64)[:, None]
-        if self.relative_degree == 1:
-            return self.y + tt * u, np.abs(u)
-        pred = self.y + tt * self.v + 0.5 * tt * tt * u
-        speed = np.maximum(np.abs(self.v), np.abs(self.v + self.control_period * u))
-        return pred, speed
+        """Nominal output at ``taus`` and the |y_dot| bound (the plant's ``predict``)."""
+        return self._predict(u, taus)[:2]
 
     def shield_accel_bound(self, u: FloatArray) -> FloatArray:
-        """Bound on |y_ddot| of the nominal motion over a period (optional protocol member)."""
-        if self.relative_degree == 1:
-            return np.zeros(self.n)
-        return np.abs(np.asarray(u, dtype=np.float64))
+        """Bound on |y_ddot| of the nominal motion over a period (the plant's ``predict``)."""
+        return self._predict(u, np.zeros(1))[2]
+
+    def _predict(self, u: FloatArray, taus: FloatArray) -> tuple[FloatArray, ...]:
+        tau = np.ascontiguousarray(taus, dtype=np.float64).reshape(-1)
+        Y, V, A = np.empty((tau.size, self.n)), np.empty(self.n), np.empty(self.n)
+        x, p = self.shield_state()
+        self.plant.predict(x, p, np.asarray(u, dtype=np.float64), self.control_period, tau,
+                           Y, V, A)  # fmt: skip
+        return Y, V, A
 
     # -- disturbance --------------------------------------------------------------------------
     def _w_int(self, t0: float, t1: float) -> FloatArray:

@@ -28,21 +28,23 @@ Sampled-data safety (docs/theory.md §7)
 ---------------------------------------
 The paper's condition is continuous-time, but the environment holds each action for its
 control period dt. Every executed input is therefore *verified* over the whole period: from
-the environment's nominal prediction (``shield_predict``, optional ``shield_accel_bound``),
-the tube's convex-hull bounds on the period, the Lipschitz constant L = sup |phi'| and the
-curvature constant H = sup |phi''| + a1 L^2 of b in the normalized error, and the disturbance
-shift, :meth:`STTCBFShield._verify` computes a lower bound of b on every sub-interval under
-every admissible disturbance (refined x4, x16, x64 where it fails). A step is accepted when
-the bound is >= 0 throughout and >= ``b_margin`` at the end of the period; then y(t) stays in
-the tube for ALL t of the period (Theorem 7.1 of docs/theory.md). The check is skipped when a
-first-order worst-case drop cannot reach ``b_margin`` (§7.7).
+the plant's nominal prediction and motion bounds (:mod:`sttcbf_gym.plant`), the tube's
+convex-hull bounds on the period, the Lipschitz constant L = sup |phi'| and the curvature
+constant H = sup |phi''| + a1 L^2 of b in the normalized error, and the disturbance shift, a
+lower bound of b on every sub-interval under every admissible disturbance is computed (refined
+x4, x16, x64 where it fails). A step is accepted when the bound is >= 0 throughout and
+>= ``b_margin`` at the end of the period; then y(t) stays in the tube for ALL t of the period
+(Theorem 7.1 of docs/theory.md). The check is skipped when a first-order worst-case drop
+cannot reach ``b_margin`` (§7.7).
 
 Candidates, in order (§7.8): the QP solution; the QP with the row tightened by nu; blends
 towards a backup input (relative degree 1: the straight line that ends at the normalized
-error (1 - k dt) e of the tube at t + dt, :func:`sttcbf_gym.viability.backup_velocity`;
-relative degree 2: a PD law on y - c). The first verified one is executed. Relative degree 2
-also bounds the normalized error rate at the end of each period through the input box (a
-heuristic, §7.10).
+error (1 - k dt) e of the tube at t + dt, docs/theory.md §10; relative degree 2: a PD law on
+y - c). The first verified one is executed. Relative degree 2 also bounds the normalized
+error rate at the end of each period through the input box (a heuristic, §7.10).
+
+All of this is the shield core (:mod:`sttcbf_gym.shield_core`, compiled), which this wrapper
+runs on one row and :class:`~sttcbf_gym.shields.BatchedSTTCBFShield` on N rows.
 
 Viability (docs/theory.md §10): for relative degree 1, if the plant declares
 ``shield_velocity_authority`` and the conditions of
@@ -76,26 +78,26 @@ from typing import Any, SupportsFloat
 
 import gymnasium as gym
 import numpy as np
-from numpy.typing import NDArray
+from numpy.typing import ArrayLike, NDArray
 
-from sttcbf_gym.barrier import STTBarrier, barrier_of_error, validate_parameters
+from sttcbf_gym import shield_core as core
+from sttcbf_gym.barrier import STTBarrier, validate_parameters
+from sttcbf_gym.plant import Plant
 from sttcbf_gym.protocol import check_protocol
-from sttcbf_gym.qp import QPResult, RowBoxSolver, make_backend
+from sttcbf_gym.qp import RowBoxSolver, make_backend
+from sttcbf_gym.row_filter import STATUS_NAMES, FilterOptions, RowFilter
 from sttcbf_gym.shields.wrapper_order import check_action_path
 from sttcbf_gym.tube import Tube
 from sttcbf_gym.viability import (
-    SpanTables,
     UnverifiedStepError,
     UnverifiedStepWarning,
     ViabilityError,
     ViabilityReport,
-    backup_velocity,
     cached_check,
     check_start,
     check_start_rd2,
     phi_prime_sup,
     phi_second_sup,
-    verification_radii,
 )
 
 #: what the shield does when no candidate verifies (module docstring)
@@ -275,9 +277,9 @@ class STTCBFShield(gym.Wrapper, gym.utils.RecordConstructorArgs):
         check_protocol(base)
         check_action_path(type(self).__name__, env, allow_wrappers)
         self._base = base
-        self.relative_degree = int(base.relative_degree)
+        self.plant: Plant = base.plant
+        self.relative_degree = self.plant.relative_degree
         dt = float(base.control_period)
-        m = int(np.asarray(base.input_lower).size)
         validate_shield_options(
             alpha=alpha, k1=k1, k2=k2, rho=rho, dt=dt, relative_degree=self.relative_degree,
             n_verify=n_verify, b_margin=b_margin, max_tightening=max_tightening,
@@ -285,34 +287,16 @@ class STTCBFShield(gym.Wrapper, gym.utils.RecordConstructorArgs):
             on_unverified=on_unverified,
         )
         env_barrier = getattr(base, "barrier", None)
-        self.a1 = float(a1 if a1 is not None else getattr(env_barrier, "a1", 2.0))
-        self.a2 = float(a2 if a2 is not None else getattr(env_barrier, "a2", 2.0))
-        self.alpha, self.k1_default, self.k2 = float(alpha), float(k1), float(k2)
-        self.k1 = self.k1_default
-        self.K = np.eye(m) if K is None else np.asarray(K, dtype=np.float64)
-        self.rho = float(rho)
-        self.verify = bool(verify)
-        self.n_verify = n_verify
-        self.b_margin = float(b_margin)
-        self.max_tightening = max_tightening
+        self.options = FilterOptions(
+            alpha=float(alpha), k1=float(k1), k2=float(k2),
+            a1=float(a1 if a1 is not None else getattr(env_barrier, "a1", 2.0)),
+            a2=float(a2 if a2 is not None else getattr(env_barrier, "a2", 2.0)),
+            rho=float(rho), verify=bool(verify), n_verify=n_verify, b_margin=float(b_margin),
+            max_tightening=max_tightening, max_error_rate=max_error_rate,
+        )  # fmt: skip
+        self._set_parameters(backend, K, dt)
         self.correction_penalty = float(correction_penalty)
-        self.max_error_rate = max_error_rate
-        self.dt = dt
-        self.lo = np.asarray(base.input_lower, dtype=np.float64).copy()
-        self.hi = np.asarray(base.input_upper, dtype=np.float64).copy()
-        self.solver: RowBoxSolver = make_backend(backend, self.K, self.rho, lo=self.lo, hi=self.hi)
-        self.backend = backend
-        self._L = phi_prime_sup(self.a2)
-        # sup |phi''| + a1 L^2 bounds the curvature of B along a curve (docs/theory.md §2.6)
-        self._H = phi_second_sup(self.a2) + self.a1 * self._L**2
-        self._umax = np.maximum(np.abs(self.lo), np.abs(self.hi))
-        # optional protocol members (sttcbf_gym.protocol): tighter bounds when present
-        self._speed_fn = getattr(base, "shield_speed_bound", None)
-        limit = getattr(base, "input_rate_limit", None)
-        self._rate_limit = None if limit is None else np.asarray(limit, dtype=np.float64)
         self._u_prev: FloatArray | None = None
-        self._accel_fn = getattr(base, "shield_accel_bound", None)
-        self._taus_levels = [np.linspace(0.0, dt, n_verify * 4**k + 1) for k in range(4)]
         self._tube: Tube | None = None
         self.barrier: STTBarrier | None = None
         self.last_decision: ShieldDecision | None = None
@@ -324,23 +308,48 @@ class STTCBFShield(gym.Wrapper, gym.utils.RecordConstructorArgs):
         self.timing: dict[str, float] = {"filter_s": 0.0, "env_steps": 0}
         self.on_unverified = on_unverified
         self.viability = bool(viability)
-        # optional protocol member: the radius of the ball of output velocities the plant
-        # realizes at every state (the viability theorem and the backup law use it)
-        auth = getattr(base, "shield_velocity_authority", None)
-        self.velocity_authority = None if auth is None else float(auth)
         self.viability_report: ViabilityReport | None = None
         self._episode_flagged = False
         self._ended_unverified = False
         tube0 = getattr(base, "tube", None)
         if self.viability and tube0 is not None:
-            validate_parameters(self.a1, self.a2, tube0.n)
-            bmax = 1.0 - math.log(tube0.n) / self.a1
-            if not bmax > self.b_margin:
-                raise ViabilityError(
-                    f"max_b: max b = 1 - ln(n)/a1 = {bmax:.6g} (a1 = {self.a1}, n = {tube0.n}) "
-                    f"must exceed b_margin = {self.b_margin}: no state can end a step with "
-                    "b >= b_margin, so no step can verify (lower b_margin or raise a1)"
-                )
+            self._check_max_b(tube0.n)
+
+    def _set_parameters(self, backend: str, K: NDArray[np.float64] | None, dt: float) -> None:
+        """The shield's attributes, the QP back-end and the core's row filter."""
+        base, o = self._base, self.options
+        m = self.plant.m
+        self.a1, self.a2, self.alpha, self.k2 = o.a1, o.a2, o.alpha, o.k2
+        self.k1_default = self.k1 = o.k1
+        self.rho, self.verify, self.n_verify = o.rho, o.verify, o.n_verify
+        self.b_margin = o.b_margin
+        self.max_tightening, self.max_error_rate, self.dt = o.max_tightening, o.max_error_rate, dt
+        self.K = np.eye(m) if K is None else np.asarray(K, dtype=np.float64)
+        self.lo = np.asarray(base.input_lower, dtype=np.float64).copy()
+        self.hi = np.asarray(base.input_upper, dtype=np.float64).copy()
+        # validates K, the box and the name; the exact solver of the core needs K diagonal
+        self.solver: RowBoxSolver = make_backend(backend, self.K, self.rho, lo=self.lo, hi=self.hi)
+        self.backend = backend
+        self._L = phi_prime_sup(self.a2)
+        # sup |phi''| + a1 L^2 bounds the curvature of B along a curve (docs/theory.md §2.6)
+        self._H = phi_second_sup(self.a2) + self.a1 * self._L**2
+        limit = getattr(base, "input_rate_limit", None)
+        self._rate_limit = None if limit is None else np.asarray(limit, dtype=np.float64)
+        self.velocity_authority = self.plant.velocity_authority
+        self._rf = RowFilter(
+            self.plant, o, dt=dt, w_bar=float(base.disturbance_bound), lo=self.lo, hi=self.hi,
+            k_diag=np.diag(self.K), rate_limit=self._rate_limit, n_rows=1,
+        )  # fmt: skip
+
+    def _check_max_b(self, n: int) -> None:
+        validate_parameters(self.a1, self.a2, n)
+        bmax = 1.0 - math.log(n) / self.a1
+        if not bmax > self.b_margin:
+            raise ViabilityError(
+                f"max_b: max b = 1 - ln(n)/a1 = {bmax:.6g} (a1 = {self.a1}, n = {n}) "
+                f"must exceed b_margin = {self.b_margin}: no state can end a step with "
+                "b >= b_margin, so no step can verify (lower b_margin or raise a1)"
+            )
 
     # -- tube bookkeeping ---------------------------------------------------------------------
     def _sync_tube(self) -> None:
@@ -350,15 +359,21 @@ class STTCBFShield(gym.Wrapper, gym.utils.RecordConstructorArgs):
         if tube is None:
             raise RuntimeError("the environment has no tube yet: call reset() first")
         validate_parameters(self.a1, self.a2, tube.n)
+        if tube.n != self.plant.n:
+            raise ValueError(f"the tube has n = {tube.n} but the plant's output has n = "
+                             f"{self.plant.n}")  # fmt: skip
         self._tube = tube
         self.n = tube.n
         self.barrier = STTBarrier(tube, self.a1, self.a2)
-        # per span (convex hull): sup |c_dot|, |r_dot| <= max(sup |gL_dot|, sup |gU_dot|), the same
-        # for second derivatives, and r >= min over the span's control points of (cU - cL) / 2
-        self._tables = SpanTables.of(tube)
-        self._span_R = self._tables.rate
-        self._span_Q = self._tables.accel
-        self._span_rlo = self._tables.r_low
+        self._rf.set_tubes([tube])
+
+    def _output(self) -> tuple[float, FloatArray, FloatArray]:
+        """(t, y, y_dot) of the plant now (y_dot is zero at relative degree 1)."""
+        x, p = self._base.shield_state()
+        y, ydot = np.zeros(self.plant.n), np.zeros(self.plant.n)
+        self.plant.output(np.asarray(x, dtype=np.float64), np.asarray(p, dtype=np.float64),
+                          y, ydot)  # fmt: skip
+        return float(self._base.shield_time()), y, ydot
 
     # -- gymnasium API ------------------------------------------------------------------------
     def reset(
@@ -370,12 +385,10 @@ class STTCBFShield(gym.Wrapper, gym.utils.RecordConstructorArgs):
         self._u_prev = None if start is None else np.asarray(start(), dtype=np.float64)
         self.k1 = self.k1_default
         if self.relative_degree == 2:
-            t = float(self._base.shield_time())
-            y, ydot = self._base.shield_output()
-            assert self.barrier is not None and ydot is not None
+            t, y, ydot = self._output()
+            assert self.barrier is not None
             d = self.barrier.derivatives(t, y, order=1)
-            b0 = float(d.b)
-            bdot0 = float(d.b_t + d.b_x @ ydot)
+            b0, bdot0 = float(d.b), float(d.b_t + d.b_x @ ydot)
             if b0 > 0 and bdot0 + self.k1 * b0 < 0:
                 # psi_1(0) >= 0 is needed for the HO-CBF guarantee
                 self.k1 = -bdot0 / b0 * 1.05
@@ -388,29 +401,22 @@ class STTCBFShield(gym.Wrapper, gym.utils.RecordConstructorArgs):
     def _check_reset(self) -> None:
         """The viability conditions for the current tube, plant and start (raises)."""
         assert self._tube is not None and self.barrier is not None
-        base = self._base
         tube = self._tube
-        bmax = 1.0 - math.log(tube.n) / self.a1
-        if not bmax > self.b_margin:
-            raise ViabilityError(
-                f"max_b: max b = 1 - ln(n)/a1 = {bmax:.6g} must exceed b_margin = {self.b_margin}"
-            )
-        t = float(base.shield_time())
-        y, ydot = base.shield_output()
-        b0 = float(self.barrier.value(t, y))
-        start = check_start(b0, self.b_margin)
+        self._check_max_b(tube.n)
+        t, y, ydot = self._output()
+        start = check_start(float(self.barrier.value(t, y)), self.b_margin)
         if not start.holds:
             raise ViabilityError(
                 f"start: {start.describe()}: the start is not in C(0) with room b_margin "
-                f"(x0 = {np.asarray(y).tolist()}; use an x0-aware tube or another start)"
+                f"(x0 = {y.tolist()}; use an x0-aware tube or another start)"
             )
+        w_bar = float(self._base.disturbance_bound)
         if self.relative_degree == 2:
-            _, g = base.shield_dynamics()
+            g = self._input_matrix()
             if g.shape[0] == g.shape[1] and np.allclose(g, np.diag(np.diag(g))):
-                cond = check_start_rd2(
-                    tube, y, ydot, u_max=np.abs(np.diag(g)) * self._umax,
-                    w_bar=float(base.disturbance_bound), a1=self.a1, a2=self.a2,
-                )  # fmt: skip
+                u_max = np.abs(np.diag(g)) * np.maximum(np.abs(self.lo), np.abs(self.hi))
+                cond = check_start_rd2(tube, y, ydot, u_max=u_max, w_bar=w_bar, a1=self.a1,
+                                       a2=self.a2)  # fmt: skip
                 if not cond.holds:
                     raise ViabilityError(f"relative degree 2 start: {cond.describe()}")
             return
@@ -419,12 +425,19 @@ class STTCBFShield(gym.Wrapper, gym.utils.RecordConstructorArgs):
             return
         # per tube, kept in tube.info (an env that synthesized it may have checked it)
         report = cached_check(
-            tube, self.a1, self.a2, v_auth=self.velocity_authority,
-            w_bar=float(base.disturbance_bound), dt=self.dt, b_margin=self.b_margin,
-            n_verify=self.n_verify, accel_bound=self._accel_fn is not None,
+            tube, self.a1, self.a2, v_auth=self.velocity_authority, w_bar=w_bar, dt=self.dt,
+            b_margin=self.b_margin, n_verify=self.n_verify, accel_bound=True,
         )  # fmt: skip
         self.viability_report = report
         report.raise_if_failed("reset")
+
+    def _input_matrix(self) -> FloatArray:
+        """g(x) of the plant now."""
+        x, p = self._base.shield_state()
+        f, g = np.zeros(self.plant.n), np.zeros((self.plant.n, self.plant.m))
+        self.plant.dynamics(np.asarray(x, dtype=np.float64), np.asarray(p, dtype=np.float64),
+                            f, g)  # fmt: skip
+        return g
 
     def step(self, action: Any) -> tuple[Any, SupportsFloat, bool, bool, dict[str, Any]]:
         if self._ended_unverified:
@@ -472,7 +485,7 @@ class STTCBFShield(gym.Wrapper, gym.utils.RecordConstructorArgs):
         info["spec"] = spec
         return True
 
-    # -- the CBF row --------------------------------------------------------------------------
+    # -- the filter ---------------------------------------------------------------------------
     def _check_action(self, action: Any) -> FloatArray:
         shape = self.action_space.shape
         try:
@@ -481,107 +494,53 @@ class STTCBFShield(gym.Wrapper, gym.utils.RecordConstructorArgs):
             raise ValueError(f"action must be numeric with shape {shape}: {exc}") from None
         if a.shape != shape:
             raise ValueError(f"action must have shape {shape}, got {a.shape}")
-        if not np.all(np.isfinite(a)):
+        if not np.isfinite(a).all():
             raise ValueError(f"action must be finite, got {a.tolist()}")
         return a
 
-    def _row_rd1(
-        self, t: float, y: FloatArray, f: FloatArray, g: FloatArray, wbar: float
-    ) -> tuple[FloatArray, float, float]:
-        """(a, beta, b) for relative degree 1, in plain floats (the per-step hot path)."""
-        assert self._tube is not None
-        gam, gdot, _ = self._tube.evaluate_scalar(t)
-        self._ctx_gdot = gdot  # reused by _may_violate
-        gl, gd, yl = gam.tolist(), gdot.tolist(), y.tolist()
-        n, a1, a2 = self.n, self.a1, self.a2
-        z, dphi, inv_r, e_t = [0.0] * n, [0.0] * n, [0.0] * n, [0.0] * n
-        for i in range(n):
-            r = 0.5 * (gl[n + i] - gl[i])
-            ir = 1.0 / r
-            ei = (yl[i] - 0.5 * (gl[n + i] + gl[i])) * ir
-            th = math.tanh(a2 * ei)
-            z[i] = a1 * ei * th
-            dphi[i] = th + a2 * ei * (1.0 - th * th)
-            inv_r[i] = ir
-            e_t[i] = -(0.5 * (gd[n + i] + gd[i]) + ei * 0.5 * (gd[n + i] - gd[i])) * ir
-        zm = max(z)
-        ex = [math.exp(zi - zm) for zi in z]
-        s = sum(ex)
-        b = 1.0 - (zm + math.log(s)) / a1
-        bx = [-(ex[i] / s) * dphi[i] * inv_r[i] for i in range(n)]
-        b_t = sum(-(ex[i] / s) * dphi[i] * e_t[i] for i in range(n))
-        bx_arr = np.array(bx)
-        beta = -self.alpha * b - b_t - float(bx_arr @ f) + wbar * sum(abs(v) for v in bx)
-        return bx_arr @ g, beta, b
-
-    def row(self) -> tuple[FloatArray, float, float]:
-        """The CBF row (a, beta) with nu = 0 and b, at the current state (docs/theory.md §4)."""
+    def _load_row(self, u_ref: FloatArray) -> None:
+        """The core's inputs for the current state (one row)."""
         self._sync_tube()
-        assert self.barrier is not None
-        base = self._base
-        t = float(base.shield_time())
-        y, ydot = base.shield_output()
-        f, g = base.shield_dynamics()
-        wbar = float(base.disturbance_bound)
-        if self.relative_degree == 1:
-            return self._row_rd1(t, np.asarray(y, dtype=np.float64), f, g, wbar)
-        assert ydot is not None
-        self._ctx_gdot = self._tube.evaluate_scalar(t)[1]  # type: ignore[union-attr]
-        d = self.barrier.derivatives(t, y, order=2)
-        assert d.b_tt is not None and d.b_tx is not None and d.b_xx is not None
-        b = float(d.b)
-        bx = d.b_x
-        bdot = float(d.b_t + bx @ ydot)
-        drift = float(d.b_tt + 2.0 * d.b_tx @ ydot + ydot @ d.b_xx @ ydot + bx @ f)
-        beta = (
-            -drift
-            - (self.k1 + self.k2) * bdot
-            - self.k1 * self.k2 * b
-            + wbar * float(np.abs(bx).sum())
-        )
-        return bx @ g, beta, b
+        base, rf = self._base, self._rf
+        x, p = base.shield_state()
+        rf.X[0] = x
+        if p.size:
+            rf.P[0] = p
+        rowf = rf.rowf[0]
+        rowf[core.R_T] = base.shield_time()
+        rowf[core.R_K1] = self.k1
+        if self._u_prev is None:
+            rowf[core.R_HASPREV] = 0.0
+        else:
+            rowf[core.R_HASPREV] = 1.0
+            rf.UP[0] = self._u_prev
+        rf.UR[0] = u_ref
 
-    # -- the filter ---------------------------------------------------------------------------
     def filter(self, action: Any) -> ShieldDecision:
         """Filter one policy action at the current state (does not step the env)."""
         t_start = time.perf_counter()
         a_pol = self._check_action(action)
         base = self._base
         u_ref = np.asarray(base.action_to_input(a_pol), dtype=np.float64)
-        a_row, beta0, b = self.row()
-        self._context()
-        self._step_lo, self._step_hi = self._input_box()
-        scale = max(float(np.abs(a_row).max()), 1e-12)
-        a_s = a_row / scale
-        res = self.solver.solve(u_ref, a_s, beta0 / scale, self._step_lo, self._step_hi)
-        u, status, slack = res.u, res.status, res.slack
-        nu, rounds, verified, margin = 0.0, 0, True, math.inf
-        if self.verify and self._may_violate(b, u):
-            u, status, slack, nu, rounds, verified, margin = self._verified_input(
-                u_ref, a_s, beta0, scale, res
-            )
-        u = np.minimum(np.maximum(u, self._step_lo), self._step_hi)  # rounding only
+        self._load_row(u_ref)
+        rf = self._rf
+        if self.backend == "fast":
+            rf.run()
+        else:
+            self._run_backend(u_ref)
+        u = rf.U[0, 0].copy()
+        outf, outi = rf.outf[0], rf.outi[0]
         a_exec = np.asarray(base.input_to_action(u), dtype=np.float64)
-        a_exec = np.minimum(np.maximum(a_exec, -1.0), 1.0)
+        np.clip(a_exec, -1.0, 1.0, out=a_exec)
         diff = a_exec - a_pol
         corr = math.sqrt(float(diff @ diff))
+        status, verified = STATUS_NAMES[outi[core.OI_STATUS]], bool(outi[core.OI_VERIFIED])
         decision = ShieldDecision(
-            policy_action=a_pol,
-            executed_action=a_exec,
-            u_policy=u_ref,
-            u_executed=u,
-            intervened=corr > 1e-9,
-            correction_norm=corr,
-            b=b,
-            slack=float(slack * scale),
-            status=status,
-            verified=verified,
-            verified_margin=float(margin),
-            tightening=float(nu),
-            rounds=rounds,
-            backend=res.backend,
-            solve_time=time.perf_counter() - t_start,
-        )
+            a_pol, a_exec, u_ref, u, corr > 1e-9, corr, float(outf[core.O_B]),
+            float(outf[core.O_SLACK]), status, verified, float(outf[core.O_MARGIN]),
+            float(outf[core.O_NU]), int(outf[core.O_ROUNDS]), self.backend,
+            time.perf_counter() - t_start,
+        )  # fmt: skip
         st = self.stats
         st["steps"] += 1
         st["interventions"] += decision.intervened
@@ -592,214 +551,50 @@ class STTCBFShield(gym.Wrapper, gym.utils.RecordConstructorArgs):
         self.last_decision = decision
         return decision
 
-    def _verified_input(
-        self, u_ref: FloatArray, a_s: FloatArray, beta0: float, scale: float, res: QPResult
-    ) -> tuple[FloatArray, str, float, float, int, bool, float]:
-        """Search the candidates (docs/theory.md §7.8) for one that verifies."""
-        best: tuple[float, FloatArray, str, float, float] | None = None
-        nu, rounds = 0.0, 0
-        while True:
-            margin = self._verify_refined(res.u)
-            if best is None or margin > best[0]:
-                best = (margin, res.u, res.status, res.slack, nu)
-            if margin >= 0.0:
-                return res.u, res.status, res.slack, nu, rounds, True, margin
-            stuck = res.status == "relaxed" or not math.isfinite(margin)
-            if rounds >= self.max_tightening or stuck:
-                break
-            rounds += 1
-            nu += max(2.0 * (-margin) / self.dt, 1e-3 * (1.0 + abs(beta0)))
-            res = self.solver.solve(
-                u_ref, a_s, (beta0 + nu) / scale, self._step_lo, self._step_hi
-            )
-        u_bk = self._backup_input()
-        u_last = best[1]
-        for theta in (0.25, 0.5, 0.75, 1.0):
-            u = (1.0 - theta) * u_last + theta * u_bk
-            margin = self._verify_refined(u)
-            if margin > best[0]:
-                best = (margin, u, "backup", 0.0, nu)
-            if margin >= 0.0:
-                return u, "backup", 0.0, nu, rounds, True, margin
-        if best[0] > -math.inf:
-            # nothing verified: the largest certified lower bound of b (flagged)
-            margin, u, status, slack, nu = best
-            return u, status, slack, nu, rounds, False, margin
-        # every bound is -inf (nothing is certified at all, e.g. a tube too thin for the
-        # period): the backup input (theta = 1, u = u_bk exactly), never the policy's action
-        return u, "backup", 0.0, nu, rounds, False, margin
+    def _run_backend(self, u_ref: FloatArray) -> None:
+        """A named QP back-end: it solves the QP of eq. (8) with the full K; if its solution
+        does not verify, the core's candidate search (exact solver, K's diagonal) decides."""
+        rf = self._rf
+        rf.run(mode=core.MODE_ROW)
+        a, lo, hi = rf.U[0, 0].copy(), rf.U[0, 1].copy(), rf.U[0, 2].copy()
+        beta0, b = float(rf.outf[0, core.O_BETA]), float(rf.outf[0, core.O_B])
+        scale = max(float(np.abs(a).max()), 1e-12)
+        res = self.solver.solve(u_ref, a / scale, beta0 / scale, lo, hi)
+        margin = math.inf
+        if self.verify:
+            rf.UR[0] = res.u
+            rf.run(mode=core.MODE_VERIFY)
+            rf.UR[0] = u_ref
+            margin = float(rf.outf[0, core.O_MARGIN])
+            if margin < 0.0:
+                rf.run()
+                return
+        rf.U[0, 0] = np.clip(res.u, lo, hi)
+        rf.outf[0, [core.O_B, core.O_SLACK, core.O_MARGIN, core.O_NU, core.O_ROUNDS]] = (
+            b, res.slack * scale, margin, 0.0, 0.0)  # fmt: skip
+        rf.outi[0] = (core.RELAXED if res.status == "relaxed" else core.OPTIMAL, 1)
 
-    def _backup_input(self) -> FloatArray:
-        """Input that steers the output towards the tube centre (clipped to the box)."""
-        assert self._tube is not None
-        base = self._base
-        t = float(base.shield_time())
-        y, ydot = base.shield_output()
-        f, g = base.shield_dynamics()
-        c, r, cd, _, cdd, _ = self._tube.center_radius(t, order=2)
-        if self.relative_degree == 1:
-            # the viability theorem's law (sttcbf_gym.viability.backup_velocity)
-            c_end, r_end = self._tube.center_radius(t + self.dt, order=0)[:2]
-            target = backup_velocity(
-                c, r, c_end, r_end, np.asarray(y, dtype=np.float64), self.dt,
-                self.velocity_authority,
-            )  # fmt: skip
-        else:
-            assert ydot is not None
-            wn = min(3.0, 0.3 / self.dt)
-            target = cdd - wn * wn * (np.asarray(y) - c) - 2.0 * wn * (np.asarray(ydot) - cd)
-        u = np.linalg.lstsq(g, target - f, rcond=None)[0]
-        # scale rather than clip, so the output still moves towards the centre
-        mid = 0.5 * (self.lo + self.hi)
-        half = 0.5 * (self.hi - self.lo)
-        excess = float(np.max(np.abs(u - mid) / half))
-        if excess > 1.0:
-            u = mid + (u - mid) / excess
-        return np.minimum(np.maximum(u, self._step_lo), self._step_hi)
+    # -- inspection (tests, diagnostics) ------------------------------------------------------
+    def row(self) -> tuple[FloatArray, float, float]:
+        """The CBF row (a, beta) with nu = 0 and b, at the current state (docs/theory.md §4)."""
+        self._load_row(np.zeros(self.plant.m))
+        self._rf.run(mode=core.MODE_ROW)
+        out = self._rf.outf[0]
+        return self._rf.U[0, 0].copy(), float(out[core.O_BETA]), float(out[core.O_B])
 
-    def _input_box(self) -> tuple[FloatArray, FloatArray]:
-        """The input box of this step: the physical bounds; for relative degree 2 also
-        |e_i_dot| <= max_error_rate at the end of the period; and, if the environment
-        declares ``input_rate_limit``, |u - u_previous| <= that limit.
+    def backup_input(self) -> FloatArray:
+        """The backup input at the current state, in this step's input box (§7.8, §10)."""
+        self._load_row(np.zeros(self.plant.m))
+        self._rf.run(mode=core.MODE_BACKUP)
+        return self._rf.U[0, 0].copy()
 
-        A double integrator may build up speed relative to the tube while b sits at its
-        margin; the curvature term y_dot^T b_xx y_dot of the HO-CBF row then outgrows the
-        input bounds and the row becomes infeasible. Bounding the normalized error rate keeps
-        that term below what the inputs can compensate (heuristic; docs/theory.md §7.10).
-        """
-        lo, hi = self._error_rate_box()
-        limit = self._rate_limit
-        if limit is None or self._u_prev is None:
-            return lo, hi
-        # the environment's disturbance bound holds only for commands that change slowly
-        r_lo = np.maximum(self._u_prev - limit, self.lo)
-        r_hi = np.minimum(self._u_prev + limit, self.hi)
-        lo2, hi2 = np.maximum(lo, r_lo), np.minimum(hi, r_hi)
-        empty = lo2 > hi2
-        if np.any(empty):  # the rate limit wins: the nearest point of its box
-            near = np.clip(0.5 * (lo + hi), r_lo, r_hi)
-            lo2 = np.where(empty, near, lo2)
-            hi2 = np.where(empty, near, hi2)
-        return lo2, hi2
-
-    def _error_rate_box(self) -> tuple[FloatArray, FloatArray]:
-        if self.relative_degree == 1 or self.max_error_rate == 0.0:
-            return self.lo, self.hi
-        assert self._tube is not None
-        base = self._base
-        t = self._ctx_t
-        y, ydot = base.shield_output()
-        f, g = base.shield_dynamics()
-        if not (g.shape[0] == g.shape[1] and np.allclose(g, np.diag(np.diag(g)))):
-            return self.lo, self.hi
-        _, r, cd, rd, _, _ = self._tube.center_radius(t + self.dt, order=1)
-        c0, r0 = self._tube.center_radius(t, order=0)[:2]
-        e = (np.asarray(y) - c0) / r0
-        rate = self.max_error_rate
-        if rate is None:  # from |b_x| u ~ u / r against (2 a2 + a1 L^2) e_dot^2
-            umin = float(np.min(self._umax))
-            rate = 0.5 * math.sqrt(umin / (float(r.min()) * self._H))
-        gd = np.diag(g)
-        centre_speed = cd + e * rd
-        lo_acc = (centre_speed - rate * r - np.asarray(ydot)) / self.dt - f
-        hi_acc = (centre_speed + rate * r - np.asarray(ydot)) / self.dt - f
-        u1, u2 = lo_acc / gd, hi_acc / gd
-        lo = np.maximum(self.lo, np.minimum(u1, u2))
-        hi = np.minimum(self.hi, np.maximum(u1, u2))
-        empty = lo > hi
-        if np.any(empty):
-            # already too fast: brake as hard as the bounds allow (the box collapses there)
-            brake = np.clip(0.5 * (u1 + u2), self.lo, self.hi)
-            lo = np.where(empty, brake, lo)
-            hi = np.where(empty, brake, hi)
-        return lo, hi
-
-    # -- sampled-data verification ------------------------------------------------------------
-    def _disturbance_shift(self, taus: FloatArray) -> FloatArray:
-        wbar = float(self._base.disturbance_bound)
-        if self.relative_degree == 1:
-            return wbar * taus
-        return 0.5 * wbar * taus * taus
-
-    def _context(self) -> None:
-        """Tube bounds on the coming period (B-spline convex hull), shared by the checks."""
-        t = float(self._base.shield_time())
-        sl = self._tables.spans(t, t + self.dt)
-        self._ctx_t = t
-        self._ctx_R = self._span_R[sl].max(axis=0)
-        self._ctx_Q = self._span_Q[sl].max(axis=0)
-        self._ctx_rlo = self._span_rlo[sl].min(axis=0)
-
-    def _may_violate(self, b: float, u: FloatArray) -> bool:
-        """False when the held input u cannot bring b below b_margin within one period.
-
-        First-order worst-case drop L max_i (V_i + 2 R_i) dt / r_min_i (docs/theory.md (7.8));
-        the fallback speed bound assumes f = 0 and g constant over the period.
-        """
-        base = self._base
-        wbar = float(base.disturbance_bound)
-        speed = self._speed_fn
-        if speed is not None and self.relative_degree == 1:
-            V = np.asarray(speed(u), dtype=np.float64) + wbar
-        else:
-            _, g = base.shield_dynamics()
-            push = np.abs(g) @ self._umax + wbar
-            if self.relative_degree == 1:
-                V = push
-            else:
-                _, ydot = base.shield_output()
-                V = np.abs(ydot) + push * self.dt
-        gdot = np.abs(self._ctx_gdot)
-        n = self.n
-        R = np.minimum(np.maximum(gdot[:n], gdot[n:]) + self._ctx_Q * self.dt, self._ctx_R)
-        drop = self._L * float(np.max((V + 2.0 * R) * self.dt / self._ctx_rlo))
-        return b - drop < self.b_margin
-
-    def _verify(self, u: FloatArray, level: int = 0) -> float:
-        """Worst-case lower bound of b over the period minus the requirements (>= 0: safe).
-
-        The margin (7.7) of docs/theory.md §7.2-7.5. ``level`` k uses ``n_verify * 4**k``
-        sub-intervals; the bounds are per sub-interval.
-        """
-        assert self._tube is not None
-        base = self._base
-        t = self._ctx_t
-        taus = self._taus_levels[level]
-        y_nom, V = base.shield_predict(u, taus)
-        accel = self._accel_fn
-        gam = self._tube.values(t + taus)
-        n = self.n
-        lo, hi = gam[:, :n], gam[:, n:]
-        r = 0.5 * (hi - lo)
-        e = (y_nom - 0.5 * (hi + lo)) / r
-        B = barrier_of_error(e, self.a1, self.a2)[0]
-        R = self._ctx_R
-        dtau = self.dt / (taus.size - 1)
-        # lower bound of r_i on each sub-interval, and the e-speed bound E there ((7.2), (7.3))
-        r_min, denom = verification_radii(r, R, self._ctx_rlo, dtau)
-        if np.any(denom <= 0.0):
-            return -math.inf
-        abs_e = np.abs(e)
-        e_hat = np.maximum(abs_e[:-1], abs_e[1:])
-        E = (np.asarray(V, dtype=np.float64) + R * (1.0 + e_hat)) / denom  # (J, n)
-        Emax = E.max(axis=1)
-        if accel is None:
-            between = self._L * Emax * 0.5 * dtau
-        else:
-            A = np.asarray(accel(u), dtype=np.float64)
-            Q = self._ctx_Q
-            Ed = (A + Q * (1.0 + e_hat + 0.5 * dtau * E) + 2.0 * E * R) / r_min
-            between = (self._H * Emax * Emax + self._L * Ed.max(axis=1)) * (dtau * dtau / 8.0)
-        dist = self._L * (self._disturbance_shift(taus[1:])[:, None] / r_min).max(axis=1)
-        lower = np.minimum(B[:-1], B[1:]) - between - dist
-        end = B[-1] - dist[-1] - self.b_margin
-        return float(min(lower.min(), end))
-
-    def _verify_refined(self, u: FloatArray) -> float:
-        """:meth:`_verify` at increasing resolution until it passes (narrow tubes need it)."""
-        margin = -math.inf
-        for level in range(len(self._taus_levels)):
-            margin = max(margin, self._verify(u, level))
-            if margin >= 0.0 or (margin == -math.inf and level > 0):
-                break
-        return margin
+    def verify_input(self, u: ArrayLike) -> float:
+        """The certified margin of holding the physical input u over the coming period
+        (>= 0: b stays >= 0 throughout and ends >= b_margin under every admissible
+        disturbance; docs/theory.md §7)."""
+        uu = np.asarray(u, dtype=np.float64).reshape(-1)
+        if uu.shape != (self.plant.m,) or not np.isfinite(uu).all():
+            raise ValueError(f"u must be {self.plant.m} finite numbers, got {uu.tolist()}")
+        self._load_row(uu)
+        self._rf.run(mode=core.MODE_VERIFY)
+        return float(self._rf.outf[0, core.O_MARGIN])
