@@ -77,11 +77,12 @@ except ImportError:  # run from a checkout without PYTHONPATH
     sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
     import sttcbf_gym  # noqa: F401
 
-from sttcbf_gym.cli import ArgumentParser, UsageError, run_main, write_text_atomic
+from sttcbf_gym import jsonio
+from sttcbf_gym.cli import ArgumentParser, UsageError, run_main
 from sttcbf_gym.controllers import ZeroPolicy
 from sttcbf_gym.envs.layouts import default_spec
 from sttcbf_gym.qp import QPResult
-from sttcbf_gym.reproduce import _json_safe, quiet_stdout
+from sttcbf_gym.quiet import quiet_stdout
 from sttcbf_gym.shields import STTCBFShield
 from sttcbf_gym.spec import Box, ReachWindow, Spec, UnsafeBox
 from sttcbf_gym.tube import InfeasibleSpecError, Tube, synthesize_tube
@@ -1239,7 +1240,7 @@ def run(cfg: Config, sections: Sequence[str] | None = None) -> dict[str, Any]:
             res[name]["section_seconds"] = time.perf_counter() - s0
     res["targets"] = targets(res)
     res["total_seconds"] = time.perf_counter() - t0
-    return _json_safe(res)
+    return jsonio.to_jsonable(res)
 
 
 def main(argv: Sequence[str] | None = None) -> int:
@@ -1256,9 +1257,9 @@ def main(argv: Sequence[str] | None = None) -> int:
     if args.out is not None and Path(args.out).is_dir():
         raise UsageError(f"--out {args.out!r} is a folder; give the path of a JSON file")
     res = run(QUICK if args.quick else FULL, args.sections)
-    text = json.dumps(res, indent=1, allow_nan=False)
+    text = jsonio.dumps(res, indent=1)
     if args.out:
-        write_text_atomic(args.out, text + "\n")
+        jsonio.write_text_atomic(args.out, text + "\n")
     print(text)
     return 0
 

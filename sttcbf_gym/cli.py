@@ -31,6 +31,7 @@ from collections.abc import Callable, Iterator, Mapping, Sequence
 from pathlib import Path
 from typing import Any, NoReturn
 
+from sttcbf_gym.jsonio import current_umask, write_text_atomic
 from sttcbf_gym.spec import Spec, SpecError
 from sttcbf_gym.validation import did_you_mean
 
@@ -215,12 +216,6 @@ def check_spec_option(env_id: str) -> None:
 # ------------------------------------------------------------------------------------------
 # outputs
 # ------------------------------------------------------------------------------------------
-def _umask() -> int:
-    mask = os.umask(0)
-    os.umask(mask)
-    return mask
-
-
 def check_output_dir(out: str | os.PathLike[str], *, overwrite: bool = False) -> Path:
     """``Path(out)``; UsageError if it is a file, or a non-empty folder without
     ``overwrite``."""
@@ -252,7 +247,7 @@ def staged_output(
     with validating(f"--out {str(out)!r}"):
         p.parent.mkdir(parents=True, exist_ok=True)
         stage = Path(tempfile.mkdtemp(prefix=f".{p.name}.partial-", dir=p.parent))
-    stage.chmod(0o777 & ~_umask())
+    stage.chmod(0o777 & ~current_umask())
     try:
         yield stage
     except BaseException:
@@ -274,23 +269,6 @@ def staged_output(
     os.rename(stage, p)
     if old is not None:
         shutil.rmtree(old, ignore_errors=True)
-
-
-def write_text_atomic(path: str | os.PathLike[str], text: str) -> Path:
-    """Write ``text`` to a temporary file beside ``path``, then rename it to ``path``."""
-    p = Path(path)
-    p.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=f".{p.name}.partial-", dir=p.parent)
-    try:
-        with os.fdopen(fd, "w") as fh:
-            fh.write(text)
-        os.chmod(tmp, 0o666 & ~_umask())
-        os.replace(tmp, p)
-    except BaseException:
-        with contextlib.suppress(OSError):
-            os.unlink(tmp)
-        raise
-    return p
 
 
 # ------------------------------------------------------------------------------------------

@@ -54,6 +54,7 @@ import gymnasium as gym
 import numpy as np
 from numpy.typing import NDArray
 
+from sttcbf_gym import jsonio
 from sttcbf_gym.validation import did_you_mean
 
 __all__ = [
@@ -166,7 +167,7 @@ class EpisodeRecord:
     error: str | None = None
 
     def to_dict(self) -> dict[str, Any]:
-        return {k: _json_value(v) for k, v in asdict(self).items()}
+        return {k: jsonio.to_jsonable(v) for k, v in asdict(self).items()}
 
 
 @dataclass
@@ -314,7 +315,7 @@ class EvalMetrics:
     mean_length: float
 
     def to_dict(self) -> dict[str, Any]:
-        return {f.name: _json_value(getattr(self, f.name)) for f in fields(self)}
+        return {f.name: jsonio.to_jsonable(getattr(self, f.name)) for f in fields(self)}
 
 
 def _mean(xs: Sequence[float]) -> float:
@@ -396,9 +397,9 @@ class EvaluationResult:
             "name": self.name,
             "env_id": self.env_id,
             "shielded": self.shielded,
-            "config": _json_value(self.config),
+            "config": jsonio.to_jsonable(self.config),
             "wall_time": self.wall_time,
-            "steps_per_second": _json_value(self.steps_per_second),
+            "steps_per_second": jsonio.to_jsonable(self.steps_per_second),
             "metrics": self.metrics.to_dict(),
         }
         if episodes:
@@ -967,22 +968,6 @@ def error_summary(result: EvaluationResult) -> str | None:
 # ------------------------------------------------------------------------------------------
 # reporting
 # ------------------------------------------------------------------------------------------
-def _json_value(v: Any) -> Any:
-    if isinstance(v, dict):
-        return {str(k): _json_value(x) for k, x in v.items()}
-    if isinstance(v, list | tuple):
-        return [_json_value(x) for x in v]
-    if isinstance(v, np.generic):
-        v = v.item()
-    if isinstance(v, np.ndarray):
-        return [_json_value(x) for x in v.tolist()]
-    if isinstance(v, float) and not math.isfinite(v):
-        return None
-    if isinstance(v, Path):
-        return str(v)
-    return v
-
-
 def _label(r: EvaluationResult) -> str:
     return f"{r.name} [{'shield' if r.shielded else 'no shield'}]"
 
@@ -1047,10 +1032,7 @@ def format_table(results: Iterable[EvaluationResult]) -> str:
 
 def write_json(results: Sequence[EvaluationResult], path: str | os.PathLike[str]) -> Path:
     """All results (metrics, configuration and per-episode records) as one JSON file."""
-    p = Path(path)
-    p.parent.mkdir(parents=True, exist_ok=True)
-    p.write_text(json.dumps({"results": [r.to_dict() for r in results]}, indent=2))
-    return p
+    return jsonio.write_json(path, {"results": [r.to_dict() for r in results]}, indent=2)
 
 
 def _flat_metrics(r: EvaluationResult) -> dict[str, Any]:

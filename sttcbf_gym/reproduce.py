@@ -90,6 +90,7 @@ import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
 import sttcbf_gym  # noqa: F401 - registers the environments
+from sttcbf_gym import jsonio
 from sttcbf_gym.barrier import STTBarrier, barrier_of_error, inner_box_radius
 from sttcbf_gym.controllers import STTBaselinePolicy, ZeroPolicy
 from sttcbf_gym.envs.omni_robot import OmniRobotPTRASEnv
@@ -158,27 +159,6 @@ class CaseUnavailableError(RuntimeError):
 # --------------------------------------------------------------------------------------------
 # helpers
 # --------------------------------------------------------------------------------------------
-def _finite(x: float) -> float | None:
-    return float(x) if math.isfinite(x) else None
-
-
-def _json_safe(obj: Any) -> Any:
-    """Replace numpy types by Python ones and non-finite floats by ``None`` (strict JSON)."""
-    if isinstance(obj, dict):
-        return {str(k): _json_safe(v) for k, v in obj.items()}
-    if isinstance(obj, list | tuple):
-        return [_json_safe(v) for v in obj]
-    if isinstance(obj, np.ndarray):
-        return _json_safe(obj.tolist())
-    if isinstance(obj, np.bool_ | bool):
-        return bool(obj)
-    if isinstance(obj, np.integer | int):
-        return int(obj)
-    if isinstance(obj, np.floating | float):
-        return _finite(float(obj))
-    return obj
-
-
 def _round_series(x: ArrayLike, digits: int = 6) -> list[Any]:
     arr = np.asarray(x, dtype=np.float64)
     return np.round(arr, digits).tolist()
@@ -928,8 +908,8 @@ def reproduce_robot(
         "figures": {k: _series(v) for k, v in fr.items()},
         "runtime_s": time.perf_counter() - t_start,
     }
-    safe = _json_safe(result)
-    (out / ROBOT_FILES["json"]).write_text(json.dumps(safe, indent=1, allow_nan=False))
+    safe = jsonio.to_jsonable(result)
+    jsonio.write_json(out / ROBOT_FILES["json"], safe, indent=1)
     return safe
 
 # --------------------------------------------------------------------------------------------
@@ -1648,8 +1628,8 @@ def reproduce_uav(
         }
     finally:
         env.close()
-    safe = _json_safe(result)
-    (out / files["json"]).write_text(json.dumps(safe, indent=1, allow_nan=False))
+    safe = jsonio.to_jsonable(result)
+    jsonio.write_json(out / files["json"], safe, indent=1)
     return safe
 
 

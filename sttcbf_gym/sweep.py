@@ -49,6 +49,7 @@ from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any
 
+from sttcbf_gym import jsonio
 from sttcbf_gym.evaluation import (
     _DISPLAY,
     BUILTIN_POLICIES,
@@ -81,12 +82,8 @@ LEDGER_PREFIX = "sttcbf-sweep-ledger-"
 _MODEL_FILES = ("model.zip", "vecnormalize.pkl", "config.json")
 
 
-def _canonical(obj: Any) -> str:
-    return json.dumps(obj, sort_keys=True, separators=(",", ":"), default=str)
-
-
 def _digest(obj: Any) -> str:
-    return hashlib.sha256(_canonical(obj).encode()).hexdigest()[:20]
+    return hashlib.sha256(jsonio.canonical_json(obj).encode()).hexdigest()[:20]
 
 
 def _version() -> str:
@@ -323,7 +320,7 @@ class SweepConfig:
                 if many_envs:
                     parts.append(env_id)
                 if many_kw and kw:
-                    parts.append(_canonical(kw))
+                    parts.append(jsonio.canonical_json(kw))
                 if len(self.seeds) > 1:
                     parts.append(f"seeds {seed}+")
                 cells.append(
@@ -564,18 +561,6 @@ class SweepResult:
         return not self.summary["failures"] and not self.summary["missing_cells"]
 
 
-def _np_scalar(o: Any) -> Any:
-    if hasattr(o, "item"):
-        return o.item()
-    raise TypeError(f"not JSON serializable: {type(o).__name__}")
-
-
-def _write_atomic(path: Path, data: bytes) -> None:
-    tmp = path.with_name(path.name + f".tmp{os.getpid()}")
-    tmp.write_bytes(data)
-    os.replace(tmp, path)
-
-
 def _policy_files(policy: str) -> dict[str, bytes]:
     """The model zip of ``policy`` and its ``config.json``/``vecnormalize.pkl`` siblings."""
     from sttcbf_gym.evaluation import _vecnormalize_candidates
@@ -675,7 +660,7 @@ def run_sweep(
             def store_run(files: dict[str, bytes], folder: Path = folder, pol: str = pol) -> None:
                 folder.mkdir(parents=True, exist_ok=True)
                 for name, data in files.items():
-                    _write_atomic(folder / name, data)
+                    jsonio.write_bytes_atomic(folder / name, data)
                 models[pol] = {n: files[n] for n in _MODEL_FILES}
                 digests[pol] = _files_digest(models[pol])
                 say(f"trained {pol} -> {folder}")
@@ -709,7 +694,7 @@ def run_sweep(
 
             def store_chunk(rec: dict[str, Any], path: Path = path) -> None:
                 # Python's JSON round-trips floats exactly, inf included
-                _write_atomic(path, json.dumps(rec, default=_np_scalar).encode())
+                jsonio.write_json(path, rec, nonfinite="keep")
                 done[0] += 1
                 if done[0] % step == 0 or done[0] == n_jobs:
                     say(f"  {done[0]}/{n_jobs} chunks, {time.perf_counter() - t_eval:.1f} s")
@@ -769,7 +754,7 @@ def run_sweep(
     # the table files replace those of an earlier run together, once all are written
     with staged_output(out, merge=True) as stage:
         write_report(results, stage, plots=plots)
-        (stage / "sweep.json").write_text(json.dumps(summary, indent=2, default=str))
+        jsonio.write_json(stage / "sweep.json", summary, indent=2, nonfinite="keep", default=str)
     if results:
         say(format_table(results))
     if retried:
@@ -964,7 +949,8 @@ def check_config(config: SweepConfig) -> None:
         TrainConfig.from_dict({**run.options, "out": "unused"})
     for env_id, kw in itertools.product(config.env_ids, config.env_kwargs):
         for sh in config.shields:
-            where = f"{env_id}, env_kwargs {_canonical(kw)}, shield {_canonical(sh)}"
+            kw_text, sh_text = jsonio.canonical_json(kw), jsonio.canonical_json(sh)
+            where = f"{env_id}, env_kwargs {kw_text}, shield {sh_text}"
             try:
                 opts = {k: v for k, v in sh.items() if k != "shield"}
                 on = bool(sh.get("shield", True))

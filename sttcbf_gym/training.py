@@ -28,7 +28,6 @@ for it. Steps without intervention are stored exactly as plain PPO stores them.
 
 from __future__ import annotations
 
-import json
 import math
 import os
 import sys
@@ -55,6 +54,7 @@ from stable_baselines3.common.vec_env import (
     VecNormalize,
 )
 
+from sttcbf_gym import jsonio
 from sttcbf_gym.evaluation import (
     EvaluationResult,
     SB3Policy,
@@ -634,28 +634,6 @@ class TrainResult:
     model: Any = None
 
 
-def _json_default(o: Any) -> Any:
-    if isinstance(o, np.generic):
-        return o.item()
-    if isinstance(o, float) and not math.isfinite(o):
-        return None
-    if isinstance(o, Path):
-        return str(o)
-    raise TypeError(f"not JSON serializable: {type(o).__name__}")
-
-
-def _clean(v: Any) -> Any:
-    if isinstance(v, dict):
-        return {str(k): _clean(x) for k, x in v.items()}
-    if isinstance(v, list | tuple):
-        return [_clean(x) for x in v]
-    if isinstance(v, float) and not math.isfinite(v):
-        return None
-    if isinstance(v, np.generic):
-        return _clean(v.item())
-    return v
-
-
 def train(config: TrainConfig, out_dir: str | os.PathLike[str] | None = None) -> TrainResult:
     """Train PPO as configured and write the files listed in the module docstring into
     ``out_dir`` (default ``config.out``; ``scripts/train_ppo.py`` gives a temporary folder
@@ -668,7 +646,8 @@ def train(config: TrainConfig, out_dir: str | os.PathLike[str] | None = None) ->
     out = Path(config.out if out_dir is None else out_dir)
     out.mkdir(parents=True, exist_ok=True)
     config_path = out / "config.json"
-    config_path.write_text(json.dumps(config.to_dict(), indent=2, default=_json_default))
+    # "keep": an infinite option must read back as inf (load_sb3_policy reads this file)
+    jsonio.write_json(config_path, config.to_dict(), indent=2, nonfinite="keep")
 
     t_start = time.perf_counter()
     venv = make_training_env(config, str(out / "monitor"))
@@ -753,7 +732,7 @@ def train(config: TrainConfig, out_dir: str | os.PathLike[str] | None = None) ->
         "plateau": _plateau(history),
     }
     summary_path = out / "training_summary.json"
-    summary_path.write_text(json.dumps(_clean(summary), indent=2, default=_json_default))
+    jsonio.write_json(summary_path, summary, indent=2)
     return TrainResult(
         config=config,
         out_dir=out,
