@@ -834,7 +834,7 @@ def section_multi_uav(cfg: Config) -> dict[str, Any]:
 
 def section_omni_vector(cfg: Config) -> dict[str, Any]:
     """Native vector env and batched shield (issue 5): env-steps/s at several N, one core."""
-    from sttcbf_gym.envs.omni_robot_vector import benchmark_vector
+    from sttcbf_gym.benchmarks import benchmark_vector
 
     sizes = (1, 64) if cfg.quick else (1, 64, 1024, 4096)
     load_start = os.getloadavg() if hasattr(os, "getloadavg") else None

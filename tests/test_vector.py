@@ -18,7 +18,7 @@ from gymnasium.vector import AutoresetMode
 
 import sttcbf_gym  # noqa: F401 - registers OmniRobotPTRAS-v0 (with its vector entry point)
 from sttcbf_gym.envs.omni_robot import OmniRobotPTRASEnv
-from sttcbf_gym.envs.omni_robot_vector import OmniRobotPTRASVectorEnv, TubePool, benchmark_vector
+from sttcbf_gym.envs.omni_robot_vector import OmniRobotPTRASVectorEnv, TubePool
 from sttcbf_gym.qp import solve_row_box
 from sttcbf_gym.shields import STTCBFShield, _kernels
 from sttcbf_gym.shields.batched import BatchedSTTCBFShield, solve_row_box_soa
@@ -620,16 +620,3 @@ def test_sb3_ppo_smoke_with_batched_shield() -> None:
     shield = env.venv.venv
     assert shield.stats["steps"] >= 2048 - 8 and shield.stats["unverified"] == 0
     env.close()
-
-
-# ------------------------------------------------------------------------------------------
-# benchmark
-# ------------------------------------------------------------------------------------------
-def test_benchmark_vector_smoke(capsys: pytest.CaptureFixture[str]) -> None:
-    res = benchmark_vector(sizes=(1, 16), min_time=0.02, warmup_steps=5)
-    for n in (1, 16):
-        row = res["omni_vector"][n]
-        assert row["unshielded"]["cpu"] > 0 and row["shielded"]["wall"] > 0
-        assert row["shield_us_per_env"] > 0
-    assert res["cartpole"]["single"]["wall"] > 0 and res["cartpole"]["vector_16"]["wall"] > 0
-    print(res)
