@@ -203,3 +203,45 @@ class STTBarrier:
         e_tt = -(cdd + e * rdd) * inv_r - 2.0 * e_t * rd * inv_r
         b_tt = np.sum(e_t * he_t, axis=-1) + np.sum(db * e_tt, axis=-1)
         return BarrierDerivatives(b, b_x, b_t, b_xx, b_tx, b_tt, e)
+
+
+# --------------------------------------------------------------------------------------------
+# bounds of the barrier: L = sup |phi'|, H's phi'' part (docs/theory.md §2) and the initial
+# radius rho_0 (docs/theory.md §3)
+# --------------------------------------------------------------------------------------------
+# functools is imported here, with the bounds that use it, so that this section is one
+# block; hoist it into the imports above when the top of the module next changes
+import functools  # noqa: E402
+
+__all__ += ["initial_radius", "phi_prime_sup", "phi_second_sup"]
+
+
+@functools.lru_cache(maxsize=64)
+def phi_prime_sup(a2: float) -> float:
+    """sup over e of |phi'(e)|, phi(e) = e tanh(a2 e) (attained at a finite e, limit 1)."""
+    # scipy only for this one-off maximization (cached per a2): importing the barrier stays light
+    from scipy.optimize import minimize_scalar
+
+    def neg(e: float) -> float:
+        th = math.tanh(a2 * e)
+        return -(th + a2 * e * (1.0 - th * th))
+
+    res = minimize_scalar(neg, bounds=(0.0, 5.0 / a2), method="bounded", options={"xatol": 1e-12})
+    # phi' is smooth with a single interior maximum; a relative safety factor covers the
+    # optimizer's tolerance so that L stays an upper bound.
+    return max(1.0, -float(res.fun)) * (1.0 + 1e-6)
+
+
+@functools.lru_cache(maxsize=64)
+def phi_second_sup(a2: float) -> float:
+    """sup over e of |phi''(e)| = |2 a2 sech^2(a2 e) (1 - a2 e tanh(a2 e))| (it is 2 a2, at 0)."""
+    grid = np.linspace(0.0, 20.0 / a2, 200001)
+    th = np.tanh(a2 * grid)
+    vals = np.abs(2.0 * a2 * (1.0 - th * th) * (1.0 - a2 * grid * th))
+    # the maximum is at e = 0 (value 2 a2); the grid guards against a larger side lobe
+    return float(max(2.0 * a2, vals.max())) * (1.0 + 1e-6)
+
+
+def initial_radius(a1: float, a2: float, n: int, initial_barrier: float = 0.25) -> float:
+    """rho_0 of the x0 condition: |e_i(0, x0)| <= rho_0 gives b(0, x0) >= initial_barrier max b."""
+    return inner_box_radius(a1, a2, n, level=initial_barrier * (1.0 - math.log(n) / a1))

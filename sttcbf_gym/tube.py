@@ -108,7 +108,7 @@ from scipy.interpolate import BSpline
 from scipy.optimize import linprog
 
 from sttcbf_gym import compile_notice
-from sttcbf_gym.barrier import inner_box_radius, validate_parameters
+from sttcbf_gym.barrier import initial_radius, validate_parameters
 from sttcbf_gym.spec import Box, Spec, SpecError
 from sttcbf_gym.validation import check_keys
 
@@ -117,7 +117,6 @@ __all__ = [
     "InfeasibleSpecError",
     "Tube",
     "TubeCertificate",
-    "initial_radius",
     "resolve_objective_weights",
     "start_partition",
     "synthesize_tube",
@@ -1295,11 +1294,6 @@ def _solve_lp(
     return np.concatenate([z[:, :M].T, z[:, M : 2 * M].T], axis=1)
 
 
-def initial_radius(a1: float, a2: float, n: int, initial_barrier: float = 0.25) -> float:
-    """rho_0 of the x0 condition: |e_i(0, x0)| <= rho_0 gives b(0, x0) >= initial_barrier max b."""
-    return inner_box_radius(a1, a2, n, level=initial_barrier * (1.0 - math.log(n) / a1))
-
-
 def _start_cell_ok(p: float, q: float, lo: float, hi: float, rho: float) -> bool:
     # exists c, r: [c - r, c + r] in [lo, hi] and [p, q] in [c - rho r, c + rho r]
     need = (q - p) / (2.0 * rho)
@@ -1449,8 +1443,7 @@ def synthesize_tube(
             raise InfeasibleSpecError(
                 f"window {m} {w.box!r} is narrower than min_width = {min_width}"
             )
-    bmax = 1.0 - math.log(n) / a1
-    rho0 = inner_box_radius(a1, a2, n, level=initial_barrier * bmax)
+    rho0 = initial_radius(a1, a2, n, initial_barrier)
     if n_spans is None:
         sps = 6.0 if spans_per_second is None else float(spans_per_second)
         n_spans = max(12, math.ceil(sps * spec.t_c))

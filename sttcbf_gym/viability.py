@@ -23,7 +23,6 @@ authority v_auth, the disturbance bound w_bar, the control period dt).
 
 from __future__ import annotations
 
-import functools
 import math
 from bisect import bisect_right
 from dataclasses import dataclass, field
@@ -31,9 +30,13 @@ from typing import Any
 
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
-from scipy.optimize import minimize_scalar
 
-from sttcbf_gym.barrier import barrier_of_error, validate_parameters
+from sttcbf_gym.barrier import (
+    barrier_of_error,
+    phi_prime_sup,
+    phi_second_sup,
+    validate_parameters,
+)
 from sttcbf_gym.spec import Spec
 from sttcbf_gym.tube import InfeasibleSpecError, Tube, synthesize_tube
 
@@ -55,8 +58,6 @@ __all__ = [
     "check_viability",
     "error_bound",
     "finest_subintervals",
-    "phi_prime_sup",
-    "phi_second_sup",
     "start_barrier",
     "synthesis_bounds",
     "synthesize_viable_tube",
@@ -130,30 +131,6 @@ class SpanTables:
         """(R, Q, r_low) per axis on [t0, t1]: max rate, max acceleration, min half-width."""
         sl = self.spans(t0, t1)
         return self.rate[sl].max(axis=0), self.accel[sl].max(axis=0), self.r_low[sl].min(axis=0)
-
-
-@functools.lru_cache(maxsize=64)
-def phi_prime_sup(a2: float) -> float:
-    """sup over e of |phi'(e)|, phi(e) = e tanh(a2 e) (attained at a finite e, limit 1)."""
-
-    def neg(e: float) -> float:
-        th = math.tanh(a2 * e)
-        return -(th + a2 * e * (1.0 - th * th))
-
-    res = minimize_scalar(neg, bounds=(0.0, 5.0 / a2), method="bounded", options={"xatol": 1e-12})
-    # phi' is smooth with a single interior maximum; a relative safety factor covers the
-    # optimizer's tolerance so that L stays an upper bound.
-    return max(1.0, -float(res.fun)) * (1.0 + 1e-6)
-
-
-@functools.lru_cache(maxsize=64)
-def phi_second_sup(a2: float) -> float:
-    """sup over e of |phi''(e)| = |2 a2 sech^2(a2 e) (1 - a2 e tanh(a2 e))| (it is 2 a2, at 0)."""
-    grid = np.linspace(0.0, 20.0 / a2, 200001)
-    th = np.tanh(a2 * grid)
-    vals = np.abs(2.0 * a2 * (1.0 - th * th) * (1.0 - a2 * grid * th))
-    # the maximum is at e = 0 (value 2 a2); the grid guards against a larger side lobe
-    return float(max(2.0 * a2, vals.max())) * (1.0 + 1e-6)
 
 
 # --------------------------------------------------------------------------------------------

@@ -15,11 +15,11 @@ import numpy as np
 import pytest
 from scipy.optimize import brentq
 
-from sttcbf_gym.barrier import barrier_of_error
+from sttcbf_gym.barrier import barrier_of_error, phi_prime_sup, phi_second_sup
 from sttcbf_gym.controllers import AdversarialPolicy
 from sttcbf_gym.envs.omni_robot import OmniRobotPTRASEnv, default_spec
 from sttcbf_gym.envs.point_mass import PointMassEnv
-from sttcbf_gym.shields.stt_cbf import STTCBFShield, phi_prime_sup, phi_second_sup
+from sttcbf_gym.shields.stt_cbf import STTCBFShield
 from sttcbf_gym.tube import synthesize_tube
 
 U_STAR = brentq(lambda u: u * math.tanh(u) - 1.0, 0.5, 2.0)

@@ -20,7 +20,7 @@ from gymnasium import spaces
 from numpy.polynomial.legendre import leggauss
 from numpy.typing import ArrayLike, NDArray
 
-from sttcbf_gym.barrier import STTBarrier, validate_parameters
+from sttcbf_gym.barrier import STTBarrier, initial_radius, validate_parameters
 from sttcbf_gym.disturbance import (
     DisturbanceFn,
     check_disturbance_mode,
@@ -36,7 +36,6 @@ from sttcbf_gym.tube import (
     DEGREE,
     InfeasibleSpecError,
     Tube,
-    initial_radius,
     start_partition,
 )
 from sttcbf_gym.validation import check_bool as _check_bool

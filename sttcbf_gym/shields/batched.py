@@ -70,7 +70,7 @@ import numpy as np
 from gymnasium.vector import VectorWrapper
 from numpy.typing import ArrayLike, NDArray
 
-from sttcbf_gym.barrier import validate_parameters
+from sttcbf_gym.barrier import phi_prime_sup, phi_second_sup, validate_parameters
 from sttcbf_gym.shields import _kernels
 from sttcbf_gym.shields.stt_cbf import validate_shield_options
 from sttcbf_gym.shields.wrapper_order import check_action_path
@@ -82,8 +82,6 @@ from sttcbf_gym.viability import (
     ViabilityError,
     backup_gain,
     cached_check,
-    phi_prime_sup,
-    phi_second_sup,
 )
 
 __all__ = ["BatchDecision", "BatchedSTTCBFShield", "solve_row_box_soa"]

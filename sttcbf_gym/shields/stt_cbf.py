@@ -78,7 +78,13 @@ import gymnasium as gym
 import numpy as np
 from numpy.typing import NDArray
 
-from sttcbf_gym.barrier import STTBarrier, barrier_of_error, validate_parameters
+from sttcbf_gym.barrier import (
+    STTBarrier,
+    barrier_of_error,
+    phi_prime_sup,
+    phi_second_sup,
+    validate_parameters,
+)
 from sttcbf_gym.protocol import check_protocol
 from sttcbf_gym.qp import QPResult, RowBoxSolver, make_backend
 from sttcbf_gym.shields.wrapper_order import check_action_path
@@ -93,8 +99,6 @@ from sttcbf_gym.viability import (
     cached_check,
     check_start,
     check_start_rd2,
-    phi_prime_sup,
-    phi_second_sup,
     verification_radii,
 )
 
@@ -105,8 +109,6 @@ __all__ = [
     "ON_UNVERIFIED",
     "STTCBFShield",
     "ShieldDecision",
-    "phi_prime_sup",
-    "phi_second_sup",
     "validate_shield_options",
 ]
 
