@@ -178,8 +178,6 @@ def check_env_id(env_id: str) -> None:
     """UsageError unless ``env_id`` is registered (naming the closest id and ours)."""
     import gymnasium as gym
 
-    import sttcbf_gym  # noqa: F401  (registers the environments)
-
     if env_id in gym.registry:
         return
     ours = sorted(

@@ -641,7 +641,6 @@ def make_eval_env(
     env_kwargs: Mapping[str, Any] | None = None,
 ) -> gym.Env:
     """``gym.make(env_id, **env_kwargs)``, wrapped in :class:`STTCBFShield` if ``shield``."""
-    import sttcbf_gym  # noqa: F401  (registers the environments)
     from sttcbf_gym.shields import STTCBFShield
 
     env = gym.make(env_id, **dict(env_kwargs or {}))

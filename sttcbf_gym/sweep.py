@@ -935,7 +935,6 @@ def check_config(config: SweepConfig) -> None:
     options: a bad grid raises here (the error names the cell) before any task runs."""
     import gymnasium as gym
 
-    import sttcbf_gym  # noqa: F401  (registers the environments)
     from sttcbf_gym.evaluation import find_sb3_model, make_eval_env, plan_evaluation
     from sttcbf_gym.training import TrainConfig
 

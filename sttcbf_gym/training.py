@@ -217,7 +217,6 @@ class EnvFactory:
 
     def __call__(self) -> gym.Env:
         _set_torch_threads(1)
-        import sttcbf_gym  # noqa: F401  (registers the environments in a subprocess)
         from sttcbf_gym.shields import STTCBFShield
 
         env = gym.make(self.env_id, **self.env_kwargs)
@@ -639,8 +638,6 @@ def train(config: TrainConfig, out_dir: str | os.PathLike[str] | None = None) ->
     ``out_dir`` (default ``config.out``; ``scripts/train_ppo.py`` gives a temporary folder
     that becomes ``config.out`` when the run succeeded)."""
     _set_torch_threads(config.torch_threads)
-    import sttcbf_gym  # noqa: F401
-
     if config.env_id not in gym.registry:
         raise gym.error.UnregisteredEnv(f"environment id {config.env_id!r} is not registered")
     out = Path(config.out if out_dir is None else out_dir)

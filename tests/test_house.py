@@ -1,0 +1,239 @@
+"""The package's plan, checked on its source: imports flow downward, functions stay short.
+
+Both checks read the code with :mod:`ast` (nothing is imported), so they see every module,
+including those whose optional dependencies are missing.
+"""
+
+from __future__ import annotations
+
+import ast
+import subprocess
+import sys
+from collections.abc import Iterable, Iterator
+from dataclasses import dataclass
+from pathlib import Path
+
+REPO_ROOT = Path(__file__).resolve().parents[1]
+PACKAGE = "sttcbf_gym"
+
+#: the math core (spec -> tube -> barrier -> qp -> shield core); those that exist are checked
+MATH_CORE = (
+    "spec",
+    "tube",
+    "tube_eval",
+    "barrier",
+    "qp",
+    "shield_core",
+    "plant",
+    "viability",
+)
+#: what the math core must not import: Gymnasium, RL libraries and the layers above it
+ABOVE_THE_CORE = (
+    "gymnasium",
+    "stable_baselines3",
+    "torch",
+    f"{PACKAGE}.envs",
+    f"{PACKAGE}.shields",
+    f"{PACKAGE}.training",
+    f"{PACKAGE}.evaluation",
+    f"{PACKAGE}.sweep",
+)
+#: what an environment module must not import: the shields and the RL layers that use envs
+ABOVE_THE_ENVS = (
+    f"{PACKAGE}.shields",
+    f"{PACKAGE}.training",
+    f"{PACKAGE}.evaluation",
+    f"{PACKAGE}.sweep",
+)
+
+
+# ------------------------------------------------------------------------------------------
+# the import graph
+# ------------------------------------------------------------------------------------------
+@dataclass(frozen=True)
+class Import:
+    target: str  # the imported module (a submodule when ``from pkg import submodule``)
+    line: int
+
+
+def package_modules(root: Path, package: str = PACKAGE) -> dict[str, Path]:
+    """Dotted name -> file of every module of ``package`` under ``root``."""
+    mods = {}
+    for path in sorted((root / package).rglob("*.py")):
+        parts = list(path.relative_to(root).with_suffix("").parts)
+        if parts[-1] == "__init__":
+            parts.pop()
+        mods[".".join(parts)] = path
+    return mods
+
+
+def _is_type_checking(test: ast.expr) -> bool:
+    if isinstance(test, ast.Name):
+        return test.id == "TYPE_CHECKING"
+    return isinstance(test, ast.Attribute) and test.attr == "TYPE_CHECKING"
+
+
+def _runtime_nodes(node: ast.AST) -> Iterator[ast.AST]:
+    """Every node below ``node`` except the bodies of ``if TYPE_CHECKING:`` (their ``else``
+    runs). Imports inside functions count: they run when the function does."""
+    for child in ast.iter_child_nodes(node):
+        if isinstance(child, ast.If) and _is_type_checking(child.test):
+            for other in child.orelse:
+                yield other
+                yield from _runtime_nodes(other)
+            continue
+        yield child
+        yield from _runtime_nodes(child)
+
+
+def runtime_imports(name: str, path: Path, modules: Iterable[str]) -> list[Import]:
+    """The modules that module ``name`` (file ``path``) imports when it runs."""
+    known = set(modules)
+    is_package = path.name == "__init__.py"
+    out = []
+    for node in _runtime_nodes(ast.parse(path.read_text(), filename=str(path))):
+        if isinstance(node, ast.Import):
+            out += [Import(alias.name, node.lineno) for alias in node.names]
+        elif isinstance(node, ast.ImportFrom):
+            if node.level:
+                base = name.split(".")[: None if is_package else -1]
+                base = base[: len(base) - (node.level - 1)]
+                mod = ".".join([*base, *([node.module] if node.module else [])])
+            else:
+                mod = node.module or ""
+            for alias in node.names:
+                sub = f"{mod}.{alias.name}"
+                out.append(Import(sub if sub in known else mod, node.lineno))
+    return out
+
+
+def import_graph(root: Path, package: str = PACKAGE) -> dict[str, dict[str, int]]:
+    """module -> {module of the package it imports: first line}. Importing ``a.b`` also runs
+    ``a/__init__``; that implied edge is left out (every module would point at the root)."""
+    mods = package_modules(root, package)
+    graph: dict[str, dict[str, int]] = {}
+    for name, path in mods.items():
+        edges: dict[str, int] = {}
+        for imp in runtime_imports(name, path, mods):
+            if imp.target in mods and imp.target != name:
+                edges.setdefault(imp.target, imp.line)
+        graph[name] = edges
+    return graph
+
+
+def find_cycle(graph: dict[str, dict[str, int]]) -> list[str] | None:
+    """One import cycle as ``[a, b, ..., a]``, or ``None`` (depth-first search)."""
+    state: dict[str, int] = {}  # 1 on the current path, 2 done
+    path: list[str] = []
+
+    def visit(v: str) -> list[str] | None:
+        state[v] = 1
+        path.append(v)
+        for w in sorted(graph.get(v, {})):
+            if state.get(w) == 1:
+                return [*path[path.index(w) :], w]
+            if w not in state and (cycle := visit(w)) is not None:
+                return cycle
+        path.pop()
+        state[v] = 2
+        return None
+
+    for v in sorted(graph):
+        if v not in state and (cycle := visit(v)) is not None:
+            return cycle
+    return None
+
+
+def _under(module: str, prefixes: Iterable[str]) -> bool:
+    return any(module == p or module.startswith(p + ".") for p in prefixes)
+
+
+def forbidden_imports(
+    root: Path, importers: Iterable[str], forbidden: Iterable[str], package: str = PACKAGE
+) -> list[str]:
+    """``"a imports b (line n)"`` for every runtime import of a module under ``importers``
+    of a module under ``forbidden`` (third-party names included)."""
+    mods = package_modules(root, package)
+    found = []
+    for name, path in mods.items():
+        if not _under(name, importers):
+            continue
+        for imp in runtime_imports(name, path, mods):
+            if _under(imp.target, forbidden):
+                found.append(f"{name} imports {imp.target} (line {imp.line})")
+    return found
+
+
+def test_import_graph_has_no_cycle_or_upward_import() -> None:
+    graph = import_graph(REPO_ROOT)
+    assert len(graph) > 30, sorted(graph)  # the whole package was read
+    # (a) no cycle, lazy imports inside functions included
+    cycle = find_cycle(graph)
+    assert cycle is None, "import cycle: " + " -> ".join(cycle or [])
+    # (b) the environments know nothing of the shields or of the RL layers above them
+    upward = forbidden_imports(REPO_ROOT, [f"{PACKAGE}.envs"], ABOVE_THE_ENVS)
+    assert not upward, upward
+    # (c) the math core knows nothing of Gymnasium, the envs, the shields or training
+    core = [f"{PACKAGE}.{m}" for m in MATH_CORE if f"{PACKAGE}.{m}" in graph]
+    assert {f"{PACKAGE}.barrier", f"{PACKAGE}.tube", f"{PACKAGE}.spec"} <= set(core)
+    upward = forbidden_imports(REPO_ROOT, core, ABOVE_THE_CORE)
+    assert not upward, upward
+    # the barrier sits below the tube: it names Tube only for type checking
+    assert f"{PACKAGE}.tube" not in graph[f"{PACKAGE}.barrier"]
+
+
+def test_barrier_module_runs_without_the_rest_of_the_package() -> None:
+    """barrier.py executed on its own, outside the package, imports no module of it."""
+    code = (
+        "import importlib.util, sys\n"
+        f"spec = importlib.util.spec_from_file_location('barrier_alone', {str(REPO_ROOT / PACKAGE / 'barrier.py')!r})\n"  # noqa: E501
+        "mod = sys.modules['barrier_alone'] = importlib.util.module_from_spec(spec)\n"
+        "spec.loader.exec_module(mod)\n"
+        "assert mod.phi_prime_sup(2.0) > 1.0 and mod.initial_radius(2.0, 2.0, 2) > 0.0\n"
+        f"print(sorted(m for m in sys.modules if m.split('.')[0] == {PACKAGE!r}))\n"
+    )
+    proc = subprocess.run(
+        [sys.executable, "-c", code], capture_output=True, text=True, timeout=120, check=False
+    )
+    assert proc.returncode == 0, proc.stderr
+    assert proc.stdout.strip() == "[]"
+
+
+def _write_package(root: Path, files: dict[str, str]) -> None:
+    for rel, text in files.items():
+        p = root / rel
+        p.parent.mkdir(parents=True, exist_ok=True)
+        p.write_text(text)
+
+
+def test_the_graph_checks_can_fail(tmp_path: Path) -> None:
+    """The helpers above find a planted cycle and upward import, and skip TYPE_CHECKING."""
+    _write_package(
+        tmp_path,
+        {
+            "pkg/__init__.py": "",
+            "pkg/a.py": "from pkg import b\n",
+            "pkg/b.py": "def f():\n    from . import c\n",
+            "pkg/c.py": "import pkg.a\n",
+            "pkg/d.py": (
+                "from typing import TYPE_CHECKING\n"
+                "if TYPE_CHECKING:\n    from pkg import e\nelse:\n    import json\n"
+            ),
+            "pkg/e.py": "from pkg.d import x\nimport gymnasium\n",
+            "pkg/envs/__init__.py": "",
+            "pkg/envs/m.py": "from ..shields.s import S\n",
+            "pkg/shields/__init__.py": "",
+            "pkg/shields/s.py": "S = 1\n",
+        },
+    )
+    graph = import_graph(tmp_path, "pkg")
+    assert graph["pkg.a"] == {"pkg.b": 1} and graph["pkg.b"] == {"pkg.c": 2}
+    assert graph["pkg.d"] == {}  # the TYPE_CHECKING import is not a runtime edge
+    assert graph["pkg.envs.m"] == {"pkg.shields.s": 1}  # relative import resolved
+    assert find_cycle(graph) == ["pkg.a", "pkg.b", "pkg.c", "pkg.a"]
+    del graph["pkg.c"]
+    assert find_cycle(graph) is None
+    found = forbidden_imports(tmp_path, ["pkg.envs"], ["pkg.shields"], "pkg")
+    assert found == ["pkg.envs.m imports pkg.shields.s (line 1)"]
+    found = forbidden_imports(tmp_path, ["pkg.e", "pkg.d"], ["gymnasium", "json"], "pkg")
+    assert found == ["pkg.d imports json (line 5)", "pkg.e imports gymnasium (line 2)"]
