@@ -615,132 +615,55 @@ def run_sweep(
         plots: also write ``satisfaction.png``.
         log: progress lines (``None``: silent).
     """
-    if executor not in ("ray", "serial"):
-        raise ValueError(f"executor must be 'ray' or 'serial', got {executor!r}")
-    if workers is not None:
-        _check_int("workers", workers, 1)
-    _check_int("max_retries", max_retries, 0)
-    if executor == "serial" and address is not None:
-        raise ValueError("address is a Ray cluster address; it needs executor='ray'")
+    _check_run_options(executor, address, workers, max_retries)
     say = log or (lambda _msg: None)
     out = Path(out_dir)
-    chunk_dir, train_dir = out / "chunks", out / "train"
     t0 = time.perf_counter()
     cells = config.cells()
     chunks = config.chunks(cells)
-
     # policies given as files: shipped to the workers as bytes, keyed by their digest
     # (read before the store is created: an unknown policy leaves no folder behind)
-    models: dict[str, dict[str, bytes]] = {}
-    digests: dict[str, str] = {}
+    store = _Store(out, resume, say)
     for pol in config.policies:
         if pol not in BUILTIN_POLICIES:
-            files = _policy_files(pol)
-            models[pol], digests[pol] = files, _files_digest(files)
-    chunk_dir.mkdir(parents=True, exist_ok=True)
+            store.add_model(pol, _policy_files(pol))
+    store.chunk_dir.mkdir(parents=True, exist_ok=True)
 
     ex: _SerialExecutor | _RayExecutor = (
         _SerialExecutor() if executor == "serial" else _RayExecutor(address, workers, max_retries)
     )
     failures: list[dict[str, Any]] = []
-    reused = {"train": 0, "chunks": 0}
     try:
-        # -- training runs ----------------------------------------------------------------
-        jobs = []
-        for _, _, run in config.train_runs():
-            key = run.key()
-            folder = train_dir / key
-            pol = f"{TRAINED_PREFIX}{key}"
-            stored = _load_run(folder) if resume else None
-            if stored is not None:
-                models[pol], digests[pol] = stored, _files_digest(stored)
-                reused["train"] += 1
-                continue
-
-            def store_run(files: dict[str, bytes], folder: Path = folder, pol: str = pol) -> None:
-                folder.mkdir(parents=True, exist_ok=True)
-                for name, data in files.items():
-                    jsonio.write_bytes_atomic(folder / name, data)
-                models[pol] = {n: files[n] for n in _MODEL_FILES}
-                digests[pol] = _files_digest(models[pol])
-                say(f"trained {pol} -> {folder}")
-
-            jobs.append(_Job(key, train_run, (run, key), store_run, f"train {run.label}"))
+        jobs = _train_jobs(config, store)
         if jobs:
             say(f"training {len(jobs)} PPO runs on {ex.name} ({ex.workers} workers)")
             ex.run(jobs, failures)
-
-        # -- evaluation chunks ------------------------------------------------------------
-        keys: list[str | None] = []
-        refs: dict[str, Any] = {}
-        jobs = []
-        for ch in chunks:
-            cell = cells[ch.cell]
-            if cell.policy not in BUILTIN_POLICIES and cell.policy not in digests:
-                keys.append(None)  # its training run failed (reported above)
-                continue
-            key = ch.key(cell, digests.get(cell.policy))
-            keys.append(key)
-            path = chunk_dir / f"{key}.json"
-            if resume and path.is_file():
-                reused["chunks"] += 1
-                continue
-            model = models.get(cell.policy)
-            if model is not None and executor == "ray":
-                # one copy of the model in the object store, shared by all its chunks
-                if cell.policy not in refs:
-                    refs[cell.policy] = ex.ray.put(model)  # type: ignore[union-attr]
-                model = refs[cell.policy]
-
-            def store_chunk(rec: dict[str, Any], path: Path = path) -> None:
-                # Python's JSON round-trips floats exactly, inf included
-                jsonio.write_json(path, rec, nonfinite="keep")
-                done[0] += 1
-                if done[0] % step == 0 or done[0] == n_jobs:
-                    say(f"  {done[0]}/{n_jobs} chunks, {time.perf_counter() - t_eval:.1f} s")
-
-            jobs.append(
-                _Job(
-                    key,
-                    eval_chunk,
-                    (cell, ch, key, model, digests.get(cell.policy)),
-                    store_chunk,
-                    f"{cell.label}: seeds {ch.seed}..{ch.seed + ch.n_episodes - 1}",
-                )
-            )
-        n_jobs, done = len(jobs), [0]
-        step = max(1, n_jobs // 10)
+        progress = _ChunkProgress(say)
+        keys, jobs = _eval_jobs(cells, chunks, store, ex, progress)
         n_eval = sum(ch.n_episodes for ch, k in zip(chunks, keys, strict=True) if k is not None)
         say(
-            f"{len(cells)} cells, {len(chunks)} chunks ({reused['chunks']} stored), "
+            f"{len(cells)} cells, {len(chunks)} chunks ({store.reused['chunks']} stored), "
             f"{n_eval} episodes; running {len(jobs)} chunks on {ex.name} ({ex.workers} workers)"
         )
-        t_eval = time.perf_counter()
+        progress.start(len(jobs))
         ex.run(jobs, failures)
-        eval_wall = time.perf_counter() - t_eval
+        eval_wall = time.perf_counter() - progress.t_start
         attempts = ex.attempts()
         n_workers = ex.workers
     finally:
         ex.close()
 
-    # -- the table ----------------------------------------------------------------------
-    results, missing = _gather(config, cells, chunks, keys, chunk_dir)
+    results, missing = _gather(config, cells, chunks, keys, store.chunk_dir)
     retried = {k: n for k, n in attempts.items() if n > 1}
     summary = {
         "executor": executor,
         "address": address,
         "workers": n_workers,
         "config": config.to_dict(),
-        "cells": [
-            {
-                "label": c.label,
-                "keys": [k for ch, k in zip(chunks, keys, strict=True) if ch.cell == i],
-            }
-            for i, c in enumerate(cells)
-        ],
+        "cells": _cell_keys(cells, chunks, keys),
         "chunks": len(chunks),
         "chunks_run": len(jobs),
-        "reused": reused,
+        "reused": store.reused,
         "episodes": n_eval,
         "eval_wall_time": eval_wall,
         "wall_time": time.perf_counter() - t0,
@@ -749,19 +672,158 @@ def run_sweep(
         "failures": failures,
         "missing_cells": missing,
     }
+    _write_table(out, results, summary, plots)
+    _report(results, retried, failures, say)
+    return SweepResult(results, summary, out)
+
+
+def _check_run_options(
+    executor: str, address: str | None, workers: int | None, max_retries: int
+) -> None:
+    if executor not in ("ray", "serial"):
+        raise ValueError(f"executor must be 'ray' or 'serial', got {executor!r}")
+    if workers is not None:
+        _check_int("workers", workers, 1)
+    _check_int("max_retries", max_retries, 0)
+    if executor == "serial" and address is not None:
+        raise ValueError("address is a Ray cluster address; it needs executor='ray'")
+
+
+class _Store:
+    """The sweep's folder of stored results (``chunks/``, ``train/``) and the models the
+    evaluation chunks need (file policies and trained runs), keyed by policy name."""
+
+    def __init__(self, out: Path, resume: bool, say: Callable[[str], None]) -> None:
+        self.chunk_dir, self.train_dir = out / "chunks", out / "train"
+        self.resume, self.say = resume, say
+        self.models: dict[str, dict[str, bytes]] = {}
+        self.digests: dict[str, str] = {}
+        self.reused = {"train": 0, "chunks": 0}
+
+    def add_model(self, pol: str, files: dict[str, bytes]) -> None:
+        self.models[pol], self.digests[pol] = files, _files_digest(files)
+
+    def store_run(self, pol: str, folder: Path, files: dict[str, bytes]) -> None:
+        """Keep the files of a finished training run (on disk and as the policy ``pol``)."""
+        folder.mkdir(parents=True, exist_ok=True)
+        for name, data in files.items():
+            jsonio.write_bytes_atomic(folder / name, data)
+        self.add_model(pol, {n: files[n] for n in _MODEL_FILES})
+        self.say(f"trained {pol} -> {folder}")
+
+
+class _ChunkProgress:
+    """A progress line per tenth of the evaluation chunks."""
+
+    def __init__(self, say: Callable[[str], None]) -> None:
+        self.say = say
+        self.n_jobs, self.done, self.every = 0, 0, 1
+        self.t_start = time.perf_counter()
+
+    def start(self, n_jobs: int) -> None:
+        self.n_jobs, self.done, self.every = n_jobs, 0, max(1, n_jobs // 10)
+        self.t_start = time.perf_counter()
+
+    def tick(self) -> None:
+        self.done += 1
+        if self.done % self.every == 0 or self.done == self.n_jobs:
+            elapsed = time.perf_counter() - self.t_start
+            self.say(f"  {self.done}/{self.n_jobs} chunks, {elapsed:.1f} s")
+
+
+def _train_jobs(config: SweepConfig, store: _Store) -> list[_Job]:
+    """A job per training run of the grid that is not stored yet (stored ones are loaded)."""
+    jobs = []
+    for _, _, run in config.train_runs():
+        key = run.key()
+        folder = store.train_dir / key
+        pol = f"{TRAINED_PREFIX}{key}"
+        stored = _load_run(folder) if store.resume else None
+        if stored is not None:
+            store.add_model(pol, stored)
+            store.reused["train"] += 1
+            continue
+
+        def on_done(files: dict[str, bytes], folder: Path = folder, pol: str = pol) -> None:
+            store.store_run(pol, folder, files)
+
+        jobs.append(_Job(key, train_run, (run, key), on_done, f"train {run.label}"))
+    return jobs
+
+
+def _eval_jobs(
+    cells: Sequence[EvalCell],
+    chunks: Sequence[Chunk],
+    store: _Store,
+    ex: _SerialExecutor | _RayExecutor,
+    progress: _ChunkProgress,
+) -> tuple[list[str | None], list[_Job]]:
+    """The key of every chunk (``None`` when its trained policy is missing) and a job per
+    chunk that is not stored yet."""
+    keys: list[str | None] = []
+    refs: dict[str, Any] = {}
+    jobs = []
+    for ch in chunks:
+        cell = cells[ch.cell]
+        if cell.policy not in BUILTIN_POLICIES and cell.policy not in store.digests:
+            keys.append(None)  # its training run failed (reported above)
+            continue
+        digest = store.digests.get(cell.policy)
+        key = ch.key(cell, digest)
+        keys.append(key)
+        path = store.chunk_dir / f"{key}.json"
+        if store.resume and path.is_file():
+            store.reused["chunks"] += 1
+            continue
+        model = store.models.get(cell.policy)
+        if model is not None and isinstance(ex, _RayExecutor):
+            # one copy of the model in the object store, shared by all its chunks
+            if cell.policy not in refs:
+                refs[cell.policy] = ex.ray.put(model)
+            model = refs[cell.policy]
+
+        def on_done(rec: dict[str, Any], path: Path = path) -> None:
+            # Python's JSON round-trips floats exactly, inf included
+            jsonio.write_json(path, rec, nonfinite="keep")
+            progress.tick()
+
+        what = f"{cell.label}: seeds {ch.seed}..{ch.seed + ch.n_episodes - 1}"
+        jobs.append(_Job(key, eval_chunk, (cell, ch, key, model, digest), on_done, what))
+    return keys, jobs
+
+
+def _cell_keys(
+    cells: Sequence[EvalCell], chunks: Sequence[Chunk], keys: Sequence[str | None]
+) -> list[dict[str, Any]]:
+    return [
+        {"label": c.label, "keys": [k for ch, k in zip(chunks, keys, strict=True) if ch.cell == i]}
+        for i, c in enumerate(cells)
+    ]
+
+
+def _write_table(
+    out: Path, results: Sequence[EvaluationResult], summary: dict[str, Any], plots: bool
+) -> None:
     from sttcbf_gym.cli import staged_output
 
     # the table files replace those of an earlier run together, once all are written
     with staged_output(out, merge=True) as stage:
         write_report(results, stage, plots=plots)
         jsonio.write_json(stage / "sweep.json", summary, indent=2, nonfinite="keep", default=str)
+
+
+def _report(
+    results: Sequence[EvaluationResult],
+    retried: Mapping[str, int],
+    failures: Sequence[Mapping[str, Any]],
+    say: Callable[[str], None],
+) -> None:
     if results:
         say(format_table(results))
     if retried:
         say(f"{len(retried)} chunks were re-run after a worker died: {sorted(retried)}")
     for f in failures:
         say(f"FAILED {f['what']}: {f['error']}")
-    return SweepResult(results, summary, out)
 
 
 def _gather(
