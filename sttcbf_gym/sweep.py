@@ -617,8 +617,7 @@ def run_sweep(
     """
     _check_run_options(executor, address, workers, max_retries)
     say = log or (lambda _msg: None)
-    out = Path(out_dir)
-    t0 = time.perf_counter()
+    out, t0 = Path(out_dir), time.perf_counter()
     cells = config.cells()
     chunks = config.chunks(cells)
     # policies given as files: shipped to the workers as bytes, keyed by their digest
@@ -628,10 +627,7 @@ def run_sweep(
         if pol not in BUILTIN_POLICIES:
             store.add_model(pol, _policy_files(pol))
     store.chunk_dir.mkdir(parents=True, exist_ok=True)
-
-    ex: _SerialExecutor | _RayExecutor = (
-        _SerialExecutor() if executor == "serial" else _RayExecutor(address, workers, max_retries)
-    )
+    ex = _make_executor(executor, address, workers, max_retries)
     failures: list[dict[str, Any]] = []
     try:
         jobs = _train_jobs(config, store)
@@ -654,7 +650,6 @@ def run_sweep(
         ex.close()
 
     results, missing = _gather(config, cells, chunks, keys, store.chunk_dir)
-    retried = {k: n for k, n in attempts.items() if n > 1}
     summary = {
         "executor": executor,
         "address": address,
@@ -668,12 +663,12 @@ def run_sweep(
         "eval_wall_time": eval_wall,
         "wall_time": time.perf_counter() - t0,
         "attempts_total": sum(attempts.values()),
-        "retried": retried,
+        "retried": {k: n for k, n in attempts.items() if n > 1},
         "failures": failures,
         "missing_cells": missing,
     }
     _write_table(out, results, summary, plots)
-    _report(results, retried, failures, say)
+    _report(results, summary, say)
     return SweepResult(results, summary, out)
 
 
@@ -687,6 +682,14 @@ def _check_run_options(
     _check_int("max_retries", max_retries, 0)
     if executor == "serial" and address is not None:
         raise ValueError("address is a Ray cluster address; it needs executor='ray'")
+
+
+def _make_executor(
+    executor: str, address: str | None, workers: int | None, max_retries: int
+) -> _SerialExecutor | _RayExecutor:
+    if executor == "serial":
+        return _SerialExecutor()
+    return _RayExecutor(address, workers, max_retries)
 
 
 class _Store:
@@ -813,16 +816,14 @@ def _write_table(
 
 
 def _report(
-    results: Sequence[EvaluationResult],
-    retried: Mapping[str, int],
-    failures: Sequence[Mapping[str, Any]],
-    say: Callable[[str], None],
+    results: Sequence[EvaluationResult], summary: Mapping[str, Any], say: Callable[[str], None]
 ) -> None:
+    """The table, the re-run chunks and the failures, as progress lines."""
     if results:
         say(format_table(results))
-    if retried:
+    if retried := summary["retried"]:
         say(f"{len(retried)} chunks were re-run after a worker died: {sorted(retried)}")
-    for f in failures:
+    for f in summary["failures"]:
         say(f"FAILED {f['what']}: {f['error']}")
 
 

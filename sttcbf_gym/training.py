@@ -649,7 +649,45 @@ def train(config: TrainConfig, out_dir: str | os.PathLike[str] | None = None) ->
     t_start = time.perf_counter()
     venv = make_training_env(config, str(out / "monitor"))
     t_envs = time.perf_counter() - t_start
-    model = ExecutedActionPPO(
+    model = _make_model(config, venv, out)
+    safety = SafetyCallback()
+    spec_eval, callbacks = _callbacks(config, out, safety)
+    t_learn = time.perf_counter()
+    model.learn(
+        total_timesteps=config.timesteps,
+        callback=callbacks,
+        progress_bar=config.progress_bar,
+        tb_log_name="shielded" if config.shield else "unshielded",
+    )
+    learn_time = time.perf_counter() - t_learn
+    model_path = out / "model.zip"
+    vn_path = out / "vecnormalize.pkl"
+    model.save(model_path)
+    venv.save(str(vn_path))
+    venv.close()
+    timing = {
+        "wall_clock_total_s": time.perf_counter() - t_start,
+        "env_construction_s": t_envs,
+        "learn_s": learn_time,
+    }
+    summary = _summary(config, model, safety, spec_eval, timing)
+    summary_path = out / "training_summary.json"
+    jsonio.write_json(summary_path, summary, indent=2)
+    return TrainResult(
+        config=config,
+        out_dir=out,
+        model_path=model_path,
+        vecnormalize_path=vn_path,
+        config_path=config_path,
+        summary_path=summary_path,
+        summary=summary,
+        model=model,
+    )
+
+
+def _make_model(config: TrainConfig, venv: VecEnv, out: Path) -> ExecutedActionPPO:
+    """The PPO model of ``config`` on ``venv`` (TensorBoard logs under ``out/tb``)."""
+    return ExecutedActionPPO(
         "MlpPolicy",
         venv,
         learn_executed_action=config.executed_action,
@@ -669,7 +707,12 @@ def train(config: TrainConfig, out_dir: str | os.PathLike[str] | None = None) ->
         device=config.device,
         verbose=config.verbose,
     )
-    safety = SafetyCallback()
+
+
+def _callbacks(
+    config: TrainConfig, out: Path, safety: SafetyCallback
+) -> tuple[SpecEvalCallback | None, CallbackList]:
+    """The safety counter, the periodic spec evaluation (if on) and checkpoints (if on)."""
     callbacks: list[BaseCallback] = [safety]
     spec_eval: SpecEvalCallback | None = None
     if config.eval_freq > 0 and config.eval_episodes > 0:
@@ -686,28 +729,26 @@ def train(config: TrainConfig, out_dir: str | os.PathLike[str] | None = None) ->
                 save_vecnormalize=True,
             )
         )
-    t_learn = time.perf_counter()
-    model.learn(
-        total_timesteps=config.timesteps,
-        callback=CallbackList(callbacks),
-        progress_bar=config.progress_bar,
-        tb_log_name="shielded" if config.shield else "unshielded",
-    )
-    learn_time = time.perf_counter() - t_learn
-    model_path = out / "model.zip"
-    vn_path = out / "vecnormalize.pkl"
-    model.save(model_path)
-    venv.save(str(vn_path))
-    venv.close()
-    total = time.perf_counter() - t_start
+    return spec_eval, CallbackList(callbacks)
 
+
+def _summary(
+    config: TrainConfig,
+    model: ExecutedActionPPO,
+    safety: SafetyCallback,
+    spec_eval: SpecEvalCallback | None,
+    timing: dict[str, float],
+) -> dict[str, Any]:
+    """``training_summary.json``: throughput with the periodic evaluation taken out, the
+    violations counted during training and the evaluation history."""
+    learn_time = timing["learn_s"]
     eval_time = spec_eval.eval_time if spec_eval is not None else 0.0
     eval_in_rollouts = spec_eval.eval_time_in_rollouts if spec_eval is not None else 0.0
     steps = int(model.num_timesteps)
     train_time = learn_time - eval_time
     rollout_time = safety.rollout_time - eval_in_rollouts
     history = spec_eval.history if spec_eval is not None else []
-    summary: dict[str, Any] = {
+    return {
         "env_id": config.env_id,
         "shield": config.shield,
         "executed_action": config.executed_action,
@@ -715,8 +756,8 @@ def train(config: TrainConfig, out_dir: str | os.PathLike[str] | None = None) ->
         "n_envs": config.n_envs,
         "vec_env": resolve_vec_env(config),
         "torch_threads": th.get_num_threads(),
-        "wall_clock_total_s": total,
-        "env_construction_s": t_envs,
+        "wall_clock_total_s": timing["wall_clock_total_s"],
+        "env_construction_s": timing["env_construction_s"],
         "learn_s": learn_time,
         "periodic_eval_s": eval_time,
         "rollout_s": rollout_time,
@@ -728,18 +769,6 @@ def train(config: TrainConfig, out_dir: str | os.PathLike[str] | None = None) ->
         "eval_history": history,
         "plateau": _plateau(history),
     }
-    summary_path = out / "training_summary.json"
-    jsonio.write_json(summary_path, summary, indent=2)
-    return TrainResult(
-        config=config,
-        out_dir=out,
-        model_path=model_path,
-        vecnormalize_path=vn_path,
-        config_path=config_path,
-        summary_path=summary_path,
-        summary=summary,
-        model=model,
-    )
 
 
 # ------------------------------------------------------------------------------------------
@@ -747,17 +776,27 @@ def train(config: TrainConfig, out_dir: str | os.PathLike[str] | None = None) ->
 # ------------------------------------------------------------------------------------------
 def _parser() -> Any:
     """The argument parser of ``scripts/train_ppo.py``."""
-    import argparse
-
     from sttcbf_gym.cli import ArgumentParser
-    from sttcbf_gym.evaluation import BUILTIN_POLICIES, add_shield_arguments
+    from sttcbf_gym.evaluation import add_shield_arguments
 
-    d = TrainConfig()
     ap = ArgumentParser(
         description="Train PPO (optionally behind the STT-CBF shield) on a PT-RAS env, then "
         "evaluate the saved model and print the spec-satisfaction table. Every argument is "
         "checked (env built once, --compare names, --out) before training starts.",
     )
+    d = TrainConfig()
+    _add_run_arguments(ap, d)
+    _add_ppo_arguments(ap, d)
+    _add_callback_arguments(ap, d)
+    _add_final_evaluation_arguments(ap)
+    add_shield_arguments(ap)
+    return ap
+
+
+def _add_run_arguments(ap: Any, d: TrainConfig) -> None:
+    """What to train and where: preset, env, spec, shield, budget, seed, output."""
+    import argparse
+
     ap.add_argument(
         "--quick",
         action="store_true",
@@ -796,6 +835,9 @@ def _parser() -> Any:
     ap.add_argument(
         "--overwrite", action="store_true", help="replace an existing --out (after success)"
     )
+
+
+def _add_ppo_arguments(ap: Any, d: TrainConfig) -> None:
     ppo = ap.add_argument_group("PPO")
     for flag, typ in (
         ("learning-rate", float),
@@ -811,6 +853,9 @@ def _parser() -> Any:
         key = flag.replace("-", "_")
         ppo.add_argument(f"--{flag}", type=typ, default=None, help=f"default {getattr(d, key)}")
     ppo.add_argument("--net-arch", default=None, help="hidden sizes, e.g. 64,64")
+
+
+def _add_callback_arguments(ap: Any, d: TrainConfig) -> None:
     cb = ap.add_argument_group("callbacks")
     cb.add_argument(
         "--eval-freq", type=int, default=None, help=f"env steps (default {d.eval_freq})"
@@ -820,6 +865,11 @@ def _parser() -> Any:
     cb.add_argument("--no-progress", action="store_true", help="no progress bars")
     cb.add_argument("--no-tensorboard", action="store_true")
     cb.add_argument("--verbose", type=int, default=None)
+
+
+def _add_final_evaluation_arguments(ap: Any) -> None:
+    from sttcbf_gym.evaluation import BUILTIN_POLICIES
+
     fe = ap.add_argument_group("final evaluation")
     fe.add_argument(
         "--final-episodes", type=int, default=100, help="episodes (0: skip the evaluation)"
@@ -832,8 +882,6 @@ def _parser() -> Any:
         "'' for none)",
     )
     fe.add_argument("--no-plots", action="store_true")
-    add_shield_arguments(ap)
-    return ap
 
 
 _EXPLICIT = (
