@@ -809,6 +809,15 @@ ROBOT_FILES: dict[str, str] = {
     "json": "robot.json",
 }
 
+#: the files :func:`reproduce_uav` writes
+UAV_FILES: dict[str, str] = {
+    "tubes": "uav_tubes.png",
+    "barrier_thrust": "uav_barrier_thrust.png",
+    "trajectory_3d": "uav_trajectory_3d.png",
+    "trajectory_views": "uav_trajectory_top.png",
+    "json": "uav.json",
+}
+
 
 def _robot_figures(
     out: Path, tubes: dict[str, Tube], runs: dict[tuple[str, str], dict[str, ControllerRun]],
@@ -1006,6 +1015,40 @@ class UAVRun:
         return self.rotor_thrusts.sum(axis=2)
 
 
+class _ControlLog:
+    """What :func:`run_uav_episode` records at the control instants (one entry per step, the
+    instants also at the start)."""
+
+    def __init__(self, base: Any, info: dict[str, Any]) -> None:
+        self.ctrl_t, self.ctrl_p = [0.0], [base.payload_position]
+        self.ctrl_b = [float(info["spec"]["b"])]
+        self.tilts = [base.uav_tilts()]
+        self.step_t: list[float] = []
+        self.acts: list[FloatArray] = []
+        self.inputs: list[FloatArray] = []
+        self.violations: list[dict[str, Any]] = []
+        self.statuses: dict[str, int] = {}
+        self.step_status: list[str] = []
+        self.step_verified: list[bool] = []
+        self.cost = 0.0
+
+    def step(self, base: Any, t0: float, action: FloatArray, d: Any, info: dict[str, Any]) -> None:
+        """Record the step that started at ``t0`` (shield decision ``d``, step ``info``)."""
+        self.step_t.append(t0)
+        self.acts.append(action)
+        self.inputs.append(np.asarray(d.u_executed, dtype=np.float64).copy())
+        self.statuses[d.status] = self.statuses.get(d.status, 0) + 1
+        self.step_status.append(d.status)
+        self.step_verified.append(bool(d.verified))
+        self.ctrl_t.append(float(base.t))
+        self.ctrl_p.append(base.payload_position)
+        self.ctrl_b.append(float(info["spec"]["b"]))
+        self.tilts.append(base.uav_tilts())
+        self.cost += float(info["cost"])
+        if info["spec"]["violation"] is not None:
+            self.violations.append({"t": float(base.t), "reason": info["spec"]["violation"]})
+
+
 def run_uav_episode(
     env: gym.Env,
     policy: Any,
@@ -1026,37 +1069,14 @@ def run_uav_episode(
         obs, info = shield.reset(seed=seed, options=options)
         policy.reset(seed)
         rec.clear()
-        ctrl_t, ctrl_p = [0.0], [base.payload_position]
-        ctrl_b = [float(info["spec"]["b"])]
-        tilts = [base.uav_tilts()]
-        step_t: list[float] = []
-        acts: list[FloatArray] = []
-        inputs: list[FloatArray] = []
-        violations: list[dict[str, Any]] = []
-        statuses: dict[str, int] = {}
-        step_status: list[str] = []
-        step_verified: list[bool] = []
-        cost = 0.0
+        log = _ControlLog(base, info)
         done = False
         while not done:
             t0 = float(base.t)
             action = np.asarray(policy(obs), dtype=np.float64)
             obs, _, terminated, truncated, info = shield.step(action)
-            d = shield.last_decision
-            assert d is not None
-            step_t.append(t0)
-            acts.append(action)
-            inputs.append(np.asarray(d.u_executed, dtype=np.float64).copy())
-            statuses[d.status] = statuses.get(d.status, 0) + 1
-            step_status.append(d.status)
-            step_verified.append(bool(d.verified))
-            ctrl_t.append(float(base.t))
-            ctrl_p.append(base.payload_position)
-            ctrl_b.append(float(info["spec"]["b"]))
-            tilts.append(base.uav_tilts())
-            cost += float(info["cost"])
-            if info["spec"]["violation"] is not None:
-                violations.append({"t": float(base.t), "reason": info["spec"]["violation"]})
+            assert shield.last_decision is not None
+            log.step(base, t0, action, shield.last_decision, info)
             done = bool(terminated or truncated)
         wall = time.perf_counter() - t_start
         pos = np.array([*rec.pos, tuple(base.payload_position)], dtype=np.float64)
@@ -1065,9 +1085,9 @@ def run_uav_episode(
     finally:
         rec.detach()
     n_sub = int(base.n_substeps)
-    if thr.shape[0] != len(step_t) * n_sub:
+    if thr.shape[0] != len(log.step_t) * n_sub:
         raise RuntimeError(
-            f"recorded {thr.shape[0]} physics steps for {len(step_t)} control steps of {n_sub}"
+            f"recorded {thr.shape[0]} physics steps for {len(log.step_t)} control steps of {n_sub}"
         )
     h = float(base.physics_dt)
     times = np.arange(thr.shape[0] + 1) * h
@@ -1078,25 +1098,25 @@ def run_uav_episode(
         seed=seed,
         control_period=float(base.control_period),
         physics_dt=h,
-        step_times=np.asarray(step_t),
-        actions=np.asarray(acts).reshape(-1, 3),
-        inputs=np.asarray(inputs).reshape(-1, 3),
-        ctrl_times=np.asarray(ctrl_t),
-        ctrl_pos=np.asarray(ctrl_p),
-        ctrl_b=np.asarray(ctrl_b),
+        step_times=np.asarray(log.step_t),
+        actions=np.asarray(log.acts).reshape(-1, 3),
+        inputs=np.asarray(log.inputs).reshape(-1, 3),
+        ctrl_times=np.asarray(log.ctrl_t),
+        ctrl_pos=np.asarray(log.ctrl_p),
+        ctrl_b=np.asarray(log.ctrl_b),
         times=times,
         pos=pos,
         vel=vel,
         b=b,
         rotor_thrusts=thr,
-        uav_tilt=np.asarray(tilts),
+        uav_tilt=np.asarray(log.tilts),
         info=info,
-        violations=violations,
-        cost=cost,
+        violations=log.violations,
+        cost=log.cost,
         shield_stats=dict(shield.stats),
-        statuses=statuses,
-        step_status=step_status,
-        step_verified=step_verified,
+        statuses=log.statuses,
+        step_status=log.step_status,
+        step_verified=log.step_verified,
         k1=float(shield.k1),
         wall_s=wall,
         n_substeps=n_sub,
@@ -1479,9 +1499,6 @@ def reproduce_uav(
             f"--case uav needs the Gymnasium environment {UAV_ENV_ID!r}, which is not "
             "registered (import sttcbf_gym does not provide it)"
         )
-    from sttcbf_gym.controllers import RandomPolicy
-    from sttcbf_gym.envs.multi_uav import measure_tracking
-
     t_start = time.perf_counter()
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
@@ -1493,144 +1510,191 @@ def reproduce_uav(
     base = env.unwrapped
     try:
         spec: Spec = base.task_spec
-        tube: Tube = base.tube
-        runs: dict[str, UAVRun] = {
-            "stt_cbf_min_norm": run_uav_episode(
-                env, ZeroPolicy(env.action_space), "stt_cbf_min_norm", seed=seed, x0=x0
-            )
-        }
-        if random_policy:
-            runs["random_under_shield"] = run_uav_episode(
-                env, RandomPolicy(env.action_space, seed=seed), "random_under_shield",
-                seed=seed, x0=x0,
-            )
-        params = base.params
-        hover = float(params.total_mass * 9.81 / params.n_uavs)
-        t_max_uav = float(params.uav_thrust_max)
-        room = (np.asarray(base.course.room_lower, dtype=np.float64),
-                np.asarray(base.course.room_upper, dtype=np.float64))
-        obstacles = [(np.asarray(lo), np.asarray(hi)) for lo, hi in base.obstacle_boxes]
+        runs = _uav_runs(env, seed, x0, random_policy)
         summaries = {name: _uav_summary(r, spec, base) for name, r in runs.items()}
-        tracking: dict[str, Any] = {}
-        if tracking_duration > 0:
-            t0 = time.perf_counter()
-            with quiet_stdout():
-                track_kw = {k: v for k, v in kwargs.items() if k != "course"}
-                uni = measure_tracking(tracking_duration, seed=seed, **track_kw)
-                lim = measure_tracking(tracking_duration, seed=seed, max_change=0.5, **track_kw)
-            tracking = {
-                "duration_s": tracking_duration,
-                "uniform_commands": uni,
-                "max_change_0.5_per_step": lim,
-                "seconds": time.perf_counter() - t0,
-                "note": "measure_tracking (free space, middle of the room): achieved minus "
-                "commanded payload acceleration, m/s^2",
-            }
-
-        files = {
-            "tubes": "uav_tubes.png",
-            "barrier_thrust": "uav_barrier_thrust.png",
-            "trajectory_3d": "uav_trajectory_3d.png",
-            "trajectory_views": "uav_trajectory_top.png",
-            "json": "uav.json",
-        }
-        _plot_uav_tubes(out / files["tubes"], tube, runs)
-        _plot_uav_barrier_thrust(out / files["barrier_thrust"], runs, hover, t_max_uav)
-        _plot_uav_3d(out / files["trajectory_3d"], spec, obstacles, room, runs)
-        _plot_uav_views(out / files["trajectory_views"], tube, obstacles, room, runs)
-
-        main_run, main_sum = runs["stt_cbf_min_norm"], summaries["stt_cbf_min_norm"]
-        ts = np.linspace(0.0, tube.t_c, round(tube.t_c / base.control_period) + 1)
-        glo, ghi = tube.gamma(ts)
-        n_sub = main_run.n_substeps
-        fig_runs: dict[str, Any] = {}
-        for name, r in runs.items():
-            thr = r.uav_thrust
-            fig_runs[name] = {
-                "t": _round_series(r.ctrl_times),
-                "p": _round_series(r.ctrl_pos),
-                "b": _round_series(r.ctrl_b),
-                "min_b_per_hold": _round_series(_per_hold(r.b[:-1], n_sub, np.min)),
-                "step_t": _round_series(r.step_times),
-                "u": _round_series(r.inputs),
-                "policy_action": _round_series(r.actions),
-                "thrust_mean_per_hold_N": _round_series(_per_hold(thr, n_sub, np.mean), 4),
-                "thrust_max_per_hold_N": _round_series(_per_hold(thr, n_sub, np.max), 4),
-            }
+        tracking = _uav_tracking(tracking_duration, seed, kwargs)
+        _plot_uav(out, base, runs)
+        main_sum = summaries["stt_cbf_min_norm"]
         result: dict[str, Any] = {
             "case": "uav",
             "env_id": UAV_ENV_ID,
             "env_kwargs": kwargs,
             "seed": seed,
-            "configuration": {
-                "n_uavs": base.n_uavs,
-                "a_max_m_per_s2": base.a_max,
-                "control_period_s": base.control_period,
-                "physics_dt_s": base.physics_dt,
-                "segment_time_s": base.segment_time,
-                "disturbance_bound_w_bar": base.disturbance_bound,
-                "barrier_parameters": {"a1": base.a1, "a2": base.a2},
-                "total_mass_kg": params.total_mass,
-                "hover_thrust_per_uav_N": hover,
-                "max_thrust_per_uav_N": t_max_uav,
-                "thrust_to_weight": params.thrust_to_weight,
-            },
-            "shield": {
-                "class": "STTCBFShield",
-                "K": "identity",
-                "relative_degree": base.relative_degree,
-                "parameters": _shield_defaults(),
-                "note": "ZeroPolicy under the shield = the paper's min-norm controller "
-                "(HO-CBF row, eq. (8) with the relative-degree-2 constraint)",
-            },
+            "configuration": _uav_configuration(base),
+            "shield": _uav_shield(base),
             "course": base.course.to_dict(),
             "spec": spec.to_dict(),
             "tube": {
-                "certificate": tube.certificate.as_dict(),
+                "certificate": base.tube.certificate.as_dict(),
                 "synthesis_time_s": base.synthesis_time,
                 "taken_from_cache": bool(base.tube_cached),
-                "n_spans": tube.n_spans,
-                "t_c": tube.t_c,
+                "n_spans": base.tube.n_spans,
+                "t_c": base.tube.t_c,
             },
             "make_s": make_s,
-            "paper": {
-                "segment_time_s": PAPER_UAV_SEGMENT_TIME,
-                "paper_timing": bool(base.segment_time == PAPER_UAV_SEGMENT_TIME),
-                "simulator": "Gazebo",
-                "note": "the paper gives figures only (no numbers) for this case; its "
-                "parameters, number of UAVs and waypoints are not public "
-                "(docs/theory.md section 9)",
-            },
+            "paper": _uav_paper(base),
             # the min-norm STT-CBF run (the paper's figure)
-            "reach_times_s": main_sum["reach_times_s"],
-            "prescribed_times_s": main_sum["prescribed_times_s"],
-            "min_b": main_sum["min_b"],
-            "success": main_sum["success"],
-            "violations": main_sum["violations"],
-            "thrust_per_uav": main_sum["thrust_per_uav"],
-            "tracking_error": {
-                "episode_min_norm": main_sum["tracking_error_m_per_s2"],
-                "measure_tracking": tracking,
-            },
-            "shield_stats": main_sum["shield_stats"],
-            "spec_met": bool(main_sum["success"] and main_sum["spec_check_dense"]["met"]
-                             and main_sum["min_b"] >= 0.0),
+            **_uav_main_run(main_sum, tracking),
             "runs": summaries,
             "thrust_recording": "per physics step, from the env's controller.thrusts (wrapped "
             "on the controller instance; results unchanged)",
-            "files": files,
-            "figures": {
-                "tubes": {"t": _round_series(ts), "gamma_lower": _round_series(glo),
-                          "gamma_upper": _round_series(ghi)},
-                "runs": fig_runs,
-            },
+            "files": dict(UAV_FILES),
+            "figures": _uav_figures(base, runs),
             "runtime_s": time.perf_counter() - t_start,
         }
     finally:
         env.close()
     safe = jsonio.to_jsonable(result)
-    jsonio.write_json(out / files["json"], safe, indent=1)
+    jsonio.write_json(out / UAV_FILES["json"], safe, indent=1)
     return safe
+
+
+def _uav_runs(
+    env: gym.Env, seed: int, x0: Sequence[float] | None, random_policy: bool
+) -> dict[str, UAVRun]:
+    """The min-norm STT-CBF run and, with ``random_policy``, a random policy's, same start."""
+    from sttcbf_gym.controllers import RandomPolicy
+
+    runs = {
+        "stt_cbf_min_norm": run_uav_episode(
+            env, ZeroPolicy(env.action_space), "stt_cbf_min_norm", seed=seed, x0=x0
+        )
+    }
+    if random_policy:
+        runs["random_under_shield"] = run_uav_episode(
+            env, RandomPolicy(env.action_space, seed=seed), "random_under_shield",
+            seed=seed, x0=x0,
+        )  # fmt: skip
+    return runs
+
+
+def _uav_tracking(duration: float, seed: int, env_kwargs: dict[str, Any]) -> dict[str, Any]:
+    """The two :func:`~sttcbf_gym.envs.multi_uav.measure_tracking` runs (``{}`` if
+    ``duration`` is 0)."""
+    if duration <= 0:
+        return {}
+    from sttcbf_gym.envs.multi_uav import measure_tracking
+
+    t0 = time.perf_counter()
+    with quiet_stdout():
+        track_kw = {k: v for k, v in env_kwargs.items() if k != "course"}
+        uni = measure_tracking(duration, seed=seed, **track_kw)
+        lim = measure_tracking(duration, seed=seed, max_change=0.5, **track_kw)
+    return {
+        "duration_s": duration,
+        "uniform_commands": uni,
+        "max_change_0.5_per_step": lim,
+        "seconds": time.perf_counter() - t0,
+        "note": "measure_tracking (free space, middle of the room): achieved minus "
+        "commanded payload acceleration, m/s^2",
+    }
+
+
+def _uav_thrust_levels(base: Any) -> tuple[float, float]:
+    """Hover thrust and maximum thrust of one UAV (N)."""
+    params = base.params
+    return float(params.total_mass * 9.81 / params.n_uavs), float(params.uav_thrust_max)
+
+
+def _plot_uav(out: Path, base: Any, runs: dict[str, UAVRun]) -> None:
+    """The four PNGs of :data:`UAV_FILES` into ``out``."""
+    hover, t_max_uav = _uav_thrust_levels(base)
+    room = (np.asarray(base.course.room_lower, dtype=np.float64),
+            np.asarray(base.course.room_upper, dtype=np.float64))  # fmt: skip
+    obstacles = [(np.asarray(lo), np.asarray(hi)) for lo, hi in base.obstacle_boxes]
+    spec, tube = base.task_spec, base.tube
+    _plot_uav_tubes(out / UAV_FILES["tubes"], tube, runs)
+    _plot_uav_barrier_thrust(out / UAV_FILES["barrier_thrust"], runs, hover, t_max_uav)
+    _plot_uav_3d(out / UAV_FILES["trajectory_3d"], spec, obstacles, room, runs)
+    _plot_uav_views(out / UAV_FILES["trajectory_views"], tube, obstacles, room, runs)
+
+
+def _uav_configuration(base: Any) -> dict[str, Any]:
+    params = base.params
+    hover, t_max_uav = _uav_thrust_levels(base)
+    return {
+        "n_uavs": base.n_uavs,
+        "a_max_m_per_s2": base.a_max,
+        "control_period_s": base.control_period,
+        "physics_dt_s": base.physics_dt,
+        "segment_time_s": base.segment_time,
+        "disturbance_bound_w_bar": base.disturbance_bound,
+        "barrier_parameters": {"a1": base.a1, "a2": base.a2},
+        "total_mass_kg": params.total_mass,
+        "hover_thrust_per_uav_N": hover,
+        "max_thrust_per_uav_N": t_max_uav,
+        "thrust_to_weight": params.thrust_to_weight,
+    }
+
+
+def _uav_shield(base: Any) -> dict[str, Any]:
+    return {
+        "class": "STTCBFShield",
+        "K": "identity",
+        "relative_degree": base.relative_degree,
+        "parameters": _shield_defaults(),
+        "note": "ZeroPolicy under the shield = the paper's min-norm controller "
+        "(HO-CBF row, eq. (8) with the relative-degree-2 constraint)",
+    }
+
+
+def _uav_paper(base: Any) -> dict[str, Any]:
+    """What the paper gives for this case, and whether the run used its timing."""
+    return {
+        "segment_time_s": PAPER_UAV_SEGMENT_TIME,
+        "paper_timing": bool(base.segment_time == PAPER_UAV_SEGMENT_TIME),
+        "simulator": "Gazebo",
+        "note": "the paper gives figures only (no numbers) for this case; its "
+        "parameters, number of UAVs and waypoints are not public "
+        "(docs/theory.md section 9)",
+    }
+
+
+def _uav_main_run(main_sum: dict[str, Any], tracking: dict[str, Any]) -> dict[str, Any]:
+    """The entries of ``uav.json`` that report the min-norm STT-CBF run."""
+    return {
+        "reach_times_s": main_sum["reach_times_s"],
+        "prescribed_times_s": main_sum["prescribed_times_s"],
+        "min_b": main_sum["min_b"],
+        "success": main_sum["success"],
+        "violations": main_sum["violations"],
+        "thrust_per_uav": main_sum["thrust_per_uav"],
+        "tracking_error": {
+            "episode_min_norm": main_sum["tracking_error_m_per_s2"],
+            "measure_tracking": tracking,
+        },
+        "shield_stats": main_sum["shield_stats"],
+        "spec_met": bool(main_sum["success"] and main_sum["spec_check_dense"]["met"]
+                         and main_sum["min_b"] >= 0.0),
+    }  # fmt: skip
+
+
+def _uav_figures(base: Any, runs: dict[str, UAVRun]) -> dict[str, Any]:
+    """The series behind the figures: the tube at the control instants and, per run, the
+    control-rate records with per-hold minima of b and per-hold thrust."""
+    tube: Tube = base.tube
+    ts = np.linspace(0.0, tube.t_c, round(tube.t_c / base.control_period) + 1)
+    glo, ghi = tube.gamma(ts)
+    n_sub = runs["stt_cbf_min_norm"].n_substeps
+    fig_runs: dict[str, Any] = {}
+    for name, r in runs.items():
+        thr = r.uav_thrust
+        fig_runs[name] = {
+            "t": _round_series(r.ctrl_times),
+            "p": _round_series(r.ctrl_pos),
+            "b": _round_series(r.ctrl_b),
+            "min_b_per_hold": _round_series(_per_hold(r.b[:-1], n_sub, np.min)),
+            "step_t": _round_series(r.step_times),
+            "u": _round_series(r.inputs),
+            "policy_action": _round_series(r.actions),
+            "thrust_mean_per_hold_N": _round_series(_per_hold(thr, n_sub, np.mean), 4),
+            "thrust_max_per_hold_N": _round_series(_per_hold(thr, n_sub, np.max), 4),
+        }
+    return {
+        "tubes": {"t": _round_series(ts), "gamma_lower": _round_series(glo),
+                  "gamma_upper": _round_series(ghi)},
+        "runs": fig_runs,
+    }  # fmt: skip
 
 
 CASES: dict[str, Callable[..., dict[str, Any]]] = {"robot": reproduce_robot, "uav": reproduce_uav}
