@@ -83,82 +83,117 @@ def benchmark_vector(
     kw = dict(env_kwargs or {})
     rng = np.random.default_rng(seed)
     for N in sizes:
-        res: dict[str, Any] = {}
         env = OmniRobotPTRASVectorEnv(N, **kw)
         n_warm = 3 * env.max_steps if warmup_steps is None else int(warmup_steps)
-        acts = rng.uniform(-1.0, 1.0, size=(64, N, 3)).astype(np.float32)
-        env.reset(seed=seed)
-        it = [0]
-
-        def step_plain(env: Any = env, acts: FloatArray = acts, it: list[int] = it) -> None:
-            env.step(acts[it[0] % 64])
-            it[0] += 1
-
-        for _ in range(n_warm):
-            step_plain()
-        res["unshielded"] = _rate(step_plain, N, min_time)
+        acts = _Actions(rng.uniform(-1.0, 1.0, size=(64, N, 3)).astype(np.float32))
+        res: dict[str, Any] = {"unshielded": _warm_rate(env, N, acts, seed, n_warm, min_time)}
         res["pool_tubes"] = len(env.tube_pool)
         env.close()
         if shield:
-            senv = BatchedSTTCBFShield(OmniRobotPTRASVectorEnv(N, **kw))
-            senv.reset(seed=seed)
-
-            def step_sh(senv: Any = senv, acts: FloatArray = acts, it: list[int] = it) -> None:
-                senv.step(acts[it[0] % 64])
-                it[0] += 1
-
-            for _ in range(n_warm):
-                step_sh()
-            senv.timing.update(filter_s=0.0, env_steps=0)
-            res["shielded"] = _rate(step_sh, N, min_time)
-            tm = senv.timing
-            res["shield_us_per_env"] = 1e6 * tm["filter_s"] / max(tm["env_steps"], 1)
-            res["shield_stats"] = dict(senv.stats)
-            senv.close()
-            # the row and the exact QP alone (no sampled-data verification)
-            qenv = BatchedSTTCBFShield(OmniRobotPTRASVectorEnv(N, **kw), verify=False)
-            qenv.reset(seed=seed)
-
-            def step_q(qenv: Any = qenv, acts: FloatArray = acts, it: list[int] = it) -> None:
-                qenv.step(acts[it[0] % 64])
-                it[0] += 1
-
-            for _ in range(min(n_warm, qenv.unwrapped.max_steps)):
-                step_q()
-            qenv.timing.update(filter_s=0.0, env_steps=0)
-            res["shielded_no_verify"] = _rate(step_q, N, min_time)
-            res["row_qp_us_per_env"] = (
-                1e6 * qenv.timing["filter_s"] / max(qenv.timing["env_steps"], 1)
-            )
-            qenv.close()
+            res.update(_shield_rates(N, kw, acts, seed, n_warm, min_time))
         out["omni_vector"][N] = res
     if cartpole:
-        cp: dict[str, Any] = {}
-        single = gym.make("CartPole-v1")
-        single.reset(seed=seed)
-        sa = [single.action_space.sample() for _ in range(1000)]
-        j = [0]
-
-        def cp_step() -> None:
-            _, _, te, tr, _ = single.step(sa[j[0] % 1000])
-            j[0] += 1
-            if te or tr:
-                single.reset()
-
-        cp["single"] = _rate(cp_step, 1, min_time)
-        single.close()
-        for N in sizes:
-            venv = gym.make_vec("CartPole-v1", num_envs=N, vectorization_mode="vector_entry_point")
-            venv.reset(seed=seed)
-            va = rng.integers(0, 2, size=(64, N))
-
-            def cpv_step(venv: Any = venv, va: NDArray[np.int64] = va) -> None:
-                venv.step(va[j[0] % 64])
-                j[0] += 1
-
-            for _ in range(50):
-                cpv_step()
-            cp[f"vector_{N}"] = _rate(cpv_step, N, min_time)
-            venv.close()
-        out["cartpole"] = cp
+        out["cartpole"] = _cartpole_rates(sizes, rng, seed, min_time)
     return out
+
+
+class _Actions:
+    """Pre-sampled batches of actions, one per step, cycling; the runs at one size continue
+    the same cycle."""
+
+    def __init__(self, batches: NDArray[Any]) -> None:
+        self.batches, self.i = batches, 0
+
+    def next(self) -> NDArray[Any]:
+        a = self.batches[self.i % len(self.batches)]
+        self.i += 1
+        return a
+
+
+def _warm_rate(
+    env: Any,
+    n_envs: int,
+    acts: _Actions,
+    seed: int,
+    n_warm: int,
+    min_time: float,
+    on_warm: Callable[[], None] | None = None,
+) -> dict[str, float]:
+    """:func:`_rate` of stepping ``env`` after a reset and ``n_warm`` steps (then
+    ``on_warm()``, which may reset counters)."""
+    env.reset(seed=seed)
+
+    def step() -> None:
+        env.step(acts.next())
+
+    for _ in range(n_warm):
+        step()
+    if on_warm is not None:
+        on_warm()
+    return _rate(step, n_envs, min_time)
+
+
+def _shield_rates(
+    N: int, kw: dict[str, Any], acts: _Actions, seed: int, n_warm: int, min_time: float
+) -> dict[str, Any]:
+    """Rates under the batched shield, with and without the sampled-data verification, and
+    the wall time of its ``filter`` per filtered sub-env step (the warm-up not counted)."""
+    res: dict[str, Any] = {}
+    senv = BatchedSTTCBFShield(OmniRobotPTRASVectorEnv(N, **kw))
+    res["shielded"] = _warm_rate(senv, N, acts, seed, n_warm, min_time, _restart(senv))
+    res["shield_us_per_env"] = _filter_us_per_env(senv.timing)
+    res["shield_stats"] = dict(senv.stats)
+    senv.close()
+    # the row and the exact QP alone (no sampled-data verification)
+    qenv = BatchedSTTCBFShield(OmniRobotPTRASVectorEnv(N, **kw), verify=False)
+    n_warm_q = min(n_warm, qenv.unwrapped.max_steps)
+    res["shielded_no_verify"] = _warm_rate(
+        qenv, N, acts, seed, n_warm_q, min_time, _restart(qenv)
+    )
+    res["row_qp_us_per_env"] = _filter_us_per_env(qenv.timing)
+    qenv.close()
+    return res
+
+
+def _restart(shield: BatchedSTTCBFShield) -> Callable[[], None]:
+    """A callback that zeroes the filter-time counters of ``shield``."""
+    return lambda: shield.timing.update(filter_s=0.0, env_steps=0)
+
+
+def _filter_us_per_env(timing: dict[str, float]) -> float:
+    return 1e6 * timing["filter_s"] / max(timing["env_steps"], 1)
+
+
+def _cartpole_rates(
+    sizes: Sequence[int], rng: np.random.Generator, seed: int, min_time: float
+) -> dict[str, Any]:
+    """The reference: CartPole-v1 single (random actions, reset on episode end) and as
+    Gymnasium's native vector env at each size."""
+    cp: dict[str, Any] = {}
+    single = gym.make("CartPole-v1")
+    single.reset(seed=seed)
+    sa = [single.action_space.sample() for _ in range(1000)]
+    j = [0]
+
+    def cp_step() -> None:
+        _, _, te, tr, _ = single.step(sa[j[0] % 1000])
+        j[0] += 1
+        if te or tr:
+            single.reset()
+
+    cp["single"] = _rate(cp_step, 1, min_time)
+    single.close()
+    for N in sizes:
+        venv = gym.make_vec("CartPole-v1", num_envs=N, vectorization_mode="vector_entry_point")
+        venv.reset(seed=seed)
+        va = rng.integers(0, 2, size=(64, N))
+
+        def cpv_step(venv: Any = venv, va: NDArray[np.int64] = va) -> None:
+            venv.step(va[j[0] % 64])
+            j[0] += 1
+
+        for _ in range(50):
+            cpv_step()
+        cp[f"vector_{N}"] = _rate(cpv_step, N, min_time)
+        venv.close()
+    return cp

@@ -1397,9 +1397,41 @@ def synthesize_tube(
     """
     if not isinstance(spec, Spec):
         raise TypeError(f"spec must be a Spec, got {type(spec).__name__}")
-    n = spec.n
-    validate_parameters(a1, a2, n)
+    validate_parameters(a1, a2, spec.n)
     weights = resolve_objective_weights(objective, objective_weights)
+    opts = _LPOptions(objective=objective, weights=weights)
+    min_width = _checked_min_width(
+        spec, max_rate, max_accel, clearance, min_width, min_half_width, initial_barrier
+    )
+    x0_arr, x0_hi = _start_states(spec, x0, x0_box)
+    _check_windows(spec, min_width)
+    rho0 = initial_radius(a1, a2, spec.n, initial_barrier)
+    K0 = _initial_spans(spec, n_spans, spans_per_second)
+    cell = max(float(spec.X.size.max()) / 4.0, 1e-6)
+    reasons: list[str] = []
+    for attempt in range(3):
+        K = K0 * (2**attempt)
+        knots = _knots(spec.t_c, K)
+        prob = _Problem(spec, K, knots, _span_times(knots, K), K + DEGREE, min_width, max_rate,
+                        max_accel, clearance, x0_arr, rho0, cell, x0_hi, min_half_width)
+        tube = _synthesis_attempt(prob, opts, attempt, reasons)
+        if tube is not None:
+            return tube
+    raise InfeasibleSpecError(_explain(spec, reasons, max_rate, max_accel, min_width))
+
+
+def _checked_min_width(
+    spec: Spec,
+    max_rate: float | None,
+    max_accel: float | None,
+    clearance: float,
+    min_width: float | None,
+    min_half_width: float,
+    initial_barrier: float,
+) -> float:
+    """Check the numeric options of :func:`synthesize_tube` (ValueError naming the option);
+    returns the minimum width in force (default: a fifth of the narrowest reach window, at
+    least twice ``min_half_width``)."""
     for name, val in (("max_rate", max_rate), ("max_accel", max_accel)):
         if val is not None and not (math.isfinite(val) and val > 0):
             raise ValueError(f"{name} must be a finite positive number or None, got {val!r}")
@@ -1413,83 +1445,93 @@ def synthesize_tube(
         raise ValueError(
             f"min_half_width must be a finite non-negative number, got {min_half_width!r}"
         )
-    min_width = max(min_width, 2.0 * min_half_width)
     if not 0.0 < initial_barrier < 1.0:
         raise ValueError(f"initial_barrier must be in (0, 1), got {initial_barrier!r}")
-    x0_arr: FloatArray | None = None
-    x0_hi: FloatArray | None = None
-    if x0 is not None and x0_box is not None:
-        raise ValueError("pass either x0 or x0_box, not both")
-    if x0_box is not None:
-        if not isinstance(x0_box, Box) or x0_box.n != n:
-            raise ValueError(f"x0_box must be a Box of dimension {n}, got {x0_box!r}")
-        S0 = spec.initial_set
-        if not (np.all(x0_box.lower > S0.lower) and np.all(x0_box.upper < S0.upper)):
-            raise InfeasibleSpecError(
-                f"x0_box {x0_box!r} is not strictly inside the initial set {S0!r}"
-            )
-        x0_arr, x0_hi = x0_box.lower.copy(), x0_box.upper.copy()
-    if x0 is not None:
-        x0_arr = np.asarray(x0, dtype=np.float64).reshape(-1)
-        if x0_arr.size != n or not np.all(np.isfinite(x0_arr)):
-            raise ValueError(f"x0 must be a finite vector of length {n}, got {x0!r}")
-        S0 = spec.initial_set
-        if not (np.all(x0_arr > S0.lower) and np.all(x0_arr < S0.upper)):
-            raise InfeasibleSpecError(
-                f"x0 = {x0_arr.tolist()} is not strictly inside the initial set {S0!r}"
-            )
+    return max(min_width, 2.0 * min_half_width)
+
+
+def _initial_spans(spec: Spec, n_spans: int | None, spans_per_second: float | None) -> int:
+    """Spans of the first attempt: ``n_spans``, else 6 per second (or ``spans_per_second``),
+    at least 12."""
+    if n_spans is None:
+        sps = 6.0 if spans_per_second is None else float(spans_per_second)
+        n_spans = max(12, math.ceil(sps * spec.t_c))
+    return int(n_spans)
+
+
+def _check_windows(spec: Spec, min_width: float) -> None:
     for m, w in enumerate(spec.windows):
         if float(w.box.size.min()) < min_width:
             raise InfeasibleSpecError(
                 f"window {m} {w.box!r} is narrower than min_width = {min_width}"
             )
-    rho0 = initial_radius(a1, a2, n, initial_barrier)
-    if n_spans is None:
-        sps = 6.0 if spans_per_second is None else float(spans_per_second)
-        n_spans = max(12, math.ceil(sps * spec.t_c))
-    extent = float(spec.X.size.max())
-    reasons: list[str] = []
-    for attempt in range(3):
-        K = int(n_spans) * (2**attempt)
-        knots = _knots(spec.t_c, K)
-        cell = extent / 4.0
-        prob = _Problem(
-            spec, K, knots, _span_times(knots, K), K + DEGREE, min_width, max_rate,
-            max_accel, clearance, x0_arr, rho0, max(cell, 1e-6), x0_hi, min_half_width
+
+
+def _start_states(
+    spec: Spec, x0: ArrayLike | None, x0_box: Box | None
+) -> tuple[FloatArray | None, FloatArray | None]:
+    """The start condition of the synthesis as (lower, upper) corner: ``(x0, None)`` for one
+    start, the box's corners for ``x0_box``, ``(None, None)`` for none; each strictly inside
+    the initial set (InfeasibleSpecError otherwise)."""
+    n, S0 = spec.n, spec.initial_set
+    if x0 is not None and x0_box is not None:
+        raise ValueError("pass either x0 or x0_box, not both")
+    if x0_box is not None:
+        if not isinstance(x0_box, Box) or x0_box.n != n:
+            raise ValueError(f"x0_box must be a Box of dimension {n}, got {x0_box!r}")
+        if not (np.all(x0_box.lower > S0.lower) and np.all(x0_box.upper < S0.upper)):
+            raise InfeasibleSpecError(
+                f"x0_box {x0_box!r} is not strictly inside the initial set {S0!r}"
+            )
+        return x0_box.lower.copy(), x0_box.upper.copy()
+    if x0 is None:
+        return None, None
+    x0_arr = np.asarray(x0, dtype=np.float64).reshape(-1)
+    if x0_arr.size != n or not np.all(np.isfinite(x0_arr)):
+        raise ValueError(f"x0 must be a finite vector of length {n}, got {x0!r}")
+    if not (np.all(x0_arr > S0.lower) and np.all(x0_arr < S0.upper)):
+        raise InfeasibleSpecError(
+            f"x0 = {x0_arr.tolist()} is not strictly inside the initial set {S0!r}"
         )
-        found = _search(prob)
-        jumps = isinstance(found, str)
-        if jumps:
-            reasons.append(str(found))
-            # No corridor keeps up at this knot density. Before doubling it, try the graph
-            # with straight jumps over one free cell (a superset of edges, tried only here,
-            # so every spec the plain graph solves is solved as before).
-            found = _search(prob, jumps=True)
-            if isinstance(found, str):
-                continue
-        opts = _LPOptions(objective=objective, weights=weights)
-        coef, sides = None, "room"
-        if objective == "smooth":  # fewer side switches: lower peak face speed (_sides)
-            lbL, ubU = _sides(prob, *found, fewest_switches=True)
-            coef, sides = _solve_lp(prob, lbL, ubU, opts), "fewest_switches"
-        if coef is None:
-            lbL, ubU = _sides(prob, *found)
-            coef, sides = _solve_lp(prob, lbL, ubU, opts), "room"
-        if coef is None:
-            if not jumps:
-                # only the last attempt's reason is reported: diagnose (three more LPs) then
-                last = attempt == 2
-                reasons.append(_diagnose_lp(prob, lbL, ubU) if last else "the corridor LP failed")
-            continue
-        tube = Tube(spec, knots, coef, max_rate, max_accel, min_width)
-        tube.info = {"n_spans": K, "attempt": attempt, "cells_path": found[0].shape[0],
-                     "objective": objective, "objective_weights": weights, "sides": sides,
-                     "jumps": jumps}
-        cert = tube.certificate
-        if not cert.certified and not _x0_only_narrow(cert, x0_arr):
-            raise AssertionError(f"internal error: synthesized tube is not certified: {cert}")
-        return tube
-    raise InfeasibleSpecError(_explain(spec, reasons, max_rate, max_accel, min_width))
+    return x0_arr, None
+
+
+def _synthesis_attempt(
+    prob: _Problem, opts: _LPOptions, attempt: int, reasons: list[str]
+) -> Tube | None:
+    """One knot density: the corridor search, then the LP over it. Returns the certified
+    tube, or ``None`` after appending why this density failed to ``reasons``."""
+    found = _search(prob)
+    jumps = isinstance(found, str)
+    if jumps:
+        reasons.append(str(found))
+        # No corridor keeps up at this knot density. Before doubling it, try the graph
+        # with straight jumps over one free cell (a superset of edges, tried only here,
+        # so every spec the plain graph solves is solved as before).
+        found = _search(prob, jumps=True)
+        if isinstance(found, str):
+            return None
+    coef, sides = None, "room"
+    if opts.objective == "smooth":  # fewer side switches: lower peak face speed (_sides)
+        lbL, ubU = _sides(prob, *found, fewest_switches=True)
+        coef, sides = _solve_lp(prob, lbL, ubU, opts), "fewest_switches"
+    if coef is None:
+        lbL, ubU = _sides(prob, *found)
+        coef, sides = _solve_lp(prob, lbL, ubU, opts), "room"
+    if coef is None:
+        if not jumps:
+            # only the last attempt's reason is reported: diagnose (three more LPs) then
+            last = attempt == 2
+            reasons.append(_diagnose_lp(prob, lbL, ubU) if last else "the corridor LP failed")
+        return None
+    tube = Tube(prob.spec, prob.knots, coef, prob.max_rate, prob.max_accel, prob.min_width)
+    tube.info = {"n_spans": prob.K, "attempt": attempt, "cells_path": found[0].shape[0],
+                 "objective": opts.objective, "objective_weights": opts.weights,
+                 "sides": sides, "jumps": jumps}  # fmt: skip
+    cert = tube.certificate
+    if not cert.certified and not _x0_only_narrow(cert, prob.x0):
+        raise AssertionError(f"internal error: synthesized tube is not certified: {cert}")
+    return tube
 
 
 def _x0_only_narrow(cert: TubeCertificate, x0: FloatArray | None) -> bool:
