@@ -9,6 +9,7 @@ from __future__ import annotations
 import ast
 import subprocess
 import sys
+import warnings
 from collections.abc import Iterable, Iterator
 from dataclasses import dataclass
 from pathlib import Path
@@ -237,3 +238,89 @@ def test_the_graph_checks_can_fail(tmp_path: Path) -> None:
     assert found == ["pkg.envs.m imports pkg.shields.s (line 1)"]
     found = forbidden_imports(tmp_path, ["pkg.e", "pkg.d"], ["gymnasium", "json"], "pkg")
     assert found == ["pkg.d imports json (line 5)", "pkg.e imports gymnasium (line 2)"]
+
+
+# ------------------------------------------------------------------------------------------
+# function length
+# ------------------------------------------------------------------------------------------
+#: longest library function, in lines from its ``def`` to its last line (docstring included)
+MAX_LINES = 80
+#: longest numba-compiled function (``@njit`` / ``@jit``): a kernel split into named steps
+MAX_LINES_COMPILED = 150
+#: files (or folders, ending in "/") not checked yet, each with the reason; shrink it as
+#: they are rewritten (test_no_long_functions warns about entries with nothing too long)
+LONG_FUNCTIONS_ALLOWED = {
+    "sttcbf_gym/shields/": "rewritten in the shield-core redesign",
+    "sttcbf_gym/qp.py": "rewritten in the shield-core redesign",
+    "sttcbf_gym/envs/omni_robot.py": "rewritten in the shield-core redesign",
+    "sttcbf_gym/envs/omni_robot_vector.py": "rewritten in the shield-core redesign",
+    "sttcbf_gym/envs/point_mass.py": "rewritten in the shield-core redesign",
+    "sttcbf_gym/envs/multi_uav.py": "rewritten in the shield-core redesign",
+    "sttcbf_gym/envs/uav_model.py": "rewritten in the shield-core redesign",
+}
+
+
+def _allowed_by(rel: str) -> str | None:
+    for entry in LONG_FUNCTIONS_ALLOWED:
+        if rel == entry or (entry.endswith("/") and rel.startswith(entry)):
+            return entry
+    return None
+
+
+def _is_compiled(fn: ast.FunctionDef | ast.AsyncFunctionDef) -> bool:
+    for dec in fn.decorator_list:
+        target = dec.func if isinstance(dec, ast.Call) else dec
+        name = target.attr if isinstance(target, ast.Attribute) else getattr(target, "id", "")
+        if name in ("njit", "jit"):
+            return True
+    return False
+
+
+def long_functions(source: str, filename: str = "<source>") -> list[str]:
+    """``"file:line name (n lines > limit)"`` for every function of ``source`` (methods and
+    nested functions included) longer than its limit."""
+    found = []
+    for node in ast.walk(ast.parse(source, filename=filename)):
+        if isinstance(node, ast.FunctionDef | ast.AsyncFunctionDef):
+            assert node.end_lineno is not None
+            n = node.end_lineno - node.lineno + 1
+            limit = MAX_LINES_COMPILED if _is_compiled(node) else MAX_LINES
+            if n > limit:
+                found.append(f"{filename}:{node.lineno} {node.name} ({n} lines > {limit})")
+    return found
+
+
+def test_no_long_functions() -> None:
+    files = sorted((REPO_ROOT / PACKAGE).rglob("*.py"))
+    assert len(files) > 30
+    too_long, still_needed = [], set()
+    for path in files:
+        rel = path.relative_to(REPO_ROOT).as_posix()
+        found = long_functions(path.read_text(), rel)
+        entry = _allowed_by(rel)
+        if entry is None:
+            too_long += found
+        elif found:
+            still_needed.add(entry)
+    assert not too_long, "split these into named steps:\n" + "\n".join(too_long)
+    stale = sorted(set(LONG_FUNCTIONS_ALLOWED) - still_needed)
+    if stale:
+        warnings.warn(
+            f"LONG_FUNCTIONS_ALLOWED entries with no function too long (remove them): {stale}",
+            stacklevel=1,
+        )
+
+
+def test_the_length_check_can_fail() -> None:
+    body = "".join(f"    x{i} = {i}\n" for i in range(MAX_LINES - 1))
+    assert long_functions(f"def ok():\n{body}") == []
+    assert long_functions(f"def f():\n{body}    return 0\n") == [
+        f"<source>:1 f ({MAX_LINES + 1} lines > {MAX_LINES})"
+    ]
+    inner = "".join("        " + line + "\n" for line in body.splitlines())
+    nested = f"class C:\n    def m(self):\n        def g():\n{inner}            return 0\n"
+    assert [s.split()[1] for s in long_functions(nested)] == ["m", "g"]
+    kernel = "".join(f"    x{i} = {i}\n" for i in range(MAX_LINES_COMPILED - 1))
+    assert long_functions(f"@njit\ndef k():\n{kernel}") == []  # 150 lines: a kernel may
+    assert long_functions(f"@numba.njit(cache=True)\ndef k():\n{kernel}    return 0\n") != []
+    assert long_functions(f"@functools.cache\ndef k():\n{kernel}") != []  # not compiled
