@@ -45,7 +45,7 @@ import tempfile
 import time
 import uuid
 from collections.abc import Callable, Iterable, Mapping, Sequence
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass, field, fields
 from pathlib import Path
 from typing import Any
 
@@ -63,6 +63,7 @@ from sttcbf_gym.evaluation import (
     result_config,
     write_report,
 )
+from sttcbf_gym.validation import check_keys
 
 __all__ = [
     "Chunk",
@@ -270,14 +271,14 @@ class SweepConfig:
         if not (isinstance(self.confidence, float) and 0.0 < self.confidence < 1.0):
             raise ValueError(f"confidence must be a float in (0, 1), got {self.confidence!r}")
         if isinstance(self.train, Mapping):
+            check_keys("train section key", self.train, [f.name for f in fields(TrainGrid)])
             self.train = TrainGrid(**dict(self.train))
 
     @classmethod
     def from_dict(cls, d: Mapping[str, Any]) -> SweepConfig:
-        known = set(cls.__dataclass_fields__)
-        unknown = sorted(set(d) - known)
-        if unknown:
-            raise ValueError(f"unknown sweep config keys: {unknown} (known: {sorted(known)})")
+        """The grid of a sweep JSON file; an unknown key (here or in its ``train`` section) is a
+        ``ValueError`` naming the nearest valid key and all of them."""
+        check_keys("sweep config key", d, [f.name for f in fields(cls)])
         return cls(**dict(d))
 
     def to_dict(self) -> dict[str, Any]:

@@ -61,6 +61,7 @@ from sttcbf_gym.evaluation import (
     evaluate_policy,
     make_eval_env,
 )
+from sttcbf_gym.validation import check_keys
 
 __all__ = [
     "QUICK_PRESET",
@@ -162,10 +163,9 @@ class TrainConfig:
 
     @classmethod
     def from_dict(cls, d: Mapping[str, Any]) -> TrainConfig:
-        known = {f.name for f in fields(cls)}
-        unknown = sorted(set(d) - known)
-        if unknown:
-            raise ValueError(f"unknown TrainConfig keys: {unknown}")
+        """A config from a dict of its fields (``config.json``, a sweep's ``train`` section);
+        an unknown key is a ``ValueError`` naming the nearest field and all of them."""
+        check_keys("TrainConfig key", d, [f.name for f in fields(cls)])
         return cls(**dict(d))
 
     @property

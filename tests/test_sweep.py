@@ -96,7 +96,13 @@ def test_chunk_keys_name_everything_the_result_depends_on() -> None:
         ({"env_kwargs": [1]}, "env_kwargs must be a list of dicts"),
         ({"seeds": [-1]}, "seeds"),
         ({"confidence": 1.0}, "confidence"),
-        ({"colour": "red"}, "unknown sweep config keys: \\['colour'\\]"),
+        ({"colour": "red"}, "unknown sweep config key 'colour'; valid: 'env_ids', "),
+        ({"episode": 5}, "unknown sweep config key 'episode' \\(did you mean 'episodes'\\?\\)"),
+        (
+            {"train": {"seeds": [0], "variant": [{}]}},
+            "unknown train section key 'variant' \\(did you mean 'variants'\\?\\); valid: "
+            "'seeds', 'variants', 'base'",
+        ),
         ({"train": {"seeds": []}}, "train.seeds"),
         ({"train": {"seeds": [0], "variants": [{"seed": 3}]}}, "train.variants set 'seed'"),
     ],
@@ -297,3 +303,19 @@ def test_command_line(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> Non
     summary = json.loads((tmp_path / "sweep.json").read_text())
     assert summary["config"]["shields"] == [{"shield": True}, {"shield": False}]
     assert math.isfinite(summary["eval_wall_time"])
+
+
+def test_config_file_typo_names_the_nearest_key(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    from sttcbf_gym.cli import EXIT_USAGE, run_main
+
+    grid = tmp_path / "grid.json"
+    grid.write_text(json.dumps({**SMALL, "chunk_episode": 1}))
+    argv = ["--serial", "--config", str(grid), "--out", str(tmp_path / "out")]
+    assert run_main(main, argv, prog="sweep.py") == EXIT_USAGE
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1, err
+    assert err[0].startswith(f"sweep.py: error: --config {str(grid)!r}: unknown sweep config ")
+    assert "key 'chunk_episode' (did you mean 'chunk_episodes'?); valid: 'env_ids'," in err[0]
+    assert not (tmp_path / "out").exists()

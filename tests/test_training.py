@@ -84,8 +84,11 @@ def test_config_validation_and_round_trip(tmp_path: Path) -> None:
         TrainConfig(batch_size=4096, n_steps=64, n_envs=1)
     with pytest.raises(ValueError):
         TrainConfig(vec_env="threads")
-    with pytest.raises(ValueError):
+    typo = r"unknown TrainConfig key 'timestep' \(did you mean 'timesteps'\?\); valid: 'env_id'"
+    with pytest.raises(ValueError, match=typo):
         TrainConfig.from_dict({"timestep": 5})
+    with pytest.raises(ValueError, match=r"keys 'lr'.*'n_env' \(did you mean 'n_envs'\?\)"):
+        TrainConfig.from_dict({"lr": 1e-3, "n_env": 2})
 
 
 # ------------------------------------------------------------------------------------------
