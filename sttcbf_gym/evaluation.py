@@ -70,9 +70,11 @@ __all__ = [
     "Trajectory",
     "check_policy_spaces",
     "compute_metrics",
+    "display_name",
     "error_summary",
     "evaluate_policy",
     "find_sb3_model",
+    "find_vecnormalize",
     "format_table",
     "load_sb3_policy",
     "plan_evaluation",
@@ -96,6 +98,11 @@ BUILTIN_POLICIES: tuple[str, ...] = (
 )
 #: display names of the built-in policies
 _DISPLAY = {"zero": "min-norm STT-CBF (zero)", "stt-baseline": "STT baseline"}
+
+
+def display_name(policy: str) -> str:
+    """The name a table shows for ``policy`` (built-ins have a descriptive one)."""
+    return _DISPLAY.get(policy, policy)
 
 
 # ------------------------------------------------------------------------------------------
@@ -474,6 +481,12 @@ def _read_config(path: Path) -> dict[str, Any]:
     return dict(json.loads(cfg.read_text())) if cfg is not None else {}
 
 
+def find_vecnormalize(model: Path) -> Path | None:
+    """The VecNormalize statistics saved with the SB3 model ``model`` (first existing of
+    :func:`_vecnormalize_candidates`), or ``None``."""
+    return next((c for c in _vecnormalize_candidates(model) if c.is_file()), None)
+
+
 def _vecnormalize_candidates(p: Path) -> list[Path]:
     """Where :mod:`sttcbf_gym.training` and SB3's CheckpointCallback put the statistics."""
     stem = p.stem
@@ -557,10 +570,7 @@ def load_sb3_policy(
     config = _read_config(p)
     vn_path = Path(vecnormalize) if vecnormalize is not None else None
     if vn_path is None:
-        for cand in _vecnormalize_candidates(p):
-            if cand.is_file():
-                vn_path = cand
-                break
+        vn_path = find_vecnormalize(p)
     policy: SB3Policy
     if vn_path is not None:
         with open(vn_path, "rb") as fh:
@@ -577,7 +587,7 @@ def _resolve_policy(
     from sttcbf_gym.controllers import make_policy
 
     if isinstance(policy, str) and policy in BUILTIN_POLICIES:
-        return make_policy(policy, env, seed=seed), _DISPLAY.get(policy, policy)
+        return make_policy(policy, env, seed=seed), display_name(policy)
     if isinstance(policy, str | os.PathLike):
         pol, cfg = load_sb3_policy(policy, vecnormalize, deterministic)
         trained = f" (trained on {cfg['env_id']})" if cfg.get("env_id") else ""

@@ -51,14 +51,15 @@ from typing import Any
 
 from sttcbf_gym import jsonio
 from sttcbf_gym.evaluation import (
-    _DISPLAY,
     BUILTIN_POLICIES,
     EpisodeRecord,
     EvaluationResult,
     compute_metrics,
     config_path,
+    display_name,
     evaluate_policy,
     find_sb3_model,
+    find_vecnormalize,
     format_table,
     result_config,
     write_report,
@@ -313,7 +314,7 @@ class SweepConfig:
             ]
             labels = {f"{TRAINED_PREFIX}{run.key()}": run.label for _, _, run in trained}
             for pol, sh, seed in itertools.product(policies, self.shields, self.seeds):
-                parts = [labels.get(pol, _DISPLAY.get(pol, pol))]
+                parts = [labels.get(pol, display_name(pol))]
                 opts = {k: v for k, v in sh.items() if k != "shield"}
                 # the table adds [shield] / [no shield] itself
                 if sh.get("shield", True) and opts:
@@ -564,14 +565,11 @@ class SweepResult:
 
 def _policy_files(policy: str) -> dict[str, bytes]:
     """The model zip of ``policy`` and its ``config.json``/``vecnormalize.pkl`` siblings."""
-    from sttcbf_gym.evaluation import _vecnormalize_candidates
-
     p = find_sb3_model(policy)
     files = {"model.zip": p.read_bytes()}
-    for cand in _vecnormalize_candidates(p):
-        if cand.is_file():
-            files["vecnormalize.pkl"] = cand.read_bytes()
-            break
+    vn = find_vecnormalize(p)
+    if vn is not None:
+        files["vecnormalize.pkl"] = vn.read_bytes()
     cfg = config_path(p)
     if cfg is not None:
         files["config.json"] = cfg.read_bytes()

@@ -200,6 +200,59 @@ def test_barrier_module_runs_without_the_rest_of_the_package() -> None:
     assert proc.stdout.strip() == "[]"
 
 
+#: modules that still use another module's private names, each with the reason
+PRIVATE_NAMES_ALLOWED = {
+    f"{PACKAGE}.envs.omni_robot_vector": "rewritten in the shield-core redesign (one env model "
+    "for the single and the vector env replaces its use of omni_robot's private names)",
+}
+
+
+def _is_private(name: str) -> bool:
+    return name.startswith("_") and not name.startswith("__")
+
+
+def private_names_used(root: Path, package: str = PACKAGE) -> list[str]:
+    """``"a uses b._x (line n)"`` for every private name of another module of the package
+    that a module imports (``from b import _x``) or reads (``b._x`` on an imported module
+    ``b``). A package's own private submodules (``from pkg import _kernels`` inside ``pkg``)
+    are its business and not reported."""
+    mods = package_modules(root, package)
+    found = []
+    for name, path in mods.items():
+        own_package = name if path.name == "__init__.py" else name.rpartition(".")[0]
+        bound: dict[str, str] = {}  # local name -> module of the package it is bound to
+        for node in _runtime_nodes(ast.parse(path.read_text(), filename=str(path))):
+            if isinstance(node, ast.Import):
+                for alias in node.names:
+                    if alias.name in mods:
+                        bound[alias.asname or alias.name] = alias.name
+            elif isinstance(node, ast.ImportFrom) and node.module in mods:
+                for alias in node.names:
+                    sub = f"{node.module}.{alias.name}"
+                    if sub in mods:
+                        bound[alias.asname or alias.name] = sub
+                    if _is_private(alias.name) and not (sub in mods and node.module == own_package):
+                        found.append(f"{name} uses {node.module}.{alias.name} (line {node.lineno})")
+            elif (
+                isinstance(node, ast.Attribute)
+                and _is_private(node.attr)
+                and isinstance(node.value, ast.Name)
+                and bound.get(node.value.id, name) != name
+            ):
+                target = bound[node.value.id]
+                found.append(f"{name} uses {target}.{node.attr} (line {node.lineno})")
+    return found
+
+
+def test_no_private_names_across_modules() -> None:
+    used = private_names_used(REPO_ROOT)
+    allowed = [u for u in used if u.split()[0] in PRIVATE_NAMES_ALLOWED]
+    assert not sorted(set(used) - set(allowed)), sorted(set(used) - set(allowed))
+    stale = sorted(set(PRIVATE_NAMES_ALLOWED) - {u.split()[0] for u in allowed})
+    if stale:
+        warnings.warn(f"PRIVATE_NAMES_ALLOWED entries no longer needed: {stale}", stacklevel=1)
+
+
 def _write_package(root: Path, files: dict[str, str]) -> None:
     for rel, text in files.items():
         p = root / rel
@@ -238,6 +291,24 @@ def test_the_graph_checks_can_fail(tmp_path: Path) -> None:
     assert found == ["pkg.envs.m imports pkg.shields.s (line 1)"]
     found = forbidden_imports(tmp_path, ["pkg.e", "pkg.d"], ["gymnasium", "json"], "pkg")
     assert found == ["pkg.d imports json (line 5)", "pkg.e imports gymnasium (line 2)"]
+
+
+def test_the_private_name_check_can_fail(tmp_path: Path) -> None:
+    _write_package(
+        tmp_path,
+        {
+            "pkg/__init__.py": "",
+            "pkg/a.py": "_X = 1\n",
+            "pkg/b.py": "from pkg.a import _X\nfrom pkg import a as mod\nprint(mod._X)\n",
+            "pkg/sub/__init__.py": "from pkg.sub import _kernels\n",
+            "pkg/sub/_kernels.py": "",
+            "pkg/sub/user.py": "from pkg.sub import _kernels\nfrom pkg.a import X\n",
+        },
+    )
+    assert private_names_used(tmp_path, "pkg") == [
+        "pkg.b uses pkg.a._X (line 1)",
+        "pkg.b uses pkg.a._X (line 3)",
+    ]
 
 
 # ------------------------------------------------------------------------------------------
