@@ -1,7 +1,10 @@
-"""The package's plan, checked on its source: imports flow downward, functions stay short.
+"""The package's plan, checked on its source: imports flow downward, no module uses another's
+private names, functions stay short.
 
-Both checks read the code with :mod:`ast` (nothing is imported), so they see every module,
-including those whose optional dependencies are missing.
+The checks read the code with :mod:`ast` (nothing is imported), so they see every module,
+including those whose optional dependencies are missing; each helper is also run on a planted
+package, so that a check that cannot fail would show. One test executes ``barrier.py`` on its
+own, outside the package, to see that it needs no other module of it at run time.
 """
 
 from __future__ import annotations
