@@ -77,7 +77,6 @@ waypoint. ``--paper-timing`` runs with ``segment_time = 25`` (:data:`PAPER_UAV_S
 
 from __future__ import annotations
 
-import json
 import math
 import time
 from collections.abc import Callable, Sequence
@@ -1793,5 +1792,5 @@ def main(argv: Sequence[str] | None = None) -> int:
                                        env_kwargs=kwargs)
         except CaseUnavailableError as exc:
             raise UsageError(str(exc)) from exc
-    print(json.dumps(_summary_view(result), indent=1))
+    print(jsonio.dumps(_summary_view(result), indent=1))
     return 0
