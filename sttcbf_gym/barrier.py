@@ -24,6 +24,7 @@ and raises ``ValueError`` stating the bound that failed.
 
 from __future__ import annotations
 
+import functools
 import math
 from dataclasses import dataclass
 from typing import TYPE_CHECKING
@@ -40,9 +41,14 @@ if TYPE_CHECKING:
 __all__ = [
     "BarrierDerivatives",
     "STTBarrier",
+    "b_of_error",
+    "barrier_at",
     "barrier_of_error",
+    "initial_radius",
     "inner_box_radius",
     "min_a2",
+    "phi_prime_sup",
+    "phi_second_sup",
     "validate_parameters",
 ]
 
@@ -314,3 +320,40 @@ class STTBarrier:
             b_tx.reshape((*lead, n)) if second else None,
             b_tt.reshape(lead) if second else None, e.reshape((*lead, n)),
         )  # fmt: skip
+
+
+# --------------------------------------------------------------------------------------------
+# bounds of the barrier: L = sup |phi'|, H's phi'' part (docs/theory.md §2) and the initial
+# radius rho_0 (docs/theory.md §3)
+# --------------------------------------------------------------------------------------------
+
+
+@functools.lru_cache(maxsize=64)
+def phi_prime_sup(a2: float) -> float:
+    """sup over e of |phi'(e)|, phi(e) = e tanh(a2 e) (attained at a finite e, limit 1)."""
+    # scipy only for this one-off maximization (cached per a2): importing the barrier stays light
+    from scipy.optimize import minimize_scalar
+
+    def neg(e: float) -> float:
+        th = math.tanh(a2 * e)
+        return -(th + a2 * e * (1.0 - th * th))
+
+    res = minimize_scalar(neg, bounds=(0.0, 5.0 / a2), method="bounded", options={"xatol": 1e-12})
+    # phi' is smooth with a single interior maximum; a relative safety factor covers the
+    # optimizer's tolerance so that L stays an upper bound.
+    return max(1.0, -float(res.fun)) * (1.0 + 1e-6)
+
+
+@functools.lru_cache(maxsize=64)
+def phi_second_sup(a2: float) -> float:
+    """sup over e of |phi''(e)| = |2 a2 sech^2(a2 e) (1 - a2 e tanh(a2 e))| (it is 2 a2, at 0)."""
+    grid = np.linspace(0.0, 20.0 / a2, 200001)
+    th = np.tanh(a2 * grid)
+    vals = np.abs(2.0 * a2 * (1.0 - th * th) * (1.0 - a2 * grid * th))
+    # the maximum is at e = 0 (value 2 a2); the grid guards against a larger side lobe
+    return float(max(2.0 * a2, vals.max())) * (1.0 + 1e-6)
+
+
+def initial_radius(a1: float, a2: float, n: int, initial_barrier: float = 0.25) -> float:
+    """rho_0 of the x0 condition: |e_i(0, x0)| <= rho_0 gives b(0, x0) >= initial_barrier max b."""
+    return inner_box_radius(a1, a2, n, level=initial_barrier * (1.0 - math.log(n) / a1))

@@ -54,6 +54,7 @@ import gymnasium as gym
 import numpy as np
 from numpy.typing import NDArray
 
+from sttcbf_gym import jsonio
 from sttcbf_gym.validation import did_you_mean
 
 __all__ = [
@@ -69,9 +70,11 @@ __all__ = [
     "Trajectory",
     "check_policy_spaces",
     "compute_metrics",
+    "display_name",
     "error_summary",
     "evaluate_policy",
     "find_sb3_model",
+    "find_vecnormalize",
     "format_table",
     "load_sb3_policy",
     "plan_evaluation",
@@ -95,6 +98,11 @@ BUILTIN_POLICIES: tuple[str, ...] = (
 )
 #: display names of the built-in policies
 _DISPLAY = {"zero": "min-norm STT-CBF (zero)", "stt-baseline": "STT baseline"}
+
+
+def display_name(policy: str) -> str:
+    """The name a table shows for ``policy`` (built-ins have a descriptive one)."""
+    return _DISPLAY.get(policy, policy)
 
 
 # ------------------------------------------------------------------------------------------
@@ -166,7 +174,7 @@ class EpisodeRecord:
     error: str | None = None
 
     def to_dict(self) -> dict[str, Any]:
-        return {k: _json_value(v) for k, v in asdict(self).items()}
+        return {k: jsonio.to_jsonable(v) for k, v in asdict(self).items()}
 
 
 @dataclass
@@ -314,7 +322,7 @@ class EvalMetrics:
     mean_length: float
 
     def to_dict(self) -> dict[str, Any]:
-        return {f.name: _json_value(getattr(self, f.name)) for f in fields(self)}
+        return {f.name: jsonio.to_jsonable(getattr(self, f.name)) for f in fields(self)}
 
 
 def _mean(xs: Sequence[float]) -> float:
@@ -396,9 +404,9 @@ class EvaluationResult:
             "name": self.name,
             "env_id": self.env_id,
             "shielded": self.shielded,
-            "config": _json_value(self.config),
+            "config": jsonio.to_jsonable(self.config),
             "wall_time": self.wall_time,
-            "steps_per_second": _json_value(self.steps_per_second),
+            "steps_per_second": jsonio.to_jsonable(self.steps_per_second),
             "metrics": self.metrics.to_dict(),
         }
         if episodes:
@@ -471,6 +479,12 @@ def _read_config(path: Path) -> dict[str, Any]:
     """The parsed :func:`config_path` of a model; ``{}`` if there is none."""
     cfg = config_path(path)
     return dict(json.loads(cfg.read_text())) if cfg is not None else {}
+
+
+def find_vecnormalize(model: Path) -> Path | None:
+    """The VecNormalize statistics saved with the SB3 model ``model`` (first existing of
+    :func:`_vecnormalize_candidates`), or ``None``."""
+    return next((c for c in _vecnormalize_candidates(model) if c.is_file()), None)
 
 
 def _vecnormalize_candidates(p: Path) -> list[Path]:
@@ -556,10 +570,7 @@ def load_sb3_policy(
     config = _read_config(p)
     vn_path = Path(vecnormalize) if vecnormalize is not None else None
     if vn_path is None:
-        for cand in _vecnormalize_candidates(p):
-            if cand.is_file():
-                vn_path = cand
-                break
+        vn_path = find_vecnormalize(p)
     policy: SB3Policy
     if vn_path is not None:
         with open(vn_path, "rb") as fh:
@@ -576,7 +587,7 @@ def _resolve_policy(
     from sttcbf_gym.controllers import make_policy
 
     if isinstance(policy, str) and policy in BUILTIN_POLICIES:
-        return make_policy(policy, env, seed=seed), _DISPLAY.get(policy, policy)
+        return make_policy(policy, env, seed=seed), display_name(policy)
     if isinstance(policy, str | os.PathLike):
         pol, cfg = load_sb3_policy(policy, vecnormalize, deterministic)
         trained = f" (trained on {cfg['env_id']})" if cfg.get("env_id") else ""
@@ -640,7 +651,6 @@ def make_eval_env(
     env_kwargs: Mapping[str, Any] | None = None,
 ) -> gym.Env:
     """``gym.make(env_id, **env_kwargs)``, wrapped in :class:`STTCBFShield` if ``shield``."""
-    import sttcbf_gym  # noqa: F401  (registers the environments)
     from sttcbf_gym.shields import STTCBFShield
 
     env = gym.make(env_id, **dict(env_kwargs or {}))
@@ -967,22 +977,6 @@ def error_summary(result: EvaluationResult) -> str | None:
 # ------------------------------------------------------------------------------------------
 # reporting
 # ------------------------------------------------------------------------------------------
-def _json_value(v: Any) -> Any:
-    if isinstance(v, dict):
-        return {str(k): _json_value(x) for k, x in v.items()}
-    if isinstance(v, list | tuple):
-        return [_json_value(x) for x in v]
-    if isinstance(v, np.generic):
-        v = v.item()
-    if isinstance(v, np.ndarray):
-        return [_json_value(x) for x in v.tolist()]
-    if isinstance(v, float) and not math.isfinite(v):
-        return None
-    if isinstance(v, Path):
-        return str(v)
-    return v
-
-
 def _label(r: EvaluationResult) -> str:
     return f"{r.name} [{'shield' if r.shielded else 'no shield'}]"
 
@@ -1047,10 +1041,7 @@ def format_table(results: Iterable[EvaluationResult]) -> str:
 
 def write_json(results: Sequence[EvaluationResult], path: str | os.PathLike[str]) -> Path:
     """All results (metrics, configuration and per-episode records) as one JSON file."""
-    p = Path(path)
-    p.parent.mkdir(parents=True, exist_ok=True)
-    p.write_text(json.dumps({"results": [r.to_dict() for r in results]}, indent=2))
-    return p
+    return jsonio.write_json(path, {"results": [r.to_dict() for r in results]}, indent=2)
 
 
 def _flat_metrics(r: EvaluationResult) -> dict[str, Any]:

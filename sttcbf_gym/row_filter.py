@@ -16,9 +16,10 @@ import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
 from sttcbf_gym import shield_core as core
+from sttcbf_gym.barrier import phi_prime_sup, phi_second_sup
 from sttcbf_gym.plant import Plant
 from sttcbf_gym.tube import Tube
-from sttcbf_gym.viability import SpanTables, phi_prime_sup, phi_second_sup
+from sttcbf_gym.viability import SpanTables
 
 __all__ = ["STATUS_NAMES", "FilterOptions", "RowFilter"]
 

@@ -81,7 +81,7 @@ import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
 from sttcbf_gym import shield_core as core
-from sttcbf_gym.barrier import STTBarrier, validate_parameters
+from sttcbf_gym.barrier import STTBarrier, phi_prime_sup, phi_second_sup, validate_parameters
 from sttcbf_gym.plant import Plant
 from sttcbf_gym.protocol import check_protocol
 from sttcbf_gym.qp import RowBoxSolver, make_backend
@@ -96,8 +96,6 @@ from sttcbf_gym.viability import (
     cached_check,
     check_start,
     check_start_rd2,
-    phi_prime_sup,
-    phi_second_sup,
 )
 
 #: what the shield does when no candidate verifies (module docstring)
@@ -107,8 +105,6 @@ __all__ = [
     "ON_UNVERIFIED",
     "STTCBFShield",
     "ShieldDecision",
-    "phi_prime_sup",
-    "phi_second_sup",
     "validate_shield_options",
 ]
 
