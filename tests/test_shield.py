@@ -18,6 +18,7 @@ from sttcbf_gym.envs.omni_robot import OmniRobotPTRASEnv
 from sttcbf_gym.envs.point_mass import PointMassEnv
 from sttcbf_gym.shields import STTCBFShield
 from sttcbf_gym.tube import InfeasibleSpecError, synthesize_tube
+from sttcbf_gym.viability import ViabilityError
 
 POLICIES = ("zero", "random", "adversarial", "adversarial-mixed")
 
@@ -156,6 +157,13 @@ def test_shield_on_point_mass_feasible_specs(case) -> None:
     env = PointMassEnv(case.spec, 1, 0.05, u_max, disturbance_bound=0.05, tube=tube,
                        x0=case.x0 if case.x0 is not None else tube.center_radius(0.0, 0)[0])
     sh = STTCBFShield(env)
+    try:
+        sh.reset(seed=0)
+    except ViabilityError:
+        # a tube synthesized without the viability constraints may fail them (e.g. a start
+        # near the edge of S): refused at reset with the failing inequality named, which is
+        # one of the two allowed outcomes (docs/theory.md §10)
+        return
     for policy in (RandomPolicy(env.action_space, 1), AdversarialPolicy(env)):
         assert point_mass_episode_b_min(sh, env, policy, seed=0) >= 0.0
         assert case.spec.windows[-1].box.contains(env.y)
