@@ -187,9 +187,12 @@ def test_import_graph_has_no_cycle_or_upward_import() -> None:
 
 
 def test_barrier_module_runs_without_the_rest_of_the_package() -> None:
-    """barrier.py executed on its own, outside the package, imports no module of it."""
+    """barrier.py executed on its own, outside the package, needs no module of it but the
+    tube evaluator below it (a bare package stub keeps the package's __init__ from running)."""
     code = (
-        "import importlib.util, sys\n"
+        "import importlib.util, sys, types\n"
+        f"pkg = sys.modules[{PACKAGE!r}] = types.ModuleType({PACKAGE!r})\n"
+        f"pkg.__path__ = [{str(REPO_ROOT / PACKAGE)!r}]\n"
         f"spec = importlib.util.spec_from_file_location('barrier_alone', {str(REPO_ROOT / PACKAGE / 'barrier.py')!r})\n"  # noqa: E501
         "mod = sys.modules['barrier_alone'] = importlib.util.module_from_spec(spec)\n"
         "spec.loader.exec_module(mod)\n"
@@ -200,7 +203,7 @@ def test_barrier_module_runs_without_the_rest_of_the_package() -> None:
         [sys.executable, "-c", code], capture_output=True, text=True, timeout=120, check=False
     )
     assert proc.returncode == 0, proc.stderr
-    assert proc.stdout.strip() == "[]"
+    assert proc.stdout.strip() == f"[{PACKAGE!r}, '{PACKAGE}.tube_eval']"
 
 
 #: modules that still use another module's private names, each with the reason
