@@ -61,30 +61,34 @@ F3 = NDArray[np.float64]
 # --------------------------------------------------------------------------------------------
 # the compiled formulas (the only place b and its derivatives are written; docs/theory.md §2)
 # --------------------------------------------------------------------------------------------
-@njit(cache=True, nogil=True)
-def b_of_error(e: F1, a1: float, a2: float, order: int, de: F1, dee: F2) -> float:
+@njit(cache=True, nogil=True, inline="always")
+def b_of_error(e: F1, a1: float, a2: float, order: int, de: F1, dee: F2, tmp: F2) -> float:
     """b(e) of one normalized error e (n,); order >= 1 fills db/de into ``de``, order 2 also
-    d2b/de2 into ``dee`` (n, n). The log-sum-exp is taken with its maximum factored out."""
+    d2b/de2 into ``dee`` (n, n); ``tmp`` is scratch (2, n). The log-sum-exp is taken with its
+    maximum factored out."""
     n = e.size
+    th, ez = tmp[0], tmp[1]
     zm = -np.inf
     for i in range(n):
-        z = a1 * e[i] * np.tanh(a2 * e[i])
-        if z > zm:
-            zm = z
+        # tanh(x) = 1 - 2 / (exp(2x) + 1): one exp (libm's tanh costs about 3x more; absolute
+        # error a few 1e-16; an overflowed exp gives exactly 1)
+        th[i] = 1.0 - 2.0 / (np.exp(2.0 * a2 * e[i]) + 1.0)
+        ez[i] = a1 * e[i] * th[i]  # z_i, then exp(z_i - z_max)
+        zm = max(zm, ez[i])
     s = 0.0
     for i in range(n):
-        s += np.exp(a1 * e[i] * np.tanh(a2 * e[i]) - zm)
+        ez[i] = np.exp(ez[i] - zm)
+        s += ez[i]
     b = 1.0 - (zm + np.log(s)) / a1
     if order == 0:
         return b
     for i in range(n):
-        th = np.tanh(a2 * e[i])
-        w = np.exp(a1 * e[i] * th - zm) / s
-        sech2 = 1.0 - th * th
-        dphi = th + a2 * e[i] * sech2
+        w = ez[i] / s
+        sech2 = 1.0 - th[i] * th[i]
+        dphi = th[i] + a2 * e[i] * sech2
         de[i] = -w * dphi
         if order == 2:
-            dee[i, i] = -w * 2.0 * a2 * sech2 * (1.0 - a2 * e[i] * th) - a1 * w * dphi * dphi
+            dee[i, i] = -w * 2.0 * a2 * sech2 * (1.0 - a2 * e[i] * th[i]) - a1 * w * dphi * dphi
     if order == 2:
         # off-diagonal (and the rank-one part of the diagonal): a1 (w_i phi'_i)(w_j phi'_j)
         for i in range(n):
@@ -93,7 +97,7 @@ def b_of_error(e: F1, a1: float, a2: float, order: int, de: F1, dee: F2) -> floa
     return b
 
 
-@njit(cache=True, nogil=True)
+@njit(cache=True, nogil=True, inline="always")
 def barrier_at(gam: F2, y: F1, a1: float, a2: float, order: int, work: F2,
                b_x: F1, b_xx: F2, b_tx: F1) -> tuple[float, float, float]:  # fmt: skip
     """(b, b_t, b_tt) at (t, y) from the tube values ``gam`` (order + 1, 2n) at t
@@ -110,7 +114,7 @@ def barrier_at(gam: F2, y: F1, a1: float, a2: float, order: int, work: F2,
         lo, hi = gam[0, i], gam[0, n + i]
         inv_r[i] = 2.0 / (hi - lo)
         e[i] = (y[i] - 0.5 * (hi + lo)) * inv_r[i]
-    b = b_of_error(e, a1, a2, order, de, b_xx)
+    b = b_of_error(e, a1, a2, order, de, b_xx, work[4:6])
     if order == 0:
         return b, 0.0, 0.0
     b_t = 0.0
@@ -159,8 +163,9 @@ def barrier_rows(starts: F1, taylor: F3, n_spans: int, t_c: float, ts: F1, ys: F
 @njit(cache=True, nogil=True)
 def b_of_error_rows(es: F2, a1: float, a2: float, order: int, b: F1, de: F2, dee: F3) -> None:
     """:func:`b_of_error` for every row of ``es`` (the numpy API's engine)."""
+    tmp = np.empty((2, es.shape[1]))
     for k in range(es.shape[0]):
-        b[k] = b_of_error(es[k], a1, a2, order, de[k], dee[k])
+        b[k] = b_of_error(es[k], a1, a2, order, de[k], dee[k], tmp)
 
 
 def _log_gap(a1: float, n: int) -> float:

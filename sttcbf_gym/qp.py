@@ -326,7 +326,7 @@ _ROW_SCALE_HI = 2.0**64
 _FLOAT_MAX = sys.float_info.max
 
 
-@njit(cache=True, nogil=True)
+@njit(cache=True, nogil=True, inline="always")
 def _g_at(lam: float, ur: F1, a: F1, d: F1, lo: F1, hi: F1, inv_rho: float) -> float:
     """g(lam) = a^T clip(u_ref + lam d, lo, hi) + lam / rho (nondecreasing in lam)."""
     g = lam * inv_rho
@@ -336,7 +336,7 @@ def _g_at(lam: float, ur: F1, a: F1, d: F1, lo: F1, hi: F1, inv_rho: float) -> f
     return g
 
 
-@njit(cache=True, nogil=True)
+@njit(cache=True, nogil=True, inline="always")
 def _breakpoints(ur: F1, a: F1, k: F1, lo: F1, hi: F1, d: F1, bps: F1) -> tuple[int, float, float]:
     """Fill d = a / k and the positive breakpoints of u(lam); returns (count, slope of g on
     (0, first breakpoint) without the slack term, first breakpoint)."""
@@ -367,7 +367,7 @@ def _breakpoints(ur: F1, a: F1, k: F1, lo: F1, hi: F1, d: F1, bps: F1) -> tuple[
     return nb, slope, t_first
 
 
-@njit(cache=True, nogil=True)
+@njit(cache=True, nogil=True, inline="always")
 def _solve_unit(ur: F1, a: F1, beta: float, lo: F1, hi: F1, k: F1, inv_rho: float, u: F1,
                 d: F1, bps: F1) -> float:  # fmt: skip
     """The multiplier lam of the row at unit scale, u = u(lam) filled (module docstring)."""
@@ -406,7 +406,7 @@ def _solve_unit(ur: F1, a: F1, beta: float, lo: F1, hi: F1, k: F1, inv_rho: floa
     return lam
 
 
-@njit(cache=True, nogil=True)
+@njit(cache=True, nogil=True, inline="always")
 def row_box_exact(ur: F1, a: F1, beta: float, lo: F1, hi: F1, k: F1, rho: float,
                   hard_first: bool, u: F1, work: F2) -> tuple[float, bool, float, int]:  # fmt: skip
     """Exact solve of min 1/2 sum k_j (u_j - ur_j)^2 + rho s^2 / 2, a^T u + s >= beta,
@@ -426,17 +426,17 @@ def row_box_exact(ur: F1, a: F1, beta: float, lo: F1, hi: F1, k: F1, rho: float,
     if rho == np.inf and not feasible:
         return 0.0, False, 0.0, QP_HARD_INFEASIBLE
     relaxed = not (feasible and (hard_first or rho == np.inf))
-    e = 0
+    e, a_s, beta_s, rho_s = 0, a, beta, rho
     if amax != 0.0 and (amax < _ROW_SCALE_LO or amax > _ROW_SCALE_HI):
         e = math.frexp(amax)[1]  # exact power-of-two rescaling of (a, beta, s, lam, rho)
-    a_s = work[2, :m]
-    for j in range(m):
-        a_s[j] = math.ldexp(a[j], -e)
-    beta_s = math.ldexp(beta, -e)
-    if np.isinf(beta_s):  # |beta| far beyond anything a^T u reaches: the row is negligible
-        a_s[:] = 0.0
-        beta_s, e = beta, 0
-    rho_s = min(math.ldexp(rho, 2 * e), _FLOAT_MAX) if rho != np.inf else rho
+        a_s = work[2, :m]
+        for j in range(m):
+            a_s[j] = math.ldexp(a[j], -e)
+        beta_s = math.ldexp(beta, -e)
+        if np.isinf(beta_s):  # |beta| far beyond anything a^T u reaches: negligible row
+            a_s[:] = 0.0
+            beta_s, e = beta, 0
+        rho_s = min(math.ldexp(rho, 2 * e), _FLOAT_MAX) if rho != np.inf else rho
     inv_rho = 0.0 if not relaxed else (1.0 / rho_s if rho_s > 0.0 else np.inf)
     lam = _solve_unit(ur, a_s, beta_s, lo, hi, k, inv_rho, u, work[0, :m], work[1])
     if lam == 0.0:

@@ -34,7 +34,7 @@ from numpy.typing import NDArray
 from sttcbf_gym import compile_notice
 from sttcbf_gym.barrier import b_of_error, barrier_at
 from sttcbf_gym.qp import row_box_exact
-from sttcbf_gym.tube_eval import span_at, tube_eval, tube_values
+from sttcbf_gym.tube_eval import span_at, tube_eval
 
 compile_notice.install()
 
@@ -117,7 +117,7 @@ BOX_LO, BOX_HI, BOX_K, BOX_RATE = range(4)
 # --------------------------------------------------------------------------------------------
 # the CBF row (docs/theory.md §4)
 # --------------------------------------------------------------------------------------------
-@njit(cache=True, nogil=True)
+@njit(cache=True, nogil=True, inline="always")
 def cbf_row(gam: F2, y: F1, ydot: F1, f: F1, g: F2, cf: F1, rd: int, k1: float, ws: F2,
             a_out: F1) -> tuple[float, float]:  # fmt: skip
     """Fill a = g^T b_x into ``a_out``; return (beta with nu = 0, b).
@@ -153,7 +153,7 @@ def cbf_row(gam: F2, y: F1, ydot: F1, f: F1, g: F2, cf: F1, rd: int, k1: float, 
 # --------------------------------------------------------------------------------------------
 # the tube on the coming period, and the input box
 # --------------------------------------------------------------------------------------------
-@njit(cache=True, nogil=True)
+@njit(cache=True, nogil=True, inline="always")
 def period_bounds(starts: F1, n_spans: int, t_c: float, rate: F2, accel: F2, r_low: F2,
                   t: float, dt: float, out: F2) -> None:  # fmt: skip
     """Per axis on [t, t + dt] (B-spline convex hull, docs/theory.md §7.1): out[0] = R (max
@@ -169,7 +169,7 @@ def period_bounds(starts: F1, n_spans: int, t_c: float, rate: F2, accel: F2, r_l
         out[0, i], out[1, i], out[2, i] = R, Q, rl
 
 
-@njit(cache=True, nogil=True)
+@njit(cache=True, nogil=True, inline="always")
 def rate_limit_box(box: F2, u_prev: F1, lo: F1, hi: F1) -> None:
     """|u - u_prev| <= rate limit intersected with [lo, hi] in place (§7.9); where they do not
     meet, the rate limit wins (its point nearest the box's centre)."""
@@ -186,7 +186,7 @@ def rate_limit_box(box: F2, u_prev: F1, lo: F1, hi: F1) -> None:
         lo[j], hi[j] = l2, h2
 
 
-@njit(cache=True, nogil=True)
+@njit(cache=True, nogil=True, inline="always")
 def error_rate_box(gam0: F2, gam1: F2, y: F1, ydot: F1, f: F1, g: F2, cf: F1, box: F2,
                    lo: F1, hi: F1) -> None:  # fmt: skip
     """Relative degree 2, diagonal square g: |e_i_dot| <= rate at the end of the period
@@ -227,7 +227,7 @@ def error_rate_box(gam0: F2, gam1: F2, y: F1, ydot: F1, f: F1, g: F2, cf: F1, bo
 # --------------------------------------------------------------------------------------------
 # sampled-data verification (docs/theory.md §7)
 # --------------------------------------------------------------------------------------------
-@njit(cache=True, nogil=True)
+@njit(cache=True, nogil=True, inline="always")
 def cannot_fail(b: float, V: F1, gdot: F1, per: F2, cf: F1, rd: int) -> bool:
     """True when the held input cannot bring b below b_margin within one period: the
     first-order worst-case drop L max_i (V_i + w + 2 R_i) dt / r_low_i (docs/theory.md (7.8))
@@ -243,56 +243,98 @@ def cannot_fail(b: float, V: F1, gdot: F1, per: F2, cf: F1, rd: int) -> bool:
     return b - cf[C_L] * drop >= cf[C_BMARGIN]
 
 
-@njit(cache=True, nogil=True)
-def verify_level(Y: F2, gam: F2, taus: F1, npts: int, V: F1, A: F1, has_accel: bool,
-                 per: F2, cf: F1, rd: int, ws: F2) -> float:  # fmt: skip
-    """Lower bound of b over the period minus the requirements (>= 0: safe), on ``npts - 1``
-    sub-intervals: the margin (7.7) of docs/theory.md §7.2-7.5.
+@njit(cache=True, nogil=True, inline="always")
+def sample_b(Y: F2, k: int, t: float, taus: F1, tube: tuple, cf: F1, ws: F2, gam: F2) -> None:
+    """b, |e| and r of the nominal output at sub-sample k into ws[0, k], ws[3 : 3 + n, k] and
+    ws[5 + n : 5 + 2 n, k] (the tube at t + taus[k] by :func:`tube_eval`)."""
+    n = Y.shape[1]
+    tube_eval(tube[0], tube[1], tube[2], tube[3], t + taus[k], 0, gam)
+    e = ws[1, :n]
+    for i in range(n):
+        lo, hi = gam[0, i], gam[0, n + i]
+        r = 0.5 * (hi - lo)
+        e[i] = (Y[k, i] - 0.5 * (hi + lo)) / r
+        ws[3 + i, k] = abs(e[i])
+        ws[5 + n + i, k] = r
+    ws[0, k] = b_of_error(e, cf[C_A1], cf[C_A2], 0, e, ws[2:3, :1], ws[3 + n : 5 + n, :n])
 
-    Y: nominal outputs at t + taus (npts, n); gam: tube values there (npts, 2n); V, A: the
-    plant's bounds on |y_dot|, |y_ddot| of the nominal motion; per: :func:`period_bounds`.
-    ``ws``: scratch (3 + n, max(npts, n)) (rows: b at the samples, |e| per axis...)."""
+
+@njit(cache=True, nogil=True, inline="always")
+def interval_bound(k: int, npts: int, V: F1, A: F1, has_accel: bool, per: F2, cf: F1,
+                   rd: int, taus: F1, ws: F2) -> tuple[float, float]:  # fmt: skip
+    """(lower bound of b on sub-interval k minus nothing, the disturbance term of its end) from
+    the samples k, k + 1 (docs/theory.md (7.2)-(7.5)); -inf when the tube is too thin."""
     n = V.size
-    a1, a2, L, H = cf[C_A1], cf[C_A2], cf[C_L], cf[C_H]
-    dt, wbar = cf[C_DT], cf[C_WBAR]
-    Bs, e = ws[0], ws[1]
-    abs_e = ws[3 : 3 + n]  # (n, npts)
-    for k in range(npts):
-        for i in range(n):
-            lo, hi = gam[k, i], gam[k, n + i]
-            e[i] = (Y[k, i] - 0.5 * (hi + lo)) / (0.5 * (hi - lo))
-            abs_e[i, k] = abs(e[i])
-        Bs[k] = b_of_error(e[:n], a1, a2, 0, e[:n], ws[2:3, :1])
+    L, H, dt, wbar = cf[C_L], cf[C_H], cf[C_DT], cf[C_WBAR]
     dtau = dt / (npts - 1)
-    lowest = np.inf
-    dist_end = 0.0
-    for k in range(npts - 1):
-        Emax, Edmax, dist = 0.0, 0.0, 0.0
-        tau = taus[k + 1]
-        shift = wbar * tau if rd == 1 else 0.5 * wbar * tau * tau
-        for i in range(n):
-            R, Q = per[0, i], per[1, i]
-            r_a = 0.5 * (gam[k, n + i] - gam[k, i])
-            r_b = 0.5 * (gam[k + 1, n + i] - gam[k + 1, i])
-            r_min = max(min(r_a, r_b) - 0.5 * dtau * R, per[2, i])  # (7.2)
-            denom = r_min - 0.5 * dtau * R
-            if denom <= 0.0:
-                return -np.inf  # the tube is too thin for this resolution
-            e_hat = max(abs_e[i, k], abs_e[i, k + 1])
-            E = (V[i] + R * (1.0 + e_hat)) / denom  # (7.3)
-            Emax = max(Emax, E)
-            if has_accel:
-                Ed = (A[i] + Q * (1.0 + e_hat + 0.5 * dtau * E) + 2.0 * E * R) / r_min
-                Edmax = max(Edmax, Ed)
-            dist = max(dist, shift / r_min)
+    tau = taus[k + 1]
+    shift = wbar * tau if rd == 1 else 0.5 * wbar * tau * tau
+    Emax, Edmax, dist = 0.0, 0.0, 0.0
+    for i in range(n):
+        R, Q = per[0, i], per[1, i]
+        r_min = max(min(ws[5 + n + i, k], ws[5 + n + i, k + 1]) - 0.5 * dtau * R, per[2, i])
+        denom = r_min - 0.5 * dtau * R
+        if denom <= 0.0:
+            return -np.inf, np.inf  # the tube is too thin for this resolution
+        e_hat = max(ws[3 + i, k], ws[3 + i, k + 1])
+        E = (V[i] + R * (1.0 + e_hat)) / denom  # (7.3)
+        Emax = max(Emax, E)
         if has_accel:
-            between = (H * Emax * Emax + L * Edmax) * (dtau * dtau / 8.0)
-        else:
-            between = L * Emax * 0.5 * dtau
-        dist *= L
-        lowest = min(lowest, min(Bs[k], Bs[k + 1]) - between - dist)
-        dist_end = dist
-    return min(lowest, Bs[npts - 1] - dist_end - cf[C_BMARGIN])
+            Edmax = max(Edmax, (A[i] + Q * (1.0 + e_hat + 0.5 * dtau * E) + 2.0 * E * R) / r_min)
+        dist = max(dist, shift / r_min)
+    if has_accel:
+        between = (H * Emax * Emax + L * Edmax) * (dtau * dtau / 8.0)
+    else:
+        between = L * Emax * 0.5 * dtau
+    return min(ws[0, k], ws[0, k + 1]) - between - L * dist, L * dist
+
+
+@njit(cache=True, nogil=True, inline="always")
+def ensure_sample(Y: F2, k: int, t: float, taus: F1, tube: tuple, cf: F1, ws: F2, gam: F2,
+                  have: I1, stamp: int) -> None:  # fmt: skip
+    """:func:`sample_b` at k unless this level already has it (``have[k] == stamp``)."""
+    if have[k] != stamp:
+        sample_b(Y, k, t, taus, tube, cf, ws, gam)
+        have[k] = stamp
+
+
+@njit(cache=True, nogil=True, inline="always")
+def verify_level(Y: F2, t: float, taus: F1, npts: int, V: F1, A: F1, has_accel: bool,
+                 tube: tuple, per: F2, cf: F1, rd: int, ws: F2, gam: F2, floor: float,
+                 first: int, have: I1, stamp: int) -> tuple[float, int]:  # fmt: skip
+    """Lower bound of b over the period minus the requirements (>= 0: safe), on ``npts - 1``
+    sub-intervals: the margin (7.7) of docs/theory.md §7.2-7.5, i.e. min(end term, min_k
+    lower_k), and the sub-interval where it is lowest. Y: nominal outputs at t + taus
+    (npts, n); V, A: the plant's bounds on |y_dot|, |y_ddot| of the nominal motion; per:
+    :func:`period_bounds`. ``ws``: scratch (5 + 2n, max(npts, n)); ``gam``: (1, 2n).
+
+    ``floor``: the margin of the coarser levels. As soon as the running minimum is <= floor,
+    max(floor, this level) = floor is certain and the rest is skipped (the value returned is
+    then some number <= floor): every margin that can pass or raise the candidate's margin is
+    computed in full, so the final margin is exact. The four sub-intervals from ``first`` on
+    (where the coarser level was lowest) are visited first, which finds such a minimum
+    early; samples are computed once per level (``have``, ``stamp``)."""
+    last = npts - 1
+    ensure_sample(Y, last - 1, t, taus, tube, cf, ws, gam, have, stamp)
+    ensure_sample(Y, last, t, taus, tube, cf, ws, gam, have, stamp)
+    lower, dist_end = interval_bound(last - 1, npts, V, A, has_accel, per, cf, rd, taus, ws)
+    lowest, arg = min(lower, ws[0, last] - dist_end - cf[C_BMARGIN]), last - 1
+    if lowest <= floor:
+        return lowest, arg
+    lo_blk, hi_blk = min(first, last - 1), min(first + 4, last - 1)
+    for q in range(last - 1 + hi_blk - lo_blk):
+        # the block [lo_blk, hi_blk) first, then the others in order
+        k = lo_blk + q if q < hi_blk - lo_blk else q - (hi_blk - lo_blk)
+        if q >= hi_blk - lo_blk and lo_blk <= k < hi_blk:
+            continue
+        ensure_sample(Y, k, t, taus, tube, cf, ws, gam, have, stamp)
+        ensure_sample(Y, k + 1, t, taus, tube, cf, ws, gam, have, stamp)
+        lk = interval_bound(k, npts, V, A, has_accel, per, cf, rd, taus, ws)[0]
+        if lk < lowest:
+            lowest, arg = lk, k
+            if lowest <= floor:
+                return lowest, arg
+    return lowest, arg
 
 
 @njit(cache=True, nogil=True, inline="always")
@@ -301,17 +343,18 @@ def verify_input(predict, x: F1, p: F1, u: F1, t: float, tube: tuple, levels: F2
     """:func:`verify_level` of the held input u at increasing resolution until it passes
     (levels: sub-sample offsets per level, (n_levels, P_max); narrow tubes need the finer
     ones); a level after the first that is -inf stops the search."""
-    starts, taylor, n_spans, t_c = tube[0], tube[1], tube[2], tube[3]
-    Y, G, ts, V, A, scratch = ws
+    Y, G, _, V, A, scratch, have = ws
     margin = -np.inf
+    first = 0
     for lev in range(nlev.size):
         npts = nlev[lev]
         taus = levels[lev, :npts]
         has_accel = predict(x, p, u, cf[C_DT], taus, Y, V, A)
-        for k in range(npts):
-            ts[k] = t + taus[k]
-        tube_values(starts, taylor, n_spans, t_c, ts[:npts], G)
-        m_lev = verify_level(Y, G, taus, npts, V, A, has_accel, per, cf, rd, scratch)
+        have[-1] += 1  # a new stamp: no sample of this level is computed yet
+        m_lev, arg = verify_level(Y, t, taus, npts, V, A, has_accel, tube, per, cf, rd,
+                                  scratch, G[:1], margin, first, have, have[-1])  # fmt: skip
+        # the finer level's sub-intervals inside this level's lowest one (4 per interval)
+        first = 4 * arg * (nlev[min(lev + 1, nlev.size - 1)] - 1) // (4 * (npts - 1))
         margin = max(margin, m_lev)
         if margin >= 0.0 or (margin == -np.inf and lev > 0):
             break
@@ -438,7 +481,7 @@ def backup_input(y: F1, ydot: F1, f: F1, g: F2, gam0: F2, gam_end: F2, cf: F1, r
 # --------------------------------------------------------------------------------------------
 # one row: the QP, then the candidates (docs/theory.md §7.8)
 # --------------------------------------------------------------------------------------------
-@njit(cache=True, nogil=True)
+@njit(cache=True, nogil=True, inline="always")
 def solve_qp(ur: F1, a_s: F1, beta_s: float, lo: F1, hi: F1, box: F2, cf: F1, u: F1,
              qpw: F2) -> tuple[bool, float]:  # fmt: skip
     """The exact row-plus-box QP ("hard first"); returns (relaxed, slack) in row units."""
@@ -497,7 +540,7 @@ def search(predict, x: F1, p: F1, t: float, ur: F1, a_s: F1, beta0: float, scale
     return BACKUP, 0.0, nu, rounds, False, margin  # u is u_bk (theta = 1)
 
 
-@njit(cache=True, nogil=True)
+@njit(cache=True, nogil=True, inline="always")
 def step_box(gam0: F2, gam_end: F2, y: F1, ydot: F1, f: F1, g: F2, rowf: F1, u_prev: F1,
              cf: F1, rd: int, box: F2, lo: F1, hi: F1) -> None:  # fmt: skip
     """The input box of this step into lo, hi: physical bounds, the error-rate box (rd 2)
@@ -562,7 +605,7 @@ def filter_one(dynamics, output, predict, x: F1, p: F1, rowf: F1, ur: F1, u_prev
             bk = (y, ydot, f, g, gam0, gam_end)
             status, slack, nu, rounds, verified, margin = search(
                 predict, x, p, t, ur, a_s, beta0, scale, relaxed, slack, lo, hi, bk, tube,
-                per, cf, ci, box, levels, nlev, (vws[0], vws[1], vws[2], V, A, vws[5]),
+                per, cf, ci, box, levels, nlev, (vws[0], vws[1], vws[2], V, A, vws[5], vws[6]),
                 u, u_best, qpw,
             )
     for j in range(u.size):  # rounding only
@@ -585,7 +628,8 @@ def filter_rows(dynamics, output, predict, rows: I1, X: F2, P: F2, rowf: F2, UR:
     n, m = tubes[6].shape[2], UR.shape[1]
     pmax = levels.shape[1]
     vws = (np.empty((pmax, n)), np.empty((pmax, 2 * n)), np.empty(pmax), np.empty(n),
-           np.empty(n), np.empty((3 + n, max(pmax, n))))  # fmt: skip
+           np.empty(n), np.empty((5 + 2 * n, max(pmax, n))),
+           np.zeros(pmax + 1, dtype=np.int64))  # fmt: skip
     ws = (np.empty(n), np.zeros(n), np.empty(n), np.empty((n, m)), np.empty((3, 2 * n)),
           np.empty((3, 2 * n)), np.empty((3, n)), np.empty(m), np.empty(m), np.empty(m),
           np.empty((3, 2 * m)), np.empty((10 + n, n)), vws)

@@ -27,7 +27,7 @@ F2 = NDArray[np.float64]
 F3 = NDArray[np.float64]
 
 
-@njit(cache=True, nogil=True)
+@njit(cache=True, nogil=True, inline="always")
 def span_at(starts: F1, n_spans: int, t_c: float, t: float) -> tuple[int, float, bool]:
     """(span s, offset u = t - starts[s], inside [0, t_c]) of time t (clamped to [0, t_c])."""
     if t <= 0.0:
@@ -45,7 +45,7 @@ def span_at(starts: F1, n_spans: int, t_c: float, t: float) -> tuple[int, float,
     return lo, t - starts[lo], True
 
 
-@njit(cache=True, nogil=True)
+@njit(cache=True, nogil=True, inline="always")
 def tube_eval(starts: F1, taylor: F3, n_spans: int, t_c: float, t: float, order: int,
               out: F2) -> None:  # fmt: skip
     """gamma and its first ``order`` derivatives at t into ``out[0..order]`` (each (2n,)).
