@@ -43,10 +43,10 @@ V_MAX, OMEGA_MAX = 1.5, 4.0  # input box |v| <= V_MAX, |omega| <= OMEGA_MAX
 @njit(cache=True)
 def dynamics(x, p, f, g):  # type: ignore[no-untyped-def]
     """y_dot = f + g u: f = 0, g = R(theta) diag(1, l)."""
-    c, s, l = math.cos(x[2]), math.sin(x[2]), p[0]
+    c, s, la = math.cos(x[2]), math.sin(x[2]), p[0]
     f[0] = f[1] = 0.0
-    g[0, 0], g[0, 1] = c, -l * s
-    g[1, 0], g[1, 1] = s, l * c
+    g[0, 0], g[0, 1] = c, -la * s
+    g[1, 0], g[1, 1] = s, la * c
 
 
 @njit(cache=True)
@@ -65,13 +65,13 @@ def _sinc_arc(om, tau):  # type: ignore[no-untyped-def]
 @njit(cache=True)
 def predict(x, p, u, dt, taus, Y, V, A):  # type: ignore[no-untyped-def]
     """The closed-form motion of y under (v, omega) held, and its bounds over the hold."""
-    v, om, l = u[0], u[1], p[0]
+    v, om, la = u[0], u[1], p[0]
     for k in range(taus.size):
         mag, half = _sinc_arc(om, taus[k])
         th = x[2] + om * taus[k]
-        Y[k, 0] = x[0] + v * mag * math.cos(x[2] + half) + l * math.cos(th)
-        Y[k, 1] = x[1] + v * mag * math.sin(x[2] + half) + l * math.sin(th)
-    speed = math.sqrt(v * v + l * l * om * om)
+        Y[k, 0] = x[0] + v * mag * math.cos(x[2] + half) + la * math.cos(th)
+        Y[k, 1] = x[1] + v * mag * math.sin(x[2] + half) + la * math.sin(th)
+    speed = math.sqrt(v * v + la * la * om * om)
     V[0] = V[1] = speed
     A[0] = A[1] = abs(om) * speed
     return True

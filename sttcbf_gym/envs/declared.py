@@ -11,6 +11,7 @@ between control instants and the PT-RAS reward, termination and ``info``.
 from __future__ import annotations
 
 import bisect
+import itertools
 import math
 from collections.abc import Callable, Mapping
 from typing import Any
@@ -194,7 +195,7 @@ class DeclaredPlantEnv(gym.Env):
             raise TypeError(f"spec must be a sttcbf_gym.spec.Spec, got {type(spec).__name__}")
         if spec.n != plant.n:
             raise ValueError(f"spec.n = {spec.n} but plant {plant.name!r} has an output of "
-                             f"size n = {plant.n}: the spec constrains the plant's output")  # fmt: skip
+                             f"size n = {plant.n}: the spec constrains the plant's output")
         if not callable(transition):
             raise TypeError("transition must be a callable transition(x, p, u, w, dt) -> x_next,"
                             f" got {type(transition).__name__}")  # fmt: skip
@@ -232,7 +233,7 @@ class DeclaredPlantEnv(gym.Env):
         self._scale = half if scale is None else self._row("action_scale", scale, self.m)
         if not np.all((self._scale > 0) & (self._scale <= half * (1 + 1e-12))):
             raise ValueError(f"action_scale must be in (0, (input_upper - input_lower) / 2] = "
-                             f"(0, {half.tolist()}] per axis, got {self._scale.tolist()}")  # fmt: skip
+                             f"(0, {half.tolist()}] per axis, got {self._scale.tolist()}")
         self.input_lower = self._mid - self._scale
         self.input_upper = self._mid + self._scale
 
@@ -276,8 +277,10 @@ class DeclaredPlantEnv(gym.Env):
         y0 = self.output_of(x0)[0]
         key = tuple(y0.tolist())
         if key not in self._tubes:
-            kw: dict[str, Any] = {"a1": self.a1, "a2": self.a2,
-                                  "initial_barrier": _INITIAL_BARRIER, **self.tube_options}  # fmt: skip
+            kw: dict[str, Any] = {
+                "a1": self.a1, "a2": self.a2, "initial_barrier": _INITIAL_BARRIER,
+                **self.tube_options,
+            }  # fmt: skip
             va = self.plant.velocity_authority
             try:
                 if va is not None and self.relative_degree == 1:
@@ -288,8 +291,10 @@ class DeclaredPlantEnv(gym.Env):
                 else:
                     tube = synthesize_tube(self.task_spec, x0=y0, **kw)
             except InfeasibleSpecError as exc:
-                raise ValueError(f"{what}: no certified tube starts at y0 = {y0.tolist()} with "
-                                 f"b(0, y0) >= {self.x0_barrier_threshold:.4g} ({exc})") from exc  # fmt: skip
+                raise ValueError(
+                    f"{what}: no certified tube starts at y0 = {y0.tolist()} with b(0, y0) >= "
+                    f"{self.x0_barrier_threshold:.4g} ({exc})"
+                ) from exc
             self._tubes[key] = tube
         return self._tubes[key]
 
@@ -332,8 +337,9 @@ class DeclaredPlantEnv(gym.Env):
         self.plant.dynamics(self.x, self.params, f, g)
         return f, g
 
-    def predict_from(self, x: FloatArray, u: FloatArray, dt: float,
-                     taus: ArrayLike) -> tuple[FloatArray, FloatArray, FloatArray | None]:  # fmt: skip
+    def predict_from(
+        self, x: FloatArray, u: FloatArray, dt: float, taus: ArrayLike
+    ) -> tuple[FloatArray, FloatArray, FloatArray | None]:
         """The plant's nominal motion from state x under u held for dt: outputs at ``taus``,
         the |y_dot| bound and the |y_ddot| bound (None when the plant gives none)."""
         tau = np.ascontiguousarray(taus, dtype=np.float64).reshape(-1)
@@ -391,7 +397,7 @@ class DeclaredPlantEnv(gym.Env):
         times = hold_times(self.t, t1)
         knots: list[tuple[float, FloatArray, FloatArray | None]] = []
         x = self.x
-        for ta, tb in zip(times[:-1], times[1:]):  # noqa: B905
+        for ta, tb in itertools.pairwise(times):
             w = self._held_w(ta, x)
             knots.append((ta, x, w))
             x = self._advance(x, u, w, tb - ta)
