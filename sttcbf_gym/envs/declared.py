@@ -177,7 +177,9 @@ class DeclaredPlantEnv(gym.Env):
         self.observation_space = spaces.Box(-np.inf, np.inf, (dim,), dtype=np.float32)
         self.x0_barrier_threshold = _INITIAL_BARRIER * (1.0 - math.log(self.n) / self.a1)
         self._tubes: dict[tuple[float, ...], Tube] = {}
-        self._x0 = self._check_start(x0, "x0")
+        x0_row = self._row("x0", x0, plant.state_size)
+        self._probe_plant(x0_row)
+        self._x0 = self._check_start(x0_row, "x0")
         self._set_tube(self._tube_for(self._x0, "x0"))
         probe = self.predict_from(self._x0, self._mid, self.control_period, [0.0])
         self._gives_accel = probe[2] is not None
@@ -202,6 +204,32 @@ class DeclaredPlantEnv(gym.Env):
         if render_mode is not None:
             raise ValueError(f"render_mode must be None (this env draws nothing), got "
                              f"{render_mode!r}")  # fmt: skip
+
+    def _probe_plant(self, x0: FloatArray) -> None:
+        """Run the declaration's functions once in Python at x0 (their ``py_func``: an index
+        beyond a declared size raises there instead of writing out of bounds when
+        compiled) and check that they fill every entry of f, g, y (and y_dot, Y, V)."""
+        pl, n, m = self.plant, self.n, self.m
+        f, g, y, ydot = np.full(n, np.nan), np.full((n, m), np.nan), np.full(n, np.nan), \
+            np.full(n, np.nan)  # fmt: skip
+        taus = np.array([0.0, 0.5 * self.control_period])
+        Y, V, A = np.full((2, n), np.nan), np.full(n, np.nan), np.full(n, np.nan)
+        calls = (("dynamics", (x0, self.params, f, g), (f, g)),
+                 ("output", (x0, self.params, y, ydot), (y, ydot) if pl.relative_degree == 2
+                  else (y,)),
+                 ("predict", (x0, self.params, self._mid.copy(), self.control_period, taus, Y,
+                              V, A), (Y, V)))  # fmt: skip
+        sizes = (f"n = {n}, m = {m}, state_size = {pl.state_size}, param_size = "
+                 f"{pl.param_size}")  # fmt: skip
+        for name, args, outs in calls:
+            try:
+                getattr(pl, name).py_func(*args)
+            except (IndexError, ValueError) as exc:
+                raise ValueError(f"plant {pl.name!r}: {name} failed on arrays of the declared "
+                                 f"sizes ({sizes}): {exc}") from exc  # fmt: skip
+            if not all(np.all(np.isfinite(o)) for o in outs):
+                raise ValueError(f"plant {pl.name!r}: {name} left entries unset or non-finite "
+                                 f"at x0 (declared {sizes}): it must fill every entry")  # fmt: skip
 
     @staticmethod
     def _row(name: str, value: ArrayLike, size: int) -> FloatArray:
