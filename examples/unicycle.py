@@ -40,7 +40,7 @@ LOOK_AHEAD = 0.3  # l (m)
 V_MAX, OMEGA_MAX = 1.5, 4.0  # input box |v| <= V_MAX, |omega| <= OMEGA_MAX
 
 
-@njit(cache=True)
+@njit
 def dynamics(x, p, f, g):  # type: ignore[no-untyped-def]
     """y_dot = f + g u: f = 0, g = R(theta) diag(1, l)."""
     c, s, la = math.cos(x[2]), math.sin(x[2]), p[0]
@@ -49,20 +49,20 @@ def dynamics(x, p, f, g):  # type: ignore[no-untyped-def]
     g[1, 0], g[1, 1] = s, la * c
 
 
-@njit(cache=True)
+@njit
 def output(x, p, y, ydot):  # type: ignore[no-untyped-def]
     y[0] = x[0] + p[0] * math.cos(x[2])
     y[1] = x[1] + p[0] * math.sin(x[2])
 
 
-@njit(cache=True)
+@njit
 def _sinc_arc(om, tau):  # type: ignore[no-untyped-def]
     """(tau sinc(om tau / 2), om tau / 2): int_0^tau e^{i om s} ds = first e^{i second}."""
     half = 0.5 * om * tau
     return tau * (math.sin(half) / half if half != 0.0 else 1.0), half
 
 
-@njit(cache=True)
+@njit
 def predict(x, p, u, dt, taus, Y, V, A):  # type: ignore[no-untyped-def]
     """The closed-form motion of y under (v, omega) held, and its bounds over the hold."""
     v, om, la = u[0], u[1], p[0]
@@ -77,7 +77,7 @@ def predict(x, p, u, dt, taus, Y, V, A):  # type: ignore[no-untyped-def]
     return True
 
 
-@njit(cache=True)
+@njit
 def transition(x, p, u, w, dt):  # type: ignore[no-untyped-def]
     """The state after dt under (v, omega) and the disturbance w on the position rate held."""
     v, om = u[0], u[1]

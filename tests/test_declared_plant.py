@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import importlib.util
 import math
+import sys
 from pathlib import Path
 from typing import Any
 
@@ -29,6 +30,7 @@ _EXAMPLE = Path(__file__).resolve().parents[1] / "examples" / "unicycle.py"
 _spec = importlib.util.spec_from_file_location("unicycle_example", _EXAMPLE)
 assert _spec is not None and _spec.loader is not None
 uni = importlib.util.module_from_spec(_spec)
+sys.modules[_spec.name] = uni
 _spec.loader.exec_module(uni)
 
 L = uni.LOOK_AHEAD
@@ -115,7 +117,7 @@ def _specs() -> dict[str, Spec]:
         "moving": Spec.ptras(X, S, Box([2.4, 1.4], [3.2, 2.2]), 8.0, unsafe=[UnsafeBox(
             Box([1.0, 2.4], [1.6, 3.0]), velocity=[0.0, -0.6], t_start=1.0, t_end=6.0)]),
         # a waypoint held over an interval, then a target near the start
-        "waypoint": Spec(X, (start, ReachWindow(Box([1.8, 2.2], [3.0, 3.2]), 3.0, 4.5),
+        "waypoint": Spec(X, (start, ReachWindow(Box([1.0, 1.0], [2.0, 2.0]), 3.0, 4.5),
                              ReachWindow(Box([0.0, 0.0], [1.0, 1.0]), 8.0, 8.0))),
     }  # fmt: skip
 
