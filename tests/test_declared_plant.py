@@ -229,6 +229,89 @@ def test_example_main_runs_and_the_spec_holds(capsys: pytest.CaptureFixture[str]
     assert "random: spec held in 1/1 episodes" in out
 
 
+# -- the README's example ---------------------------------------------------------------------
+#: the code block of the README section "Shield your own system", verbatim
+README_SNIPPET = '''\
+import math
+
+import numpy as np
+from numba import njit
+
+from sttcbf_gym import Box, Spec, STTCBFShield
+from sttcbf_gym.envs.declared import DeclaredPlantEnv
+from sttcbf_gym.plant import Plant
+
+# A unicycle x = (px, py, theta), u = (v, omega), steered through the look-ahead point
+# y = (px, py) + l (cos theta, sin theta): y_dot = R(theta) diag(1, l) u + w, p = (l,).
+
+
+@njit
+def dynamics(x, p, f, g):  # y_dot = f + g u
+    c, s = math.cos(x[2]), math.sin(x[2])
+    f[0] = f[1] = 0.0
+    g[0, 0], g[0, 1], g[1, 0], g[1, 1] = c, -p[0] * s, s, p[0] * c
+
+
+@njit
+def output(x, p, y, ydot):
+    y[0], y[1] = x[0] + p[0] * math.cos(x[2]), x[1] + p[0] * math.sin(x[2])
+
+
+@njit
+def transition(x, p, u, w, dt):  # exact under held (v, omega) and w on the position rate
+    half = 0.5 * u[1] * dt
+    mag = dt * (math.sin(half) / half if half != 0.0 else 1.0)
+    return np.array([x[0] + u[0] * mag * math.cos(x[2] + half) + w[0] * dt,
+                     x[1] + u[0] * mag * math.sin(x[2] + half) + w[1] * dt,
+                     x[2] + u[1] * dt])
+
+
+@njit
+def predict(x, p, u, dt, taus, Y, V, A):  # nominal y at x + taus, bounds over the hold
+    y, zero = np.empty(2), np.zeros(2)
+    for k in range(taus.size):
+        output(transition(x, p, u, zero, taus[k]), p, y, y)
+        Y[k, 0], Y[k, 1] = y[0], y[1]
+    V[:] = math.sqrt(u[0] ** 2 + (p[0] * u[1]) ** 2)  # |y_dot| is constant
+    A[:] = abs(u[1]) * V[0]  # y_dot turns at rate omega
+    return True
+
+
+unicycle = Plant("unicycle", n=2, m=2, relative_degree=1, state_size=3, param_size=1,
+                 dynamics=dynamics, output=output, predict=predict)
+spec = Spec.ptras(X=Box([-1, -1.5], [4, 3.5]), S=Box([-0.4, -0.4], [0.4, 0.4]),
+                  T=Box([2.6, 1.6], [3.4, 2.4]), t_c=8.0,
+                  unsafe=[Box([1.2, -1.5], [1.8, 1.2])])
+env = STTCBFShield(DeclaredPlantEnv(
+    unicycle, spec, transition=transition, x0=[-0.3, 0.0, 0.0], params=[0.3],
+    input_lower=[-1.5, -4.0], input_upper=[1.5, 4.0], disturbance_bound=0.05,
+    tube_options={"max_rate": 0.5},  # how fast the tube may move: one the plant can follow
+))
+obs, info = env.reset(seed=0)
+env.action_space.seed(0)
+done = False
+while not done:
+    obs, reward, terminated, truncated, info = env.step(env.action_space.sample())
+    done = terminated or truncated
+print("spec held:", info["is_success"], "at t =", info["t"])
+'''
+
+
+def test_readme_snippet_runs(capsys: pytest.CaptureFixture[str]) -> None:
+    exec(compile(README_SNIPPET, "README snippet", "exec"), {"__name__": "readme_snippet"})
+    assert "spec held: True at t = 8.0" in capsys.readouterr().out
+
+
+def test_readme_snippet_matches_readme() -> None:
+    readme = (Path(__file__).resolve().parents[1] / "README.md").read_text()
+    head = "## Shield your own system"
+    if head not in readme:
+        pytest.skip("README has no section 'Shield your own system' yet")
+    section = readme.split(head, 1)[1]
+    code = section.split("```python\n", 1)[1].split("```", 1)[0]
+    assert code == README_SNIPPET
+
+
 def test_check_env_passes() -> None:
     check_env(uni.make_env(), skip_render_check=True)
     check_env(STTCBFShield(uni.make_env()), skip_render_check=True)
