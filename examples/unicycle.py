@@ -40,53 +40,37 @@ LOOK_AHEAD = 0.3  # l (m)
 V_MAX, OMEGA_MAX = 1.5, 4.0  # input box |v| <= V_MAX, |omega| <= OMEGA_MAX
 
 
+# -- the declaration (the README's example shows these four functions verbatim) ------------
 @njit
-def dynamics(x, p, f, g):  # type: ignore[no-untyped-def]
-    """y_dot = f + g u: f = 0, g = R(theta) diag(1, l)."""
-    c, s, la = math.cos(x[2]), math.sin(x[2]), p[0]
+def dynamics(x, p, f, g):  # y_dot = f + g u
+    c, s = math.cos(x[2]), math.sin(x[2])
     f[0] = f[1] = 0.0
-    g[0, 0], g[0, 1] = c, -la * s
-    g[1, 0], g[1, 1] = s, la * c
+    g[0, 0], g[0, 1], g[1, 0], g[1, 1] = c, -p[0] * s, s, p[0] * c
 
 
 @njit
-def output(x, p, y, ydot):  # type: ignore[no-untyped-def]
-    y[0] = x[0] + p[0] * math.cos(x[2])
-    y[1] = x[1] + p[0] * math.sin(x[2])
+def output(x, p, y, ydot):
+    y[0], y[1] = x[0] + p[0] * math.cos(x[2]), x[1] + p[0] * math.sin(x[2])
 
 
 @njit
-def _sinc_arc(om, tau):  # type: ignore[no-untyped-def]
-    """(tau sinc(om tau / 2), om tau / 2): int_0^tau e^{i om s} ds = first e^{i second}."""
-    half = 0.5 * om * tau
-    return tau * (math.sin(half) / half if half != 0.0 else 1.0), half
+def transition(x, p, u, w, dt):  # exact under held (v, omega) and w on the position rate
+    half = 0.5 * u[1] * dt
+    mag = dt * (math.sin(half) / half if half != 0.0 else 1.0)
+    return np.array([x[0] + u[0] * mag * math.cos(x[2] + half) + w[0] * dt,
+                     x[1] + u[0] * mag * math.sin(x[2] + half) + w[1] * dt,
+                     x[2] + u[1] * dt])
 
 
 @njit
-def predict(x, p, u, dt, taus, Y, V, A):  # type: ignore[no-untyped-def]
-    """The closed-form motion of y under (v, omega) held, and its bounds over the hold."""
-    v, om, la = u[0], u[1], p[0]
+def predict(x, p, u, dt, taus, Y, V, A):  # nominal y at x + taus, bounds over the hold
+    y, zero = np.empty(2), np.zeros(2)
     for k in range(taus.size):
-        mag, half = _sinc_arc(om, taus[k])
-        th = x[2] + om * taus[k]
-        Y[k, 0] = x[0] + v * mag * math.cos(x[2] + half) + la * math.cos(th)
-        Y[k, 1] = x[1] + v * mag * math.sin(x[2] + half) + la * math.sin(th)
-    speed = math.sqrt(v * v + la * la * om * om)
-    V[0] = V[1] = speed
-    A[0] = A[1] = abs(om) * speed
+        output(transition(x, p, u, zero, taus[k]), p, y, y)
+        Y[k, 0], Y[k, 1] = y[0], y[1]
+    V[:] = math.sqrt(u[0] ** 2 + (p[0] * u[1]) ** 2)  # |y_dot| is constant
+    A[:] = abs(u[1]) * V[0]  # y_dot turns at rate omega
     return True
-
-
-@njit
-def transition(x, p, u, w, dt):  # type: ignore[no-untyped-def]
-    """The state after dt under (v, omega) and the disturbance w on the position rate held."""
-    v, om = u[0], u[1]
-    mag, half = _sinc_arc(om, dt)
-    out = np.empty(3)
-    out[0] = x[0] + v * mag * math.cos(x[2] + half) + w[0] * dt
-    out[1] = x[1] + v * mag * math.sin(x[2] + half) + w[1] * dt
-    out[2] = x[2] + om * dt
-    return out
 
 
 UNICYCLE = Plant("unicycle_look_ahead", n=2, m=2, relative_degree=1, state_size=3,

@@ -11,6 +11,7 @@ unshielded control group that must fail; (c) bad declarations give clear errors.
 from __future__ import annotations
 
 import importlib.util
+import inspect
 import math
 import sys
 from pathlib import Path
@@ -297,9 +298,17 @@ print("spec held:", info["is_success"], "at t =", info["t"])
 '''
 
 
+@pytest.mark.slow  # its plant is a new one: the shield core compiles for it (~1-2 min loaded)
 def test_readme_snippet_runs(capsys: pytest.CaptureFixture[str]) -> None:
     exec(compile(README_SNIPPET, "README snippet", "exec"), {"__name__": "readme_snippet"})
     assert "spec held: True at t = 8.0" in capsys.readouterr().out
+
+
+@pytest.mark.parametrize("name", ["dynamics", "output", "transition", "predict"])
+def test_readme_snippet_declares_the_example_plant(name: str) -> None:
+    """The README's functions are the tested example's, verbatim (one home for each)."""
+    source = inspect.getsource(getattr(uni, name).py_func)
+    assert source in README_SNIPPET
 
 
 def test_readme_snippet_matches_readme() -> None:
