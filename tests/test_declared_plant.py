@@ -409,3 +409,33 @@ def test_bad_transition_and_disturbance_fail_at_step() -> None:
     env.reset(seed=0)
     with pytest.raises(ValueError, match="beyond the declared bound"):
         env.step(np.zeros(2, dtype=np.float32))
+
+
+# -- relative degree 2: a shipped plant through the same env ----------------------------------
+def _double_integrator_transition(x: np.ndarray, p: np.ndarray, u: np.ndarray, w: np.ndarray,
+                                  dt: float) -> np.ndarray:  # fmt: skip
+    a = u + w  # the disturbance acts on y_ddot
+    return np.concatenate([x[:2] + dt * x[2:] + 0.5 * dt * dt * a, x[2:] + dt * a])
+
+
+def test_relative_degree_2_plant_is_shielded_on_the_dense_trajectory() -> None:
+    from sttcbf_gym.plants import double_integrator
+
+    spec = Spec.ptras(Box([-1.0, -1.0], [3.0, 3.0]), Box([-0.3, -0.3], [0.3, 0.3]),
+                      Box([1.6, 1.6], [2.4, 2.4]), 5.0,
+                      unsafe=[Box([0.6, 1.2], [1.2, 3.0])])  # fmt: skip
+    base = DeclaredPlantEnv(
+        double_integrator(2), spec, transition=_double_integrator_transition, x0=[0, 0, 0, 0],
+        input_lower=[-2.0, -2.0], input_upper=[2.0, 2.0], disturbance_bound=0.05,
+        disturbance="worst", tube_options={"max_accel": 0.6})  # fmt: skip
+    env = STTCBFShield(base)
+    dense = _record_dense(base, 40)
+    run = _episode(env, uni.descend_barrier(env), seed=0)
+    infos = run["infos"]
+    assert all(i["shield"]["verified"] for i in infos)
+    b_min, bad = _dense_judgement(base, dense)
+    assert b_min >= 0.0 and not bad
+    assert infos[-1]["is_success"] and run["t"] == pytest.approx(5.0)
+    # without the shield the same adversary breaks the spec
+    run = _episode(base, uni.descend_barrier(base), seed=0)
+    assert not run["infos"][-1]["is_success"]
