@@ -20,6 +20,8 @@ from typing import Any
 import numpy as np
 import pytest
 from gymnasium.utils.env_checker import check_env
+from hypothesis import given, settings
+from hypothesis import strategies as st
 from numba import njit
 from scipy.integrate import solve_ivp
 
@@ -209,6 +211,30 @@ def test_shielded_episodes_keep_the_spec_on_the_dense_trajectory(spec_name: str,
         assert sum(i["cost"] for i in infos) == 0.0
         assert run["t"] == pytest.approx(base.task_spec.t_c)
         assert infos[-1]["is_success"], f"{spec_name}/{name}: {infos[-1]['spec']}"
+
+
+@pytest.mark.slow
+@settings(max_examples=12)
+@given(px=st.floats(-0.3, 0.3), py=st.floats(-0.3, 0.3), theta=st.floats(-math.pi, math.pi),
+       policy=st.sampled_from(["descend_barrier", "bang_bang"]),
+       disturbance=st.sampled_from(["worst", "random"]))  # fmt: skip
+def test_shielded_from_any_start_heading(px: float, py: float, theta: float, policy: str,
+                                         disturbance: str) -> None:  # fmt: skip
+    """Starts anywhere in S with any heading (each gets its own x0-aware tube)."""
+    env = STTCBFShield(uni.make_env(SPECS["wall"], disturbance=disturbance))
+    base = env.unwrapped
+    x0 = [px - L * math.cos(theta), py - L * math.sin(theta), theta]
+    dense = _record_dense(base, 20)
+    obs, _ = env.reset(seed=1, options={"x0": x0})
+    pol, done, infos = _policy(policy, env, 1), False, []
+    while not done:
+        obs, _, terminated, truncated, info = env.step(pol(obs))
+        infos.append(info)
+        done = terminated or truncated
+    assert all(i["shield"]["verified"] for i in infos)
+    b_min, bad = _dense_judgement(base, dense)
+    assert b_min >= 0.0 and not bad
+    assert infos[-1]["is_success"] and infos[-1]["t"] == pytest.approx(8.0)
 
 
 def test_unshielded_control_group_fails() -> None:
