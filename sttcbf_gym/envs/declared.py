@@ -118,7 +118,10 @@ class DeclaredPlantEnv(gym.Env):
     with exact positions from ``transition`` (bisection) and the speed bound of the plant's
     ``predict`` from every sub-step's state, plus w_bar (degree 1) or h w_bar (degree 2), and
     at degree 2 its acceleration bound plus w_bar: leaving X, entering an unsafe box (at the
-    same time) and being outside a reach window at any time of its interval.
+    same time) and being outside a reach window at any time of its interval. Like the
+    shield's verification, this rests on the declared bounds: they must hold from any state
+    the disturbance can move the plant to (true when they do not depend on the state, as for
+    the unicycle's and the shipped plants' at relative degree 1).
 
     ## Episode end
     Terminated when y leaves X or enters an unsafe box during the step (a missed window is a
