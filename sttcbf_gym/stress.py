@@ -628,9 +628,11 @@ def _steps(rec: EpisodeRecord, env: gym.Env, base: Any, scn: Scenario, pol: _Att
         rec.b_min = min(rec.b_min, b)
         verified_neg |= sh is not None and sh["verified"] and b < -_B_TOL
         rec.dense_violation = rec.dense_violation or _dense_violation(spec, times, P)
-        if info["cost"] > 0 and rec.env_violation is None:
-            rec.env_violation = str(info["spec"]["violation"])
-            rec.between_instant = rec.env_violation != "unverified" and _clear(
+        if info["cost"] > 0:
+            label = str(info["spec"]["violation"])
+            rec.env_violation = rec.env_violation or label
+            # reported, yet the control instants on either side are in X and off every U
+            rec.between_instant |= label in ("unsafe", "outside_X") and _clear(
                 spec, float(times[0]), P[0]) and _clear(spec, float(times[-1]), P[-1])
         cost_seen |= info["cost"] > 0
         if term or trunc:
@@ -839,3 +841,69 @@ def summarize(results: list[tuple[list[dict[str, Any]], float, str]]) -> dict[st
 
 def _env_of(kind: str) -> str:
     return "point_mass" if kind.startswith("point_mass") else ("uav" if kind == "uav" else "robot")
+
+
+# ------------------------------------------------------------------------------------------
+# command line (scripts/hard_way.py)
+# ------------------------------------------------------------------------------------------
+def _parser() -> Any:
+    from sttcbf_gym import cli
+
+    p = cli.ArgumentParser(
+        prog="hard_way.py",
+        description="Shielded and unshielded episodes on random specs, starts, disturbances "
+        "and adversarial policies, checked on the dense trajectory; prints one JSON of counts.",
+    )
+    p.add_argument("--episodes", type=int, default=500, help="episodes (besides the UAV's)")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--workers", type=int, default=1, help="processes")
+    p.add_argument("--time-budget", type=float, default=None,
+                   help="seconds after which no new scenario starts")  # fmt: skip
+    p.add_argument("--uav-episodes", type=int, default=0,
+                   help="MultiUAVPayload-v0 episodes (slow), half of them unshielded")  # fmt: skip
+    p.add_argument("--kind", action="append", choices=sorted(KINDS), default=None,
+                   help="restrict to these scenario kinds (repeatable; default: all)")  # fmt: skip
+    p.add_argument("--n-sub", type=int, default=10, help="dense samples per control period")
+    p.add_argument("--scenario", type=int, default=None,
+                   help="rerun one scenario (its index in a failure record) and print its "
+                   "episodes")  # fmt: skip
+    p.add_argument("--out", default=None, help="also write the JSON (with failures) here")
+    p.add_argument("--quiet", action="store_true", help="no progress on stderr")
+    return p
+
+
+def main(argv: list[str] | None = None) -> int:
+    """``scripts/hard_way.py``: exit 0 iff the acceptance holds (``acceptance["ok"]``)."""
+    import json
+    import sys
+
+    from sttcbf_gym import cli
+
+    args = _parser().parse_args(argv)
+    with cli.validating():
+        for name in ("episodes", "uav_episodes", "n_sub", "workers"):
+            low = 1 if name in ("n_sub", "workers") else 0
+            if getattr(args, name) < low:
+                raise ValueError(f"--{name.replace('_', '-')} must be >= {low}")
+        if args.time_budget is not None and not args.time_budget > 0:
+            raise ValueError("--time-budget must be > 0 seconds")
+    weights = None if args.kind is None else {k: KINDS[k] for k in args.kind}
+    if args.scenario is not None:
+        scn = draw_scenario(args.seed, args.scenario, weights)
+        recs, _ = run_scenario(scn, n_sub=args.n_sub)
+        print(json.dumps([asdict(r) for r in recs], default=str, indent=1))
+        return 0 if all(r.outcome in ("safe", "refused", "violated") for r in recs) else 1
+
+    def progress(done: int, total: int) -> None:
+        if not args.quiet and (done % max(1, total // 20) == 0 or done == total):
+            print(f"  [hard_way] {done}/{total} scenarios", file=sys.stderr, flush=True)
+
+    out = run_campaign(
+        args.episodes, args.seed, workers=args.workers, time_budget=args.time_budget,
+        weights=weights, uav_episodes=args.uav_episodes, n_sub=args.n_sub, progress=progress,
+    )
+    text = json.dumps(out, default=str, indent=1)
+    if args.out:
+        cli.write_text_atomic(args.out, text + "\n")
+    print(text)
+    return 0 if out["acceptance"]["ok"] else 1
