@@ -23,11 +23,13 @@ Generators (scenario kinds, :data:`KINDS`):
 * ``point_mass_rd1`` / ``point_mass_rd2``: :class:`~sttcbf_gym.envs.point_mass.PointMassEnv`
   on the 2-D and 3-D specs of :func:`sttcbf_gym.random_specs.random_case` (static and
   moving obstacles, 1 to 4 waypoint windows, t_c and X of different sizes); the start is
-  the case's x0, the centre of S, uniform in S or within 1e-4 to 1e-2 of S's boundary;
+  the case's x0, the centre of S, uniform in S or within 1e-4 to 3e-2 of S's boundary;
   the disturbance bound at a fraction of the authority u_max / sqrt(n), or (level
   ``"edge"``) at 0.999 of the largest bound the viability conditions admit on the env's
   tube (found by bisection with :func:`~sttcbf_gym.viability.check_viability`), or (level
   ``"over"``) above it, where the shield must refuse;
+  At relative degree 1 the tube is the env's own or (``tube="viable"``, 70 %) one from
+  :func:`~sttcbf_gym.viability.synthesize_viable_tube` for the disturbance bound;
 * ``robot_spec``: ``OmniRobotPTRAS-v0`` on a 2-D random case reduced to S and its last
   window (t_c rounded up to a multiple of 0.8 s so every period of :data:`ROBOT_PERIODS`
   divides it, v_max scaled to the case's rate bound);
@@ -67,7 +69,12 @@ from sttcbf_gym.controllers import AdversarialPolicy
 from sttcbf_gym.random_specs import random_case
 from sttcbf_gym.shields import STTCBFShield
 from sttcbf_gym.spec import ReachWindow, Spec, SpecError
-from sttcbf_gym.viability import DEFAULT_B_MARGIN, DEFAULT_N_VERIFY, check_viability
+from sttcbf_gym.viability import (
+    DEFAULT_B_MARGIN,
+    DEFAULT_N_VERIFY,
+    check_viability,
+    synthesize_viable_tube,
+)
 
 __all__ = [
     "EPISODES_PER_SCENARIO",
@@ -77,6 +84,7 @@ __all__ = [
     "Scenario",
     "SquareWave",
     "TowardObstacle",
+    "dense_violation",
     "draw_scenario",
     "make_policy",
     "run_campaign",
@@ -127,6 +135,7 @@ class Scenario:
     level: str
     w_frac: float
     start: str
+    tube: str = "env"
 
     @property
     def env_name(self) -> str:
@@ -151,16 +160,19 @@ def draw_scenario(seed: int, index: int, weights: dict[str, float] | None = None
         dt = float(rng.choice(ROBOT_PERIODS))
     elif kind == "uav":
         dt = float(rng.choice([0.05, 0.1]))
-    else:
-        dt = float(rng.uniform(0.05, 0.2))
+    else:  # log-uniform: as many periods in 0.05-0.1 s as in 0.1-0.2 s
+        dt = float(np.exp(rng.uniform(math.log(0.05), math.log(0.2))))
     mode = "physics" if kind == "uav" else str(rng.choice(MODES))
     level, frac = _draw_level(rng, kind)
     starts = {"robot_default": ("sampled_edge", "given_edge"), "uav": ("sampled",),
               "robot_layout": ("sampled", "sampled_edge", "given_edge"),
               "robot_spec": ("sampled", "sampled_edge", "given_edge")}  # fmt: skip
     start = str(rng.choice(starts.get(kind, ("case", "centre", "uniform", "edge"))))
+    # relative degree 1 point mass: the env's own tube, or one synthesized with the
+    # viability conditions as constraints (synthesize_viable_tube) for the disturbance
+    tube = "viable" if kind == "point_mass_rd1" and rng.random() < 0.7 else "env"
     return Scenario(int(seed), int(index), kind, rd, dim, int(rng.integers(0, 10**6)), dt,
-                    mode, level, frac, start)  # fmt: skip
+                    mode, level, frac, start, tube)  # fmt: skip
 
 
 def _draw_level(rng: np.random.Generator, kind: str) -> tuple[str, float]:
@@ -375,10 +387,10 @@ class _Built:
 
 
 def _edge_start(S: Any, rng: np.random.Generator) -> FloatArray:
-    """A point strictly inside S within 1e-4 to 1e-2 of its boundary on 1 to n axes."""
+    """A point strictly inside S within 1e-4 to 3e-2 of its boundary on 1 to n axes."""
     x = S.lower + rng.uniform(0.05, 0.95, S.n) * S.size
     for i in rng.permutation(S.n)[: int(rng.integers(1, S.n + 1))]:
-        d = float(np.exp(rng.uniform(np.log(1e-4), np.log(1e-2))))
+        d = float(np.exp(rng.uniform(np.log(1e-4), np.log(3e-2))))
         x[i] = S.lower[i] + d if rng.random() < 0.5 else S.upper[i] - d
     return x
 
@@ -421,14 +433,23 @@ def _build_point_mass(scn: Scenario, rng: np.random.Generator) -> _Built:
           "uniform": S.lower + rng.uniform(0.001, 0.999, S.n) * S.size}[scn.start]  # fmt: skip
     n = case.spec.n
     kw: dict[str, Any] = {"control_period": scn.control_period, "u_max": u_max, "x0": x0}
+    cap = u_max / math.sqrt(n) if rd == 1 else 0.7 * u_max
+    edge = scn.level in ("edge", "over")
+    # the design bound of the tube: at the edge levels a quarter of the cap at most, then
+    # the bound is raised to (or beyond) the largest the tube admits
+    w_bar = rng.uniform(0.0, 0.25) * cap if edge else scn.w_frac * cap
     tube = None
-    if scn.level in ("edge", "over"):
-        probe = PointMassEnv(case.spec, rd, **kw)
-        tube = probe.tube
-        w_bar = scn.w_frac * _largest_admitted(tube, u_max, probe.control_period)
-    else:
-        cap = u_max / math.sqrt(n) if rd == 1 else 0.7 * u_max
-        w_bar = scn.w_frac * cap
+    if scn.tube == "viable":
+        # no faster than the case needs (its windows are timed for rate): a faster tube
+        # needs a wider minimum half-width (rate * dt)
+        bound = 0.9 * (u_max / math.sqrt(n) - w_bar)
+        tube = synthesize_viable_tube(
+            case.spec, v_auth=u_max, w_bar=w_bar, dt=scn.control_period,
+            x0=S.center if x0 is None else x0, max_rate=min(rate, bound) if bound > 0 else None,
+        )
+    if edge:
+        tube = PointMassEnv(case.spec, rd, tube=tube, **kw).tube
+        w_bar = scn.w_frac * _largest_admitted(tube, u_max, scn.control_period)
     dist, holder = _disturbance(scn, w_bar, n, n, rng)
     env = PointMassEnv(case.spec, rd, disturbance_bound=w_bar, tube=tube, disturbance=dist, **kw)
     if holder is not None:
@@ -541,7 +562,7 @@ def _samples(kind: str, base: Any, snap: Any, executed: Any, prev: tuple[float, 
     return np.array([prev[0], float(base.shield_time())]), np.array([prev[1], y])
 
 
-def _dense_violation(spec: Spec, times: FloatArray, P: FloatArray) -> str | None:
+def dense_violation(spec: Spec, times: FloatArray, P: FloatArray) -> str | None:
     """The spec on the samples, from its own semantics (closed X and windows, open U(t)
     = box + offset(t)), all samples at once."""
     keep = times <= spec.t_c + 1e-9
@@ -627,7 +648,7 @@ def _steps(rec: EpisodeRecord, env: gym.Env, base: Any, scn: Scenario, pol: _Att
         b = float(np.min(barrier.value(times[keep], P[keep]))) if keep.any() else math.inf
         rec.b_min = min(rec.b_min, b)
         verified_neg |= sh is not None and sh["verified"] and b < -_B_TOL
-        rec.dense_violation = rec.dense_violation or _dense_violation(spec, times, P)
+        rec.dense_violation = rec.dense_violation or dense_violation(spec, times, P)
         if info["cost"] > 0:
             label = str(info["spec"]["violation"])
             rec.env_violation = rec.env_violation or label
@@ -783,7 +804,7 @@ def summarize(results: list[tuple[list[dict[str, Any]], float, str]]) -> dict[st
         keys = {"env": _env_of(s["kind"]), "kind": s["kind"], "rd": str(s["relative_degree"]),
                 "disturbance": s["mode"], "level": s["level"], "policy": r["policy"],
                 "period": _period_bin(s["control_period"]), "start": s["start"],
-                "dim": str(s["dim"])}  # fmt: skip
+                "dim": str(s["dim"]), "tube": s.get("tube", "env")}  # fmt: skip
         for k, v in keys.items():
             by[k][v][group][r["outcome"]] += 1
     seconds: dict[str, dict[str, float]] = defaultdict(lambda: defaultdict(float))

@@ -17,9 +17,18 @@ from sttcbf_gym.controllers import AdversarialPolicy, RandomPolicy, ZeroPolicy, 
 from sttcbf_gym.envs.omni_robot import OmniRobotPTRASEnv
 from sttcbf_gym.envs.point_mass import PointMassEnv
 from sttcbf_gym.shields import STTCBFShield
+from sttcbf_gym.stress import SquareWave
 from sttcbf_gym.tube import InfeasibleSpecError, synthesize_tube
 
 POLICIES = ("zero", "random", "adversarial", "adversarial-mixed")
+#: the disturbance modes every property test runs: smooth random, bang-bang against the
+#: barrier, and a user callable (a square wave at the bound on every axis)
+MODES = ("random", "worst", "callable")
+
+
+def disturbance(mode: str, w_bar: float, n_out: int):
+    """The env's ``disturbance`` argument for ``mode`` (the callable at the bound w_bar)."""
+    return SquareWave(w_bar, n_out, np.random.default_rng(7)) if mode == "callable" else mode
 
 
 def run_episode(env: gym.Env, policy, seed: int, n_sub: int = 8) -> dict:
@@ -71,25 +80,29 @@ def point_mass_episode_b_min(sh: STTCBFShield, env: PointMassEnv, policy, seed: 
 # property tests: random layouts, random x0, random / adversarial / zero policies, disturbance
 # at its declared bound, default control period
 # --------------------------------------------------------------------------------------------
-_envs: dict[int, STTCBFShield] = {}
+_envs: dict[tuple[int, str], STTCBFShield] = {}
 
 
-def _shielded_random_layout(n_obstacles: int) -> STTCBFShield:
-    if n_obstacles not in _envs:
-        _envs[n_obstacles] = STTCBFShield(
-            OmniRobotPTRASEnv(random_layout=True, n_obstacles=n_obstacles)
+def _shielded_random_layout(n_obstacles: int, mode: str) -> STTCBFShield:
+    if (n_obstacles, mode) not in _envs:
+        _envs[n_obstacles, mode] = STTCBFShield(
+            OmniRobotPTRASEnv(random_layout=True, n_obstacles=n_obstacles,
+                              disturbance=disturbance(mode, 0.05, 3))
         )
-    return _envs[n_obstacles]
+    return _envs[n_obstacles, mode]
 
 
-@settings(max_examples=200, deadline=None)
+@pytest.mark.parametrize("mode", MODES)
+@settings(max_examples=70, deadline=None)
 @given(
     seed=st.integers(0, 2**31 - 1),
     n_obstacles=st.integers(1, 4),
     policy=st.sampled_from(POLICIES),
 )
-def test_shield_keeps_spec_on_random_layouts(seed: int, n_obstacles: int, policy: str) -> None:
-    env = _shielded_random_layout(n_obstacles)
+def test_shield_keeps_spec_on_random_layouts(
+    mode: str, seed: int, n_obstacles: int, policy: str
+) -> None:
+    env = _shielded_random_layout(n_obstacles, mode)
     assert env.unwrapped.w_bar == 0.05  # the disturbance is on, at its declared bound
     out = run_episode(env, make_policy(policy, env, seed), seed)
     assert out["b_min"] >= 0.0, out
@@ -100,14 +113,17 @@ def test_shield_keeps_spec_on_random_layouts(seed: int, n_obstacles: int, policy
 
 
 @pytest.mark.slow
-@settings(max_examples=1000, deadline=None)
+@pytest.mark.parametrize("mode", MODES)
+@settings(max_examples=350, deadline=None)
 @given(
     seed=st.integers(0, 2**31 - 1),
     n_obstacles=st.integers(1, 5),
     policy=st.sampled_from(POLICIES),
 )
-def test_shield_keeps_spec_on_random_layouts_slow(seed: int, n_obstacles: int, policy: str) -> None:
-    test_shield_keeps_spec_on_random_layouts.hypothesis.inner_test(seed, n_obstacles, policy)
+def test_shield_keeps_spec_on_random_layouts_slow(
+    mode: str, seed: int, n_obstacles: int, policy: str
+) -> None:
+    test_shield_keeps_spec_on_random_layouts.hypothesis.inner_test(mode, seed, n_obstacles, policy)
 
 
 def test_default_spec_all_policies_many_seeds() -> None:
@@ -139,9 +155,10 @@ def test_without_shield_the_same_episodes_violate() -> None:
     assert failures >= total // 2, f"only {failures} of {total} unshielded episodes failed"
 
 
-@settings(max_examples=40, deadline=None)
+@pytest.mark.parametrize("mode", MODES)
+@settings(max_examples=15, deadline=None)
 @given(case=feasible_specs(dims=(2, 3), max_windows=3, max_obstacles=3, with_accel=False))
-def test_shield_on_point_mass_feasible_specs(case) -> None:
+def test_shield_on_point_mass_feasible_specs(mode: str, case) -> None:
     """Any spec the synthesis certifies is kept by the shield on a single integrator in 2-D/3-D."""
     if case.x0 is not None:
         S = case.spec.initial_set
@@ -153,8 +170,15 @@ def test_shield_on_point_mass_feasible_specs(case) -> None:
     except InfeasibleSpecError:
         return  # counted and reported by test_tube.py
     u_max = 2.0 * case.max_rate + 0.5
-    env = PointMassEnv(case.spec, 1, 0.05, u_max, disturbance_bound=0.05, tube=tube,
-                       x0=case.x0 if case.x0 is not None else tube.center_radius(0.0, 0)[0])
+    try:
+        env = PointMassEnv(case.spec, 1, 0.05, u_max, disturbance_bound=0.05, tube=tube,
+                           x0=case.x0 if case.x0 is not None else tube.center_radius(0.0, 0)[0],
+                           disturbance=disturbance(mode, 0.05, case.spec.n))
+    except ValueError as exc:
+        # a tube made without the env's start threshold can leave x0 below it: refused by
+        # name (finding 4), never started outside C(0)
+        assert "x0_barrier_threshold" in str(exc), str(exc)
+        return
     sh = STTCBFShield(env)
     for policy in (RandomPolicy(env.action_space, 1), AdversarialPolicy(env)):
         assert point_mass_episode_b_min(sh, env, policy, seed=0) >= 0.0
@@ -350,10 +374,11 @@ def test_verification_is_what_keeps_b_nonnegative() -> None:
     assert results[False] < 0.0, results
 
 
-@settings(max_examples=15, deadline=None)
+@pytest.mark.parametrize("mode", MODES)
+@settings(max_examples=6, deadline=None)
 @given(case=feasible_specs(dims=(2, 3), max_windows=3, max_obstacles=2, moving=False,
                            with_x0=False, with_accel=True), seed=st.integers(0, 1000))
-def test_relative_degree_2_shield_on_double_integrator(case, seed: int) -> None:
+def test_relative_degree_2_shield_on_double_integrator(mode: str, case, seed: int) -> None:
     """HO-CBF shield on y_ddot = u + w: random and adversarial policies keep b >= 0."""
     accel = case.max_accel if case.max_accel is not None else 1.0
     try:
@@ -362,7 +387,8 @@ def test_relative_degree_2_shield_on_double_integrator(case, seed: int) -> None:
         return
     x0 = tube.center_radius(0.0, 0)[0]
     env = PointMassEnv(case.spec, 2, 0.05, u_max=max(2.0, 4.0 * accel),
-                       disturbance_bound=0.05, tube=tube, x0=x0)
+                       disturbance_bound=0.05, tube=tube, x0=x0,
+                       disturbance=disturbance(mode, 0.05, case.spec.n))
     # relative degree 2 has no viability theorem (docs/theory.md): unverified steps can occur;
     # they execute the backup and are counted ("warn"), and the claim here is b >= 0 densely
     sh = STTCBFShield(env, on_unverified="warn")
