@@ -223,11 +223,14 @@ def test_finding8_success_is_the_spec_not_staying() -> None:
     assert info["is_success"] and info["stayed_in_target"]
 
 
-def test_finding8_shielded_success_agrees_with_the_spec() -> None:
+@pytest.mark.parametrize("mode", ["random", "worst", "callable"])
+def test_finding8_shielded_success_agrees_with_the_spec(mode: str) -> None:
     from sttcbf_gym.controllers import AdversarialPolicy
     from sttcbf_gym.shields import STTCBFShield
+    from sttcbf_gym.stress import SquareWave
 
-    sh = STTCBFShield(OmniRobotPTRASEnv(stay_until_tc=True))
+    dist = SquareWave(0.05, 3, np.random.default_rng(0)) if mode == "callable" else mode
+    sh = STTCBFShield(OmniRobotPTRASEnv(stay_until_tc=True, disturbance=dist))
     base = sh.unwrapped
     for seed in range(3):
         obs, _ = sh.reset(seed=seed)

@@ -135,3 +135,9 @@ def test_unknown_policy_and_kind_are_named() -> None:
         draw_scenario(0, 0, {"robot": 1.0})
     with pytest.raises(ValueError, match="workers must be a positive int"):
         run_campaign(1, workers=0)
+
+
+def test_time_budget_stops_new_scenarios() -> None:
+    out = run_campaign(20, seed=3, time_budget=1e-9)
+    assert out["episodes_run"] == 0 and out["scenarios_skipped"] == 4
+    assert not out["acceptance"]["ok"]  # nothing ran: nothing was shown

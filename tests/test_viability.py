@@ -20,6 +20,7 @@ from sttcbf_gym.envs.point_mass import PointMassEnv
 from sttcbf_gym.shields import STTCBFShield
 from sttcbf_gym.shields.batched import BatchedSTTCBFShield
 from sttcbf_gym.spec import Box, ReachWindow, Spec
+from sttcbf_gym.stress import SquareWave
 from sttcbf_gym.tube import DEGREE, InfeasibleSpecError, Tube, synthesize_tube
 from sttcbf_gym.viability import (
     UnverifiedStepError,
@@ -110,8 +111,10 @@ def _edge_policy(obs: np.ndarray, rng: np.random.Generator) -> np.ndarray:
     return np.clip(np.array([a[0], a[1], rng.uniform(-1, 1)]) + rng.normal(0, 0.1, 3), -1, 1)
 
 
-def test_finding_1_start_at_the_edge_of_S_is_refused_or_safe() -> None:
-    env = OmniRobotPTRASEnv(x0_margin=0.0)
+@pytest.mark.parametrize("mode", ["random", "worst", "callable"])
+def test_finding_1_start_at_the_edge_of_S_is_refused_or_safe(mode: str) -> None:
+    dist = SquareWave(0.05, 3, np.random.default_rng(0)) if mode == "callable" else mode
+    env = OmniRobotPTRASEnv(x0_margin=0.0, disturbance=dist)
     shield = STTCBFShield(env)
     try:
         obs, _ = shield.reset(seed=1, options={"x0": [0.1607, 0.000312], "theta0": 0.0})
