@@ -187,6 +187,12 @@ def _draw_level(rng: np.random.Generator, kind: str) -> tuple[str, float]:
             return "over", float(rng.uniform(1.05, 1.5))
     if kind == "uav":
         return "default", 1.0
+    if kind.startswith("robot"):
+        # the robot's tubes admit a few percent of its cap (v_max / sqrt(2), effective):
+        # most draws there, the rest up to the cap (refused by name)
+        if u < 0.75:
+            return "fraction", float(rng.uniform(0.0, 0.12))
+        return "fraction", float(rng.uniform(0.12, 1.0))
     if u < 0.65:
         return "fraction", float(rng.uniform(0.0, 0.15))
     if u < 0.9:
@@ -386,11 +392,11 @@ class _Built:
     holder: TowardObstacle | None = None
 
 
-def _edge_start(S: Any, rng: np.random.Generator) -> FloatArray:
-    """A point strictly inside S within 1e-4 to 3e-2 of its boundary on 1 to n axes."""
+def _edge_start(S: Any, rng: np.random.Generator, far: float = 3e-2) -> FloatArray:
+    """A point strictly inside S within 1e-4 to ``far`` of its boundary on 1 to n axes."""
     x = S.lower + rng.uniform(0.05, 0.95, S.n) * S.size
     for i in rng.permutation(S.n)[: int(rng.integers(1, S.n + 1))]:
-        d = float(np.exp(rng.uniform(np.log(1e-4), np.log(3e-2))))
+        d = float(np.exp(rng.uniform(np.log(1e-4), np.log(far))))
         x[i] = S.lower[i] + d if rng.random() < 0.5 else S.upper[i] - d
     return x
 
@@ -492,7 +498,9 @@ def _build_robot(scn: Scenario, rng: np.random.Generator) -> _Built:
     env = OmniRobotPTRASEnv(**kw)
     out = _Built(env, w_bar, holder=holder)
     if scn.start == "given_edge":
-        out.x0 = _edge_start(spec.initial_set, rng)
+        # up to a quarter of S: the robot's start tubes need room for their minimum
+        # half-width, so most starts within a few cm of the edge are refused by name
+        out.x0 = _edge_start(spec.initial_set, rng, 0.25 * float(spec.initial_set.size.min()))
         out.theta0 = float(rng.uniform(-math.pi, math.pi))
     return out
 
