@@ -141,3 +141,29 @@ def test_time_budget_stops_new_scenarios() -> None:
     out = run_campaign(20, seed=3, time_budget=1e-9)
     assert out["episodes_run"] == 0 and out["scenarios_skipped"] == 4
     assert not out["acceptance"]["ok"]  # nothing ran: nothing was shown
+
+
+def test_main_prints_the_counts_and_names_bad_options(capsys: pytest.CaptureFixture) -> None:
+    import json
+
+    from sttcbf_gym.cli import run_main
+    from sttcbf_gym.stress import main
+
+    assert run_main(main, ["--episodes", "-1"], prog="hard_way.py") == 2
+    assert "--episodes must be >= 0" in capsys.readouterr().err
+    code = run_main(main, ["--episodes", "10", "--time-budget", "1e-9", "--quiet"])
+    out = json.loads(capsys.readouterr().out)
+    assert out["episodes_requested"] == 10 and out["scenarios_skipped"] == 2
+    assert code == 1  # nothing ran, so the acceptance is not shown
+
+
+@pytest.mark.slow
+def test_script_runs() -> None:
+    import json
+
+    from strategies import run_script
+
+    proc = run_script("hard_way.py", "--episodes", "5", "--seed", "1", "--quiet")
+    out = json.loads(proc.stdout)
+    assert out["episodes_run"] == 5
+    assert proc.returncode == (0 if out["acceptance"]["ok"] else 1), proc.stderr
