@@ -188,7 +188,8 @@ class BatchedSTTCBFShield(VectorWrapper):
                 f"backend {backend!r}: the batched shield solves the QP with the core's exact "
                 "solver ('fast'); other back-ends are per-env only (use STTCBFShield)"
             )
-        env_barrier = getattr(base, "barrier", None)
+        # the barrier parameters: given, else the env's barrier's, else the env's own
+        env_barrier = getattr(base, "barrier", None) or base
         self.options = FilterOptions(
             alpha=float(alpha), k1=float(k1), k2=float(k2),
             a1=float(a1 if a1 is not None else getattr(env_barrier, "a1", 2.0)),

@@ -282,7 +282,8 @@ class STTCBFShield(gym.Wrapper, gym.utils.RecordConstructorArgs):
             correction_penalty=correction_penalty, max_error_rate=max_error_rate,
             on_unverified=on_unverified,
         )
-        env_barrier = getattr(base, "barrier", None)
+        # the barrier parameters: given, else the env's barrier's, else the env's own
+        env_barrier = getattr(base, "barrier", None) or base
         self.options = FilterOptions(
             alpha=float(alpha), k1=float(k1), k2=float(k2),
             a1=float(a1 if a1 is not None else getattr(env_barrier, "a1", 2.0)),
