@@ -416,6 +416,7 @@ class STTCBFShield(gym.Wrapper, gym.utils.RecordConstructorArgs):
                                        a2=self.a2)  # fmt: skip
                 if not cond.holds:
                     raise ViabilityError(f"relative degree 2 start: {cond.describe()}")
+            self._check_first_period()
             return
         if self.velocity_authority is None or not self.verify:
             self.viability_report = None  # the plant declares no authority: not checked
@@ -427,6 +428,24 @@ class STTCBFShield(gym.Wrapper, gym.utils.RecordConstructorArgs):
         )  # fmt: skip
         self.viability_report = report
         report.raise_if_failed("reset")
+
+    def _check_first_period(self) -> None:
+        """Relative degree 2: some input must verify the first period from the start (a
+        mass at rest where the tube starts at full speed cannot follow it: no sufficient
+        condition is proven for degree 2, docs/theory.md §10.6, so this one is checked)."""
+        if not self.verify:
+            return
+        self._load_row(np.zeros(self.plant.m))
+        self._rf.run()
+        if not self._rf.outi[0, core.OI_VERIFIED]:
+            t, y, ydot = self._output()
+            raise ViabilityError(
+                f"relative degree 2 start: no input verifies the first period from x0 = "
+                f"{y.tolist()}, v0 = {ydot.tolist()} (best certified bound "
+                f"{float(self._rf.outf[0, core.O_MARGIN]):.4g} < 0): the tube moves away "
+                "faster than the inputs can follow; start inside the tube with a matching "
+                "velocity, or use a tube that starts slower"
+            )
 
     def _input_matrix(self) -> FloatArray:
         """g(x) of the plant now."""
