@@ -108,6 +108,15 @@ TARGETS: dict[str, dict[str, Any]] = {
     "vector_shielded_steps_per_s_at_4096": {"bound": 1e6, "op": ">="},
     "batched_shield_us_per_env_at_4096": {"bound": 0.2, "op": "<="},
     "first_shielded_step_s_warm_cache": {"bound": 3.0, "op": "<="},
+    # the shared shield core (issue "one home for every formula")
+    "single_shielded_over_unshielded": {"bound": 0.5, "op": ">="},
+    "single_shielded_over_cartpole": {"bound": 0.25, "op": ">="},
+    "single_filter_median_us": {"bound": 20.0, "op": "<="},
+    "batched_robot_shielded_steps_per_s_at_4096": {"bound": 2e6, "op": ">="},
+    "batched_robot_shield_us_per_env_at_4096": {"bound": 0.25, "op": "<="},
+    "batched_point_mass_rd2_shielded_steps_per_s_at_4096": {"bound": 1e6, "op": ">="},
+    "uav_shielded_real_time_factor": {"bound": 60.0, "op": ">="},
+    "ppo_shielded_over_unshielded": {"bound": 0.8, "op": ">="},
 }
 
 
@@ -1106,6 +1115,71 @@ def _first_step_run(kind: str) -> dict[str, Any]:
     return json.loads(proc.stdout.strip().splitlines()[-1])
 
 
+def _ppo_rate(shield: bool, steps: int, seed: int) -> dict[str, Any]:
+    """Env steps/s of SB3 PPO (2 envs, DummyVecEnv, the training defaults) over ``steps``
+    env steps after one warm-up rollout."""
+    from stable_baselines3 import PPO
+
+    from sttcbf_gym.training import TrainConfig, make_training_env
+
+    tc = TrainConfig(shield=shield, n_envs=2, n_steps=512, batch_size=256, timesteps=steps,
+                     vec_env="dummy", progress_bar=False, tensorboard=False, seed=seed)  # fmt: skip
+    venv = make_training_env(tc)
+    model = PPO("MlpPolicy", venv, n_steps=tc.n_steps, batch_size=tc.batch_size,
+                n_epochs=tc.n_epochs, seed=seed, device="cpu", verbose=0)  # fmt: skip
+    model.learn(2 * tc.n_steps)  # warm-up: one rollout and update
+    t0, c0 = time.perf_counter(), time.process_time()
+    model.learn(steps, reset_num_timesteps=False)
+    wall, cpu = time.perf_counter() - t0, time.process_time() - c0
+    venv.close()
+    return {"env_steps": steps, "steps_per_s": steps / wall, "steps_per_cpu_s": steps / cpu}
+
+
+def section_ppo(cfg: Config) -> dict[str, Any]:
+    """SB3 PPO training throughput on OmniRobotPTRAS-v0, shielded and unshielded (2 envs)."""
+    if not _registered(ROBOT_ID):
+        return _skipped(f"{ROBOT_ID} is not registered")
+    import torch
+
+    torch.set_num_threads(1)
+    steps = 2048 if cfg.quick else 16384
+    plain = _ppo_rate(False, steps, cfg.seed)
+    shielded = _ppo_rate(True, steps, cfg.seed)
+    return {"env": ROBOT_ID, "n_envs": 2, "unshielded": plain, "shielded": shielded,
+            "shielded_over_unshielded": shielded["steps_per_s"] / plain["steps_per_s"]}
+
+
+def section_point_mass_vector(cfg: Config) -> dict[str, Any]:
+    """Point mass, relative degree 2, native vector env with the batched shield (N rows)."""
+    try:
+        from sttcbf_gym.envs.point_mass_vector import PointMassVectorEnv
+    except ImportError as exc:  # pragma: no cover - the module is part of the package
+        return _skipped(f"no point-mass vector env: {exc}")
+    from sttcbf_gym.envs.layouts import default_spec
+    from sttcbf_gym.shields.batched import BatchedSTTCBFShield
+
+    out: dict[str, Any] = {}
+    for N in (64,) if cfg.quick else (64, 1024, 4096):
+        venv = PointMassVectorEnv(default_spec(), N, relative_degree=2, u_max=4.0)
+        shield = BatchedSTTCBFShield(venv)
+        shield.reset(seed=cfg.seed)
+        acts = np.random.default_rng(cfg.seed).uniform(-1, 1, (64, N, 2))
+        for k in range(5):
+            shield.step(acts[k])
+        n_steps = 10 if cfg.quick else 40
+        f0 = shield.timing["filter_s"]
+        t0 = time.perf_counter()
+        for k in range(n_steps):
+            shield.step(acts[k % 64])
+        wall = time.perf_counter() - t0
+        out[str(N)] = {
+            "shielded_steps_per_s": n_steps * N / wall,
+            "shield_us_per_env": (shield.timing["filter_s"] - f0) / (n_steps * N) * 1e6,
+            "unverified": shield.stats["unverified"], "steps": shield.stats["steps"],
+        }
+    return out
+
+
 def section_first_shielded_step(cfg: Config) -> dict[str, Any]:
     """First shielded step in a fresh process, numba cache warm (issue 10: <= 3 s)."""
     reps = 1 if cfg.quick else 3
@@ -1147,6 +1221,8 @@ SECTIONS: dict[str, Callable[[Config], dict[str, Any]]] = {
     "synthesis": section_synthesis,
     "render": section_render,
     "first_shielded_step": section_first_shielded_step,
+    "ppo": section_ppo,
+    "point_mass_vector": section_point_mass_vector,
 }
 
 
@@ -1228,6 +1304,45 @@ def targets(res: dict[str, Any]) -> dict[str, Any]:
     }
 
 
+def core_targets(res: dict[str, Any]) -> dict[str, Any]:
+    """The targets of the shared shield core, from the sections of the same run."""
+    rate, cp = res.get("env_step_rate", {}), res.get("cartpole", {})
+    shielded = _get(rate, "shield_random", "steps_per_s")
+    plain = _get(rate, "no_shield_random", "steps_per_s")
+    cp_pre = _get(cp, "pre_sampled", "steps_per_s")
+    vec = _get(res, "omni_vector", "omni_vector") or {}
+    top = vec.get(4096, vec.get("4096")) or {}
+    pm = _get(res, "point_mass_vector", "4096")
+    ratio = (lambda a, b: None if a is None or not b else a / b)  # noqa: E731
+    return {
+        "single_shielded_over_unshielded": _target(
+            ratio(shielded, plain), "single_shielded_over_unshielded",
+            "gym.make + STTCBFShield / gym.make, random pre-sampled actions, steps/s"),
+        "single_shielded_over_cartpole": _target(
+            ratio(shielded, cp_pre), "single_shielded_over_cartpole",
+            "gym.make + STTCBFShield / CartPole-v1 (pre-sampled actions), steps/s"),
+        "single_filter_median_us": _target(
+            _get(res, "shield_us_per_step", "fast", "filter_us", "median"),
+            "single_filter_median_us", "median us of STTCBFShield.filter, random actions"),
+        "batched_robot_shielded_steps_per_s_at_4096": _target(
+            _get(top, "shielded", "wall"), "batched_robot_shielded_steps_per_s_at_4096",
+            "env-steps/s (wall) with BatchedSTTCBFShield, N = 4096"),
+        "batched_robot_shield_us_per_env_at_4096": _target(
+            _get(top, "shield_us_per_env"), "batched_robot_shield_us_per_env_at_4096",
+            "us of the batched shield per sub-env and step, N = 4096"),
+        "batched_point_mass_rd2_shielded_steps_per_s_at_4096": _target(
+            None if pm is None else pm["shielded_steps_per_s"],
+            "batched_point_mass_rd2_shielded_steps_per_s_at_4096",
+            "PointMassVectorEnv (degree 2) + BatchedSTTCBFShield, env-steps/s, N = 4096"),
+        "uav_shielded_real_time_factor": _target(
+            _get(res, "multi_uav", "step_rate", "shield_random", "real_time_factor"),
+            "uav_shielded_real_time_factor", "MultiUAVPayload-v0 + STTCBFShield, sim s / wall s"),
+        "ppo_shielded_over_unshielded": _target(
+            _get(res, "ppo", "shielded_over_unshielded"), "ppo_shielded_over_unshielded",
+            "SB3 PPO env steps/s, 2 envs, shielded / unshielded"),
+    }
+
+
 def run(cfg: Config, sections: Sequence[str] | None = None) -> dict[str, Any]:
     t0 = time.perf_counter()
     res: dict[str, Any] = {}
@@ -1239,6 +1354,7 @@ def run(cfg: Config, sections: Sequence[str] | None = None) -> dict[str, Any]:
         if isinstance(res[name], dict):
             res[name]["section_seconds"] = time.perf_counter() - s0
     res["targets"] = targets(res)
+    res["core_targets"] = core_targets(res)
     res["total_seconds"] = time.perf_counter() - t0
     return jsonio.to_jsonable(res)
 
