@@ -18,10 +18,11 @@ from sttcbf_gym.barrier import STTBarrier
 from sttcbf_gym.disturbance import DisturbanceFn
 from sttcbf_gym.envs.point_mass_model import (
     HOLD_STEPS,
+    VIOLATIONS,
     PointMassModel,
     hold_times_row,
     next_time,
-    step_verdict,
+    step_outcome,
 )
 from sttcbf_gym.spec import Spec
 from sttcbf_gym.tube import Tube
@@ -208,23 +209,26 @@ class PointMassEnv(gym.Env):
         self.y, self.v, self.t = y1, v1, t1
         self._missed.update(check.missed)
         at_tc = self.t >= self.task_spec.t_c - 1e-9
-        verdict = step_verdict(check, at_tc)
-        self._violated |= verdict.violation is not None
-        if verdict.terminated or at_tc:
+        code, term, trunc, reward = step_outcome(
+            check.outside_X, check.unsafe, bool(check.missed), at_tc
+        )
+        terminated, truncated, violation = bool(term), bool(trunc), VIOLATIONS[int(code)]
+        self._violated |= violation is not None
+        if terminated or at_tc:
             self._ready = False
         info = {
-            "cost": float(verdict.violation is not None),
+            "cost": float(violation is not None),
             "t": self.t,
-            "is_success": bool(verdict.truncated and not self._violated),
+            "is_success": bool(truncated and not self._violated),
             "spec": {
                 "violated": self._violated,
-                "violation": verdict.violation,
+                "violation": violation,
                 "missed_windows": sorted(self._missed),
                 "resolved": check.resolved,
                 "b": float(self.barrier.value(min(self.t, self.tube.t_c), self.y)),
             },
         }
-        return self._obs(), verdict.reward, verdict.terminated, verdict.truncated, info
+        return self._obs(), float(reward), terminated, truncated, info
 
     def substeps(self, action: Any, n_sub: int) -> FloatArray:
         """Exact outputs at n_sub + 1 instants of the coming period (no state change)."""

@@ -20,7 +20,7 @@ What is here
 * **Reset**, written once (:class:`PointMassModel`): start validation (finite, length n, in X,
   strictly inside S), the x0-aware tube choice with b(0, x0) >= ``x0_barrier_threshold``
   and the disturbance draws, in the order the single env has always drawn them.
-* **Step outcome** (:func:`step_verdict`): violation kind, termination, truncation, reward (0).
+* **Step outcome** (:func:`step_outcome`): violation kind, termination, truncation, reward (0).
 
 The screen and the rigorous check
 ---------------------------------
@@ -67,9 +67,9 @@ from sttcbf_gym.tube import InfeasibleSpecError, Tube, synthesize_tube
 __all__ = [
     "MAX_OMEGA",
     "SCREEN_PAD",
+    "VIOLATIONS",
     "PointMassModel",
     "SpecArrays",
-    "StepVerdict",
     "const_motion",
     "envelope_clear",
     "held_position",
@@ -77,7 +77,7 @@ __all__ = [
     "motion_bounds",
     "next_time",
     "random_state",
-    "step_verdict",
+    "step_outcome",
     "time_grid",
     "user_knots",
     "worst_knots",
@@ -297,6 +297,40 @@ def envelope_clear(
     return True
 
 
+#: disturbance modes of :func:`advance_row`: smooth random, worst case, knots given (callable)
+RANDOM, WORST, GIVEN = 0, 1, 2
+
+
+@njit(cache=True, nogil=True)
+def advance_row(
+    y0: FloatArray, v0: FloatArray, u: FloatArray, t0: float, t1: float,
+    om: FloatArray, ph: FloatArray, hold: FloatArray, C: FloatArray, w_bar: float, rd: int,
+    mode: int, dt: float, KY: FloatArray, KV: FloatArray, KW: FloatArray,
+    y1: FloatArray, v1: FloatArray, V: FloatArray, A: FloatArray,
+    X_lo: FloatArray, X_hi: FloatArray,
+    U_lo: FloatArray, U_hi: FloatArray, U_vel: FloatArray, U_t: FloatArray,
+    W_lo: FloatArray, W_hi: FloatArray, W_t: FloatArray,
+) -> bool:
+    """One period of one row: (y1, v1) at t1, the bounds V, A and the screen's verdict.
+
+    mode RANDOM: the closed form of :func:`random_state`; WORST: the knots of
+    :func:`worst_knots` (C: tube centre at the hold instants); GIVEN: KY, KV, KW already hold
+    the knots (a callable disturbance, :func:`user_knots`). Returns True when the screen
+    (:func:`envelope_clear`) clears the period, False when check_motion must decide."""
+    if mode == RANDOM:
+        random_state(y0, v0, u, om, ph, w_bar, t0, t1, rd, y1, v1)
+    else:
+        if mode == WORST:
+            worst_knots(y0, v0, u, hold, C, w_bar, rd, KY, KV, KW)
+        H = hold.size - 1
+        y1[:] = KY[H]
+        v1[:] = KV[H]
+    motion_bounds(u, v0, w_bar, dt, rd, mode == RANDOM, V, A)
+    return envelope_clear(
+        y0, y1, V, t0, t1, X_lo, X_hi, U_lo, U_hi, U_vel, U_t, W_lo, W_hi, W_t
+    )
+
+
 # ---------------------------------------------------------------------------------------------
 # spec as arrays, step outcome
 # ---------------------------------------------------------------------------------------------
@@ -336,29 +370,25 @@ class SpecArrays:
                 self.W_lo, self.W_hi, self.W_t)
 
 
-@dataclass(frozen=True)
-class StepVerdict:
-    """What one step's motion check means for the episode (one row)."""
-
-    violation: str | None  # None, "outside_X", "unsafe" or "missed_window"
-    terminated: bool
-    truncated: bool
-    reward: float
+#: violation kinds by code (:func:`step_outcome`)
+VIOLATIONS: tuple[str | None, ...] = (None, "outside_X", "unsafe", "missed_window")
 
 
-def step_verdict(check: MotionCheck, at_tc: bool) -> StepVerdict:
-    """Violation kind (the first of outside_X, unsafe, missed_window), termination (left X or
-    entered an unsafe box), truncation (t_c reached otherwise) and reward (always 0: the env
-    exists for the shield, not for learning)."""
-    violation = None
-    if check.outside_X:
-        violation = "outside_X"
-    elif check.unsafe:
-        violation = "unsafe"
-    elif check.missed:
-        violation = "missed_window"
-    terminal = check.outside_X or check.unsafe
-    return StepVerdict(violation, bool(terminal), bool(at_tc and not terminal), 0.0)
+def step_outcome(
+    outside: Any, unsafe: Any, missed: Any, at_tc: Any
+) -> tuple[Any, Any, Any, Any]:
+    """(violation code, terminated, truncated, reward) of steps, on scalars or (N,) arrays.
+
+    The code indexes :data:`VIOLATIONS`: the first of outside_X, unsafe, missed_window (any
+    window missed in this step). Terminated: the motion left X or entered an unsafe box;
+    truncated: t_c reached otherwise; reward always 0 (the env exists for the shield, not for
+    learning)."""
+    out, uns = np.asarray(outside, dtype=bool), np.asarray(unsafe, dtype=bool)
+    miss, end = np.asarray(missed, dtype=bool), np.asarray(at_tc, dtype=bool)
+    code = np.where(out, 1, np.where(uns, 2, np.where(miss, 3, 0)))
+    terminated = out | uns
+    truncated = end & ~terminated
+    return code, terminated, truncated, np.zeros(code.shape)
 
 
 CLEAR = MotionCheck(False, False, (), True)
@@ -417,6 +447,13 @@ class PointMassModel:
     def smooth(self) -> bool:
         """Whether the disturbance is the smooth random one (else held per sub-step)."""
         return self.disturbance_mode == "random"
+
+    @property
+    def mode(self) -> int:
+        """The disturbance mode as :func:`advance_row` takes it: RANDOM, WORST or GIVEN."""
+        if self.disturbance_mode == "random":
+            return RANDOM
+        return WORST if self.disturbance_mode == "worst" else GIVEN
 
     # -- reset ---------------------------------------------------------------------------------
     def check_start(self, x0: Any, name: str) -> FloatArray:
@@ -533,16 +570,19 @@ class PointMassModel:
 
     def rigorous(
         self, y0: FloatArray, v0: FloatArray, u: FloatArray, t0: float, t1: float,
-        om: FloatArray, ph: FloatArray, hold: FloatArray, C: FloatArray | None,
-        p1: FloatArray, V: FloatArray, A: FloatArray | None,
+        om: FloatArray, ph: FloatArray, hold: FloatArray,
+        knots: tuple[FloatArray, FloatArray, FloatArray] | None,
+        p1: FloatArray, V: FloatArray, A: FloatArray,
     ) -> MotionCheck:
-        """The rigorous between-instant check of one period (a period the screen did not
-        clear): :func:`~sttcbf_gym.envs.motion_check.check_motion` on the exact motion."""
-        knots = None if self.smooth else self.knots(y0, v0, u, hold, C)
+        """The rigorous between-instant check of one period that the screen did not clear:
+        :func:`~sttcbf_gym.envs.motion_check.check_motion` on the exact motion (the held
+        modes' knots, or None for the random mode)."""
+        has_A = self.relative_degree == 2 or self.smooth  # as motion_bounds says
         spec = self.spec
         return check_motion(
             spec.X, spec.unsafe, spec.windows, t0, t1, y0, p1, V,
-            position=self.position_fn(y0, v0, u, t0, om, ph, hold, knots), accel_bound=A,
+            position=self.position_fn(y0, v0, u, t0, om, ph, hold, knots),
+            accel_bound=A if has_A else None,
         )
 
     def advance(
@@ -551,22 +591,23 @@ class PointMassModel:
     ) -> tuple[FloatArray, FloatArray, float, MotionCheck]:
         """One period of one row from (t0, y0, v0) under the input u: (y1, v1, t1, check).
 
-        The single env's step; the vector env runs the same rows in its compiled loop."""
+        The single env's step: :func:`advance_row` (the row the vector env runs N times),
+        then check_motion if the screen did not clear the period."""
         t1 = next_time(t0, self.control_period, self.spec.t_c)
-        hold = np.empty(HOLD_STEPS + 1)
+        H, n = HOLD_STEPS, self.n
+        hold = np.empty(H + 1)
         hold_times_row(t0, t1, hold)
-        wb, rd, n = self.disturbance_bound, self.relative_degree, self.n
-        C = None
-        if self.smooth:
-            y1, v1 = np.empty(n), np.empty(n)
-            random_state(y0, v0, u, om, ph, wb, t0, t1, rd, y1, v1)
-        else:
-            C = self.centres(tube, hold) if self.disturbance_mode == "worst" else None
-            KY, KV, _ = self.knots(y0, v0, u, hold, C)
-            y1, v1 = KY[-1].copy(), KV[-1].copy()
-        V, A = np.empty(n), np.empty(n)
-        has_A = motion_bounds(u, v0, wb, self.control_period, rd, self.smooth, V, A)
-        if envelope_clear(y0, y1, V, t0, t1, *self.arrays.args()):
+        KY, KV, KW = np.empty((H + 1, n)), np.empty((H + 1, n)), np.empty((H, n))
+        C = self.centres(tube, hold) if self.mode == WORST else np.empty((H, n))
+        if self.mode == GIVEN:
+            user_knots(self.disturbance_mode, y0, v0, u, hold,  # type: ignore[arg-type]
+                       self.disturbance_bound, self.relative_degree, KY, KV, KW)
+        y1, v1, V, A = np.empty(n), np.empty(n), np.empty(n), np.empty(n)
+        clear = advance_row(
+            y0, v0, u, t0, t1, om, ph, hold, C, self.disturbance_bound, self.relative_degree,
+            self.mode, self.control_period, KY, KV, KW, y1, v1, V, A, *self.arrays.args(),
+        )
+        if clear:
             return y1, v1, t1, CLEAR
-        check = self.rigorous(y0, v0, u, t0, t1, om, ph, hold, C, y1, V, A if has_A else None)
-        return y1, v1, t1, check
+        knots = None if self.mode == RANDOM else (KY, KV, KW)
+        return y1, v1, t1, self.rigorous(y0, v0, u, t0, t1, om, ph, hold, knots, y1, V, A)
