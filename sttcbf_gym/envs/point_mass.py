@@ -11,7 +11,6 @@ from typing import Any
 
 import gymnasium as gym
 import numpy as np
-from gymnasium import spaces
 from numpy.typing import NDArray
 
 from sttcbf_gym.barrier import STTBarrier
@@ -110,9 +109,8 @@ class PointMassEnv(gym.Env):
         self.disturbance_mode = m.disturbance_mode
         self.input_lower = np.full(self.n, -self.u_max)
         self.input_upper = np.full(self.n, self.u_max)
-        self.action_space = spaces.Box(-1.0, 1.0, (self.n,), dtype=np.float32)
-        dim = self.n * self.relative_degree + 1
-        self.observation_space = spaces.Box(-np.inf, np.inf, (dim,), dtype=np.float32)
+        self.action_space = m.action_space()
+        self.observation_space = m.observation_space()
         self.a1, self.a2 = m.a1, m.a2
         self.x0_barrier_threshold = m.x0_barrier_threshold
         self._set_tube(m.tube)

@@ -50,6 +50,7 @@ from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
+from gymnasium import spaces
 from numba import njit
 from numpy.typing import NDArray
 
@@ -258,14 +259,14 @@ def motion_bounds(
 @njit(cache=True, nogil=True)
 def envelope_clear(
     p0: FloatArray, p1: FloatArray, V: FloatArray, t0: float, t1: float,
-    X_lo: FloatArray, X_hi: FloatArray,
-    U_lo: FloatArray, U_hi: FloatArray, U_vel: FloatArray, U_t: FloatArray,
+    X_lo: FloatArray, X_hi: FloatArray, SU_lo: FloatArray, SU_hi: FloatArray,
     W_lo: FloatArray, W_hi: FloatArray, W_t: FloatArray,
 ) -> bool:
     """Whether the period certainly has no violation (the module docstring's screen).
 
-    U_* (n_unsafe, n) boxes at their start time, velocity, U_t (n_unsafe, 2) = (t_start,
-    t_end); W_* (n_windows, n), W_t (n_windows, 2). False means: run check_motion."""
+    SU_* (n_unsafe, n): each unsafe box's hull over [t0, t1] (:meth:`UnsafeBox.swept
+    <sttcbf_gym.spec.UnsafeBox.swept>`); W_* (n_windows, n) the window boxes, W_t
+    (n_windows, 2) their (t_start, t_end). False means: run check_motion."""
     n = p0.size
     h = t1 - t0
     lo = np.empty(n)
@@ -276,14 +277,10 @@ def envelope_clear(
         hi[i] = max(p0[i], p1[i]) + pad
         if lo[i] < X_lo[i] or hi[i] > X_hi[i]:
             return False
-    for j in range(U_lo.shape[0]):
-        ts, te = U_t[j, 0], U_t[j, 1]
-        s0 = min(max(t0, ts), te) - ts
-        s1 = min(max(t1, ts), te) - ts
+    for j in range(SU_lo.shape[0]):
         apart = False
         for i in range(n):
-            a0, a1 = U_vel[j, i] * s0, U_vel[j, i] * s1
-            if hi[i] <= U_lo[j, i] + min(a0, a1) or lo[i] >= U_hi[j, i] + max(a0, a1):
+            if hi[i] <= SU_lo[j, i] or lo[i] >= SU_hi[j, i]:  # (unsafe boxes are open)
                 apart = True
                 break
         if not apart:
@@ -307,8 +304,7 @@ def advance_row(
     om: FloatArray, ph: FloatArray, hold: FloatArray, C: FloatArray, w_bar: float, rd: int,
     mode: int, dt: float, KY: FloatArray, KV: FloatArray, KW: FloatArray,
     y1: FloatArray, v1: FloatArray, V: FloatArray, A: FloatArray,
-    X_lo: FloatArray, X_hi: FloatArray,
-    U_lo: FloatArray, U_hi: FloatArray, U_vel: FloatArray, U_t: FloatArray,
+    X_lo: FloatArray, X_hi: FloatArray, SU_lo: FloatArray, SU_hi: FloatArray,
     W_lo: FloatArray, W_hi: FloatArray, W_t: FloatArray,
 ) -> bool:
     """One period of one row: (y1, v1) at t1, the bounds V, A and the screen's verdict.
@@ -326,9 +322,7 @@ def advance_row(
         y1[:] = KY[H]
         v1[:] = KV[H]
     motion_bounds(u, v0, w_bar, dt, rd, mode == RANDOM, V, A)
-    return envelope_clear(
-        y0, y1, V, t0, t1, X_lo, X_hi, U_lo, U_hi, U_vel, U_t, W_lo, W_hi, W_t
-    )
+    return envelope_clear(y0, y1, V, t0, t1, X_lo, X_hi, SU_lo, SU_hi, W_lo, W_hi, W_t)
 
 
 # ---------------------------------------------------------------------------------------------
@@ -336,38 +330,40 @@ def advance_row(
 # ---------------------------------------------------------------------------------------------
 @dataclass(frozen=True)
 class SpecArrays:
-    """The spec's sets as float64 arrays for the compiled rows (see :func:`envelope_clear`)."""
+    """The spec's X and windows as float64 arrays for the compiled rows, and the unsafe
+    boxes' hulls over a period (see :func:`envelope_clear`)."""
 
+    spec: Spec
     X_lo: FloatArray
     X_hi: FloatArray
-    U_lo: FloatArray
-    U_hi: FloatArray
-    U_vel: FloatArray
-    U_t: FloatArray
     W_lo: FloatArray
     W_hi: FloatArray
     W_t: FloatArray
 
     @classmethod
     def of(cls, spec: Spec) -> SpecArrays:
-        n = spec.n
+        n, ws = spec.n, spec.windows
 
         def stack(rows: list[Any], width: int) -> FloatArray:
             return np.ascontiguousarray(np.array(rows, dtype=np.float64).reshape(-1, width))
 
-        us, ws = spec.unsafe, spec.windows
         return cls(
-            spec.X.lower.astype(np.float64), spec.X.upper.astype(np.float64),
-            stack([u.box.lower for u in us], n), stack([u.box.upper for u in us], n),
-            stack([u.velocity for u in us], n), stack([(u.t_start, u.t_end) for u in us], 2),
+            spec, spec.X.lower.astype(np.float64), spec.X.upper.astype(np.float64),
             stack([w.box.lower for w in ws], n), stack([w.box.upper for w in ws], n),
             stack([(w.t_start, w.t_end) for w in ws], 2),
         )
 
-    def args(self) -> tuple[FloatArray, ...]:
-        """The arrays in the order :func:`envelope_clear` takes them."""
-        return (self.X_lo, self.X_hi, self.U_lo, self.U_hi, self.U_vel, self.U_t,
-                self.W_lo, self.W_hi, self.W_t)
+    def swept(self, t0: float, t1: float) -> tuple[FloatArray, FloatArray]:
+        """(lower, upper) (n_unsafe, n): each unsafe box's hull over [t0, t1]."""
+        n = self.spec.n
+        lo, hi = np.empty((len(self.spec.unsafe), n)), np.empty((len(self.spec.unsafe), n))
+        for j, u in enumerate(self.spec.unsafe):
+            lo[j], hi[j] = u.swept(t0, t1)
+        return lo, hi
+
+    def args(self, t0: float, t1: float) -> tuple[FloatArray, ...]:
+        """The set arrays of the period [t0, t1] in the order :func:`envelope_clear` takes them."""
+        return (self.X_lo, self.X_hi, *self.swept(t0, t1), self.W_lo, self.W_hi, self.W_t)
 
 
 #: violation kinds by code (:func:`step_outcome`)
@@ -454,6 +450,16 @@ class PointMassModel:
         if self.disturbance_mode == "random":
             return RANDOM
         return WORST if self.disturbance_mode == "worst" else GIVEN
+
+    # -- spaces --------------------------------------------------------------------------------
+    def action_space(self) -> spaces.Box:
+        """``Box(-1, 1, (n,), float32)``, scaled to [-u_max, u_max]^n."""
+        return spaces.Box(-1.0, 1.0, (self.n,), dtype=np.float32)
+
+    def observation_space(self) -> spaces.Box:
+        """``Box(-inf, inf, (n rd + 1,), float32)``: y, v (degree 2 only), t / t_c."""
+        dim = self.n * self.relative_degree + 1
+        return spaces.Box(-np.inf, np.inf, (dim,), dtype=np.float32)
 
     # -- reset ---------------------------------------------------------------------------------
     def check_start(self, x0: Any, name: str) -> FloatArray:
@@ -605,7 +611,7 @@ class PointMassModel:
         y1, v1, V, A = np.empty(n), np.empty(n), np.empty(n), np.empty(n)
         clear = advance_row(
             y0, v0, u, t0, t1, om, ph, hold, C, self.disturbance_bound, self.relative_degree,
-            self.mode, self.control_period, KY, KV, KW, y1, v1, V, A, *self.arrays.args(),
+            self.mode, self.control_period, KY, KV, KW, y1, v1, V, A, *self.arrays.args(t0, t1),
         )
         if clear:
             return y1, v1, t1, CLEAR
