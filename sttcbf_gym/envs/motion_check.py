@@ -34,30 +34,52 @@ comes from the declared speed bound's slack over the chord (for a semi-implicit 
 physics step, V = max(|v_k|, |v_k+1|) and d = v_k+1 give m ~ h |v_k+1 - v_k|, a few 1e-5 m
 at 240 Hz).
 
+Implementation: the algorithm is compiled (numba, ``cache=True``) and written once, as a
+resumable loop on arrays (:func:`motion_run` processes pieces until one needs a midpoint,
+:func:`motion_push` takes the caller's position there): :func:`check_motion` drives it from
+Python with any position callable, and a compiled env model (the point mass) drives the same
+functions from its compiled rows with its compiled closed form
+(:class:`MotionSets` holds the sets as arrays, :func:`motion_cuts` and :func:`motion_start`
+begin a check, :func:`motion_verdict` reads it).
+
 Conventions: X and window boxes are closed (a point on their boundary is inside), unsafe
 boxes are open (touching their boundary is not a violation), as in :mod:`sttcbf_gym.spec`.
 """
 
 from __future__ import annotations
 
-import itertools
 import math
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 
 import numpy as np
+from numba import njit
 from numpy.typing import ArrayLike, NDArray
 
 from sttcbf_gym.spec import Box, ReachWindow, UnsafeBox
 
-__all__ = ["MotionCheck", "check_motion", "chord_meets_moving_box"]
+__all__ = [
+    "MotionCheck",
+    "MotionSets",
+    "check_motion",
+    "chord_meets_moving_box",
+    "motion_cuts",
+    "motion_push",
+    "motion_run",
+    "motion_stack_size",
+    "motion_start",
+    "motion_verdict",
+]
 
 FloatArray = NDArray[np.float64]
+IntArray = NDArray[np.int64]
+BoolArray = NDArray[np.bool_]
 PositionFn = Callable[[float], ArrayLike]
-Vec = list[float]
 
 _CLEAR, _POSSIBLE, _CERTAIN = 0, 1, 2
 _FULL_SPEED_RTOL = 4.0 * float(np.finfo(float).eps)
+# the int state of a check: stack pointer, evaluations, outside X, resolved
+_SP, _EVALS, _OUT_X, _RESOLVED = 0, 1, 2, 3
 
 
 @dataclass(frozen=True)
@@ -79,23 +101,57 @@ class MotionCheck:
         return self.outside_X or self.unsafe or bool(self.missed)
 
 
-def chord_meets_moving_box(
-    a: float,
-    b: float,
-    p_a: Sequence[float],
-    d: Sequence[float],
-    lo: Sequence[float],
-    hi: Sequence[float],
-    vel: Sequence[float],
-    m: Sequence[float],
+@dataclass(frozen=True)
+class MotionSets:
+    """X, the unsafe boxes and the windows as float64 arrays for the compiled check.
+
+    ``U_box`` (n_unsafe, 3, n): lower, upper (at t_start) and velocity; ``U_t``
+    (n_unsafe, 3): t_start, t_end, 1.0 if static; ``W_box`` (n_windows, 2, n): lower, upper;
+    ``W_t`` (n_windows, 2): t_start, t_end. :meth:`args` gives them in the order the
+    compiled functions take them."""
+
+    X: FloatArray  # (2, n)
+    U_box: FloatArray
+    U_t: FloatArray
+    W_box: FloatArray
+    W_t: FloatArray
+
+    @classmethod
+    def of(cls, X: Box, unsafe: Sequence[UnsafeBox], windows: Sequence[ReachWindow]) -> MotionSets:
+        n = X.lower.size
+        U_box = np.empty((len(unsafe), 3, n))
+        U_t = np.empty((len(unsafe), 3))
+        for j, u in enumerate(unsafe):
+            U_box[j] = (u.box.lower, u.box.upper, u.velocity)
+            U_t[j] = (u.t_start, u.t_end, 1.0 if u.is_static else 0.0)
+        W_box = np.empty((len(windows), 2, n))
+        W_t = np.empty((len(windows), 2))
+        for k, w in enumerate(windows):
+            W_box[k] = (w.box.lower, w.box.upper)
+            W_t[k] = (w.t_start, w.t_end)
+        return cls(np.array([X.lower, X.upper], dtype=np.float64), U_box, U_t, W_box, W_t)
+
+    def args(self) -> tuple[FloatArray, FloatArray, FloatArray, FloatArray, FloatArray]:
+        return self.X, self.U_box, self.U_t, self.W_box, self.W_t
+
+
+# ---------------------------------------------------------------------------------------------
+# one piece: margin and the status of each set
+# ---------------------------------------------------------------------------------------------
+@njit(cache=True, nogil=True)
+def _chord_meets(
+    a: float, b: float, p_a: FloatArray, d: FloatArray, lo: FloatArray, hi: FloatArray,
+    vel: FloatArray, m: FloatArray,
 ) -> bool:
-    """Whether l(s) = p_a + d (s - a) lies in the open box (lo - m, hi + m) + vel (s - a)
-    for some s in [a, b] (lo, hi: the box at time a). Exact: one interval per axis."""
     low, high = -math.inf, math.inf
-    for i in range(len(p_a)):
+    for i in range(p_a.size):
         k = d[i] - vel[i]
-        for c, sgn in ((lo[i] - m[i] - p_a[i], 1.0), (hi[i] + m[i] - p_a[i], -1.0)):
-            # sgn = +1: k tau > c;  sgn = -1: k tau < c
+        for side in range(2):
+            # side 0: k tau > lo - m - p_a;  side 1: k tau < hi + m - p_a
+            if side == 0:
+                c, sgn = lo[i] - m[i] - p_a[i], 1.0
+            else:
+                c, sgn = hi[i] + m[i] - p_a[i], -1.0
             kk, cc = sgn * k, sgn * c
             if kk == 0.0:
                 if not 0.0 > cc:
@@ -108,116 +164,287 @@ def chord_meets_moving_box(
     return low < high and low < h and high > 0.0
 
 
-def _margin(h: float, p_a: Vec, p_b: Vec, V: Vec, A: Vec | None = None) -> Vec:
+def chord_meets_moving_box(
+    a: float,
+    b: float,
+    p_a: Sequence[float],
+    d: Sequence[float],
+    lo: Sequence[float],
+    hi: Sequence[float],
+    vel: Sequence[float],
+    m: Sequence[float],
+) -> bool:
+    """Whether l(s) = p_a + d (s - a) lies in the open box (lo - m, hi + m) + vel (s - a)
+    for some s in [a, b] (lo, hi: the box at time a). Exact: one interval per axis."""
+    def f(x: Sequence[float]) -> FloatArray:
+        return np.asarray(x, dtype=np.float64)
+
+    return bool(_chord_meets(float(a), float(b), f(p_a), f(d), f(lo), f(hi), f(vel), f(m)))
+
+
+@njit(cache=True, nogil=True)
+def _margin(
+    h: float, p_a: FloatArray, p_b: FloatArray, V: FloatArray, A: FloatArray, has_A: bool,
+    m: FloatArray,
+) -> None:
     """m_i = h (V_i^2 - d_i^2) / (2 V_i) (0 where V_i = 0 or the chord is at full speed),
     and at most A_i h^2 / 8 when an acceleration bound A is given."""
-    if h <= 0.0:
-        return [0.0] * len(p_a)
-    out = []
-    for i, (a, b, v) in enumerate(zip(p_a, p_b, V)):  # noqa: B905
+    for i in range(p_a.size):
+        if h <= 0.0:
+            m[i] = 0.0
+            continue
+        a, b, v = p_a[i], p_b[i], V[i]
         d = (b - a) / h
         # a chord at full speed up to the rounding of b - a is the motion itself (the
         # neglected margin is below h * that rounding, ~1e-15 m): no margin
         if v - abs(d) <= _FULL_SPEED_RTOL * (abs(a) + abs(b)) / h:
-            m = 0.0
+            mi = 0.0
         else:
-            m = h * (v * v - d * d) / (2.0 * v)
-        if A is not None:
-            m = min(m, 0.125 * A[i] * h * h)
-        out.append(m)
-    return out
+            mi = h * (v * v - d * d) / (2.0 * v)
+        if has_A:
+            mi = min(mi, 0.125 * A[i] * h * h)
+        m[i] = mi
 
 
-def _in_closed(p: Vec, lo: Vec, hi: Vec) -> bool:
-    return all(lo_i <= x <= hi_i for x, lo_i, hi_i in zip(p, lo, hi))  # noqa: B905
-
-
-def _hull_inside(p_a: Vec, p_b: Vec, m: Vec, lo: Vec, hi: Vec) -> bool:
-    """Whether the chord's box [min - m, max + m] lies in the closed box [lo, hi]."""
-    for a, b, mi, lo_i, hi_i in zip(p_a, p_b, m, lo, hi):  # noqa: B905
-        if min(a, b) - mi < lo_i or max(a, b) + mi > hi_i:
+@njit(cache=True, nogil=True)
+def _in_closed(p: FloatArray, lo: FloatArray, hi: FloatArray) -> bool:
+    for i in range(p.size):
+        if not (lo[i] <= p[i] <= hi[i]):
             return False
     return True
 
 
-class _Moving:
-    """An unsafe box as floats: box at time t = box + vel (clip(t, t_s, t_e) - t_s)."""
-
-    __slots__ = ("hi", "lo", "static", "t_e", "t_s", "vel")
-
-    def __init__(self, u: UnsafeBox) -> None:
-        self.lo, self.hi = u.box.lower.tolist(), u.box.upper.tolist()
-        self.vel, self.t_s, self.t_e = u.velocity.tolist(), u.t_start, u.t_end
-        self.static = u.is_static
-
-    def at(self, t: float) -> tuple[Vec, Vec]:
-        if self.static:
-            return self.lo, self.hi
-        s = min(max(t, self.t_s), self.t_e) - self.t_s
-        return (
-            [x + s * v for x, v in zip(self.lo, self.vel)],  # noqa: B905
-            [x + s * v for x, v in zip(self.hi, self.vel)],  # noqa: B905
-        )
-
-    def contains(self, p: Vec, t: float) -> bool:
-        lo, hi = self.at(t)
-        return all(lo_i < x < hi_i for x, lo_i, hi_i in zip(p, lo, hi))  # noqa: B905
+@njit(cache=True, nogil=True)
+def _hull_inside(
+    p_a: FloatArray, p_b: FloatArray, m: FloatArray, lo: FloatArray, hi: FloatArray
+) -> bool:
+    """Whether the chord's box [min - m, max + m] lies in the closed box [lo, hi]."""
+    for i in range(p_a.size):
+        if min(p_a[i], p_b[i]) - m[i] < lo[i] or max(p_a[i], p_b[i]) + m[i] > hi[i]:
+            return False
+    return True
 
 
-def _x_status(X: tuple[Vec, Vec], p_a: Vec, p_b: Vec, m: Vec) -> int:
-    lo, hi = X
-    if not (_in_closed(p_a, lo, hi) and _in_closed(p_b, lo, hi)):
+@njit(cache=True, nogil=True)
+def _box_at(box: FloatArray, ut: FloatArray, t: float, lo: FloatArray, hi: FloatArray) -> None:
+    """An unsafe box at time t: box + vel (clip(t, t_s, t_e) - t_s) (static: the box)."""
+    if ut[2] != 0.0:
+        lo[:] = box[0]
+        hi[:] = box[1]
+        return
+    s = min(max(t, ut[0]), ut[1]) - ut[0]
+    for i in range(lo.size):
+        lo[i] = box[0, i] + s * box[2, i]
+        hi[i] = box[1, i] + s * box[2, i]
+
+
+@njit(cache=True, nogil=True)
+def _box_contains(box: FloatArray, ut: FloatArray, p: FloatArray, t: float) -> bool:
+    n = p.size
+    lo, hi = np.empty(n), np.empty(n)
+    _box_at(box, ut, t, lo, hi)
+    for i in range(n):
+        if not (lo[i] < p[i] < hi[i]):
+            return False
+    return True
+
+
+@njit(cache=True, nogil=True)
+def _x_status(X: FloatArray, p_a: FloatArray, p_b: FloatArray, m: FloatArray) -> int:
+    if not (_in_closed(p_a, X[0], X[1]) and _in_closed(p_b, X[0], X[1])):
         return _CERTAIN
-    return _CLEAR if _hull_inside(p_a, p_b, m, lo, hi) else _POSSIBLE
+    return _CLEAR if _hull_inside(p_a, p_b, m, X[0], X[1]) else _POSSIBLE
 
 
-def _unsafe_status(u: _Moving, a: float, b: float, p_a: Vec, p_b: Vec, m: Vec) -> int:
-    if u.contains(p_a, a) or u.contains(p_b, b):
+@njit(cache=True, nogil=True)
+def _unsafe_status(
+    box: FloatArray, ut: FloatArray, a: float, b: float, p_a: FloatArray, p_b: FloatArray,
+    m: FloatArray,
+) -> int:
+    if _box_contains(box, ut, p_a, a) or _box_contains(box, ut, p_b, b):
         return _CERTAIN
     h = b - a
     if h <= 0.0:
         return _CLEAR
-    d = [(y - x) / h for x, y in zip(p_a, p_b)]  # noqa: B905
+    n = p_a.size
+    d = (p_b - p_a) / h
     # the box moves at constant velocity between its motion's start and end times
-    ends = [a, *sorted(t for t in (u.t_s, u.t_e) if a < t < b), b]
-    zero = [0.0] * len(p_a)
-    for c0, c1 in itertools.pairwise(ends):
-        moving = not u.static and u.t_s <= c0 and c1 <= u.t_e
-        lo, hi = u.at(c0)
-        p_c = [x + di * (c0 - a) for x, di in zip(p_a, d)]  # noqa: B905
-        if chord_meets_moving_box(c0, c1, p_c, d, lo, hi, u.vel if moving else zero, m):
-            return _CERTAIN if not any(m) else _POSSIBLE
+    ends = np.empty(4)
+    ends[0] = a
+    ne = 1
+    t_s, t_e = min(ut[0], ut[1]), max(ut[0], ut[1])
+    for t in (t_s, t_e):
+        if a < t < b:
+            ends[ne] = t
+            ne += 1
+    ends[ne] = b
+    ne += 1
+    zero = np.zeros(n)
+    lo, hi, p_c = np.empty(n), np.empty(n), np.empty(n)
+    any_m = False
+    for i in range(n):
+        any_m |= m[i] != 0.0
+    for q in range(ne - 1):
+        c0, c1 = ends[q], ends[q + 1]
+        moving = ut[2] == 0.0 and ut[0] <= c0 and c1 <= ut[1]
+        _box_at(box, ut, c0, lo, hi)
+        for i in range(n):
+            p_c[i] = p_a[i] + d[i] * (c0 - a)
+        if _chord_meets(c0, c1, p_c, d, lo, hi, box[2] if moving else zero, m):
+            return _POSSIBLE if any_m else _CERTAIN
     return _CLEAR
 
 
+@njit(cache=True, nogil=True)
 def _window_status(
-    w: tuple[Vec, Vec, float, float], a: float, b: float, p_a: Vec, p_b: Vec, m: Vec
+    box: FloatArray, wt: FloatArray, a: float, b: float, p_a: FloatArray, p_b: FloatArray,
+    m: FloatArray,
 ) -> int:
-    """Window w on the piece [a, b]: the part [c, e] of the piece inside [t_start, t_end]."""
-    lo, hi, t_s, t_e = w
-    c, e = max(a, t_s), min(b, t_e)
+    """Window on the piece [a, b]: the part [c, e] of the piece inside [t_start, t_end]."""
+    lo, hi = box[0], box[1]
+    c, e = max(a, wt[0]), min(b, wt[1])
     if c > e:
         return _CLEAR
-    for p, t in ((p_a, a), (p_b, b)):
-        if c <= t <= e and not _in_closed(p, lo, hi):
-            return _CERTAIN
+    if c <= a <= e and not _in_closed(p_a, lo, hi):
+        return _CERTAIN
+    if c <= b <= e and not _in_closed(p_b, lo, hi):
+        return _CERTAIN
     h = b - a
-    d = [(y - x) / h if h > 0.0 else 0.0 for x, y in zip(p_a, p_b)]  # noqa: B905
-    l_c = [x + di * (c - a) for x, di in zip(p_a, d)]  # noqa: B905
-    l_e = [x + di * (e - a) for x, di in zip(p_a, d)]  # noqa: B905
+    n = p_a.size
+    l_c, l_e = np.empty(n), np.empty(n)
+    any_m = False
+    for i in range(n):
+        di = (p_b[i] - p_a[i]) / h if h > 0.0 else 0.0
+        l_c[i] = p_a[i] + di * (c - a)
+        l_e[i] = p_a[i] + di * (e - a)
+        any_m |= m[i] != 0.0
     if _hull_inside(l_c, l_e, m, lo, hi):
         return _CLEAR
-    if not any(m) and not (_in_closed(l_c, lo, hi) and _in_closed(l_e, lo, hi)):
+    if not any_m and not (_in_closed(l_c, lo, hi) and _in_closed(l_e, lo, hi)):
         return _CERTAIN
     return _POSSIBLE
 
 
-def _cuts(
-    t0: float, t1: float, windows: Sequence[ReachWindow], unsafe: Sequence[UnsafeBox]
-) -> list[float]:
-    inner = {t for w in windows for t in (w.t_start, w.t_end) if t0 < t < t1}
-    inner |= {t for u in unsafe for t in (u.t_start, u.t_end) if t0 < t < t1}
-    return [t0, *sorted(inner), t1]
+# ---------------------------------------------------------------------------------------------
+# the check: cuts, stack, the resumable loop
+# ---------------------------------------------------------------------------------------------
+@njit(cache=True, nogil=True)
+def motion_cuts(t0: float, t1: float, U_t: FloatArray, W_t: FloatArray) -> FloatArray:
+    """[t0, every window and unsafe-motion time strictly inside (t0, t1) sorted, t1]."""
+    inner = []
+    for k in range(W_t.shape[0]):
+        for t in (W_t[k, 0], W_t[k, 1]):
+            if t0 < t < t1:
+                inner.append(t)
+    for j in range(U_t.shape[0]):
+        for t in (U_t[j, 0], U_t[j, 1]):
+            if t0 < t < t1:
+                inner.append(t)
+    inner.sort()
+    out = [t0]
+    for t in inner:
+        if t != out[-1]:
+            out.append(t)
+    out.append(t1)
+    return np.array(out)
+
+
+def motion_stack_size(n_pieces: int, t0: float, t1: float, time_tol: float, max_evals: int) -> int:
+    """Pieces the stack can hold at once: the first pieces plus one per bisection level
+    (a piece shorter than time_tol is never split; at most max_evals splits)."""
+    depth = max_evals
+    if time_tol > 0.0 and t1 > t0:
+        depth = min(max_evals, int(math.log2(max((t1 - t0) / time_tol, 1.0))) + 4)
+    return n_pieces + depth + 2
+
+
+@njit(cache=True, nogil=True)
+def motion_start(
+    cuts: FloatArray, pts: FloatArray, stack: FloatArray, state: IntArray, hit_u: BoolArray,
+    miss: BoolArray,
+) -> None:
+    """Begin a check: the pieces between the cuts (positions ``pts`` (len(cuts), n)) on the
+    stack stack (cap, 2 + 2 n) rows (a, b, p_a, p_b), the first piece on top; state, hit_u, miss
+    cleared (state: stack pointer, evaluations, outside X, resolved)."""
+    n = pts.shape[1]
+    P = cuts.size - 1
+    for q in range(P):
+        r = P - 1 - q  # reversed: piece 0 is popped first
+        stack[q, 0], stack[q, 1] = cuts[r], cuts[r + 1]
+        stack[q, 2 : 2 + n] = pts[r]
+        stack[q, 2 + n :] = pts[r + 1]
+    state[_SP], state[_EVALS], state[_OUT_X], state[_RESOLVED] = P, 0, 0, 1
+    hit_u[:] = False
+    miss[:] = False
+
+
+@njit(cache=True, nogil=True)
+def motion_run(
+    stack: FloatArray, state: IntArray, hit_u: BoolArray, miss: BoolArray, req: FloatArray,
+    X: FloatArray, U_box: FloatArray, U_t: FloatArray, W_box: FloatArray, W_t: FloatArray,
+    V: FloatArray, A: FloatArray, has_A: bool, bisect: bool, time_tol: float, max_evals: int,
+) -> bool:
+    """Process pieces until the stack is empty (False) or a piece needs its midpoint (True:
+    req = (a, b, p_a, p_b) of the piece; the caller evaluates y((a + b) / 2) and calls
+    :func:`motion_push`). ``bisect`` False: no position (every possible piece counts)."""
+    n = V.size
+    m = np.empty(n)
+    while state[_SP] > 0:
+        state[_SP] -= 1
+        row = stack[state[_SP]]
+        a, b = row[0], row[1]
+        p_a, p_b = row[2 : 2 + n], row[2 + n :]
+        _margin(b - a, p_a, p_b, V, A, has_A, m)
+        final = (not bisect) or b - a < time_tol or state[_EVALS] >= max_evals
+        # at the resolution limit a piece still possible counts (conservative verdict)
+        level = _POSSIBLE if final else _CERTAIN
+        open_ = False
+        if state[_OUT_X] == 0:
+            sx = _x_status(X, p_a, p_b, m)
+            state[_OUT_X] = 1 if sx >= level else 0
+            open_ |= sx == _POSSIBLE
+        for j in range(U_box.shape[0]):
+            if not hit_u[j]:
+                su = _unsafe_status(U_box[j], U_t[j], a, b, p_a, p_b, m)
+                hit_u[j] = su >= level
+                open_ |= su == _POSSIBLE
+        for k in range(W_box.shape[0]):
+            if not miss[k]:
+                sw = _window_status(W_box[k], W_t[k], a, b, p_a, p_b, m)
+                miss[k] = sw >= level
+                open_ |= sw == _POSSIBLE
+        if not open_:
+            continue
+        if final:
+            state[_RESOLVED] = 0
+            continue
+        req[:] = row
+        return True
+    return False
+
+
+@njit(cache=True, nogil=True)
+def motion_push(stack: FloatArray, state: IntArray, req: FloatArray, p_mid: FloatArray) -> None:
+    """Split the requested piece at its midpoint (position p_mid): both halves on the stack,
+    the first half on top."""
+    n = p_mid.size
+    a, b = req[0], req[1]
+    mid = 0.5 * (a + b)
+    state[_EVALS] += 1
+    top = state[_SP]
+    stack[top, 0], stack[top, 1] = mid, b
+    stack[top, 2 : 2 + n] = p_mid
+    stack[top, 2 + n :] = req[2 + n :]
+    stack[top + 1, 0], stack[top + 1, 1] = a, mid
+    stack[top + 1, 2 : 2 + n] = req[2 : 2 + n]
+    stack[top + 1, 2 + n :] = p_mid
+    state[_SP] = top + 2
+
+
+def motion_verdict(state: IntArray, hit_u: BoolArray, miss: BoolArray) -> MotionCheck:
+    """The :class:`MotionCheck` of a finished check."""
+    missed = tuple(int(k) for k in np.flatnonzero(miss))
+    return MotionCheck(bool(state[_OUT_X]), bool(hit_u.any()), missed, bool(state[_RESOLVED]))
 
 
 def check_motion(
@@ -242,55 +469,32 @@ def check_motion(
     (|x_i_ddot| <= A_i, for C^2 motion) tightens the margin to A_i h^2 / 8. See the module
     docstring.
     """
-    V = np.asarray(speed_bound, dtype=np.float64).tolist()
-    A = None if accel_bound is None else np.asarray(accel_bound, dtype=np.float64).tolist()
-    Xs = (X.lower.tolist(), X.upper.tolist())
-    us = [_Moving(u) for u in unsafe]
-    ws = [(w.box.lower.tolist(), w.box.upper.tolist(), w.t_start, w.t_end) for w in windows]
+    sets = MotionSets.of(X, unsafe, windows)
+    V = np.asarray(speed_bound, dtype=np.float64).reshape(-1)
+    n = V.size
+    A = np.zeros(n) if accel_bound is None else np.asarray(accel_bound, np.float64).reshape(-1)
+    t0, t1 = float(t0), float(t1)
 
-    def at(t: float) -> Vec:
+    def at(t: float) -> FloatArray:
         assert position is not None
-        return np.asarray(position(t), dtype=np.float64).tolist()
+        return np.asarray(position(t), dtype=np.float64).reshape(n)
 
-    cuts = _cuts(t0, t1, windows, unsafe) if position is not None else [t0, t1]
-    pa0 = np.asarray(p0, dtype=np.float64).tolist()
-    pb0 = np.asarray(p1, dtype=np.float64).tolist()
-    pts = [pa0] + [at(t) for t in cuts[1:-1]] + [pb0]
-    stack = [(cuts[j], cuts[j + 1], pts[j], pts[j + 1]) for j in range(len(cuts) - 1)][::-1]
-    out_x = False
-    hit_u = [False] * len(us)
-    miss = [False] * len(ws)
-    resolved = True
-    evals = 0
-    while stack:
-        a, b, p_a, p_b = stack.pop()
-        m = _margin(b - a, p_a, p_b, V, A)
-        # per goal still open: its status on this piece
-        sx = _CLEAR if out_x else _x_status(Xs, p_a, p_b, m)
-        su = [
-            _CLEAR if hit_u[j] else _unsafe_status(u, a, b, p_a, p_b, m)
-            for j, u in enumerate(us)
-        ]
-        sw = [
-            _CLEAR if miss[k] else _window_status(w, a, b, p_a, p_b, m)
-            for k, w in enumerate(ws)
-        ]
-        final = position is None or b - a < time_tol or evals >= max_evals
-        # at the resolution limit a piece still possible counts (conservative verdict)
-        level = _POSSIBLE if final else _CERTAIN
-        out_x |= sx >= level
-        hit_u = [h or s >= level for h, s in zip(hit_u, su)]  # noqa: B905
-        miss = [h or s >= level for h, s in zip(miss, sw)]  # noqa: B905
-        open_ = [sx == _POSSIBLE, *(s == _POSSIBLE for s in su), *(s == _POSSIBLE for s in sw)]
-        if not any(open_):
-            continue
-        if final:
-            resolved = False
-            continue
-        mid = 0.5 * (a + b)
-        p_mid = at(mid)
-        evals += 1
-        stack.append((mid, b, p_mid, p_b))
-        stack.append((a, mid, p_a, p_mid))
-    missed = tuple(k for k, v in enumerate(miss) if v)
-    return MotionCheck(out_x, any(hit_u), missed, resolved)
+    if position is not None:
+        cuts = motion_cuts(t0, t1, sets.U_t, sets.W_t)
+    else:
+        cuts = np.array([t0, t1])
+    pts = np.empty((cuts.size, n))
+    pts[0] = np.asarray(p0, dtype=np.float64).reshape(n)
+    pts[-1] = np.asarray(p1, dtype=np.float64).reshape(n)
+    for q in range(1, cuts.size - 1):
+        pts[q] = at(float(cuts[q]))
+    cap = motion_stack_size(cuts.size - 1, t0, t1, time_tol, max_evals)
+    stack, state = np.empty((cap, 2 + 2 * n)), np.zeros(4, dtype=np.int64)
+    hit_u, miss = np.zeros(len(unsafe), dtype=bool), np.zeros(len(windows), dtype=bool)
+    req = np.empty(2 + 2 * n)
+    motion_start(cuts, pts, stack, state, hit_u, miss)
+    args = (*sets.args(), V, A, accel_bound is not None, position is not None,
+            float(time_tol), int(max_evals))
+    while motion_run(stack, state, hit_u, miss, req, *args):
+        motion_push(stack, state, req, at(0.5 * (req[0] + req[1])))
+    return motion_verdict(state, hit_u, miss)
