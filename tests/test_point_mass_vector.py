@@ -11,11 +11,15 @@ from gymnasium.vector import AutoresetMode
 
 from sttcbf_gym.barrier import STTBarrier
 from sttcbf_gym.disturbance import worst_case
+from sttcbf_gym.envs.motion_check import check_motion
 from sttcbf_gym.envs.point_mass import PointMassEnv
 from sttcbf_gym.envs.point_mass_model import (
     PointMassModel,
+    check_row,
     envelope_clear,
     hold_times_row,
+    motion_bounds,
+    verdict,
     worst_knots,
 )
 from sttcbf_gym.envs.point_mass_vector import PointMassVectorEnv
@@ -76,9 +80,6 @@ def _same_info(single: dict[str, Any], vec: dict[str, Any], i: int) -> None:
 @pytest.mark.parametrize("rd", [1, 2])
 def test_vector_equals_single_envs(rd: int, mode: str) -> None:
     singles, vec = _make(rd, mode)
-    calls = []
-    rigorous = vec.model.rigorous
-    vec.model.rigorous = lambda *a: calls.append(1) or rigorous(*a)  # type: ignore[method-assign]
     obs, info = vec.reset(seed=7)
     for i, env in enumerate(singles):
         o, inf = env.reset(seed=7 + i)
@@ -86,7 +87,7 @@ def test_vector_equals_single_envs(rd: int, mode: str) -> None:
         _same_info(inf, info, i)
     rng = np.random.default_rng(rd)
     ended = np.zeros(N, dtype=bool)
-    ends = resets = unresolved_rows = 0
+    ends = resets = costs = 0
     for _ in range(80):
         act = rng.uniform(-1, 1, (N, 2))
         obs, rew, term, trunc, info = vec.step(act)
@@ -97,7 +98,7 @@ def test_vector_equals_single_envs(rd: int, mode: str) -> None:
                 resets += 1
             else:
                 o, r, te, tr, inf = env.step(act[i])
-                unresolved_rows += not inf["spec"]["resolved"]
+                costs += inf["cost"] > 0
             np.testing.assert_array_equal(obs[i], o)
             assert (rew[i], term[i], trunc[i]) == (r, te, tr)
             _same_info(inf, info, i)
@@ -108,7 +109,7 @@ def test_vector_equals_single_envs(rd: int, mode: str) -> None:
             ended[i] = te or tr
             ends += te
     assert resets >= N and ends >= 1  # autoresets happened, some episodes ended early
-    assert 0 < len(calls) < 80 * N // 2  # check_motion ran on some periods, the screen cleared most
+    assert costs >= 1  # violations: only the motion check (not its screen) reports them
     assert vec.autoreset_pending.tolist() == ended.tolist()
 
 
@@ -124,7 +125,7 @@ def test_rigorous_rows_are_exercised() -> None:
         y1 = y0 + rng.uniform(-0.1, 0.1, 2)
         V = np.full(2, 2.3)
         t0 = float(rng.integers(0, 30)) * 0.05
-        ok = envelope_clear(y0, y1, V, t0, t0 + 0.05, *model.arrays.args(t0, t0 + 0.05))
+        ok = envelope_clear(y0, y1, V, t0, t0 + 0.05, *model.sets.args())
         cleared += ok
         flagged += not ok
     assert cleared > 0 and flagged > 0
@@ -161,8 +162,44 @@ def test_screen_never_clears_a_violating_period() -> None:
             bad |= not inside(path[act], w.box.lower, w.box.upper).all()
         if bad:
             bad_seen += 1
-            assert not envelope_clear(y0, path[-1], V, t0, t0 + h, *model.arrays.args(t0, t0 + h))
+            assert not envelope_clear(y0, path[-1], V, t0, t0 + h, *model.sets.args())
     assert bad_seen > 100
+
+
+@pytest.mark.parametrize("mode", ["random", "worst"])
+@pytest.mark.parametrize("rd", [1, 2])
+def test_compiled_check_row_equals_check_motion(rd: int, mode: str) -> None:
+    """The compiled row check (the motion-check loop driven by the compiled positions) gives
+    check_motion's verdict driven from Python by the same positions, on periods that start
+    near the sets' boundaries (many need bisection)."""
+    spec, tube = _tubes(rd)
+    model = PointMassModel(spec, rd, 0.05, 2.0, 0.3, tube, None, mode)
+    rng = np.random.default_rng(11)
+    hold = np.empty(11)
+    nontrivial = 0
+    for _ in range(300):
+        t0 = float(rng.integers(0, 29)) * 0.05
+        y0 = rng.uniform(spec.X.lower - 0.02, spec.X.upper + 0.02)
+        v0 = rng.uniform(-1, 1, 2) if rd == 2 else np.zeros(2)
+        u = rng.uniform(-2, 2, 2)
+        om, ph = rng.uniform(0.5, 3.0, 2), rng.uniform(0, 6.28, 2)
+        hold_times_row(t0, t0 + 0.05, hold)
+        knots = None if mode == "random" else model.knots(y0, v0, u, hold,
+                                                          model.centres(tube, hold))
+        at = model.position_fn(y0, v0, u, t0, om, ph, hold, knots)
+        y1 = at(t0 + 0.05)
+        V, A = np.empty(2), np.empty(2)
+        has_A = motion_bounds(u, v0, 0.3, 0.05, rd, mode == "random", V, A)
+        ref = check_motion(spec.X, spec.unsafe, spec.windows, t0, t0 + 0.05, y0, y1, V,
+                           position=at, accel_bound=A if has_A else None)
+        res, miss = np.empty(3, dtype=np.int64), np.empty(len(spec.windows), dtype=bool)
+        KY, KV, KW = knots if knots is not None else (np.empty((11, 2)),) * 2 + (
+            np.empty((10, 2)),)
+        check_row(model.mode, y0, v0, u, om, ph, 0.3, t0, t0 + 0.05, rd, hold, KY, KV, KW,
+                  y1, V, A, has_A, *model.sets.args(), res, miss, model.scratch)
+        assert verdict(res, miss) == ref
+        nontrivial += ref.violated
+    assert nontrivial > 30
 
 
 @pytest.mark.parametrize("rd", [1, 2])

@@ -39,8 +39,9 @@ resumable loop on arrays (:func:`motion_run` processes pieces until one needs a 
 :func:`motion_push` takes the caller's position there): :func:`check_motion` drives it from
 Python with any position callable, and a compiled env model (the point mass) drives the same
 functions from its compiled rows with its compiled closed form
-(:class:`MotionSets` holds the sets as arrays, :func:`motion_cuts` and :func:`motion_start`
-begin a check, :func:`motion_verdict` reads it).
+(:class:`MotionSets` holds the sets as arrays, :func:`motion_scratch` the buffers of a
+check, :func:`motion_cuts` and :func:`motion_start` begin it, :func:`motion_verdict` reads
+it).
 
 Conventions: X and window boxes are closed (a point on their boundary is inside), unsafe
 boxes are open (touching their boundary is not a violation), as in :mod:`sttcbf_gym.spec`.
@@ -51,6 +52,7 @@ from __future__ import annotations
 import math
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
+from typing import Any
 
 import numpy as np
 from numba import njit
@@ -59,6 +61,8 @@ from numpy.typing import ArrayLike, NDArray
 from sttcbf_gym.spec import Box, ReachWindow, UnsafeBox
 
 __all__ = [
+    "MAX_EVALS",
+    "TIME_TOL",
     "MotionCheck",
     "MotionSets",
     "check_motion",
@@ -66,9 +70,12 @@ __all__ = [
     "motion_cuts",
     "motion_push",
     "motion_run",
+    "motion_scratch",
     "motion_stack_size",
     "motion_start",
     "motion_verdict",
+    "unsafe_box_at",
+    "unsafe_box_axis",
 ]
 
 FloatArray = NDArray[np.float64]
@@ -76,6 +83,8 @@ IntArray = NDArray[np.int64]
 BoolArray = NDArray[np.bool_]
 PositionFn = Callable[[float], ArrayLike]
 
+#: defaults of check_motion: shortest piece bisected (s) and most position evaluations
+TIME_TOL, MAX_EVALS = 1e-9, 4096
 _CLEAR, _POSSIBLE, _CERTAIN = 0, 1, 2
 _FULL_SPEED_RTOL = 4.0 * float(np.finfo(float).eps)
 # the int state of a check: stack pointer, evaluations, outside X, resolved
@@ -226,23 +235,31 @@ def _hull_inside(
 
 
 @njit(cache=True, nogil=True)
-def _box_at(box: FloatArray, ut: FloatArray, t: float, lo: FloatArray, hi: FloatArray) -> None:
-    """An unsafe box at time t: box + vel (clip(t, t_s, t_e) - t_s) (static: the box)."""
+def unsafe_box_axis(box: FloatArray, ut: FloatArray, t: float, i: int) -> tuple[float, float]:
+    """(lower, upper) on axis i of an unsafe box at time t: box + vel (clip(t, t_s, t_e) -
+    t_s) (static: the box). ``box`` (3, n): lower, upper, velocity; ``ut``: t_s, t_e, static."""
     if ut[2] != 0.0:
-        lo[:] = box[0]
-        hi[:] = box[1]
-        return
+        return box[0, i], box[1, i]
     s = min(max(t, ut[0]), ut[1]) - ut[0]
-    for i in range(lo.size):
-        lo[i] = box[0, i] + s * box[2, i]
-        hi[i] = box[1, i] + s * box[2, i]
+    return box[0, i] + s * box[2, i], box[1, i] + s * box[2, i]
 
 
 @njit(cache=True, nogil=True)
-def _box_contains(box: FloatArray, ut: FloatArray, p: FloatArray, t: float) -> bool:
+def unsafe_box_at(
+    box: FloatArray, ut: FloatArray, t: float, lo: FloatArray, hi: FloatArray
+) -> None:
+    """The unsafe box at time t into lo, hi (:func:`unsafe_box_axis` on every axis)."""
+    for i in range(lo.size):
+        lo[i], hi[i] = unsafe_box_axis(box, ut, t, i)
+
+
+@njit(cache=True, nogil=True)
+def _box_contains(
+    box: FloatArray, ut: FloatArray, p: FloatArray, t: float, work: FloatArray
+) -> bool:
     n = p.size
-    lo, hi = np.empty(n), np.empty(n)
-    _box_at(box, ut, t, lo, hi)
+    lo, hi = work[0], work[1]
+    unsafe_box_at(box, ut, t, lo, hi)
     for i in range(n):
         if not (lo[i] < p[i] < hi[i]):
             return False
@@ -259,35 +276,36 @@ def _x_status(X: FloatArray, p_a: FloatArray, p_b: FloatArray, m: FloatArray) ->
 @njit(cache=True, nogil=True)
 def _unsafe_status(
     box: FloatArray, ut: FloatArray, a: float, b: float, p_a: FloatArray, p_b: FloatArray,
-    m: FloatArray,
+    m: FloatArray, work: FloatArray,
 ) -> int:
-    if _box_contains(box, ut, p_a, a) or _box_contains(box, ut, p_b, b):
+    """(work (7, n): scratch rows, so that no status allocates)"""
+    if _box_contains(box, ut, p_a, a, work) or _box_contains(box, ut, p_b, b, work):
         return _CERTAIN
     h = b - a
     if h <= 0.0:
         return _CLEAR
     n = p_a.size
-    d = (p_b - p_a) / h
-    # the box moves at constant velocity between its motion's start and end times
-    ends = np.empty(4)
-    ends[0] = a
-    ne = 1
+    lo, hi, d, p_c, zero = work[0], work[1], work[2], work[3], work[4]
+    for i in range(n):
+        d[i] = (p_b[i] - p_a[i]) / h
+        zero[i] = 0.0
+    # the box moves at constant velocity between its motion's start and end times: the
+    # segments of [a, b] cut at t_s and t_e where inside
     t_s, t_e = min(ut[0], ut[1]), max(ut[0], ut[1])
-    for t in (t_s, t_e):
-        if a < t < b:
-            ends[ne] = t
-            ne += 1
-    ends[ne] = b
-    ne += 1
-    zero = np.zeros(n)
-    lo, hi, p_c = np.empty(n), np.empty(n), np.empty(n)
+    in_s, in_e = a < t_s < b, a < t_e < b
+    if in_s and in_e:
+        ends, ne = (a, t_s, t_e, b), 4
+    elif in_s or in_e:
+        ends, ne = (a, t_s if in_s else t_e, b, b), 3
+    else:
+        ends, ne = (a, b, b, b), 2
     any_m = False
     for i in range(n):
         any_m |= m[i] != 0.0
     for q in range(ne - 1):
-        c0, c1 = ends[q], ends[q + 1]
+        c0, c1 = ends[q], ends[q + 1]  # (a homogeneous tuple: indexed at run time)
         moving = ut[2] == 0.0 and ut[0] <= c0 and c1 <= ut[1]
-        _box_at(box, ut, c0, lo, hi)
+        unsafe_box_at(box, ut, c0, lo, hi)
         for i in range(n):
             p_c[i] = p_a[i] + d[i] * (c0 - a)
         if _chord_meets(c0, c1, p_c, d, lo, hi, box[2] if moving else zero, m):
@@ -298,7 +316,7 @@ def _unsafe_status(
 @njit(cache=True, nogil=True)
 def _window_status(
     box: FloatArray, wt: FloatArray, a: float, b: float, p_a: FloatArray, p_b: FloatArray,
-    m: FloatArray,
+    m: FloatArray, work: FloatArray,
 ) -> int:
     """Window on the piece [a, b]: the part [c, e] of the piece inside [t_start, t_end]."""
     lo, hi = box[0], box[1]
@@ -311,7 +329,7 @@ def _window_status(
         return _CERTAIN
     h = b - a
     n = p_a.size
-    l_c, l_e = np.empty(n), np.empty(n)
+    l_c, l_e = work[5], work[6]
     any_m = False
     for i in range(n):
         di = (p_b[i] - p_a[i]) / h if h > 0.0 else 0.0
@@ -329,26 +347,43 @@ def _window_status(
 # the check: cuts, stack, the resumable loop
 # ---------------------------------------------------------------------------------------------
 @njit(cache=True, nogil=True)
-def motion_cuts(t0: float, t1: float, U_t: FloatArray, W_t: FloatArray) -> FloatArray:
-    """[t0, every window and unsafe-motion time strictly inside (t0, t1) sorted, t1]."""
-    inner = []
-    for k in range(W_t.shape[0]):
-        for t in (W_t[k, 0], W_t[k, 1]):
+def motion_cuts(t0: float, t1: float, U_t: FloatArray, W_t: FloatArray, out: FloatArray) -> int:
+    """Write [t0, every window and unsafe-motion time strictly inside (t0, t1) sorted, t1]
+    into out (size >= 2 + 2 (n_windows + n_unsafe)); returns how many."""
+    c = 1
+    for k in range(W_t.shape[0] + U_t.shape[0]):
+        row = W_t[k] if k < W_t.shape[0] else U_t[k - W_t.shape[0]]
+        for q in range(2):
+            t = row[q]
             if t0 < t < t1:
-                inner.append(t)
-    for j in range(U_t.shape[0]):
-        for t in (U_t[j, 0], U_t[j, 1]):
-            if t0 < t < t1:
-                inner.append(t)
-    inner.sort()
-    out = [t0]
-    for t in inner:
-        if t != out[-1]:
-            out.append(t)
-    out.append(t1)
-    return np.array(out)
+                # insertion into the sorted inner times out[1:c], once per value
+                j = c
+                while j > 1 and out[j - 1] > t:
+                    j -= 1
+                if j > 1 and out[j - 1] == t:
+                    continue
+                for r in range(c, j, -1):
+                    out[r] = out[r - 1]
+                out[j] = t
+                c += 1
+    out[0] = t0
+    out[c] = t1
+    return c + 1
 
 
+@njit(cache=True, nogil=True)
+def motion_scratch(n: int, n_unsafe: int, n_windows: int, cap: int) -> tuple[Any, ...]:
+    """Buffers of one check (reusable): cuts, pts, stack (cap rows), state, hit_u, miss,
+    req, work (8, n) and a position row."""
+    C = 2 + 2 * (n_unsafe + n_windows)
+    return (
+        np.empty(C), np.empty((C, n)), np.empty((cap, 2 + 2 * n)), np.zeros(4, dtype=np.int64),
+        np.zeros(n_unsafe, dtype=np.bool_), np.zeros(n_windows, dtype=np.bool_),
+        np.empty(2 + 2 * n), np.empty((8, n)), np.empty(n),
+    )
+
+
+@njit(cache=True, nogil=True)
 def motion_stack_size(n_pieces: int, t0: float, t1: float, time_tol: float, max_evals: int) -> int:
     """Pieces the stack can hold at once: the first pieces plus one per bisection level
     (a piece shorter than time_tol is never split; at most max_evals splits)."""
@@ -360,14 +395,14 @@ def motion_stack_size(n_pieces: int, t0: float, t1: float, time_tol: float, max_
 
 @njit(cache=True, nogil=True)
 def motion_start(
-    cuts: FloatArray, pts: FloatArray, stack: FloatArray, state: IntArray, hit_u: BoolArray,
-    miss: BoolArray,
+    cuts: FloatArray, count: int, pts: FloatArray, stack: FloatArray, state: IntArray,
+    hit_u: BoolArray, miss: BoolArray,
 ) -> None:
     """Begin a check: the pieces between the cuts (positions ``pts`` (len(cuts), n)) on the
     stack stack (cap, 2 + 2 n) rows (a, b, p_a, p_b), the first piece on top; state, hit_u, miss
     cleared (state: stack pointer, evaluations, outside X, resolved)."""
     n = pts.shape[1]
-    P = cuts.size - 1
+    P = count - 1
     for q in range(P):
         r = P - 1 - q  # reversed: piece 0 is popped first
         stack[q, 0], stack[q, 1] = cuts[r], cuts[r + 1]
@@ -381,6 +416,7 @@ def motion_start(
 @njit(cache=True, nogil=True)
 def motion_run(
     stack: FloatArray, state: IntArray, hit_u: BoolArray, miss: BoolArray, req: FloatArray,
+    work: FloatArray,
     X: FloatArray, U_box: FloatArray, U_t: FloatArray, W_box: FloatArray, W_t: FloatArray,
     V: FloatArray, A: FloatArray, has_A: bool, bisect: bool, time_tol: float, max_evals: int,
 ) -> bool:
@@ -388,7 +424,7 @@ def motion_run(
     req = (a, b, p_a, p_b) of the piece; the caller evaluates y((a + b) / 2) and calls
     :func:`motion_push`). ``bisect`` False: no position (every possible piece counts)."""
     n = V.size
-    m = np.empty(n)
+    m, scratch = work[0], work[1:]  # (work (8, n): margin and the statuses' scratch rows)
     while state[_SP] > 0:
         state[_SP] -= 1
         row = stack[state[_SP]]
@@ -405,12 +441,12 @@ def motion_run(
             open_ |= sx == _POSSIBLE
         for j in range(U_box.shape[0]):
             if not hit_u[j]:
-                su = _unsafe_status(U_box[j], U_t[j], a, b, p_a, p_b, m)
+                su = _unsafe_status(U_box[j], U_t[j], a, b, p_a, p_b, m, scratch)
                 hit_u[j] = su >= level
                 open_ |= su == _POSSIBLE
         for k in range(W_box.shape[0]):
             if not miss[k]:
-                sw = _window_status(W_box[k], W_t[k], a, b, p_a, p_b, m)
+                sw = _window_status(W_box[k], W_t[k], a, b, p_a, p_b, m, scratch)
                 miss[k] = sw >= level
                 open_ |= sw == _POSSIBLE
         if not open_:
@@ -459,8 +495,8 @@ def check_motion(
     position: PositionFn | None = None,
     *,
     accel_bound: ArrayLike | None = None,
-    time_tol: float = 1e-9,
-    max_evals: int = 4096,
+    time_tol: float = TIME_TOL,
+    max_evals: int = MAX_EVALS,
 ) -> MotionCheck:
     """Check the motion on [t0, t1] from p0 = x(t0) to p1 = x(t1) with |x_i_dot| <= V_i.
 
@@ -479,22 +515,20 @@ def check_motion(
         assert position is not None
         return np.asarray(position(t), dtype=np.float64).reshape(n)
 
+    nu, nw = len(unsafe), len(windows)
+    cap = motion_stack_size(1 + 2 * (nu + nw), t0, t1, float(time_tol), int(max_evals))
+    cuts, pts, stack, state, hit_u, miss, req, work, _ = motion_scratch(n, nu, nw, cap)
     if position is not None:
-        cuts = motion_cuts(t0, t1, sets.U_t, sets.W_t)
+        count = motion_cuts(t0, t1, sets.U_t, sets.W_t, cuts)
     else:
-        cuts = np.array([t0, t1])
-    pts = np.empty((cuts.size, n))
+        count, cuts[0], cuts[1] = 2, t0, t1
     pts[0] = np.asarray(p0, dtype=np.float64).reshape(n)
-    pts[-1] = np.asarray(p1, dtype=np.float64).reshape(n)
-    for q in range(1, cuts.size - 1):
+    pts[count - 1] = np.asarray(p1, dtype=np.float64).reshape(n)
+    for q in range(1, count - 1):
         pts[q] = at(float(cuts[q]))
-    cap = motion_stack_size(cuts.size - 1, t0, t1, time_tol, max_evals)
-    stack, state = np.empty((cap, 2 + 2 * n)), np.zeros(4, dtype=np.int64)
-    hit_u, miss = np.zeros(len(unsafe), dtype=bool), np.zeros(len(windows), dtype=bool)
-    req = np.empty(2 + 2 * n)
-    motion_start(cuts, pts, stack, state, hit_u, miss)
+    motion_start(cuts, count, pts, stack, state, hit_u, miss)
     args = (*sets.args(), V, A, accel_bound is not None, position is not None,
             float(time_tol), int(max_evals))
-    while motion_run(stack, state, hit_u, miss, req, *args):
+    while motion_run(stack, state, hit_u, miss, req, work, *args):
         motion_push(stack, state, req, at(0.5 * (req[0] + req[1])))
     return motion_verdict(state, hit_u, miss)

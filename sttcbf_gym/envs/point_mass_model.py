@@ -10,13 +10,14 @@ What is here
   (y, v: float64 (n,)): the time grid (:func:`next_time`, :func:`hold_times_row`), the exact
   motion over a held period under the random disturbance (:func:`random_state`) or a
   piecewise-constant one (:func:`const_motion`, :func:`worst_knots`, :func:`held_position`),
-  the per-axis speed and acceleration bounds of the motion (:func:`motion_bounds`) and a
-  conservative screen of the between-instant check (:func:`envelope_clear`).
-* **Python rows** that cannot be compiled: a user's callable disturbance
+  the per-axis speed and acceleration bounds of the motion (:func:`motion_bounds`), the
+  between-instant check (:func:`check_row`: the compiled loop of
+  :mod:`sttcbf_gym.envs.motion_check`, the one that ``check_motion`` drives, with the exact
+  positions of :func:`position_row`) behind a conservative screen (:func:`envelope_clear`),
+  and one whole period of one row (:func:`advance_row`).
+* **A Python row** for what cannot be compiled: a user's callable disturbance
   (:func:`user_knots`, the same sub-step loop as :func:`worst_knots`, calling the same
-  :func:`const_motion`) and the rigorous between-instant check of
-  :func:`sttcbf_gym.envs.motion_check.check_motion`, which runs only on rows the screen does
-  not clear (:meth:`PointMassModel.check_row`).
+  :func:`const_motion`); its knots then go through :func:`advance_row` as well.
 * **Reset**, written once (:class:`PointMassModel`): start validation (finite, length n, in X,
   strictly inside S), the x0-aware tube choice with b(0, x0) >= ``x0_barrier_threshold``
   and the disturbance draws, in the order the single env has always drawn them.
@@ -25,13 +26,14 @@ What is here
 The screen and the rigorous check
 ---------------------------------
 Over a period of length h with |y_i_dot| <= V_i, every position lies in the box
-E = [min(p0, p1) - V h, max(p0, p1) + V h] (per axis). Every piece [a, b] that
-:func:`~sttcbf_gym.envs.motion_check.check_motion` examines has its chord plus margin inside E:
-its exact end positions are within V min(a - t0, t1 - a) <= V h / 2 of min/max(p0, p1), and
-its margin m <= V (b - a) / 2 <= V h / 2. Hence, when E (padded by :data:`SCREEN_PAD`) lies in
-X and in every window active in the period, and misses the hull of every unsafe box over the
-period, ``check_motion`` returns "no violation, resolved" for that period: the screen only
-skips calls whose answer is known. Every other period gets ``check_motion`` itself.
+E = [min(p0, p1) - V h, max(p0, p1) + V h] (per axis). Every piece [a, b] that the motion
+check (:func:`~sttcbf_gym.envs.motion_check.check_motion`, :func:`check_row`) examines has
+its chord plus margin inside E: its exact end positions are within
+V min(a - t0, t1 - a) <= V h / 2 of min/max(p0, p1), and its margin m <= V (b - a) / 2 <=
+V h / 2. Hence, when E (padded by :data:`SCREEN_PAD`) lies in X and in every window active
+in the period, and misses the hull of every unsafe box over the period, the check returns
+"no violation, resolved" for that period: the screen only skips checks whose answer is
+known. Every other period gets the check itself.
 
 The worst-case disturbance
 --------------------------
@@ -46,7 +48,6 @@ from __future__ import annotations
 
 import math
 from collections.abc import Callable
-from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
@@ -61,30 +62,50 @@ from sttcbf_gym.disturbance import (
     check_disturbance_mode,
     checked_user_disturbance,
 )
-from sttcbf_gym.envs.motion_check import MotionCheck, check_motion
+from sttcbf_gym.envs.motion_check import (
+    MAX_EVALS,
+    TIME_TOL,
+    MotionCheck,
+    MotionSets,
+    motion_cuts,
+    motion_push,
+    motion_run,
+    motion_scratch,
+    motion_stack_size,
+    motion_start,
+    unsafe_box_axis,
+)
 from sttcbf_gym.spec import Spec
 from sttcbf_gym.tube import InfeasibleSpecError, Tube, synthesize_tube
 
 __all__ = [
+    "GIVEN",
     "MAX_OMEGA",
+    "RANDOM",
     "SCREEN_PAD",
     "VIOLATIONS",
+    "WORST",
     "PointMassModel",
-    "SpecArrays",
+    "advance_row",
+    "check_row",
     "const_motion",
     "envelope_clear",
     "held_position",
     "hold_times_row",
     "motion_bounds",
     "next_time",
+    "position_row",
     "random_state",
     "step_outcome",
     "time_grid",
     "user_knots",
+    "verdict",
     "worst_knots",
 ]
 
 FloatArray = NDArray[np.float64]
+IntArray = NDArray[np.int64]
+BoolArray = NDArray[np.bool_]
 #: fraction of max b that a start must reach: the level synthesize_tube guarantees for its x0
 INITIAL_BARRIER = 0.25
 #: largest frequency of the random disturbance (rad/s): |w_i_dot| <= it * w_bar
@@ -259,39 +280,47 @@ def motion_bounds(
 @njit(cache=True, nogil=True)
 def envelope_clear(
     p0: FloatArray, p1: FloatArray, V: FloatArray, t0: float, t1: float,
-    X_lo: FloatArray, X_hi: FloatArray, SU_lo: FloatArray, SU_hi: FloatArray,
-    W_lo: FloatArray, W_hi: FloatArray, W_t: FloatArray,
+    X: FloatArray, U_box: FloatArray, U_t: FloatArray, W_box: FloatArray, W_t: FloatArray,
 ) -> bool:
     """Whether the period certainly has no violation (the module docstring's screen).
 
-    SU_* (n_unsafe, n): each unsafe box's hull over [t0, t1] (:meth:`UnsafeBox.swept
-    <sttcbf_gym.spec.UnsafeBox.swept>`); W_* (n_windows, n) the window boxes, W_t
-    (n_windows, 2) their (t_start, t_end). False means: run check_motion."""
+    The sets are :class:`~sttcbf_gym.envs.motion_check.MotionSets` arrays; an unsafe box's
+    hull over [t0, t1] is that of its positions at t0 and t1 (it moves linearly in
+    clip(t, t_start, t_end)). False means: run the rigorous check."""
     n = p0.size
     h = t1 - t0
-    lo = np.empty(n)
-    hi = np.empty(n)
     for i in range(n):
-        pad = V[i] * h + SCREEN_PAD
-        lo[i] = min(p0[i], p1[i]) - pad
-        hi[i] = max(p0[i], p1[i]) + pad
-        if lo[i] < X_lo[i] or hi[i] > X_hi[i]:
+        lo, hi = _envelope_axis(p0, p1, V, h, i)
+        if lo < X[0, i] or hi > X[1, i]:
             return False
-    for j in range(SU_lo.shape[0]):
+    for j in range(U_box.shape[0]):
         apart = False
-        for i in range(n):
-            if hi[i] <= SU_lo[j, i] or lo[i] >= SU_hi[j, i]:  # (unsafe boxes are open)
+        for i in range(n):  # (unsafe boxes are open)
+            lo, hi = _envelope_axis(p0, p1, V, h, i)
+            lo0, hi0 = unsafe_box_axis(U_box[j], U_t[j], t0, i)
+            lo1, hi1 = unsafe_box_axis(U_box[j], U_t[j], t1, i)
+            if hi <= min(lo0, lo1) or lo >= max(hi0, hi1):
                 apart = True
                 break
         if not apart:
             return False
-    for k in range(W_lo.shape[0]):
+    for k in range(W_box.shape[0]):
         if max(t0, W_t[k, 0]) > min(t1, W_t[k, 1]):
             continue  # not active in the period
         for i in range(n):
-            if lo[i] < W_lo[k, i] or hi[i] > W_hi[k, i]:
+            lo, hi = _envelope_axis(p0, p1, V, h, i)
+            if lo < W_box[k, 0, i] or hi > W_box[k, 1, i]:
                 return False
     return True
+
+
+@njit(cache=True, nogil=True, inline="always")
+def _envelope_axis(
+    p0: FloatArray, p1: FloatArray, V: FloatArray, h: float, i: int
+) -> tuple[float, float]:
+    """The screen's box E on axis i (padded)."""
+    pad = V[i] * h + SCREEN_PAD
+    return min(p0[i], p1[i]) - pad, max(p0[i], p1[i]) + pad
 
 
 #: disturbance modes of :func:`advance_row`: smooth random, worst case, knots given (callable)
@@ -299,20 +328,71 @@ RANDOM, WORST, GIVEN = 0, 1, 2
 
 
 @njit(cache=True, nogil=True)
+def position_row(
+    mode: int, y0: FloatArray, v0: FloatArray, u: FloatArray, om: FloatArray, ph: FloatArray,
+    w_bar: float, t0: float, rd: int, hold: FloatArray, KY: FloatArray, KV: FloatArray,
+    KW: FloatArray, t: float, y: FloatArray,
+) -> None:
+    """y(t) in the period: the closed form of :func:`random_state` (mode RANDOM) or of the
+    held knots (:func:`held_position`)."""
+    if mode == RANDOM:
+        v = np.empty(y.size)
+        random_state(y0, v0, u, om, ph, w_bar, t0, t, rd, y, v)
+    else:
+        held_position(hold, KY, KV, KW, u, t, rd, y)
+
+
+@njit(cache=True, nogil=True)
+def check_row(
+    mode: int, y0: FloatArray, v0: FloatArray, u: FloatArray, om: FloatArray, ph: FloatArray,
+    w_bar: float, t0: float, t1: float, rd: int, hold: FloatArray, KY: FloatArray,
+    KV: FloatArray, KW: FloatArray, p1: FloatArray, V: FloatArray, A: FloatArray, has_A: bool,
+    X: FloatArray, U_box: FloatArray, U_t: FloatArray, W_box: FloatArray, W_t: FloatArray,
+    res: IntArray, miss: BoolArray, scratch: tuple[Any, ...],
+) -> None:
+    """The rigorous between-instant check of the period (what check_motion does, driven by
+    the compiled :func:`position_row`): res = (outside X, unsafe, resolved), miss (n_windows,)
+    the windows missed in the period; scratch: :func:`~sttcbf_gym.envs.motion_check.
+    motion_scratch` buffers (a larger stack is made here if the period needs one)."""
+    n = y0.size
+    cuts, pts, stack, state, hit_u, _, req, work, p_mid = scratch
+    count = motion_cuts(t0, t1, U_t, W_t, cuts)
+    pts[0] = y0
+    pts[count - 1] = p1
+    for q in range(1, count - 1):
+        position_row(mode, y0, v0, u, om, ph, w_bar, t0, rd, hold, KY, KV, KW, cuts[q], pts[q])
+    cap = motion_stack_size(count - 1, t0, t1, TIME_TOL, MAX_EVALS)
+    if cap > stack.shape[0]:
+        stack = np.empty((cap, 2 + 2 * n))
+    motion_start(cuts, count, pts, stack, state, hit_u, miss)
+    while motion_run(stack, state, hit_u, miss, req, work, X, U_box, U_t, W_box, W_t, V, A,
+                     has_A, True, TIME_TOL, MAX_EVALS):
+        t_mid = 0.5 * (req[0] + req[1])
+        position_row(mode, y0, v0, u, om, ph, w_bar, t0, rd, hold, KY, KV, KW, t_mid, p_mid)
+        motion_push(stack, state, req, p_mid)
+    res[0] = state[2]
+    res[1] = 1 if hit_u.any() else 0
+    res[2] = state[3]
+
+
+@njit(cache=True, nogil=True)
 def advance_row(
     y0: FloatArray, v0: FloatArray, u: FloatArray, t0: float, t1: float,
     om: FloatArray, ph: FloatArray, hold: FloatArray, C: FloatArray, w_bar: float, rd: int,
     mode: int, dt: float, KY: FloatArray, KV: FloatArray, KW: FloatArray,
-    y1: FloatArray, v1: FloatArray, V: FloatArray, A: FloatArray,
-    X_lo: FloatArray, X_hi: FloatArray, SU_lo: FloatArray, SU_hi: FloatArray,
-    W_lo: FloatArray, W_hi: FloatArray, W_t: FloatArray,
-) -> bool:
-    """One period of one row: (y1, v1) at t1, the bounds V, A and the screen's verdict.
+    y1: FloatArray, v1: FloatArray, V: FloatArray, A: FloatArray, res: IntArray,
+    miss: BoolArray,
+    X: FloatArray, U_box: FloatArray, U_t: FloatArray, W_box: FloatArray, W_t: FloatArray,
+    scratch: tuple[Any, ...],
+) -> None:
+    """One period of one row: (y1, v1) at t1, the motion bounds V, A (:func:`motion_bounds`)
+    and the spec on the motion in between.
 
     mode RANDOM: the closed form of :func:`random_state`; WORST: the knots of
     :func:`worst_knots` (C: tube centre at the hold instants); GIVEN: KY, KV, KW already hold
-    the knots (a callable disturbance, :func:`user_knots`). Returns True when the screen
-    (:func:`envelope_clear`) clears the period, False when check_motion must decide."""
+    the knots (a callable disturbance, :func:`user_knots`). res = (outside X, unsafe,
+    resolved), miss: windows missed; the screen (:func:`envelope_clear`) answers "none,
+    resolved" where it can, :func:`check_row` everywhere else."""
     if mode == RANDOM:
         random_state(y0, v0, u, om, ph, w_bar, t0, t1, rd, y1, v1)
     else:
@@ -321,51 +401,18 @@ def advance_row(
         H = hold.size - 1
         y1[:] = KY[H]
         v1[:] = KV[H]
-    motion_bounds(u, v0, w_bar, dt, rd, mode == RANDOM, V, A)
-    return envelope_clear(y0, y1, V, t0, t1, X_lo, X_hi, SU_lo, SU_hi, W_lo, W_hi, W_t)
+    has_A = motion_bounds(u, v0, w_bar, dt, rd, mode == RANDOM, V, A)
+    if envelope_clear(y0, y1, V, t0, t1, X, U_box, U_t, W_box, W_t):
+        res[0], res[1], res[2] = 0, 0, 1
+        miss[:] = False
+        return
+    check_row(mode, y0, v0, u, om, ph, w_bar, t0, t1, rd, hold, KY, KV, KW, y1, V, A, has_A,
+              X, U_box, U_t, W_box, W_t, res, miss, scratch)
 
 
 # ---------------------------------------------------------------------------------------------
-# spec as arrays, step outcome
+# step outcome
 # ---------------------------------------------------------------------------------------------
-@dataclass(frozen=True)
-class SpecArrays:
-    """The spec's X and windows as float64 arrays for the compiled rows, and the unsafe
-    boxes' hulls over a period (see :func:`envelope_clear`)."""
-
-    spec: Spec
-    X_lo: FloatArray
-    X_hi: FloatArray
-    W_lo: FloatArray
-    W_hi: FloatArray
-    W_t: FloatArray
-
-    @classmethod
-    def of(cls, spec: Spec) -> SpecArrays:
-        n, ws = spec.n, spec.windows
-
-        def stack(rows: list[Any], width: int) -> FloatArray:
-            return np.ascontiguousarray(np.array(rows, dtype=np.float64).reshape(-1, width))
-
-        return cls(
-            spec, spec.X.lower.astype(np.float64), spec.X.upper.astype(np.float64),
-            stack([w.box.lower for w in ws], n), stack([w.box.upper for w in ws], n),
-            stack([(w.t_start, w.t_end) for w in ws], 2),
-        )
-
-    def swept(self, t0: float, t1: float) -> tuple[FloatArray, FloatArray]:
-        """(lower, upper) (n_unsafe, n): each unsafe box's hull over [t0, t1]."""
-        n = self.spec.n
-        lo, hi = np.empty((len(self.spec.unsafe), n)), np.empty((len(self.spec.unsafe), n))
-        for j, u in enumerate(self.spec.unsafe):
-            lo[j], hi[j] = u.swept(t0, t1)
-        return lo, hi
-
-    def args(self, t0: float, t1: float) -> tuple[FloatArray, ...]:
-        """The set arrays of the period [t0, t1] in the order :func:`envelope_clear` takes them."""
-        return (self.X_lo, self.X_hi, *self.swept(t0, t1), self.W_lo, self.W_hi, self.W_t)
-
-
 #: violation kinds by code (:func:`step_outcome`)
 VIOLATIONS: tuple[str | None, ...] = (None, "outside_X", "unsafe", "missed_window")
 
@@ -387,7 +434,10 @@ def step_outcome(
     return code, terminated, truncated, np.zeros(code.shape)
 
 
-CLEAR = MotionCheck(False, False, (), True)
+def verdict(res: IntArray, miss: BoolArray) -> MotionCheck:
+    """The :class:`~sttcbf_gym.envs.motion_check.MotionCheck` of one row's (res, miss)."""
+    missed = tuple(int(k) for k in np.flatnonzero(miss))
+    return MotionCheck(bool(res[0]), bool(res[1]), missed, bool(res[2]))
 
 
 # ---------------------------------------------------------------------------------------------
@@ -430,9 +480,14 @@ class PointMassModel:
         self.disturbance_mode = check_disturbance_mode(disturbance)
         self.a1 = self.a2 = 2.0
         self.x0_barrier_threshold = INITIAL_BARRIER * (1.0 - math.log(self.n) / self.a1)
-        self.arrays = SpecArrays.of(spec)
+        self.sets = MotionSets.of(spec.X, spec.unsafe, spec.windows)
+        nu, nw = len(spec.unsafe), len(spec.windows)
+        #: buffers of the single env's motion checks (reused every step)
+        self.scratch = motion_scratch(self.n, nu, nw, motion_stack_size(
+            1 + 2 * (nu + nw), 0.0, self.control_period, TIME_TOL, MAX_EVALS))
         self.fixed_tube = tube is not None
         self._tubes: dict[tuple[float, ...], Tube] = {}
+        self._b0_seen: dict[tuple[int, bytes], tuple[Tube, float]] = {}
         self.x0 = None if x0 is None else self.check_start(x0, "x0")
         if tube is None:
             start = self.x0 if self.x0 is not None else spec.initial_set.center
@@ -502,7 +557,7 @@ class PointMassModel:
 
     def start_tube(self, x0: FloatArray, what: str, current: Tube) -> Tube:
         """A tube on which b(0, x0) >= the threshold: ``current`` or one made for x0."""
-        b0 = float(STTBarrier(current, self.a1, self.a2).value(0.0, x0))
+        b0 = self._b0(current, x0)
         if b0 >= self.x0_barrier_threshold:
             return current
         if self.fixed_tube:
@@ -516,6 +571,19 @@ class PointMassModel:
         if not b0 >= self.x0_barrier_threshold:  # pragma: no cover - the synthesis guarantees it
             raise ValueError(f"{what} = {x0.tolist()}: synthesized tube has b(0, x0) = {b0:.4g}")
         return tube
+
+    def _b0(self, tube: Tube, x0: FloatArray) -> float:
+        """b(0, x0) on ``tube``, remembered per (tube, start): starts recur (the constructor's
+        x0, the centre of S) and every reset of every row asks."""
+        key = (id(tube), x0.tobytes())
+        hit = self._b0_seen.get(key)
+        if hit is not None and hit[0] is tube:
+            return hit[1]
+        b0 = float(STTBarrier(tube, self.a1, self.a2).value(0.0, x0))
+        if len(self._b0_seen) >= 4096:
+            self._b0_seen.clear()
+        self._b0_seen[key] = (tube, b0)
+        return b0
 
     def start(self, x0_option: Any, name: str) -> tuple[FloatArray, str]:
         """The start of an episode and how to name it in errors: the reset option (checked),
@@ -556,40 +624,18 @@ class PointMassModel:
         self, y0: FloatArray, v0: FloatArray, u: FloatArray, t0: float, om: FloatArray,
         ph: FloatArray, hold: FloatArray, knots: tuple[FloatArray, ...] | None,
     ) -> Callable[[float], FloatArray]:
-        """y(t) in the period (the compiled closed forms, for check_motion and substeps)."""
-        rd, wb = self.relative_degree, self.disturbance_bound
+        """y(t) in the period (:func:`position_row`, for substeps and plots)."""
+        H, n = hold.size - 1, self.n
+        KY, KV, KW = knots if knots is not None else (np.empty((H + 1, n)),) * 2 + (
+            np.empty((H, n)),)
+        mode, wb, rd = self.mode, self.disturbance_bound, self.relative_degree
 
-        if knots is None:
-            def at(t: float) -> FloatArray:
-                y, v = np.empty(self.n), np.empty(self.n)
-                random_state(y0, v0, u, om, ph, wb, t0, float(t), rd, y, v)
-                return y
-        else:
-            KY, KV, KW = knots
-
-            def at(t: float) -> FloatArray:
-                y = np.empty(self.n)
-                held_position(hold, KY, KV, KW, u, float(t), rd, y)
-                return y
+        def at(t: float) -> FloatArray:
+            y = np.empty(n)
+            position_row(mode, y0, v0, u, om, ph, wb, t0, rd, hold, KY, KV, KW, float(t), y)
+            return y
 
         return at
-
-    def rigorous(
-        self, y0: FloatArray, v0: FloatArray, u: FloatArray, t0: float, t1: float,
-        om: FloatArray, ph: FloatArray, hold: FloatArray,
-        knots: tuple[FloatArray, FloatArray, FloatArray] | None,
-        p1: FloatArray, V: FloatArray, A: FloatArray,
-    ) -> MotionCheck:
-        """The rigorous between-instant check of one period that the screen did not clear:
-        :func:`~sttcbf_gym.envs.motion_check.check_motion` on the exact motion (the held
-        modes' knots, or None for the random mode)."""
-        has_A = self.relative_degree == 2 or self.smooth  # as motion_bounds says
-        spec = self.spec
-        return check_motion(
-            spec.X, spec.unsafe, spec.windows, t0, t1, y0, p1, V,
-            position=self.position_fn(y0, v0, u, t0, om, ph, hold, knots),
-            accel_bound=A if has_A else None,
-        )
 
     def advance(
         self, y0: FloatArray, v0: FloatArray, t0: float, u: FloatArray, om: FloatArray,
@@ -597,8 +643,8 @@ class PointMassModel:
     ) -> tuple[FloatArray, FloatArray, float, MotionCheck]:
         """One period of one row from (t0, y0, v0) under the input u: (y1, v1, t1, check).
 
-        The single env's step: :func:`advance_row` (the row the vector env runs N times),
-        then check_motion if the screen did not clear the period."""
+        The single env's step: :func:`advance_row`, the row the vector env runs N times
+        (a callable disturbance's knots first, in Python: :func:`user_knots`)."""
         t1 = next_time(t0, self.control_period, self.spec.t_c)
         H, n = HOLD_STEPS, self.n
         hold = np.empty(H + 1)
@@ -609,11 +655,10 @@ class PointMassModel:
             user_knots(self.disturbance_mode, y0, v0, u, hold,  # type: ignore[arg-type]
                        self.disturbance_bound, self.relative_degree, KY, KV, KW)
         y1, v1, V, A = np.empty(n), np.empty(n), np.empty(n), np.empty(n)
-        clear = advance_row(
+        res, miss = np.empty(3, dtype=np.int64), np.empty(len(self.spec.windows), dtype=bool)
+        advance_row(
             y0, v0, u, t0, t1, om, ph, hold, C, self.disturbance_bound, self.relative_degree,
-            self.mode, self.control_period, KY, KV, KW, y1, v1, V, A, *self.arrays.args(t0, t1),
+            self.mode, self.control_period, KY, KV, KW, y1, v1, V, A, res, miss,
+            *self.sets.args(), self.scratch,
         )
-        if clear:
-            return y1, v1, t1, CLEAR
-        knots = None if self.mode == RANDOM else (KY, KV, KW)
-        return y1, v1, t1, self.rigorous(y0, v0, u, t0, t1, om, ph, hold, knots, y1, V, A)
+        return y1, v1, t1, verdict(res, miss)

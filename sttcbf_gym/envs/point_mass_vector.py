@@ -2,11 +2,10 @@
 
 :class:`PointMassVectorEnv` steps ``num_envs`` copies of
 :class:`~sttcbf_gym.envs.point_mass.PointMassEnv` in one compiled loop over rows
-(:func:`step_rows`), each row running :func:`~sttcbf_gym.envs.point_mass_model.advance_row`,
-the function the single env runs on its one row; the periods that the model's screen does not
-clear get the single env's rigorous check (:meth:`PointMassModel.rigorous
-<sttcbf_gym.envs.point_mass_model.PointMassModel.rigorous>`), resets run the model's reset
-(:class:`~sttcbf_gym.envs.point_mass_model.PointMassModel`) row by row. So sub-env i gives the
+(:func:`step_rows`), each row running :func:`~sttcbf_gym.envs.point_mass_model.advance_row`
+(dynamics and the between-instant spec check), the function the single env runs on its one
+row; resets run the model's reset (:class:`~sttcbf_gym.envs.point_mass_model.PointMassModel`)
+row by row. So sub-env i gives the
 same observations, rewards, terminations and infos as a single env reset with seed s + i and
 fed the same actions, bit for bit (tested).
 
@@ -49,8 +48,8 @@ from numpy.typing import NDArray
 
 from sttcbf_gym.barrier import barrier_of_error
 from sttcbf_gym.disturbance import HOLD_STEPS, DisturbanceFn
+from sttcbf_gym.envs.motion_check import MAX_EVALS, TIME_TOL, motion_scratch, motion_stack_size
 from sttcbf_gym.envs.point_mass_model import (
-    RANDOM,
     VIOLATIONS,
     WORST,
     PointMassModel,
@@ -77,33 +76,40 @@ def step_rows(
     act: FloatArray, u_max: float, active: BoolArray, k: IntArray, times: FloatArray,
     hold_tab: FloatArray, ctab: FloatArray, slot: IntArray, S0: FloatArray, S1: FloatArray,
     OM: FloatArray, PH: FloatArray, w_bar: float, rd: int, mode: int, dt: float,
-    V: FloatArray, A: FloatArray, clear: BoolArray, X_lo: FloatArray, X_hi: FloatArray,
-    SU: FloatArray, W_lo: FloatArray, W_hi: FloatArray, W_t: FloatArray,
+    res: IntArray, miss: BoolArray,
+    X: FloatArray, U_box: FloatArray, U_t: FloatArray, W_box: FloatArray, W_t: FloatArray,
 ) -> None:
     """:func:`~sttcbf_gym.envs.point_mass_model.advance_row` on every active row.
 
     act (N, n) actions; S0 / S1 (N, 2n) rows (y, v) before / after; hold_tab (K, H + 1) the
     hold instants of period k; ctab (slots, K, H, n) the tube centres there (worst mode);
-    V, A (N, n) the motion bounds; clear (N,) the screen's verdict (inactive rows: True);
-    SU (K, 2, n_unsafe, n) the unsafe boxes' hulls over period k."""
+    res (N, 3) (outside X, unsafe, resolved) and miss (N, n_windows) of the period (inactive
+    rows: no violation)."""
     N, n = act.shape
     H = hold_tab.shape[1] - 1
-    u = np.empty(n)
+    u, V, A = np.empty(n), np.empty(n), np.empty(n)
     KY, KV, KW = np.empty((H + 1, n)), np.empty((H + 1, n)), np.empty((H, n))
     empty_c = np.zeros((H, n))
+    nu, nw = U_box.shape[0], W_box.shape[0]
+    h_max = 0.0
+    for kk in range(times.size - 1):
+        h_max = max(h_max, times[kk + 1] - times[kk])
+    cap = motion_stack_size(1 + 2 * (nu + nw), 0.0, h_max, TIME_TOL, MAX_EVALS)
+    scratch = motion_scratch(n, nu, nw, cap)
     for i in range(N):
         if not active[i]:
             S1[i, :] = S0[i, :]
-            clear[i] = True
+            res[i, 0], res[i, 1], res[i, 2] = 0, 0, 1
+            miss[i, :] = False
             continue
         for j in range(n):
             u[j] = act[i, j] * u_max
         kk = k[i]
         C = ctab[slot[i], kk] if mode == WORST else empty_c
-        clear[i] = advance_row(
+        advance_row(
             S0[i, :n], S0[i, n:], u, times[kk], times[kk + 1], OM[i], PH[i], hold_tab[kk], C,
-            w_bar, rd, mode, dt, KY, KV, KW, S1[i, :n], S1[i, n:], V[i], A[i],
-            X_lo, X_hi, SU[kk, 0], SU[kk, 1], W_lo, W_hi, W_t,
+            w_bar, rd, mode, dt, KY, KV, KW, S1[i, :n], S1[i, n:], V, A, res[i], miss[i],
+            X, U_box, U_t, W_box, W_t, scratch,
         )
 
 
@@ -224,10 +230,6 @@ class PointMassVectorEnv(VectorEnv):
         self._hold = np.empty((K, HOLD_STEPS + 1))
         for kk in range(K):
             hold_times_row(self._times[kk], self._times[kk + 1], self._hold[kk])
-        # the unsafe boxes' hulls over each period (K, 2, n_unsafe, n)
-        self._swept = np.ascontiguousarray(np.array(
-            [m.arrays.swept(self._times[kk], self._times[kk + 1]) for kk in range(K)]
-        ).reshape(K, 2, len(spec.unsafe), n))
         self._slots = _TubeSlots(self._times, self._hold, m.mode == WORST)
         self._slots.slot_of(m.tube)
         self._S = np.zeros((N, 2 * n))
@@ -401,7 +403,6 @@ class PointMassVectorEnv(VectorEnv):
         if not self._ready:
             raise RuntimeError("call reset() before step()")
         N, n, m = self.num_envs, self.n, self.model
-        arr = m.arrays
         act = np.array(actions, dtype=np.float64)  # a copy: pending rows are zeroed
         if act.shape != (N, n):
             raise ValueError(f"actions must have shape ({N}, {n}), got {act.shape}")
@@ -416,20 +417,14 @@ class PointMassVectorEnv(VectorEnv):
         self._check_actions(act)
         active = ~pending
         S1 = np.empty_like(self._S)
-        V, A = np.empty((N, n)), np.empty((N, n))
-        clear = np.empty(N, dtype=bool)
+        res = np.empty((N, 3), dtype=np.int64)
+        missed_now = np.empty_like(self._missed)
         step_rows(
             act, self.u_max, active, self._k, self._times, self._hold, self._slots.ctab,
             self._slot, self._S, S1, self._om, self._ph, self.disturbance_bound,
-            self.relative_degree, m.mode, self.control_period, V, A, clear, arr.X_lo, arr.X_hi,
-            self._swept, arr.W_lo, arr.W_hi, arr.W_t,
+            self.relative_degree, m.mode, self.control_period, res, missed_now, *m.sets.args(),
         )
-        outside, unsafe, resolved = np.zeros(N, bool), np.zeros(N, bool), np.ones(N, bool)
-        missed_now = np.zeros_like(self._missed)
-        for i in np.flatnonzero(~clear).tolist():
-            check = self._rigorous(i, act[i] * self.u_max, S1[i], V[i], A[i])
-            outside[i], unsafe[i], resolved[i] = check.outside_X, check.unsafe, check.resolved
-            missed_now[i, list(check.missed)] = True
+        outside, unsafe, resolved = res[:, 0] != 0, res[:, 1] != 0, res[:, 2] != 0
         self._S = S1
         self._k = np.where(active, self._k + 1, self._k)
         self._t = self._times[self._k]
@@ -452,20 +447,6 @@ class PointMassVectorEnv(VectorEnv):
         self._ended = terminated | truncated
         self._obs = self._observe()
         return self._obs, reward, terminated, truncated, info
-
-    def _rigorous(self, i: int, u: FloatArray, p1: FloatArray, V: FloatArray, A: FloatArray) -> Any:
-        """The model's check_motion of row i's period (the screen did not clear it)."""
-        m, n = self.model, self.n
-        kk = int(self._k[i])
-        y0, v0 = self._S[i, :n].copy(), self._S[i, n:].copy()
-        hold = self._hold[kk]
-        knots = None
-        if m.mode != RANDOM:
-            knots = m.knots(y0, v0, u, hold, self._slots.ctab[self._slot[i], kk])
-        return m.rigorous(
-            y0, v0, u, float(self._times[kk]), float(self._times[kk + 1]), self._om[i],
-            self._ph[i], hold, knots, p1[:n].copy(), V, A,
-        )
 
     def _check_actions(self, act: FloatArray) -> None:
         lim = 1.0 + _ACTION_TOL
