@@ -3,6 +3,10 @@
 It is the smallest environment that implements the shield protocol, for tests and as a
 template for new environments: the relative-degree-2 variant is the double-integrator model
 the multi-UAV payload is feedback-linearized to.
+
+The env is one row of its env model (:mod:`sttcbf_gym.envs.point_mass_model`: dynamics,
+disturbances, the between-instant spec check, reset and step outcome, written once);
+:class:`~sttcbf_gym.envs.point_mass_vector.PointMassVectorEnv` runs N rows of the same model.
 """
 
 from __future__ import annotations
@@ -59,8 +63,9 @@ class PointMassEnv(gym.Env):
     is a start no certified tube can begin at. The velocity starts at 0.
 
     ## Spec checks (the continuous trajectory)
-    Every step checks the whole motion over the period (:mod:`sttcbf_gym.envs.motion_check`:
-    exact positions from the closed form, bisection with the speed bound
+    Every step checks the whole motion over the period (:mod:`sttcbf_gym.envs.motion_check`,
+    compiled, run by :func:`~sttcbf_gym.envs.point_mass_model.advance_row`: exact positions
+    from the closed form, bisection with the speed bound
     |y_dot_i| <= |u_i| + w_bar (degree 1) or |v_i(t_k)| + dt (|u_i| + w_bar) (degree 2) and
     the acceleration bound 3 w_bar (degree 1, random disturbance) or |u_i| + w_bar (degree 2)):
     leaving X, entering an unsafe box (at the same time) and being outside a reach window
@@ -76,6 +81,10 @@ class PointMassEnv(gym.Env):
     violation so far), ``violation`` (this step's: None, "outside_X", "unsafe" or
     "missed_window"), ``missed_windows`` (indices so far), ``resolved`` (False when this
     step's verdict is the conservative one of the motion check) and ``b`` (b(t, y)).
+
+    ## Shield members
+    The protocol members below, and ``shield_state() -> (x, p)``: the plant state row x = y
+    (degree 1) or (y, y_dot) (degree 2) and the empty parameter row p.
     """
 
     metadata = {"render_modes": []}  # noqa: RUF012 - gymnasium convention
