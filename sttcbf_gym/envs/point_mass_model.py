@@ -488,6 +488,7 @@ class PointMassModel:
         self.fixed_tube = tube is not None
         self._tubes: dict[tuple[float, ...], Tube] = {}
         self._b0_seen: dict[tuple[int, bytes], tuple[Tube, float]] = {}
+        self._centre = spec.initial_set.center.astype(np.float64)
         self.x0 = None if x0 is None else self.check_start(x0, "x0")
         if tube is None:
             start = self.x0 if self.x0 is not None else spec.initial_set.center
@@ -592,7 +593,7 @@ class PointMassModel:
             return self.check_start(x0_option, name), name
         if self.x0 is not None:
             return self.x0.copy(), "x0"
-        return self.spec.initial_set.center.astype(np.float64).copy(), "the centre of S"
+        return self._centre.copy(), "the centre of S"
 
     def draw_disturbance(self, rng: np.random.Generator) -> tuple[FloatArray, FloatArray]:
         """(om, ph) of the random disturbance, drawn at every reset (every mode draws them, so
