@@ -294,6 +294,8 @@ def test_bad_inputs_raise_clear_errors() -> None:
     vec = PointMassVectorEnv(spec, 3, tube=tube)
     with pytest.raises(RuntimeError, match="reset"):
         vec.step(np.zeros((3, 2)))
+    with pytest.raises(ValueError, match="first reset must reset every sub-env"):
+        vec.reset(options={"reset_mask": np.array([True, False, False])})
     vec.reset(seed=0)
     with pytest.raises(ValueError, match=r"shape \(3, 2\)"):
         vec.step(np.zeros((3, 3)))

@@ -304,6 +304,11 @@ class PointMassVectorEnv(VectorEnv):
         opts = dict(options) if options else {}
         check_keys("reset option", opts, ("x0", "reset_mask"))
         rows = self._mask_rows(opts.get("reset_mask"))
+        if not self._ready and rows.size < N:
+            raise ValueError(
+                "the first reset must reset every sub-env: options['reset_mask'] is for later "
+                "partial resets"
+            )
         x0 = self._x0_rows(opts.get("x0"))
         self._reset_rows(rows, [seeds[i] for i in rows.tolist()], x0)
         self._ready = True
