@@ -315,3 +315,16 @@ def test_bad_inputs_raise_clear_errors() -> None:
         vec.reset(options={"x_0": [0.2, 0.2]})
     with pytest.raises(ValueError, match="num_envs = 3"):
         vec.reset(seed=[1, 2])
+
+
+def test_disturbance_draws_are_the_uniform_draws() -> None:
+    """draw_disturbance (one rng.random call) gives exactly rng.uniform(0.5, 3, n) then
+    rng.uniform(0, 2 pi, n), the single env's draws, and advances the generator alike."""
+    spec, tube = _tubes(1)
+    model = PointMassModel(spec, 1, 0.05, 2.0, 0.3, tube, None, "random")
+    for seed in range(50):
+        g1, g2 = np.random.default_rng(seed), np.random.default_rng(seed)
+        om, ph = model.draw_disturbance(g1)
+        np.testing.assert_array_equal(om, g2.uniform(0.5, 3.0, 2))
+        np.testing.assert_array_equal(ph, g2.uniform(0.0, 2 * np.pi, 2))
+        assert g1.random() == g2.random()

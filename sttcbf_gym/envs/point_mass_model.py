@@ -598,8 +598,11 @@ class PointMassModel:
     def draw_disturbance(self, rng: np.random.Generator) -> tuple[FloatArray, FloatArray]:
         """(om, ph) of the random disturbance, drawn at every reset (every mode draws them, so
         the generator advances alike): om_i ~ U[0.5, 3], ph_i ~ U[0, 2 pi)."""
-        om = rng.uniform(MIN_OMEGA, MAX_OMEGA, self.n)
-        ph = rng.uniform(0.0, 2 * np.pi, self.n)
+        # one draw of 2n doubles r: Generator.uniform(low, high, n) is low + (high - low) r
+        # on the next n doubles, so these are its values bit for bit, in its order
+        r = rng.random(2 * self.n)
+        om = MIN_OMEGA + (MAX_OMEGA - MIN_OMEGA) * r[: self.n]
+        ph = 0.0 + (2 * np.pi - 0.0) * r[self.n :]
         return om, ph
 
     # -- the Python part of a step ---------------------------------------------------------------
