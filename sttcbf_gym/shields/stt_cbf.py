@@ -438,7 +438,7 @@ class STTCBFShield(gym.Wrapper, gym.utils.RecordConstructorArgs):
         self._load_row(np.zeros(self.plant.m))
         self._rf.run()
         if not self._rf.outi[0, core.OI_VERIFIED]:
-            t, y, ydot = self._output()
+            _, y, ydot = self._output()
             raise ViabilityError(
                 f"relative degree 2 start: no input verifies the first period from x0 = "
                 f"{y.tolist()}, v0 = {ydot.tolist()} (best certified bound "
