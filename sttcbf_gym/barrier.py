@@ -70,9 +70,7 @@ def b_of_error(e: F1, a1: float, a2: float, order: int, de: F1, dee: F2, tmp: F2
     th, ez = tmp[0], tmp[1]
     zm = -np.inf
     for i in range(n):
-        # tanh(x) = 1 - 2 / (exp(2x) + 1): one exp (libm's tanh costs about 3x more; absolute
-        # error a few 1e-16; an overflowed exp gives exactly 1)
-        th[i] = 1.0 - 2.0 / (np.exp(2.0 * a2 * e[i]) + 1.0)
+        th[i] = np.tanh(a2 * e[i])
         ez[i] = a1 * e[i] * th[i]  # z_i, then exp(z_i - z_max)
         zm = max(zm, ez[i])
     s = 0.0
