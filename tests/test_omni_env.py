@@ -398,8 +398,8 @@ def test_infeasible_x0_is_resampled_or_rejected(monkeypatch) -> None:
     def fail(spec, x0):
         raise InfeasibleSpecError("forced failure")
 
-    monkeypatch.setattr(e, "_synthesize", fail)
-    monkeypatch.setattr(e, "_start_tube", lambda x0: (None, False))  # no cached cell tube
+    monkeypatch.setattr(e.starts, "synthesize", fail)
+    monkeypatch.setattr(e.starts, "start_tube", lambda x0a, x0b: (None, False))  # no cell tube
     with pytest.raises(ValueError, match=r"options\['x0'\].*no certified tube.*forced failure"):
         e.reset(seed=0, options={"x0": [0.02, 0.02]})
     # a sampled start that needs its own tube is redrawn when synthesis fails
@@ -615,11 +615,11 @@ def test_dynamics_g_matches_finite_differences(env_nodist: OmniRobotPTRASEnv) ->
 )
 def test_shield_predict_closed_form_property(v1: float, v2: float, om: float, th: float) -> None:
     e = _PREDICT_ENV
-    e._x1, e._x2, e._th = 1.0, 2.0, th
+    e.reset(seed=0, options={"x0": [0.5, 0.5], "theta0": th})
     taus = np.array([0.0, 0.01, 0.05])
     pos, _ = e.shield_predict(np.array([v1, v2, om]), taus)
     for tau, p in zip(taus, pos, strict=True):
-        ref = e._propagate(1.0, 2.0, th, 0.0, float(tau), v1, v2, om)
+        ref = e._propagate(0.5, 0.5, th, 0.0, float(tau), v1, v2, om)
         assert np.max(np.abs(p - ref[:2])) < 1e-12
 
 
@@ -656,7 +656,7 @@ def test_random_layout_gives_up(monkeypatch) -> None:
     def fail(spec, x0):
         raise InfeasibleSpecError("forced failure")
 
-    monkeypatch.setattr(e, "_synthesize", fail)
+    monkeypatch.setattr(e.starts, "synthesize", fail)
     with pytest.raises(RuntimeError, match=r"random_layout: no feasible layout.*forced failure"):
         e.reset(seed=0)
     assert e.layouts_rejected == 20
