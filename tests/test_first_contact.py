@@ -448,8 +448,8 @@ def test_strict_keywords_keeps_the_signature() -> None:
 # 8a. numba: cache=True everywhere and one line when (and only when) kernels compile
 # ------------------------------------------------------------------------------------------
 def test_every_numba_kernel_caches() -> None:
-    for rel in ("sttcbf_gym/shields/_kernels.py", "sttcbf_gym/envs/omni_robot_vector.py",
-                "sttcbf_gym/envs/omni_robot_model.py", "sttcbf_gym/tube.py"):
+    for rel in ("sttcbf_gym/shields/_kernels.py", "sttcbf_gym/envs/omni_robot_model.py",
+                "sttcbf_gym/tube.py"):
         text = (ROOT / rel).read_text()
         decorators = re.findall(r"@njit\(([^)]*)\)|@njit\s*$", text, flags=re.M)
         assert decorators, rel

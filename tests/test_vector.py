@@ -303,6 +303,30 @@ def test_unshielded_equivalence_random_layouts_and_time_limit() -> None:
     assert len(venv.tube_pool) >= N  # each episode has its own layout and tube
 
 
+def test_unshielded_trajectories_are_bitwise_equal_to_single_envs() -> None:
+    """One model, two front ends: the same row functions and reset give the same bits."""
+    N, seed = 4, 5
+    venv = OmniRobotPTRASVectorEnv(N)
+    ref = NextStepSingles([OmniRobotPTRASEnv() for _ in range(N)])
+    rng = np.random.default_rng(seed)
+    obs_v, _ = venv.reset(seed=seed)
+    obs_s, _ = ref.reset(seed)
+    np.testing.assert_array_equal(obs_v, obs_s)
+    ends = 0
+    for _ in range(150):
+        a = rng.uniform(-1.0, 1.0, (N, 3))
+        obs_v, r_v, te_v, tr_v, info_v = venv.step(a)
+        obs_s, r_s, te_s, tr_s, infos = ref.step(a)
+        np.testing.assert_array_equal(obs_v, obs_s)
+        np.testing.assert_array_equal(r_v, r_s)
+        np.testing.assert_array_equal(te_v, te_s)
+        np.testing.assert_array_equal(tr_v, tr_s)
+        np.testing.assert_array_equal(info_v["x"], np.array([i["x"] for i in infos]))
+        np.testing.assert_array_equal(info_v["spec"]["b"], [i["spec"]["b"] for i in infos])
+        ends += int(te_s.sum() + tr_s.sum())
+    assert ends >= N  # resets were exercised
+
+
 def test_shielded_equivalence_with_single_shields() -> None:
     N, seed = 6, 3
     venv = BatchedSTTCBFShield(OmniRobotPTRASVectorEnv(N), correction_penalty=0.1)

@@ -230,7 +230,8 @@ class OmniRobotPTRASEnv(gym.Env):
     by at most w_bar control_period), ``input_lower``/``input_upper``, and the methods of
     :mod:`sttcbf_gym.protocol`, plus the optional ``shield_speed_bound(u)`` (||(v1, v2)||
     per axis) and ``shield_accel_bound(u)`` (|omega| ||(v1, v2)|| per axis) that the shield
-    uses when present. The task spec is ``task_spec`` (``env.spec`` is Gymnasium's
+    uses when present, and ``shield_state()`` (the plant state row (x1, x2, theta) and an empty
+    parameter row, for the shield core). The task spec is ``task_spec`` (``env.spec`` is Gymnasium's
     ``EnvSpec``, set by ``gymnasium.make``), the state ``state`` and the time ``t``.
     The raw amplitude w_bar is ``w_bar``.
     """

@@ -70,6 +70,8 @@ __all__ = [
     "model_params",
     "motion_violation",
     "period_state",
+    "setup_rows",
+    "step_rows",
 ]
 
 compile_notice.install()
@@ -292,7 +294,7 @@ def model_params(
 # =============================================================================================
 # compiled row functions
 # =============================================================================================
-@njit(cache=True, nogil=True, inline="always")
+@njit(cache=True, nogil=True, error_model="numpy", inline="always")
 def cos_sin(
     x: float, ser: FloatArray, r: int, nc: int, ns: int, bound: float, use: bool
 ) -> tuple[float, float, float]:
@@ -318,14 +320,14 @@ def cos_sin(
     return math.cos(x), math.sin(x), 2.0 * (hs * hs)
 
 
-@njit(cache=True, nogil=True, inline="always")
+@njit(cache=True, nogil=True, error_model="numpy", inline="always")
 def _tanh(x: float) -> float:
     """tanh(x) = 1 - 2 / (exp(2 x) + 1): one exp (libm's tanh costs ~3x more; absolute
     error a few 1e-16)."""
     return 1.0 - 2.0 / (math.exp(2.0 * x) + 1.0)
 
 
-@njit(cache=True, nogil=True)
+@njit(cache=True, nogil=True, error_model="numpy", inline="always")
 def b_of_error(e1: float, e2: float, a1: float, a2: float) -> float:
     """b of the normalized error e = (x - c) / r (docs/theory.md §2), n = 2."""
     z1 = a1 * e1 * _tanh(a2 * e1)
@@ -334,7 +336,7 @@ def b_of_error(e1: float, e2: float, a1: float, a2: float) -> float:
     return 1.0 - (zm + math.log(1.0 + math.exp(-abs(z1 - z2)))) / a1
 
 
-@njit(cache=True, nogil=True)
+@njit(cache=True, nogil=True, error_model="numpy")
 def disturbance_tables(
     amp: FloatArray, om: FloatArray, ph: FloatArray, t0: float, tau: float,
     fp: FloatArray, ip: IntArray, ser: FloatArray, D: FloatArray,
@@ -359,13 +361,60 @@ def disturbance_tables(
             D[D_ZS + 5 * m + j] = Bm * sn
 
 
-@njit(cache=True, nogil=True)
+@njit(cache=True, nogil=True, error_model="numpy", inline="always")
+def _node_sums(
+    p0: float, p1: float, p2: float, p3: float, p4: float, ser: FloatArray, nc: int, ns: int,
+    bound: float, use: bool,
+) -> tuple[float, float]:  # fmt: skip
+    """sum_j w_j cos(p_j), sum_j w_j sin(p_j) over the 5 Gauss-Legendre nodes: the series of
+    :func:`cos_sin` (the same operations, hence the same bits) run on the five angles in
+    lockstep (independent chains the processor overlaps), libm where one is out of range."""
+    if not (use and max(max(abs(p0), abs(p1)), max(max(abs(p2), abs(p3)), abs(p4))) <= bound):
+        mc = ms = 0.0
+        for j, pj in enumerate((p0, p1, p2, p3, p4)):
+            cp, sp, _ = cos_sin(pj, ser, 0, nc, ns, bound, use)
+            mc += GL_W[j] * cp
+            ms += GL_W[j] * sp
+        return mc, ms
+    q0, q1, q2, q3, q4 = p0 * p0, p1 * p1, p2 * p2, p3 * p3, p4 * p4
+    a = ser[0, nc - 1]
+    c0, c1, c2, c3, c4 = q0 * a, q1 * a, q2 * a, q3 * a, q4 * a
+    for q in range(nc - 2, 0, -1):
+        a = ser[0, q]
+        c0 = (c0 + a) * q0
+        c1 = (c1 + a) * q1
+        c2 = (c2 + a) * q2
+        c3 = (c3 + a) * q3
+        c4 = (c4 + a) * q4
+    a = ser[1, ns - 1]
+    s0, s1, s2, s3, s4 = q0 * a, q1 * a, q2 * a, q3 * a, q4 * a
+    for q in range(ns - 2, 0, -1):
+        a = ser[1, q]
+        s0 = (s0 + a) * q0
+        s1 = (s1 + a) * q1
+        s2 = (s2 + a) * q2
+        s3 = (s3 + a) * q3
+        s4 = (s4 + a) * q4
+    mc = GL_W[0] * (c0 + 1.0)
+    mc += GL_W[1] * (c1 + 1.0)
+    mc += GL_W[2] * (c2 + 1.0)
+    mc += GL_W[3] * (c3 + 1.0)
+    mc += GL_W[4] * (c4 + 1.0)
+    ms = GL_W[0] * ((s0 + 1.0) * p0)
+    ms += GL_W[1] * ((s1 + 1.0) * p1)
+    ms += GL_W[2] * ((s2 + 1.0) * p2)
+    ms += GL_W[3] * ((s3 + 1.0) * p3)
+    ms += GL_W[4] * ((s4 + 1.0) * p4)
+    return mc, ms
+
+
+@njit(cache=True, nogil=True, error_model="numpy", inline="always")
 def propagate(
     x1: float, x2: float, th: float, cth: float, sth: float, v1: float, v2: float, om: float,
-    h: float, w_on: bool, fp: FloatArray, ip: IntArray, ser: FloatArray, D: FloatArray,
+    h: float, w_on: bool, fp: FloatArray, ip: IntArray, ser: FloatArray, D: FloatArray, r: int,
 ) -> tuple[float, float, float, float, float]:  # fmt: skip
     """State (x1, x2, theta, cos theta, sin theta) after the input held for h from a state,
-    under the random disturbance of the DW row D (whose phasors P are advanced to the end of
+    under the random disturbance of row r of DW tables D (whose phasors P are advanced to the end of
     the period). Gauss-Legendre rule for int_0^h R(theta(s)) (v1, v2) ds; theta(s) and the
     disturbance integrals are closed form."""
     bound, use, nc, ns = fp[P_BOUND], ip[Q_USE] != 0, ip[Q_NC], ip[Q_NS]
@@ -377,12 +426,12 @@ def propagate(
     W1 = W2 = W3 = 0.0
     if w_on:
         for m in range(NW):
-            pr, pim = D[D_PR + m], D[D_PI + m]
-            rr, ri = D[D_RR + m], D[D_RI + m]
+            pr, pim = D[r, D_PR + m], D[r, D_PI + m]
+            rr, ri = D[r, D_RR + m], D[r, D_RI + m]
             p1r = pr * rr - pim * ri
-            dW = (pr - p1r) * D[D_B + m]
-            D[D_PR + m] = p1r
-            D[D_PI + m] = pr * ri + pim * rr
+            dW = (pr - p1r) * D[r, D_B + m]
+            D[r, D_PR + m] = p1r
+            D[r, D_PI + m] = pr * ri + pim * rr
             if m < 3:
                 W1 += dW
             elif m < 6:
@@ -390,21 +439,17 @@ def propagate(
             else:  # the heading harmonics at the nodes: phi_j += int_0^s_j w3
                 W3 += dW
                 q = 5 * (m - 6)
-                p0 += D[D_ZC + q] * pr
-                p0 += D[D_ZS + q] * pim
-                p1 += D[D_ZC + q + 1] * pr
-                p1 += D[D_ZS + q + 1] * pim
-                p2 += D[D_ZC + q + 2] * pr
-                p2 += D[D_ZS + q + 2] * pim
-                p3 += D[D_ZC + q + 3] * pr
-                p3 += D[D_ZS + q + 3] * pim
-                p4 += D[D_ZC + q + 4] * pr
-                p4 += D[D_ZS + q + 4] * pim
-    mc = ms = 0.0
-    for j, pj in enumerate((p0, p1, p2, p3, p4)):
-        cp, sp, _ = cos_sin(pj, ser, 0, nc, ns, bound, use)
-        mc += GL_W[j] * cp
-        ms += GL_W[j] * sp
+                p0 += D[r, D_ZC + q] * pr
+                p0 += D[r, D_ZS + q] * pim
+                p1 += D[r, D_ZC + q + 1] * pr
+                p1 += D[r, D_ZS + q + 1] * pim
+                p2 += D[r, D_ZC + q + 2] * pr
+                p2 += D[r, D_ZS + q + 2] * pim
+                p3 += D[r, D_ZC + q + 3] * pr
+                p3 += D[r, D_ZS + q + 3] * pim
+                p4 += D[r, D_ZC + q + 4] * pr
+                p4 += D[r, D_ZS + q + 4] * pim
+    mc, ms = _node_sums(p0, p1, p2, p3, p4, ser, nc, ns, bound, use)
     C = (mc * cth - ms * sth) * h
     S = (mc * sth + ms * cth) * h
     dth = om * h + W3
@@ -418,23 +463,24 @@ def propagate(
     )
 
 
-@njit(cache=True, nogil=True)
+@njit(cache=True, nogil=True, error_model="numpy")
 def period_state(
     x1: float, x2: float, th: float, t0: float, tau: float, v1: float, v2: float, om: float,
     dist: FloatArray, fp: FloatArray, ip: IntArray, ser: FloatArray,
 ) -> tuple[float, float, float]:  # fmt: skip
     """(x1, x2, theta) at t0 + tau from the state at t0 under the held input and the random
     disturbance ``dist`` (a DIST row): the step's integrator with tables made for tau."""
-    D = np.empty(ND)
+    D = np.empty((1, ND))
     w_on = ip[Q_WON] != 0
     if w_on:
         disturbance_tables(dist[W_AMP:W_OM], dist[W_OM:W_PH], dist[W_PH:], t0, tau, fp, ip,
-                           ser, D)  # fmt: skip
-    y = propagate(x1, x2, th, math.cos(th), math.sin(th), v1, v2, om, tau, w_on, fp, ip, ser, D)
+                           ser, D[0])  # fmt: skip
+    y = propagate(x1, x2, th, math.cos(th), math.sin(th), v1, v2, om, tau, w_on, fp, ip, ser, D,
+                  0)  # fmt: skip
     return y[0], y[1], y[2]
 
 
-@njit(cache=True, nogil=True)
+@njit(cache=True, nogil=True, error_model="numpy", inline="always")
 def observe_row(
     i: int, k: int, t: float, fp: FloatArray, Z: FloatArray, IS: IntArray, K1: int,
     env_rows: FloatArray, obs: NDArray[np.float32],
@@ -447,54 +493,55 @@ def observe_row(
     e2 = (x2 - g1) / g3
     b = b_of_error(e1, e2, fp[P_A1], fp[P_A2])
     xi0, xi1, iv = fp[P_XI], fp[P_XI + 1], fp[P_IV]
-    o = obs[i]
-    o[0] = (x1 - fp[P_XC]) * fp[P_XIH]
-    o[1] = (x2 - fp[P_XC + 1]) * fp[P_XIH + 1]
-    o[2] = Z[i, Z_STH]
-    o[3] = Z[i, Z_CTH]
-    o[4] = t * fp[P_INVTC]
-    o[5] = min(max(e1, -3.0), 3.0)
-    o[6] = min(max(e2, -3.0), 3.0)
-    o[7] = g2 * xi0
-    o[8] = g3 * xi1
-    o[9] = env_rows[col, 4] * iv
-    o[10] = env_rows[col, 5] * iv
-    o[11] = min(max(b, -1.0), 1.0)
-    o[12] = (fp[P_TC0] - x1) * xi0
-    o[13] = (fp[P_TC1] - x2) * xi1
+    o = obs
+    o[i, 0] = (x1 - fp[P_XC]) * fp[P_XIH]
+    o[i, 1] = (x2 - fp[P_XC + 1]) * fp[P_XIH + 1]
+    o[i, 2] = Z[i, Z_STH]
+    o[i, 3] = Z[i, Z_CTH]
+    o[i, 4] = t * fp[P_INVTC]
+    o[i, 5] = min(max(e1, -3.0), 3.0)
+    o[i, 6] = min(max(e2, -3.0), 3.0)
+    o[i, 7] = g2 * xi0
+    o[i, 8] = g3 * xi1
+    o[i, 9] = env_rows[col, 4] * iv
+    o[i, 10] = env_rows[col, 5] * iv
+    o[i, 11] = min(max(b, -1.0), 1.0)
+    o[i, 12] = (fp[P_TC0] - x1) * xi0
+    o[i, 13] = (fp[P_TC1] - x2) * xi1
     # inside X the position and target entries lie in [-1, 1]; the tube's half-width
     # (<= size(X) / 2) and centre speed (<= its rate bound < v_max) are always in range
     if x1 < fp[P_X] or x2 < fp[P_X + 1] or x1 > fp[P_X + 2] or x2 > fp[P_X + 3]:
         for f in range(N_OBS):
-            o[f] = min(max(o[f], OBS_LOW[f]), OBS_HIGH[f])
+            o[i, f] = min(max(o[i, f], OBS_LOW[f]), OBS_HIGH[f])
     Z[i, Z_B] = b
     return b
 
 
-@njit(cache=True, nogil=True, inline="always")
-def _box_at(boxes: FloatArray, s: int, jb: int, t: float, mv: bool) -> tuple:
-    """Unsafe box jb of slot s at time t (it moves linearly on [t_start, t_end])."""
-    lo1, lo2, hi1, hi2 = boxes[s, jb, 0], boxes[s, jb, 1], boxes[s, jb, 2], boxes[s, jb, 3]
-    if mv:
-        t_s, t_e = boxes[s, jb, 6], boxes[s, jb, 7]
-        sft = (t_s if t < t_s else (t_e if t > t_e else t)) - t_s
-        lo1 += sft * boxes[s, jb, 4]
-        lo2 += sft * boxes[s, jb, 5]
-        hi1 += sft * boxes[s, jb, 4]
-        hi2 += sft * boxes[s, jb, 5]
-    return lo1, lo2, hi1, hi2
-
-
-@njit(cache=True, nogil=True)
-def clearance(
-    x1: float, x2: float, t: float, s: int, boxes: FloatArray, moving: BoolArray
-) -> tuple[bool, float]:
-    """(inside the interior of an unsafe box of slot s at t, distance to the nearest one)."""
+@njit(cache=True, nogil=True, error_model="numpy", inline="always")
+def scan_boxes(
+    x1: float, x2: float, t0: float, t1: float, env: tuple[float, float, float, float],
+    near: bool, s: int, boxes: FloatArray, moving: BoolArray,
+) -> tuple[bool, float, bool]:  # fmt: skip
+    """One pass over the unsafe boxes of slot s: (x in the interior of a box at t1, distance
+    to the nearest box at t1, near), near: the envelope ``env`` = (lo1, hi1, lo2, hi2) of the
+    period's motion meets the hull of a box over [t0, t1] (or ``near`` was True already)."""
     inside = False
     best = math.inf
     mv = moving[s]
+    el1, eh1, el2, eh2 = env
     for jb in range(boxes.shape[1]):
-        lo1, lo2, hi1, hi2 = _box_at(boxes, s, jb, t, mv)
+        lo1, lo2, hi1, hi2 = boxes[s, jb, 0], boxes[s, jb, 1], boxes[s, jb, 2], boxes[s, jb, 3]
+        a1, a2, b1, b2 = lo1, lo2, hi1, hi2
+        if mv:  # the box moves linearly on [t_start, t_end]: at t1, and its hull with t0
+            t_s, t_e = boxes[s, jb, 6], boxes[s, jb, 7]
+            w1, w2 = boxes[s, jb, 4], boxes[s, jb, 5]
+            s1 = (t_s if t1 < t_s else (t_e if t1 > t_e else t1)) - t_s
+            s0 = (t_s if t0 < t_s else (t_e if t0 > t_e else t0)) - t_s
+            lo1, lo2, hi1, hi2 = lo1 + s1 * w1, lo2 + s1 * w2, hi1 + s1 * w1, hi2 + s1 * w2
+            a1, a2, b1, b2 = a1 + s0 * w1, a2 + s0 * w2, b1 + s0 * w1, b2 + s0 * w2
+            a1, a2, b1, b2 = min(a1, lo1), min(a2, lo2), max(b1, hi1), max(b2, hi2)
+        if not near:
+            near = el1 < b1 and a1 < eh1 and el2 < b2 and a2 < eh2
         d1 = max(max(lo1 - x1, x1 - hi1), 0.0)
         d2 = max(max(lo2 - x2, x2 - hi2), 0.0)
         d = math.sqrt(d1 * d1 + d2 * d2)
@@ -502,37 +549,30 @@ def clearance(
             best = d
         if lo1 < x1 and x1 < hi1 and lo2 < x2 and x2 < hi2:
             inside = True
-    return inside, best
+    return inside, best, near
 
 
-@njit(cache=True, nogil=True)
-def envelope_near(
-    x1o: float, x2o: float, x1: float, x2: float, t0: float, t1: float, v1: float, v2: float,
-    om: float, s: int, fp: FloatArray, boxes: FloatArray, moving: BoolArray,
-) -> bool:  # fmt: skip
-    """Whether the motion of the period may have left X or met an unsafe box between the
-    instants: the chord inflated by min(V h / 2, A h^2 / 8) (V = ||(v1, v2)|| + w_bar per
-    axis, A = (|om| + w_bar) ||(v1, v2)|| + |w_dot| bound, inf for held disturbances)
-    leaves X or meets a box's hull over the period (:mod:`sttcbf_gym.envs.motion_check`)."""
-    h = t1 - t0
+@njit(cache=True, nogil=True, error_model="numpy", inline="always")
+def envelope(
+    x1o: float, x2o: float, x1: float, x2: float, h: float, v1: float, v2: float, om: float,
+    fp: FloatArray,
+) -> tuple[tuple[float, float, float, float], bool]:  # fmt: skip
+    """The envelope (lo1, hi1, lo2, hi2) of the period's motion and whether it leaves X: the
+    chord inflated by min(V h / 2, A h^2 / 8) (V = ||(v1, v2)|| + w_bar per axis,
+    A = (|om| + w_bar) ||(v1, v2)|| + the |w_dot| bound, inf for held disturbances;
+    :mod:`sttcbf_gym.envs.motion_check`). A motion outside it or near no box cannot have
+    violated the spec between the instants; the others are checked exactly."""
     sp = math.sqrt(v1 * v1 + v2 * v2)
     vb = sp + fp[P_WBAR]
     ab = (abs(om) + fp[P_WBAR]) * sp + fp[P_WDBAR]
     mg = min(0.5 * vb * h, 0.125 * ab * h * h) + 1e-12 * (1.0 + vb)  # (slack: rounding)
     el1, eh1 = min(x1o, x1) - mg, max(x1o, x1) + mg
     el2, eh2 = min(x2o, x2) - mg, max(x2o, x2) + mg
-    if el1 < fp[P_X] or el2 < fp[P_X + 1] or eh1 > fp[P_X + 2] or eh2 > fp[P_X + 3]:
-        return True
-    mv = moving[s]
-    for jb in range(boxes.shape[1]):
-        a1, a2, b1, b2 = _box_at(boxes, s, jb, t0, mv)
-        c1, c2, d1, d2 = _box_at(boxes, s, jb, t1, mv)
-        if el1 < max(b1, d1) and min(a1, c1) < eh1 and el2 < max(b2, d2) and min(a2, c2) < eh2:
-            return True
-    return False
+    out = el1 < fp[P_X] or el2 < fp[P_X + 1] or eh1 > fp[P_X + 2] or eh2 > fp[P_X + 3]
+    return (el1, eh1, el2, eh2), out
 
 
-@njit(cache=True, nogil=True)
+@njit(cache=True, nogil=True, error_model="numpy", inline="always")
 def judge_row(
     i: int, k1: int, t0: float, t1: float, v1: float, v2: float, om: float, x1o: float,
     x2o: float, fp: FloatArray, ip: IntArray, Z: FloatArray, IS: IntArray, boxes: FloatArray,
@@ -541,11 +581,13 @@ def judge_row(
 ) -> None:  # fmt: skip
     """Spec at t1, reward, episode end, observation and b of row i after its step from
     (x1o, x2o) at t0 (the new state is in Z[i]); F[i, F_NEAR] flags a motion that may have
-    violated the spec between the instants (checked exactly by :func:`motion_violation`)."""
+    violated the spec between the instants (:func:`envelope`; checked exactly by
+    :func:`motion_violation`)."""
     x1, x2 = Z[i, Z_X1], Z[i, Z_X2]
     s = IS[i, I_SLOT]
     out = x1 < fp[P_X] or x2 < fp[P_X + 1] or x1 > fp[P_X + 2] or x2 > fp[P_X + 3]
-    inside, best = clearance(x1, x2, t1, s, boxes, moving)
+    env, near = envelope(x1o, x2o, x1, x2, t1 - t0, v1, v2, om, fp)
+    inside, best, near = scan_boxes(x1, x2, t0, t1, env, near, s, boxes, moving)
     if best < Z[i, Z_CLEAR]:
         Z[i, Z_CLEAR] = best
     uns = inside and not out
@@ -562,8 +604,7 @@ def judge_row(
     d_now = math.sqrt(dx * dx + dy * dy)
     rew = (Z[i, Z_DPREV] - d_now) - 0.01 * (v1 * v1 + v2 * v2 + om * om) * (t1 - t0)
     Z[i, Z_DPREV] = d_now
-    F[i, F_NEAR] = not viol and envelope_near(x1o, x2o, x1, x2, t0, t1, v1, v2, om, s, fp,
-                                              boxes, moving)  # fmt: skip
+    F[i, F_NEAR] = near and not viol
     if ip[Q_STAY] != 0:  # the spec: in T at t_c (staying since the first arrival: apart)
         succ = not viol and at_tc and in_T
     else:
@@ -586,7 +627,7 @@ def judge_row(
     R[i, R_B] = observe_row(i, k1, t1, fp, Z, IS, ip[Q_K1], env_rows, obs)
 
 
-@njit(cache=True, nogil=True)
+@njit(cache=True, nogil=True, error_model="numpy", inline="always")
 def step_row(
     i: int, act: FloatArray, times: FloatArray, fp: FloatArray, ip: IntArray, ser: FloatArray,
     Z: FloatArray, IS: IntArray, DW: FloatArray, boxes: FloatArray, moving: BoolArray,
@@ -601,7 +642,7 @@ def step_row(
     x1o, x2o, tho = Z[i, Z_X1], Z[i, Z_X2], Z[i, Z_TH]
     old[i, 0], old[i, 1], old[i, 2] = x1o, x2o, tho
     y = propagate(x1o, x2o, tho, Z[i, Z_CTH], Z[i, Z_STH], v1, v2, om, t1 - t0,
-                  ip[Q_WON] != 0, fp, ip, ser, DW[i])  # fmt: skip
+                  ip[Q_WON] != 0, fp, ip, ser, DW, i)  # fmt: skip
     Z[i, Z_X1], Z[i, Z_X2], Z[i, Z_TH], Z[i, Z_CTH], Z[i, Z_STH] = y
     Z[i, Z_T] = t1
     IS[i, I_K] = k1
@@ -609,7 +650,7 @@ def step_row(
               R, F)  # fmt: skip
 
 
-@njit(cache=True, nogil=True)
+@njit(cache=True, nogil=True, error_model="numpy")
 def setup_row(
     i: int, x1: float, x2: float, th: float, slot: int, c: FloatArray, om: FloatArray,
     ph: FloatArray, fp: FloatArray, ip: IntArray, ser: FloatArray, Z: FloatArray, IS: IntArray,
@@ -629,13 +670,41 @@ def setup_row(
     Z[i, Z_T] = 0.0
     dx, dy = x1 - fp[P_TC0], x2 - fp[P_TC1]
     Z[i, Z_DPREV] = math.sqrt(dx * dx + dy * dy)
-    Z[i, Z_CLEAR] = clearance(x1, x2, 0.0, slot, boxes, moving)[1]
+    Z[i, Z_CLEAR] = scan_boxes(x1, x2, 0.0, 0.0, (0.0, 0.0, 0.0, 0.0), True, slot, boxes,
+                               moving)[1]  # fmt: skip
     Z[i, Z_REACH_T] = np.nan
     IS[i, I_K] = 0
     IS[i, I_SLOT] = slot
     IS[i, I_REACHED] = 0
     IS[i, I_LEFT] = 0
     return observe_row(i, 0, 0.0, fp, Z, IS, ip[Q_K1], env_rows, obs)
+
+
+# =============================================================================================
+# the compiled loops over rows (the vector env; the single env calls the row functions)
+# =============================================================================================
+@njit(cache=True, nogil=True, error_model="numpy")
+def step_rows(
+    act: FloatArray, times: FloatArray, fp: FloatArray, ip: IntArray, ser: FloatArray,
+    Z: FloatArray, IS: IntArray, DW: FloatArray, boxes: FloatArray, moving: BoolArray,
+    env_rows: FloatArray, obs: NDArray[np.float32], R: FloatArray, F: BoolArray, old: FloatArray,
+) -> None:  # fmt: skip
+    """One step of every row (:func:`step_row`)."""
+    for i in range(Z.shape[0]):
+        step_row(i, act, times, fp, ip, ser, Z, IS, DW, boxes, moving, env_rows, obs, R, F, old)
+
+
+@njit(cache=True, nogil=True, error_model="numpy")
+def setup_rows(
+    rows: IntArray, x0s: FloatArray, th0s: FloatArray, slots: IntArray, c: FloatArray,
+    om: FloatArray, ph: FloatArray, fp: FloatArray, ip: IntArray, ser: FloatArray,
+    Z: FloatArray, IS: IntArray, DW: FloatArray, DIST: FloatArray, boxes: FloatArray,
+    moving: BoolArray, env_rows: FloatArray, obs: NDArray[np.float32],
+) -> None:  # fmt: skip
+    """Set-up of the reset rows (:func:`setup_row`)."""
+    for r in range(rows.size):
+        setup_row(rows[r], x0s[r, 0], x0s[r, 1], th0s[r], slots[r], c[r], om[r], ph[r], fp, ip,
+                  ser, Z, IS, DW, DIST, boxes, moving, env_rows, obs)  # fmt: skip
 
 
 # =============================================================================================

@@ -2,13 +2,14 @@
 
 :class:`OmniRobotPTRASVectorEnv` steps ``num_envs`` independent copies of
 :class:`~sttcbf_gym.envs.omni_robot.OmniRobotPTRASEnv` in one compiled loop over rows
-(numba, :func:`_step_rows`). Both envs are front ends of one model,
+(numba, :func:`~sttcbf_gym.envs.omni_robot_model.step_rows`). Both envs are front ends of one model,
 :mod:`sttcbf_gym.envs.omni_robot_model`: the single env is row 0 of the same row arrays this
 env holds N rows of, and both call the same compiled row functions (dynamics, spec checks,
 reward, episode end, observation, b) and the same reset (:class:`~sttcbf_gym.envs.
 omni_robot_model.StartChooser`), so equal seeds and actions give equal trajectories by
 construction. Resets loop in Python over the sub-envs being reset only (each sub-env's own
-generator, tube choice), followed by one compiled set-up loop (:func:`_setup_rows`).
+generator, tube choice), followed by one compiled set-up loop
+(:func:`~sttcbf_gym.envs.omni_robot_model.setup_rows`).
 
 Build it with ``gym.make_vec("OmniRobotPTRAS-v0", num_envs=N,
 vectorization_mode="vector_entry_point")`` or directly; every keyword argument of the single
@@ -78,10 +79,8 @@ import numpy as np
 from gymnasium.utils import seeding
 from gymnasium.vector import AutoresetMode, VectorEnv
 from gymnasium.vector.utils import batch_space
-from numba import njit
 from numpy.typing import ArrayLike, NDArray
 
-from sttcbf_gym import compile_notice
 from sttcbf_gym.envs import omni_robot_model as model
 from sttcbf_gym.envs.omni_robot import OmniRobotPTRASEnv
 from sttcbf_gym.envs.omni_robot_model import (
@@ -90,8 +89,8 @@ from sttcbf_gym.envs.omni_robot_model import (
     NW,
     RESET_OPTIONS,
     TubeTable,
-    setup_row,
-    step_row,
+    setup_rows,
+    step_rows,
 )
 from sttcbf_gym.spec import Spec
 from sttcbf_gym.tube import Tube
@@ -99,7 +98,6 @@ from sttcbf_gym.validation import check_keys, check_real
 
 __all__ = ["OmniRobotPTRASVectorEnv", "TubePool", "benchmark_vector"]
 
-compile_notice.install()  # one line on stderr when the step kernels compile (not on a cache hit)
 
 FloatArray = NDArray[np.float64]
 IntArray = NDArray[np.int64]
@@ -277,33 +275,6 @@ class TubePool:
         self.tubes[slot] = None
         self._tables[slot] = None
         self._free.append(slot)
-
-
-# =============================================================================================
-# the compiled loops over rows (the row functions are the model's)
-# =============================================================================================
-@njit(cache=True, nogil=True)
-def _step_rows(
-    act: FloatArray, times: FloatArray, fp: FloatArray, ip: IntArray, ser: FloatArray,
-    Z: FloatArray, IS: IntArray, DW: FloatArray, boxes: FloatArray, moving: BoolArray,
-    env_rows: FloatArray, obs: NDArray[np.float32], R: FloatArray, F: BoolArray, old: FloatArray,
-) -> None:  # fmt: skip
-    """One step of every row (:func:`~sttcbf_gym.envs.omni_robot_model.step_row`)."""
-    for i in range(Z.shape[0]):
-        step_row(i, act, times, fp, ip, ser, Z, IS, DW, boxes, moving, env_rows, obs, R, F, old)
-
-
-@njit(cache=True, nogil=True)
-def _setup_rows(
-    rows: IntArray, x0s: FloatArray, th0s: FloatArray, slots: IntArray, c: FloatArray,
-    om: FloatArray, ph: FloatArray, fp: FloatArray, ip: IntArray, ser: FloatArray,
-    Z: FloatArray, IS: IntArray, DW: FloatArray, DIST: FloatArray, boxes: FloatArray,
-    moving: BoolArray, env_rows: FloatArray, obs: NDArray[np.float32],
-) -> None:  # fmt: skip
-    """Set-up of the reset rows (:func:`~sttcbf_gym.envs.omni_robot_model.setup_row`)."""
-    for r in range(rows.size):
-        setup_row(rows[r], x0s[r, 0], x0s[r, 1], th0s[r], slots[r], c[r], om[r], ph[r], fp, ip,
-                  ser, Z, IS, DW, DIST, boxes, moving, env_rows, obs)  # fmt: skip
 
 
 # =============================================================================================
@@ -640,7 +611,7 @@ class OmniRobotPTRASVectorEnv(VectorEnv):
         c, om, ph = starts.disturbance_of(G, U)
         self.reset_count += R
         self.tube_resynthesized += int(made.sum())
-        _setup_rows(
+        setup_rows(
             rows, x0s, th0s, np.array(slot_list, dtype=np.int64), c, om, ph, self._fp, self._ip,
             self._ser, self._Z, self._I, self._DW, self._DIST, pool.boxes, pool.moving,
             pool.env_rows, self._obs,
@@ -677,7 +648,7 @@ class OmniRobotPTRASVectorEnv(VectorEnv):
         F = np.empty((N, model.NF), dtype=np.bool_)
         old = np.empty((N, 3))
         pool = self.tube_pool
-        _step_rows(
+        step_rows(
             np.ascontiguousarray(act), self._times, self._fp, self._ip, self._ser, self._Z,
             self._I, self._DW, pool.boxes, pool.moving, pool.env_rows, obs, R, F, old,
         )  # fmt: skip
