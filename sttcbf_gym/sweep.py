@@ -45,23 +45,26 @@ import tempfile
 import time
 import uuid
 from collections.abc import Callable, Iterable, Mapping, Sequence
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass, field, fields
 from pathlib import Path
 from typing import Any
 
+from sttcbf_gym import jsonio
 from sttcbf_gym.evaluation import (
-    _DISPLAY,
     BUILTIN_POLICIES,
     EpisodeRecord,
     EvaluationResult,
     compute_metrics,
     config_path,
+    display_name,
     evaluate_policy,
     find_sb3_model,
+    find_vecnormalize,
     format_table,
     result_config,
     write_report,
 )
+from sttcbf_gym.validation import check_keys
 
 __all__ = [
     "Chunk",
@@ -81,12 +84,8 @@ LEDGER_PREFIX = "sttcbf-sweep-ledger-"
 _MODEL_FILES = ("model.zip", "vecnormalize.pkl", "config.json")
 
 
-def _canonical(obj: Any) -> str:
-    return json.dumps(obj, sort_keys=True, separators=(",", ":"), default=str)
-
-
 def _digest(obj: Any) -> str:
-    return hashlib.sha256(_canonical(obj).encode()).hexdigest()[:20]
+    return hashlib.sha256(jsonio.canonical_json(obj).encode()).hexdigest()[:20]
 
 
 def _version() -> str:
@@ -273,14 +272,14 @@ class SweepConfig:
         if not (isinstance(self.confidence, float) and 0.0 < self.confidence < 1.0):
             raise ValueError(f"confidence must be a float in (0, 1), got {self.confidence!r}")
         if isinstance(self.train, Mapping):
+            check_keys("train section key", self.train, [f.name for f in fields(TrainGrid)])
             self.train = TrainGrid(**dict(self.train))
 
     @classmethod
     def from_dict(cls, d: Mapping[str, Any]) -> SweepConfig:
-        known = set(cls.__dataclass_fields__)
-        unknown = sorted(set(d) - known)
-        if unknown:
-            raise ValueError(f"unknown sweep config keys: {unknown} (known: {sorted(known)})")
+        """The grid of a sweep JSON file; an unknown key (here or in its ``train`` section) is a
+        ``ValueError`` naming the nearest valid key and all of them."""
+        check_keys("sweep config key", d, [f.name for f in fields(cls)])
         return cls(**dict(d))
 
     def to_dict(self) -> dict[str, Any]:
@@ -315,7 +314,7 @@ class SweepConfig:
             ]
             labels = {f"{TRAINED_PREFIX}{run.key()}": run.label for _, _, run in trained}
             for pol, sh, seed in itertools.product(policies, self.shields, self.seeds):
-                parts = [labels.get(pol, _DISPLAY.get(pol, pol))]
+                parts = [labels.get(pol, display_name(pol))]
                 opts = {k: v for k, v in sh.items() if k != "shield"}
                 # the table adds [shield] / [no shield] itself
                 if sh.get("shield", True) and opts:
@@ -323,7 +322,7 @@ class SweepConfig:
                 if many_envs:
                     parts.append(env_id)
                 if many_kw and kw:
-                    parts.append(_canonical(kw))
+                    parts.append(jsonio.canonical_json(kw))
                 if len(self.seeds) > 1:
                     parts.append(f"seeds {seed}+")
                 cells.append(
@@ -564,28 +563,13 @@ class SweepResult:
         return not self.summary["failures"] and not self.summary["missing_cells"]
 
 
-def _np_scalar(o: Any) -> Any:
-    if hasattr(o, "item"):
-        return o.item()
-    raise TypeError(f"not JSON serializable: {type(o).__name__}")
-
-
-def _write_atomic(path: Path, data: bytes) -> None:
-    tmp = path.with_name(path.name + f".tmp{os.getpid()}")
-    tmp.write_bytes(data)
-    os.replace(tmp, path)
-
-
 def _policy_files(policy: str) -> dict[str, bytes]:
     """The model zip of ``policy`` and its ``config.json``/``vecnormalize.pkl`` siblings."""
-    from sttcbf_gym.evaluation import _vecnormalize_candidates
-
     p = find_sb3_model(policy)
     files = {"model.zip": p.read_bytes()}
-    for cand in _vecnormalize_candidates(p):
-        if cand.is_file():
-            files["vecnormalize.pkl"] = cand.read_bytes()
-            break
+    vn = find_vecnormalize(p)
+    if vn is not None:
+        files["vecnormalize.pkl"] = vn.read_bytes()
     cfg = config_path(p)
     if cfg is not None:
         files["config.json"] = cfg.read_bytes()
@@ -630,6 +614,66 @@ def run_sweep(
         plots: also write ``satisfaction.png``.
         log: progress lines (``None``: silent).
     """
+    _check_run_options(executor, address, workers, max_retries)
+    say = log or (lambda _msg: None)
+    out, t0 = Path(out_dir), time.perf_counter()
+    cells = config.cells()
+    chunks = config.chunks(cells)
+    # policies given as files: shipped to the workers as bytes, keyed by their digest
+    # (read before the store is created: an unknown policy leaves no folder behind)
+    store = _Store(out, resume, say)
+    for pol in config.policies:
+        if pol not in BUILTIN_POLICIES:
+            store.add_model(pol, _policy_files(pol))
+    store.chunk_dir.mkdir(parents=True, exist_ok=True)
+    ex = _make_executor(executor, address, workers, max_retries)
+    failures: list[dict[str, Any]] = []
+    try:
+        jobs = _train_jobs(config, store)
+        if jobs:
+            say(f"training {len(jobs)} PPO runs on {ex.name} ({ex.workers} workers)")
+            ex.run(jobs, failures)
+        progress = _ChunkProgress(say)
+        keys, jobs = _eval_jobs(cells, chunks, store, ex, progress)
+        n_eval = sum(ch.n_episodes for ch, k in zip(chunks, keys, strict=True) if k is not None)
+        say(
+            f"{len(cells)} cells, {len(chunks)} chunks ({store.reused['chunks']} stored), "
+            f"{n_eval} episodes; running {len(jobs)} chunks on {ex.name} ({ex.workers} workers)"
+        )
+        progress.start(len(jobs))
+        ex.run(jobs, failures)
+        eval_wall = time.perf_counter() - progress.t_start
+        attempts = ex.attempts()
+        n_workers = ex.workers
+    finally:
+        ex.close()
+
+    results, missing = _gather(config, cells, chunks, keys, store.chunk_dir)
+    summary = {
+        "executor": executor,
+        "address": address,
+        "workers": n_workers,
+        "config": config.to_dict(),
+        "cells": _cell_keys(cells, chunks, keys),
+        "chunks": len(chunks),
+        "chunks_run": len(jobs),
+        "reused": store.reused,
+        "episodes": n_eval,
+        "eval_wall_time": eval_wall,
+        "wall_time": time.perf_counter() - t0,
+        "attempts_total": sum(attempts.values()),
+        "retried": {k: n for k, n in attempts.items() if n > 1},
+        "failures": failures,
+        "missing_cells": missing,
+    }
+    _write_table(out, results, summary, plots)
+    _report(results, summary, say)
+    return SweepResult(results, summary, out)
+
+
+def _check_run_options(
+    executor: str, address: str | None, workers: int | None, max_retries: int
+) -> None:
     if executor not in ("ray", "serial"):
         raise ValueError(f"executor must be 'ray' or 'serial', got {executor!r}")
     if workers is not None:
@@ -637,146 +681,149 @@ def run_sweep(
     _check_int("max_retries", max_retries, 0)
     if executor == "serial" and address is not None:
         raise ValueError("address is a Ray cluster address; it needs executor='ray'")
-    say = log or (lambda _msg: None)
-    out = Path(out_dir)
-    chunk_dir, train_dir = out / "chunks", out / "train"
-    t0 = time.perf_counter()
-    cells = config.cells()
-    chunks = config.chunks(cells)
 
-    # policies given as files: shipped to the workers as bytes, keyed by their digest
-    # (read before the store is created: an unknown policy leaves no folder behind)
-    models: dict[str, dict[str, bytes]] = {}
-    digests: dict[str, str] = {}
-    for pol in config.policies:
-        if pol not in BUILTIN_POLICIES:
-            files = _policy_files(pol)
-            models[pol], digests[pol] = files, _files_digest(files)
-    chunk_dir.mkdir(parents=True, exist_ok=True)
 
-    ex: _SerialExecutor | _RayExecutor = (
-        _SerialExecutor() if executor == "serial" else _RayExecutor(address, workers, max_retries)
-    )
-    failures: list[dict[str, Any]] = []
-    reused = {"train": 0, "chunks": 0}
-    try:
-        # -- training runs ----------------------------------------------------------------
-        jobs = []
-        for _, _, run in config.train_runs():
-            key = run.key()
-            folder = train_dir / key
-            pol = f"{TRAINED_PREFIX}{key}"
-            stored = _load_run(folder) if resume else None
-            if stored is not None:
-                models[pol], digests[pol] = stored, _files_digest(stored)
-                reused["train"] += 1
-                continue
+def _make_executor(
+    executor: str, address: str | None, workers: int | None, max_retries: int
+) -> _SerialExecutor | _RayExecutor:
+    if executor == "serial":
+        return _SerialExecutor()
+    return _RayExecutor(address, workers, max_retries)
 
-            def store_run(files: dict[str, bytes], folder: Path = folder, pol: str = pol) -> None:
-                folder.mkdir(parents=True, exist_ok=True)
-                for name, data in files.items():
-                    _write_atomic(folder / name, data)
-                models[pol] = {n: files[n] for n in _MODEL_FILES}
-                digests[pol] = _files_digest(models[pol])
-                say(f"trained {pol} -> {folder}")
 
-            jobs.append(_Job(key, train_run, (run, key), store_run, f"train {run.label}"))
-        if jobs:
-            say(f"training {len(jobs)} PPO runs on {ex.name} ({ex.workers} workers)")
-            ex.run(jobs, failures)
+class _Store:
+    """The sweep's folder of stored results (``chunks/``, ``train/``) and the models the
+    evaluation chunks need (file policies and trained runs), keyed by policy name."""
 
-        # -- evaluation chunks ------------------------------------------------------------
-        keys: list[str | None] = []
-        refs: dict[str, Any] = {}
-        jobs = []
-        for ch in chunks:
-            cell = cells[ch.cell]
-            if cell.policy not in BUILTIN_POLICIES and cell.policy not in digests:
-                keys.append(None)  # its training run failed (reported above)
-                continue
-            key = ch.key(cell, digests.get(cell.policy))
-            keys.append(key)
-            path = chunk_dir / f"{key}.json"
-            if resume and path.is_file():
-                reused["chunks"] += 1
-                continue
-            model = models.get(cell.policy)
-            if model is not None and executor == "ray":
-                # one copy of the model in the object store, shared by all its chunks
-                if cell.policy not in refs:
-                    refs[cell.policy] = ex.ray.put(model)  # type: ignore[union-attr]
-                model = refs[cell.policy]
+    def __init__(self, out: Path, resume: bool, say: Callable[[str], None]) -> None:
+        self.chunk_dir, self.train_dir = out / "chunks", out / "train"
+        self.resume, self.say = resume, say
+        self.models: dict[str, dict[str, bytes]] = {}
+        self.digests: dict[str, str] = {}
+        self.reused = {"train": 0, "chunks": 0}
 
-            def store_chunk(rec: dict[str, Any], path: Path = path) -> None:
-                # Python's JSON round-trips floats exactly, inf included
-                _write_atomic(path, json.dumps(rec, default=_np_scalar).encode())
-                done[0] += 1
-                if done[0] % step == 0 or done[0] == n_jobs:
-                    say(f"  {done[0]}/{n_jobs} chunks, {time.perf_counter() - t_eval:.1f} s")
+    def add_model(self, pol: str, files: dict[str, bytes]) -> None:
+        self.models[pol], self.digests[pol] = files, _files_digest(files)
 
-            jobs.append(
-                _Job(
-                    key,
-                    eval_chunk,
-                    (cell, ch, key, model, digests.get(cell.policy)),
-                    store_chunk,
-                    f"{cell.label}: seeds {ch.seed}..{ch.seed + ch.n_episodes - 1}",
-                )
-            )
-        n_jobs, done = len(jobs), [0]
-        step = max(1, n_jobs // 10)
-        n_eval = sum(ch.n_episodes for ch, k in zip(chunks, keys, strict=True) if k is not None)
-        say(
-            f"{len(cells)} cells, {len(chunks)} chunks ({reused['chunks']} stored), "
-            f"{n_eval} episodes; running {len(jobs)} chunks on {ex.name} ({ex.workers} workers)"
-        )
-        t_eval = time.perf_counter()
-        ex.run(jobs, failures)
-        eval_wall = time.perf_counter() - t_eval
-        attempts = ex.attempts()
-        n_workers = ex.workers
-    finally:
-        ex.close()
+    def store_run(self, pol: str, folder: Path, files: dict[str, bytes]) -> None:
+        """Keep the files of a finished training run (on disk and as the policy ``pol``)."""
+        folder.mkdir(parents=True, exist_ok=True)
+        for name, data in files.items():
+            jsonio.write_bytes_atomic(folder / name, data)
+        self.add_model(pol, {n: files[n] for n in _MODEL_FILES})
+        self.say(f"trained {pol} -> {folder}")
 
-    # -- the table ----------------------------------------------------------------------
-    results, missing = _gather(config, cells, chunks, keys, chunk_dir)
-    retried = {k: n for k, n in attempts.items() if n > 1}
-    summary = {
-        "executor": executor,
-        "address": address,
-        "workers": n_workers,
-        "config": config.to_dict(),
-        "cells": [
-            {
-                "label": c.label,
-                "keys": [k for ch, k in zip(chunks, keys, strict=True) if ch.cell == i],
-            }
-            for i, c in enumerate(cells)
-        ],
-        "chunks": len(chunks),
-        "chunks_run": len(jobs),
-        "reused": reused,
-        "episodes": n_eval,
-        "eval_wall_time": eval_wall,
-        "wall_time": time.perf_counter() - t0,
-        "attempts_total": sum(attempts.values()),
-        "retried": retried,
-        "failures": failures,
-        "missing_cells": missing,
-    }
+
+class _ChunkProgress:
+    """A progress line per tenth of the evaluation chunks."""
+
+    def __init__(self, say: Callable[[str], None]) -> None:
+        self.say = say
+        self.n_jobs, self.done, self.every = 0, 0, 1
+        self.t_start = time.perf_counter()
+
+    def start(self, n_jobs: int) -> None:
+        self.n_jobs, self.done, self.every = n_jobs, 0, max(1, n_jobs // 10)
+        self.t_start = time.perf_counter()
+
+    def tick(self) -> None:
+        self.done += 1
+        if self.done % self.every == 0 or self.done == self.n_jobs:
+            elapsed = time.perf_counter() - self.t_start
+            self.say(f"  {self.done}/{self.n_jobs} chunks, {elapsed:.1f} s")
+
+
+def _train_jobs(config: SweepConfig, store: _Store) -> list[_Job]:
+    """A job per training run of the grid that is not stored yet (stored ones are loaded)."""
+    jobs = []
+    for _, _, run in config.train_runs():
+        key = run.key()
+        folder = store.train_dir / key
+        pol = f"{TRAINED_PREFIX}{key}"
+        stored = _load_run(folder) if store.resume else None
+        if stored is not None:
+            store.add_model(pol, stored)
+            store.reused["train"] += 1
+            continue
+
+        def on_done(files: dict[str, bytes], folder: Path = folder, pol: str = pol) -> None:
+            store.store_run(pol, folder, files)
+
+        jobs.append(_Job(key, train_run, (run, key), on_done, f"train {run.label}"))
+    return jobs
+
+
+def _eval_jobs(
+    cells: Sequence[EvalCell],
+    chunks: Sequence[Chunk],
+    store: _Store,
+    ex: _SerialExecutor | _RayExecutor,
+    progress: _ChunkProgress,
+) -> tuple[list[str | None], list[_Job]]:
+    """The key of every chunk (``None`` when its trained policy is missing) and a job per
+    chunk that is not stored yet."""
+    keys: list[str | None] = []
+    refs: dict[str, Any] = {}
+    jobs = []
+    for ch in chunks:
+        cell = cells[ch.cell]
+        if cell.policy not in BUILTIN_POLICIES and cell.policy not in store.digests:
+            keys.append(None)  # its training run failed (reported above)
+            continue
+        digest = store.digests.get(cell.policy)
+        key = ch.key(cell, digest)
+        keys.append(key)
+        path = store.chunk_dir / f"{key}.json"
+        if store.resume and path.is_file():
+            store.reused["chunks"] += 1
+            continue
+        model = store.models.get(cell.policy)
+        if model is not None and isinstance(ex, _RayExecutor):
+            # one copy of the model in the object store, shared by all its chunks
+            if cell.policy not in refs:
+                refs[cell.policy] = ex.ray.put(model)
+            model = refs[cell.policy]
+
+        def on_done(rec: dict[str, Any], path: Path = path) -> None:
+            # Python's JSON round-trips floats exactly, inf included
+            jsonio.write_json(path, rec, nonfinite="keep")
+            progress.tick()
+
+        what = f"{cell.label}: seeds {ch.seed}..{ch.seed + ch.n_episodes - 1}"
+        jobs.append(_Job(key, eval_chunk, (cell, ch, key, model, digest), on_done, what))
+    return keys, jobs
+
+
+def _cell_keys(
+    cells: Sequence[EvalCell], chunks: Sequence[Chunk], keys: Sequence[str | None]
+) -> list[dict[str, Any]]:
+    return [
+        {"label": c.label, "keys": [k for ch, k in zip(chunks, keys, strict=True) if ch.cell == i]}
+        for i, c in enumerate(cells)
+    ]
+
+
+def _write_table(
+    out: Path, results: Sequence[EvaluationResult], summary: dict[str, Any], plots: bool
+) -> None:
     from sttcbf_gym.cli import staged_output
 
     # the table files replace those of an earlier run together, once all are written
     with staged_output(out, merge=True) as stage:
         write_report(results, stage, plots=plots)
-        (stage / "sweep.json").write_text(json.dumps(summary, indent=2, default=str))
+        jsonio.write_json(stage / "sweep.json", summary, indent=2, nonfinite="keep", default=str)
+
+
+def _report(
+    results: Sequence[EvaluationResult], summary: Mapping[str, Any], say: Callable[[str], None]
+) -> None:
+    """The table, the re-run chunks and the failures, as progress lines."""
     if results:
         say(format_table(results))
-    if retried:
+    if retried := summary["retried"]:
         say(f"{len(retried)} chunks were re-run after a worker died: {sorted(retried)}")
-    for f in failures:
+    for f in summary["failures"]:
         say(f"FAILED {f['what']}: {f['error']}")
-    return SweepResult(results, summary, out)
 
 
 def _gather(
@@ -950,7 +997,6 @@ def check_config(config: SweepConfig) -> None:
     options: a bad grid raises here (the error names the cell) before any task runs."""
     import gymnasium as gym
 
-    import sttcbf_gym  # noqa: F401  (registers the environments)
     from sttcbf_gym.evaluation import find_sb3_model, make_eval_env, plan_evaluation
     from sttcbf_gym.training import TrainConfig
 
@@ -964,7 +1010,8 @@ def check_config(config: SweepConfig) -> None:
         TrainConfig.from_dict({**run.options, "out": "unused"})
     for env_id, kw in itertools.product(config.env_ids, config.env_kwargs):
         for sh in config.shields:
-            where = f"{env_id}, env_kwargs {_canonical(kw)}, shield {_canonical(sh)}"
+            kw_text, sh_text = jsonio.canonical_json(kw), jsonio.canonical_json(sh)
+            where = f"{env_id}, env_kwargs {kw_text}, shield {sh_text}"
             try:
                 opts = {k: v for k, v in sh.items() if k != "shield"}
                 on = bool(sh.get("shield", True))

@@ -19,7 +19,7 @@ import numpy as np
 from gymnasium import spaces
 from numpy.typing import ArrayLike, NDArray
 
-from sttcbf_gym.barrier import STTBarrier, validate_parameters
+from sttcbf_gym.barrier import STTBarrier, initial_radius, validate_parameters
 from sttcbf_gym.disturbance import DisturbanceFn, check_disturbance_mode
 from sttcbf_gym.envs import omni_robot_model as model
 from sttcbf_gym.envs.layouts import default_spec
@@ -35,7 +35,7 @@ from sttcbf_gym.envs.omni_robot_model import (
 )
 from sttcbf_gym.envs.robot_view import RobotView, check_human_display, human_mode_available
 from sttcbf_gym.spec import Box, Spec
-from sttcbf_gym.tube import InfeasibleSpecError, Tube, initial_radius, start_partition
+from sttcbf_gym.tube import InfeasibleSpecError, Tube, start_partition
 from sttcbf_gym.validation import check_bool as _check_bool
 from sttcbf_gym.validation import check_keys, strict_keywords
 from sttcbf_gym.validation import check_real as _check_real
