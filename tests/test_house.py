@@ -323,7 +323,6 @@ MAX_LINES_COMPILED = 150
 LONG_FUNCTIONS_ALLOWED = {
     "sttcbf_gym/shields/": "rewritten in the shield-core redesign",
     "sttcbf_gym/qp.py": "rewritten in the shield-core redesign",
-    "sttcbf_gym/envs/omni_robot.py": "rewritten in the shield-core redesign",
     "sttcbf_gym/envs/point_mass.py": "rewritten in the shield-core redesign",
     "sttcbf_gym/envs/multi_uav.py": "rewritten in the shield-core redesign",
     "sttcbf_gym/envs/uav_model.py": "rewritten in the shield-core redesign",

@@ -263,7 +263,35 @@ class OmniRobotPTRASEnv(gym.Env):
         x0_barrier_threshold: float | None = None,
     ) -> None:
         super().__init__()
-        # -- arguments -------------------------------------------------------------------
+        spec, n_steps = self._init_arguments(
+            spec, control_period, v_max, omega_max, disturbance_bound, random_layout,
+            n_obstacles, stay_until_tc, a1, a2, tube_clearance, tube_min_width, x0_sampling, tube,
+            render_mode, disturbance,
+        )  # fmt: skip
+        self._init_constants(spec, n_steps, x0_margin, x0_barrier_threshold, render_mode,
+                             disturbance_bound, v_max)  # fmt: skip
+        self._init_task(spec, tube)
+        self._init_rows(spec)
+
+        # -- statistics ------------------------------------------------------------------
+        self.reset_count = 0
+        self.tube_resynthesized = 0
+
+        # -- episode state (set by reset) ------------------------------------------------
+        self.t = 0.0
+        self._ready = False
+        self._done = False
+        self._last: tuple[Any, ...] | None = None
+        self._history: list[tuple[float, float]] = []
+        self._view: RobotView | None = None
+
+    def _init_arguments(
+        self, spec: Any, control_period: Any, v_max: Any, omega_max: Any,
+        disturbance_bound: Any, random_layout: Any, n_obstacles: Any, stay_until_tc: Any,
+        a1: Any, a2: Any, tube_clearance: Any, tube_min_width: Any, x0_sampling: Any,
+        tube: Any, render_mode: Any, disturbance: Any,
+    ) -> tuple[Spec, int]:  # fmt: skip
+        """The checked arguments (stored); returns the spec and the number of steps."""
         if spec is None:
             spec = default_spec()
         if isinstance(spec, Mapping):
@@ -319,8 +347,14 @@ class OmniRobotPTRASEnv(gym.Env):
         if render_mode == "human":
             check_human_display()  # else the frames would silently go nowhere
         self.render_mode = render_mode
+        return spec, int(n_steps)
 
-        # -- derived constants -----------------------------------------------------------
+    def _init_constants(
+        self, spec: Spec, n_steps: int, x0_margin: Any, x0_barrier_threshold: Any,
+        render_mode: str | None, disturbance_bound: Any, v_max: Any,
+    ) -> None:  # fmt: skip
+        """The constants derived from the arguments: period, bounds, starts, spaces."""
+        t_c = spec.t_c
         self._n_steps = int(n_steps)
         self.control_period = t_c / self._n_steps
         h = self.control_period
@@ -375,7 +409,10 @@ class OmniRobotPTRASEnv(gym.Env):
         self.action_space = spaces.Box(-1.0, 1.0, (3,), dtype=np.float32)
         self.observation_space = spaces.Box(OBS_LOW, OBS_HIGH, dtype=np.float32)
 
-        # -- task and base tube ----------------------------------------------------------
+    def _init_task(self, spec: Spec, tube: Tube | None) -> None:
+        """The task's tube and the reset's chooser (start cells, layouts, cache key)."""
+        S = spec.initial_set
+        h = self.control_period
         self._base_spec = spec
         rho0 = initial_radius(self.a1, self.a2, 2)
         self._start_edges = [
@@ -423,7 +460,10 @@ class OmniRobotPTRASEnv(gym.Env):
         self.starts = chooser
         self._base_tube = base_tube
 
-        # -- the model's row (this env is row 0) -----------------------------------------
+
+    def _init_rows(self, spec: Spec) -> None:
+        """The model's row arrays (this env is row 0) and the task's tables on them."""
+        h, t_c = self.control_period, spec.t_c
         self._fp, self._ip, self._ser, self._small = model.model_params(
             spec, v_max=self.v_max, omega_max=self.omega_max, w_bar=self.w_bar, h=h,
             a1=self.a1, a2=self.a2, n_steps=self._n_steps, stay_until_tc=self.stay_until_tc,
@@ -442,20 +482,7 @@ class OmniRobotPTRASEnv(gym.Env):
         self._act = np.zeros((1, 3))
         self._G = np.zeros((1, model.NW))
         self._U = np.zeros((1, 2 * model.NW))
-        self._set_task(spec, base_tube, chooser.base_table)
-
-        # -- statistics ------------------------------------------------------------------
-        self.reset_count = 0
-        self.tube_resynthesized = 0
-
-        # -- episode state (set by reset) ------------------------------------------------
-        self.t = 0.0
-        self._ready = False
-        self._done = False
-        self._last: tuple[Any, ...] | None = None
-        self._history: list[tuple[float, float]] = []
-        self._view: RobotView | None = None
-
+        self._set_task(spec, self._base_tube, self.starts.base_table)
     # =================================================================================
     # setup helpers
     # =================================================================================
