@@ -207,10 +207,7 @@ def test_barrier_module_runs_without_the_rest_of_the_package() -> None:
 
 
 #: modules that still use another module's private names, each with the reason
-PRIVATE_NAMES_ALLOWED = {
-    f"{PACKAGE}.envs.omni_robot_vector": "rewritten in the shield-core redesign (one env model "
-    "for the single and the vector env replaces its use of omni_robot's private names)",
-}
+PRIVATE_NAMES_ALLOWED: dict[str, str] = {}
 
 
 def _is_private(name: str) -> bool:
@@ -329,8 +326,6 @@ MAX_LINES_COMPILED = 150
 LONG_FUNCTIONS_ALLOWED = {
     "sttcbf_gym/shields/": "rewritten in the shield-core redesign",
     "sttcbf_gym/qp.py": "rewritten in the shield-core redesign",
-    "sttcbf_gym/envs/omni_robot.py": "rewritten in the shield-core redesign",
-    "sttcbf_gym/envs/omni_robot_vector.py": "rewritten in the shield-core redesign",
     "sttcbf_gym/envs/point_mass.py": "rewritten in the shield-core redesign",
     "sttcbf_gym/envs/multi_uav.py": "rewritten in the shield-core redesign",
     "sttcbf_gym/envs/uav_model.py": "rewritten in the shield-core redesign",

@@ -18,12 +18,17 @@ from gymnasium.vector import AutoresetMode
 
 import sttcbf_gym  # noqa: F401 - registers OmniRobotPTRAS-v0 (with its vector entry point)
 from sttcbf_gym.envs.omni_robot import OmniRobotPTRASEnv
+from sttcbf_gym.envs.omni_robot_model import TubeTable
 from sttcbf_gym.envs.omni_robot_vector import OmniRobotPTRASVectorEnv, TubePool
 from sttcbf_gym.shields import STTCBFShield
 from sttcbf_gym.shields.batched import BatchedSTTCBFShield
 
 TOL = 1e-12
 OBS_TOL = 1e-6  # observations are float32: one rounding of values up to 3
+# the single and the batched shield are two implementations (numpy, compiled) of the filter:
+# in closed loop their last-bit differences grow over an episode (measured: up to 8.4e-13 in
+# u_executed before the robot's env model was shared, 1.4e-12 after, test seed 21)
+SHIELD_TOL = 0.0  # one shield core on bitwise equal states: equal decisions
 
 
 # ------------------------------------------------------------------------------------------
@@ -149,14 +154,16 @@ def run_equivalence(
                     continue
                 ss = inf["shield"]
                 np.testing.assert_allclose(
-                    vs["executed_action"][i], ss["executed_action"], rtol=0, atol=TOL
+                    vs["executed_action"][i], ss["executed_action"], rtol=0, atol=SHIELD_TOL
                 )
-                np.testing.assert_allclose(vs["u_executed"][i], ss["u_executed"], rtol=0, atol=TOL)
+                np.testing.assert_allclose(
+                    vs["u_executed"][i], ss["u_executed"], rtol=0, atol=SHIELD_TOL
+                )
                 np.testing.assert_allclose(vs["policy_action"][i], ss["policy_action"], atol=0)
                 for key in ("status", "verified", "intervened", "rounds", "backend"):
                     assert vs[key][i] == ss[key], (key, vs[key][i], ss[key])
                 for key in ("b", "correction_norm", "slack", "tightening"):
-                    assert vs[key][i] == pytest.approx(ss[key], rel=TOL, abs=TOL), key
+                    assert vs[key][i] == pytest.approx(ss[key], rel=TOL, abs=SHIELD_TOL), key
                 if math.isfinite(ss["verified_margin"]):
                     assert vs["verified_margin"][i] == pytest.approx(ss["verified_margin"], abs=TOL)
                 else:
@@ -293,6 +300,30 @@ def test_unshielded_equivalence_random_layouts_and_time_limit() -> None:
     counts = run_equivalence(venv, NextStepSingles(envs), steps=150, seed=seed)
     assert counts["ends"] >= 2 * N
     assert len(venv.tube_pool) >= N  # each episode has its own layout and tube
+
+
+def test_unshielded_trajectories_are_bitwise_equal_to_single_envs() -> None:
+    """One model, two front ends: the same row functions and reset give the same bits."""
+    N, seed = 4, 5
+    venv = OmniRobotPTRASVectorEnv(N)
+    ref = NextStepSingles([OmniRobotPTRASEnv() for _ in range(N)])
+    rng = np.random.default_rng(seed)
+    obs_v, _ = venv.reset(seed=seed)
+    obs_s, _ = ref.reset(seed)
+    np.testing.assert_array_equal(obs_v, obs_s)
+    ends = 0
+    for _ in range(150):
+        a = rng.uniform(-1.0, 1.0, (N, 3))
+        obs_v, r_v, te_v, tr_v, info_v = venv.step(a)
+        obs_s, r_s, te_s, tr_s, infos = ref.step(a)
+        np.testing.assert_array_equal(obs_v, obs_s)
+        np.testing.assert_array_equal(r_v, r_s)
+        np.testing.assert_array_equal(te_v, te_s)
+        np.testing.assert_array_equal(tr_v, tr_s)
+        np.testing.assert_array_equal(info_v["x"], np.array([i["x"] for i in infos]))
+        np.testing.assert_array_equal(info_v["spec"]["b"], [i["spec"]["b"] for i in infos])
+        ends += int(te_s.sum() + tr_s.sum())
+    assert ends >= N  # resets were exercised
 
 
 def test_shielded_equivalence_with_single_shields() -> None:
@@ -465,22 +496,19 @@ def test_batched_shield_api_and_errors() -> None:
 
 def test_tube_pool_dedupes_counts_and_evicts() -> None:
     single = OmniRobotPTRASEnv()
-    times = np.array([single._time_of(k) for k in range(single.max_steps + 1)])
+    times = single.instant_times()
     pool = TubePool(times, idle_cap=1)
     t1 = single.tube
-    s1 = pool.acquire(t1, single._base_table, single.task_spec)
-    assert pool.acquire(t1, single._base_table, single.task_spec) == s1
+    s1 = pool.acquire(t1, single.starts.base_table, single.task_spec)
+    assert pool.acquire(t1, single.starts.base_table, single.task_spec) == s1
     assert pool.refs[s1] == 2 and len(pool) == 1
-    np.testing.assert_array_equal(
-        pool.env_tab[:, pool.index(np.array([s1]), np.array([0]))][:, 0], single._base_table(0.0)
-    )
+    col = pool.index(np.array([s1]), np.array([0]))
+    np.testing.assert_array_equal(pool.env_tab[:, col][:, 0], single.starts.base_table(0.0))
     pool.release(s1)
     pool.release(s1)
     assert len(pool) == 1  # idle, still cached
     other = OmniRobotPTRASEnv(disturbance_bound=0.0).tube
-    from sttcbf_gym.envs.omni_robot import _TubeTable
-
-    s2 = pool.acquire(other, _TubeTable(other), single.task_spec)
+    s2 = pool.acquire(other, TubeTable(other), single.task_spec)
     pool.release(s2)  # two idle slots > idle_cap: the oldest is evicted
     assert len(pool) == 1 and pool.tubes[s1] is None
 

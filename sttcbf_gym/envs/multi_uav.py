@@ -362,11 +362,12 @@ class MultiUAVPayloadEnv(gym.Env):
     until reached). Reset adds ``synthesis_time`` (s, of the cached tube).
 
     ## Shield protocol (:mod:`sttcbf_gym.protocol`)
-    ``tube``, ``barrier``, ``relative_degree = 2``, ``control_period``,
-    ``disturbance_bound`` (above), ``input_lower = -a_max``, ``input_upper = a_max``
-    (m/s^2), ``shield_time()``, ``shield_output()`` = (p, p_dot), ``shield_dynamics()`` =
-    (0, I_3), ``action_to_input``/``input_to_action``, ``shield_predict(u, taus)`` (nominal
-    double integrator) and the optional ``shield_accel_bound(u)`` = |u|. The task spec is
+    ``plant`` (:func:`sttcbf_gym.plants.double_integrator`: the feedback-linearized payload),
+    ``shield_state()`` = ((p, p_dot), ()), ``tube``, ``barrier``, ``relative_degree = 2``,
+    ``control_period``, ``disturbance_bound`` (above), ``input_lower = -a_max``,
+    ``input_upper = a_max`` (m/s^2), ``shield_time()``, ``action_to_input``/``input_to_action``,
+    ``input_rate_limit`` with ``initial_input()``; ``shield_output()``, ``shield_dynamics()``,
+    ``shield_predict(u, taus)`` and ``shield_accel_bound(u)`` remain as views of the plant. The task spec is
     ``task_spec`` (``env.spec`` is Gymnasium's ``EnvSpec``, set by ``gymnasium.make``); the
     time is ``t``. :class:`TubeCentrePolicy` is a reference controller that tracks the tube
     centre; :meth:`measure_tracking` measures the control stack.
