@@ -367,10 +367,11 @@ class MultiUAVPayloadEnv(gym.Env):
     ``control_period``, ``disturbance_bound`` (above), ``input_lower = -a_max``,
     ``input_upper = a_max`` (m/s^2), ``shield_time()``, ``action_to_input``/``input_to_action``,
     ``input_rate_limit`` with ``initial_input()``; ``shield_output()``, ``shield_dynamics()``,
-    ``shield_predict(u, taus)`` and ``shield_accel_bound(u)`` remain as views of the plant. The task spec is
-    ``task_spec`` (``env.spec`` is Gymnasium's ``EnvSpec``, set by ``gymnasium.make``); the
-    time is ``t``. :class:`TubeCentrePolicy` is a reference controller that tracks the tube
-    centre; :meth:`measure_tracking` measures the control stack.
+    ``shield_predict(u, taus)`` and ``shield_accel_bound(u)`` remain as views of the plant.
+    The task spec is ``task_spec`` (``env.spec`` is Gymnasium's ``EnvSpec``, set by
+    ``gymnasium.make``); the time is ``t``. :class:`TubeCentrePolicy` is a reference
+    controller that tracks the tube centre; :meth:`measure_tracking` measures the control
+    stack.
 
     ## Copies
     ``copy.copy``, ``copy.deepcopy`` and ``pickle`` give an independent environment with its

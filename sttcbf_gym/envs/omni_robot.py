@@ -232,7 +232,8 @@ class OmniRobotPTRASEnv(gym.Env):
     by at most w_bar control_period), ``input_lower``/``input_upper``, and the methods of
     :mod:`sttcbf_gym.protocol`: ``plant`` (:func:`sttcbf_gym.plants.omni_robot`: the closed-form
     nominal motion, |x_i_dot| <= ||(v1, v2)||, |x_i_ddot| <= |omega| ||(v1, v2)||) and
-    ``shield_state()`` (the plant state row (x1, x2, theta) and an empty parameter row). The task spec is ``task_spec`` (``env.spec`` is Gymnasium's
+    ``shield_state()`` (the plant state row (x1, x2, theta) and an empty parameter row).
+    The task spec is ``task_spec`` (``env.spec`` is Gymnasium's
     ``EnvSpec``, set by ``gymnasium.make``), the state ``state`` and the time ``t``.
     The raw amplitude w_bar is ``w_bar``.
     """
