@@ -81,7 +81,6 @@ from sttcbf_gym import jsonio
 from sttcbf_gym.cli import ArgumentParser, UsageError, run_main
 from sttcbf_gym.controllers import ZeroPolicy
 from sttcbf_gym.envs.layouts import default_spec
-from sttcbf_gym.qp import QPResult
 from sttcbf_gym.quiet import quiet_stdout
 from sttcbf_gym.shields import STTCBFShield
 from sttcbf_gym.spec import Box, ReachWindow, Spec, UnsafeBox
@@ -174,25 +173,6 @@ def _random_actions(n: int, seed: int, dim: int = 3) -> NDArray[np.float32]:
     return np.random.default_rng(seed).uniform(-1.0, 1.0, size=(n, dim)).astype(np.float32)
 
 
-class _RecordingSolver:
-    """Wraps ``shield.solver``: records every (u_ref, a, beta) the shield solves."""
-
-    def __init__(self, inner: Any) -> None:
-        self.inner = inner
-        self.rows: list[tuple[FloatArray, FloatArray, float]] = []
-
-    def solve(
-        self, u_ref: Any, a: Any, beta: float, lo: Any = None, hi: Any = None
-    ) -> QPResult:
-        self.rows.append(
-            (np.array(u_ref, dtype=np.float64), np.array(a, dtype=np.float64), float(beta))
-        )
-        return self.inner.solve(u_ref, a, beta, lo, hi)
-
-    def __getattr__(self, name: str) -> Any:
-        return getattr(self.inner, name)
-
-
 def _run_steps(
     env: gym.Env,
     n_steps: int,
@@ -263,21 +243,25 @@ def section_machine(cfg: Config) -> dict[str, Any]:
 
 
 def _record_rows(cfg: Config) -> tuple[list[tuple[FloatArray, FloatArray, float]], int]:
-    """QP rows of real shielded episodes (random actions, backend "fast")."""
+    """QP rows (u_ref, a, beta, scaled as the core solves them) of real shielded episodes
+    (random actions): the row of every step, from ``STTCBFShield.row``."""
     env = STTCBFShield(gym.make(ROBOT_ID))
-    rec = _RecordingSolver(env.solver)
-    env.solver = rec  # type: ignore[assignment]
     actions = _random_actions(100_000, cfg.seed + 1)
+    rows: list[tuple[FloatArray, FloatArray, float]] = []
     k = 0
     for ep in range(cfg.record_episodes):
         env.reset(seed=cfg.seed + ep)
         done = False
         while not done:
-            _, _, terminated, truncated, _ = env.step(actions[k % len(actions)])
+            a_pol = actions[k % len(actions)]
+            a, beta, _ = env.row()
+            scale = max(float(np.abs(a).max()), 1e-12)
+            rows.append((env.unwrapped.action_to_input(a_pol), a / scale, beta / scale))
+            _, _, terminated, truncated, _ = env.step(a_pol)
             k += 1
             done = bool(terminated or truncated)
     env.close()
-    return rec.rows, k
+    return rows, k
 
 
 def section_shield_us_per_step(cfg: Config) -> dict[str, Any]:

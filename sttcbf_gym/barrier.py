@@ -110,8 +110,9 @@ def barrier_at(gam: F2, y: F1, a1: float, a2: float, order: int, work: F2,
     e, de, e_t, inv_r = work[0], work[1], work[2], work[3]
     for i in range(n):
         lo, hi = gam[0, i], gam[0, n + i]
-        inv_r[i] = 2.0 / (hi - lo)
-        e[i] = (y[i] - 0.5 * (hi + lo)) * inv_r[i]
+        r = 0.5 * (hi - lo)  # (the operations of Tube.center_radius: the same bits)
+        inv_r[i] = 1.0 / r
+        e[i] = (y[i] - 0.5 * (hi + lo)) / r
     b = b_of_error(e, a1, a2, order, de, b_xx, work[4:6])
     if order == 0:
         return b, 0.0, 0.0

@@ -32,7 +32,7 @@ from sttcbf_gym.envs.point_mass import PointMassEnv
 from sttcbf_gym.shields import STTCBFShield
 from sttcbf_gym.spec import Box, ReachWindow, Spec
 from sttcbf_gym.stress import SquareWave, dense_violation, make_policy
-from sttcbf_gym.viability import synthesize_viable_tube
+from sttcbf_gym.viability import ViabilityError, synthesize_viable_tube
 
 HERE = Path(__file__).resolve().parent
 
@@ -138,15 +138,14 @@ def test_finding_3_rd2_edge_start_is_never_silent() -> None:
         assert info["terminated"] and info["spec"]["violation"] == "unverified"
 
 
-@pytest.mark.xfail(strict=True, reason="relative degree 2 has no viability theorem: the "
-                   "reset checks admit this start, the first step cannot be verified")
 def test_finding_3_rd2_edge_start_is_refused_or_safe() -> None:
     """What issue 12 asks: refused at reset by name, or a verified first step with b >= 0.
-    Fails today (strict xfail: it turns red once the shield handles it; drop the mark)."""
+    The shield's first-period check (docs/theory.md §10.6) refuses this start by name."""
     env, sh = _rd2_edge_start()
     try:
         sh.reset(seed=0)
-    except ValueError:
+    except ViabilityError as exc:
+        assert "no input verifies the first period" in str(exc)
         return
     info, b_min = _rd2_first_step(env, sh)
     assert info["shield"]["verified"] and b_min >= 0.0, (info["shield"], b_min)
