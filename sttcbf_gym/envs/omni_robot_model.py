@@ -47,6 +47,7 @@ from numpy.polynomial.legendre import leggauss
 from numpy.typing import NDArray
 
 from sttcbf_gym import compile_notice
+from sttcbf_gym.barrier import b_of_error as barrier_b_of_error
 from sttcbf_gym.disturbance import checked_user_disturbance, hold_times, worst_case
 from sttcbf_gym.envs.layouts import random_obstacles, with_obstacles
 from sttcbf_gym.envs.motion_check import check_motion
@@ -320,20 +321,14 @@ def cos_sin(
     return math.cos(x), math.sin(x), 2.0 * (hs * hs)
 
 
-@njit(cache=True, nogil=True, error_model="numpy", inline="always")
-def _tanh(x: float) -> float:
-    """tanh(x) = 1 - 2 / (exp(2 x) + 1): one exp (libm's tanh costs ~3x more; absolute
-    error a few 1e-16)."""
-    return 1.0 - 2.0 / (math.exp(2.0 * x) + 1.0)
-
-
-@njit(cache=True, nogil=True, error_model="numpy", inline="always")
+@njit(cache=True, nogil=True, inline="always")
 def b_of_error(e1: float, e2: float, a1: float, a2: float) -> float:
-    """b of the normalized error e = (x - c) / r (docs/theory.md §2), n = 2."""
-    z1 = a1 * e1 * _tanh(a2 * e1)
-    z2 = a1 * e2 * _tanh(a2 * e2)
-    zm = max(z1, z2)
-    return 1.0 - (zm + math.log(1.0 + math.exp(-abs(z1 - z2)))) / a1
+    """b of the normalized error e = (x - c) / r, n = 2 (:func:`sttcbf_gym.barrier.b_of_error`,
+    docs/theory.md §2)."""
+    e = np.empty(2)
+    e[0], e[1] = e1, e2
+    tmp = np.empty((2, 2))
+    return barrier_b_of_error(e, a1, a2, 0, e, tmp, tmp)
 
 
 @njit(cache=True, nogil=True, error_model="numpy")
