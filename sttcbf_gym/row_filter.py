@@ -9,7 +9,8 @@ and runs the plant's compiled entry on the selected rows.
 from __future__ import annotations
 
 import math
-from collections.abc import Sequence
+import operator
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 
 import numpy as np
@@ -21,7 +22,7 @@ from sttcbf_gym.plant import Plant
 from sttcbf_gym.tube import Tube
 from sttcbf_gym.viability import SpanTables
 
-__all__ = ["STATUS_NAMES", "FilterOptions", "RowFilter"]
+__all__ = ["STATUS_NAMES", "FilterOptions", "RowFilter", "TubeTables", "pack_tubes"]
 
 FloatArray = NDArray[np.float64]
 IntArray = NDArray[np.int64]
@@ -56,26 +57,61 @@ def _levels(dt: float, n_verify: int) -> tuple[FloatArray, IntArray]:
     return levels, counts
 
 
-def pack_tubes(tubes: Sequence[Tube]) -> tuple[FloatArray, ...]:
-    """The ``tubes`` tuple of :func:`sttcbf_gym.shield_core.filter_rows` (padded to the
-    largest number of spans)."""
-    n = tubes[0].n
-    K = max(t.n_spans for t in tubes)
-    S = len(tubes)
-    starts = np.zeros((S, K))
-    taylor = np.zeros((S, K, 4, 2 * n))
-    rate, accel, r_low = np.zeros((S, K, n)), np.zeros((S, K, n)), np.ones((S, K, n))
-    for s, tube in enumerate(tubes):
-        if tube.n != n:
-            raise ValueError(f"all tubes must have the same n; got {tube.n} and {n}")
+class TubeTables:
+    """The ``tubes`` tuple of :func:`sttcbf_gym.shield_core.filter_rows`, kept per slot: a
+    slot is refilled only when its tube changes (a vector env's pool changes a few slots at
+    a time), the arrays grow when the slots or spans outgrow them."""
+
+    def __init__(self) -> None:
+        self.refs: list[Tube | None] = []
+        self.arrays: tuple[FloatArray, ...] | None = None
+
+    def update(self, tubes: Sequence[Tube],
+               on_new: Callable[[Tube], None] | None = None) -> tuple[FloatArray, ...]:
+        """The arrays for ``tubes``; ``on_new(tube)`` runs once for every tube that enters
+        a slot (before it is used)."""
+        if len(tubes) == len(self.refs) and all(map(operator.is_, tubes, self.refs)):
+            assert self.arrays is not None
+            return self.arrays
+        self._fit(tubes)
+        for s, tube in enumerate(tubes):
+            if self.refs[s] is not tube:
+                if on_new is not None:
+                    on_new(tube)
+                self._fill(s, tube)
+        assert self.arrays is not None
+        return self.arrays
+
+    def _fit(self, tubes: Sequence[Tube]) -> None:
+        n = tubes[0].n
+        if any(t.n != n for t in tubes):
+            raise ValueError(f"all tubes must have the same n; got {sorted({t.n for t in tubes})}")
+        S, K = len(tubes), max(t.n_spans for t in tubes)
+        a = self.arrays
+        if a is not None and a[0].shape[0] >= S and a[0].shape[1] >= K and a[4].shape[2] == n:
+            self.refs += [None] * (S - len(self.refs))
+            return
+        S2 = max(S, 2 * (0 if a is None else a[0].shape[0]))
+        K2 = max(K, 0 if a is None else a[0].shape[1])
+        self.arrays = (np.zeros((S2, K2)), np.zeros((S2, K2, 4, 2 * n)),
+                       np.ones(S2, dtype=np.int64), np.ones(S2), np.zeros((S2, K2, n)),
+                       np.zeros((S2, K2, n)), np.ones((S2, K2, n)))  # fmt: skip
+        self.refs = [None] * S
+
+    def _fill(self, s: int, tube: Tube) -> None:
+        assert self.arrays is not None
+        starts, taylor, n_spans, t_c, rate, accel, r_low = self.arrays
         k = tube.n_spans
         tab = SpanTables.of(tube)
-        starts[s, :k] = tube.span_starts
-        taylor[s, :k] = tube.span_taylor
+        starts[s, :k], taylor[s, :k] = tube.span_starts, tube.span_taylor
+        n_spans[s], t_c[s] = k, tube.t_c
         rate[s, :k], accel[s, :k], r_low[s, :k] = tab.rate, tab.accel, tab.r_low
-    n_spans = np.array([t.n_spans for t in tubes], dtype=np.int64)
-    t_c = np.array([t.t_c for t in tubes])
-    return (starts, taylor, n_spans, t_c, rate, accel, r_low)
+        self.refs[s] = tube
+
+
+def pack_tubes(tubes: Sequence[Tube]) -> tuple[FloatArray, ...]:
+    """The ``tubes`` tuple of :func:`sttcbf_gym.shield_core.filter_rows` for these tubes."""
+    return TubeTables().update(tubes)
 
 
 class RowFilter:
@@ -129,15 +165,13 @@ class RowFilter:
         self.outi = np.zeros((N, core.N_OUTI), dtype=np.int64)
         self.all_rows = np.arange(N, dtype=np.int64)
         self._tubes: tuple[FloatArray, ...] | None = None
-        self._tube_ids: tuple[int, ...] = ()
+        self._tables = TubeTables()
 
-    def set_tubes(self, tubes: Sequence[Tube]) -> None:
-        """The tubes the rows refer to through ``slot`` (repacked only when they change)."""
-        ids = tuple(id(t) for t in tubes)
-        if ids != self._tube_ids:
-            self._tubes = pack_tubes(tubes)
-            self._tube_ids = ids
-            self._tube_refs = list(tubes)  # (keeps the ids valid)
+    def set_tubes(self, tubes: Sequence[Tube],
+                  on_new: Callable[[Tube], None] | None = None) -> None:  # fmt: skip
+        """The tubes the rows refer to through ``slot`` (a slot is refilled only when its tube
+        changes; ``on_new`` runs on each tube that enters)."""
+        self._tubes = self._tables.update(tubes, on_new)
 
     def run(self, rows: IntArray | None = None, mode: int = core.MODE_FILTER) -> None:
         """Run the compiled entry on ``rows`` (default: all) with the current inputs."""

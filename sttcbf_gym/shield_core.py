@@ -17,8 +17,9 @@ enters through three compiled functions, ``dynamics``, ``output`` and ``predict`
 
 The functions that receive the plant's functions are inlined into the plant's entry
 (``inline="always"``): numba would otherwise store a compiled function passed through a loop as
-a process-specific address, which its on-disk cache refuses. Nothing here knows an
-environment or Gymnasium; the float and integer parameters are packed in
+a process-specific address, which its on-disk cache refuses. The steps they call are compiled
+once each (their own small helpers inlined into them), so an entry stays quick to compile.
+Nothing here knows an environment or Gymnasium; the float and integer parameters are packed in
 ``cf`` and ``ci`` (indices ``C_*``, ``I_*``); per-row floats in ``rowf`` (``R_*``); results in
 ``u_out``, ``outf`` (``O_*``) and ``outi`` (``OI_*``).
 """
@@ -117,7 +118,7 @@ BOX_LO, BOX_HI, BOX_K, BOX_RATE = range(4)
 # --------------------------------------------------------------------------------------------
 # the CBF row (docs/theory.md §4)
 # --------------------------------------------------------------------------------------------
-@njit(cache=True, nogil=True, inline="always")
+@njit(cache=True, nogil=True)
 def cbf_row(gam: F2, y: F1, ydot: F1, f: F1, g: F2, cf: F1, rd: int, k1: float, ws: F2,
             a_out: F1) -> tuple[float, float]:  # fmt: skip
     """Fill a = g^T b_x into ``a_out``; return (beta with nu = 0, b).
@@ -153,7 +154,7 @@ def cbf_row(gam: F2, y: F1, ydot: F1, f: F1, g: F2, cf: F1, rd: int, k1: float, 
 # --------------------------------------------------------------------------------------------
 # the tube on the coming period, and the input box
 # --------------------------------------------------------------------------------------------
-@njit(cache=True, nogil=True, inline="always")
+@njit(cache=True, nogil=True)
 def period_bounds(starts: F1, n_spans: int, t_c: float, rate: F2, accel: F2, r_low: F2,
                   t: float, dt: float, out: F2) -> None:  # fmt: skip
     """Per axis on [t, t + dt] (B-spline convex hull, docs/theory.md §7.1): out[0] = R (max
@@ -227,7 +228,7 @@ def error_rate_box(gam0: F2, gam1: F2, y: F1, ydot: F1, f: F1, g: F2, cf: F1, bo
 # --------------------------------------------------------------------------------------------
 # sampled-data verification (docs/theory.md §7)
 # --------------------------------------------------------------------------------------------
-@njit(cache=True, nogil=True, inline="always")
+@njit(cache=True, nogil=True)
 def cannot_fail(b: float, V: F1, gdot: F1, per: F2, cf: F1, rd: int) -> bool:
     """True when the held input cannot bring b below b_margin within one period: the
     first-order worst-case drop L max_i (V_i + w + 2 R_i) dt / r_low_i (docs/theory.md (7.8))
@@ -298,7 +299,7 @@ def ensure_sample(Y: F2, k: int, t: float, taus: F1, tube: tuple, cf: F1, ws: F2
         have[k] = stamp
 
 
-@njit(cache=True, nogil=True, inline="always")
+@njit(cache=True, nogil=True)
 def verify_level(Y: F2, t: float, taus: F1, npts: int, V: F1, A: F1, has_accel: bool,
                  tube: tuple, per: F2, cf: F1, rd: int, ws: F2, gam: F2, floor: float,
                  first: int, have: I1, stamp: int) -> tuple[float, int]:  # fmt: skip
@@ -365,6 +366,13 @@ def verify_input(predict, x: F1, p: F1, u: F1, t: float, tube: tuple, levels: F2
 # the backup input (docs/theory.md §7.8, §10)
 # --------------------------------------------------------------------------------------------
 @njit(cache=True, nogil=True)
+def backup_gain(dt: float) -> float:
+    """Largest feedback gain k_b of the backup: k_b dt <= 1/2 keeps every axis contracting
+    (docs/theory.md §10)."""
+    return min(5.0, 0.5 / dt)
+
+
+@njit(cache=True, nogil=True)
 def backup_velocity_row(c: F1, r: F1, c_end: F1, r_end: F1, y: F1, dt: float, v_auth: float,
                         out: F1) -> None:  # fmt: skip
     """Output velocity of the relative-degree-1 backup (docs/theory.md §10.2): with
@@ -381,7 +389,7 @@ def backup_velocity_row(c: F1, r: F1, c_end: F1, r_end: F1, y: F1, dt: float, v_
         out[i] = ff
         nff += ff * ff
         nfb += fb * fb
-    k = min(5.0, 0.5 / dt)
+    k = backup_gain(dt)
     if np.isfinite(v_auth) and nfb > 0.0:
         k = min(k, max(0.0, (v_auth - math.sqrt(nff)) / math.sqrt(nfb)))
     for i in range(n):
@@ -481,7 +489,7 @@ def backup_input(y: F1, ydot: F1, f: F1, g: F2, gam0: F2, gam_end: F2, cf: F1, r
 # --------------------------------------------------------------------------------------------
 # one row: the QP, then the candidates (docs/theory.md §7.8)
 # --------------------------------------------------------------------------------------------
-@njit(cache=True, nogil=True, inline="always")
+@njit(cache=True, nogil=True)
 def solve_qp(ur: F1, a_s: F1, beta_s: float, lo: F1, hi: F1, box: F2, cf: F1, u: F1,
              qpw: F2) -> tuple[bool, float]:  # fmt: skip
     """The exact row-plus-box QP ("hard first"); returns (relaxed, slack) in row units."""
@@ -540,7 +548,7 @@ def search(predict, x: F1, p: F1, t: float, ur: F1, a_s: F1, beta0: float, scale
     return BACKUP, 0.0, nu, rounds, False, margin  # u is u_bk (theta = 1)
 
 
-@njit(cache=True, nogil=True, inline="always")
+@njit(cache=True, nogil=True)
 def step_box(gam0: F2, gam_end: F2, y: F1, ydot: F1, f: F1, g: F2, rowf: F1, u_prev: F1,
              cf: F1, rd: int, box: F2, lo: F1, hi: F1) -> None:  # fmt: skip
     """The input box of this step into lo, hi: physical bounds, the error-rate box (rd 2)

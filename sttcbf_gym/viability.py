@@ -37,6 +37,7 @@ from sttcbf_gym.barrier import (
     phi_second_sup,
     validate_parameters,
 )
+from sttcbf_gym.shield_core import backup_gain, backup_velocity_row
 from sttcbf_gym.spec import Spec
 from sttcbf_gym.tube import InfeasibleSpecError, Tube, synthesize_tube
 
@@ -53,6 +54,7 @@ __all__ = [
     "backup_gain",
     "backup_velocity",
     "cached_check",
+    "check_max_b",
     "check_start",
     "check_start_rd2",
     "check_viability",
@@ -136,11 +138,6 @@ class SpanTables:
 # --------------------------------------------------------------------------------------------
 # the backup law
 # --------------------------------------------------------------------------------------------
-def backup_gain(dt: float) -> float:
-    """Largest feedback gain k of the backup: k dt <= 1/2 keeps every axis contracting."""
-    return min(5.0, 0.5 / dt)
-
-
 def backup_velocity(
     c: FloatArray,
     r: FloatArray,
@@ -160,16 +157,11 @@ def backup_velocity(
     the secant of the tube at constant e (feedforward) plus the feedback -k e r_end. The
     gain k = min(k_b, (v_auth - |v_ff|) / |v_fb|) keeps |v|_2 <= v_auth (``None``: k = k_b).
     """
-    e = (y - c) / r
-    ff = (c_end - c + e * (r_end - r)) / dt
-    fb = -e * r_end
-    k = backup_gain(dt)
-    if v_auth is not None:
-        nfb = math.sqrt(float(fb @ fb))
-        if nfb > 0.0:
-            nff = math.sqrt(float(ff @ ff))
-            k = min(k, max(0.0, (v_auth - nff) / nfb))
-    return ff + k * fb
+    out = np.empty(np.shape(y))
+    f64 = [np.ascontiguousarray(v, dtype=np.float64) for v in (c, r, c_end, r_end, y)]
+    # the shield core's compiled law (its one home; k_b = backup_gain(dt))
+    backup_velocity_row(*f64, float(dt), math.nan if v_auth is None else float(v_auth), out)
+    return out
 
 
 # --------------------------------------------------------------------------------------------
@@ -255,6 +247,19 @@ def _max_b(a1: float, n: int, b_margin: float) -> ViabilityCondition:
     return ViabilityCondition(
         "max_b", f"max b = 1 - ln(n)/a1 = {bmax:.6g} > b_margin = {b_margin:.6g}", bmax - b_margin
     )
+
+
+def check_max_b(a1: float, a2: float, n: int, b_margin: float) -> None:
+    """Raise ``ValueError`` for invalid barrier parameters and ``ViabilityError`` when
+    max b = 1 - ln(n)/a1 does not exceed b_margin (no step could then verify)."""
+    validate_parameters(a1, a2, n)
+    bmax = 1.0 - math.log(n) / a1
+    if not bmax > b_margin:
+        raise ViabilityError(
+            f"max_b: max b = 1 - ln(n)/a1 = {bmax:.6g} (a1 = {a1}, n = {n}) must exceed "
+            f"b_margin = {b_margin}: no state can end a step with b >= b_margin, so no step "
+            "can verify (lower b_margin or raise a1)"
+        )
 
 
 def check_viability(

@@ -22,7 +22,6 @@ is a deterministic function of seeds and actions.
 
 from __future__ import annotations
 
-import math
 import time
 import warnings
 from collections.abc import Sequence
@@ -35,7 +34,7 @@ from gymnasium.vector import VectorWrapper
 from numpy.typing import ArrayLike, NDArray
 
 from sttcbf_gym import shield_core as core
-from sttcbf_gym.barrier import STTBarrier, validate_parameters
+from sttcbf_gym.barrier import STTBarrier
 from sttcbf_gym.protocol import VECTOR_MEMBERS, check_protocol
 from sttcbf_gym.row_filter import FilterOptions, RowFilter
 from sttcbf_gym.shields.stt_cbf import validate_shield_options
@@ -44,8 +43,8 @@ from sttcbf_gym.tube import Tube
 from sttcbf_gym.viability import (
     UnverifiedStepError,
     UnverifiedStepWarning,
-    ViabilityError,
     cached_check,
+    check_max_b,
 )
 
 __all__ = ["BatchDecision", "BatchedSTTCBFShield"]
@@ -202,14 +201,13 @@ class BatchedSTTCBFShield(VectorWrapper):
         self.on_unverified = on_unverified
         self.viability = bool(viability)
         if self.viability:
-            self._check_max_b(self.plant.n)
+            check_max_b(self.a1, self.a2, self.plant.n, self.b_margin)
         self.last_decision: BatchDecision | None = None
         self.stats = {
             "steps": 0, "interventions": 0, "relaxed": 0, "unverified": 0, "unverified_episodes": 0
         }  # fmt: skip
         self._flagged = np.zeros(self.num_envs, dtype=bool)  # episode already counted/warned
         self.timing: dict[str, float] = {"filter_s": 0.0, "env_steps": 0}
-        self._checked: set[int] = set()  # ids of the tubes whose viability was checked
 
     def _set_parameters(self, K: NDArray[np.float64] | None, backend: str) -> None:
         """The attributes, the QP weight (diagonal) and the core's row filter for N rows."""
@@ -242,27 +240,15 @@ class BatchedSTTCBFShield(VectorWrapper):
             self._rf.rowf[:, core.R_HASPREV] = 1.0
             self._rf.UP[:] = 0.0 if self._u_start is None else self._u_start
 
-    def _check_max_b(self, n: int) -> None:
-        validate_parameters(self.a1, self.a2, n)
-        bmax = 1.0 - math.log(n) / self.a1
-        if not bmax > self.b_margin:
-            raise ViabilityError(
-                f"max_b: max b = 1 - ln(n)/a1 = {bmax:.6g} (a1 = {self.a1}, n = {n}) must "
-                f"exceed b_margin = {self.b_margin}: no step can verify (lower b_margin or "
-                "raise a1)"
-            )
-
     def _sync_tubes(self) -> None:
         """The env's tubes into the core (repacked when they change); viability per tube."""
         tubes, slot = self._base.shield_tubes()
         first = next(t for t in tubes if t is not None)
         packed = [first if t is None else t for t in tubes]  # (free slots: any valid tube)
-        self._rf.set_tubes(packed)
+        check = (self.viability and self.verify and self.relative_degree == 1
+                 and self.velocity_authority is not None)  # fmt: skip
+        self._rf.set_tubes(packed, self._check_tube if check else None)
         self._rf.slot = np.ascontiguousarray(slot, dtype=np.int64)
-        if self.viability and self.relative_degree == 1 and self.velocity_authority is not None:
-            for tube in packed:
-                if id(tube) not in self._checked and self.verify:
-                    self._check_tube(tube)
 
     def _check_tube(self, tube: Tube) -> None:
         report = cached_check(
@@ -270,7 +256,6 @@ class BatchedSTTCBFShield(VectorWrapper):
             dt=self.dt, b_margin=self.b_margin, n_verify=self.n_verify, accel_bound=True,
         )  # fmt: skip
         report.raise_if_failed("batched shield")
-        self._checked.add(id(tube))
 
     def _start_gains(self, rows: IntArray) -> None:
         """Relative degree 2: k1 per sub-env at the start of its episode (t = 0), raised as

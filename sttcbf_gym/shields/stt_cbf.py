@@ -94,6 +94,7 @@ from sttcbf_gym.viability import (
     ViabilityError,
     ViabilityReport,
     cached_check,
+    check_max_b,
     check_start,
     check_start_rd2,
 )
@@ -310,7 +311,7 @@ class STTCBFShield(gym.Wrapper, gym.utils.RecordConstructorArgs):
         self._ended_unverified = False
         tube0 = getattr(base, "tube", None)
         if self.viability and tube0 is not None:
-            self._check_max_b(tube0.n)
+            check_max_b(self.a1, self.a2, tube0.n, self.b_margin)
 
     def _set_parameters(self, backend: str, K: NDArray[np.float64] | None, dt: float) -> None:
         """The shield's attributes, the QP back-end and the core's row filter."""
@@ -337,16 +338,6 @@ class STTCBFShield(gym.Wrapper, gym.utils.RecordConstructorArgs):
             self.plant, o, dt=dt, w_bar=float(base.disturbance_bound), lo=self.lo, hi=self.hi,
             k_diag=np.diag(self.K), rate_limit=self._rate_limit, n_rows=1,
         )  # fmt: skip
-
-    def _check_max_b(self, n: int) -> None:
-        validate_parameters(self.a1, self.a2, n)
-        bmax = 1.0 - math.log(n) / self.a1
-        if not bmax > self.b_margin:
-            raise ViabilityError(
-                f"max_b: max b = 1 - ln(n)/a1 = {bmax:.6g} (a1 = {self.a1}, n = {n}) "
-                f"must exceed b_margin = {self.b_margin}: no state can end a step with "
-                "b >= b_margin, so no step can verify (lower b_margin or raise a1)"
-            )
 
     # -- tube bookkeeping ---------------------------------------------------------------------
     def _sync_tube(self) -> None:
@@ -399,7 +390,7 @@ class STTCBFShield(gym.Wrapper, gym.utils.RecordConstructorArgs):
         """The viability conditions for the current tube, plant and start (raises)."""
         assert self._tube is not None and self.barrier is not None
         tube = self._tube
-        self._check_max_b(tube.n)
+        check_max_b(self.a1, self.a2, tube.n, self.b_margin)
         t, y, ydot = self._output()
         start = check_start(float(self.barrier.value(t, y)), self.b_margin)
         if not start.holds:
