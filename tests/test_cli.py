@@ -105,6 +105,9 @@ def test_interrupt_leaves_no_output(tmp_path: Path) -> None:
         [sys.executable, str(SCRIPTS / "evaluate.py"), "--policy", "zero", "--episodes", "100",
          "--no-plots", "--out", "ev"],
         cwd=tmp_path, env=script_env(), stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+        # a test run started in the background (nohup ... &) ignores SIGINT, and a child
+        # inherits that: give the script the default handler, as in a terminal
+        preexec_fn=lambda: signal.signal(signal.SIGINT, signal.default_int_handler),
     )  # fmt: skip
     assert proc.stderr is not None
     # the first progress line (after 10 episodes) shows the run is under way
