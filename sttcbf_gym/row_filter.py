@@ -47,6 +47,21 @@ class FilterOptions:
     max_tightening: int = 8
     max_error_rate: float | None = None
 
+    @classmethod
+    def of_env(cls, base: object, *, alpha: float, k1: float, k2: float, a1: float | None,
+               a2: float | None, rho: float, verify: bool, n_verify: int, b_margin: float,
+               max_tightening: int, max_error_rate: float | None) -> FilterOptions:  # fmt: skip
+        """The shields' options; a1, a2 not given: the env's barrier's, else the env's own,
+        else 2."""
+        src = getattr(base, "barrier", None) or base
+        return cls(
+            alpha=float(alpha), k1=float(k1), k2=float(k2),
+            a1=float(a1 if a1 is not None else getattr(src, "a1", 2.0)),
+            a2=float(a2 if a2 is not None else getattr(src, "a2", 2.0)),
+            rho=float(rho), verify=bool(verify), n_verify=n_verify, b_margin=float(b_margin),
+            max_tightening=max_tightening, max_error_rate=max_error_rate,
+        )  # fmt: skip
+
 
 def _levels(dt: float, n_verify: int) -> tuple[FloatArray, IntArray]:
     """Sub-sample offsets of the four verification levels (n_verify * 4^k sub-intervals)."""

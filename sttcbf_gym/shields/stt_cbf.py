@@ -283,14 +283,10 @@ class STTCBFShield(gym.Wrapper, gym.utils.RecordConstructorArgs):
             correction_penalty=correction_penalty, max_error_rate=max_error_rate,
             on_unverified=on_unverified,
         )
-        # the barrier parameters: given, else the env's barrier's, else the env's own
-        env_barrier = getattr(base, "barrier", None) or base
-        self.options = FilterOptions(
-            alpha=float(alpha), k1=float(k1), k2=float(k2),
-            a1=float(a1 if a1 is not None else getattr(env_barrier, "a1", 2.0)),
-            a2=float(a2 if a2 is not None else getattr(env_barrier, "a2", 2.0)),
-            rho=float(rho), verify=bool(verify), n_verify=n_verify, b_margin=float(b_margin),
-            max_tightening=max_tightening, max_error_rate=max_error_rate,
+        self.options = FilterOptions.of_env(
+            base, alpha=alpha, k1=k1, k2=k2, a1=a1, a2=a2, rho=rho, verify=verify,
+            n_verify=n_verify, b_margin=b_margin, max_tightening=max_tightening,
+            max_error_rate=max_error_rate,
         )  # fmt: skip
         self._set_parameters(backend, K, dt)
         self.correction_penalty = float(correction_penalty)
