@@ -474,7 +474,9 @@ class OmniRobotPTRASEnv(gym.Env):
             max_episode_steps=None, held=self._held,
         )  # fmt: skip
         self._times = np.array([k * h for k in range(self._n_steps)] + [t_c])
+        self._times_list: list[float] = self._times.tolist()
         self._Z = np.zeros((1, model.NZ))
+        self._bind_views()
         self._I = np.zeros((1, model.NI), dtype=np.int64)
         self._DW = np.zeros((1, model.ND))
         self._DIST = np.zeros((1, 3 * model.NW))
@@ -598,25 +600,17 @@ class OmniRobotPTRASEnv(gym.Env):
             raise RuntimeError("call reset() before step()")
         if self._done:
             raise RuntimeError("step() called after the episode ended; call reset() first")
+        a0, a1, a2 = self._parse_action(action)
         act = self._act
-        act[0] = self._parse_action(action)
+        act[0, 0], act[0, 1], act[0, 2] = a0, a1, a2
         Z, R, F = self._Z, self._R, self._F
         t0 = self.t
-        k1 = self._k + 1
-        t1 = float(self._times[k1])
-        v1, v2, om = act[0, 0] * self.v_max, act[0, 1] * self.v_max, act[0, 2] * self.omega_max
+        k1 = int(self._I[0, model.I_K]) + 1
+        t1 = self._times_list[k1]
+        v1, v2, om = a0 * self.v_max, a1 * self.v_max, a2 * self.omega_max
         if self._held:
-            x1a, x2a, tha = Z[0, :3].tolist()
-            knots = model.held_plan(x1a, x2a, tha, t0, t1, v1, v2, om, self._held_w)
-            x1, x2, th = knots[-1][1:4]
-            Z[0, model.Z_X1], Z[0, model.Z_X2], Z[0, model.Z_TH] = x1, x2, th
-            Z[0, model.Z_CTH], Z[0, model.Z_STH] = math.cos(th), math.sin(th)
-            Z[0, model.Z_T] = t1
-            self._I[0, model.I_K] = k1
-            model.judge_row(
-                0, k1, t0, t1, v1, v2, om, x1a, x2a, self._fp, self._ip, Z, self._I,
-                self._boxes, self._moving, self._env_rows, self._obs, R, F,
-            )  # fmt: skip
+            knots = self._held_step(t0, t1, k1, v1, v2, om)
+            x1a, x2a, tha = knots[0][1:4]
         else:
             knots = None
             model.step_row(
@@ -626,22 +620,43 @@ class OmniRobotPTRASEnv(gym.Env):
             x1a, x2a, tha = self._old[0].tolist()
         self._last = (x1a, x2a, tha, t0, t1, v1, v2, om, knots)
         self.t = t1
-        x1, x2 = float(Z[0, model.Z_X1]), float(Z[0, model.Z_X2])
+        flags = F[0].tolist()
         if self.render_mode is not None:
-            self._history.append((x1, x2))
-        if F[0, model.F_NEAR]:
-            kind = self.between_instant_violation(self._last, x1, x2)
+            self._history.append((float(Z[0, model.Z_X1]), float(Z[0, model.Z_X2])))
+        if flags[model.F_NEAR]:
+            kind = self.between_instant_violation(self._last, float(Z[0, model.Z_X1]),
+                                                  float(Z[0, model.Z_X2]))  # fmt: skip
             if kind is not None:
                 model.apply_motion_violation(0, kind, k1, None, Z, R, F)
-        term, trunc, succ, viol, out, _, _ = F[0].tolist()
+                flags = F[0].tolist()
+        term, trunc, succ, viol, out = flags[:5]
         if term or trunc:
             self._done = True
         violation = ("outside_X" if out else "unsafe") if viol else None
-        b = float(R[0, model.R_B])
-        info = self._info(succ, 1.0 if viol else 0.0, viol, violation, b)
+        r = R[0].tolist()
+        info = self._info(succ, 1.0 if viol else 0.0, viol, violation, r[model.R_B])
         if self.render_mode == "human":
             self.render()
-        return self._obs[0].copy(), float(R[0, model.R_REWARD]), term, trunc, info
+        return self._obs[0].copy(), r[model.R_REWARD], term, trunc, info
+
+    def _held_step(
+        self, t0: float, t1: float, k1: int, v1: float, v2: float, om: float
+    ) -> list[tuple[float, ...]]:  # fmt: skip
+        """A step under a held (state-dependent) disturbance: the knots of the period's plan
+        (the first is the start state), the new state and the judge of the step."""
+        Z = self._Z
+        x1a, x2a, tha = Z[0, :3].tolist()
+        knots = model.held_plan(x1a, x2a, tha, t0, t1, v1, v2, om, self._held_w)
+        x1, x2, th = knots[-1][1:4]
+        Z[0, model.Z_X1], Z[0, model.Z_X2], Z[0, model.Z_TH] = x1, x2, th
+        Z[0, model.Z_CTH], Z[0, model.Z_STH] = math.cos(th), math.sin(th)
+        Z[0, model.Z_T] = t1
+        self._I[0, model.I_K] = k1
+        model.judge_row(
+            0, k1, t0, t1, v1, v2, om, x1a, x2a, self._fp, self._ip, Z, self._I, self._boxes,
+            self._moving, self._env_rows, self._obs, self._R, self._F,
+        )  # fmt: skip
+        return knots
 
     # =================================================================================
     # the motion between control instants
@@ -702,7 +717,8 @@ class OmniRobotPTRASEnv(gym.Env):
         self, success: bool, cost: float, violated: bool, violation: str | None, b: float
     ) -> dict[str, Any]:
         z = self._Z[0].tolist()
-        reached, left = bool(self._I[0, model.I_REACHED]), bool(self._I[0, model.I_LEFT])
+        ints = self._I[0].tolist()
+        reached = ints[model.I_REACHED] != 0
         return {
             "is_success": success,
             "cost": cost,
@@ -714,7 +730,7 @@ class OmniRobotPTRASEnv(gym.Env):
                 "min_clearance": z[model.Z_CLEAR],
                 "b": b,
             },
-            "stayed_in_target": reached and not left,
+            "stayed_in_target": reached and ints[model.I_LEFT] == 0,
             "t": self.t,
             "x": np.array(z[:3]),
         }
@@ -766,8 +782,14 @@ class OmniRobotPTRASEnv(gym.Env):
         return self.t
 
     def shield_state(self) -> tuple[FloatArray, FloatArray]:
-        """(x, p): the plant state row (x1, x2, theta) and the (empty) parameter row."""
-        return self._Z[0, :3].copy(), np.zeros(0)
+        """(x, p): the plant state row (x1, x2, theta) and the (empty) parameter row:
+        read-only views of the env's state (they follow it; copy to keep one)."""
+        return self._x_row, _NO_PARAMS
+
+    def _bind_views(self) -> None:
+        # a read-only view of the state row: the shield reads it every step without a copy
+        self._x_row = self._Z[0, :3]
+        self._x_row.flags.writeable = False
 
     def shield_output(self) -> tuple[FloatArray, None]:
         return self._Z[0, :2].copy(), None
@@ -775,7 +797,7 @@ class OmniRobotPTRASEnv(gym.Env):
     def shield_dynamics(self) -> tuple[FloatArray, FloatArray]:
         """(f, g) of y_dot = f + g u (:func:`sttcbf_gym.plants.omni_robot_dynamics`)."""
         f, g = np.zeros(2), np.zeros((2, 3))
-        plants.omni_robot_dynamics(self.shield_state()[0], _NO_PARAMS, f, g)
+        plants.omni_robot_dynamics(self._Z[0, :3], _NO_PARAMS, f, g)
         return f, g
 
     def action_to_input(self, action: FloatArray) -> FloatArray:
@@ -793,7 +815,7 @@ class OmniRobotPTRASEnv(gym.Env):
             raise ValueError(f"u must have shape (3,), got {np.shape(u)}")
         tau = np.ascontiguousarray(taus, dtype=np.float64).reshape(-1)
         pos, V, A = np.empty((tau.size, 2)), np.empty(2), np.empty(2)
-        plants.omni_robot_predict(self.shield_state()[0], _NO_PARAMS, uu, self.control_period,
+        plants.omni_robot_predict(self._Z[0, :3], _NO_PARAMS, uu, self.control_period,
                                   tau, pos, V, A)  # fmt: skip
         return pos, V
 
@@ -826,4 +848,9 @@ class OmniRobotPTRASEnv(gym.Env):
 
     # the picture is a cache of matplotlib objects: copies and pickles draw their own
     def __getstate__(self) -> dict[str, Any]:
-        return {**self.__dict__, "_view": None}
+        return {**self.__dict__, "_view": None, "_x_row": None}
+
+    def __setstate__(self, state: dict[str, Any]) -> None:
+        # a copied view would no longer follow the state: bind it again
+        self.__dict__.update(state)
+        self._bind_views()

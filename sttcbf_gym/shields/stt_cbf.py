@@ -101,6 +101,8 @@ from sttcbf_gym.viability import (
 
 #: what the shield does when no candidate verifies (module docstring)
 ON_UNVERIFIED = ("raise", "terminate", "warn")
+#: tubes kept packed for the core (the current one and those of recent episodes)
+TUBE_POOL = 32
 
 __all__ = [
     "ON_UNVERIFIED",
@@ -274,6 +276,7 @@ class STTCBFShield(gym.Wrapper, gym.utils.RecordConstructorArgs):
         check_protocol(base)
         check_action_path(type(self).__name__, env, allow_wrappers)
         self._base = base
+        self._action_shape = self.action_space.shape
         self.plant: Plant = base.plant
         self.relative_degree = self.plant.relative_degree
         dt = float(base.control_period)
@@ -292,6 +295,9 @@ class STTCBFShield(gym.Wrapper, gym.utils.RecordConstructorArgs):
         self.correction_penalty = float(correction_penalty)
         self._u_prev: FloatArray | None = None
         self._tube: Tube | None = None
+        self._pool: list[Tube] = []
+        self._pool_used: list[int] = []
+        self._pool_clock = 0
         self.barrier: STTBarrier | None = None
         self.last_decision: ShieldDecision | None = None
         self.stats = {
@@ -334,6 +340,7 @@ class STTCBFShield(gym.Wrapper, gym.utils.RecordConstructorArgs):
             self.plant, o, dt=dt, w_bar=float(base.disturbance_bound), lo=self.lo, hi=self.hi,
             k_diag=np.diag(self.K), rate_limit=self._rate_limit, n_rows=1,
         )  # fmt: skip
+        self._bind_row()
 
     # -- tube bookkeeping ---------------------------------------------------------------------
     def _sync_tube(self) -> None:
@@ -349,13 +356,34 @@ class STTCBFShield(gym.Wrapper, gym.utils.RecordConstructorArgs):
         self._tube = tube
         self.n = tube.n
         self.barrier = STTBarrier(tube, self.a1, self.a2)
-        self._rf.set_tubes([tube])
+        self._rf.slot[0] = self._pool_slot(tube)
+
+    def _pool_slot(self, tube: Tube) -> int:
+        """The core's slot of ``tube``: the tubes of the last episodes stay packed (an env
+        that draws its tube from a cache switches tubes at most resets, and packing one
+        costs milliseconds); the least recently used slot is refilled when the pool is full."""
+        pool, used = self._pool, self._pool_used
+        self._pool_clock += 1
+        for s, known in enumerate(pool):
+            if known is tube:
+                used[s] = self._pool_clock
+                return s
+        if len(pool) < TUBE_POOL:
+            pool.append(tube)
+            used.append(self._pool_clock)
+            s = len(pool) - 1
+        else:
+            s = min(range(len(pool)), key=used.__getitem__)
+            pool[s], used[s] = tube, self._pool_clock
+        self._rf.set_tubes(pool)
+        return s
 
     def _output(self) -> tuple[float, FloatArray, FloatArray]:
         """(t, y, y_dot) of the plant now (y_dot is zero at relative degree 1)."""
         x, p = self._base.shield_state()
         y, ydot = np.zeros(self.plant.n), np.zeros(self.plant.n)
-        self.plant.output(np.asarray(x, dtype=np.float64), np.asarray(p, dtype=np.float64),
+        # (copies: the env's rows may be read-only views)
+        self.plant.output(np.array(x, dtype=np.float64), np.array(p, dtype=np.float64),
                           y, ydot)  # fmt: skip
         return float(self._base.shield_time()), y, ydot
 
@@ -438,7 +466,7 @@ class STTCBFShield(gym.Wrapper, gym.utils.RecordConstructorArgs):
         """g(x) of the plant now."""
         x, p = self._base.shield_state()
         f, g = np.zeros(self.plant.n), np.zeros((self.plant.n, self.plant.m))
-        self.plant.dynamics(np.asarray(x, dtype=np.float64), np.asarray(p, dtype=np.float64),
+        self.plant.dynamics(np.array(x, dtype=np.float64), np.array(p, dtype=np.float64),
                             f, g)  # fmt: skip
         return g
 
@@ -490,34 +518,51 @@ class STTCBFShield(gym.Wrapper, gym.utils.RecordConstructorArgs):
 
     # -- the filter ---------------------------------------------------------------------------
     def _check_action(self, action: Any) -> FloatArray:
-        shape = self.action_space.shape
-        try:
-            a = np.asarray(action, dtype=np.float64)
-        except (TypeError, ValueError) as exc:
-            raise ValueError(f"action must be numeric with shape {shape}: {exc}") from None
-        if a.shape != shape:
-            raise ValueError(f"action must have shape {shape}, got {a.shape}")
-        if not np.isfinite(a).all():
+        shape = self._action_shape
+        if type(action) is np.ndarray and action.shape == shape:
+            a = np.asarray(action, dtype=np.float64)  # (the common case: no further checks)
+        else:
+            try:
+                a = np.asarray(action, dtype=np.float64)
+            except (TypeError, ValueError) as exc:
+                raise ValueError(f"action must be numeric with shape {shape}: {exc}") from None
+            if a.shape != shape:
+                raise ValueError(f"action must have shape {shape}, got {a.shape}")
+        if not all(map(math.isfinite, a.flat)):
             raise ValueError(f"action must be finite, got {a.tolist()}")
         return a
 
+    def _bind_row(self) -> None:
+        """Views of row 0 of the core's arrays (allocated once by the row filter), so that a
+        step writes its inputs and reads its outputs without indexing afresh."""
+        rf = self._rf
+        self._x0, self._p0, self._rowf0 = rf.X[0], rf.P[0], rf.rowf[0]
+        self._ur0, self._up0, self._u0 = rf.UR[0], rf.UP[0], rf.U[0, 0]
+        self._outf0, self._outi0 = rf.outf[0], rf.outi[0]
+
+    def __setstate__(self, state: dict[str, Any]) -> None:
+        # copied views would no longer be the core's arrays: bind them again
+        self.__dict__.update(state)
+        self._bind_row()
+
     def _load_row(self, u_ref: FloatArray) -> None:
         """The core's inputs for the current state (one row)."""
-        self._sync_tube()
-        base, rf = self._base, self._rf
+        base = self._base
+        if base.tube is not self._tube:
+            self._sync_tube()
         x, p = base.shield_state()
-        rf.X[0] = x
+        self._x0[:] = x
         if p.size:
-            rf.P[0] = p
-        rowf = rf.rowf[0]
+            self._p0[:] = p
+        rowf = self._rowf0
         rowf[core.R_T] = base.shield_time()
         rowf[core.R_K1] = self.k1
         if self._u_prev is None:
             rowf[core.R_HASPREV] = 0.0
         else:
             rowf[core.R_HASPREV] = 1.0
-            rf.UP[0] = self._u_prev
-        rf.UR[0] = u_ref
+            self._up0[:] = self._u_prev
+        self._ur0[:] = u_ref
 
     def filter(self, action: Any) -> ShieldDecision:
         """Filter one policy action at the current state (does not step the env)."""
@@ -526,29 +571,33 @@ class STTCBFShield(gym.Wrapper, gym.utils.RecordConstructorArgs):
         base = self._base
         u_ref = np.asarray(base.action_to_input(a_pol), dtype=np.float64)
         self._load_row(u_ref)
-        rf = self._rf
         if self.backend == "fast":
-            rf.run()
+            self._rf.run()
         else:
             self._run_backend(u_ref)
-        u = rf.U[0, 0].copy()
-        outf, outi = rf.outf[0], rf.outi[0]
+        u = self._u0.copy()
+        out, outi = self._outf0.tolist(), self._outi0.tolist()
+        code, verified = outi[core.OI_STATUS], outi[core.OI_VERIFIED] == 1
         a_exec = np.asarray(base.input_to_action(u), dtype=np.float64)
-        np.clip(a_exec, -1.0, 1.0, out=a_exec)
-        diff = a_exec - a_pol
-        corr = math.sqrt(float(diff @ diff))
-        status, verified = STATUS_NAMES[outi[core.OI_STATUS]], bool(outi[core.OI_VERIFIED])
+        exec_list = a_exec.tolist()
+        if min(exec_list) < -1.0 or max(exec_list) > 1.0:  # rounding only
+            np.clip(a_exec, -1.0, 1.0, out=a_exec)
+            exec_list = a_exec.tolist()
+        corr = math.dist(exec_list, a_pol.tolist())
+        status = STATUS_NAMES[code]
         decision = ShieldDecision(
-            a_pol, a_exec, u_ref, u, corr > 1e-9, corr, float(outf[core.O_B]),
-            float(outf[core.O_SLACK]), status, verified, float(outf[core.O_MARGIN]),
-            float(outf[core.O_NU]), int(outf[core.O_ROUNDS]), self.backend,
-            time.perf_counter() - t_start,
+            a_pol, a_exec, u_ref, u, corr > 1e-9, corr, out[core.O_B], out[core.O_SLACK],
+            status, verified, out[core.O_MARGIN], out[core.O_NU], int(out[core.O_ROUNDS]),
+            self.backend, time.perf_counter() - t_start,
         )  # fmt: skip
         st = self.stats
         st["steps"] += 1
-        st["interventions"] += decision.intervened
-        st["relaxed"] += status == "relaxed"
-        st["unverified"] += not verified
+        if corr > 1e-9:
+            st["interventions"] += 1
+        if code == core.RELAXED:
+            st["relaxed"] += 1
+        if not verified:
+            st["unverified"] += 1
         self.timing["filter_s"] += decision.solve_time
         self.timing["env_steps"] += 1
         self.last_decision = decision
