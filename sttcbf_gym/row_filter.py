@@ -188,6 +188,16 @@ class RowFilter:
         changes; ``on_new`` runs on each tube that enters)."""
         self._tubes = self._tables.update(tubes, on_new)
 
+    def entry_args(self) -> tuple[object, ...]:
+        """The arguments :meth:`run` passes to ``plant.entry`` for all rows, the mode read from
+        ``ci[I_MODE]`` (a caller that runs the same rows every step calls
+        ``plant.entry(*args)`` itself; valid until the next :meth:`set_tubes`)."""
+        if self._tubes is None:
+            raise RuntimeError("no tube: call set_tubes() first")
+        return (self.all_rows, self.X, self.P, self.rowf, self.UR, self.UP, self.slot,
+                self._tubes, self.cf, self.ci, self.box, self.levels, self.nlev, self.U,
+                self.outf, self.outi)  # fmt: skip
+
     def run(self, rows: IntArray | None = None, mode: int = core.MODE_FILTER) -> None:
         """Run the compiled entry on ``rows`` (default: all) with the current inputs."""
         if self._tubes is None:

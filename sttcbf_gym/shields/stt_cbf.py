@@ -73,7 +73,7 @@ import math
 import time
 import warnings
 from collections.abc import Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, fields
 from typing import Any, SupportsFloat
 
 import gymnasium as gym
@@ -179,6 +179,16 @@ class ShieldDecision:
     backend: str
     solve_time: float
 
+    @classmethod
+    def of_values(cls, *values: Any) -> ShieldDecision:
+        """The decision of these field values, in field order (what the generated
+        ``__init__`` does without its per-field frozen ``__setattr__``: a step makes one)."""
+        obj = object.__new__(cls)
+        state = obj.__dict__
+        for name, value in zip(_DECISION_FIELDS, values, strict=True):
+            state[name] = value
+        return obj
+
     def as_info(self) -> dict[str, Any]:
         return {
             "policy_action": self.policy_action,
@@ -196,6 +206,9 @@ class ShieldDecision:
             "rounds": self.rounds,
             "backend": self.backend,
         }
+
+
+_DECISION_FIELDS = tuple(f.name for f in fields(ShieldDecision))
 
 
 class STTCBFShield(gym.Wrapper, gym.utils.RecordConstructorArgs):
@@ -376,6 +389,7 @@ class STTCBFShield(gym.Wrapper, gym.utils.RecordConstructorArgs):
             s = min(range(len(pool)), key=used.__getitem__)
             pool[s], used[s] = tube, self._pool_clock
         self._rf.set_tubes(pool)
+        self._entry_args = self._rf.entry_args()
         return s
 
     def _output(self) -> tuple[float, FloatArray, FloatArray]:
@@ -517,7 +531,8 @@ class STTCBFShield(gym.Wrapper, gym.utils.RecordConstructorArgs):
         return True
 
     # -- the filter ---------------------------------------------------------------------------
-    def _check_action(self, action: Any) -> FloatArray:
+    def _check_action(self, action: Any) -> tuple[FloatArray, list[float]]:
+        """The action as float64 (validated) and its components."""
         shape = self._action_shape
         if type(action) is np.ndarray and action.shape == shape:
             a = np.asarray(action, dtype=np.float64)  # (the common case: no further checks)
@@ -528,9 +543,10 @@ class STTCBFShield(gym.Wrapper, gym.utils.RecordConstructorArgs):
                 raise ValueError(f"action must be numeric with shape {shape}: {exc}") from None
             if a.shape != shape:
                 raise ValueError(f"action must have shape {shape}, got {a.shape}")
-        if not all(map(math.isfinite, a.flat)):
+        flat = a.ravel().tolist()
+        if not all(map(math.isfinite, flat)):
             raise ValueError(f"action must be finite, got {a.tolist()}")
-        return a
+        return a, flat
 
     def _bind_row(self) -> None:
         """Views of row 0 of the core's arrays (allocated once by the row filter), so that a
@@ -539,6 +555,7 @@ class STTCBFShield(gym.Wrapper, gym.utils.RecordConstructorArgs):
         self._x0, self._p0, self._rowf0 = rf.X[0], rf.P[0], rf.rowf[0]
         self._ur0, self._up0, self._u0 = rf.UR[0], rf.UP[0], rf.U[0, 0]
         self._outf0, self._outi0 = rf.outf[0], rf.outi[0]
+        self._ci, self._entry = rf.ci, self.plant.entry
 
     def __setstate__(self, state: dict[str, Any]) -> None:
         # copied views would no longer be the core's arrays: bind them again
@@ -567,25 +584,26 @@ class STTCBFShield(gym.Wrapper, gym.utils.RecordConstructorArgs):
     def filter(self, action: Any) -> ShieldDecision:
         """Filter one policy action at the current state (does not step the env)."""
         t_start = time.perf_counter()
-        a_pol = self._check_action(action)
+        a_pol, pol_list = self._check_action(action)
         base = self._base
         u_ref = np.asarray(base.action_to_input(a_pol), dtype=np.float64)
         self._load_row(u_ref)
         if self.backend == "fast":
-            self._rf.run()
+            self._ci[core.I_MODE] = core.MODE_FILTER
+            self._entry(*self._entry_args)
         else:
             self._run_backend(u_ref)
         u = self._u0.copy()
         out, outi = self._outf0.tolist(), self._outi0.tolist()
         code, verified = outi[core.OI_STATUS], outi[core.OI_VERIFIED] == 1
         a_exec = np.asarray(base.input_to_action(u), dtype=np.float64)
-        exec_list = a_exec.tolist()
+        exec_list = a_exec.ravel().tolist()
         if min(exec_list) < -1.0 or max(exec_list) > 1.0:  # rounding only
             np.clip(a_exec, -1.0, 1.0, out=a_exec)
-            exec_list = a_exec.tolist()
-        corr = math.dist(exec_list, a_pol.tolist())
+            exec_list = a_exec.ravel().tolist()
+        corr = math.dist(exec_list, pol_list)
         status = STATUS_NAMES[code]
-        decision = ShieldDecision(
+        decision = ShieldDecision.of_values(
             a_pol, a_exec, u_ref, u, corr > 1e-9, corr, out[core.O_B], out[core.O_SLACK],
             status, verified, out[core.O_MARGIN], out[core.O_NU], int(out[core.O_ROUNDS]),
             self.backend, time.perf_counter() - t_start,
