@@ -534,15 +534,12 @@ class STTCBFShield(gym.Wrapper, gym.utils.RecordConstructorArgs):
     def _check_action(self, action: Any) -> tuple[FloatArray, list[float]]:
         """The action as float64 (validated) and its components."""
         shape = self._action_shape
-        if type(action) is np.ndarray and action.shape == shape:
-            a = np.asarray(action, dtype=np.float64)  # (the common case: no further checks)
-        else:
-            try:
-                a = np.asarray(action, dtype=np.float64)
-            except (TypeError, ValueError) as exc:
-                raise ValueError(f"action must be numeric with shape {shape}: {exc}") from None
-            if a.shape != shape:
-                raise ValueError(f"action must have shape {shape}, got {a.shape}")
+        try:
+            a = np.asarray(action, dtype=np.float64)
+        except (TypeError, ValueError) as exc:
+            raise ValueError(f"action must be numeric with shape {shape}: {exc}") from None
+        if a.shape != shape:
+            raise ValueError(f"action must have shape {shape}, got {a.shape}")
         flat = a.ravel().tolist()
         if not all(map(math.isfinite, flat)):
             raise ValueError(f"action must be finite, got {a.tolist()}")
@@ -595,7 +592,7 @@ class STTCBFShield(gym.Wrapper, gym.utils.RecordConstructorArgs):
             self._run_backend(u_ref)
         u = self._u0.copy()
         out, outi = self._outf0.tolist(), self._outi0.tolist()
-        code, verified = outi[core.OI_STATUS], outi[core.OI_VERIFIED] == 1
+        code, verified = outi[core.OI_STATUS], outi[core.OI_VERIFIED] != 0
         a_exec = np.asarray(base.input_to_action(u), dtype=np.float64)
         exec_list = a_exec.ravel().tolist()
         if min(exec_list) < -1.0 or max(exec_list) > 1.0:  # rounding only
