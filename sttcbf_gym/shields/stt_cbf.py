@@ -358,10 +358,10 @@ class STTCBFShield(gym.Wrapper, gym.utils.RecordConstructorArgs):
     # -- tube bookkeeping ---------------------------------------------------------------------
     def _sync_tube(self) -> None:
         tube = self._base.tube
-        if tube is self._tube:
-            return
         if tube is None:
             raise RuntimeError("the environment has no tube yet: call reset() first")
+        if tube is self._tube:
+            return
         validate_parameters(self.a1, self.a2, tube.n)
         if tube.n != self.plant.n:
             raise ValueError(f"the tube has n = {tube.n} but the plant's output has n = "
@@ -562,8 +562,8 @@ class STTCBFShield(gym.Wrapper, gym.utils.RecordConstructorArgs):
     def _load_row(self, u_ref: FloatArray) -> None:
         """The core's inputs for the current state (one row)."""
         base = self._base
-        if base.tube is not self._tube:
-            self._sync_tube()
+        if base.tube is not self._tube or self._tube is None:
+            self._sync_tube()  # (raises when the env has no tube yet)
         x, p = base.shield_state()
         self._x0[:] = x
         if p.size:
