@@ -8,6 +8,7 @@ import pytest
 from sttcbf_gym.benchmarks import benchmark_vector
 
 
+@pytest.mark.slow
 def test_benchmark_vector_smoke(capsys: pytest.CaptureFixture[str]) -> None:
     res = benchmark_vector(sizes=(1, 16), min_time=0.02, warmup_steps=5)
     for n in (1, 16):

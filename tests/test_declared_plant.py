@@ -444,6 +444,7 @@ def _double_integrator_transition(x: np.ndarray, p: np.ndarray, u: np.ndarray, w
     return np.concatenate([x[:2] + dt * x[2:] + 0.5 * dt * dt * a, x[2:] + dt * a])
 
 
+@pytest.mark.slow
 def test_relative_degree_2_plant_is_shielded_on_the_dense_trajectory() -> None:
     from sttcbf_gym.plants import double_integrator
 

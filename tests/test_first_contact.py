@@ -517,6 +517,7 @@ def test_cold_cache_prints_the_notice_once_warm_cache_never(tmp_path: Path) -> N
     assert "compiling the numba kernels" not in warm.stderr, warm.stderr
 
 
+@pytest.mark.slow
 def test_benchmark_first_shielded_step_section() -> None:
     proc = subprocess.run(
         [sys.executable, str(ROOT / "scripts" / "benchmark.py"), "--quick", "--sections",

@@ -203,6 +203,7 @@ def _busy_workers() -> list[int]:
     return []
 
 
+@pytest.mark.slow
 def test_killed_worker_is_retried_and_every_cell_is_present(
     serial_small: Path, tmp_path: Path
 ) -> None:
@@ -245,6 +246,7 @@ TINY_TRAIN: dict[str, Any] = {
 }
 
 
+@pytest.mark.slow
 def test_training_runs_are_evaluated_and_reused(tmp_path: Path) -> None:
     cfg = SweepConfig.from_dict(
         {
