@@ -353,8 +353,8 @@ def test_disturbance_mode_validation() -> None:
         OmniRobotPTRASEnv(disturbance="adversarial")
     with pytest.raises(ValueError, match="disturbance must be one of"):
         PointMassEnv(_tiny_spec(), disturbance="max")
-    with pytest.raises(ValueError, match="supports only disturbance='random'"):
-        OmniRobotPTRASVectorEnv(2, disturbance="worst")
+    with pytest.raises(ValueError, match="disturbance must be one of"):
+        OmniRobotPTRASVectorEnv(2, disturbance="adversarial")
 
 
 @pytest.mark.parametrize(

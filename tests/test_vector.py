@@ -326,6 +326,50 @@ def test_unshielded_trajectories_are_bitwise_equal_to_single_envs() -> None:
     assert ends >= N  # resets were exercised
 
 
+def _push_right(t: float, x: np.ndarray) -> np.ndarray:
+    """A user disturbance at the bound (0.05) that depends on time and state."""
+    return np.array([0.05, -0.05 if x[1] > 0.5 else 0.05, 0.05 * math.sin(3.0 * t)])
+
+
+@pytest.mark.parametrize("mode", ["worst", "callable"])
+def test_held_disturbance_trajectories_are_bitwise_equal_to_single_envs(mode: str) -> None:
+    """"worst" and user disturbances: the vector env steps each row as the single env does."""
+    dist = "worst" if mode == "worst" else _push_right
+    kw = {"random_layout": True, "n_obstacles": 2, "disturbance": dist}
+    N, seed = 3, 8
+    venv = OmniRobotPTRASVectorEnv(N, **kw)
+    ref = NextStepSingles([OmniRobotPTRASEnv(**kw) for _ in range(N)])
+    rng = np.random.default_rng(seed)
+    obs_v, _ = venv.reset(seed=seed)
+    obs_s, _ = ref.reset(seed)
+    np.testing.assert_array_equal(obs_v, obs_s)
+    ends = viol = 0
+    for _ in range(130):
+        a = rng.uniform(-1.0, 1.0, (N, 3))
+        obs_v, r_v, te_v, tr_v, info_v = venv.step(a)
+        obs_s, r_s, te_s, tr_s, infos = ref.step(a)
+        np.testing.assert_array_equal(obs_v, obs_s)
+        np.testing.assert_array_equal(r_v, r_s)
+        np.testing.assert_array_equal(te_v, te_s)
+        np.testing.assert_array_equal(tr_v, tr_s)
+        np.testing.assert_array_equal(info_v["cost"], [i["cost"] for i in infos])
+        np.testing.assert_array_equal(info_v["spec"]["b"], [i["spec"]["b"] for i in infos])
+        ends += int(te_s.sum() + tr_s.sum())
+        viol += int(np.sum(info_v["cost"]))
+    assert ends >= N and viol > 0  # resets and violations (random actions) were exercised
+
+
+def test_batched_shield_under_worst_disturbance_matches_single_shields() -> None:
+    N, seed = 3, 4
+    venv = BatchedSTTCBFShield(OmniRobotPTRASVectorEnv(N, disturbance="worst"))
+    ref = NextStepSingles([STTCBFShield(OmniRobotPTRASEnv(disturbance="worst"))
+                           for _ in range(N)])  # fmt: skip
+    counts = run_equivalence(venv, ref, steps=220, seed=seed, policy="uniform", shielded=True)
+    assert counts["ends"] >= N
+    assert counts["violations"] == 0
+    assert venv.stats["unverified"] == 0
+
+
 def test_shielded_equivalence_with_single_shields() -> None:
     N, seed = 6, 3
     venv = BatchedSTTCBFShield(OmniRobotPTRASVectorEnv(N), correction_penalty=0.1)

@@ -53,9 +53,10 @@ Deviations from the single env
   ``SyncVectorEnv`` cannot even batch a None/float mix). ``info["spec"]["violation"]`` is an
   object array of ``None`` / ``"unsafe"`` / ``"outside_X"`` as in the single env.
 * ``render_mode`` must be ``None`` (no rendering of the batch); there is no ``trajectory()``.
-* ``disturbance`` must be ``"random"`` ("worst" and callables are evaluated per sub-step in
-  Python, against each sub-env's barrier: they raise ``ValueError`` here; use the single env,
-  e.g. through ``gym.make_vec(..., vectorization_mode="sync")``).
+* ``disturbance``: ``"random"`` runs in the compiled row loop. ``"worst"`` and callables are
+  evaluated per sub-step against each sub-env's own barrier, exactly as the single env does
+  (:func:`~sttcbf_gym.envs.omni_robot_model.held_plan`), one row at a time in Python: for
+  testing and adversarial evaluation, not for speed.
 * Options of ``reset``: ``x0`` (shape (2,) or (N, 2)), ``theta0`` (scalar or (N,)) and
   ``reset_mask``; with a mask only the masked sub-envs are reset (the info masks say which).
 * The statistics counters (``reset_count``, ``tube_resynthesized``, ``x0_resampled``) are
@@ -80,6 +81,7 @@ from gymnasium.vector import AutoresetMode, VectorEnv
 from gymnasium.vector.utils import batch_space
 from numpy.typing import ArrayLike, NDArray
 
+from sttcbf_gym.barrier import STTBarrier
 from sttcbf_gym.envs import omni_robot_model as model
 from sttcbf_gym.envs.omni_robot import OmniRobotPTRASEnv
 from sttcbf_gym.envs.omni_robot_model import (
@@ -330,12 +332,10 @@ class OmniRobotPTRASVectorEnv(VectorEnv):
         # the template single env: validates the arguments, synthesizes the cached tube once
         # and owns the reset's chooser (tube choice, layouts); it is never stepped
         self.single_env = base = OmniRobotPTRASEnv(**kwargs)
-        if base.disturbance_mode != "random":
-            raise ValueError(
-                f"the native vector env supports only disturbance='random', got "
-                f"{base.disturbance_mode!r}; for 'worst' or a callable use the single env, e.g. "
-                "gym.make_vec('OmniRobotPTRAS-v0', num_envs=N, vectorization_mode='sync', ...)"
-            )
+        self.disturbance_mode = base.disturbance_mode
+        # "worst" and callables are evaluated per sub-step against each row's barrier
+        self._held = base.disturbance_mode != "random"
+        self._barriers: dict[int, tuple[Tube, STTBarrier]] = {}
         self.starts = base.starts
         self.render_mode = None
         self.single_observation_space = base.observation_space
@@ -655,15 +655,19 @@ class OmniRobotPTRASVectorEnv(VectorEnv):
         F = np.empty((N, model.NF), dtype=np.bool_)
         old = np.empty((N, 3))
         pool = self.tube_pool
-        step_rows(
-            np.ascontiguousarray(act), self._times, self._fp, self._ip, self._ser, self._Z,
-            self._I, self._DW, pool.boxes, pool.moving, pool.env_rows, obs, R, F, old,
-        )  # fmt: skip
+        if self._held:
+            knots = self._step_held(act, obs, R, F, old)
+        else:
+            knots = None
+            step_rows(
+                np.ascontiguousarray(act), self._times, self._fp, self._ip, self._ser, self._Z,
+                self._I, self._DW, pool.boxes, pool.moving, pool.env_rows, obs, R, F, old,
+            )  # fmt: skip
         near = F[:, model.F_NEAR]
         if any_pending:
             near &= ~pending
         if near.any():
-            self._check_between(np.flatnonzero(near), act, old, R, F)
+            self._check_between(np.flatnonzero(near), act, old, R, F, knots)
         self._obs = obs
         reward = R[:, model.R_REWARD].copy()
         b = R[:, model.R_B].copy()
@@ -684,22 +688,70 @@ class OmniRobotPTRASVectorEnv(VectorEnv):
         self.timing["step_s"] += time.perf_counter() - t_start
         return obs, reward, terminated, truncated, info
 
+    def _step_held(
+        self, act: FloatArray, obs: NDArray[np.float32], R: FloatArray, F: BoolArray,
+        old: FloatArray,
+    ) -> list[list[tuple[Any, ...]]]:  # fmt: skip
+        """Every row's step under the held disturbance ("worst" or the user's callable), as
+        the single env steps it: :func:`~sttcbf_gym.envs.omni_robot_model.held_plan` on the
+        row's own barrier, then :func:`~sttcbf_gym.envs.omni_robot_model.judge_row`. Returns
+        each row's knots (for the check between the instants)."""
+        Z, IS, fp, ip, pool = self._Z, self._I, self._fp, self._ip, self.tube_pool
+        all_knots = []
+        for i in range(self.num_envs):
+            k1 = min(int(IS[i, model.I_K]) + 1, int(ip[model.Q_NSTEPS]))
+            t0, t1 = float(Z[i, model.Z_T]), float(self._times[k1])
+            v1, v2, om = (act[i] * self._scale).tolist()
+            x1a, x2a, tha = Z[i, :3].tolist()
+            old[i] = (x1a, x2a, tha)
+            w_of = self._held_w(i, v1, v2)
+            knots = model.held_plan(x1a, x2a, tha, t0, t1, v1, v2, om, w_of)
+            x1, x2, th = knots[-1][1:4]
+            Z[i, model.Z_X1], Z[i, model.Z_X2], Z[i, model.Z_TH] = x1, x2, th
+            Z[i, model.Z_CTH], Z[i, model.Z_STH] = math.cos(th), math.sin(th)
+            Z[i, model.Z_T] = t1
+            IS[i, model.I_K] = k1
+            model.judge_row(
+                i, k1, t0, t1, v1, v2, om, x1a, x2a, fp, ip, Z, IS, pool.boxes, pool.moving,
+                pool.env_rows, obs, R, F,
+            )  # fmt: skip
+            all_knots.append(knots)
+        return all_knots
+
+    def _held_w(
+        self, i: int, v1: float, v2: float
+    ) -> Callable[[float, float, float, float], tuple[float, float, float]]:
+        """Row i's held disturbance w(t, x1, x2, theta) for the period's input (v1, v2)."""
+        tube = self.tube_pool.tube_of(int(self._I[i, model.I_SLOT]))
+        slot = int(self._I[i, model.I_SLOT])
+        cached = self._barriers.get(slot)
+        if cached is None or cached[0] is not tube:
+            cached = self._barriers[slot] = (tube, STTBarrier(tube, self.a1, self.a2))
+        barrier, mode, t_c, w_bar = cached[1], self.disturbance_mode, tube.spec.t_c, self.w_bar
+
+        def w_of(t: float, x1: float, x2: float, th: float) -> tuple[float, float, float]:
+            return model.held_disturbance(mode, barrier, t_c, w_bar, t, x1, x2, th, v1, v2)
+
+        return w_of
+
     def _check_between(
-        self, rows: IntArray, act: FloatArray, old: FloatArray, R: FloatArray, F: BoolArray
-    ) -> None:
+        self, rows: IntArray, act: FloatArray, old: FloatArray, R: FloatArray, F: BoolArray,
+        knots: list[list[tuple[Any, ...]]] | None,
+    ) -> None:  # fmt: skip
         """The exact check of the motion between the instants for the flagged ``rows`` (the
         model's :func:`~sttcbf_gym.envs.omni_robot_model.motion_violation`, as the single env
-        runs it, on the row's spec and disturbance): a violation turns the step into a
-        violating step (cost, -10, termination, no success)."""
+        runs it, on the row's spec and disturbance, held ``knots`` included): a violation
+        turns the step into a violating step (cost, -10, termination, no success)."""
         Z, times = self._Z, self._times
         for i in rows.tolist():
             k1 = int(self._I[i, model.I_K])
             v1, v2, w = (act[i] * self._scale).tolist()
-            last = (*old[i].tolist(), float(times[k1 - 1]), float(times[k1]), v1, v2, w, None)
+            kn = None if knots is None else knots[i]
+            last = (*old[i].tolist(), float(times[k1 - 1]), float(times[k1]), v1, v2, w, kn)
             spec = self.tube_pool.tube_of(int(self._I[i, model.I_SLOT])).spec
             kind = model.motion_violation(
                 spec, last, float(Z[i, model.Z_X1]), float(Z[i, model.Z_X2]), self._DIST[i],
-                self._fp, self._ip, self._ser, False,
+                self._fp, self._ip, self._ser, kn is not None,
             )  # fmt: skip
             if kind is not None:
                 model.apply_motion_violation(i, kind, k1, self._max_episode_steps, Z, R, F)
