@@ -18,24 +18,35 @@ from typing import Any
 import gymnasium as gym
 import numpy as np
 from gymnasium import spaces
+from numba import njit
 from numpy.typing import ArrayLike, NDArray
 
 from sttcbf_gym import plants
-from sttcbf_gym.barrier import STTBarrier, validate_parameters
+from sttcbf_gym.barrier import STTBarrier, barrier_at, validate_parameters
 from sttcbf_gym.envs.frames import has_display
 from sttcbf_gym.envs.motion_check import MotionCheck, check_motion
 from sttcbf_gym.envs.uav_model import (
     GRAVITY,
+    STATE_P,
+    STATE_Q,
+    STATE_R,
+    STATE_RU,
+    STATE_V,
+    STATE_W,
     ControllerGains,
     PayloadController,
     UAVPayloadParams,
-    quat_to_rot,
+    link_wrenches,
+    rotor_wrenches,
+    state_size,
+    vehicle_state,
     write_urdf,
 )
 from sttcbf_gym.envs.uav_view import BoxStyle, Floor, FollowCamera, TranslucentBox
 from sttcbf_gym.quiet import drop_lines
 from sttcbf_gym.spec import Box, ReachWindow, Spec, SpecError, UnsafeBox
 from sttcbf_gym.tube import InfeasibleSpecError, Tube, synthesize_tube
+from sttcbf_gym.tube_eval import tube_eval
 from sttcbf_gym.validation import check_keys, strict_keywords
 from sttcbf_gym.validation import check_real as _real
 
@@ -172,6 +183,74 @@ def _tube_for(spec: Spec, x0: FloatArray, opts: dict[str, Any]) -> tuple[Tube, f
         _TUBE_CACHE.pop(next(iter(_TUBE_CACHE)))
     _TUBE_CACHE[key] = _CachedTube(tube, sec)
     return tube, sec, False
+
+
+# --------------------------------------------------------------------------------------------
+# compiled task helpers (once per control step; the physics is the bound, not these)
+# --------------------------------------------------------------------------------------------
+@njit(cache=True, nogil=True)
+def _hold_clear(P: FloatArray, V: FloatArray, h: float, x_lo: FloatArray, x_hi: FloatArray,
+                u_lo: FloatArray, u_hi: FloatArray, w_lo: FloatArray, w_hi: FloatArray,
+                w_t: FloatArray, t_prev: float, t: float) -> bool:  # fmt: skip
+    """True when the box of the hold's positions P (m, 3) grown by V h / 2 (V: the per-axis
+    speed bound) is inside X, off every unsafe box (u_lo, u_hi: (k, 3)) and inside every
+    window box (w_lo, w_hi; times w_t (j, 2)) active in [t_prev, t]: no piece can violate."""
+    lo, hi = np.empty(3), np.empty(3)
+    for a in range(3):
+        lo[a] = P[:, a].min() - 0.5 * V[a] * h
+        hi[a] = P[:, a].max() + 0.5 * V[a] * h
+        if not (lo[a] >= x_lo[a] and hi[a] <= x_hi[a]):
+            return False
+    for k in range(u_lo.shape[0]):
+        meets = True
+        for a in range(3):
+            meets = meets and lo[a] < u_hi[k, a] and u_lo[k, a] < hi[a]
+        if meets:
+            return False
+    for k in range(w_lo.shape[0]):
+        if w_t[k, 0] <= t and w_t[k, 1] >= t_prev:
+            for a in range(3):
+                if not (lo[a] >= w_lo[k, a] and hi[a] <= w_hi[k, a]):
+                    return False
+    return True
+
+
+@njit(cache=True, nogil=True)
+def _clearance(x: FloatArray, u_lo: FloatArray, u_hi: FloatArray) -> float:
+    """Distance of x to the nearest unsafe box (inf without any)."""
+    best = math.inf
+    for k in range(u_lo.shape[0]):
+        s = 0.0
+        for a in range(3):
+            d = max(max(u_lo[k, a] - x[a], x[a] - u_hi[k, a]), 0.0)
+            s += d * d
+        best = min(best, math.sqrt(s))
+    return best
+
+
+@njit(cache=True, nogil=True)
+def _observe_row(starts: FloatArray, taylor: FloatArray, n_spans: int, t_c: float, t: float,
+                 a1: float, a2: float, S: FloatArray, t_frac: float, wp: FloatArray,
+                 obs: FloatArray) -> float:  # fmt: skip
+    """The observation (float64, the ``OBS_NAMES`` order) of the vehicle state S (the
+    ``uav_model.STATE_*`` layout) into ``obs``; returns b(t, p). The tube-relative error
+    e is the barrier's (:func:`~sttcbf_gym.barrier.barrier_at`)."""
+    p = S[STATE_P : STATE_P + 3]
+    gam, work, unused = np.empty((1, 6)), np.empty((6, 3)), np.empty((3, 3))
+    tube_eval(starts, taylor, n_spans, t_c, t, 0, gam)
+    b = barrier_at(gam, p, a1, a2, 0, work, unused[0], unused, unused[1])[0]
+    for a in range(3):
+        obs[a] = p[a]
+        obs[3 + a] = S[STATE_V + a]
+        # body angular velocity R^T w
+        obs[10 + a] = (S[STATE_R + a] * S[STATE_W] + S[STATE_R + 3 + a] * S[STATE_W + 1]
+                       + S[STATE_R + 6 + a] * S[STATE_W + 2])  # fmt: skip
+        obs[14 + a] = wp[a] - p[a]
+        obs[17 + a] = work[0, a]
+    for a in range(4):
+        obs[6 + a] = S[STATE_Q + a]
+    obs[13] = t_frac
+    return b
 
 
 @dataclass
@@ -528,6 +607,9 @@ class MultiUAVPayloadEnv(gym.Env):
         self._remaining = np.concatenate([np.cumsum(legs[::-1])[::-1], [0.0]])
         self._wp_lo = np.array([w.box.lower for w in self.task_spec.windows[1:]])
         self._wp_hi = np.array([w.box.upper for w in self.task_spec.windows[1:]])
+        self._wp_times = np.array([[w.t_start, w.t_end] for w in self._grid_windows])
+        self._wp_list = [tuple(c) for c in wp.tolist()]
+        self._remaining_list = self._remaining.tolist()
         self._unsafe_lo = np.array([u.box.lower for u in self.task_spec.unsafe]).reshape(-1, 3)
         self._unsafe_hi = np.array([u.box.upper for u in self.task_spec.unsafe]).reshape(-1, 3)
 
@@ -550,10 +632,9 @@ class MultiUAVPayloadEnv(gym.Env):
 
         # -- physics ---------------------------------------------------------------------------
         self.controller = PayloadController(params, self.gains)
-        self._rotor_pos = [
-            [float(x), float(y), 0.0] for x, y in self.controller.rotors[:, :2]
-        ]
-        self._spin_kappa = self.controller.kappa * self.controller.rotors[:, 2]
+        # the inner loop's output buffers: rotor thrusts and per-UAV wrenches (N, 4)
+        self._thrust_buf = np.zeros((self.n_uavs, 4))
+        self._wrench_buf = np.zeros((self.n_uavs, 4))
         self._client: BulletClient | None = None
         self._connect()
 
@@ -705,48 +786,103 @@ class MultiUAVPayloadEnv(gym.Env):
     # physics
     # =========================================================================================
     def _read_raw(self) -> None:
-        """Query pybullet; keeps plain tuples (the inner loop works on floats)."""
+        """Query pybullet; keeps its plain tuples (the inner loop takes them as they are).
+
+        The link states are read with forward kinematics: without it pybullet reports the
+        UAV frames of before the last physics step, and the link frames it applies the next
+        LINK_FRAME forces in are the ones this call computes."""
         body, cid = self.body, self._cid
-        self._pos_t, self._orn_t = p.getBasePositionAndOrientation(body, physicsClientId=cid)
-        self._lin_t, self._ang_t = p.getBaseVelocity(body, physicsClientId=cid)
-        ls = p.getLinkStates(
-            body, self._uav_links, computeLinkVelocity=1, computeForwardKinematics=1,
-            physicsClientId=cid,
-        )
-        self._uq_t = [s[1] for s in ls]
-        self._uw_t = [s[7] for s in ls]
+        self._pos_t, self._orn_t = p.getBasePositionAndOrientation(body, cid)
+        self._lin_t, self._ang_t = p.getBaseVelocity(body, cid)
+        ls = p.getLinkStates(body, self._uav_links, 1, 1, cid)
+        self._uq_t = tuple([s[1] for s in ls])
+        self._uw_t = tuple([s[7] for s in ls])
 
     def _read_state(self) -> None:
         self._read_raw()
         self._sync_arrays()
 
     def _sync_arrays(self) -> None:
-        """numpy views of the last raw state (at control instants)."""
-        self._p = np.array(self._pos_t)
-        self._q = np.array(self._orn_t)
-        self._v = np.array(self._lin_t)
-        self._w = np.array(self._ang_t)
-        self._R = quat_to_rot(self._q)
-        self._Ru = quat_to_rot(np.array(self._uq_t))
-        self._wu = np.array(self._uw_t)
+        """numpy views of the last raw state (at control instants): one fresh array filled
+        by :func:`uav_model.vehicle_state`, so earlier views keep their values."""
+        n = self.n_uavs
+        S = np.empty(state_size(n))
+        vehicle_state(self._pos_t, self._orn_t, self._lin_t, self._ang_t, self._uq_t, self._uw_t,
+                      S)  # fmt: skip
+        self._state = S
+        self._p = S[STATE_P : STATE_P + 3]
+        self._v = S[STATE_V : STATE_V + 3]
+        self._q = S[STATE_Q : STATE_Q + 4]
+        self._w = S[STATE_W : STATE_W + 3]
+        self._R = S[STATE_R : STATE_R + 9].reshape(3, 3)
+        self._Ru = S[STATE_RU : STATE_RU + 9 * n].reshape(n, 3, 3)
+        self._wu = S[STATE_RU + 9 * n :].reshape(n, 3)
 
     def _hold(self, u: FloatArray, record: _Hold | None = None) -> bool:
-        """Hold the commanded acceleration u for one control period; True on a contact."""
-        cid, body = self._cid, self.body
-        thrusts = self.controller.thrusts
+        """Hold the commanded acceleration u for one control period; True on a contact.
+
+        Per physics step: the compiled control stack (:func:`uav_model.link_wrenches`) on
+        the state tuples of the previous step, then per UAV one force (its collective thrust
+        along body z at its centre of mass) and one torque (its rotors' moments and drag), the
+        physics step, and three state queries. A wrapper set on the controller instance's
+        ``thrusts`` (e.g. a recorder of the rotor thrusts) is honoured: it is then called at
+        every physics step with the state it expects and its thrusts are applied."""
+        if "thrusts" in self.controller.__dict__:
+            return self._hold_hooked(u, record)
+        cid, body, links = self._cid, self.body, self._uav_links
+        K = self.controller.packed()
+        thr, wr = self._thrust_buf, self._wrench_buf
+        h = self.physics_dt
+        uu = (float(u[0]), float(u[1]), float(u[2]))
+        p0, v0 = self._pos_t, self._lin_t
+        pos, orn, lin, ang, uq, uw = p0, self._orn_t, v0, self._ang_t, self._uq_t, self._uw_t
+        apply_f, apply_t, step = p.applyExternalForce, p.applyExternalTorque, p.stepSimulation
+        base_pose, base_vel, link_states = (
+            p.getBasePositionAndOrientation, p.getBaseVelocity, p.getLinkStates,
+        )
+        contacts = p.getContactPoints
+        LF, origin = p.LINK_FRAME, (0.0, 0.0, 0.0)
+        collide = self._collision_bodies
+        contact = False
+        ps, vs = [], []
+        for j in range(self.n_substeps):
+            link_wrenches(K, uu, p0, v0, j * h, pos, lin, orn, ang, uq, uw, thr, wr)
+            for link, (T, tx, ty, tz) in zip(links, wr.tolist()):  # noqa: B905
+                apply_f(body, link, (0.0, 0.0, T), origin, LF, cid)
+                apply_t(body, link, (tx, ty, tz), LF, cid)
+            step(cid)
+            pos, orn = base_pose(body, cid)
+            lin, ang = base_vel(body, cid)
+            ls = link_states(body, links, 1, 1, cid)  # (see _read_raw)
+            uq = tuple([s[1] for s in ls])
+            uw = tuple([s[7] for s in ls])
+            ps.append(pos)
+            vs.append(lin)
+            if not contact:
+                pts = contacts(bodyA=body, physicsClientId=cid)
+                if pts:
+                    contact = any(pt[2] in collide for pt in pts)
+        self._pos_t, self._orn_t, self._lin_t, self._ang_t = pos, orn, lin, ang
+        self._uq_t, self._uw_t = uq, uw
+        if record is not None:
+            record.t.extend([(j + 1) * h for j in range(self.n_substeps)])
+            record.p.extend(ps)
+            record.v.extend(vs)
+        self._sync_arrays()
+        return contact
+
+    def _hold_hooked(self, u: FloatArray, record: _Hold | None) -> bool:
+        """:meth:`_hold` through ``controller.thrusts`` (a wrapper on the instance): the same
+        physics, with the rotor thrusts it returns applied as their wrenches."""
+        cid, body, links = self._cid, self.body, self._uav_links
+        ctrl = self.controller
+        K = ctrl.packed()
         kp, kv = self.gains.k_pos, self.gains.k_vel
         h = self.physics_dt
         ux, uy, uz = (float(c) for c in u)
         (p0x, p0y, p0z), (v0x, v0y, v0z) = self._pos_t, self._lin_t
-        links = self._uav_links
-        rotor_pos = self._rotor_pos
-        s0, s1, s2, s3 = (float(c) for c in self._spin_kappa)
-        apply_f = p.applyExternalForce
-        apply_t = p.applyExternalTorque
-        step = p.stepSimulation
-        contacts = p.getContactPoints
-        LF = p.LINK_FRAME
-        collide = self._collision_bodies
+        wr = self._wrench_buf
+        LF, origin = p.LINK_FRAME, (0.0, 0.0, 0.0)
         contact = False
         for j in range(self.n_substeps):
             tau = j * h
@@ -757,25 +893,21 @@ class MultiUAVPayloadEnv(gym.Env):
                 uy + kp * (p0y + tau * v0y + hh * uy - py) + kv * (v0y + tau * uy - vy),
                 uz + kp * (p0z + tau * v0z + hh * uz - pz) + kv * (v0z + tau * uz - vz),
             )
-            thr = thrusts(a_des, self._orn_t, self._ang_t, self._uq_t, self._uw_t)
-            for link, ti in zip(links, thr):  # noqa: B905
-                t0, t1, t2, t3 = ti
-                apply_f(body, link, [0.0, 0.0, t0], rotor_pos[0], LF, physicsClientId=cid)
-                apply_f(body, link, [0.0, 0.0, t1], rotor_pos[1], LF, physicsClientId=cid)
-                apply_f(body, link, [0.0, 0.0, t2], rotor_pos[2], LF, physicsClientId=cid)
-                apply_f(body, link, [0.0, 0.0, t3], rotor_pos[3], LF, physicsClientId=cid)
-                drag = s0 * t0 + s1 * t1 + s2 * t2 + s3 * t3
-                apply_t(body, link, [0.0, 0.0, drag], LF, physicsClientId=cid)
-            step(physicsClientId=cid)
+            thr = ctrl.thrusts(a_des, self._orn_t, self._ang_t, self._uq_t, self._uw_t)
+            rotor_wrenches(K, np.asarray(thr, dtype=np.float64).reshape(-1, 4), wr)
+            for link, (T, tx, ty, tz) in zip(links, wr.tolist()):  # noqa: B905
+                p.applyExternalForce(body, link, (0.0, 0.0, T), origin, LF, cid)
+                p.applyExternalTorque(body, link, (tx, ty, tz), LF, cid)
+            p.stepSimulation(cid)
             self._read_raw()
             if record is not None:
                 record.t.append(tau + h)
-                record.p.append(np.array(self._pos_t))
-                record.v.append(np.array(self._lin_t))
+                record.p.append(self._pos_t)
+                record.v.append(self._lin_t)
             if not contact:
-                pts = contacts(bodyA=body, physicsClientId=cid)
+                pts = p.getContactPoints(bodyA=body, physicsClientId=cid)
                 if pts:
-                    contact = any(pt[2] in collide for pt in pts)
+                    contact = any(pt[2] in self._collision_bodies for pt in pts)
         self._sync_arrays()
         return contact
 
@@ -860,26 +992,31 @@ class MultiUAVPayloadEnv(gym.Env):
         if tube is not self.tube:
             self.tube, self.barrier = tube, barrier
 
-    def _check_action(self, action: Any) -> FloatArray:
+    def _check_action(self, action: Any) -> tuple[float, float, float]:
+        """The action as three floats in [-1, 1] (clipped by at most the tolerance)."""
         try:
             a = np.asarray(action, dtype=np.float64)
         except (TypeError, ValueError) as exc:
             raise ValueError(f"action must be numeric with shape (3,): {exc}") from None
         if a.shape != (3,):
             raise ValueError(f"action must have shape (3,), got {a.shape}")
-        if not np.all(np.isfinite(a)):
-            raise ValueError(f"action must be finite, got {a.tolist()}")
-        if np.any(np.abs(a) > 1.0 + _ACTION_TOL):
-            raise ValueError(f"action must lie in [-1, 1], got {a.tolist()}")
-        return np.clip(a, -1.0, 1.0)
+        x, y, z = a.tolist()
+        if not (math.isfinite(x) and math.isfinite(y) and math.isfinite(z)):
+            raise ValueError(f"action must be finite, got {[x, y, z]}")
+        lim = 1.0 + _ACTION_TOL
+        if abs(x) > lim or abs(y) > lim or abs(z) > lim:
+            raise ValueError(f"action must lie in [-1, 1], got {[x, y, z]}")
+        return (min(max(x, -1.0), 1.0), min(max(y, -1.0), 1.0), min(max(z, -1.0), 1.0))
 
     def step(self, action: Any) -> tuple[NDArray[np.float32], float, bool, bool, dict[str, Any]]:
         if not self._ready:
             raise RuntimeError("call reset() before step()")
         if self._done:
             raise RuntimeError("step() called after the episode ended; call reset() first")
-        u = self.action_to_input(self._check_action(action))
-        t_prev, p_prev, v_prev = self.t, self._p.copy(), self._v.copy()
+        ax, ay, az = self._check_action(action)
+        a_max = self.a_max
+        u = (ax * a_max, ay * a_max, az * a_max)  # (action_to_input on floats)
+        t_prev, p_prev, v_prev = self.t, self._p, self._v  # (_hold replaces the arrays)
         record = _Hold()
         contact = self._hold(u, record)
         if self.render_mode is not None:
@@ -965,21 +1102,26 @@ class MultiUAVPayloadEnv(gym.Env):
     # task helpers
     # =========================================================================================
     def _check_hold(
-        self, record: _Hold, t_prev: float, p_prev: FloatArray, v_prev: FloatArray
+        self, record: _Hold, t_prev: float, p_prev: ArrayLike, v_prev: ArrayLike
     ) -> MotionCheck:
         """The spec on the motion of the hold: every physics step's chord, with the margin
         of the speed bound max(|v_j|, |v_j+1|) per axis between the physics steps
-        (:mod:`sttcbf_gym.envs.motion_check`); windows on the control grid."""
+        (:mod:`sttcbf_gym.envs.motion_check`); windows on the control grid. First the
+        shortcut :func:`_hold_clear` (no piece can violate)."""
         spec = self.task_spec
         ts = [t_prev + tau for tau in record.t[:-1]] + [self.t]
-        ps, vs = [p_prev, *record.p], [v_prev, *record.v]
-        if self._hold_clear(np.array(ps), np.abs(np.array(vs)).max(axis=0), t_prev):
+        ps = np.array([p_prev, *record.p], dtype=np.float64)
+        vs = np.abs(np.array([v_prev, *record.v], dtype=np.float64))
+        X = spec.X
+        if _hold_clear(ps, vs.max(axis=0), self.physics_dt, X.lower, X.upper,
+                       self._unsafe_lo, self._unsafe_hi, self._wp_lo, self._wp_hi,
+                       self._wp_times, t_prev, self.t):  # fmt: skip
             return MotionCheck(False, False, (), True)
         out_x = unsafe = False
         missed: set[int] = set()
         for j in range(len(ts)):
             t0 = t_prev if j == 0 else ts[j - 1]
-            V = np.maximum(np.abs(vs[j]), np.abs(vs[j + 1]))
+            V = np.maximum(vs[j], vs[j + 1])
             c = check_motion(
                 spec.X, spec.unsafe, self._grid_windows, t0, ts[j], ps[j], ps[j + 1], V
             )
@@ -988,29 +1130,9 @@ class MultiUAVPayloadEnv(gym.Env):
             missed.update(c.missed)
         return MotionCheck(out_x, unsafe, tuple(sorted(missed)), True)
 
-    def _hold_clear(self, P: FloatArray, V: FloatArray, t_prev: float) -> bool:
-        """Shortcut: the box of all the hold's positions grown by V physics_dt / 2 (which
-        contains every physics step's envelope) is inside X, off every unsafe box and inside
-        every window active in the period; then no piece can violate."""
-        lo = P.min(axis=0) - 0.5 * V * self.physics_dt
-        hi = P.max(axis=0) + 0.5 * V * self.physics_dt
-        X = self.task_spec.X
-        if not (np.all(lo >= X.lower) and np.all(hi <= X.upper)):
-            return False
-        if self._unsafe_lo.size and bool(
-            np.any(np.all((lo < self._unsafe_hi) & (self._unsafe_lo < hi), axis=1))
-        ):
-            return False
-        for w in self._grid_windows:
-            if w.t_start <= self.t and w.t_end >= t_prev and not (
-                np.all(lo >= w.box.lower) and np.all(hi <= w.box.upper)
-            ):
-                return False
-        return True
-
     def _potential(self) -> float:
         i = self._wp_index
-        return -float(np.linalg.norm(self._wp_centers[i] - self._p) + self._remaining[i])
+        return -(math.dist(self._wp_list[i], self._pos_t) + self._remaining_list[i])
 
     def _in_unsafe(self, x: FloatArray) -> bool:
         if not self._unsafe_lo.size:
@@ -1019,32 +1141,19 @@ class MultiUAVPayloadEnv(gym.Env):
         return bool(inside.any())
 
     def _clearance(self, x: FloatArray) -> float:
-        if not self._unsafe_lo.size:
-            return math.inf
-        dd = np.maximum(np.maximum(self._unsafe_lo - x, x - self._unsafe_hi), 0.0)
-        return float(np.linalg.norm(dd, axis=1).min())
+        return _clearance(x, self._unsafe_lo, self._unsafe_hi)
 
     def _observe(self) -> tuple[NDArray[np.float32], float]:
-        t = min(self.t, self.tube.t_c)
-        y = self.tube.evaluate_scalar(t)[0]
-        lo, hi = y[:3], y[3:]
-        c, r = 0.5 * (lo + hi), 0.5 * (hi - lo)
-        e = (self._p - c) / r
-        b = float(self.barrier.value(t, self._p))
-        w_b = self._R.T @ self._w
-        obs = np.concatenate(
-            [
-                self._p,
-                self._v,
-                self._q,
-                w_b,
-                [self.t / self.task_spec.t_c],
-                self._wp_centers[self._wp_index] - self._p,
-                e,
-            ]
-        ).astype(np.float32)
-        np.clip(obs, self._obs_low, self._obs_high, out=obs)
-        return obs, b
+        tb = self.tube
+        t = min(self.t, tb.t_c)
+        obs = np.empty(len(OBS_NAMES))
+        b = _observe_row(tb.span_starts, tb.span_taylor, tb.n_spans, tb.t_c, t,
+                         self.barrier.a1, self.barrier.a2, self._state,
+                         self.t / self.task_spec.t_c, self._wp_centers[self._wp_index],
+                         obs)  # fmt: skip
+        out = obs.astype(np.float32)
+        np.clip(out, self._obs_low, self._obs_high, out=out)
+        return out, b
 
     def _info(
         self, success: bool, cost: float, violation: str | None, b: float

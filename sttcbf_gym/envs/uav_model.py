@@ -43,23 +43,39 @@ import os
 import tempfile
 from collections.abc import Sequence
 from dataclasses import dataclass, field
+from typing import Any
 
 import numpy as np
+from numba import njit
 from numpy.typing import NDArray
+
+from sttcbf_gym import compile_notice
 
 __all__ = [
     "ASSETS_DIR",
     "GRAVITY",
+    "STATE_P",
+    "STATE_Q",
+    "STATE_R",
+    "STATE_RU",
+    "STATE_V",
+    "STATE_W",
     "ControllerGains",
     "PayloadController",
     "UAVPayloadParams",
+    "link_wrenches",
+    "mix_rotors",
     "quat_to_rot",
+    "rotor_wrenches",
+    "state_size",
     "urdf_text",
+    "vehicle_state",
     "write_urdf",
 ]
 
 FloatArray = NDArray[np.float64]
 GRAVITY = 9.81
+compile_notice.install()  # one line on stderr when the inner-loop kernels compile
 
 
 @dataclass(frozen=True)
@@ -399,9 +415,22 @@ def write_urdf(params: UAVPayloadParams, directory: str | None = None) -> str:
 # --------------------------------------------------------------------------------------------
 # control stack
 # --------------------------------------------------------------------------------------------
-def _rot9(q: Sequence[float]) -> tuple[float, ...]:
-    """Row-major rotation matrix entries of a quaternion (x, y, z, w), as plain floats."""
-    x, y, z, w = q
+# The inner loop runs at the physics rate (240 Hz x N UAVs): it is compiled (numba) and works
+# on plain scalars; the tuples pybullet returns go in as they are (no array conversion per
+# physics step). Packed constants of a controller (one float64 array, see _pack):
+_K_N, _K_M, _K_KATT, _K_KRATE, _K_KUAV, _K_KUAVR, _K_KPOS, _K_KVEL = range(8)
+_K_CY, _K_SY, _K_TMAX = 8, 9, 10
+_K_JB = 11  # composite inertia J_b (3 x 3, row-major)
+_K_CB = 20  # composite centre of mass c_b (3)
+_K_JU = 23  # UAV inertia diagonal (3)
+_K_MIXINV = 26  # mix^-1 (4 x 4, row-major): rotor thrusts of (T, tau_x, tau_y, tau_z)
+_K_MIX = 42  # mix (4 x 4, row-major): (T, tau_x, tau_y, tau_z) of the rotor thrusts
+_K_APINV = 58  # A^+ (3N x 6, row-major)
+
+
+@njit(cache=True, nogil=True)
+def _rot9(x: float, y: float, z: float, w: float) -> tuple[float, ...]:
+    """Row-major rotation matrix entries of the quaternion (x, y, z, w)."""
     xx, yy, zz = x * x, y * y, z * z
     xy, xz, yz = x * y, x * z, y * z
     wx, wy, wz = w * x, w * y, w * z
@@ -409,59 +438,252 @@ def _rot9(q: Sequence[float]) -> tuple[float, ...]:
         1 - 2 * (yy + zz), 2 * (xy - wz), 2 * (xz + wy),
         2 * (xy + wz), 1 - 2 * (xx + zz), 2 * (yz - wx),
         2 * (xz - wy), 2 * (yz + wx), 1 - 2 * (xx + yy),
-    )
+    )  # fmt: skip
 
 
-def _mix(
-    mix_inv: list[list[float]], T: float, tau_x: float, tau_y: float, t_max: float
-) -> list[float]:
-    """Rotor thrusts for (collective T, roll and pitch torque, zero yaw torque).
+@njit(cache=True, nogil=True)
+def mix_rotors(
+    K: FloatArray, T: float, tau_x: float, tau_y: float, out: FloatArray
+) -> None:
+    """Rotor thrusts (into ``out``, 4) for (collective T, roll and pitch torque, zero yaw
+    torque), each in [0, t_max].
 
     Saturation keeps the collective (clipped to [0, 4 t_max]) and scales the torque down
     uniformly until every rotor is within [0, t_max]: a torque demand never changes the
     thrust the allocation asked for.
     """
+    t_max = K[_K_TMAX]
     if T < 0.0:
         T = 0.0
     elif T > 4.0 * t_max:
         T = 4.0 * t_max
     s = 1.0
-    out = []
-    for m0, m1, m2, _m3 in mix_inv:
-        b = m0 * T
-        d = m1 * tau_x + m2 * tau_y
-        out.append((b, d))
+    for r in range(4):
+        m = _K_MIXINV + 4 * r
+        b = K[m] * T
+        d = K[m + 1] * tau_x + K[m + 2] * tau_y
+        out[r] = d
         if b + d > t_max:
             s = min(s, (t_max - b) / d)
         elif b + d < 0.0:
             s = min(s, -b / d)
     if s < 0.0:
         s = 0.0
-    res = []
-    for b, d in out:
-        t = b + s * d
-        res.append(0.0 if t < 0.0 else (t_max if t > t_max else t))
-    return res
+    for r in range(4):
+        t = K[_K_MIXINV + 4 * r] * T + s * out[r]
+        out[r] = 0.0 if t < 0.0 else (t_max if t > t_max else t)
+
+
+@njit(cache=True, nogil=True)
+def _payload_wrench(
+    K: FloatArray, a_des: tuple[float, float, float], R: tuple[float, ...],
+    w: tuple[float, float, float],
+) -> tuple[float, float, float, float, float, float]:
+    """(F, tau) in the payload frame: feedback linearization of the vehicle for a_des (world)
+    and the attitude PD moment to level at the held yaw (:meth:`PayloadController.wrench`)."""
+    r00, r01, r02, r10, r11, r12, r20, r21, r22 = R
+    wx, wy, wz = w
+    bx = r00 * wx + r10 * wy + r20 * wz  # body angular velocity
+    by = r01 * wx + r11 * wy + r21 * wz
+    bz = r02 * wx + r12 * wy + r22 * wz
+    cy, sy = K[_K_CY], K[_K_SY]
+    e01 = cy * r01 + sy * r11
+    e02, e10 = cy * r02 + sy * r12, -sy * r00 + cy * r10
+    e12 = -sy * r02 + cy * r12
+    ex = 0.5 * (r21 - e12)
+    ey = 0.5 * (e02 - r20)
+    ez = 0.5 * (e10 - e01)
+    ka, kr = K[_K_KATT], K[_K_KRATE]
+    abx = -ka * ex - kr * bx
+    aby = -ka * ey - kr * by
+    abz = -ka * ez - kr * bz
+    j00, j01, j02 = K[_K_JB], K[_K_JB + 1], K[_K_JB + 2]
+    j10, j11, j12 = K[_K_JB + 3], K[_K_JB + 4], K[_K_JB + 5]
+    j20, j21, j22 = K[_K_JB + 6], K[_K_JB + 7], K[_K_JB + 8]
+    jwx = j00 * bx + j01 * by + j02 * bz
+    jwy = j10 * bx + j11 * by + j12 * bz
+    jwz = j20 * bx + j21 * by + j22 * bz
+    tx = j00 * abx + j01 * aby + j02 * abz + (by * jwz - bz * jwy)
+    ty = j10 * abx + j11 * aby + j12 * abz + (bz * jwx - bx * jwz)
+    tz = j20 * abx + j21 * aby + j22 * abz + (bx * jwy - by * jwx)
+    cbx, cby, cbz = K[_K_CB], K[_K_CB + 1], K[_K_CB + 2]
+    rcx = r00 * cbx + r01 * cby + r02 * cbz
+    rcy = r10 * cbx + r11 * cby + r12 * cbz
+    rcz = r20 * cbx + r21 * cby + r22 * cbz
+    awx = r00 * abx + r01 * aby + r02 * abz
+    awy = r10 * abx + r11 * aby + r12 * abz
+    awz = r20 * abx + r21 * aby + r22 * abz
+    cx1, cy1, cz1 = wy * rcz - wz * rcy, wz * rcx - wx * rcz, wx * rcy - wy * rcx  # w x r_c
+    M = K[_K_M]
+    Fx = M * (a_des[0] + (awy * rcz - awz * rcy) + (wy * cz1 - wz * cy1))
+    Fy = M * (a_des[1] + (awz * rcx - awx * rcz) + (wz * cx1 - wx * cz1))
+    Fz = M * (a_des[2] + GRAVITY + (awx * rcy - awy * rcx) + (wx * cy1 - wy * cx1))
+    fbx = r00 * Fx + r10 * Fy + r20 * Fz
+    fby = r01 * Fx + r11 * Fy + r21 * Fz
+    fbz = r02 * Fx + r12 * Fy + r22 * Fz
+    return fbx, fby, fbz, tx, ty, tz
+
+
+@njit(cache=True, nogil=True)
+def _uav_rotors(
+    K: FloatArray, i: int, R: tuple[float, ...], wb: tuple[float, float, float, float, float,
+    float], uq: tuple[float, float, float, float], uw: tuple[float, float, float],
+    out: FloatArray,
+) -> None:
+    """Allocation of the payload-frame wrench ``wb`` to UAV ``i`` and its thrust vectoring
+    (:meth:`PayloadController.rotor_thrusts`): its four rotor thrusts into ``out``."""
+    fbx, fby, fbz, tx, ty, tz = wb
+    a = _K_APINV + 18 * i
+    fx_b = K[a] * fbx + K[a + 1] * fby + K[a + 2] * fbz + K[a + 3] * tx + K[a + 4] * ty \
+        + K[a + 5] * tz
+    a += 6
+    fy_b = K[a] * fbx + K[a + 1] * fby + K[a + 2] * fbz + K[a + 3] * tx + K[a + 4] * ty \
+        + K[a + 5] * tz
+    a += 6
+    fz_b = K[a] * fbx + K[a + 1] * fby + K[a + 2] * fbz + K[a + 3] * tx + K[a + 4] * ty \
+        + K[a + 5] * tz
+    r00, r01, r02, r10, r11, r12, r20, r21, r22 = R
+    fx = r00 * fx_b + r01 * fy_b + r02 * fz_b  # the UAV's allocated force, world frame
+    fy = r10 * fx_b + r11 * fy_b + r12 * fz_b
+    fz = r20 * fx_b + r21 * fy_b + r22 * fz_b
+    u00, u01, zx, u10, u11, zy, u20, u21, zz = _rot9(uq[0], uq[1], uq[2], uq[3])
+    fn = math.sqrt(fx * fx + fy * fy + fz * fz)
+    if fn > 1e-9:
+        dx, dy, dz = fx / fn, fy / fn, fz / fn
+    else:
+        dx, dy, dz = 0.0, 0.0, 1.0
+    T = fx * zx + fy * zy + fz * zz
+    if T < 0.0:
+        T = 0.0
+    erx, ery, erz = zy * dz - zz * dy, zz * dx - zx * dz, zx * dy - zy * dx
+    ox, oy, oz = uw
+    wp = ox * zx + oy * zy + oz * zz
+    px, py, pz = ox - wp * zx, oy - wp * zy, oz - wp * zz
+    ku, kur = K[_K_KUAV], K[_K_KUAVR]
+    ax_ = ku * erx - kur * px
+    ay_ = ku * ery - kur * py
+    az_ = ku * erz - kur * pz
+    abx_ = u00 * ax_ + u10 * ay_ + u20 * az_
+    aby_ = u01 * ax_ + u11 * ay_ + u21 * az_
+    obx = u00 * ox + u10 * oy + u20 * oz
+    oby = u01 * ox + u11 * oy + u21 * oz
+    obz = zx * ox + zy * oy + zz * oz
+    Jx, Jy, Jz = K[_K_JU], K[_K_JU + 1], K[_K_JU + 2]
+    tau_x = Jx * abx_ + (oby * Jz * obz - obz * Jy * oby)
+    tau_y = Jy * aby_ + (obz * Jx * obx - obx * Jz * obz)
+    mix_rotors(K, T, tau_x, tau_y, out)
+
+
+@njit(cache=True, nogil=True)
+def _thrusts_kernel(
+    K: FloatArray, a: FloatArray, q: FloatArray, w: FloatArray, uq: FloatArray,
+    uw: FloatArray, out: FloatArray,
+) -> None:
+    R = _rot9(q[0], q[1], q[2], q[3])
+    wb = _payload_wrench(K, (a[0], a[1], a[2]), R, (w[0], w[1], w[2]))
+    for i in range(out.shape[0]):
+        _uav_rotors(K, i, R, wb, (uq[i, 0], uq[i, 1], uq[i, 2], uq[i, 3]),
+                    (uw[i, 0], uw[i, 1], uw[i, 2]), out[i])  # fmt: skip
+
+
+@njit(cache=True, nogil=True)
+def rotor_wrenches(K: FloatArray, thrusts: FloatArray, out: FloatArray) -> None:
+    """Per UAV, the wrench of its rotors (the rotor model, module docstring) in its body
+    frame: out[i] = (T, tau_x, tau_y, tau_z) = mix @ thrusts[i]; T acts along body z at the
+    centre of mass, (tau_x, tau_y) are the rotor thrusts' moments, tau_z the drag torque."""
+    for i in range(thrusts.shape[0]):
+        for r in range(4):
+            m = _K_MIX + 4 * r
+            out[i, r] = (K[m] * thrusts[i, 0] + K[m + 1] * thrusts[i, 1]
+                         + K[m + 2] * thrusts[i, 2] + K[m + 3] * thrusts[i, 3])  # fmt: skip
+
+
+@njit(cache=True, nogil=True)
+def link_wrenches(
+    K: FloatArray, u: tuple[float, float, float], p0: tuple[float, float, float],
+    v0: tuple[float, float, float], tau: float, pos: tuple[float, float, float],
+    lin: tuple[float, float, float], orn: tuple[float, float, float, float],
+    ang: tuple[float, float, float], uq: Any, uw: Any, thrusts: FloatArray, out: FloatArray,
+) -> None:
+    """One physics step of the whole control stack on pybullet's state tuples.
+
+    ``u``: the held command; ``p0``, ``v0``: the payload state at the start of the hold and
+    ``tau`` the time since (the optional in-period correction, :class:`ControllerGains`);
+    ``pos``, ``lin``, ``orn``, ``ang``: the payload's base state (world); ``uq``, ``uw``: the
+    UAVs' quaternions and angular velocities (world; tuples of N tuples). Fills ``thrusts``
+    (N, 4) with the rotor thrusts and ``out`` (N, 4) with their wrenches
+    (:func:`rotor_wrenches`).
+    """
+    kp, kv = K[_K_KPOS], K[_K_KVEL]
+    hh = 0.5 * tau * tau
+    a_des = (
+        u[0] + kp * (p0[0] + tau * v0[0] + hh * u[0] - pos[0])
+        + kv * (v0[0] + tau * u[0] - lin[0]),
+        u[1] + kp * (p0[1] + tau * v0[1] + hh * u[1] - pos[1])
+        + kv * (v0[1] + tau * u[1] - lin[1]),
+        u[2] + kp * (p0[2] + tau * v0[2] + hh * u[2] - pos[2])
+        + kv * (v0[2] + tau * u[2] - lin[2]),
+    )
+    R = _rot9(orn[0], orn[1], orn[2], orn[3])
+    wb = _payload_wrench(K, a_des, R, ang)
+    for i in range(thrusts.shape[0]):
+        _uav_rotors(K, i, R, wb, uq[i], uw[i], thrusts[i])
+    rotor_wrenches(K, thrusts, out)
+
+
+@njit(cache=True, nogil=True)
+def _rot_rows(q: FloatArray, out: FloatArray) -> None:
+    for k in range(q.shape[0]):
+        R = _rot9(q[k, 0], q[k, 1], q[k, 2], q[k, 3])
+        for m in range(9):
+            out[k, m] = R[m]
 
 
 def quat_to_rot(q: FloatArray) -> FloatArray:
     """Rotation matrices of quaternions (x, y, z, w), shape (..., 4) -> (..., 3, 3)."""
     q = np.asarray(q, dtype=np.float64)
-    x, y, z, w = q[..., 0], q[..., 1], q[..., 2], q[..., 3]
-    xx, yy, zz = x * x, y * y, z * z
-    xy, xz, yz = x * y, x * z, y * z
-    wx, wy, wz = w * x, w * y, w * z
-    R = np.empty((*q.shape[:-1], 3, 3))
-    R[..., 0, 0] = 1 - 2 * (yy + zz)
-    R[..., 0, 1] = 2 * (xy - wz)
-    R[..., 0, 2] = 2 * (xz + wy)
-    R[..., 1, 0] = 2 * (xy + wz)
-    R[..., 1, 1] = 1 - 2 * (xx + zz)
-    R[..., 1, 2] = 2 * (yz - wx)
-    R[..., 2, 0] = 2 * (xz - wy)
-    R[..., 2, 1] = 2 * (yz + wx)
-    R[..., 2, 2] = 1 - 2 * (xx + yy)
-    return R
+    flat = np.ascontiguousarray(q.reshape(-1, 4))
+    out = np.empty((flat.shape[0], 9))
+    _rot_rows(flat, out)
+    return out.reshape((*q.shape[:-1], 3, 3))
+
+
+#: layout of :func:`vehicle_state`'s output for N UAVs: payload position, velocity,
+#: quaternion, angular velocity (world), rotation matrix (row-major); then per UAV its
+#: rotation matrix, then per UAV its angular velocity (world)
+STATE_P, STATE_V, STATE_Q, STATE_W, STATE_R, STATE_RU = 0, 3, 6, 10, 13, 22
+
+
+def state_size(n_uavs: int) -> int:
+    return STATE_RU + 12 * n_uavs
+
+
+@njit(cache=True, nogil=True)
+def vehicle_state(
+    pos: tuple[float, float, float], orn: tuple[float, float, float, float],
+    lin: tuple[float, float, float], ang: tuple[float, float, float], uq: Any, uw: Any,
+    out: FloatArray,
+) -> None:
+    """The vehicle state as one float64 array (layout ``STATE_*``) from pybullet's tuples
+    (as for :func:`link_wrenches`)."""
+    for k in range(3):
+        out[STATE_P + k] = pos[k]
+        out[STATE_V + k] = lin[k]
+        out[STATE_W + k] = ang[k]
+    for k in range(4):
+        out[STATE_Q + k] = orn[k]
+    R = _rot9(orn[0], orn[1], orn[2], orn[3])
+    for m in range(9):
+        out[STATE_R + m] = R[m]
+    n = len(uq)
+    for i in range(n):
+        q = uq[i]
+        Ru = _rot9(q[0], q[1], q[2], q[3])
+        for m in range(9):
+            out[STATE_RU + 9 * i + m] = Ru[m]
+        w = uw[i]
+        for k in range(3):
+            out[STATE_RU + 9 * n + 3 * i + k] = w[k]
 
 
 @dataclass(frozen=True)
@@ -530,17 +752,28 @@ class PayloadController:
         self.t_max = P.rotor_thrust_max
         self.J_u = np.array(P.uav_inertia)
         self.yaw0 = 0.0
-        self._cy, self._sy = 1.0, 0.0
-        self._J_list = self.J_b.tolist()
-        self._c_list = self.c_b.tolist()
-        self._A_pinv_rows = [tuple(r) for r in self.A_pinv.tolist()]
-        self._Ju_list = self.J_u.tolist()
-        self._mix_inv_list = self.mix_inv.tolist()
+        self._packed: FloatArray | None = None
+        self._packed_for: tuple[ControllerGains, float] | None = None
 
     def set_yaw(self, yaw: float) -> None:
         """Yaw the payload attitude loop holds (radians)."""
         self.yaw0 = float(yaw)
-        self._cy, self._sy = math.cos(self.yaw0), math.sin(self.yaw0)
+
+    def packed(self) -> FloatArray:
+        """The constants of the compiled inner loop as one float64 array (the ``_K_*``
+        layout), rebuilt when the gains or the held yaw changed."""
+        key = (self.gains, self.yaw0)
+        if self._packed is None or self._packed_for != key:
+            g = self.gains
+            head = [self.n, self.M, g.k_att, g.k_rate, g.k_uav, g.k_uav_rate, g.k_pos,
+                    g.k_vel, math.cos(self.yaw0), math.sin(self.yaw0), self.t_max]  # fmt: skip
+            K = np.concatenate([
+                np.array(head, dtype=np.float64), self.J_b.ravel(), self.c_b, self.J_u,
+                self.mix_inv.ravel(), self.mix.ravel(), self.A_pinv.ravel(),
+            ])  # fmt: skip
+            assert K.size == _K_APINV + 18 * self.n
+            self._packed, self._packed_for = K, key
+        return self._packed
 
     def thrusts(
         self,
@@ -553,95 +786,19 @@ class PayloadController:
         """Rotor thrusts (N lists of 4) for the desired payload acceleration ``a_des`` (world).
 
         ``q``, ``w``: payload quaternion (x, y, z, w) and world angular velocity; ``uav_q``,
-        ``uav_w``: the same for every UAV. Plain-float implementation of :meth:`wrench`
-        followed by :meth:`rotor_thrusts` (identical results; about 10x faster for these
-        tiny sizes, which matters at 240 Hz).
+        ``uav_w``: the same for every UAV. The compiled scalar implementation of
+        :meth:`wrench` followed by :meth:`rotor_thrusts` (equal results; these numpy forms
+        are its reference), the code the environment runs at every physics step
+        (:func:`link_wrenches`).
         """
-        g = self.gains
-        r00, r01, r02, r10, r11, r12, r20, r21, r22 = _rot9(q)
-        wx, wy, wz = w
-        # body angular velocity
-        bx = r00 * wx + r10 * wy + r20 * wz
-        by = r01 * wx + r11 * wy + r21 * wz
-        bz = r02 * wx + r12 * wy + r22 * wz
-        cy, sy = self._cy, self._sy
-        e01 = cy * r01 + sy * r11
-        e02, e10 = cy * r02 + sy * r12, -sy * r00 + cy * r10
-        e12 = -sy * r02 + cy * r12
-        e20, e21 = r20, r21
-        ex = 0.5 * (e21 - e12)
-        ey = 0.5 * (e02 - e20)
-        ez = 0.5 * (e10 - e01)
-        ka, kr = g.k_att, g.k_rate
-        abx = -ka * ex - kr * bx
-        aby = -ka * ey - kr * by
-        abz = -ka * ez - kr * bz
-        (j00, j01, j02), (j10, j11, j12), (j20, j21, j22) = self._J_list
-        jwx = j00 * bx + j01 * by + j02 * bz
-        jwy = j10 * bx + j11 * by + j12 * bz
-        jwz = j20 * bx + j21 * by + j22 * bz
-        tx = j00 * abx + j01 * aby + j02 * abz + (by * jwz - bz * jwy)
-        ty = j10 * abx + j11 * aby + j12 * abz + (bz * jwx - bx * jwz)
-        tz = j20 * abx + j21 * aby + j22 * abz + (bx * jwy - by * jwx)
-        cbx, cby, cbz = self._c_list
-        rcx = r00 * cbx + r01 * cby + r02 * cbz
-        rcy = r10 * cbx + r11 * cby + r12 * cbz
-        rcz = r20 * cbx + r21 * cby + r22 * cbz
-        awx = r00 * abx + r01 * aby + r02 * abz
-        awy = r10 * abx + r11 * aby + r12 * abz
-        awz = r20 * abx + r21 * aby + r22 * abz
-        # w x (w x r_c)
-        cx1, cy1, cz1 = wy * rcz - wz * rcy, wz * rcx - wx * rcz, wx * rcy - wy * rcx
-        M = self.M
-        Fx = M * (a_des[0] + (awy * rcz - awz * rcy) + (wy * cz1 - wz * cy1))
-        Fy = M * (a_des[1] + (awz * rcx - awx * rcz) + (wz * cx1 - wx * cz1))
-        Fz = M * (a_des[2] + GRAVITY + (awx * rcy - awy * rcx) + (wx * cy1 - wy * cx1))
-        fbx = r00 * Fx + r10 * Fy + r20 * Fz
-        fby = r01 * Fx + r11 * Fy + r21 * Fz
-        fbz = r02 * Fx + r12 * Fy + r22 * Fz
-        ku, kur = g.k_uav, g.k_uav_rate
-        Jx, Jy, Jz = self._Ju_list
-        mi = self._mix_inv_list
-        tmax = self.t_max
-        mix = _mix
-        rows = self._A_pinv_rows
-        out: list[list[float]] = []
-        for i in range(self.n):
-            a0, a1, a2, a3, a4, a5 = rows[3 * i]
-            fx_b = a0 * fbx + a1 * fby + a2 * fbz + a3 * tx + a4 * ty + a5 * tz
-            a0, a1, a2, a3, a4, a5 = rows[3 * i + 1]
-            fy_b = a0 * fbx + a1 * fby + a2 * fbz + a3 * tx + a4 * ty + a5 * tz
-            a0, a1, a2, a3, a4, a5 = rows[3 * i + 2]
-            fz_b = a0 * fbx + a1 * fby + a2 * fbz + a3 * tx + a4 * ty + a5 * tz
-            fx = r00 * fx_b + r01 * fy_b + r02 * fz_b
-            fy = r10 * fx_b + r11 * fy_b + r12 * fz_b
-            fz = r20 * fx_b + r21 * fy_b + r22 * fz_b
-            u00, u01, u02, u10, u11, u12, u20, u21, u22 = _rot9(uav_q[i])
-            zx, zy, zz = u02, u12, u22
-            fn = math.sqrt(fx * fx + fy * fy + fz * fz)
-            if fn > 1e-9:
-                dx, dy, dz = fx / fn, fy / fn, fz / fn
-            else:
-                dx, dy, dz = 0.0, 0.0, 1.0
-            T = fx * zx + fy * zy + fz * zz
-            if T < 0.0:
-                T = 0.0
-            erx, ery, erz = zy * dz - zz * dy, zz * dx - zx * dz, zx * dy - zy * dx
-            ox, oy, oz = uav_w[i]
-            wp = ox * zx + oy * zy + oz * zz
-            px, py, pz = ox - wp * zx, oy - wp * zy, oz - wp * zz
-            ax_ = ku * erx - kur * px
-            ay_ = ku * ery - kur * py
-            az_ = ku * erz - kur * pz
-            abx_ = u00 * ax_ + u10 * ay_ + u20 * az_
-            aby_ = u01 * ax_ + u11 * ay_ + u21 * az_
-            obx = u00 * ox + u10 * oy + u20 * oz
-            oby = u01 * ox + u11 * oy + u21 * oz
-            obz = u02 * ox + u12 * oy + u22 * oz
-            tau_x = Jx * abx_ + (oby * Jz * obz - obz * Jy * oby)
-            tau_y = Jy * aby_ + (obz * Jx * obx - obx * Jz * obz)
-            out.append(mix(mi, T, tau_x, tau_y, tmax))
-        return out
+        f8 = np.float64
+        out = np.empty((self.n, 4))
+        _thrusts_kernel(
+            self.packed(), np.asarray(a_des, dtype=f8), np.asarray(q, dtype=f8),
+            np.asarray(w, dtype=f8), np.asarray(uav_q, dtype=f8).reshape(self.n, 4),
+            np.asarray(uav_w, dtype=f8).reshape(self.n, 3), out,
+        )  # fmt: skip
+        return out.tolist()
 
     def wrench(
         self, a_des: FloatArray, R: FloatArray, omega: FloatArray
@@ -684,11 +841,11 @@ class PayloadController:
         acc_b = np.einsum("nji,nj->ni", R_u, acc_w)
         w_b = np.einsum("nji,nj->ni", R_u, omega_u)
         tau_b = self.J_u * acc_b + np.cross(w_b, self.J_u * w_b)
-        mi = self._mix_inv_list
-        return np.array(
-            [_mix(mi, float(T[i]), float(tau_b[i, 0]), float(tau_b[i, 1]), self.t_max)
-             for i in range(self.n)]
-        )
+        K = self.packed()
+        out = np.empty((self.n, 4))
+        for i in range(self.n):
+            mix_rotors(K, float(T[i]), float(tau_b[i, 0]), float(tau_b[i, 1]), out[i])
+        return out
 
 
 if __name__ == "__main__":  # regenerate the shipped URDFs
