@@ -189,16 +189,18 @@ def _tube_for(spec: Spec, x0: FloatArray, opts: dict[str, Any]) -> tuple[Tube, f
 # compiled task helpers (once per control step; the physics is the bound, not these)
 # --------------------------------------------------------------------------------------------
 @njit(cache=True, nogil=True)
-def _hold_clear(P: FloatArray, V: FloatArray, h: float, x_lo: FloatArray, x_hi: FloatArray,
+def _hold_clear(P: FloatArray, Vs: FloatArray, h: float, x_lo: FloatArray, x_hi: FloatArray,
                 u_lo: FloatArray, u_hi: FloatArray, w_lo: FloatArray, w_hi: FloatArray,
                 w_t: FloatArray, t_prev: float, t: float) -> bool:  # fmt: skip
-    """True when the box of the hold's positions P (m, 3) grown by V h / 2 (V: the per-axis
-    speed bound) is inside X, off every unsafe box (u_lo, u_hi: (k, 3)) and inside every
-    window box (w_lo, w_hi; times w_t (j, 2)) active in [t_prev, t]: no piece can violate."""
+    """True when the box of the hold's positions P (m, 3) grown by V h / 2 (V: the largest
+    |velocity| per axis of the hold's samples Vs (m, 3), a bound on the speed between them)
+    is inside X, off every unsafe box (u_lo, u_hi: (k, 3)) and inside every window box
+    (w_lo, w_hi; times w_t (j, 2)) active in [t_prev, t]: no piece can violate."""
     lo, hi = np.empty(3), np.empty(3)
     for a in range(3):
-        lo[a] = P[:, a].min() - 0.5 * V[a] * h
-        hi[a] = P[:, a].max() + 0.5 * V[a] * h
+        V = np.abs(Vs[:, a]).max()
+        lo[a] = P[:, a].min() - 0.5 * V * h
+        hi[a] = P[:, a].max() + 0.5 * V * h
         if not (lo[a] >= x_lo[a] and hi[a] <= x_hi[a]):
             return False
     for k in range(u_lo.shape[0]):
@@ -231,10 +233,12 @@ def _clearance(x: FloatArray, u_lo: FloatArray, u_hi: FloatArray) -> float:
 @njit(cache=True, nogil=True)
 def _observe_row(starts: FloatArray, taylor: FloatArray, n_spans: int, t_c: float, t: float,
                  a1: float, a2: float, S: FloatArray, t_frac: float, wp: FloatArray,
-                 obs: FloatArray) -> float:  # fmt: skip
-    """The observation (float64, the ``OBS_NAMES`` order) of the vehicle state S (the
-    ``uav_model.STATE_*`` layout) into ``obs``; returns b(t, p). The tube-relative error
-    e is the barrier's (:func:`~sttcbf_gym.barrier.barrier_at`)."""
+                 low: NDArray[np.float32], high: NDArray[np.float32],
+                 out: NDArray[np.float32]) -> float:  # fmt: skip
+    """The observation (the ``OBS_NAMES`` order, float32, clipped into [low, high]) of the
+    vehicle state S (the ``uav_model.STATE_*`` layout) into ``out``; returns b(t, p). The
+    tube-relative error e is the barrier's (:func:`~sttcbf_gym.barrier.barrier_at`)."""
+    obs = np.empty(out.size)
     p = S[STATE_P : STATE_P + 3]
     gam, work, unused = np.empty((1, 6)), np.empty((6, 3)), np.empty((3, 3))
     tube_eval(starts, taylor, n_spans, t_c, t, 0, gam)
@@ -250,7 +254,13 @@ def _observe_row(starts: FloatArray, taylor: FloatArray, n_spans: int, t_c: floa
     for a in range(4):
         obs[6 + a] = S[STATE_Q + a]
     obs[13] = t_frac
+    for k in range(out.size):  # rounded to float32 first, then clipped (in float32)
+        out[k] = min(max(np.float32(obs[k]), low[k]), high[k])
     return b
+
+
+#: the verdict of a hold that no piece can violate
+_CLEAR = MotionCheck(False, False, (), True)
 
 
 @dataclass
@@ -1016,7 +1026,7 @@ class MultiUAVPayloadEnv(gym.Env):
         ax, ay, az = self._check_action(action)
         a_max = self.a_max
         u = (ax * a_max, ay * a_max, az * a_max)  # (action_to_input on floats)
-        t_prev, p_prev, v_prev = self.t, self._p, self._v  # (_hold replaces the arrays)
+        t_prev, p_prev, v_prev = self.t, self._pos_t, self._lin_t
         record = _Hold()
         contact = self._hold(u, record)
         if self.render_mode is not None:
@@ -1051,14 +1061,15 @@ class MultiUAVPayloadEnv(gym.Env):
         # -- violations -----------------------------------------------------------------------
         violation: str | None = None
         terminal_violation = True
-        tilt = math.acos(max(-1.0, min(1.0, float(self._R[2, 2]))))
+        S, n = self._state, self.n_uavs
+        tilt = math.acos(max(-1.0, min(1.0, S[STATE_R + 8])))
         if contact:
             violation = "collision"
         elif chk.outside_X:
             violation = "outside_X"
         elif tilt > self.tilt_limit:
             violation = "tilt"
-        elif bool(np.any(self._Ru[:, 2, 2] < 0.0)):
+        elif S[STATE_RU + 8 : STATE_RU + 9 * n : 9].min() < 0.0:  # a UAV's body z, z part
             violation = "flip"
         else:
             terminal_violation = False
@@ -1109,14 +1120,15 @@ class MultiUAVPayloadEnv(gym.Env):
         (:mod:`sttcbf_gym.envs.motion_check`); windows on the control grid. First the
         shortcut :func:`_hold_clear` (no piece can violate)."""
         spec = self.task_spec
-        ts = [t_prev + tau for tau in record.t[:-1]] + [self.t]
         ps = np.array([p_prev, *record.p], dtype=np.float64)
-        vs = np.abs(np.array([v_prev, *record.v], dtype=np.float64))
+        vs = np.array([v_prev, *record.v], dtype=np.float64)
         X = spec.X
-        if _hold_clear(ps, vs.max(axis=0), self.physics_dt, X.lower, X.upper,
-                       self._unsafe_lo, self._unsafe_hi, self._wp_lo, self._wp_hi,
-                       self._wp_times, t_prev, self.t):  # fmt: skip
-            return MotionCheck(False, False, (), True)
+        if _hold_clear(ps, vs, self.physics_dt, X.lower, X.upper, self._unsafe_lo,
+                       self._unsafe_hi, self._wp_lo, self._wp_hi, self._wp_times, t_prev,
+                       self.t):  # fmt: skip
+            return _CLEAR
+        ts = [t_prev + tau for tau in record.t[:-1]] + [self.t]
+        vs = np.abs(vs)
         out_x = unsafe = False
         missed: set[int] = set()
         for j in range(len(ts)):
@@ -1146,13 +1158,11 @@ class MultiUAVPayloadEnv(gym.Env):
     def _observe(self) -> tuple[NDArray[np.float32], float]:
         tb = self.tube
         t = min(self.t, tb.t_c)
-        obs = np.empty(len(OBS_NAMES))
+        out = np.empty(len(OBS_NAMES), dtype=np.float32)
         b = _observe_row(tb.span_starts, tb.span_taylor, tb.n_spans, tb.t_c, t,
                          self.barrier.a1, self.barrier.a2, self._state,
                          self.t / self.task_spec.t_c, self._wp_centers[self._wp_index],
-                         obs)  # fmt: skip
-        out = obs.astype(np.float32)
-        np.clip(out, self._obs_low, self._obs_high, out=out)
+                         self._obs_low, self._obs_high, out)  # fmt: skip
         return out, b
 
     def _info(

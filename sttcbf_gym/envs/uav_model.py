@@ -247,6 +247,18 @@ class UAVPayloadParams:
             J = J + jr + self.rod_mass * -_skew2(q)
         return J
 
+    def collision_radius(self) -> float:
+        """Radius of a ball about the payload position that holds every collision shape of
+        the vehicle (box, rods, UAV disks) for any attitude and any gimbal angles."""
+        a, h = self.payload_half_side, 0.5 * self.payload_height
+        zc = self.payload_com_offset
+        box = math.sqrt(2.0 * a * a + (h + zc) ** 2)
+        rod_c = math.hypot(self.rho, h + 0.5 * self.rod_length - zc)  # every rod's centre
+        rod = rod_c + math.hypot(self.rod_radius, 0.5 * self.rod_length)
+        piv = float(np.max(np.linalg.norm(self.pivots(), axis=1)))
+        disk = piv + math.hypot(self.uav_arm + self.prop_radius, 0.5 * self.uav_body_height)
+        return max(box, rod, disk)
+
     def extents(self) -> tuple[FloatArray, FloatArray]:
         """(below, above): how far the level vehicle reaches from the payload position, per
         axis, towards -x/-y/-z and +x/+y/+z (rotor disks included)."""
