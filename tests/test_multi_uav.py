@@ -694,3 +694,65 @@ def test_three_uavs():
         assert info["is_success"] and not info["spec"]["violated"]
     finally:
         e.close()
+
+
+# --------------------------------------------------------------------------------------------
+# contact queries: skipped only where no contact can exist
+# --------------------------------------------------------------------------------------------
+def test_collision_radius_bounds_the_vehicle_in_any_pose():
+    """Every collision shape lies within collision_radius() of the payload position for any
+    attitude and gimbal angles: placed that far above the floor, no pose reaches it (and
+    some pose comes close, so the bound is not loose)."""
+    for n in (3, 4):
+        e = MultiUAVPayloadEnv(n_uavs=n, course=PayloadCourse(obstacles=()))
+        try:
+            cid, body = e._cid, e.body
+            R = e.params.collision_radius()
+            z_floor = e.course.room_lower[2]
+            rng = np.random.default_rng(n)
+            closest = math.inf
+            for _ in range(150):
+                q = rng.normal(size=4)
+                q /= np.linalg.norm(q)
+                p.resetBasePositionAndOrientation(body, [5.0, 2.0, z_floor + R + 1e-4],
+                                                  q.tolist(), physicsClientId=cid)
+                for j in e._joints:
+                    p.resetJointState(body, j, rng.uniform(-1.75, 1.75), 0.0,
+                                      physicsClientId=cid)
+                pts = p.getClosestPoints(body, e.floor, 0.5, physicsClientId=cid)
+                d = min((pt[8] for pt in pts), default=0.5)
+                assert d >= 0.0, (n, q, d)
+                closest = min(closest, d)
+            assert closest < 0.1 * R, closest
+        finally:
+            e.close()
+
+
+def _wall_crash(e, seed=7):
+    """Hold z = 0.6 m and accelerate towards the low wall: a physical collision."""
+    e.reset(seed=seed)
+    while True:
+        x = e.payload_position
+        v = e.payload_velocity
+        a = [0.3, -(x[1] - 1.2) - v[1], -2.0 * (x[2] - 0.6) - 1.5 * v[2]]
+        obs, _, term, trunc, info = e.step(np.clip(a, -1.0, 1.0))
+        if term or trunc:
+            return obs, info, e.t
+
+
+def test_contact_query_gating_changes_nothing():
+    """Skipping the contact query far from the floor and the obstacles gives the same
+    episode, to the bit, as querying at every physics step; the crash is a collision."""
+    gated = MultiUAVPayloadEnv()
+    every = MultiUAVPayloadEnv()
+    try:
+        every._near_boxes = np.array([[-np.inf] * 3 + [np.inf] * 3])  # query always
+        a = _wall_crash(gated)
+        b = _wall_crash(every)
+        assert a[1]["spec"]["violation"] == "collision" and a[2] < 5.0
+        assert b[1]["spec"]["violation"] == "collision"
+        assert a[2] == b[2]
+        np.testing.assert_array_equal(a[0], b[0])
+    finally:
+        gated.close()
+        every.close()

@@ -59,6 +59,7 @@ with drop_lines(2, _BUILD_TIME):
     from pybullet_utils.bullet_client import BulletClient
 
 __all__ = [
+    "CONTACT_SLACK",
     "DEFAULT_DISTURBANCE_BOUND",
     "OBS_NAMES",
     "MultiUAVPayloadEnv",
@@ -76,6 +77,11 @@ _NO_PARAMS = np.zeros(0)
 #: (0.52) for commands that change by at most 0.5 m/s^2 per control step, times 1.15 (see
 #: :func:`measure_tracking` and the class docstring, "Control stack").
 DEFAULT_DISTURBANCE_BOUND = 0.6
+
+#: Slack (m) added to the vehicle's collision radius when deciding that no contact is
+#: possible: it covers Bullet's collision margins (0.04 m) and contact breaking threshold
+#: (0.02 m) and the motion within one physics step (4 cm at 10 m/s) several times over.
+CONTACT_SLACK = 0.25
 
 #: names of the observation entries, in order
 OBS_NAMES: tuple[str, ...] = (
@@ -257,6 +263,23 @@ def _observe_row(starts: FloatArray, taylor: FloatArray, n_spans: int, t_c: floa
     for k in range(out.size):  # rounded to float32 first, then clipped (in float32)
         out[k] = min(max(np.float32(obs[k]), low[k]), high[k])
     return b
+
+
+@njit(cache=True, nogil=True)
+def _substep(K: FloatArray, u: Any, p0: Any, v0: Any, tau: float, pos: Any, lin: Any, orn: Any,
+             ang: Any, uq: Any, uw: Any, thrusts: FloatArray, wrenches: FloatArray,
+             near: FloatArray) -> bool:  # fmt: skip
+    """:func:`uav_model.link_wrenches` for one physics step, and whether the payload
+    position ``pos`` lies in one of the open boxes ``near`` (k, 6: lower, upper): the floor
+    and the obstacles grown by the vehicle's collision radius and a slack
+    (:data:`CONTACT_SLACK`). Outside all of them no contact point can exist, so the step's
+    contact query is skipped."""
+    link_wrenches(K, u, p0, v0, tau, pos, lin, orn, ang, uq, uw, thrusts, wrenches)
+    for k in range(near.shape[0]):
+        if (near[k, 0] < pos[0] < near[k, 3] and near[k, 1] < pos[1] < near[k, 4]
+                and near[k, 2] < pos[2] < near[k, 5]):  # fmt: skip
+            return True
+    return False
 
 
 #: the verdict of a hold that no piece can violate
@@ -645,6 +668,7 @@ class MultiUAVPayloadEnv(gym.Env):
         # the inner loop's output buffers: rotor thrusts and per-UAV wrenches (N, 4)
         self._thrust_buf = np.zeros((self.n_uavs, 4))
         self._wrench_buf = np.zeros((self.n_uavs, 4))
+        self._near_boxes = self._contact_boxes()
         self._client: BulletClient | None = None
         self._connect()
 
@@ -710,6 +734,16 @@ class MultiUAVPayloadEnv(gym.Env):
         except SpecError as exc:
             raise ValueError(f"invalid course for this vehicle (inflated geometry): {exc}") from exc
         return spec, obstacles
+
+    def _contact_boxes(self) -> FloatArray:
+        """Open boxes (k, 6: lower, upper) of payload positions from which the vehicle may
+        touch the floor or an obstacle: below the floor + reach, and every obstacle grown by
+        reach, with reach = the vehicle's collision radius + :data:`CONTACT_SLACK`."""
+        reach = self.params.collision_radius() + CONTACT_SLACK
+        floor = [-math.inf, -math.inf, -math.inf, math.inf, math.inf,
+                 float(self.course.room_lower[2]) + reach]  # fmt: skip
+        rows = [floor] + [[*(lo - reach), *(hi + reach)] for lo, hi in self.obstacle_boxes]
+        return np.array(rows, dtype=np.float64)
 
     def _connect(self) -> None:
         if self.render_mode == "human":
@@ -841,7 +875,7 @@ class MultiUAVPayloadEnv(gym.Env):
             return self._hold_hooked(u, record)
         cid, body, links = self._cid, self.body, self._uav_links
         K = self.controller.packed()
-        thr, wr = self._thrust_buf, self._wrench_buf
+        thr, wr, near_boxes = self._thrust_buf, self._wrench_buf, self._near_boxes
         h = self.physics_dt
         uu = (float(u[0]), float(u[1]), float(u[2]))
         p0, v0 = self._pos_t, self._lin_t
@@ -856,7 +890,8 @@ class MultiUAVPayloadEnv(gym.Env):
         contact = False
         ps, vs = [], []
         for j in range(self.n_substeps):
-            link_wrenches(K, uu, p0, v0, j * h, pos, lin, orn, ang, uq, uw, thr, wr)
+            near = _substep(K, uu, p0, v0, j * h, pos, lin, orn, ang, uq, uw, thr, wr,
+                            near_boxes)  # fmt: skip
             for link, (T, tx, ty, tz) in zip(links, wr.tolist()):  # noqa: B905
                 apply_f(body, link, (0.0, 0.0, T), origin, LF, cid)
                 apply_t(body, link, (tx, ty, tz), LF, cid)
@@ -868,7 +903,7 @@ class MultiUAVPayloadEnv(gym.Env):
             uw = tuple([s[7] for s in ls])
             ps.append(pos)
             vs.append(lin)
-            if not contact:
+            if near and not contact:  # (collision detection ran on the state before the step)
                 pts = contacts(bodyA=body, physicsClientId=cid)
                 if pts:
                     contact = any(pt[2] in collide for pt in pts)
