@@ -315,11 +315,15 @@ class MultiUAVPayloadEnv(gym.Env):
     diag(2.1, 2.1, 3.7) 1e-3 kg m^2; centre of mass on the pivot). Rotors: thrust
     kf w^2, kf = 1.25e-6 N s^2, drag torque km w^2, km = 2.0e-8 N m s^2, w_max = 2000 rad/s:
     5 N per rotor, 20 N per UAV. Total mass M = 2.94 kg; thrust-to-weight 2.77 per UAV
-    including its payload share. Every physics step (default 240 Hz) each rotor's thrust is
-    applied along its UAV's body z at the rotor position and its drag torque about body z
-    (``applyExternalForce``/``applyExternalTorque``, ``LINK_FRAME``). Link and base
+    including its payload share. Every physics step (default 240 Hz) each rotor's thrust acts
+    along its UAV's body z at the rotor position, with its drag torque about body z; the four
+    rotors of a UAV are applied as their resultant (``applyExternalForce`` of the collective
+    thrust at the UAV's centre of mass and ``applyExternalTorque`` of the rotor moments and
+    drag, ``LINK_FRAME``: the same forces in two calls instead of five). Link and base
     damping are set to 0 (no air drag). The floor (a plane) and the obstacles are collision
-    bodies; walls and ceiling are the limits of X only. See
+    bodies; walls and ceiling are the limits of X only; pybullet's contact points are read
+    at every physics step where the payload is within the vehicle's collision radius +
+    :data:`CONTACT_SLACK` of the floor or an obstacle (elsewhere none can exist). See
     :mod:`sttcbf_gym.envs.uav_model` and :class:`~sttcbf_gym.envs.uav_model.UAVPayloadParams`.
 
     ## Control stack (inside the environment, at the physics rate)
