@@ -113,7 +113,7 @@ def test_shipped_urdf_matches_generator():
 
 
 def test_fast_controller_matches_reference():
-    """The plain-float inner loop equals the numpy formulation (wrench + rotor_thrusts)."""
+    """The compiled inner loop equals the numpy formulation (wrench + rotor_thrusts)."""
     ctrl = PayloadController(UAVPayloadParams())
     rng = np.random.default_rng(1)
     for _ in range(20):
