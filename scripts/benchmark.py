@@ -561,7 +561,7 @@ GPD_REFERENCE: dict[str, float] = {
 }
 #: the issue's targets for MultiUAVPayload-v0 (default configuration, one core)
 UAV_TARGETS: dict[str, dict[str, Any]] = {
-    "shielded_real_time_factor": {"bound": 50.0, "op": ">="},
+    "shielded_real_time_factor": {"bound": 60.0, "op": ">="},
     "reset_median_ms": {"bound": 5.0, "op": "<="},
 }
 

@@ -112,7 +112,7 @@ def test_benchmark_multi_uav(bench: dict[str, Any]) -> None:
     t = uav["targets"]
     rtf = t["shielded_real_time_factor"]
     assert rtf["measured"] == rates["shield_random"]["real_time_factor"]
-    assert rtf["met"] is (rtf["measured"] >= 50.0)
+    assert rtf["met"] is (rtf["measured"] >= 60.0)
     assert t["reset_median_ms"]["measured"] == reset["median"]
     assert t["reset_median_ms"]["met"] is (reset["median"] <= 5.0)
 
