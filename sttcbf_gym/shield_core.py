@@ -29,7 +29,9 @@ from __future__ import annotations
 import math
 
 import numpy as np
-from numba import njit
+from numba import njit, types
+from numba.core import cgutils
+from numba.extending import intrinsic
 from numpy.typing import NDArray
 
 from sttcbf_gym import compile_notice
@@ -113,6 +115,30 @@ N_OUTI = 2
 OPTIMAL, RELAXED, BACKUP = 0, 1, 2
 #: box rows: lower bound, upper bound, K's diagonal, input-rate limit (NaN: none)
 BOX_LO, BOX_HI, BOX_K, BOX_RATE = range(4)
+
+
+# --------------------------------------------------------------------------------------------
+# borrowed arrays: the per-row loop without reference counting
+# --------------------------------------------------------------------------------------------
+@intrinsic
+def borrowed(typingctx, arr):  # type: ignore[no-untyped-def]
+    """The array ``arr`` without its owner (meminfo and parent set to NULL).
+
+    Every view a compiled function takes (``X[i]``, ``ws[1, :n]``, ...) increments and later
+    decrements its owner's reference count with an atomic instruction; in the per-row loop
+    these were a third of the shield's time. A view of a borrowed array has no owner, so the
+    counting is skipped. The caller must keep ``arr`` itself alive while the result is used
+    (:func:`filter_rows` borrows its arguments and workspaces, all held until it returns)."""
+    if not isinstance(arr, types.Array):
+        return None
+
+    def codegen(context, builder, sig, args):  # type: ignore[no-untyped-def]
+        ary = context.make_array(sig.args[0])(context, builder, value=args[0])
+        ary.meminfo = cgutils.get_null_value(ary.meminfo.type)
+        ary.parent = cgutils.get_null_value(ary.parent.type)
+        return ary._getvalue()
+
+    return arr(arr), codegen
 
 
 # --------------------------------------------------------------------------------------------
@@ -635,15 +661,34 @@ def filter_rows(dynamics, output, predict, rows: I1, X: F2, P: F2, rowf: F2, UR:
     :class:`sttcbf_gym.viability.SpanTables`, padded to the largest K)."""
     n, m = tubes[6].shape[2], UR.shape[1]
     pmax = levels.shape[1]
-    vws = (np.empty((pmax, n)), np.empty((pmax, 2 * n)), np.empty(pmax), np.empty(n),
-           np.empty(n), np.empty((5 + 2 * n, max(pmax, n))),
-           np.zeros(pmax + 1, dtype=np.int64))  # fmt: skip
-    ws = (np.empty(n), np.zeros(n), np.empty(n), np.empty((n, m)), np.empty((3, 2 * n)),
-          np.empty((3, 2 * n)), np.empty((3, n)), np.empty(m), np.empty(m), np.empty(m),
-          np.empty((3, 2 * m)), np.empty((10 + n, n)), vws)
+    # the workspaces' owners, alive until keep_alive below; the loop uses borrowed views
+    own_v = (np.empty((pmax, n)), np.empty((pmax, 2 * n)), np.empty(pmax), np.empty(n),
+             np.empty(n), np.empty((5 + 2 * n, max(pmax, n))))  # fmt: skip
+    have = np.zeros(pmax + 1, dtype=np.int64)
+    own_w = (np.empty(n), np.zeros(n), np.empty(n), np.empty((n, m)), np.empty((3, 2 * n)),
+             np.empty((3, 2 * n)), np.empty((3, n)), np.empty(m), np.empty(m), np.empty(m),
+             np.empty((3, 2 * m)), np.empty((10 + n, n)))  # fmt: skip
+    vws = (borrowed(own_v[0]), borrowed(own_v[1]), borrowed(own_v[2]), borrowed(own_v[3]),
+           borrowed(own_v[4]), borrowed(own_v[5]), borrowed(have))  # fmt: skip
+    ws = (borrowed(own_w[0]), borrowed(own_w[1]), borrowed(own_w[2]), borrowed(own_w[3]),
+          borrowed(own_w[4]), borrowed(own_w[5]), borrowed(own_w[6]), borrowed(own_w[7]),
+          borrowed(own_w[8]), borrowed(own_w[9]), borrowed(own_w[10]), borrowed(own_w[11]),
+          vws)  # fmt: skip
+    # the arguments are held by the caller for the whole call
+    tb = (borrowed(tubes[0]), borrowed(tubes[1]), borrowed(tubes[2]), borrowed(tubes[3]),
+          borrowed(tubes[4]), borrowed(tubes[5]), borrowed(tubes[6]))  # fmt: skip
+    Xb, Pb, rowfb, URb, UPb = borrowed(X), borrowed(P), borrowed(rowf), borrowed(UR), borrowed(UP)
+    Ub, outfb, outib = borrowed(U), borrowed(outf), borrowed(outi)
+    cfb, cib, boxb = borrowed(cf), borrowed(ci), borrowed(box)
+    levb, nlevb = borrowed(levels), borrowed(nlev)
     for i in rows:
         s = slot[i]
-        tube = (tubes[0][s], tubes[1][s], tubes[2][s], tubes[3][s], tubes[4][s], tubes[5][s],
-                tubes[6][s])  # fmt: skip
-        filter_one(dynamics, output, predict, X[i], P[i], rowf[i], UR[i], UP[i], tube, cf,
-                   ci, box, levels, nlev, ws, U[i], outf[i], outi[i])  # fmt: skip
+        tube = (tb[0][s], tb[1][s], tb[2][s], tb[3][s], tb[4][s], tb[5][s], tb[6][s])
+        filter_one(dynamics, output, predict, Xb[i], Pb[i], rowfb[i], URb[i], UPb[i], tube, cfb,
+                   cib, boxb, levb, nlevb, ws, Ub[i], outfb[i], outib[i])  # fmt: skip
+    keep_alive(own_v, own_w, have)
+
+
+@njit(cache=True, nogil=True, inline="never")
+def keep_alive(*owners: object) -> None:
+    """Nothing: a use of ``owners`` after the loop, so that they outlive its borrowed views."""
