@@ -115,6 +115,10 @@ N_OUTI = 2
 OPTIMAL, RELAXED, BACKUP = 0, 1, 2
 #: box rows: lower bound, upper bound, K's diagonal, input-rate limit (NaN: none)
 BOX_LO, BOX_HI, BOX_K, BOX_RATE = range(4)
+#: a row's ``tube`` tuple: its slot's span tables (starts, taylor, n_spans, t_c, rate, accel,
+#: r_low), then its group's tables (:func:`tube_groups`): gamma at t (order 2), at t + dt
+#: (order 1), :func:`period_bounds`, gamma at the first level's sub-samples t + taus[k]
+T_GAM0, T_GAMEND, T_PER, T_SAMPLES = 7, 8, 9, 10
 
 
 # --------------------------------------------------------------------------------------------
@@ -271,14 +275,20 @@ def cannot_fail(b: float, V: F1, gdot: F1, per: F2, cf: F1, rd: int) -> bool:
 
 
 @njit(cache=True, nogil=True, inline="always")
-def sample_b(Y: F2, k: int, t: float, taus: F1, tube: tuple, cf: F1, ws: F2, gam: F2) -> None:
+def sample_b(Y: F2, k: int, t: float, taus: F1, tube: tuple, cf: F1, ws: F2, gam: F2,
+             lev0: bool) -> None:  # fmt: skip
     """b, |e| and r of the nominal output at sub-sample k into ws[0, k], ws[3 : 3 + n, k] and
-    ws[5 + n : 5 + 2 n, k] (the tube at t + taus[k] by :func:`tube_eval`)."""
+    ws[5 + n : 5 + 2 n, k] (the tube at t + taus[k] by :func:`tube_eval`; on the first level
+    from the table of the row's group, :func:`tube_groups`)."""
     n = Y.shape[1]
-    tube_eval(tube[0], tube[1], tube[2], tube[3], t + taus[k], 0, gam)
+    if lev0:
+        gk = tube[T_SAMPLES][k]
+    else:
+        tube_eval(tube[0], tube[1], tube[2], tube[3], t + taus[k], 0, gam)
+        gk = gam[0]
     e = ws[1, :n]
     for i in range(n):
-        lo, hi = gam[0, i], gam[0, n + i]
+        lo, hi = gk[i], gk[n + i]
         r = 0.5 * (hi - lo)
         e[i] = (Y[k, i] - 0.5 * (hi + lo)) / r
         ws[3 + i, k] = abs(e[i])
@@ -318,22 +328,23 @@ def interval_bound(k: int, npts: int, V: F1, A: F1, has_accel: bool, per: F2, cf
 
 @njit(cache=True, nogil=True, inline="always")
 def ensure_sample(Y: F2, k: int, t: float, taus: F1, tube: tuple, cf: F1, ws: F2, gam: F2,
-                  have: I1, stamp: int) -> None:  # fmt: skip
+                  have: I1, stamp: int, lev0: bool) -> None:  # fmt: skip
     """:func:`sample_b` at k unless this level already has it (``have[k] == stamp``)."""
     if have[k] != stamp:
-        sample_b(Y, k, t, taus, tube, cf, ws, gam)
+        sample_b(Y, k, t, taus, tube, cf, ws, gam, lev0)
         have[k] = stamp
 
 
 @njit(cache=True, nogil=True)
 def verify_level(Y: F2, t: float, taus: F1, npts: int, V: F1, A: F1, has_accel: bool,
                  tube: tuple, per: F2, cf: F1, rd: int, ws: F2, gam: F2, floor: float,
-                 first: int, have: I1, stamp: int) -> tuple[float, int]:  # fmt: skip
+                 first: int, have: I1, stamp: int, lev0: bool) -> tuple[float, int]:  # fmt: skip
     """Lower bound of b over the period minus the requirements (>= 0: safe), on ``npts - 1``
     sub-intervals: the margin (7.7) of docs/theory.md §7.2-7.5, i.e. min(end term, min_k
     lower_k), and the sub-interval where it is lowest. Y: nominal outputs at t + taus
     (npts, n); V, A: the plant's bounds on |y_dot|, |y_ddot| of the nominal motion; per:
-    :func:`period_bounds`. ``ws``: scratch (5 + 2n, max(npts, n)); ``gam``: (1, 2n).
+    :func:`period_bounds`. ``ws``: scratch (5 + 2n, max(npts, n)); ``gam``: (1, 2n); ``lev0``:
+    the first level (the tube at its sub-samples is tabulated in ``tube``).
 
     ``floor``: the margin of the coarser levels. As soon as the running minimum is <= floor,
     max(floor, this level) = floor is certain and the rest is skipped (the value returned is
@@ -342,8 +353,8 @@ def verify_level(Y: F2, t: float, taus: F1, npts: int, V: F1, A: F1, has_accel: 
     (where the coarser level was lowest) are visited first, which finds such a minimum
     early; samples are computed once per level (``have``, ``stamp``)."""
     last = npts - 1
-    ensure_sample(Y, last - 1, t, taus, tube, cf, ws, gam, have, stamp)
-    ensure_sample(Y, last, t, taus, tube, cf, ws, gam, have, stamp)
+    ensure_sample(Y, last - 1, t, taus, tube, cf, ws, gam, have, stamp, lev0)
+    ensure_sample(Y, last, t, taus, tube, cf, ws, gam, have, stamp, lev0)
     lower, dist_end = interval_bound(last - 1, npts, V, A, has_accel, per, cf, rd, taus, ws)
     lowest, arg = min(lower, ws[0, last] - dist_end - cf[C_BMARGIN]), last - 1
     if lowest <= floor:
@@ -354,8 +365,8 @@ def verify_level(Y: F2, t: float, taus: F1, npts: int, V: F1, A: F1, has_accel: 
         k = lo_blk + q if q < hi_blk - lo_blk else q - (hi_blk - lo_blk)
         if q >= hi_blk - lo_blk and lo_blk <= k < hi_blk:
             continue
-        ensure_sample(Y, k, t, taus, tube, cf, ws, gam, have, stamp)
-        ensure_sample(Y, k + 1, t, taus, tube, cf, ws, gam, have, stamp)
+        ensure_sample(Y, k, t, taus, tube, cf, ws, gam, have, stamp, lev0)
+        ensure_sample(Y, k + 1, t, taus, tube, cf, ws, gam, have, stamp, lev0)
         lk = interval_bound(k, npts, V, A, has_accel, per, cf, rd, taus, ws)[0]
         if lk < lowest:
             lowest, arg = lk, k
@@ -379,7 +390,8 @@ def verify_input(predict, x: F1, p: F1, u: F1, t: float, tube: tuple, levels: F2
         has_accel = predict(x, p, u, cf[C_DT], taus, Y, V, A)
         have[-1] += 1  # a new stamp: no sample of this level is computed yet
         m_lev, arg = verify_level(Y, t, taus, npts, V, A, has_accel, tube, per, cf, rd,
-                                  scratch, G[:1], margin, first, have, have[-1])  # fmt: skip
+                                  scratch, G[:1], margin, first, have, have[-1],
+                                  lev == 0)  # fmt: skip
         # the finer level's sub-intervals inside this level's lowest one (4 per interval)
         first = 4 * arg * (nlev[min(lev + 1, nlev.size - 1)] - 1) // (4 * (npts - 1))
         margin = max(margin, m_lev)
@@ -609,16 +621,13 @@ def filter_one(dynamics, output, predict, x: F1, p: F1, rowf: F1, ur: F1, u_prev
     """The shield's decision for one row (module docstring): the executed input and the
     step's input box into ``uo`` (3, m) = (u, lo, hi), b, slack, margin, nu, rounds, beta
     into ``outf`` and status, verified into ``outi``."""
-    (y, ydot, f, g, gam0, gam_end, per, a, a_s, u_best, qpw, roww, vws) = ws
+    (y, ydot, f, g, a, a_s, u_best, qpw, roww, vws) = ws
     u, lo, hi = uo[0], uo[1], uo[2]
     rd, t, dt = ci[I_RD], rowf[R_T], cf[C_DT]
-    starts, taylor, n_spans, t_c = tube[0], tube[1], tube[2], tube[3]
+    gam0, gam_end, per = tube[T_GAM0], tube[T_GAMEND], tube[T_PER]
     output(x, p, y, ydot)
     dynamics(x, p, f, g)
-    tube_eval(starts, taylor, n_spans, t_c, t, 2, gam0)
-    tube_eval(starts, taylor, n_spans, t_c, t + dt, 1, gam_end)
     beta0, b = cbf_row(gam0, y, ydot, f, g, cf, rd, rowf[R_K1], roww, a)
-    period_bounds(starts, n_spans, t_c, tube[4], tube[5], tube[6], t, dt, per)
     step_box(gam0, gam_end, y, ydot, f, g, rowf, u_prev, cf, rd, box, lo, hi)
     outf[O_B], outf[O_BETA] = b, beta0
     if ci[I_MODE] != MODE_FILTER:
@@ -665,15 +674,13 @@ def filter_rows(dynamics, output, predict, rows: I1, X: F2, P: F2, rowf: F2, UR:
     own_v = (np.empty((pmax, n)), np.empty((pmax, 2 * n)), np.empty(pmax), np.empty(n),
              np.empty(n), np.empty((5 + 2 * n, max(pmax, n))))  # fmt: skip
     have = np.zeros(pmax + 1, dtype=np.int64)
-    own_w = (np.empty(n), np.zeros(n), np.empty(n), np.empty((n, m)), np.empty((3, 2 * n)),
-             np.empty((3, 2 * n)), np.empty((3, n)), np.empty(m), np.empty(m), np.empty(m),
-             np.empty((3, 2 * m)), np.empty((10 + n, n)))  # fmt: skip
+    own_w = (np.empty(n), np.zeros(n), np.empty(n), np.empty((n, m)), np.empty(m),
+             np.empty(m), np.empty(m), np.empty((3, 2 * m)), np.empty((10 + n, n)))  # fmt: skip
     vws = (borrowed(own_v[0]), borrowed(own_v[1]), borrowed(own_v[2]), borrowed(own_v[3]),
            borrowed(own_v[4]), borrowed(own_v[5]), borrowed(have))  # fmt: skip
     ws = (borrowed(own_w[0]), borrowed(own_w[1]), borrowed(own_w[2]), borrowed(own_w[3]),
           borrowed(own_w[4]), borrowed(own_w[5]), borrowed(own_w[6]), borrowed(own_w[7]),
-          borrowed(own_w[8]), borrowed(own_w[9]), borrowed(own_w[10]), borrowed(own_w[11]),
-          vws)  # fmt: skip
+          borrowed(own_w[8]), vws)  # fmt: skip
     # the arguments are held by the caller for the whole call
     tb = (borrowed(tubes[0]), borrowed(tubes[1]), borrowed(tubes[2]), borrowed(tubes[3]),
           borrowed(tubes[4]), borrowed(tubes[5]), borrowed(tubes[6]))  # fmt: skip
@@ -681,12 +688,57 @@ def filter_rows(dynamics, output, predict, rows: I1, X: F2, P: F2, rowf: F2, UR:
     Ub, outfb, outib = borrowed(U), borrowed(outf), borrowed(outi)
     cfb, cib, boxb = borrowed(cf), borrowed(ci), borrowed(box)
     levb, nlevb = borrowed(levels), borrowed(nlev)
+    grp = np.empty(slot.size, dtype=np.int64)
+    own_g = tube_groups(rows, slot, rowf, tubes, cf[C_DT], levels[0, : nlev[0]], grp)
+    gb = (borrowed(own_g[0]), borrowed(own_g[1]), borrowed(own_g[2]), borrowed(own_g[3]))
     for i in rows:
-        s = slot[i]
-        tube = (tb[0][s], tb[1][s], tb[2][s], tb[3][s], tb[4][s], tb[5][s], tb[6][s])
+        s, q = slot[i], grp[i]
+        tube = (tb[0][s], tb[1][s], tb[2][s], tb[3][s], tb[4][s], tb[5][s], tb[6][s], gb[0][q],
+                gb[1][q], gb[2][q], gb[3][q])  # fmt: skip
         filter_one(dynamics, output, predict, Xb[i], Pb[i], rowfb[i], URb[i], UPb[i], tube, cfb,
                    cib, boxb, levb, nlevb, ws, Ub[i], outfb[i], outib[i])  # fmt: skip
-    keep_alive(own_v, own_w, have)
+    keep_alive(own_v, own_w, have, own_g)
+
+
+@njit(cache=True, nogil=True)
+def tube_groups(rows: I1, slot: I1, rowf: F2, tubes: tuple, dt: float, taus0: F1,
+                grp: I1) -> tuple[F3, F3, F3, F3]:  # fmt: skip
+    """Group the rows by (slot, t) and evaluate each group's tube once (a vector env's rows
+    share a few tubes and times): returns the tables of the ``tube`` tuple (``T_GAM0`` ...
+    ``T_SAMPLES``, one entry per group), fills ``grp[i]`` with row i's group. The values are
+    those of :func:`tube_eval` and :func:`period_bounds` at the group's (slot, t), computed
+    by them: the same bits as per row."""
+    size = 2
+    while size < 2 * rows.size:
+        size *= 2
+    table = np.full(size, -1, dtype=np.int64)  # open addressing on hash((slot, t))
+    first = np.empty(rows.size, dtype=np.int64)  # a row of each group
+    G = 0
+    for i in rows:
+        s, t = slot[i], rowf[i, R_T]
+        h = hash((s, t)) & (size - 1)
+        while table[h] >= 0:
+            j = first[table[h]]
+            if slot[j] == s and rowf[j, R_T] == t:
+                break
+            h = (h + 1) & (size - 1)
+        if table[h] < 0:
+            table[h], first[G] = G, i
+            G += 1
+        grp[i] = table[h]
+    n = tubes[6].shape[2]
+    gam0, gam_end = np.empty((G, 3, 2 * n)), np.zeros((G, 3, 2 * n))
+    per, samples = np.empty((G, 3, n)), np.empty((G, taus0.size, 2 * n))
+    for q in range(G):
+        s, t = slot[first[q]], rowf[first[q], R_T]
+        starts, taylor, n_spans, t_c = tubes[0][s], tubes[1][s], tubes[2][s], tubes[3][s]
+        tube_eval(starts, taylor, n_spans, t_c, t, 2, gam0[q])
+        tube_eval(starts, taylor, n_spans, t_c, t + dt, 1, gam_end[q])
+        period_bounds(starts, n_spans, t_c, tubes[4][s], tubes[5][s], tubes[6][s], t, dt,
+                      per[q])  # fmt: skip
+        for k in range(taus0.size):
+            tube_eval(starts, taylor, n_spans, t_c, t + taus0[k], 0, samples[q, k : k + 1])
+    return gam0, gam_end, per, samples
 
 
 @njit(cache=True, nogil=True, inline="never")
