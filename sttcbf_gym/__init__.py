@@ -7,11 +7,16 @@ is importable without creating any environment.
 
 import gymnasium
 
-from sttcbf_gym.barrier import STTBarrier, validate_parameters
-from sttcbf_gym.controllers import make_policy
-from sttcbf_gym.shields import STTCBFShield
-from sttcbf_gym.spec import Box, ReachWindow, Spec, SpecError, UnsafeBox
-from sttcbf_gym.tube import InfeasibleSpecError, Tube, synthesize_tube
+from sttcbf_gym import kernel_cache
+
+# before any compiled module is imported: drop cached kernels built from other sources
+kernel_cache.refresh()
+
+from sttcbf_gym.barrier import STTBarrier, validate_parameters  # noqa: E402
+from sttcbf_gym.controllers import make_policy  # noqa: E402
+from sttcbf_gym.shields import STTCBFShield  # noqa: E402
+from sttcbf_gym.spec import Box, ReachWindow, Spec, SpecError, UnsafeBox  # noqa: E402
+from sttcbf_gym.tube import InfeasibleSpecError, Tube, synthesize_tube  # noqa: E402
 
 __all__ = [
     "Box",

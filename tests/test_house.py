@@ -324,9 +324,7 @@ MAX_LINES_COMPILED = 150
 #: files (or folders, ending in "/") not checked yet, each with the reason; shrink it as
 #: they are rewritten (test_no_long_functions warns about entries with nothing too long)
 LONG_FUNCTIONS_ALLOWED = {
-    "sttcbf_gym/shields/": "rewritten in the shield-core redesign",
     "sttcbf_gym/qp.py": "rewritten in the shield-core redesign",
-    "sttcbf_gym/envs/point_mass.py": "rewritten in the shield-core redesign",
     "sttcbf_gym/envs/multi_uav.py": "rewritten in the shield-core redesign",
     "sttcbf_gym/envs/uav_model.py": "rewritten in the shield-core redesign",
 }
