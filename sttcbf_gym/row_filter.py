@@ -20,7 +20,7 @@ from sttcbf_gym import shield_core as core
 from sttcbf_gym.barrier import phi_prime_sup, phi_second_sup
 from sttcbf_gym.plant import Plant
 from sttcbf_gym.tube import Tube
-from sttcbf_gym.viability import SpanTables
+from sttcbf_gym.viability import SpanTables, braking_radius
 
 __all__ = ["STATUS_NAMES", "FilterOptions", "RowFilter", "TubeTables", "pack_tubes"]
 
@@ -158,6 +158,13 @@ class RowFilter:
                  core.C_VAUTH, core.C_MAXRATE]] = (
             w_bar, L, H, dt, options.b_margin, options.rho, math.nan if va is None else va,
             math.nan if rate is None else rate)  # fmt: skip
+        # relative degree 2, double integrator: the braking certificate (docs/theory.md §10.6)
+        # replaces the heuristic error-rate box unless a max_error_rate is given
+        brho = braking_radius(plant, options.a1, options.a2, options.b_margin,
+                              verify=options.verify, rate_limit=rate_limit)  # fmt: skip
+        self.cf[core.C_BRHO] = math.nan if brho is None else brho
+        if brho is not None and rate is None:
+            self.cf[core.C_MAXRATE] = 0.0
         self.ci = np.array([plant.relative_degree, int(options.verify), options.max_tightening,
                             core.MODE_FILTER], dtype=np.int64)  # fmt: skip
         self.box = np.full((4, m), math.nan)

@@ -34,6 +34,7 @@ from numpy.typing import NDArray
 
 from sttcbf_gym import compile_notice
 from sttcbf_gym.barrier import b_of_error, barrier_at
+from sttcbf_gym.braking import braking_backup, braking_kappa, braking_margin
 from sttcbf_gym.qp import row_box_exact
 from sttcbf_gym.tube_eval import span_at, tube_eval
 
@@ -45,6 +46,7 @@ __all__ = [
     "C_A2",
     "C_ALPHA",
     "C_BMARGIN",
+    "C_BRHO",
     "C_DT",
     "C_H",
     "C_K2",
@@ -91,10 +93,11 @@ I1 = NDArray[np.int64]
 
 #: float parameters (cf): barrier a1, a2; alpha (rd 1); k2 (rd 2); disturbance bound w_bar;
 #: L = sup |phi'|, H = sup |phi''| + a1 L^2 (§2.6); control period; b_margin; slack weight;
-#: velocity authority (NaN: none); max error rate (rd 2; NaN: from the inputs, 0: off)
+#: velocity authority (NaN: none); max error rate (rd 2; NaN: from the inputs, 0: off);
+#: rd 2: inner-box radius of the braking certificate (NaN: off; docs/theory.md §10.6)
 (C_A1, C_A2, C_ALPHA, C_K2, C_WBAR, C_L, C_H, C_DT, C_BMARGIN, C_RHO, C_VAUTH,
- C_MAXRATE) = range(12)  # fmt: skip
-N_CF = 12
+ C_MAXRATE, C_BRHO) = range(13)  # fmt: skip
+N_CF = 13
 #: integer parameters (ci): relative degree, verify (0/1), tightening rounds, mode
 I_RD, I_VERIFY, I_MAXT, I_MODE = range(4)
 N_CI = 4
@@ -487,6 +490,62 @@ def backup_input(y: F1, ydot: F1, f: F1, g: F2, gam0: F2, gam_end: F2, cf: F1, r
 
 
 # --------------------------------------------------------------------------------------------
+# relative degree 2: the braking certificate (docs/theory.md §10.6, :mod:`sttcbf_gym.braking`)
+# --------------------------------------------------------------------------------------------
+@njit(cache=True, nogil=True, inline="always")
+def braking_on(cf: F1, rd: int) -> bool:
+    """Whether the step requires the braking certificate (rd 2, a double integrator)."""
+    return rd == 2 and np.isfinite(cf[C_BRHO])
+
+
+@njit(cache=True, nogil=True, inline="always")
+def verify_candidate(predict, x: F1, p: F1, u: F1, t: float, tube: tuple, levels: F2,
+                     nlev: I1, per: F2, cf: F1, rd: int, ws: tuple,
+                     bk: tuple) -> float:  # fmt: skip
+    """:func:`verify_input`, with the braking requirement where :func:`braking_on`: the
+    worst-case end state must lie in K(t + dt) ("end", else that negative margin), and the
+    hold is certified by the braking bound ("stay") or else by :func:`verify_input`.
+    bk: (y, y_dot, f, g, tube at t, tube at t + dt, kappa)."""
+    if not braking_on(cf, rd):
+        return verify_input(predict, x, p, u, t, tube, levels, nlev, per, cf, rd, ws)
+    stay, end = braking_margin(u, bk[4], bk[5], bk[0], bk[1], per[1], bk[6], cf[C_BRHO],
+                               cf[C_WBAR], cf[C_DT])  # fmt: skip
+    if end < 0.0 or stay >= 0.0:
+        return min(stay, end) if end >= 0.0 else end
+    return min(max(verify_input(predict, x, p, u, t, tube, levels, nlev, per, cf, rd, ws),
+                   stay), end)  # fmt: skip
+
+
+@njit(cache=True, nogil=True, inline="always")
+def backup_candidate(bk: tuple, per: F2, cf: F1, rd: int, box: F2, lo: F1, hi: F1,
+                     u_out: F1) -> None:  # fmt: skip
+    """The backup input: per axis full braking (:func:`sttcbf_gym.braking.braking_backup`)
+    where :func:`braking_on`, else :func:`backup_input`."""
+    if braking_on(cf, rd):
+        braking_backup(bk[4], bk[5], bk[0], bk[1], per[1], bk[6], cf[C_BRHO], cf[C_WBAR],
+                       cf[C_DT], lo, hi, u_out)  # fmt: skip
+    else:
+        backup_input(bk[0], bk[1], bk[2], bk[3], bk[4], bk[5], cf, rd, box, lo, hi, u_out)
+
+
+@njit(cache=True, nogil=True, inline="always")
+def skip_end_ok(u: F1, per: F2, cf: F1, rd: int, bk: tuple) -> bool:
+    """The pre-test may skip the verification only if the end state is also in K(t + dt)
+    where :func:`braking_on` (the pre-test knows nothing of K)."""
+    if not braking_on(cf, rd):
+        return True
+    return braking_margin(u, bk[4], bk[5], bk[0], bk[1], per[1], bk[6], cf[C_BRHO],
+                          cf[C_WBAR], cf[C_DT])[1] >= 0.0  # fmt: skip
+
+
+@njit(cache=True, nogil=True, inline="always")
+def braking_kappa_row(tube: tuple, box: F2, cf: F1, rd: int, out: F1) -> None:
+    """kappa of :mod:`sttcbf_gym.braking` for this row's tube (only where braking is on)."""
+    if braking_on(cf, rd):
+        braking_kappa(tube[5], tube[2], box[BOX_LO], box[BOX_HI], cf[C_WBAR], out)
+
+
+# --------------------------------------------------------------------------------------------
 # one row: the QP, then the candidates (docs/theory.md §7.8)
 # --------------------------------------------------------------------------------------------
 @njit(cache=True, nogil=True)
@@ -517,7 +576,7 @@ def search(predict, x: F1, p: F1, t: float, ur: F1, a_s: F1, beta0: float, scale
     nu, rounds = 0.0, 0
     have_best = False
     while True:
-        margin = verify_input(predict, x, p, u, t, tube, levels, nlev, per, cf, rd, ws)
+        margin = verify_candidate(predict, x, p, u, t, tube, levels, nlev, per, cf, rd, ws, bk)
         if not have_best or margin > best_m:
             best_m, best_st, best_sl, best_nu, have_best = margin, status, slack, nu, True
             u_best[:] = u
@@ -531,12 +590,12 @@ def search(predict, x: F1, p: F1, t: float, ur: F1, a_s: F1, beta0: float, scale
         status = RELAXED if relaxed else OPTIMAL
     u_last = u_best.copy()
     u_bk = np.empty(u.size)
-    backup_input(bk[0], bk[1], bk[2], bk[3], bk[4], bk[5], cf, rd, box, lo, hi, u_bk)
+    backup_candidate(bk, per, cf, rd, box, lo, hi, u_bk)
     for q in range(1, 5):
         theta = 0.25 * q
         for j in range(u.size):
             u[j] = (1.0 - theta) * u_last[j] + theta * u_bk[j] if q < 4 else u_bk[j]
-        margin = verify_input(predict, x, p, u, t, tube, levels, nlev, per, cf, rd, ws)
+        margin = verify_candidate(predict, x, p, u, t, tube, levels, nlev, per, cf, rd, ws, bk)
         if margin > best_m:
             best_m, best_st, best_sl, best_nu = margin, BACKUP, 0.0, nu
             u_best[:] = u
@@ -570,10 +629,11 @@ def inspect(predict, x: F1, p: F1, t: float, ur: F1, a: F1, lo: F1, hi: F1, bk: 
     if mode == MODE_ROW:
         u[:] = a
     elif mode == MODE_BACKUP:
-        backup_input(bk[0], bk[1], bk[2], bk[3], bk[4], bk[5], cf, rd, box, lo, hi, u)
+        backup_candidate(bk, per, cf, rd, box, lo, hi, u)
     else:
         u[:] = ur
-        outf[O_MARGIN] = verify_input(predict, x, p, u, t, tube, levels, nlev, per, cf, rd, vws)
+        outf[O_MARGIN] = verify_candidate(predict, x, p, u, t, tube, levels, nlev, per, cf, rd,
+                                          vws, bk)  # fmt: skip
 
 
 @njit(cache=True, nogil=True, inline="always")
@@ -595,9 +655,12 @@ def filter_one(dynamics, output, predict, x: F1, p: F1, rowf: F1, ur: F1, u_prev
     period_bounds(starts, n_spans, t_c, tube[4], tube[5], tube[6], t, dt, per)
     step_box(gam0, gam_end, y, ydot, f, g, rowf, u_prev, cf, rd, box, lo, hi)
     outf[O_B], outf[O_BETA] = b, beta0
+    kappa = np.empty(y.size)
+    braking_kappa_row(tube, box, cf, rd, kappa)
+    bk = (y, ydot, f, g, gam0, gam_end, kappa)
     if ci[I_MODE] != MODE_FILTER:
-        inspect(predict, x, p, t, ur, a, lo, hi, (y, ydot, f, g, gam0, gam_end), tube, per, cf,
-                ci, box, levels, nlev, vws, u, outf)  # fmt: skip
+        inspect(predict, x, p, t, ur, a, lo, hi, bk, tube, per, cf, ci, box, levels, nlev, vws,
+                u, outf)  # fmt: skip
         return
     scale = 1e-12
     for j in range(a.size):
@@ -609,8 +672,7 @@ def filter_one(dynamics, output, predict, x: F1, p: F1, rowf: F1, ur: F1, u_prev
     if ci[I_VERIFY] != 0:
         V, A = vws[3], vws[4]
         predict(x, p, u, dt, levels[0, :1], vws[0], V, A)
-        if not cannot_fail(b, V, gam0[1], per, cf, rd):
-            bk = (y, ydot, f, g, gam0, gam_end)
+        if not (cannot_fail(b, V, gam0[1], per, cf, rd) and skip_end_ok(u, per, cf, rd, bk)):
             status, slack, nu, rounds, verified, margin = search(
                 predict, x, p, t, ur, a_s, beta0, scale, relaxed, slack, lo, hi, bk, tube,
                 per, cf, ci, box, levels, nlev, (vws[0], vws[1], vws[2], V, A, vws[5], vws[6]),
