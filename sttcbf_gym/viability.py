@@ -33,10 +33,13 @@ from numpy.typing import ArrayLike, NDArray
 
 from sttcbf_gym.barrier import (
     barrier_of_error,
+    inner_box_radius,
     phi_prime_sup,
     phi_second_sup,
     validate_parameters,
 )
+from sttcbf_gym.braking import braking_kappa, braking_slack, width_need
+from sttcbf_gym.plant import Plant
 from sttcbf_gym.shield_core import backup_gain, backup_velocity_row
 from sttcbf_gym.spec import Spec
 from sttcbf_gym.tube import InfeasibleSpecError, Tube, synthesize_tube
@@ -53,9 +56,13 @@ __all__ = [
     "ViabilityReport",
     "backup_gain",
     "backup_velocity",
+    "braking_radius",
+    "braking_synthesis_bounds",
     "cached_check",
+    "check_braking",
     "check_max_b",
     "check_start",
+    "check_start_braking",
     "check_start_rd2",
     "check_viability",
     "error_bound",
@@ -582,3 +589,123 @@ def start_barrier(tube: Tube, a1: float, a2: float, x0: ArrayLike) -> float:
     c, r = tube.center_radius(0.0, order=0)[:2]
     e = (np.asarray(x0, dtype=np.float64) - c) / r
     return float(barrier_of_error(e, a1, a2)[0])
+
+
+# --------------------------------------------------------------------------------------------
+# relative degree 2: the braking certificate (docs/theory.md §10.6, Theorem V2)
+# --------------------------------------------------------------------------------------------
+def braking_radius(
+    plant: Plant, a1: float, a2: float, b_margin: float, *, verify: bool = True,
+    rate_limit: ArrayLike | None = None,
+) -> float | None:  # fmt: skip
+    """The inner-box radius rho of {b >= b_margin} when the shield uses the braking
+    certificate (:mod:`sttcbf_gym.braking`): relative degree 2, the shipped double
+    integrator y_ddot = u + w (its nominal motion is y + v tau + u tau^2 / 2 whatever the
+    state), verification on, no input-rate limit (full braking must be available at once).
+    ``None`` otherwise (the plant keeps the PD backup and the error-rate box)."""
+    from sttcbf_gym.plants import double_integrator_dynamics
+
+    if plant.relative_degree != 2 or not verify or rate_limit is not None:
+        return None
+    if plant.dynamics is not double_integrator_dynamics:
+        return None
+    if not 1.0 - math.log(plant.n) / a1 > b_margin:
+        return None  # check_max_b refuses the shield
+    return inner_box_radius(a1, a2, plant.n, b_margin)
+
+
+def _kappa(tube: Tube, lo: FloatArray, hi: FloatArray, w_bar: float) -> FloatArray:
+    """kappa per axis, through the kernel's own function (its one home)."""
+    tables = SpanTables.of(tube)
+    out = np.empty(tube.n)
+    braking_kappa(np.ascontiguousarray(tables.accel), tube.n_spans, lo, hi, float(w_bar), out)
+    return out
+
+
+def check_braking(
+    tube: Tube, *, rho: float, lo: ArrayLike, hi: ArrayLike, w_bar: float, dt: float,
+) -> ViabilityReport:  # fmt: skip
+    """Theorem V2's conditions on the tube (docs/theory.md §10.6): ``braking_kappa``
+    kappa_i = min(-lo_i, hi_i) - w_bar - Q_i > 0 (Q_i: max |gamma_ddot_i| over the tube), and
+    ``braking_width``: 2 rho r_i(t_k) >= :func:`sttcbf_gym.braking.width_need` at every control
+    instant t_k and axis. Margins in m/s^2 and m."""
+    lo_a = np.asarray(lo, dtype=np.float64).reshape(-1)
+    hi_a = np.asarray(hi, dtype=np.float64).reshape(-1)
+    kappa = _kappa(tube, lo_a, hi_a, w_bar)
+    j = int(np.argmin(kappa))
+    conds = [ViabilityCondition(
+        "braking_kappa",
+        f"kappa_i = min(-lo_i, hi_i) - w_bar - max|gamma_ddot_i| > 0 (axis {j})",
+        float(kappa[j]) if kappa[j] > 0.0 else min(float(kappa[j]), -1e-300), None)]  # fmt: skip
+    if kappa[j] > 0.0:
+        Q = np.minimum(-lo_a, hi_a) - w_bar - kappa  # the tube's max |gamma_ddot| per axis
+        a = np.maximum(-lo_a, hi_a) + w_bar + Q
+        times = np.arange(max(1, math.ceil(tube.t_c / dt - 1e-9))) * dt
+        _, r, _, rd = tube.center_radius(times, order=1)[:4]
+        worst, t_w = math.inf, 0.0
+        for k, tk in enumerate(times):
+            for i in range(tube.n):
+                m = 2.0 * rho * float(r[k, i]) - width_need(
+                    float(rd[k, i]), rho, float(a[i]), float(Q[i] + w_bar), float(kappa[i]), dt)
+                if m < worst:
+                    worst, t_w = m, float(tk)
+        conds.append(ViabilityCondition("braking_width", _INEQ_RD2, worst, t_w))
+    return ViabilityReport(tuple(conds), {"rho": rho, "kappa_min": float(kappa[j])})
+
+
+_INEQ_RD2 = ("2 rho r_i(t_k) >= width_need(r_i_dot(t_k)): from every state of the braking set "
+             "one backup option of every axis keeps it over the period (Theorem V2)")  # fmt: skip
+
+
+def check_start_braking(
+    tube: Tube, y0: ArrayLike, v0: ArrayLike, *, rho: float, lo: ArrayLike, hi: ArrayLike,
+    w_bar: float,
+) -> ViabilityCondition:  # fmt: skip
+    """(x0, v0) in the braking set K(0) (docs/theory.md §10.6): on every axis and edge,
+    d - max(0, -s)^2 / (2 kappa) >= 0 with d the distance to the edge c +- rho r of the inner
+    box and s its rate (:func:`sttcbf_gym.braking.braking_slack`); margin in m."""
+    y0 = np.asarray(y0, dtype=np.float64)
+    v0 = np.asarray(v0, dtype=np.float64)
+    kappa = _kappa(tube, np.asarray(lo, dtype=np.float64), np.asarray(hi, dtype=np.float64),
+                   w_bar)  # fmt: skip
+    c, r, cd, rd = tube.center_radius(0.0, order=1)[:4]
+    worst = math.inf
+    for i in range(tube.n):
+        for sgn in (1.0, -1.0):
+            d = sgn * (c[i] + sgn * rho * r[i] - y0[i])
+            s = sgn * (cd[i] + sgn * rho * rd[i] - v0[i])
+            worst = min(worst, braking_slack(float(d), float(s), float(kappa[i])))
+    return ViabilityCondition(
+        "braking_start",
+        "d - max(0, -s)^2 / (2 kappa) >= 0 on every axis and edge of the inner box at t = 0: "
+        "the start must be able to stop before the edge under full braking",
+        worst,
+        0.0,
+    )
+
+
+def braking_synthesis_bounds(
+    u_max: float, w_bar: float, dt: float, rho: float, max_accel: float, floor_factor: float = 1.5
+) -> tuple[float, float]:
+    """(min_half_width, max_shrink) for a relative-degree-2 tube with |gamma_ddot| <= max_accel
+    and input box [-u_max, u_max] so that ``braking_width`` holds at every instant
+    (docs/theory.md §10.6): the half-width floor is ``floor_factor`` width_need(0) / (2 rho),
+    max_shrink the largest S with width_need(-S) <= 2 rho floor (width_need grows with the
+    shrink rate; W >= 2 rho floor everywhere). Raises ``ViabilityError`` ("braking_kappa")
+    when u_max - w_bar - max_accel <= 0."""
+    kappa = u_max - w_bar - max_accel
+    if not kappa > 0.0:
+        raise ViabilityError(
+            f"braking_kappa: u_max - w_bar - max_accel = {kappa:.6g} must be > 0 (u_max = "
+            f"{u_max}, w_bar = {w_bar}, max_accel = {max_accel}): full braking must beat the "
+            "disturbance and the tube's own acceleration"
+        )
+    a, g = u_max + w_bar + max_accel, max_accel + w_bar
+    W = floor_factor * width_need(0.0, rho, a, g, kappa, dt)
+    lo, hi = 0.0, 1.0
+    while width_need(-hi, rho, a, g, kappa, dt) <= W and hi < 1e6:
+        hi *= 2.0
+    for _ in range(60):  # width_need is non-decreasing in the shrink rate
+        mid = 0.5 * (lo + hi)
+        lo, hi = (mid, hi) if width_need(-mid, rho, a, g, kappa, dt) <= W else (lo, mid)
+    return W / (2.0 * rho), lo

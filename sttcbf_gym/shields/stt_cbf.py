@@ -94,8 +94,10 @@ from sttcbf_gym.viability import (
     ViabilityError,
     ViabilityReport,
     cached_check,
+    check_braking,
     check_max_b,
     check_start,
+    check_start_braking,
     check_start_rd2,
 )
 
@@ -403,6 +405,7 @@ class STTCBFShield(gym.Wrapper, gym.utils.RecordConstructorArgs):
                                        a2=self.a2)  # fmt: skip
                 if not cond.holds:
                     raise ViabilityError(f"relative degree 2 start: {cond.describe()}")
+            self._check_braking(y, ydot, w_bar)
             self._check_first_period()
             return
         if self.velocity_authority is None or not self.verify:
@@ -415,6 +418,26 @@ class STTCBFShield(gym.Wrapper, gym.utils.RecordConstructorArgs):
         )  # fmt: skip
         self.viability_report = report
         report.raise_if_failed("reset")
+
+    def _check_braking(self, y: FloatArray, ydot: FloatArray, w_bar: float) -> None:
+        """Relative degree 2 with the braking certificate (docs/theory.md §10.6, Theorem V2):
+        the tube's conditions (per tube, cached) and the start in the braking set K(0)."""
+        rho = float(self._rf.cf[core.C_BRHO])
+        if not math.isfinite(rho):
+            return
+        assert self._tube is not None
+        key = ("braking", rho, tuple(self.lo), tuple(self.hi), w_bar, self.dt)
+        report = self._tube.info.get(key)
+        if not isinstance(report, ViabilityReport):
+            report = check_braking(self._tube, rho=rho, lo=self.lo, hi=self.hi, w_bar=w_bar,
+                                   dt=self.dt)  # fmt: skip
+            self._tube.info[key] = report
+        self.viability_report = report
+        report.raise_if_failed("reset (relative degree 2)")
+        cond = check_start_braking(self._tube, y, ydot, rho=rho, lo=self.lo, hi=self.hi,
+                                   w_bar=w_bar)  # fmt: skip
+        if not cond.holds:
+            raise ViabilityError(f"relative degree 2 start: {cond.describe()}")
 
     def _check_first_period(self) -> None:
         """Relative degree 2: some input must verify the first period from the start (a
