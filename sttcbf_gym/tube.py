@@ -438,6 +438,8 @@ class _Problem:
     cell_size: float
     x0_hi: FloatArray | None = None  # upper corner when x0-awareness covers a box of starts
     min_half_width: float = 0.0  # hard floor of r for all t (never relaxed near x0)
+    max_shrink: float | None = None  # r_dot >= -max_shrink (relative degree 2, §10.6)
+    initial_rate: FloatArray | None = None  # gamma_dot(0) of both bounds (relative degree 2)
 
     @property
     def x0_upper(self) -> FloatArray | None:
@@ -1181,6 +1183,13 @@ def _lp_structure(prob: _Problem) -> tuple[sp.csr_matrix, list[tuple[str, int]]]
         z2 = sp.csr_matrix(D2.shape)
         rows += [blk(D2, z2), blk(-D2, z2), blk(z2, D2), blk(z2, -D2)]
         groups.append(("accel", 4 * D2.shape[0]))
+    if prob.max_shrink is not None:  # (U - L)_dot / 2 >= -max_shrink on the control points
+        rows.append(blk(D1, -D1))
+        groups.append(("shrink", D1.shape[0]))
+    if prob.initial_rate is not None:  # gamma_dot(0) = the first derivative control point
+        d0, z0 = D1[:1], sp.csr_matrix((1, M))
+        rows += [blk(d0, z0), blk(-d0, z0), blk(z0, d0), blk(z0, -d0)]
+        groups.append(("rate0", 4))
     for m, w in enumerate(prob.spec.windows):
         if w.t_start == w.t_end:
             r = BSpline.design_matrix(np.array([w.t_start]), prob.knots, DEGREE).tocsr()
@@ -1249,6 +1258,15 @@ def _solve_lp(
                 keep[sl] = opts.rates
             elif name == "accel":
                 rhs.append(np.full(cnt, (prob.max_accel or 0.0) - guard))
+                keep[sl] = opts.rates
+            elif name == "shrink":
+                rhs.append(np.full(cnt, 2.0 * (prob.max_shrink or 0.0) - guard))
+                keep[sl] = opts.rates
+            elif name == "rate0":
+                assert prob.initial_rate is not None
+                v0 = float(prob.initial_rate[i])
+                tol = 1e-9 * (1.0 + abs(v0))  # an equality, as two inequalities
+                rhs.append(np.array([v0 + tol, -v0 + tol, v0 + tol, -v0 + tol]))
                 keep[sl] = opts.rates
             elif name.startswith("win_lo"):
                 rhs.append(np.array([-(spec.windows[int(name[6:])].box.lower[i] + guard)]))
@@ -1322,6 +1340,19 @@ def start_partition(S: Box, margin: float, rho: float) -> list[FloatArray]:
     return edges
 
 
+def _checked_rate0(spec: Spec, max_shrink: float | None,
+                   initial_rate: ArrayLike | None) -> FloatArray | None:  # fmt: skip
+    """Validate ``max_shrink`` and ``initial_rate``; the latter as a float vector."""
+    if max_shrink is not None and not (math.isfinite(max_shrink) and max_shrink >= 0):
+        raise ValueError(f"max_shrink must be None or a finite number >= 0, got {max_shrink!r}")
+    if initial_rate is None:
+        return None
+    v0 = np.asarray(initial_rate, dtype=np.float64).reshape(-1)
+    if v0.shape != (spec.n,) or not np.all(np.isfinite(v0)):
+        raise ValueError(f"initial_rate must be {spec.n} finite numbers, got {initial_rate!r}")
+    return v0
+
+
 def synthesize_tube(
     spec: Spec,
     x0: ArrayLike | None = None,
@@ -1332,6 +1363,8 @@ def synthesize_tube(
     max_accel: float | None = None,
     clearance: float = 0.0,
     min_half_width: float = 0.0,
+    max_shrink: float | None = None,
+    initial_rate: ArrayLike | None = None,
     a1: float = 2.0,
     a2: float = 2.0,
     initial_barrier: float = 0.25,
@@ -1366,6 +1399,14 @@ def synthesize_tube(
         (unlike ``min_width``): the shield's viability conditions need it
         (:func:`sttcbf_gym.viability.synthesis_bounds`). A start closer to the edge of S
         than the tube can then be, or a corridor narrower, raises InfeasibleSpecError.
+    max_shrink:
+        Bound on how fast the half-width may decrease, r_dot >= -max_shrink for all t
+        (relative degree 2: the braking condition of docs/theory.md §10.6,
+        :func:`sttcbf_gym.viability.braking_synthesis_bounds`).
+    initial_rate:
+        gamma_dot(0) of both bounds (n values): a relative-degree-2 tube that starts at the
+        start velocity (c_dot(0) = v0, r_dot(0) = 0), so the start is not behind a moving
+        tube (issue finding 3).
     a1, a2:
         Barrier parameters, used for the x0 condition.
     spans_per_second, n_spans:
@@ -1387,6 +1428,7 @@ def synthesize_tube(
         spec, max_rate, max_accel, clearance, min_width, min_half_width, initial_barrier
     )
     x0_arr, x0_hi = _start_states(spec, x0, x0_box)
+    rate0 = _checked_rate0(spec, max_shrink, initial_rate)
     _check_windows(spec, min_width)
     rho0 = initial_radius(a1, a2, spec.n, initial_barrier)
     K0 = _initial_spans(spec, n_spans, spans_per_second)
@@ -1396,7 +1438,8 @@ def synthesize_tube(
         K = K0 * (2**attempt)
         knots = _knots(spec.t_c, K)
         prob = _Problem(spec, K, knots, _span_times(knots, K), K + DEGREE, min_width, max_rate,
-                        max_accel, clearance, x0_arr, rho0, cell, x0_hi, min_half_width)
+                        max_accel, clearance, x0_arr, rho0, cell, x0_hi, min_half_width,
+                        max_shrink, rate0)
         tube = _synthesis_attempt(prob, opts, attempt, reasons)
         if tube is not None:
             return tube

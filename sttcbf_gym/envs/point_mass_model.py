@@ -55,7 +55,7 @@ from gymnasium import spaces
 from numba import njit
 from numpy.typing import NDArray
 
-from sttcbf_gym.barrier import STTBarrier
+from sttcbf_gym.barrier import STTBarrier, inner_box_radius
 from sttcbf_gym.disturbance import (
     HOLD_STEPS,
     DisturbanceFn,
@@ -77,6 +77,7 @@ from sttcbf_gym.envs.motion_check import (
 )
 from sttcbf_gym.spec import Spec
 from sttcbf_gym.tube import InfeasibleSpecError, Tube, synthesize_tube
+from sttcbf_gym.viability import DEFAULT_B_MARGIN, braking_synthesis_bounds
 
 __all__ = [
     "GIVEN",
@@ -542,7 +543,7 @@ class PointMassModel:
         if key not in self._tubes:
             kw: dict[str, Any] = {"max_rate": 0.5 * self.u_max}
             if self.relative_degree == 2:
-                kw["max_accel"] = 0.3 * self.u_max
+                kw.update(self.braking_tube_bounds())
             try:
                 tube = synthesize_tube(
                     self.spec, x0=x0, a1=self.a1, a2=self.a2,
@@ -555,6 +556,17 @@ class PointMassModel:
                 ) from exc
             self._tubes[key] = tube
         return self._tubes[key]
+
+    def braking_tube_bounds(self) -> dict[str, Any]:
+        """Relative degree 2: the tube's acceleration bound (0.3 u_max), the half-width floor
+        and shrink-rate bound of the braking condition (docs/theory.md §10.6) and a start at
+        rest (gamma_dot(0) = 0, the velocity starts at 0)."""
+        accel = 0.3 * self.u_max
+        rho = inner_box_radius(self.a1, self.a2, self.n, DEFAULT_B_MARGIN)
+        r_min, shrink = braking_synthesis_bounds(
+            self.u_max, self.disturbance_bound, self.control_period, rho, accel)
+        return {"max_accel": accel, "min_half_width": r_min, "max_shrink": shrink,
+                "initial_rate": np.zeros(self.n)}  # fmt: skip
 
     def start_tube(self, x0: FloatArray, what: str, current: Tube) -> Tube:
         """A tube on which b(0, x0) >= the threshold: ``current`` or one made for x0."""
