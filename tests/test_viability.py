@@ -192,8 +192,8 @@ def test_finding_3_start_at_rest_in_a_moving_tube_refused_or_safe(
     shield = STTCBFShield(env)
     try:
         shield.reset(seed=0)
-    except ViabilityError as exc:
-        assert "start_velocity" in str(exc)
+    except ViabilityError as exc:  # the necessary condition, or Theorem V2's (§10.6)
+        assert any(k in str(exc) for k in ("start_velocity", "braking_start", "braking_width"))
         return
     zero = np.zeros(2)
     for _ in range(round(tube.t_c / env.control_period)):
@@ -438,3 +438,187 @@ def test_finding_6_uav_coarse_period_edge_policy_refused_or_safe() -> None:
             assert shield.barrier is not None
             assert float(shield.barrier.value(base.shield_time(), base.shield_output()[0])) >= 0
             done = term or trunc
+
+
+# ------------------------------------------------------------------------------------------
+# relative degree 2: the braking certificate (docs/theory.md §10.6, Theorem V2)
+# ------------------------------------------------------------------------------------------
+def _quadratic_tube(c: float, cd: float, cdd: float, r: float, rd: float, rdd: float) -> Any:
+    """One axis of a tube with constant second derivatives: gam(t, order) rows (value, rate,
+    acceleration), columns (gamma_L, gamma_U); |gamma_ddot| = |cdd -+ rdd|."""
+
+    def gam(t: float, order: int) -> np.ndarray:
+        cc, rr = c + cd * t + 0.5 * cdd * t * t, r + rd * t + 0.5 * rdd * t * t
+        ccd, rrd = cd + cdd * t, rd + rdd * t
+        rows = [[cc - rr, cc + rr], [ccd - rrd, ccd + rrd], [cdd - rdd, cdd + rdd]]
+        return np.array(rows[: order + 1], dtype=np.float64)
+
+    return gam
+
+
+def _dense_hold(y: float, v: float, u: float, w: np.ndarray, dt: float) -> np.ndarray:
+    """Exact positions of y_ddot = u + w_k (w piecewise constant on equal sub-steps) at the
+    sub-step ends, starting at (y, v)."""
+    h = dt / w.size
+    out = np.empty(w.size + 1)
+    out[0] = y
+    for k, wk in enumerate(w):
+        a = u + wk
+        y, v = y + v * h + 0.5 * a * h * h, v + a * h
+        out[k + 1] = y
+    return out
+
+
+def _random_axis(rng: np.random.Generator, width_factor: float) -> dict[str, Any] | None:
+    from sttcbf_gym.braking import width_need
+
+    dt = float(np.exp(rng.uniform(np.log(0.05), np.log(0.2))))
+    U = float(rng.uniform(1.0, 10.0))
+    w, Q = float(rng.uniform(0.0, 0.3)) * U, float(rng.uniform(0.0, 0.3)) * U
+    kappa = U - w - Q
+    rho = 0.7
+    rd = float(rng.uniform(-0.3, 0.3)) * U
+    need = width_need(rd, rho, U + w + Q, Q + w, kappa, dt)
+    r = need / (2.0 * rho) * width_factor
+    cdd, rdd = (float(v) * Q for v in rng.uniform(-0.5, 0.5, 2))  # |cdd -+ rdd| <= Q
+    cd = float(rng.uniform(-0.5, 0.5)) * U
+    return {"dt": dt, "U": U, "w": w, "Q": Q, "kappa": kappa, "rho": rho, "r": r, "rd": rd,
+            "cd": cd, "gam": _quadratic_tube(0.0, cd, cdd, r, rd, rdd)}  # fmt: skip
+
+
+def _state_in_K(rng: np.random.Generator, ax: dict[str, Any]) -> tuple[float, float] | None:
+    from sttcbf_gym.braking import braking_slack
+
+    rho, r, kappa = ax["rho"], ax["r"], ax["kappa"]
+    g0 = ax["gam"](0.0, 1)
+    y = float(rng.uniform(-rho * r, rho * r))
+    v = ax["cd"] + float(rng.normal()) * math.sqrt(2.0 * kappa * rho * r)
+    for sgn in (1.0, -1.0):
+        a, b = 0.5 * (1 + sgn * rho), 0.5 * (1 - sgn * rho)
+        d = sgn * (a * g0[0, 1] + b * g0[0, 0] - y)
+        s = sgn * (a * g0[1, 1] + b * g0[1, 0] - v)
+        if braking_slack(d, s, kappa) < 0.0:
+            return None
+    return y, v
+
+
+def test_braking_backup_certifies_from_every_state_of_the_braking_set() -> None:
+    """Theorem V2: where the width condition holds, from every state in K the backup is
+    braking-certified, and the certificate holds on dense trajectories under constant and
+    bang-bang disturbances at the bound (inside the inner box, end state in K)."""
+    from sttcbf_gym.braking import braking_backup, braking_slack, edge_margins
+
+    rng = np.random.default_rng(12)
+    checked = 0
+    while checked < 1500:
+        ax = _random_axis(rng, float(rng.uniform(1.0, 1.2)))
+        st0 = _state_in_K(rng, ax)
+        if st0 is None:
+            continue
+        y, v = st0
+        dt, U, w, rho, kappa = ax["dt"], ax["U"], ax["w"], ax["rho"], ax["kappa"]
+        g0, g1 = ax["gam"](0.0, 2), ax["gam"](dt, 1)
+        u = np.empty(1)
+        args = (np.array([y]), np.array([v]), np.array([ax["Q"]]), np.array([kappa]), rho, w, dt)
+        braking_backup(g0, g1, *args, np.array([-U]), np.array([U]), u)
+        stay, end = edge_margins(0, float(u[0]), g0, g1, args[0], args[1], ax["Q"], kappa, rho,
+                                 w, dt)  # fmt: skip
+        assert min(stay, end) >= 0.0, (ax, y, v, stay, end)
+        for wseq in (np.full(40, w), np.full(40, -w), w * np.sign(np.sin(np.arange(40) * 0.7))):
+            pos = _dense_hold(y, v, float(u[0]), wseq, dt)
+            ts = np.linspace(0.0, dt, 41)
+            g = np.array([ax["gam"](t, 0)[0] for t in ts])
+            c, r = 0.5 * (g[:, 1] + g[:, 0]), 0.5 * (g[:, 1] - g[:, 0])
+            assert np.all(np.abs(pos - c) <= rho * r + 1e-12)
+            v1 = v + float(u[0]) * dt + float(wseq.sum()) * dt / wseq.size
+            gd = ax["gam"](dt, 1)
+            for sgn in (1.0, -1.0):
+                a, b = 0.5 * (1 + sgn * rho), 0.5 * (1 - sgn * rho)
+                d1 = sgn * (a * gd[0, 1] + b * gd[0, 0] - pos[-1])
+                s1 = sgn * (a * gd[1, 1] + b * gd[1, 0] - v1)
+                assert braking_slack(d1, s1, kappa) >= -1e-12
+        checked += 1
+
+
+def test_braking_width_condition_is_not_vacuous() -> None:
+    """Control group: on tubes far below the width condition some states of K have no
+    certified backup (the condition is what the theorem needs, not decoration)."""
+    from sttcbf_gym.braking import braking_backup, edge_margins
+
+    rng = np.random.default_rng(5)
+    failed = 0
+    for _ in range(3000):
+        ax = _random_axis(rng, 0.25)
+        st0 = _state_in_K(rng, ax)
+        if st0 is None:
+            continue
+        dt, U, w, rho, kappa = ax["dt"], ax["U"], ax["w"], ax["rho"], ax["kappa"]
+        g0, g1 = ax["gam"](0.0, 2), ax["gam"](dt, 1)
+        y, v = np.array([st0[0]]), np.array([st0[1]])
+        u = np.empty(1)
+        braking_backup(g0, g1, y, v, np.array([ax["Q"]]), np.array([kappa]), rho, w, dt,
+                       np.array([-U]), np.array([U]), u)  # fmt: skip
+        failed += min(edge_margins(0, float(u[0]), g0, g1, y, v, ax["Q"], kappa, rho, w, dt)) < 0
+    assert failed > 0
+
+
+def test_full_braking_keeps_the_braking_set_on_a_dense_trajectory() -> None:
+    """The lemma of §10.6: from (d, s) in K, full braking against the worst disturbance and
+    a tube edge accelerating towards the mass keeps d - max(0, -s)^2 / (2 kappa) >= 0."""
+    from sttcbf_gym.braking import braking_slack, hold_minimum
+
+    U, w, Q, dt = 3.0, 0.6, 0.9, 0.1
+    kappa = U - w - Q
+    for s0 in (-2.0, -1.0, -0.3, 0.0, 0.5):
+        d0 = s0 * s0 / (2.0 * kappa) * (1.0 if s0 < 0 else 0.0) + 1e-3
+        # relative acceleration d_ddot = Q_edge(t) + U - w(t) with the edge accelerating
+        # towards the mass (-Q) and the disturbance pushing at the bound: exactly kappa
+        d, s, h = d0, s0, 1e-4
+        low = math.inf
+        for _ in range(round(3.0 / h)):
+            acc = -Q + U - w
+            d, s = d + s * h + 0.5 * acc * h * h, s + acc * h
+            low = min(low, braking_slack(d, s, kappa))
+        assert low >= -1e-9
+        # the hold bound is a lower bound of the distance under d_ddot >= m
+        assert hold_minimum(d0, s0, kappa, dt) <= min(d0, d0 + s0 * dt + 0.5 * kappa * dt * dt)
+
+
+def test_rd2_point_mass_tube_meets_the_braking_conditions() -> None:
+    """The degree-2 point mass synthesizes tubes that start at rest and meet Theorem V2's
+    conditions for its own input box, disturbance bound and control period."""
+    from sttcbf_gym.barrier import inner_box_radius
+    from sttcbf_gym.viability import check_braking
+
+    env = PointMassEnv(default_spec(), relative_degree=2, u_max=5.0, disturbance_bound=0.1,
+                       control_period=0.05)  # fmt: skip
+    tube = env.tube
+    assert tube is not None
+    _, _, cd, rd = tube.center_radius(0.0, order=1)[:4]
+    assert np.allclose(cd, 0.0, atol=1e-6) and np.allclose(rd, 0.0, atol=1e-6)
+    rho = inner_box_radius(2.0, 2.0, 2, 0.02)
+    rep = check_braking(tube, rho=rho, lo=-np.full(2, 5.0), hi=np.full(2, 5.0), w_bar=0.1,
+                        dt=0.05)  # fmt: skip
+    assert rep.ok, rep.message()
+
+
+def test_rd2_shield_refuses_a_doomed_candidate() -> None:
+    """The per-step requirement: at the tube centre moving fast towards an edge, holding zero
+    input leaves the braking set (negative margin) while the braking backup verifies."""
+    env = PointMassEnv(default_spec(), relative_degree=2, u_max=5.0, disturbance_bound=0.1,
+                       control_period=0.05)  # fmt: skip
+    shield = STTCBFShield(env)
+    shield.reset(seed=0)
+    assert shield.viability_report is not None and shield.viability_report.ok
+    tube = env.tube
+    assert tube is not None
+    from sttcbf_gym.barrier import inner_box_radius
+
+    c, r = tube.center_radius(0.0, order=0)[:2]
+    kappa = 5.0 - 0.1 - float(tube.span_bounds()["accel"].max())
+    rho = inner_box_radius(2.0, 2.0, 2, shield.b_margin)
+    # towards the upper edge of axis 0 (the tube starts at rest) just inside the braking set
+    d = float(c[0] + rho * r[0] - env.y[0])
+    env.v[:] = (0.999 * math.sqrt(2.0 * kappa * d), 0.0)
+    assert shield.verify_input(np.zeros(2)) < 0.0
+    assert shield.verify_input(shield.backup_input()) >= 0.0
