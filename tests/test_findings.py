@@ -126,7 +126,11 @@ def _rd2_first_step(env: PointMassEnv, sh: STTCBFShield) -> tuple[dict, float]:
 
 def test_finding_3_rd2_edge_start_is_never_silent() -> None:
     """If that first step leaves the tube, it is flagged and the episode ends with cost."""
-    env, sh = _rd2_edge_start()
+    try:
+        env, sh = _rd2_edge_start()
+    except ValueError as exc:  # no tube meets the braking conditions there (§10.6): named
+        assert "no certified tube" in str(exc)
+        return
     try:
         sh.reset(seed=0)
     except ValueError as exc:  # a named refusal at reset is the other correct outcome
@@ -140,12 +144,19 @@ def test_finding_3_rd2_edge_start_is_never_silent() -> None:
 
 def test_finding_3_rd2_edge_start_is_refused_or_safe() -> None:
     """What issue 12 asks: refused at reset by name, or a verified first step with b >= 0.
-    The shield's first-period check (docs/theory.md §10.6) refuses this start by name."""
-    env, sh = _rd2_edge_start()
+    The degree-2 point mass now synthesizes only tubes that meet Theorem V2's conditions
+    (docs/theory.md §10.6): at this control period (0.174 s) its half-width floor exceeds the
+    spec's windows, so the env is refused at construction by name; a start it accepts is
+    refused by the first-period check or safe."""
+    try:
+        env, sh = _rd2_edge_start()
+    except ValueError as exc:
+        assert "no certified tube" in str(exc) and "min_width" in str(exc)
+        return
     try:
         sh.reset(seed=0)
     except ViabilityError as exc:
-        assert "no input verifies the first period" in str(exc)
+        assert "no input verifies the first period" in str(exc) or "braking" in str(exc)
         return
     info, b_min = _rd2_first_step(env, sh)
     assert info["shield"]["verified"] and b_min >= 0.0, (info["shield"], b_min)
