@@ -140,12 +140,14 @@ def leave_input(sgn: float, s0: float, Q_i: float, w_bar: float, dt: float, lo_i
 
 @njit(cache=True, nogil=True)
 def braking_backup(gam0: F2, gam1: F2, y: F1, ydot: F1, Q: F1, kappa: F1, rho: float,
-                   w_bar: float, dt: float, lo: F1, hi: F1, u_out: F1) -> None:  # fmt: skip
+                   w_bar: float, dt: float, lo: F1, hi: F1, need_end: bool,
+                   u_out: F1) -> None:  # fmt: skip
     """Per axis, of the inputs "leave the upper edge" and "leave the lower edge"
     (:func:`leave_input`, where that edge's s >= 0) and :data:`BACKUP_GRID` evenly spaced ones
     in [lo_i, hi_i] (both full brakes included), the one with the largest min(stay, end)
     (:func:`edge_margins`; ties: the first). These contain the options of Theorem V2, so it
-    certifies whenever the theorem's conditions hold."""
+    certifies whenever the theorem's conditions hold. ``need_end`` False (the last period,
+    which ends after t_c): only "stay" counts."""
     for i in range(y.size):
         best, pick = -np.inf, lo[i]
         for k in range(BACKUP_GRID + 2):
@@ -160,8 +162,9 @@ def braking_backup(gam0: F2, gam1: F2, y: F1, ydot: F1, Q: F1, kappa: F1, rho: f
             else:
                 u_i = hi[i]
             s_i, e_i = edge_margins(i, u_i, gam0, gam1, y, ydot, Q[i], kappa[i], rho, w_bar, dt)
-            if min(s_i, e_i) > best:
-                best, pick = min(s_i, e_i), u_i
+            m_i = min(s_i, e_i) if need_end else s_i
+            if m_i > best:
+                best, pick = m_i, u_i
         u_out[i] = pick
 
 

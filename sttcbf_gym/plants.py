@@ -8,6 +8,9 @@
 
 Each has a module-level compiled filter entry (cached on disk). These functions are the
 plants' nominal motion; the environments integrate the same models with the disturbance.
+The entries inline the shield core (:mod:`sttcbf_gym.shield_core`, :mod:`sttcbf_gym.braking`);
+numba's on-disk cache checks only this file's time stamp, so a checkout that changes the core
+must also change this file (or clear ``__pycache__``) for the entries to be compiled again.
 """
 
 from __future__ import annotations

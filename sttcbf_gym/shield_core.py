@@ -499,6 +499,13 @@ def braking_on(cf: F1, rd: int) -> bool:
 
 
 @njit(cache=True, nogil=True, inline="always")
+def braking_end_needed(t: float, dt: float, t_c: float) -> bool:
+    """The end state must be in K(t + dt) unless the period ends after t_c (no next step;
+    nothing after t_c is part of the spec)."""
+    return t + dt <= t_c + 1e-9
+
+
+@njit(cache=True, nogil=True, inline="always")
 def verify_candidate(predict, x: F1, p: F1, u: F1, t: float, tube: tuple, levels: F2,
                      nlev: I1, per: F2, cf: F1, rd: int, ws: tuple,
                      bk: tuple) -> float:  # fmt: skip
@@ -510,6 +517,8 @@ def verify_candidate(predict, x: F1, p: F1, u: F1, t: float, tube: tuple, levels
         return verify_input(predict, x, p, u, t, tube, levels, nlev, per, cf, rd, ws)
     stay, end = braking_margin(u, bk[4], bk[5], bk[0], bk[1], per[1], bk[6], cf[C_BRHO],
                                cf[C_WBAR], cf[C_DT])  # fmt: skip
+    if not braking_end_needed(t, cf[C_DT], tube[3]):
+        end = np.inf
     if end < 0.0 or stay >= 0.0:
         return min(stay, end) if end >= 0.0 else end
     return min(max(verify_input(predict, x, p, u, t, tube, levels, nlev, per, cf, rd, ws),
@@ -517,22 +526,22 @@ def verify_candidate(predict, x: F1, p: F1, u: F1, t: float, tube: tuple, levels
 
 
 @njit(cache=True, nogil=True, inline="always")
-def backup_candidate(bk: tuple, per: F2, cf: F1, rd: int, box: F2, lo: F1, hi: F1,
-                     u_out: F1) -> None:  # fmt: skip
-    """The backup input: per axis full braking (:func:`sttcbf_gym.braking.braking_backup`)
+def backup_candidate(bk: tuple, t: float, t_c: float, per: F2, cf: F1, rd: int, box: F2,
+                     lo: F1, hi: F1, u_out: F1) -> None:  # fmt: skip
+    """The backup input: the braking backup (:func:`sttcbf_gym.braking.braking_backup`)
     where :func:`braking_on`, else :func:`backup_input`."""
     if braking_on(cf, rd):
         braking_backup(bk[4], bk[5], bk[0], bk[1], per[1], bk[6], cf[C_BRHO], cf[C_WBAR],
-                       cf[C_DT], lo, hi, u_out)  # fmt: skip
+                       cf[C_DT], lo, hi, braking_end_needed(t, cf[C_DT], t_c), u_out)  # fmt: skip
     else:
         backup_input(bk[0], bk[1], bk[2], bk[3], bk[4], bk[5], cf, rd, box, lo, hi, u_out)
 
 
 @njit(cache=True, nogil=True, inline="always")
-def skip_end_ok(u: F1, per: F2, cf: F1, rd: int, bk: tuple) -> bool:
+def skip_end_ok(u: F1, t: float, t_c: float, per: F2, cf: F1, rd: int, bk: tuple) -> bool:
     """The pre-test may skip the verification only if the end state is also in K(t + dt)
     where :func:`braking_on` (the pre-test knows nothing of K)."""
-    if not braking_on(cf, rd):
+    if not braking_on(cf, rd) or not braking_end_needed(t, cf[C_DT], t_c):
         return True
     return braking_margin(u, bk[4], bk[5], bk[0], bk[1], per[1], bk[6], cf[C_BRHO],
                           cf[C_WBAR], cf[C_DT])[1] >= 0.0  # fmt: skip
@@ -590,7 +599,7 @@ def search(predict, x: F1, p: F1, t: float, ur: F1, a_s: F1, beta0: float, scale
         status = RELAXED if relaxed else OPTIMAL
     u_last = u_best.copy()
     u_bk = np.empty(u.size)
-    backup_candidate(bk, per, cf, rd, box, lo, hi, u_bk)
+    backup_candidate(bk, t, tube[3], per, cf, rd, box, lo, hi, u_bk)
     for q in range(1, 5):
         theta = 0.25 * q
         for j in range(u.size):
@@ -629,7 +638,7 @@ def inspect(predict, x: F1, p: F1, t: float, ur: F1, a: F1, lo: F1, hi: F1, bk: 
     if mode == MODE_ROW:
         u[:] = a
     elif mode == MODE_BACKUP:
-        backup_candidate(bk, per, cf, rd, box, lo, hi, u)
+        backup_candidate(bk, t, tube[3], per, cf, rd, box, lo, hi, u)
     else:
         u[:] = ur
         outf[O_MARGIN] = verify_candidate(predict, x, p, u, t, tube, levels, nlev, per, cf, rd,
@@ -672,7 +681,9 @@ def filter_one(dynamics, output, predict, x: F1, p: F1, rowf: F1, ur: F1, u_prev
     if ci[I_VERIFY] != 0:
         V, A = vws[3], vws[4]
         predict(x, p, u, dt, levels[0, :1], vws[0], V, A)
-        if not (cannot_fail(b, V, gam0[1], per, cf, rd) and skip_end_ok(u, per, cf, rd, bk)):
+        skip = cannot_fail(b, V, gam0[1], per, cf, rd) and skip_end_ok(u, t, t_c, per, cf, rd,
+                                                                        bk)  # fmt: skip
+        if not skip:
             status, slack, nu, rounds, verified, margin = search(
                 predict, x, p, t, ur, a_s, beta0, scale, relaxed, slack, lo, hi, bk, tube,
                 per, cf, ci, box, levels, nlev, (vws[0], vws[1], vws[2], V, A, vws[5], vws[6]),

@@ -520,7 +520,7 @@ def test_braking_backup_certifies_from_every_state_of_the_braking_set() -> None:
         g0, g1 = ax["gam"](0.0, 2), ax["gam"](dt, 1)
         u = np.empty(1)
         args = (np.array([y]), np.array([v]), np.array([ax["Q"]]), np.array([kappa]), rho, w, dt)
-        braking_backup(g0, g1, *args, np.array([-U]), np.array([U]), u)
+        braking_backup(g0, g1, *args, np.array([-U]), np.array([U]), True, u)
         stay, end = edge_margins(0, float(u[0]), g0, g1, args[0], args[1], ax["Q"], kappa, rho,
                                  w, dt)  # fmt: skip
         assert min(stay, end) >= 0.0, (ax, y, v, stay, end)
@@ -557,7 +557,7 @@ def test_braking_width_condition_is_not_vacuous() -> None:
         y, v = np.array([st0[0]]), np.array([st0[1]])
         u = np.empty(1)
         braking_backup(g0, g1, y, v, np.array([ax["Q"]]), np.array([kappa]), rho, w, dt,
-                       np.array([-U]), np.array([U]), u)  # fmt: skip
+                       np.array([-U]), np.array([U]), True, u)  # fmt: skip
         failed += min(edge_margins(0, float(u[0]), g0, g1, y, v, ax["Q"], kappa, rho, w, dt)) < 0
     assert failed > 0
 
