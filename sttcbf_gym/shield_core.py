@@ -509,9 +509,12 @@ def braking_end_needed(t: float, dt: float, t_c: float) -> bool:
 def verify_candidate(predict, x: F1, p: F1, u: F1, t: float, tube: tuple, levels: F2,
                      nlev: I1, per: F2, cf: F1, rd: int, ws: tuple,
                      bk: tuple) -> float:  # fmt: skip
-    """:func:`verify_input`, with the braking requirement where :func:`braking_on`: the
-    worst-case end state must lie in K(t + dt) ("end", else that negative margin), and the
-    hold is certified by the braking bound ("stay") or else by :func:`verify_input`.
+    """:func:`verify_input`, with the braking requirement where :func:`braking_on`
+    (docs/theory.md §10.6): the worst-case end state must lie in K(t + dt) ("end"), and the
+    hold is certified by the braking bound ("stay") or by :func:`verify_input`. A braking-
+    certified input returns 0 (b >= b_margin on the whole hold is certified, so 0 bounds the
+    margin (7.7) from below); otherwise min(margin, end), with the margin raised to 0 where
+    "stay" holds: in every case a lower bound of what (7.7) bounds, and >= 0 iff verified.
     bk: (y, y_dot, f, g, tube at t, tube at t + dt, kappa)."""
     if not braking_on(cf, rd):
         return verify_input(predict, x, p, u, t, tube, levels, nlev, per, cf, rd, ws)
@@ -519,10 +522,12 @@ def verify_candidate(predict, x: F1, p: F1, u: F1, t: float, tube: tuple, levels
                                cf[C_WBAR], cf[C_DT])  # fmt: skip
     if not braking_end_needed(t, cf[C_DT], tube[3]):
         end = np.inf
-    if end < 0.0 or stay >= 0.0:
-        return min(stay, end) if end >= 0.0 else end
-    return min(max(verify_input(predict, x, p, u, t, tube, levels, nlev, per, cf, rd, ws),
-                   stay), end)  # fmt: skip
+    if stay >= 0.0 and end >= 0.0:
+        return 0.0
+    margin = verify_input(predict, x, p, u, t, tube, levels, nlev, per, cf, rd, ws)
+    if stay >= 0.0:
+        margin = max(margin, 0.0)
+    return min(margin, end)
 
 
 @njit(cache=True, nogil=True, inline="always")

@@ -264,7 +264,8 @@ def test_ho_cbf_row_matches_finite_differences() -> None:
     spec = default_spec()
     tube = synthesize_tube(spec, max_rate=1.5, max_accel=1.5)
     env = PointMassEnv(spec, 2, 0.05, 3.0, 0.0, tube=tube)
-    sh = STTCBFShield(env, k1=1.5, k2=2.5)
+    # the row identity does not depend on viability (this tube fails braking_width, §10.6)
+    sh = STTCBFShield(env, k1=1.5, k2=2.5, viability=False)
     sh.reset(seed=0)
     bar = STTBarrier(tube, 2.0, 2.0)
     rng = np.random.default_rng(1)
@@ -399,6 +400,11 @@ def test_relative_degree_2_shield_on_double_integrator(mode: str, case, seed: in
     # relative degree 2 has no viability theorem (docs/theory.md): unverified steps can occur;
     # they execute the backup and are counted ("warn"), and the claim here is b >= 0 densely
     sh = STTCBFShield(env, on_unverified="warn")
+    try:
+        sh.reset(seed=seed)
+    except ViabilityError as exc:  # outside Theorem V2 (docs/theory.md §10.6): named refusal
+        assert "braking" in str(exc) or "start" in str(exc)
+        return
     for policy in (RandomPolicy(env.action_space, seed), AdversarialPolicy(env)):
         assert point_mass_episode_b_min(sh, env, policy, seed=seed) >= 0.0
         assert case.spec.windows[-1].box.contains(env.y)
