@@ -162,6 +162,24 @@ def test_finding_3_rd2_edge_start_is_refused_or_safe() -> None:
     assert info["shield"]["verified"] and b_min >= 0.0, (info["shield"], b_min)
 
 
+@pytest.mark.slow
+@pytest.mark.parametrize("index", [6, 10])
+def test_finding_3_rd2_campaign_failures_now_refused_or_safe(index: int) -> None:
+    """Scenarios of the degree-2 campaign (scripts/hard_way.py --kind point_mass_rd2, seed 0)
+    that had unverified steps (6: worst-case disturbance, uniform start) and b < 0 in a
+    flagged step (10) before the braking certificate (docs/theory.md §10.6): every episode is
+    now refused by name or safe on the dense trajectory with zero unverified steps."""
+    from sttcbf_gym import stress
+
+    scn = stress.draw_scenario(0, index, {"point_mass_rd2": 1.0})
+    recs, _ = stress.run_scenario(scn)
+    for rec in recs:
+        if rec.shielded:
+            assert rec.outcome in ("safe", "refused"), (rec.outcome, rec.reason, rec.policy)
+            assert rec.unverified_steps == 0
+            assert rec.outcome != "refused" or rec.reason
+
+
 def test_every_finding_has_a_regression_test() -> None:
     """Each finding k = 1..8 of issue 12 is named by at least one test function."""
     names: list[str] = []

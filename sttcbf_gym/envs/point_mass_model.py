@@ -80,6 +80,7 @@ from sttcbf_gym.tube import InfeasibleSpecError, Tube, synthesize_tube
 from sttcbf_gym.viability import DEFAULT_B_MARGIN, braking_synthesis_bounds
 
 __all__ = [
+    "BRAKING_FLOORS",
     "GIVEN",
     "MAX_OMEGA",
     "RANDOM",
@@ -107,6 +108,9 @@ __all__ = [
 FloatArray = NDArray[np.float64]
 IntArray = NDArray[np.int64]
 BoolArray = NDArray[np.bool_]
+#: relative degree 2: half-width floors of the tube (multiples of width_need(0) / (2 rho),
+#: docs/theory.md §10.6) tried in this order
+BRAKING_FLOORS: tuple[float, ...] = (1.5, 1.15, 3.0)
 #: fraction of max b that a start must reach: the level synthesize_tube guarantees for its x0
 INITIAL_BARRIER = 0.25
 #: largest frequency of the random disturbance (rad/s): |w_i_dot| <= it * w_bar
@@ -538,33 +542,40 @@ class PointMassModel:
         return arr
 
     def tube_for(self, x0: FloatArray, what: str) -> Tube:
-        """The env's own tube for the start x0 (synthesized once per start)."""
+        """The env's own tube for the start x0 (synthesized once per start). Relative degree
+        2: the first of :data:`BRAKING_FLOORS` whose braking bounds admit a tube (a lower
+        floor fits narrower windows, a higher one allows faster shrinking)."""
         key = tuple(x0.tolist())
         if key not in self._tubes:
-            kw: dict[str, Any] = {"max_rate": 0.5 * self.u_max}
-            if self.relative_degree == 2:
-                kw.update(self.braking_tube_bounds())
-            try:
-                tube = synthesize_tube(
-                    self.spec, x0=x0, a1=self.a1, a2=self.a2,
-                    initial_barrier=INITIAL_BARRIER, **kw,
-                )
-            except InfeasibleSpecError as exc:
-                raise ValueError(
-                    f"{what} = {x0.tolist()}: no certified tube starts there with b(0, x0) >= "
-                    f"{self.x0_barrier_threshold:.4g} ({exc})"
-                ) from exc
+            floors = BRAKING_FLOORS if self.relative_degree == 2 else (0.0,)
+            for k, floor in enumerate(floors):
+                kw: dict[str, Any] = {"max_rate": 0.5 * self.u_max}
+                if self.relative_degree == 2:
+                    kw.update(self.braking_tube_bounds(floor))
+                try:
+                    tube = synthesize_tube(
+                        self.spec, x0=x0, a1=self.a1, a2=self.a2,
+                        initial_barrier=INITIAL_BARRIER, **kw,
+                    )
+                    break
+                except InfeasibleSpecError as exc:
+                    if k == len(floors) - 1:
+                        raise ValueError(
+                            f"{what} = {x0.tolist()}: no certified tube starts there with "
+                            f"b(0, x0) >= {self.x0_barrier_threshold:.4g} ({exc})"
+                        ) from exc
             self._tubes[key] = tube
         return self._tubes[key]
 
-    def braking_tube_bounds(self) -> dict[str, Any]:
+    def braking_tube_bounds(self, floor_factor: float = BRAKING_FLOORS[0]) -> dict[str, Any]:
         """Relative degree 2: the tube's acceleration bound (0.3 u_max), the half-width floor
-        and shrink-rate bound of the braking condition (docs/theory.md §10.6) and a start at
-        rest (gamma_dot(0) = 0, the velocity starts at 0)."""
+        and shrink-rate bound of the braking condition (docs/theory.md §10.6,
+        :func:`~sttcbf_gym.viability.braking_synthesis_bounds`) and a start at rest
+        (gamma_dot(0) = 0, the velocity starts at 0)."""
         accel = 0.3 * self.u_max
         rho = inner_box_radius(self.a1, self.a2, self.n, DEFAULT_B_MARGIN)
         r_min, shrink = braking_synthesis_bounds(
-            self.u_max, self.disturbance_bound, self.control_period, rho, accel)
+            self.u_max, self.disturbance_bound, self.control_period, rho, accel, floor_factor)
         return {"max_accel": accel, "min_half_width": r_min, "max_shrink": shrink,
                 "initial_rate": np.zeros(self.n)}  # fmt: skip
 
