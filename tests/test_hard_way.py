@@ -56,6 +56,13 @@ def test_campaign_fast_relative_degree_1() -> None:
     assert out["acceptance"]["control_violated"] >= 1  # the control group fails
 
 
+def test_campaign_fast_relative_degree_2_point_mass() -> None:
+    """~20 episodes of the degree-2 point mass, which has a viability theorem now (Theorem
+    V2, docs/theory.md §10.6): refused by name or safe, never an unverified step."""
+    out = run_campaign(20, seed=0, weights={"point_mass_rd2": 1.0}, n_sub=6)
+    _assert_shield_held(out)
+
+
 @pytest.mark.slow
 def test_campaign_few_hundred_episodes() -> None:
     """A few hundred episodes over every generator (relative degree 1 and 2, the UAV too):
