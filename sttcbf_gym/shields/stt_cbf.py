@@ -39,9 +39,12 @@ cannot reach ``b_margin`` (§7.7).
 
 Candidates, in order (§7.8): the QP solution; the QP with the row tightened by nu; blends
 towards a backup input (relative degree 1: the straight line that ends at the normalized
-error (1 - k dt) e of the tube at t + dt, docs/theory.md §10; relative degree 2: a PD law on
-y - c). The first verified one is executed. Relative degree 2 also bounds the normalized
-error rate at the end of each period through the input box (a heuristic, §7.10).
+error (1 - k dt) e of the tube at t + dt, docs/theory.md §10; relative degree 2: for the
+double integrator without an input-rate limit the braking backup of §10.6, whose steps must
+also end in the braking set K (Theorem V2, checked at reset: braking_kappa, braking_width,
+braking_start); otherwise a PD law on y - c). The first verified one is executed. Relative
+degree 2 without the braking certificate also bounds the normalized error rate at the end of
+each period through the input box (a heuristic, §7.10).
 
 All of this is the shield core (:mod:`sttcbf_gym.shield_core`, compiled), which this wrapper
 runs on one row and :class:`~sttcbf_gym.shields.BatchedSTTCBFShield` on N rows.
