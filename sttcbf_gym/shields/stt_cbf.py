@@ -39,9 +39,12 @@ cannot reach ``b_margin`` (§7.7).
 
 Candidates, in order (§7.8): the QP solution; the QP with the row tightened by nu; blends
 towards a backup input (relative degree 1: the straight line that ends at the normalized
-error (1 - k dt) e of the tube at t + dt, docs/theory.md §10; relative degree 2: a PD law on
-y - c). The first verified one is executed. Relative degree 2 also bounds the normalized
-error rate at the end of each period through the input box (a heuristic, §7.10).
+error (1 - k dt) e of the tube at t + dt, docs/theory.md §10; relative degree 2: for the
+double integrator without an input-rate limit the braking backup of §10.6, whose steps must
+also end in the braking set K (Theorem V2, checked at reset: braking_kappa, braking_width,
+braking_start); otherwise a PD law on y - c). The first verified one is executed. Relative
+degree 2 without the braking certificate also bounds the normalized error rate at the end of
+each period through the input box (a heuristic, §7.10).
 
 All of this is the shield core (:mod:`sttcbf_gym.shield_core`, compiled), which this wrapper
 runs on one row and :class:`~sttcbf_gym.shields.BatchedSTTCBFShield` on N rows.
@@ -94,8 +97,10 @@ from sttcbf_gym.viability import (
     ViabilityError,
     ViabilityReport,
     cached_check,
+    check_braking,
     check_max_b,
     check_start,
+    check_start_braking,
     check_start_rd2,
 )
 
@@ -445,6 +450,7 @@ class STTCBFShield(gym.Wrapper, gym.utils.RecordConstructorArgs):
                                        a2=self.a2)  # fmt: skip
                 if not cond.holds:
                     raise ViabilityError(f"relative degree 2 start: {cond.describe()}")
+            self._check_braking(y, ydot, w_bar)
             self._check_first_period()
             return
         if self.velocity_authority is None or not self.verify:
@@ -457,6 +463,26 @@ class STTCBFShield(gym.Wrapper, gym.utils.RecordConstructorArgs):
         )  # fmt: skip
         self.viability_report = report
         report.raise_if_failed("reset")
+
+    def _check_braking(self, y: FloatArray, ydot: FloatArray, w_bar: float) -> None:
+        """Relative degree 2 with the braking certificate (docs/theory.md §10.6, Theorem V2):
+        the tube's conditions (per tube, cached) and the start in the braking set K(0)."""
+        rho = float(self._rf.cf[core.C_BRHO])
+        if not math.isfinite(rho):
+            return
+        assert self._tube is not None
+        key = ("braking", rho, tuple(self.lo), tuple(self.hi), w_bar, self.dt)
+        report = self._tube.info.get(key)
+        if not isinstance(report, ViabilityReport):
+            report = check_braking(self._tube, rho=rho, lo=self.lo, hi=self.hi, w_bar=w_bar,
+                                   dt=self.dt)  # fmt: skip
+            self._tube.info[key] = report
+        self.viability_report = report
+        report.raise_if_failed("reset (relative degree 2)")
+        cond = check_start_braking(self._tube, y, ydot, rho=rho, lo=self.lo, hi=self.hi,
+                                   w_bar=w_bar)  # fmt: skip
+        if not cond.holds:
+            raise ViabilityError(f"relative degree 2 start: {cond.describe()}")
 
     def _check_first_period(self) -> None:
         """Relative degree 2: some input must verify the first period from the start (a
