@@ -697,7 +697,7 @@ def filter_one(dynamics, output, predict, x: F1, p: F1, rowf: F1, ur: F1, u_prev
     into ``outf`` and status, verified into ``outi``."""
     (y, ydot, f, g, a, a_s, u_best, qpw, roww, vws) = ws
     u, lo, hi = uo[0], uo[1], uo[2]
-    rd, t, dt = ci[I_RD], rowf[R_T], cf[C_DT]
+    rd, t, dt, t_c = ci[I_RD], rowf[R_T], cf[C_DT], tube[3]
     gam0, gam_end, per = tube[T_GAM0], tube[T_GAMEND], tube[T_PER]
     output(x, p, y, ydot)
     dynamics(x, p, f, g)
