@@ -302,17 +302,18 @@ def test_unshielded_equivalence_random_layouts_and_time_limit() -> None:
     assert len(venv.tube_pool) >= N  # each episode has its own layout and tube
 
 
-def test_unshielded_trajectories_are_bitwise_equal_to_single_envs() -> None:
-    """One model, two front ends: the same row functions and reset give the same bits."""
-    N, seed = 4, 5
-    venv = OmniRobotPTRASVectorEnv(N)
-    ref = NextStepSingles([OmniRobotPTRASEnv() for _ in range(N)])
+def _bitwise_episodes(
+    venv: OmniRobotPTRASVectorEnv, ref: NextStepSingles, steps: int, seed: int
+) -> tuple[int, int]:
+    """Step both with the same random actions; every output must be equal to the bit.
+    Returns (episode ends, violating steps)."""
+    N = venv.num_envs
     rng = np.random.default_rng(seed)
     obs_v, _ = venv.reset(seed=seed)
     obs_s, _ = ref.reset(seed)
     np.testing.assert_array_equal(obs_v, obs_s)
-    ends = 0
-    for _ in range(150):
+    ends = viol = 0
+    for _ in range(steps):
         a = rng.uniform(-1.0, 1.0, (N, 3))
         obs_v, r_v, te_v, tr_v, info_v = venv.step(a)
         obs_s, r_s, te_s, tr_s, infos = ref.step(a)
@@ -321,8 +322,19 @@ def test_unshielded_trajectories_are_bitwise_equal_to_single_envs() -> None:
         np.testing.assert_array_equal(te_v, te_s)
         np.testing.assert_array_equal(tr_v, tr_s)
         np.testing.assert_array_equal(info_v["x"], np.array([i["x"] for i in infos]))
+        np.testing.assert_array_equal(info_v["cost"], [i["cost"] for i in infos])
         np.testing.assert_array_equal(info_v["spec"]["b"], [i["spec"]["b"] for i in infos])
         ends += int(te_s.sum() + tr_s.sum())
+        viol += int(np.sum(info_v["cost"]))
+    return ends, viol
+
+
+def test_unshielded_trajectories_are_bitwise_equal_to_single_envs() -> None:
+    """One model, two front ends: the same row functions and reset give the same bits."""
+    N = 4
+    venv = OmniRobotPTRASVectorEnv(N)
+    ref = NextStepSingles([OmniRobotPTRASEnv() for _ in range(N)])
+    ends, _ = _bitwise_episodes(venv, ref, steps=150, seed=5)
     assert ends >= N  # resets were exercised
 
 
@@ -336,26 +348,10 @@ def test_held_disturbance_trajectories_are_bitwise_equal_to_single_envs(mode: st
     """"worst" and user disturbances: the vector env steps each row as the single env does."""
     dist = "worst" if mode == "worst" else _push_right
     kw = {"random_layout": True, "n_obstacles": 2, "disturbance": dist}
-    N, seed = 3, 8
+    N = 3
     venv = OmniRobotPTRASVectorEnv(N, **kw)
     ref = NextStepSingles([OmniRobotPTRASEnv(**kw) for _ in range(N)])
-    rng = np.random.default_rng(seed)
-    obs_v, _ = venv.reset(seed=seed)
-    obs_s, _ = ref.reset(seed)
-    np.testing.assert_array_equal(obs_v, obs_s)
-    ends = viol = 0
-    for _ in range(130):
-        a = rng.uniform(-1.0, 1.0, (N, 3))
-        obs_v, r_v, te_v, tr_v, info_v = venv.step(a)
-        obs_s, r_s, te_s, tr_s, infos = ref.step(a)
-        np.testing.assert_array_equal(obs_v, obs_s)
-        np.testing.assert_array_equal(r_v, r_s)
-        np.testing.assert_array_equal(te_v, te_s)
-        np.testing.assert_array_equal(tr_v, tr_s)
-        np.testing.assert_array_equal(info_v["cost"], [i["cost"] for i in infos])
-        np.testing.assert_array_equal(info_v["spec"]["b"], [i["spec"]["b"] for i in infos])
-        ends += int(te_s.sum() + tr_s.sum())
-        viol += int(np.sum(info_v["cost"]))
+    ends, viol = _bitwise_episodes(venv, ref, steps=130, seed=8)
     assert ends >= N and viol > 0  # resets and violations (random actions) were exercised
 
 
