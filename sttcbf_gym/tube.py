@@ -96,7 +96,7 @@ from __future__ import annotations
 import itertools
 import math
 from collections.abc import Mapping
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from typing import Any
 
 import numpy as np
@@ -1205,6 +1205,41 @@ def _lp_structure(prob: _Problem) -> tuple[sp.csr_matrix, list[tuple[str, int]]]
     return sp.vstack(rows, format="csr"), groups
 
 
+def _width_floor(prob: _Problem, i: int, opts: _LPOptions) -> FloatArray:
+    """The LP's lower bound of gamma_U - gamma_L at the M control points on axis i: the
+    declared min_width, relaxed near an x0 (it may start at twice x0's room in S and grow
+    as fast as the rate/acceleration bounds allow), never below the hard 2 min_half_width."""
+    M = prob.M
+    wmin = np.full(M, prob.min_width if opts.width else 1e-6)
+    if prob.x0 is not None:
+        S0 = prob.spec.initial_set
+        p_lo, p_hi = prob.x0[i], prob.x0_upper[i]  # type: ignore[index]
+        room = float(min(p_lo - S0.lower[i], S0.upper[i] - p_hi))
+        # a box of starts needs r >= (room + its width) / (1 + rho_0)
+        w0 = min(wmin[0], 2.0 * (room + p_hi - p_lo) / (1.0 + prob.rho0)
+                 if p_hi > p_lo else 2.0 * room)  # fmt: skip
+        # the hard floor (shield viability) is never relaxed: a start too close to the edge
+        # of S then has no tube (InfeasibleSpecError), not a thin one
+        if opts.width:
+            w0 = max(w0, 2.0 * prob.min_half_width)
+        wmin[0] = w0
+        # The width can grow only as fast as the rate/acceleration bounds allow: relax
+        # min_width while it grows from 2*room (generously: twice the time each bound needs
+        # at half its rate, or with bang-bang acceleration).
+        dw = float(wmin[1:].max(initial=w0)) - w0
+        if dw > 0.0 and (prob.max_rate is not None or prob.max_accel is not None):
+            t_grow = 0.0
+            if prob.max_rate is not None:
+                t_grow += dw / prob.max_rate
+            if prob.max_accel is not None:
+                t_grow += 2.0 * math.sqrt(dw / prob.max_accel)
+            early = _greville(prob.knots, M) <= 2.0 * t_grow
+            wmin[early] = np.minimum(wmin[early], w0)
+    if opts.width:
+        wmin = np.maximum(wmin, 2.0 * prob.min_half_width)
+    return wmin
+
+
 def _solve_lp(
     prob: _Problem, lbL: FloatArray, ubU: FloatArray, opts: _LPOptions
 ) -> FloatArray | None:
@@ -1223,34 +1258,7 @@ def _solve_lp(
         for name, cnt in groups:
             sl = slice(row0, row0 + cnt)
             if name == "width":
-                wmin = np.full(M, prob.min_width if opts.width else 1e-6)
-                if prob.x0 is not None:
-                    S0 = spec.initial_set
-                    p_lo, p_hi = prob.x0[i], prob.x0_upper[i]  # type: ignore[index]
-                    room = float(min(p_lo - S0.lower[i], S0.upper[i] - p_hi))
-                    # a box of starts needs r >= (room + its width) / (1 + rho_0)
-                    w0 = min(wmin[0], 2.0 * (room + p_hi - p_lo) / (1.0 + prob.rho0)
-                             if p_hi > p_lo else 2.0 * room)
-                    # the hard floor (shield viability) is never relaxed: a start too close
-                    # to the edge of S then has no tube (InfeasibleSpecError), not a thin one
-                    if opts.width:
-                        w0 = max(w0, 2.0 * prob.min_half_width)
-                    wmin[0] = w0
-                    # The width can grow only as fast as the rate/acceleration bounds allow:
-                    # relax min_width while it grows from 2*room (generously: twice the time
-                    # each bound needs at half its rate, or with bang-bang acceleration).
-                    dw = float(wmin[1:].max(initial=w0)) - w0
-                    if dw > 0.0 and (prob.max_rate is not None or prob.max_accel is not None):
-                        t_grow = 0.0
-                        if prob.max_rate is not None:
-                            t_grow += dw / prob.max_rate
-                        if prob.max_accel is not None:
-                            t_grow += 2.0 * math.sqrt(dw / prob.max_accel)
-                        early = _greville(prob.knots, M) <= 2.0 * t_grow
-                        wmin[early] = np.minimum(wmin[early], w0)
-                if opts.width:
-                    wmin = np.maximum(wmin, 2.0 * prob.min_half_width)
-                rhs.append(-(wmin + guard))
+                rhs.append(-(_width_floor(prob, i, opts) + guard))
             elif name == "zero":
                 rhs.append(np.zeros(cnt))
             elif name == "rate":
@@ -1400,13 +1408,11 @@ def synthesize_tube(
         (:func:`sttcbf_gym.viability.synthesis_bounds`). A start closer to the edge of S
         than the tube can then be, or a corridor narrower, raises InfeasibleSpecError.
     max_shrink:
-        Bound on how fast the half-width may decrease, r_dot >= -max_shrink for all t
-        (relative degree 2: the braking condition of docs/theory.md §10.6,
-        :func:`sttcbf_gym.viability.braking_synthesis_bounds`).
+        r_dot >= -max_shrink for all t (relative degree 2: the braking condition of
+        docs/theory.md §10.6, :func:`sttcbf_gym.viability.braking_synthesis_bounds`).
     initial_rate:
         gamma_dot(0) of both bounds (n values): a relative-degree-2 tube that starts at the
-        start velocity (c_dot(0) = v0, r_dot(0) = 0), so the start is not behind a moving
-        tube (issue finding 3).
+        start velocity (c_dot(0) = v0, r_dot(0) = 0), not ahead of a start at rest.
     a1, a2:
         Barrier parameters, used for the x0 condition.
     spans_per_second, n_spans:
@@ -1431,19 +1437,26 @@ def synthesize_tube(
     rate0 = _checked_rate0(spec, max_shrink, initial_rate)
     _check_windows(spec, min_width)
     rho0 = initial_radius(a1, a2, spec.n, initial_barrier)
-    K0 = _initial_spans(spec, n_spans, spans_per_second)
     cell = max(float(spec.X.size.max()) / 4.0, 1e-6)
+    base = _Problem(spec, 0, np.empty(0), np.empty(0), 0, min_width, max_rate, max_accel,
+                    clearance, x0_arr, rho0, cell, x0_hi, min_half_width, max_shrink, rate0)
+    return _synthesize_attempts(base, opts, _initial_spans(spec, n_spans, spans_per_second))
+
+
+def _synthesize_attempts(base: _Problem, opts: _LPOptions, K0: int) -> Tube:
+    """Up to three knot densities (K0, 2 K0, 4 K0 spans) of the problem ``base``: the first
+    certified tube, else InfeasibleSpecError with the reasons of every attempt."""
     reasons: list[str] = []
     for attempt in range(3):
         K = K0 * (2**attempt)
-        knots = _knots(spec.t_c, K)
-        prob = _Problem(spec, K, knots, _span_times(knots, K), K + DEGREE, min_width, max_rate,
-                        max_accel, clearance, x0_arr, rho0, cell, x0_hi, min_half_width,
-                        max_shrink, rate0)
+        knots = _knots(base.spec.t_c, K)
+        prob = replace(base, K=K, knots=knots, taus=_span_times(knots, K), M=K + DEGREE)
         tube = _synthesis_attempt(prob, opts, attempt, reasons)
         if tube is not None:
             return tube
-    raise InfeasibleSpecError(_explain(spec, reasons, max_rate, max_accel, min_width))
+    raise InfeasibleSpecError(
+        _explain(base.spec, reasons, base.max_rate, base.max_accel, base.min_width)
+    )
 
 
 def _checked_min_width(
