@@ -695,7 +695,7 @@ def filter_one(dynamics, output, predict, x: F1, p: F1, rowf: F1, ur: F1, u_prev
     """The shield's decision for one row (module docstring): the executed input and the
     step's input box into ``uo`` (3, m) = (u, lo, hi), b, slack, margin, nu, rounds, beta
     into ``outf`` and status, verified into ``outi``."""
-    (y, ydot, f, g, a, a_s, u_best, qpw, roww, vws) = ws
+    (y, ydot, f, g, a, a_s, u_best, qpw, roww, kappa, vws) = ws
     u, lo, hi = uo[0], uo[1], uo[2]
     rd, t, dt, t_c = ci[I_RD], rowf[R_T], cf[C_DT], tube[3]
     gam0, gam_end, per = tube[T_GAM0], tube[T_GAMEND], tube[T_PER]
@@ -704,7 +704,6 @@ def filter_one(dynamics, output, predict, x: F1, p: F1, rowf: F1, ur: F1, u_prev
     beta0, b = cbf_row(gam0, y, ydot, f, g, cf, rd, rowf[R_K1], roww, a)
     step_box(gam0, gam_end, y, ydot, f, g, rowf, u_prev, cf, rd, box, lo, hi)
     outf[O_B], outf[O_BETA] = b, beta0
-    kappa = np.empty(y.size)
     braking_kappa_row(tube, box, cf, rd, kappa)
     bk = (y, ydot, f, g, gam0, gam_end, kappa)
     if ci[I_MODE] != MODE_FILTER:
@@ -753,12 +752,13 @@ def filter_rows(dynamics, output, predict, rows: I1, X: F2, P: F2, rowf: F2, UR:
              np.empty(n), np.empty((5 + 2 * n, max(pmax, n))))  # fmt: skip
     have = np.zeros(pmax + 1, dtype=np.int64)
     own_w = (np.empty(n), np.zeros(n), np.empty(n), np.empty((n, m)), np.empty(m),
-             np.empty(m), np.empty(m), np.empty((3, 2 * m)), np.empty((10 + n, n)))  # fmt: skip
+             np.empty(m), np.empty(m), np.empty((3, 2 * m)), np.empty((10 + n, n)),
+             np.empty(n))  # fmt: skip
     vws = (borrowed(own_v[0]), borrowed(own_v[1]), borrowed(own_v[2]), borrowed(own_v[3]),
            borrowed(own_v[4]), borrowed(own_v[5]), borrowed(have))  # fmt: skip
     ws = (borrowed(own_w[0]), borrowed(own_w[1]), borrowed(own_w[2]), borrowed(own_w[3]),
           borrowed(own_w[4]), borrowed(own_w[5]), borrowed(own_w[6]), borrowed(own_w[7]),
-          borrowed(own_w[8]), vws)  # fmt: skip
+          borrowed(own_w[8]), borrowed(own_w[9]), vws)  # fmt: skip
     # the arguments are held by the caller for the whole call
     tb = (borrowed(tubes[0]), borrowed(tubes[1]), borrowed(tubes[2]), borrowed(tubes[3]),
           borrowed(tubes[4]), borrowed(tubes[5]), borrowed(tubes[6]))  # fmt: skip
