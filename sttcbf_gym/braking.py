@@ -47,7 +47,7 @@ F1 = NDArray[np.float64]  # (annotations only: numba types the arguments at the 
 F2 = NDArray[np.float64]
 
 
-@njit(cache=True, nogil=True)
+@njit(cache=True, nogil=True, _nrt=False)
 def braking_slack(d: float, s: float, kappa: float) -> float:
     """d - max(0, -s)^2 / (2 kappa): >= 0 iff (d, s) is in the braking set of one edge."""
     if s >= 0.0:
@@ -55,7 +55,7 @@ def braking_slack(d: float, s: float, kappa: float) -> float:
     return d - s * s / (2.0 * kappa)
 
 
-@njit(cache=True, nogil=True)
+@njit(cache=True, nogil=True, _nrt=False)
 def hold_minimum(d0: float, s0: float, m: float, dt: float) -> float:
     """min over tau in [0, dt] of d0 + s0 tau + m tau^2 / 2 (a lower bound of the distance
     when d_ddot >= m on the hold)."""
@@ -65,7 +65,7 @@ def hold_minimum(d0: float, s0: float, m: float, dt: float) -> float:
     return low
 
 
-@njit(cache=True, nogil=True)
+@njit(cache=True, nogil=True, _nrt=False)
 def braking_kappa(accel: F2, n_spans: int, lo: F1, hi: F1, w_bar: float, out: F1) -> None:
     """kappa_i = min(-lo_i, hi_i) - w_bar - max over the spans of |gamma_ddot_i| into out
     (accel: the span table (K, n) of ``viability.SpanTables``)."""
@@ -76,7 +76,7 @@ def braking_kappa(accel: F2, n_spans: int, lo: F1, hi: F1, w_bar: float, out: F1
         out[i] = min(-lo[i], hi[i]) - w_bar - Q
 
 
-@njit(cache=True, nogil=True)
+@njit(cache=True, nogil=True, _nrt=False)
 def edge_margins(i: int, u_i: float, gam0: F2, gam1: F2, y: F1, ydot: F1, Q_i: float,
                  kappa_i: float, rho: float, w_bar: float,
                  dt: float) -> tuple[float, float]:  # fmt: skip
@@ -103,7 +103,7 @@ def edge_margins(i: int, u_i: float, gam0: F2, gam1: F2, y: F1, ydot: F1, Q_i: f
     return stay / scale, end / scale
 
 
-@njit(cache=True, nogil=True)
+@njit(cache=True, nogil=True, _nrt=False)
 def braking_margin(u: F1, gam0: F2, gam1: F2, y: F1, ydot: F1, Q: F1, kappa: F1, rho: float,
                    w_bar: float, dt: float) -> tuple[float, float]:  # fmt: skip
     """(stay, end) of the held input u over all axes (:func:`edge_margins`); both >= 0:
@@ -120,7 +120,7 @@ def braking_margin(u: F1, gam0: F2, gam1: F2, y: F1, ydot: F1, Q: F1, kappa: F1,
 BACKUP_GRID = 9
 
 
-@njit(cache=True, nogil=True)
+@njit(cache=True, nogil=True, _nrt=False)
 def edge_rate(i: int, sgn: float, gam0: F2, ydot: F1, rho: float) -> float:
     """s = d_dot of edge sgn (+1 upper, -1 lower) of axis i at t (gam0: tube at t)."""
     n = ydot.size
@@ -128,7 +128,7 @@ def edge_rate(i: int, sgn: float, gam0: F2, ydot: F1, rho: float) -> float:
     return sgn * (a * gam0[1, n + i] + b * gam0[1, i] - ydot[i])
 
 
-@njit(cache=True, nogil=True)
+@njit(cache=True, nogil=True, _nrt=False)
 def leave_input(sgn: float, s0: float, Q_i: float, w_bar: float, dt: float, lo_i: float,
                 hi_i: float) -> float:  # fmt: skip
     """The input that keeps d_dot >= 0 of edge sgn over the hold from s0 >= 0 with the least
@@ -138,7 +138,7 @@ def leave_input(sgn: float, s0: float, Q_i: float, w_bar: float, dt: float, lo_i
     return min(max(u, lo_i), hi_i)
 
 
-@njit(cache=True, nogil=True)
+@njit(cache=True, nogil=True, _nrt=False)
 def braking_backup(gam0: F2, gam1: F2, y: F1, ydot: F1, Q: F1, kappa: F1, rho: float,
                    w_bar: float, dt: float, lo: F1, hi: F1, need_end: bool,
                    u_out: F1) -> None:  # fmt: skip

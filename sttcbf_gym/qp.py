@@ -368,6 +368,19 @@ def _breakpoints(ur: F1, a: F1, k: F1, lo: F1, hi: F1, d: F1, bps: F1) -> tuple[
 
 
 @njit(cache=True, nogil=True, inline="always")
+def _sort_in_place(v: F1) -> None:
+    """Insertion sort of the few breakpoints (at most 2m), without a work array, so that the
+    shield core can run the solve without numba's reference-counted allocations."""
+    for i in range(1, v.size):
+        x = v[i]
+        j = i - 1
+        while j >= 0 and v[j] > x:
+            v[j + 1] = v[j]
+            j -= 1
+        v[j + 1] = x
+
+
+@njit(cache=True, nogil=True, inline="always")
 def _solve_unit(ur: F1, a: F1, beta: float, lo: F1, hi: F1, k: F1, inv_rho: float, u: F1,
                 d: F1, bps: F1) -> float:  # fmt: skip
     """The multiplier lam of the row at unit scale, u = u(lam) filled (module docstring)."""
@@ -384,7 +397,8 @@ def _solve_unit(ur: F1, a: F1, beta: float, lo: F1, hi: F1, k: F1, inv_rho: floa
     slope += inv_rho
     lam = (beta - g0) / slope if slope > 0.0 else np.inf
     if lam > t_first:  # the root is past the first breakpoint: g at the sorted breakpoints
-        ts = np.sort(bps[:nb])
+        ts = bps[:nb]
+        _sort_in_place(ts)  # (bps is scratch): the solve allocates nothing
         t_prev, g_prev, found = 0.0, g0, False
         for t in ts:
             g = _g_at(t, ur, a, d, lo, hi, inv_rho)

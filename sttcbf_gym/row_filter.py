@@ -63,13 +63,19 @@ class FilterOptions:
         )  # fmt: skip
 
 
-def _levels(dt: float, n_verify: int) -> tuple[FloatArray, IntArray]:
-    """Sub-sample offsets of the four verification levels (n_verify * 4^k sub-intervals)."""
-    counts = np.array([n_verify * 4**k + 1 for k in range(4)], dtype=np.int64)
-    levels = np.zeros((4, int(counts[-1])))
+def _levels(dt: float, n_verify: int) -> tuple[FloatArray, IntArray, int]:
+    """Sub-sample offsets of the verification levels: one sub-interval (the cheapest
+    certificate, enough for most steps away from the tube's edge), then the user's four
+    levels of n_verify * 4^k sub-intervals (docs/theory.md §7.6). Returns the offsets, the
+    sample counts and the index of the user's first level (the one the core tabulates)."""
+    user = [n_verify * 4**k + 1 for k in range(4)]
+    counts = np.array(([2] if n_verify > 1 else []) + user, dtype=np.int64)
+    levels = np.zeros((counts.size, int(counts[-1])))
     for k, c in enumerate(counts):
+        # linspace puts 0 and dt exactly: a coarser level's sub-samples are bit-equal to
+        # the finer level's that the group table holds
         levels[k, :c] = np.linspace(0.0, dt, int(c))
-    return levels, counts
+    return levels, counts, int(counts.size - 4)
 
 
 class TubeTables:
@@ -165,15 +171,15 @@ class RowFilter:
         self.cf[core.C_BRHO] = math.nan if brho is None else brho
         if brho is not None and rate is None:
             self.cf[core.C_MAXRATE] = 0.0
+        self.levels, self.nlev, table_level = _levels(dt, options.n_verify)
         self.ci = np.array([plant.relative_degree, int(options.verify), options.max_tightening,
-                            core.MODE_FILTER], dtype=np.int64)  # fmt: skip
+                            core.MODE_FILTER, table_level], dtype=np.int64)  # fmt: skip
         self.box = np.full((4, m), math.nan)
         self.box[core.BOX_LO] = np.asarray(lo, dtype=np.float64)
         self.box[core.BOX_HI] = np.asarray(hi, dtype=np.float64)
         self.box[core.BOX_K] = np.asarray(k_diag, dtype=np.float64)
         if rate_limit is not None:
             self.box[core.BOX_RATE] = np.asarray(rate_limit, dtype=np.float64)
-        self.levels, self.nlev = _levels(dt, options.n_verify)
         N = self.n_rows
         self.X = np.zeros((N, plant.state_size))
         self.P = np.zeros((N, plant.param_size))

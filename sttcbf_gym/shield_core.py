@@ -12,13 +12,18 @@ enters through three compiled functions, ``dynamics``, ``output`` and ``predict`
    input (§7.9) and, at relative degree 2, the error-rate box (§7.10);
 3. the exact row-plus-box QP with its slack relaxation (§6, :func:`sttcbf_gym.qp.row_box_exact`);
 4. the cheap "cannot fail" test (§7.7) and otherwise the sampled-data verification of the held
-   input over the whole period (§7.2-7.5, refined x4, x16, x64), tightening rounds and blends
+   input over the whole period (§7.2-7.6: one sub-interval, then n_verify, refined x4, x16,
+   x64), tightening rounds and blends
    towards the backup input (§7.8, §10), never the policy's input with an uncertified bound.
 
 The functions that receive the plant's functions are inlined into the plant's entry
 (``inline="always"``): numba would otherwise store a compiled function passed through a loop as
 a process-specific address, which its on-disk cache refuses. The steps they call are compiled
-once each (their own small helpers inlined into them), so an entry stays quick to compile.
+once each (their own small helpers inlined into them), so an entry stays quick to compile;
+those that allocate nothing are compiled without numba's reference counting (``_nrt=False``):
+a call of a compiled step otherwise increfs and decrefs each of its array arguments (some 25
+for :func:`verify_level`); on the robot's vector env this cut the core's time per row from
+2.1 to 1.2 us.
 Nothing here knows an environment or Gymnasium; the float and integer parameters are packed in
 ``cf`` and ``ci`` (indices ``C_*``, ``I_*``); per-row floats in ``rowf`` (``R_*``); results in
 ``u_out``, ``outf`` (``O_*``) and ``outi`` (``OI_*``).
@@ -60,6 +65,7 @@ __all__ = [
     "I_MAXT",
     "I_MODE",
     "I_RD",
+    "I_TABLEV",
     "I_VERIFY",
     "MODE_BACKUP",
     "MODE_FILTER",
@@ -100,9 +106,11 @@ I1 = NDArray[np.int64]
 (C_A1, C_A2, C_ALPHA, C_K2, C_WBAR, C_L, C_H, C_DT, C_BMARGIN, C_RHO, C_VAUTH,
  C_MAXRATE, C_BRHO) = range(13)  # fmt: skip
 N_CF = 13
-#: integer parameters (ci): relative degree, verify (0/1), tightening rounds, mode
-I_RD, I_VERIFY, I_MAXT, I_MODE = range(4)
-N_CI = 4
+#: integer parameters (ci): relative degree, verify (0/1), tightening rounds, mode, the
+#: verification level whose sub-samples the group table holds (the user's first level; the
+#: one-interval level before it reads the same table, docs/theory.md §7.6)
+I_RD, I_VERIFY, I_MAXT, I_MODE, I_TABLEV = range(5)
+N_CI = 5
 #: modes: the shield's decision; or, for inspection and tests, only the CBF row (a into U,
 #: beta into outf[O_BETA]), the backup input, or the verification margin of the input UR
 MODE_FILTER, MODE_ROW, MODE_BACKUP, MODE_VERIFY = range(4)
@@ -120,7 +128,8 @@ OPTIMAL, RELAXED, BACKUP = 0, 1, 2
 BOX_LO, BOX_HI, BOX_K, BOX_RATE = range(4)
 #: a row's ``tube`` tuple: its slot's span tables (starts, taylor, n_spans, t_c, rate, accel,
 #: r_low), then its group's tables (:func:`tube_groups`): gamma at t (order 2), at t + dt
-#: (order 1), :func:`period_bounds`, gamma at the first level's sub-samples t + taus[k]
+#: (order 1), :func:`period_bounds`, gamma at the sub-samples t + taus[k] of level
+#: ``ci[I_TABLEV]``
 T_GAM0, T_GAMEND, T_PER, T_SAMPLES = 7, 8, 9, 10
 
 
@@ -151,7 +160,7 @@ def borrowed(typingctx, arr):  # type: ignore[no-untyped-def]
 # --------------------------------------------------------------------------------------------
 # the CBF row (docs/theory.md §4)
 # --------------------------------------------------------------------------------------------
-@njit(cache=True, nogil=True)
+@njit(cache=True, nogil=True, _nrt=False)
 def cbf_row(gam: F2, y: F1, ydot: F1, f: F1, g: F2, cf: F1, rd: int, k1: float, ws: F2,
             a_out: F1) -> tuple[float, float]:  # fmt: skip
     """Fill a = g^T b_x into ``a_out``; return (beta with nu = 0, b).
@@ -187,7 +196,7 @@ def cbf_row(gam: F2, y: F1, ydot: F1, f: F1, g: F2, cf: F1, rd: int, k1: float, 
 # --------------------------------------------------------------------------------------------
 # the tube on the coming period, and the input box
 # --------------------------------------------------------------------------------------------
-@njit(cache=True, nogil=True)
+@njit(cache=True, nogil=True, _nrt=False)
 def period_bounds(starts: F1, n_spans: int, t_c: float, rate: F2, accel: F2, r_low: F2,
                   t: float, dt: float, out: F2) -> None:  # fmt: skip
     """Per axis on [t, t + dt] (B-spline convex hull, docs/theory.md §7.1): out[0] = R (max
@@ -261,7 +270,7 @@ def error_rate_box(gam0: F2, gam1: F2, y: F1, ydot: F1, f: F1, g: F2, cf: F1, bo
 # --------------------------------------------------------------------------------------------
 # sampled-data verification (docs/theory.md §7)
 # --------------------------------------------------------------------------------------------
-@njit(cache=True, nogil=True)
+@njit(cache=True, nogil=True, _nrt=False)
 def cannot_fail(b: float, V: F1, gdot: F1, per: F2, cf: F1, rd: int) -> bool:
     """True when the held input cannot bring b below b_margin within one period: the
     first-order worst-case drop L max_i (V_i + w + 2 R_i) dt / r_low_i (docs/theory.md (7.8))
@@ -279,13 +288,13 @@ def cannot_fail(b: float, V: F1, gdot: F1, per: F2, cf: F1, rd: int) -> bool:
 
 @njit(cache=True, nogil=True, inline="always")
 def sample_b(Y: F2, k: int, t: float, taus: F1, tube: tuple, cf: F1, ws: F2, gam: F2,
-             lev0: bool) -> None:  # fmt: skip
+             stride: int) -> None:  # fmt: skip
     """b, |e| and r of the nominal output at sub-sample k into ws[0, k], ws[3 : 3 + n, k] and
-    ws[5 + n : 5 + 2 n, k] (the tube at t + taus[k] by :func:`tube_eval`; on the first level
-    from the table of the row's group, :func:`tube_groups`)."""
+    ws[5 + n : 5 + 2 n, k] (the tube at t + taus[k] by :func:`tube_eval`; where ``stride`` >
+    0, entry k * stride of the table of the row's group, :func:`tube_groups`)."""
     n = Y.shape[1]
-    if lev0:
-        gk = tube[T_SAMPLES][k]
+    if stride > 0:
+        gk = tube[T_SAMPLES][k * stride]
     else:
         tube_eval(tube[0], tube[1], tube[2], tube[3], t + taus[k], 0, gam)
         gk = gam[0]
@@ -331,23 +340,23 @@ def interval_bound(k: int, npts: int, V: F1, A: F1, has_accel: bool, per: F2, cf
 
 @njit(cache=True, nogil=True, inline="always")
 def ensure_sample(Y: F2, k: int, t: float, taus: F1, tube: tuple, cf: F1, ws: F2, gam: F2,
-                  have: I1, stamp: int, lev0: bool) -> None:  # fmt: skip
+                  have: I1, stamp: int, stride: int) -> None:  # fmt: skip
     """:func:`sample_b` at k unless this level already has it (``have[k] == stamp``)."""
     if have[k] != stamp:
-        sample_b(Y, k, t, taus, tube, cf, ws, gam, lev0)
+        sample_b(Y, k, t, taus, tube, cf, ws, gam, stride)
         have[k] = stamp
 
 
-@njit(cache=True, nogil=True)
+@njit(cache=True, nogil=True, _nrt=False)
 def verify_level(Y: F2, t: float, taus: F1, npts: int, V: F1, A: F1, has_accel: bool,
                  tube: tuple, per: F2, cf: F1, rd: int, ws: F2, gam: F2, floor: float,
-                 first: int, have: I1, stamp: int, lev0: bool) -> tuple[float, int]:  # fmt: skip
+                 first: int, have: I1, stamp: int, stride: int) -> tuple[float, int]:  # fmt: skip
     """Lower bound of b over the period minus the requirements (>= 0: safe), on ``npts - 1``
     sub-intervals: the margin (7.7) of docs/theory.md §7.2-7.5, i.e. min(end term, min_k
     lower_k), and the sub-interval where it is lowest. Y: nominal outputs at t + taus
     (npts, n); V, A: the plant's bounds on |y_dot|, |y_ddot| of the nominal motion; per:
-    :func:`period_bounds`. ``ws``: scratch (5 + 2n, max(npts, n)); ``gam``: (1, 2n); ``lev0``:
-    the first level (the tube at its sub-samples is tabulated in ``tube``).
+    :func:`period_bounds`. ``ws``: scratch (5 + 2n, max(npts, n)); ``gam``: (1, 2n);
+    ``stride``: > 0 where the tube at this level's sub-samples is tabulated in ``tube``.
 
     ``floor``: the margin of the coarser levels. As soon as the running minimum is <= floor,
     max(floor, this level) = floor is certain and the rest is skipped (the value returned is
@@ -356,8 +365,8 @@ def verify_level(Y: F2, t: float, taus: F1, npts: int, V: F1, A: F1, has_accel: 
     (where the coarser level was lowest) are visited first, which finds such a minimum
     early; samples are computed once per level (``have``, ``stamp``)."""
     last = npts - 1
-    ensure_sample(Y, last - 1, t, taus, tube, cf, ws, gam, have, stamp, lev0)
-    ensure_sample(Y, last, t, taus, tube, cf, ws, gam, have, stamp, lev0)
+    ensure_sample(Y, last - 1, t, taus, tube, cf, ws, gam, have, stamp, stride)
+    ensure_sample(Y, last, t, taus, tube, cf, ws, gam, have, stamp, stride)
     lower, dist_end = interval_bound(last - 1, npts, V, A, has_accel, per, cf, rd, taus, ws)
     lowest, arg = min(lower, ws[0, last] - dist_end - cf[C_BMARGIN]), last - 1
     if lowest <= floor:
@@ -368,8 +377,8 @@ def verify_level(Y: F2, t: float, taus: F1, npts: int, V: F1, A: F1, has_accel: 
         k = lo_blk + q if q < hi_blk - lo_blk else q - (hi_blk - lo_blk)
         if q >= hi_blk - lo_blk and lo_blk <= k < hi_blk:
             continue
-        ensure_sample(Y, k, t, taus, tube, cf, ws, gam, have, stamp, lev0)
-        ensure_sample(Y, k + 1, t, taus, tube, cf, ws, gam, have, stamp, lev0)
+        ensure_sample(Y, k, t, taus, tube, cf, ws, gam, have, stamp, stride)
+        ensure_sample(Y, k + 1, t, taus, tube, cf, ws, gam, have, stamp, stride)
         lk = interval_bound(k, npts, V, A, has_accel, per, cf, rd, taus, ws)[0]
         if lk < lowest:
             lowest, arg = lk, k
@@ -380,25 +389,34 @@ def verify_level(Y: F2, t: float, taus: F1, npts: int, V: F1, A: F1, has_accel: 
 
 @njit(cache=True, nogil=True, inline="always")
 def verify_input(predict, x: F1, p: F1, u: F1, t: float, tube: tuple, levels: F2, nlev: I1,
-                 per: F2, cf: F1, rd: int, ws: tuple) -> float:  # fmt: skip
+                 per: F2, cf: F1, rd: int, tab: int, ws: tuple,
+                 cap: float = 0.0) -> float:  # fmt: skip
     """:func:`verify_level` of the held input u at increasing resolution until it passes
     (levels: sub-sample offsets per level, (n_levels, P_max); narrow tubes need the finer
-    ones); a level after the first that is -inf stops the search."""
+    ones; docs/theory.md §7.6): first one interval (the cheapest certificate), then the
+    user's n_verify x 4^k, until the margin is >= ``cap`` (0: verified; a caller that takes
+    min(margin, c) with c < 0 passes cap = c, as a larger margin cannot change that
+    minimum); a user level after the first that is -inf stops the search.
+    Levels up to ``tab`` = ci[I_TABLEV] read the tube from the group table of level
+    ``tab``, whose sub-samples contain theirs."""
     Y, G, _, V, A, scratch, have = ws
     margin = -np.inf
     first = 0
+    ntab = nlev[tab]
     for lev in range(nlev.size):
         npts = nlev[lev]
         taus = levels[lev, :npts]
         has_accel = predict(x, p, u, cf[C_DT], taus, Y, V, A)
         have[-1] += 1  # a new stamp: no sample of this level is computed yet
+        stride = (ntab - 1) // (npts - 1) if lev <= tab else 0
         m_lev, arg = verify_level(Y, t, taus, npts, V, A, has_accel, tube, per, cf, rd,
                                   scratch, G[:1], margin, first, have, have[-1],
-                                  lev == 0)  # fmt: skip
-        # the finer level's sub-intervals inside this level's lowest one (4 per interval)
-        first = 4 * arg * (nlev[min(lev + 1, nlev.size - 1)] - 1) // (4 * (npts - 1))
+                                  stride)  # fmt: skip
+        # the finer level's sub-intervals inside this level's lowest one
+        nxt = nlev[min(lev + 1, nlev.size - 1)] - 1
+        first = arg * nxt // (npts - 1)
         margin = max(margin, m_lev)
-        if margin >= 0.0 or (margin == -np.inf and lev > 0):
+        if margin >= cap or (margin == -np.inf and lev > tab):
             break
     return margin
 
@@ -413,7 +431,7 @@ def backup_gain(dt: float) -> float:
     return min(5.0, 0.5 / dt)
 
 
-@njit(cache=True, nogil=True)
+@njit(cache=True, nogil=True, _nrt=False)
 def backup_velocity_row(c: F1, r: F1, c_end: F1, r_end: F1, y: F1, dt: float, v_auth: float,
                         out: F1) -> None:  # fmt: skip
     """Output velocity of the relative-degree-1 backup (docs/theory.md §10.2): with
@@ -545,7 +563,7 @@ def braking_end_needed(t: float, dt: float, t_c: float) -> bool:
 
 @njit(cache=True, nogil=True, inline="always")
 def verify_candidate(predict, x: F1, p: F1, u: F1, t: float, tube: tuple, levels: F2,
-                     nlev: I1, per: F2, cf: F1, rd: int, ws: tuple,
+                     nlev: I1, per: F2, cf: F1, ci: I1, ws: tuple,
                      bk: tuple) -> float:  # fmt: skip
     """:func:`verify_input`, with the braking requirement where :func:`braking_on`
     (docs/theory.md §10.6): the worst-case end state must lie in K(t + dt) ("end"), and the
@@ -554,17 +572,17 @@ def verify_candidate(predict, x: F1, p: F1, u: F1, t: float, tube: tuple, levels
     margin (7.7) from below); otherwise min(margin, end), with the margin raised to 0 where
     "stay" holds: in every case a lower bound of what (7.7) bounds, and >= 0 iff verified.
     bk: (y, y_dot, f, g, tube at t, tube at t + dt, kappa)."""
+    rd, tab = ci[I_RD], ci[I_TABLEV]
     if not braking_on(cf, rd):
-        return verify_input(predict, x, p, u, t, tube, levels, nlev, per, cf, rd, ws)
+        return verify_input(predict, x, p, u, t, tube, levels, nlev, per, cf, rd, tab, ws)
     stay, end = braking_margin(u, bk[4], bk[5], bk[0], bk[1], per[1], bk[6], cf[C_BRHO],
                                cf[C_WBAR], cf[C_DT])  # fmt: skip
     if not braking_end_needed(t, cf[C_DT], tube[3]):
         end = np.inf
-    if stay >= 0.0 and end >= 0.0:
-        return 0.0
-    margin = verify_input(predict, x, p, u, t, tube, levels, nlev, per, cf, rd, ws)
     if stay >= 0.0:
-        margin = max(margin, 0.0)
+        return min(0.0, end)  # = min(max(margin, 0), end): no verification needed
+    margin = verify_input(predict, x, p, u, t, tube, levels, nlev, per, cf, rd, tab, ws,
+                          min(0.0, end))  # fmt: skip
     return min(margin, end)
 
 
@@ -600,7 +618,7 @@ def braking_kappa_row(tube: tuple, box: F2, cf: F1, rd: int, out: F1) -> None:
 # --------------------------------------------------------------------------------------------
 # one row: the QP, then the candidates (docs/theory.md §7.8)
 # --------------------------------------------------------------------------------------------
-@njit(cache=True, nogil=True)
+@njit(cache=True, nogil=True, _nrt=False)
 def solve_qp(ur: F1, a_s: F1, beta_s: float, lo: F1, hi: F1, box: F2, cf: F1, u: F1,
              qpw: F2) -> tuple[bool, float]:  # fmt: skip
     """The exact row-plus-box QP ("hard first"); returns (relaxed, slack) in row units."""
@@ -628,7 +646,7 @@ def search(predict, x: F1, p: F1, t: float, ur: F1, a_s: F1, beta0: float, scale
     nu, rounds = 0.0, 0
     have_best = False
     while True:
-        margin = verify_candidate(predict, x, p, u, t, tube, levels, nlev, per, cf, rd, ws, bk)
+        margin = verify_candidate(predict, x, p, u, t, tube, levels, nlev, per, cf, ci, ws, bk)
         if not have_best or margin > best_m:
             best_m, best_st, best_sl, best_nu, have_best = margin, status, slack, nu, True
             u_best[:] = u
@@ -647,7 +665,7 @@ def search(predict, x: F1, p: F1, t: float, ur: F1, a_s: F1, beta0: float, scale
         theta = 0.25 * q
         for j in range(u.size):
             u[j] = (1.0 - theta) * u_last[j] + theta * u_bk[j] if q < 4 else u_bk[j]
-        margin = verify_candidate(predict, x, p, u, t, tube, levels, nlev, per, cf, rd, ws, bk)
+        margin = verify_candidate(predict, x, p, u, t, tube, levels, nlev, per, cf, ci, ws, bk)
         if margin > best_m:
             best_m, best_st, best_sl, best_nu = margin, BACKUP, 0.0, nu
             u_best[:] = u
@@ -659,13 +677,13 @@ def search(predict, x: F1, p: F1, t: float, ur: F1, a_s: F1, beta0: float, scale
     return BACKUP, 0.0, nu, rounds, False, margin  # u is u_bk (theta = 1)
 
 
-@njit(cache=True, nogil=True)
+@njit(cache=True, nogil=True, _nrt=False)
 def step_box(gam0: F2, gam_end: F2, y: F1, ydot: F1, f: F1, g: F2, rowf: F1, u_prev: F1,
              cf: F1, rd: int, box: F2, lo: F1, hi: F1) -> None:  # fmt: skip
     """The input box of this step into lo, hi: physical bounds, the error-rate box (rd 2)
     and the rate limit around the previous input (when one is held)."""
-    lo[:] = box[BOX_LO]
-    hi[:] = box[BOX_HI]
+    for j in range(lo.size):  # (element loops: this step runs without the NRT)
+        lo[j], hi[j] = box[BOX_LO, j], box[BOX_HI, j]
     if rd == 2:
         error_rate_box(gam0, gam_end, y, ydot, f, g, cf, box, lo, hi)
     if rowf[R_HASPREV] != 0.0:
@@ -684,7 +702,7 @@ def inspect(predict, x: F1, p: F1, t: float, ur: F1, a: F1, lo: F1, hi: F1, bk: 
         backup_candidate(bk, t, tube[3], per, cf, rd, box, lo, hi, u)
     else:
         u[:] = ur
-        outf[O_MARGIN] = verify_candidate(predict, x, p, u, t, tube, levels, nlev, per, cf, rd,
+        outf[O_MARGIN] = verify_candidate(predict, x, p, u, t, tube, levels, nlev, per, cf, ci,
                                           vws, bk)  # fmt: skip
 
 
@@ -767,7 +785,8 @@ def filter_rows(dynamics, output, predict, rows: I1, X: F2, P: F2, rowf: F2, UR:
     cfb, cib, boxb = borrowed(cf), borrowed(ci), borrowed(box)
     levb, nlevb = borrowed(levels), borrowed(nlev)
     grp = np.empty(slot.size, dtype=np.int64)
-    own_g = tube_groups(rows, slot, rowf, tubes, cf[C_DT], levels[0, : nlev[0]], grp)
+    tab = ci[I_TABLEV]
+    own_g = tube_groups(rows, slot, rowf, tubes, cf[C_DT], levels[tab, : nlev[tab]], grp)
     gb = (borrowed(own_g[0]), borrowed(own_g[1]), borrowed(own_g[2]), borrowed(own_g[3]))
     for i in rows:
         s, q = slot[i], grp[i]

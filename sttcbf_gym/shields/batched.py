@@ -87,8 +87,11 @@ class BatchDecision:
         """Info dict of arrays over all ``num_envs`` sub-envs (masks True on ``rows``)."""
         rows = self.rows
         N = num_envs
+        every = rows.size == N  # (rows are sorted and distinct: every sub-env, in order)
 
         def full(vals: NDArray[Any], fill: Any) -> NDArray[Any]:
+            if every:  # the decision's arrays are its own (none is a view of the core's)
+                return vals
             out = np.full((N, *vals.shape[1:]), fill, dtype=vals.dtype)
             out[rows] = vals
             return out
