@@ -12,7 +12,7 @@ from __future__ import annotations
 import math
 import numbers
 from collections.abc import Mapping
-from typing import Any
+from typing import Any, NamedTuple
 
 import gymnasium as gym
 import numpy as np
@@ -46,6 +46,19 @@ __all__ = ["OBS_NAMES", "RESET_OPTIONS", "OmniRobotPTRASEnv", "default_spec"]
 
 FloatArray = NDArray[np.float64]
 _NO_PARAMS = np.zeros(0)
+
+
+class _Row(NamedTuple):
+    """Row 0 of the model's arrays (views): state, ints, flags, reward and b, the state
+    before the step, the action, the observation."""
+
+    z: NDArray[np.float64]
+    ints: NDArray[np.int64]
+    flags: NDArray[np.bool_]
+    r: NDArray[np.float64]
+    old: NDArray[np.float64]
+    act: NDArray[np.float64]
+    obs: NDArray[np.float32]
 
 _SQRT2 = math.sqrt(2.0)
 _X0_SAMPLING = X0_SAMPLING
@@ -476,7 +489,6 @@ class OmniRobotPTRASEnv(gym.Env):
         self._times = np.array([k * h for k in range(self._n_steps)] + [t_c])
         self._times_list: list[float] = self._times.tolist()
         self._Z = np.zeros((1, model.NZ))
-        self._bind_views()
         self._I = np.zeros((1, model.NI), dtype=np.int64)
         self._DW = np.zeros((1, model.ND))
         self._DIST = np.zeros((1, 3 * model.NW))
@@ -488,6 +500,7 @@ class OmniRobotPTRASEnv(gym.Env):
         self._act = np.zeros((1, 3))
         self._G = np.zeros((1, model.NW))
         self._U = np.zeros((1, 2 * model.NW))
+        self._bind_views()
         self._set_task(spec, self._base_tube, self.starts.base_table)
     # =================================================================================
     # setup helpers
@@ -601,11 +614,11 @@ class OmniRobotPTRASEnv(gym.Env):
         if self._done:
             raise RuntimeError("step() called after the episode ended; call reset() first")
         a0, a1, a2 = self._parse_action(action)
-        act = self._act
-        act[0, 0], act[0, 1], act[0, 2] = a0, a1, a2
+        act, row = self._act, self._row
+        row.act[0], row.act[1], row.act[2] = a0, a1, a2
         Z, R, F = self._Z, self._R, self._F
         t0 = self.t
-        k1 = int(self._I[0, model.I_K]) + 1
+        k1 = int(row.ints[model.I_K]) + 1
         t1 = self._times_list[k1]
         v1, v2, om = a0 * self.v_max, a1 * self.v_max, a2 * self.omega_max
         if self._held:
@@ -617,10 +630,10 @@ class OmniRobotPTRASEnv(gym.Env):
                 0, act, self._times, self._fp, self._ip, self._ser, Z, self._I, self._DW,
                 self._boxes, self._moving, self._env_rows, self._obs, R, F, self._old,
             )  # fmt: skip
-            x1a, x2a, tha = self._old[0].tolist()
+            x1a, x2a, tha = row.old.tolist()
         self._last = (x1a, x2a, tha, t0, t1, v1, v2, om, knots)
         self.t = t1
-        flags = F[0].tolist()
+        flags = row.flags.tolist()
         if self.render_mode is not None:
             self._history.append((float(Z[0, model.Z_X1]), float(Z[0, model.Z_X2])))
         if flags[model.F_NEAR]:
@@ -628,16 +641,16 @@ class OmniRobotPTRASEnv(gym.Env):
                                                   float(Z[0, model.Z_X2]))  # fmt: skip
             if kind is not None:
                 model.apply_motion_violation(0, kind, k1, None, Z, R, F)
-                flags = F[0].tolist()
+                flags = row.flags.tolist()
         term, trunc, succ, viol, out = flags[:5]
         if term or trunc:
             self._done = True
         violation = ("outside_X" if out else "unsafe") if viol else None
-        r = R[0].tolist()
+        r = row.r.tolist()
         info = self._info(succ, 1.0 if viol else 0.0, viol, violation, r[model.R_B])
         if self.render_mode == "human":
             self.render()
-        return self._obs[0].copy(), r[model.R_REWARD], term, trunc, info
+        return row.obs.copy(), r[model.R_REWARD], term, trunc, info
 
     def _held_step(
         self, t0: float, t1: float, k1: int, v1: float, v2: float, om: float
@@ -716,8 +729,8 @@ class OmniRobotPTRASEnv(gym.Env):
     def _info(
         self, success: bool, cost: float, violated: bool, violation: str | None, b: float
     ) -> dict[str, Any]:
-        z = self._Z[0].tolist()
-        ints = self._I[0].tolist()
+        z = self._row.z.tolist()
+        ints = self._row.ints.tolist()
         reached = ints[model.I_REACHED] != 0
         return {
             "is_success": success,
@@ -790,6 +803,9 @@ class OmniRobotPTRASEnv(gym.Env):
         # a read-only view of the state row: the shield reads it every step without a copy
         self._x_row = self._Z[0, :3]
         self._x_row.flags.writeable = False
+        # row 0 of the model's arrays, indexed once (a step reads and writes each of them)
+        self._row = _Row(self._Z[0], self._I[0], self._F[0], self._R[0], self._old[0],
+                         self._act[0], self._obs[0])  # fmt: skip
 
     def shield_output(self) -> tuple[FloatArray, None]:
         return self._Z[0, :2].copy(), None
@@ -848,7 +864,7 @@ class OmniRobotPTRASEnv(gym.Env):
 
     # the picture is a cache of matplotlib objects: copies and pickles draw their own
     def __getstate__(self) -> dict[str, Any]:
-        return {**self.__dict__, "_view": None, "_x_row": None}
+        return {**self.__dict__, "_view": None, "_x_row": None, "_row": None}
 
     def __setstate__(self, state: dict[str, Any]) -> None:
         # a copied view would no longer follow the state: bind it again

@@ -73,10 +73,11 @@ of each step is then also limited to that distance from the previous input, beca
 from __future__ import annotations
 
 import math
-import time
 import warnings
 from collections.abc import Sequence
 from dataclasses import dataclass, fields
+from math import isfinite
+from time import perf_counter
 from typing import Any, SupportsFloat
 
 import gymnasium as gym
@@ -89,6 +90,21 @@ from sttcbf_gym.plant import Plant
 from sttcbf_gym.protocol import check_protocol
 from sttcbf_gym.qp import RowBoxSolver, make_backend
 from sttcbf_gym.row_filter import STATUS_NAMES, FilterOptions, RowFilter
+from sttcbf_gym.shield_core import (
+    I_MODE,
+    MODE_FILTER,
+    O_B,
+    O_MARGIN,
+    O_NU,
+    O_ROUNDS,
+    O_SLACK,
+    OI_STATUS,
+    OI_VERIFIED,
+    R_HASPREV,
+    R_K1,
+    R_T,
+    RELAXED,
+)
 from sttcbf_gym.shields.wrapper_order import check_action_path
 from sttcbf_gym.tube import Tube
 from sttcbf_gym.viability import (
@@ -189,28 +205,15 @@ class ShieldDecision:
         """The decision of these field values, in field order (what the generated
         ``__init__`` does without its per-field frozen ``__setattr__``: a step makes one)."""
         obj = object.__new__(cls)
-        state = obj.__dict__
-        for name, value in zip(_DECISION_FIELDS, values, strict=True):
-            state[name] = value
+        obj.__dict__.update(zip(_DECISION_FIELDS, values, strict=True))
         return obj
 
     def as_info(self) -> dict[str, Any]:
-        return {
-            "policy_action": self.policy_action,
-            "executed_action": self.executed_action,
-            "u_policy": self.u_policy,
-            "u_executed": self.u_executed,
-            "intervened": self.intervened,
-            "correction_norm": self.correction_norm,
-            "b": self.b,
-            "slack": self.slack,
-            "status": self.status,
-            "verified": self.verified,
-            "verified_margin": self.verified_margin,
-            "tightening": self.tightening,
-            "rounds": self.rounds,
-            "backend": self.backend,
-        }
+        """Every field but ``solve_time``, in field order (a frozen instance's ``__dict__``
+        holds exactly its fields in that order, so a copy is the cheapest way to list them)."""
+        info = self.__dict__.copy()
+        del info["solve_time"]
+        return info
 
 
 _DECISION_FIELDS = tuple(f.name for f in fields(ShieldDecision))
@@ -348,6 +351,7 @@ class STTCBFShield(gym.Wrapper, gym.utils.RecordConstructorArgs):
         # validates K, the box and the name; the exact solver of the core needs K diagonal
         self.solver: RowBoxSolver = make_backend(backend, self.K, self.rho, lo=self.lo, hi=self.hi)
         self.backend = backend
+        self._fast = backend == "fast"
         self._L = phi_prime_sup(self.a2)
         # sup |phi''| + a1 L^2 bounds the curvature of B along a curve (docs/theory.md §2.6)
         self._H = phi_second_sup(self.a2) + self.a1 * self._L**2
@@ -566,8 +570,10 @@ class STTCBFShield(gym.Wrapper, gym.utils.RecordConstructorArgs):
             raise ValueError(f"action must be numeric with shape {shape}: {exc}") from None
         if a.shape != shape:
             raise ValueError(f"action must have shape {shape}, got {a.shape}")
-        flat = a.ravel().tolist()
-        if not all(map(math.isfinite, flat)):
+        flat = a.tolist() if a.ndim == 1 else a.ravel().tolist()
+        # a finite sum has finite terms (one C loop); otherwise check each (a finite action
+        # whose sum overflows is valid)
+        if not isfinite(sum(flat)) and not all(map(isfinite, flat)):
             raise ValueError(f"action must be finite, got {a.tolist()}")
         return a, flat
 
@@ -586,61 +592,63 @@ class STTCBFShield(gym.Wrapper, gym.utils.RecordConstructorArgs):
         self._bind_row()
 
     def _load_row(self, u_ref: FloatArray) -> None:
-        """The core's inputs for the current state (one row)."""
+        """The core's inputs for the current state (one row; ``[...] =`` is numpy's
+        cheapest copy into an existing array)."""
         base = self._base
         if base.tube is not self._tube or self._tube is None:
             self._sync_tube()  # (raises when the env has no tube yet)
         x, p = base.shield_state()
-        self._x0[:] = x
+        self._x0[...] = x
         if p.size:
-            self._p0[:] = p
+            self._p0[...] = p
         rowf = self._rowf0
-        rowf[core.R_T] = base.shield_time()
-        rowf[core.R_K1] = self.k1
+        rowf[R_T] = base.shield_time()
+        rowf[R_K1] = self.k1
         if self._u_prev is None:
-            rowf[core.R_HASPREV] = 0.0
+            rowf[R_HASPREV] = 0.0
         else:
-            rowf[core.R_HASPREV] = 1.0
-            self._up0[:] = self._u_prev
-        self._ur0[:] = u_ref
+            rowf[R_HASPREV] = 1.0
+            self._up0[...] = self._u_prev
+        self._ur0[...] = u_ref
 
     def filter(self, action: Any) -> ShieldDecision:
         """Filter one policy action at the current state (does not step the env)."""
-        t_start = time.perf_counter()
+        t_start = perf_counter()
         a_pol, pol_list = self._check_action(action)
         base = self._base
         u_ref = np.asarray(base.action_to_input(a_pol), dtype=np.float64)
         self._load_row(u_ref)
-        if self.backend == "fast":
-            self._ci[core.I_MODE] = core.MODE_FILTER
+        if self._fast:
+            self._ci[I_MODE] = MODE_FILTER
             self._entry(*self._entry_args)
         else:
             self._run_backend(u_ref)
         u = self._u0.copy()
         out, outi = self._outf0.tolist(), self._outi0.tolist()
-        code, verified = outi[core.OI_STATUS], outi[core.OI_VERIFIED] != 0
+        code, verified = outi[OI_STATUS], outi[OI_VERIFIED] != 0
         a_exec = np.asarray(base.input_to_action(u), dtype=np.float64)
-        exec_list = a_exec.ravel().tolist()
+        exec_list = a_exec.tolist() if a_exec.ndim == 1 else a_exec.ravel().tolist()
         if min(exec_list) < -1.0 or max(exec_list) > 1.0:  # rounding only
             np.clip(a_exec, -1.0, 1.0, out=a_exec)
             exec_list = a_exec.ravel().tolist()
         corr = math.dist(exec_list, pol_list)
-        status = STATUS_NAMES[code]
+        intervened = corr > 1e-9
         decision = ShieldDecision.of_values(
-            a_pol, a_exec, u_ref, u, corr > 1e-9, corr, out[core.O_B], out[core.O_SLACK],
-            status, verified, out[core.O_MARGIN], out[core.O_NU], int(out[core.O_ROUNDS]),
-            self.backend, time.perf_counter() - t_start,
+            a_pol, a_exec, u_ref, u, intervened, corr, out[O_B], out[O_SLACK],
+            STATUS_NAMES[code], verified, out[O_MARGIN], out[O_NU], int(out[O_ROUNDS]),
+            self.backend, perf_counter() - t_start,
         )  # fmt: skip
         st = self.stats
         st["steps"] += 1
-        if corr > 1e-9:
+        if intervened:
             st["interventions"] += 1
-        if code == core.RELAXED:
+        if code == RELAXED:
             st["relaxed"] += 1
         if not verified:
             st["unverified"] += 1
-        self.timing["filter_s"] += decision.solve_time
-        self.timing["env_steps"] += 1
+        timing = self.timing
+        timing["filter_s"] += decision.solve_time
+        timing["env_steps"] += 1
         self.last_decision = decision
         return decision
 
