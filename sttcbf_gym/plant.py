@@ -35,18 +35,18 @@ __all__ = ["Plant", "compile_filter"]
 
 
 def compile_filter(dynamics: Any, output: Any, predict: Any) -> Any:
-    """The compiled entry ``entry(rows, X, P, rowf, UR, UP, slot, tubes, cf, ci, box, levels,
-    nlev, U, outf, outi)`` of :func:`sttcbf_gym.shield_core.filter_rows` for these functions.
+    """The compiled entry ``entry(rows, X, P, rowf, UR, UP, slot, tubes, wf, wi, U, outf,
+    outi)`` of :func:`sttcbf_gym.shield_core.filter_rows` for these functions.
 
     numba does not cache functions that close over other compiled functions, so an entry
     built here compiles once per process (the shipped plants define theirs at module level,
     which is cached on disk)."""
 
     @njit(nogil=True)
-    def entry(rows, X, P, rowf, UR, UP, slot, tubes, cf, ci, box, levels, nlev, U, outf,
+    def entry(rows, X, P, rowf, UR, UP, slot, tubes, wf, wi, U, outf,
               outi):  # type: ignore[no-untyped-def]  # fmt: skip
-        filter_rows(dynamics, output, predict, rows, X, P, rowf, UR, UP, slot, tubes, cf, ci,
-                    box, levels, nlev, U, outf, outi)  # fmt: skip
+        filter_rows(dynamics, output, predict, rows, X, P, rowf, UR, UP, slot, tubes, wf, wi,
+                    U, outf, outi)  # fmt: skip
 
     return entry
 

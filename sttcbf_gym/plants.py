@@ -57,10 +57,10 @@ def integrator_predict(x: F1, p: F1, u: F1, dt: float, taus: F1, Y: F2, V: F1, A
 
 
 @njit(cache=True, nogil=True)
-def integrator_filter(rows, X, P, rowf, UR, UP, slot, tubes, cf, ci, box, levels, nlev, U,
-                      outf, outi):  # type: ignore[no-untyped-def]  # fmt: skip
-    filter_rows(integrator_dynamics, integrator_output, integrator_predict, rows, X, P, rowf,
-                UR, UP, slot, tubes, cf, ci, box, levels, nlev, U, outf, outi)  # fmt: skip
+def integrator_filter(rows, X, P, rowf, UR, UP, slot, tubes, wf, wi, U, outf,
+                      outi):  # type: ignore[no-untyped-def]  # fmt: skip
+    filter_rows(integrator_dynamics, integrator_output, integrator_predict,
+                rows, X, P, rowf, UR, UP, slot, tubes, wf, wi, U, outf, outi)  # fmt: skip
 
 
 def integrator(n: int, u_max: float) -> Plant:
@@ -102,11 +102,10 @@ def double_integrator_predict(x: F1, p: F1, u: F1, dt: float, taus: F1, Y: F2, V
 
 
 @njit(cache=True, nogil=True)
-def double_integrator_filter(rows, X, P, rowf, UR, UP, slot, tubes, cf, ci, box, levels, nlev,
-                             U, outf, outi):  # type: ignore[no-untyped-def]  # fmt: skip
+def double_integrator_filter(rows, X, P, rowf, UR, UP, slot, tubes, wf, wi, U, outf,
+                             outi):  # type: ignore[no-untyped-def]  # fmt: skip
     filter_rows(double_integrator_dynamics, double_integrator_output, double_integrator_predict,
-                rows, X, P, rowf, UR, UP, slot, tubes, cf, ci, box, levels, nlev, U, outf,
-                outi)  # fmt: skip
+                rows, X, P, rowf, UR, UP, slot, tubes, wf, wi, U, outf, outi)  # fmt: skip
 
 
 def double_integrator(n: int) -> Plant:
@@ -151,10 +150,10 @@ def omni_robot_predict(x: F1, p: F1, u: F1, dt: float, taus: F1, Y: F2, V: F1, A
 
 
 @njit(cache=True, nogil=True)
-def omni_robot_filter(rows, X, P, rowf, UR, UP, slot, tubes, cf, ci, box, levels, nlev, U,
-                      outf, outi):  # type: ignore[no-untyped-def]  # fmt: skip
-    filter_rows(omni_robot_dynamics, omni_robot_output, omni_robot_predict, rows, X, P, rowf,
-                UR, UP, slot, tubes, cf, ci, box, levels, nlev, U, outf, outi)  # fmt: skip
+def omni_robot_filter(rows, X, P, rowf, UR, UP, slot, tubes, wf, wi, U, outf,
+                      outi):  # type: ignore[no-untyped-def]  # fmt: skip
+    filter_rows(omni_robot_dynamics, omni_robot_output, omni_robot_predict,
+                rows, X, P, rowf, UR, UP, slot, tubes, wf, wi, U, outf, outi)  # fmt: skip
 
 
 def omni_robot(v_max: float) -> Plant:

@@ -12,6 +12,7 @@ import math
 import operator
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
+from typing import Any
 
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
@@ -29,6 +30,8 @@ IntArray = NDArray[np.int64]
 
 #: names of the status codes of :mod:`sttcbf_gym.shield_core`
 STATUS_NAMES: tuple[str, ...] = ("optimal", "relaxed", "backup")
+#: RowFilter's views of its workspaces (carved again in a copy)
+_VIEWS = ("cf", "box", "levels", "ci", "nlev")
 
 
 @dataclass(frozen=True)
@@ -146,7 +149,14 @@ class RowFilter:
                  rate_limit: ArrayLike | None = None, n_rows: int = 1) -> None:  # fmt: skip
         m = plant.m
         self.plant, self.options, self.n_rows = plant, options, int(n_rows)
-        self.cf = np.zeros(core.N_CF)
+        levels, nlev = _levels(dt, options.n_verify)
+        head = (levels.shape[0], levels.shape[1], int(nlev[0]))
+        nf, ni = core.workspace_lengths(plant.n, m, self.n_rows, *head)
+        # the core's parameters and work arrays: allocated once, carved by core.workspaces
+        self.wf, self.wi = np.zeros(nf), np.zeros(ni, dtype=np.int64)
+        self.wi[[core.W_NLEV, core.W_PMAX, core.W_T0]] = head
+        self._carve()
+        self.levels[:], self.nlev[:] = levels, nlev
         self.cf[[core.C_A1, core.C_A2, core.C_ALPHA, core.C_K2]] = (
             options.a1, options.a2, options.alpha, options.k2)  # fmt: skip
         L = phi_prime_sup(options.a2)
@@ -165,15 +175,14 @@ class RowFilter:
         self.cf[core.C_BRHO] = math.nan if brho is None else brho
         if brho is not None and rate is None:
             self.cf[core.C_MAXRATE] = 0.0
-        self.ci = np.array([plant.relative_degree, int(options.verify), options.max_tightening,
-                            core.MODE_FILTER], dtype=np.int64)  # fmt: skip
-        self.box = np.full((4, m), math.nan)
+        self.ci[:] = (plant.relative_degree, int(options.verify), options.max_tightening,
+                      core.MODE_FILTER)  # fmt: skip
+        self.box[:] = math.nan
         self.box[core.BOX_LO] = np.asarray(lo, dtype=np.float64)
         self.box[core.BOX_HI] = np.asarray(hi, dtype=np.float64)
         self.box[core.BOX_K] = np.asarray(k_diag, dtype=np.float64)
         if rate_limit is not None:
             self.box[core.BOX_RATE] = np.asarray(rate_limit, dtype=np.float64)
-        self.levels, self.nlev = _levels(dt, options.n_verify)
         N = self.n_rows
         self.X = np.zeros((N, plant.state_size))
         self.P = np.zeros((N, plant.param_size))
@@ -189,6 +198,23 @@ class RowFilter:
         self._tubes: tuple[FloatArray, ...] | None = None
         self._tables = TubeTables()
 
+    def _carve(self) -> None:
+        """``cf``, ``box``, ``levels``, ``ci``, ``nlev``: views of the workspaces' heads (what
+        the core reads; writing them sets its parameters)."""
+        wi = self.wi
+        par = core.workspaces(self.wf, wi, self.plant.n, self.plant.m, self.n_rows,
+                              int(wi[core.W_NLEV]), int(wi[core.W_PMAX]), int(wi[core.W_T0]),
+                              False)[0]  # fmt: skip
+        self.cf, self.box, self.levels, self.ci, self.nlev = par
+
+    def __getstate__(self) -> dict[str, Any]:
+        # the heads are views of the workspaces: a copy carves its own from its copies
+        return {k: v for k, v in self.__dict__.items() if k not in _VIEWS}
+
+    def __setstate__(self, state: dict[str, Any]) -> None:
+        self.__dict__.update(state)
+        self._carve()
+
     def set_tubes(self, tubes: Sequence[Tube],
                   on_new: Callable[[Tube], None] | None = None) -> None:  # fmt: skip
         """The tubes the rows refer to through ``slot`` (a slot is refilled only when its tube
@@ -202,8 +228,7 @@ class RowFilter:
         if self._tubes is None:
             raise RuntimeError("no tube: call set_tubes() first")
         return (self.all_rows, self.X, self.P, self.rowf, self.UR, self.UP, self.slot,
-                self._tubes, self.cf, self.ci, self.box, self.levels, self.nlev, self.U,
-                self.outf, self.outi)  # fmt: skip
+                self._tubes, self.wf, self.wi, self.U, self.outf, self.outi)  # fmt: skip
 
     def run(self, rows: IntArray | None = None, mode: int = core.MODE_FILTER) -> None:
         """Run the compiled entry on ``rows`` (default: all) with the current inputs."""
@@ -211,5 +236,5 @@ class RowFilter:
             raise RuntimeError("no tube: call set_tubes() first")
         self.ci[core.I_MODE] = mode
         self.plant.entry(self.all_rows if rows is None else rows, self.X, self.P, self.rowf,
-                         self.UR, self.UP, self.slot, self._tubes, self.cf, self.ci, self.box,
-                         self.levels, self.nlev, self.U, self.outf, self.outi)  # fmt: skip
+                         self.UR, self.UP, self.slot, self._tubes, self.wf, self.wi, self.U,
+                         self.outf, self.outi)  # fmt: skip

@@ -70,6 +70,7 @@ __all__ = [
     "N_OUTF",
     "N_OUTI",
     "N_ROWF",
+    "N_WHEAD",
     "OI_STATUS",
     "OI_VERIFIED",
     "OPTIMAL",
@@ -83,8 +84,13 @@ __all__ = [
     "R_HASPREV",
     "R_K1",
     "R_T",
+    "W_NLEV",
+    "W_PMAX",
+    "W_T0",
     "backup_velocity_row",
     "filter_rows",
+    "workspace_lengths",
+    "workspaces",
 ]  # fmt: skip
 
 F1 = NDArray[np.float64]  # (annotations only: numba types the arguments at the call)
@@ -103,6 +109,10 @@ N_CF = 13
 #: integer parameters (ci): relative degree, verify (0/1), tightening rounds, mode
 I_RD, I_VERIFY, I_MAXT, I_MODE = range(4)
 N_CI = 4
+#: header of the integer workspace (:func:`workspaces`): number of verification levels, the
+#: largest level's sub-samples, the first level's
+W_NLEV, W_PMAX, W_T0 = range(3)
+N_WHEAD = 3
 #: modes: the shield's decision; or, for inspection and tests, only the CBF row (a into U,
 #: beta into outf[O_BETA]), the backup input, or the verification margin of the input UR
 MODE_FILTER, MODE_ROW, MODE_BACKUP, MODE_VERIFY = range(4)
@@ -737,37 +747,39 @@ def filter_one(dynamics, output, predict, x: F1, p: F1, rowf: F1, ur: F1, u_prev
 
 @njit(cache=True, nogil=True, inline="always")
 def filter_rows(dynamics, output, predict, rows: I1, X: F2, P: F2, rowf: F2, UR: F2, UP: F2,
-                slot: I1, tubes: tuple, cf: F1, ci: I1, box: F2, levels: F2, nlev: I1,
-                U: F3, outf: F2, outi: I1) -> None:  # fmt: skip
+                slot: I1, tubes: tuple, wf: F1, wi: I1, U: F3, outf: F2,
+                outi: I1) -> None:  # fmt: skip
     """:func:`filter_one` for the rows ``rows`` (indices into X, P, rowf, UR, UP, slot and
     the outputs U (N, 3, m): executed input and step box, outf (N, N_OUTF), outi (N, N_OUTI)).
 
     ``tubes`` = (starts (S, K), taylor (S, K, 4, 2n), n_spans (S,), t_c (S,), rate, accel,
     r_low (S, K, n)): row i uses tube ``slot[i]`` (span tables of
-    :class:`sttcbf_gym.viability.SpanTables`, padded to the largest K)."""
+    :class:`sttcbf_gym.viability.SpanTables`, padded to the largest K). ``wf``, ``wi``: the
+    float and integer workspaces of :func:`workspaces` (the parameters cf, box, levels and
+    ci, nlev at their heads), allocated once by the caller: a call allocates nothing."""
     n, m = tubes[6].shape[2], UR.shape[1]
-    pmax = levels.shape[1]
-    # the workspaces' owners, alive until keep_alive below; the loop uses borrowed views
-    own_v = (np.empty((pmax, n)), np.empty((pmax, 2 * n)), np.empty(pmax), np.empty(n),
-             np.empty(n), np.empty((5 + 2 * n, max(pmax, n))))  # fmt: skip
-    have = np.zeros(pmax + 1, dtype=np.int64)
-    own_w = (np.empty(n), np.zeros(n), np.empty(n), np.empty((n, m)), np.empty(m),
-             np.empty(m), np.empty(m), np.empty((3, 2 * m)), np.empty((10 + n, n)),
-             np.empty(n))  # fmt: skip
+    par, own_v, own_w, own_g, own_i, _ = workspaces(wf, wi, n, m, slot.size, wi[W_NLEV],
+                                                    wi[W_PMAX], wi[W_T0], False)  # fmt: skip
+    have, grp, table, first = own_i
+    # as the fresh arrays of a call were: no verification stamp yet, y_dot = 0 unless the
+    # plant's output fills it (relative degree 2), gamma_ddot at t + dt zero
+    have[:] = 0
+    own_w[1][:] = 0.0
+    own_g[1][: rows.size, 2] = 0.0
+    # the arguments are held by the caller for the whole call: the loop uses borrowed views
     vws = (borrowed(own_v[0]), borrowed(own_v[1]), borrowed(own_v[2]), borrowed(own_v[3]),
            borrowed(own_v[4]), borrowed(own_v[5]), borrowed(have))  # fmt: skip
     ws = (borrowed(own_w[0]), borrowed(own_w[1]), borrowed(own_w[2]), borrowed(own_w[3]),
           borrowed(own_w[4]), borrowed(own_w[5]), borrowed(own_w[6]), borrowed(own_w[7]),
           borrowed(own_w[8]), borrowed(own_w[9]), vws)  # fmt: skip
-    # the arguments are held by the caller for the whole call
     tb = (borrowed(tubes[0]), borrowed(tubes[1]), borrowed(tubes[2]), borrowed(tubes[3]),
           borrowed(tubes[4]), borrowed(tubes[5]), borrowed(tubes[6]))  # fmt: skip
     Xb, Pb, rowfb, URb, UPb = borrowed(X), borrowed(P), borrowed(rowf), borrowed(UR), borrowed(UP)
     Ub, outfb, outib = borrowed(U), borrowed(outf), borrowed(outi)
-    cfb, cib, boxb = borrowed(cf), borrowed(ci), borrowed(box)
-    levb, nlevb = borrowed(levels), borrowed(nlev)
-    grp = np.empty(slot.size, dtype=np.int64)
-    own_g = tube_groups(rows, slot, rowf, tubes, cf[C_DT], levels[0, : nlev[0]], grp)
+    cfb, boxb, levb, cib, nlevb = (borrowed(par[0]), borrowed(par[1]), borrowed(par[2]),
+                                   borrowed(par[3]), borrowed(par[4]))  # fmt: skip
+    tube_groups(rows, slot, rowf, tubes, cfb[C_DT], levb[0, : nlevb[0]], grp, table, first,
+                own_g)  # fmt: skip
     gb = (borrowed(own_g[0]), borrowed(own_g[1]), borrowed(own_g[2]), borrowed(own_g[3]))
     for i in rows:
         s, q = slot[i], grp[i]
@@ -775,22 +787,18 @@ def filter_rows(dynamics, output, predict, rows: I1, X: F2, P: F2, rowf: F2, UR:
                 gb[1][q], gb[2][q], gb[3][q])  # fmt: skip
         filter_one(dynamics, output, predict, Xb[i], Pb[i], rowfb[i], URb[i], UPb[i], tube, cfb,
                    cib, boxb, levb, nlevb, ws, Ub[i], outfb[i], outib[i])  # fmt: skip
-    keep_alive(own_v, own_w, have, own_g)
 
 
 @njit(cache=True, nogil=True)
-def tube_groups(rows: I1, slot: I1, rowf: F2, tubes: tuple, dt: float, taus0: F1,
-                grp: I1) -> tuple[F3, F3, F3, F3]:  # fmt: skip
-    """Group the rows by (slot, t) and evaluate each group's tube once (a vector env's rows
-    share a few tubes and times): returns the tables of the ``tube`` tuple (``T_GAM0`` ...
-    ``T_SAMPLES``, one entry per group), fills ``grp[i]`` with row i's group. The values are
-    those of :func:`tube_eval` and :func:`period_bounds` at the group's (slot, t), computed
-    by them: the same bits as per row."""
-    size = 2
-    while size < 2 * rows.size:
-        size *= 2
-    table = np.full(size, -1, dtype=np.int64)  # open addressing on hash((slot, t))
-    first = np.empty(rows.size, dtype=np.int64)  # a row of each group
+def group_rows(rows: I1, slot: I1, rowf: F2, grp: I1, table: I1, first: I1) -> int:
+    """Group the rows by (slot, t): ``grp[i]`` is row i's group, ``first[q]`` a row of group
+    q; returns the number of groups. ``table``: work array of :func:`table_size` (rows.size)
+    entries for the open addressing on hash((slot, t)); one row is one group (no hash)."""
+    if rows.size == 1:
+        grp[rows[0]], first[0] = 0, rows[0]
+        return 1
+    size = table_size(rows.size)
+    table[:size] = -1
     G = 0
     for i in rows:
         s, t = slot[i], rowf[i, R_T]
@@ -804,9 +812,20 @@ def tube_groups(rows: I1, slot: I1, rowf: F2, tubes: tuple, dt: float, taus0: F1
             table[h], first[G] = G, i
             G += 1
         grp[i] = table[h]
-    n = tubes[6].shape[2]
-    gam0, gam_end = np.empty((G, 3, 2 * n)), np.zeros((G, 3, 2 * n))
-    per, samples = np.empty((G, 3, n)), np.empty((G, taus0.size, 2 * n))
+    return G
+
+
+@njit(cache=True, nogil=True)
+def tube_groups(rows: I1, slot: I1, rowf: F2, tubes: tuple, dt: float, taus0: F1, grp: I1,
+                table: I1, first: I1, tabs: tuple) -> int:  # fmt: skip
+    """Group the rows by (slot, t) (:func:`group_rows`) and evaluate each group's tube once (a
+    vector env's rows share a few tubes and times): fills the tables ``tabs`` of the
+    ``tube`` tuple (``T_GAM0`` ... ``T_SAMPLES``, one entry per group; work arrays of
+    :func:`workspaces`) and returns the number of groups. The values are those of
+    :func:`tube_eval` and :func:`period_bounds` at the group's (slot, t), computed by them:
+    the same bits as per row."""
+    G = group_rows(rows, slot, rowf, grp, table, first)
+    gam0, gam_end, per, samples = tabs
     for q in range(G):
         s, t = slot[first[q]], rowf[first[q], R_T]
         starts, taylor, n_spans, t_c = tubes[0][s], tubes[1][s], tubes[2][s], tubes[3][s]
@@ -816,9 +835,82 @@ def tube_groups(rows: I1, slot: I1, rowf: F2, tubes: tuple, dt: float, taus0: F1
                       per[q])  # fmt: skip
         for k in range(taus0.size):
             tube_eval(starts, taylor, n_spans, t_c, t + taus0[k], 0, samples[q, k : k + 1])
-    return gam0, gam_end, per, samples
+    return G
 
 
-@njit(cache=True, nogil=True, inline="never")
-def keep_alive(*owners: object) -> None:
-    """Nothing: a use of ``owners`` after the loop, so that they outlive its borrowed views."""
+# --------------------------------------------------------------------------------------------
+# workspaces: allocated once by the caller (sttcbf_gym.row_filter.RowFilter), carved per call
+# --------------------------------------------------------------------------------------------
+@njit(cache=True, nogil=True)
+def table_size(k: int) -> int:
+    """Entries of :func:`group_rows`' hash table for k rows (a power of two >= 2 k)."""
+    size = 2
+    while size < 2 * k:
+        size *= 2
+    return size
+
+
+@njit(cache=True, nogil=True)
+def take(w, o: int, shape: tuple, measure: bool):  # type: ignore[no-untyped-def]
+    """The view of ``shape`` of the workspace w from offset o, and the next offset; measuring
+    (``measure``), a fresh array instead (w may be empty)."""
+    size = 1
+    for d in shape:
+        size *= d
+    end = o + size
+    if measure:
+        return np.zeros(shape, dtype=w.dtype), end
+    if end > w.size:
+        raise ValueError("shield core: workspace too short for these rows (allocate it with "
+                         "workspace_lengths)")  # fmt: skip
+    return w[o:end].reshape(shape), end
+
+
+@njit(cache=True, nogil=True)
+def workspaces(wf: F1, wi: I1, n: int, m: int, N: int, nlevels: int, pmax: int, t0: int,
+               measure: bool) -> tuple:  # fmt: skip
+    """The layout of :func:`filter_rows`' workspaces for n outputs, m inputs, N rows and
+    ``nlevels`` verification levels of at most ``pmax`` sub-samples (the first: ``t0``):
+    (parameters (cf, box, levels, ci, nlev), verification scratch, row scratch, group tables,
+    integer scratch (have, grp, table, first), (length of wf, length of wi)). ``wi`` starts
+    with the header ``W_NLEV``, ``W_PMAX``, ``W_T0``."""
+    cf, o = take(wf, 0, (N_CF,), measure)
+    box, o = take(wf, o, (4, m), measure)
+    levels, o = take(wf, o, (nlevels, pmax), measure)
+    Y, o = take(wf, o, (pmax, n), measure)
+    G2, o = take(wf, o, (pmax, 2 * n), measure)
+    w2, o = take(wf, o, (pmax,), measure)
+    V, o = take(wf, o, (n,), measure)
+    A, o = take(wf, o, (n,), measure)
+    scratch, o = take(wf, o, (5 + 2 * n, max(pmax, n)), measure)
+    y, o = take(wf, o, (n,), measure)
+    ydot, o = take(wf, o, (n,), measure)
+    f, o = take(wf, o, (n,), measure)
+    g, o = take(wf, o, (n, m), measure)
+    a, o = take(wf, o, (m,), measure)
+    a_s, o = take(wf, o, (m,), measure)
+    u_best, o = take(wf, o, (m,), measure)
+    qpw, o = take(wf, o, (3, 2 * m), measure)
+    roww, o = take(wf, o, (10 + n, n), measure)
+    kappa, o = take(wf, o, (n,), measure)
+    gam0, o = take(wf, o, (N, 3, 2 * n), measure)
+    gam_end, o = take(wf, o, (N, 3, 2 * n), measure)
+    per, o = take(wf, o, (N, 3, n), measure)
+    samples, o = take(wf, o, (N, t0, 2 * n), measure)
+    _, oi = take(wi, 0, (N_WHEAD,), measure)
+    ci, oi = take(wi, oi, (N_CI,), measure)
+    nlev, oi = take(wi, oi, (nlevels,), measure)
+    have, oi = take(wi, oi, (pmax + 1,), measure)
+    grp, oi = take(wi, oi, (N,), measure)
+    table, oi = take(wi, oi, (table_size(N),), measure)
+    first, oi = take(wi, oi, (N,), measure)
+    return ((cf, box, levels, ci, nlev), (Y, G2, w2, V, A, scratch),
+            (y, ydot, f, g, a, a_s, u_best, qpw, roww, kappa), (gam0, gam_end, per, samples),
+            (have, grp, table, first), (o, oi))  # fmt: skip
+
+
+def workspace_lengths(n: int, m: int, N: int, nlevels: int, pmax: int,
+                      t0: int) -> tuple[int, int]:  # fmt: skip
+    """Lengths of the float and integer workspaces of :func:`filter_rows` (:func:`workspaces`)."""
+    return workspaces(np.zeros(0), np.zeros(0, dtype=np.int64), n, m, N, nlevels, pmax, t0,
+                      True)[-1]  # fmt: skip
