@@ -758,8 +758,10 @@ def filter_rows(dynamics, output, predict, rows: I1, X: F2, P: F2, rowf: F2, UR:
     float and integer workspaces of :func:`workspaces` (the parameters cf, box, levels and
     ci, nlev at their heads), allocated once by the caller: a call allocates nothing."""
     n, m = tubes[6].shape[2], UR.shape[1]
-    par, own_v, own_w, own_g, own_i, _ = workspaces(wf, wi, n, m, slot.size, wi[W_NLEV],
-                                                    wi[W_PMAX], wi[W_T0], False)  # fmt: skip
+    # carved from the borrowed workspaces, the views have no owner to count references of
+    par, own_v, own_w, own_g, own_i, _ = workspaces(borrowed(wf), borrowed(wi), n, m,
+                                                    slot.size, wi[W_NLEV], wi[W_PMAX],
+                                                    wi[W_T0], False)  # fmt: skip
     have, grp, table, first = own_i
     # as the fresh arrays of a call were: no verification stamp yet, y_dot = 0 unless the
     # plant's output fills it (relative degree 2), gamma_ddot at t + dt zero
@@ -850,23 +852,30 @@ def table_size(k: int) -> int:
     return size
 
 
-@njit(cache=True, nogil=True)
-def take(w, o: int, shape: tuple, measure: bool):  # type: ignore[no-untyped-def]
-    """The view of ``shape`` of the workspace w from offset o, and the next offset; measuring
+@njit(cache=True, nogil=True, inline="always")
+def take1(w, o: int, k: int, measure: bool):  # type: ignore[no-untyped-def]
+    """The view of k entries of the workspace w from offset o, and the next offset; measuring
     (``measure``), a fresh array instead (w may be empty)."""
-    size = 1
-    for d in shape:
-        size *= d
-    end = o + size
+    end = o + k
     if measure:
-        return np.zeros(shape, dtype=w.dtype), end
+        return np.zeros(k, dtype=w.dtype), end
     if end > w.size:
         raise ValueError("shield core: workspace too short for these rows (allocate it with "
                          "workspace_lengths)")  # fmt: skip
-    return w[o:end].reshape(shape), end
+    return w[o:end], end
 
 
-@njit(cache=True, nogil=True)
+@njit(cache=True, nogil=True, inline="always")
+def take(w, o: int, shape: tuple, measure: bool):  # type: ignore[no-untyped-def]
+    """:func:`take1` viewed with ``shape`` (1-D pieces use take1: no reshape call)."""
+    size = 1
+    for d in shape:
+        size *= d
+    v, end = take1(w, o, size, measure)
+    return v.reshape(shape), end
+
+
+@njit(cache=True, nogil=True, inline="always")
 def workspaces(wf: F1, wi: I1, n: int, m: int, N: int, nlevels: int, pmax: int, t0: int,
                measure: bool) -> tuple:  # fmt: skip
     """The layout of :func:`filter_rows`' workspaces for n outputs, m inputs, N rows and
@@ -874,36 +883,36 @@ def workspaces(wf: F1, wi: I1, n: int, m: int, N: int, nlevels: int, pmax: int, 
     (parameters (cf, box, levels, ci, nlev), verification scratch, row scratch, group tables,
     integer scratch (have, grp, table, first), (length of wf, length of wi)). ``wi`` starts
     with the header ``W_NLEV``, ``W_PMAX``, ``W_T0``."""
-    cf, o = take(wf, 0, (N_CF,), measure)
+    cf, o = take1(wf, 0, N_CF, measure)
     box, o = take(wf, o, (4, m), measure)
     levels, o = take(wf, o, (nlevels, pmax), measure)
     Y, o = take(wf, o, (pmax, n), measure)
     G2, o = take(wf, o, (pmax, 2 * n), measure)
-    w2, o = take(wf, o, (pmax,), measure)
-    V, o = take(wf, o, (n,), measure)
-    A, o = take(wf, o, (n,), measure)
+    w2, o = take1(wf, o, pmax, measure)
+    V, o = take1(wf, o, n, measure)
+    A, o = take1(wf, o, n, measure)
     scratch, o = take(wf, o, (5 + 2 * n, max(pmax, n)), measure)
-    y, o = take(wf, o, (n,), measure)
-    ydot, o = take(wf, o, (n,), measure)
-    f, o = take(wf, o, (n,), measure)
+    y, o = take1(wf, o, n, measure)
+    ydot, o = take1(wf, o, n, measure)
+    f, o = take1(wf, o, n, measure)
     g, o = take(wf, o, (n, m), measure)
-    a, o = take(wf, o, (m,), measure)
-    a_s, o = take(wf, o, (m,), measure)
-    u_best, o = take(wf, o, (m,), measure)
+    a, o = take1(wf, o, m, measure)
+    a_s, o = take1(wf, o, m, measure)
+    u_best, o = take1(wf, o, m, measure)
     qpw, o = take(wf, o, (3, 2 * m), measure)
     roww, o = take(wf, o, (10 + n, n), measure)
-    kappa, o = take(wf, o, (n,), measure)
+    kappa, o = take1(wf, o, n, measure)
     gam0, o = take(wf, o, (N, 3, 2 * n), measure)
     gam_end, o = take(wf, o, (N, 3, 2 * n), measure)
     per, o = take(wf, o, (N, 3, n), measure)
     samples, o = take(wf, o, (N, t0, 2 * n), measure)
-    _, oi = take(wi, 0, (N_WHEAD,), measure)
-    ci, oi = take(wi, oi, (N_CI,), measure)
-    nlev, oi = take(wi, oi, (nlevels,), measure)
-    have, oi = take(wi, oi, (pmax + 1,), measure)
-    grp, oi = take(wi, oi, (N,), measure)
-    table, oi = take(wi, oi, (table_size(N),), measure)
-    first, oi = take(wi, oi, (N,), measure)
+    _, oi = take1(wi, 0, N_WHEAD, measure)
+    ci, oi = take1(wi, oi, N_CI, measure)
+    nlev, oi = take1(wi, oi, nlevels, measure)
+    have, oi = take1(wi, oi, pmax + 1, measure)
+    grp, oi = take1(wi, oi, N, measure)
+    table, oi = take1(wi, oi, table_size(N), measure)
+    first, oi = take1(wi, oi, N, measure)
     return ((cf, box, levels, ci, nlev), (Y, G2, w2, V, A, scratch),
             (y, ydot, f, g, a, a_s, u_best, qpw, roww, kappa), (gam0, gam_end, per, samples),
             (have, grp, table, first), (o, oi))  # fmt: skip

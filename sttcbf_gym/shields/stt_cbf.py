@@ -74,7 +74,7 @@ from __future__ import annotations
 
 import math
 import warnings
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass, fields
 from math import isfinite
 from time import perf_counter
@@ -205,7 +205,7 @@ class ShieldDecision:
         """The decision of these field values, in field order (what the generated
         ``__init__`` does without its per-field frozen ``__setattr__``: a step makes one)."""
         obj = object.__new__(cls)
-        obj.__dict__.update(zip(_DECISION_FIELDS, values, strict=True))
+        object.__setattr__(obj, "__dict__", _decision_state(*values))
         return obj
 
     def as_info(self) -> dict[str, Any]:
@@ -217,6 +217,19 @@ class ShieldDecision:
 
 
 _DECISION_FIELDS = tuple(f.name for f in fields(ShieldDecision))
+
+
+def _state_builder(names: tuple[str, ...]) -> Callable[..., dict[str, Any]]:
+    """``f(*values) -> {name: value}`` for these field names, compiled as one dict display (as
+    dataclasses compile ``__init__``): a step builds one, and a display is several times
+    faster than filling a dict by a loop or ``zip``."""
+    if not all(n.isidentifier() for n in names):
+        raise ValueError(f"field names must be identifiers, got {names}")
+    code = f"lambda {', '.join(names)}: {{{', '.join(f'{n!r}: {n}' for n in names)}}}"
+    return eval(code, {})  # type: ignore[no-any-return]  # (names checked above)
+
+
+_decision_state = _state_builder(_DECISION_FIELDS)
 
 
 class STTCBFShield(gym.Wrapper, gym.utils.RecordConstructorArgs):
