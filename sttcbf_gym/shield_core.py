@@ -21,7 +21,9 @@ a process-specific address, which its on-disk cache refuses. The steps they call
 once each (their own small helpers inlined into them), so an entry stays quick to compile.
 Nothing here knows an environment or Gymnasium; the float and integer parameters are packed in
 ``cf`` and ``ci`` (indices ``C_*``, ``I_*``); per-row floats in ``rowf`` (``R_*``); results in
-``u_out``, ``outf`` (``O_*``) and ``outi`` (``OI_*``).
+``u_out``, ``outf`` (``O_*``) and ``outi`` (``OI_*``). The parameters and every work array
+live in two workspaces the caller allocates once (:func:`workspaces`): a call of the single
+shield is dominated by fixed costs, and allocating some twenty arrays per call was one.
 """
 
 from __future__ import annotations
@@ -756,7 +758,8 @@ def filter_rows(dynamics, output, predict, rows: I1, X: F2, P: F2, rowf: F2, UR:
     r_low (S, K, n)): row i uses tube ``slot[i]`` (span tables of
     :class:`sttcbf_gym.viability.SpanTables`, padded to the largest K). ``wf``, ``wi``: the
     float and integer workspaces of :func:`workspaces` (the parameters cf, box, levels and
-    ci, nlev at their heads), allocated once by the caller: a call allocates nothing."""
+    ci, nlev at their heads), allocated once by the caller: only the candidate search's
+    blends towards the backup input allocate (two inputs)."""
     n, m = tubes[6].shape[2], UR.shape[1]
     # carved from the borrowed workspaces, the views have no owner to count references of
     par, own_v, own_w, own_g, own_i, _ = workspaces(borrowed(wf), borrowed(wi), n, m,

@@ -79,3 +79,39 @@ def test_tube_pool_decides_as_a_fresh_shield(monkeypatch):
             d_fresh.b, d_fresh.verified_margin, d_fresh.status, d_fresh.rounds)
     assert len(tubes) >= 3  # the seeds switched tubes (else the pool was not exercised)
     env.close()
+
+
+@pytest.mark.parametrize("how", ["deepcopy", "pickle"])
+def test_copied_row_filter_carves_its_own_parameter_views(how):
+    """The row filter's cf, ci, box, levels, nlev are views of its workspaces: a copy's views
+    must be of the copy's workspaces (else a mode set on the copy would not reach its core)."""
+    env = STTCBFShield(gym.make(ROBOT_ID))
+    env.reset(seed=2)
+    twin = copy.deepcopy(env) if how == "deepcopy" else pickle.loads(pickle.dumps(env))
+    rf, trf = env._rf, twin._rf
+    for name, ws in (("cf", "wf"), ("box", "wf"), ("levels", "wf"), ("ci", "wi"),
+                     ("nlev", "wi")):  # fmt: skip
+        view = getattr(trf, name)
+        assert np.shares_memory(view, getattr(trf, ws)), name
+        assert not np.shares_memory(view, getattr(rf, ws)), name
+        np.testing.assert_array_equal(view, getattr(rf, name))
+    assert twin._ci is trf.ci
+    a = np.array([0.4, -0.3, 0.2], np.float32)
+    twin.row()  # runs the twin's core in MODE_ROW ...
+    d, d_twin = env.filter(a), twin.filter(a)  # ... and filter sets MODE_FILTER again
+    np.testing.assert_array_equal(d.executed_action, d_twin.executed_action)
+    assert (d.b, d.verified_margin, d.status) == (d_twin.b, d_twin.verified_margin,
+                                                  d_twin.status)  # fmt: skip
+    env.close()
+    twin.close()
+
+
+def test_short_workspace_is_a_clear_error():
+    env = STTCBFShield(gym.make(ROBOT_ID))
+    env.reset(seed=0)
+    args = list(env._entry_args)
+    i = next(k for k, v in enumerate(args) if v is env._rf.wf)
+    args[i] = env._rf.wf[:-1].copy()
+    with pytest.raises(ValueError, match="workspace too short"):
+        env._entry(*args)
+    env.close()
