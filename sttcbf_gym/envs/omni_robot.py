@@ -745,7 +745,7 @@ class OmniRobotPTRASEnv(gym.Env):
             },
             "stayed_in_target": reached and ints[model.I_LEFT] == 0,
             "t": self.t,
-            "x": np.array(z[:3]),
+            "x": self._row.z[:3].copy(),
         }
 
     # =================================================================================
