@@ -65,17 +65,25 @@ F3 = NDArray[np.float64]
 def b_of_error(e: F1, a1: float, a2: float, order: int, de: F1, dee: F2, tmp: F2) -> float:
     """b(e) of one normalized error e (n,); order >= 1 fills db/de into ``de``, order 2 also
     d2b/de2 into ``dee`` (n, n); ``tmp`` is scratch (2, n). The log-sum-exp is taken with its
-    maximum factored out."""
+    maximum factored out.
+
+    tanh(x) is taken as sign(x) (1 - E) / (1 + E), E = exp(-2 |x|): exact to about 1e-16
+    absolutely (b needs no more; its relative error near x = 0 does not enter b or its
+    derivatives), and one exp costs a third of libm's tanh (its expm1), which a profile of the
+    shield core showed as its largest single cost."""
     n = e.size
     th, ez = tmp[0], tmp[1]
     zm = -np.inf
     for i in range(n):
-        th[i] = np.tanh(a2 * e[i])
+        x = a2 * e[i]
+        E = math.exp(-2.0 * abs(x))
+        th[i] = math.copysign((1.0 - E) / (1.0 + E), x)
         ez[i] = a1 * e[i] * th[i]  # z_i, then exp(z_i - z_max)
         zm = max(zm, ez[i])
     s = 0.0
     for i in range(n):
-        ez[i] = np.exp(ez[i] - zm)
+        d = ez[i] - zm
+        ez[i] = 1.0 if d == 0.0 else math.exp(d)  # (exp(0) = 1 exactly: one call fewer)
         s += ez[i]
     b = 1.0 - (zm + np.log(s)) / a1
     if order == 0:

@@ -8,6 +8,10 @@
 
 Each has a module-level compiled filter entry (cached on disk). These functions are the
 plants' nominal motion; the environments integrate the same models with the disturbance.
+They allocate nothing and are compiled without numba's reference counting (``_nrt=False``,
+element loops instead of slice copies): the core calls them for every row and candidate,
+and each call would otherwise incref and decref every array argument. A user's plant may do
+the same; it is a matter of speed only.
 The entries inline the shield core (:mod:`sttcbf_gym.shield_core`, :mod:`sttcbf_gym.braking`);
 numba's on-disk cache checks only this file's time stamp, so a checkout that changes the core
 must also change this file (or clear ``__pycache__``) for the entries to be compiled again.
@@ -31,20 +35,21 @@ F2 = NDArray[np.float64]
 
 
 # -- y_dot = u + w ---------------------------------------------------------------------------
-@njit(cache=True, nogil=True)
+@njit(cache=True, nogil=True, _nrt=False)
 def integrator_dynamics(x: F1, p: F1, f: F1, g: F2) -> None:
-    f[:] = 0.0
-    g[:, :] = 0.0
     for i in range(x.size):
-        g[i, i] = 1.0
+        f[i] = 0.0
+        for j in range(x.size):
+            g[i, j] = 1.0 if i == j else 0.0
 
 
-@njit(cache=True, nogil=True)
+@njit(cache=True, nogil=True, _nrt=False)
 def integrator_output(x: F1, p: F1, y: F1, ydot: F1) -> None:
-    y[:] = x
+    for i in range(x.size):
+        y[i] = x[i]
 
 
-@njit(cache=True, nogil=True)
+@njit(cache=True, nogil=True, _nrt=False)
 def integrator_predict(x: F1, p: F1, u: F1, dt: float, taus: F1, Y: F2, V: F1, A: F1) -> bool:
     """y + tau u (a straight line: |y_dot| = |u|, y_ddot = 0)."""
     for k in range(taus.size):
@@ -71,22 +76,22 @@ def integrator(n: int, u_max: float) -> Plant:
 
 
 # -- y_ddot = u + w --------------------------------------------------------------------------
-@njit(cache=True, nogil=True)
+@njit(cache=True, nogil=True, _nrt=False)
 def double_integrator_dynamics(x: F1, p: F1, f: F1, g: F2) -> None:
-    f[:] = 0.0
-    g[:, :] = 0.0
     for i in range(f.size):
-        g[i, i] = 1.0
+        f[i] = 0.0
+        for j in range(f.size):
+            g[i, j] = 1.0 if i == j else 0.0
 
 
-@njit(cache=True, nogil=True)
+@njit(cache=True, nogil=True, _nrt=False)
 def double_integrator_output(x: F1, p: F1, y: F1, ydot: F1) -> None:
     n = y.size
-    y[:] = x[:n]
-    ydot[:] = x[n:]
+    for i in range(n):
+        y[i], ydot[i] = x[i], x[n + i]
 
 
-@njit(cache=True, nogil=True)
+@njit(cache=True, nogil=True, _nrt=False)
 def double_integrator_predict(x: F1, p: F1, u: F1, dt: float, taus: F1, Y: F2, V: F1,
                               A: F1) -> bool:  # fmt: skip
     """y + v tau + u tau^2 / 2; |y_dot| <= max(|v|, |v + u dt|) (linear in tau), |y_ddot| = |u|."""
@@ -116,7 +121,7 @@ def double_integrator(n: int) -> Plant:
 
 
 # -- the omni robot --------------------------------------------------------------------------
-@njit(cache=True, nogil=True)
+@njit(cache=True, nogil=True, _nrt=False)
 def omni_robot_dynamics(x: F1, p: F1, f: F1, g: F2) -> None:
     c, s = math.cos(x[2]), math.sin(x[2])
     f[0] = f[1] = 0.0
@@ -124,23 +129,28 @@ def omni_robot_dynamics(x: F1, p: F1, f: F1, g: F2) -> None:
     g[1, 0], g[1, 1], g[1, 2] = s, c, 0.0
 
 
-@njit(cache=True, nogil=True)
+@njit(cache=True, nogil=True, _nrt=False)
 def omni_robot_output(x: F1, p: F1, y: F1, ydot: F1) -> None:
     y[0], y[1] = x[0], x[1]
 
 
-@njit(cache=True, nogil=True)
+@njit(cache=True, nogil=True, _nrt=False)
 def omni_robot_predict(x: F1, p: F1, u: F1, dt: float, taus: F1, Y: F2, V: F1, A: F1) -> bool:
     """Closed form: int_0^tau e^{i(theta + omega s)} ds = tau sinc(omega tau / 2)
     e^{i(theta + omega tau / 2)} (exact and well conditioned as omega -> 0);
     |x_i_dot| <= |(v1, v2)|, |x_i_ddot| <= |omega| |(v1, v2)|."""
     v1, v2, om = u[0], u[1], u[2]
+    c0, s0 = math.cos(x[2]), math.sin(x[2])
     for k in range(taus.size):
         tau = taus[k]
+        if tau == 0.0:  # (no motion yet: no trigonometry)
+            Y[k, 0], Y[k, 1] = x[0], x[1]
+            continue
         half = 0.5 * om * tau
-        mag = tau * (math.sin(half) / half if half != 0.0 else 1.0)
-        ang = x[2] + half
-        C, S = mag * math.cos(ang), mag * math.sin(ang)
+        sh, ch = math.sin(half), math.cos(half)
+        mag = tau * (sh / half if half != 0.0 else 1.0)
+        # cos, sin of theta + half by the addition formulas: one sine and cosine per sample
+        C, S = mag * (c0 * ch - s0 * sh), mag * (s0 * ch + c0 * sh)
         Y[k, 0] = x[0] + (C * v1 - S * v2)
         Y[k, 1] = x[1] + (S * v1 + C * v2)
     speed = math.hypot(v1, v2)
