@@ -58,6 +58,7 @@ __all__ = [
     "backup_velocity",
     "braking_radius",
     "braking_synthesis_bounds",
+    "cached_braking_check",
     "cached_check",
     "check_braking",
     "check_max_b",
@@ -655,6 +656,19 @@ def check_braking(
 
 _INEQ_RD2 = ("2 rho r_i(t_k) >= width_need(r_i_dot(t_k)): from every state of the braking set "
              "one backup option of every axis keeps it over the period (Theorem V2)")  # fmt: skip
+
+
+def cached_braking_check(
+    tube: Tube, *, rho: float, lo: ArrayLike, hi: ArrayLike, w_bar: float, dt: float,
+) -> ViabilityReport:  # fmt: skip
+    """:func:`check_braking`, computed once per tube and arguments (kept in ``tube.info``)."""
+    key = ("braking", float(rho), tuple(np.asarray(lo, dtype=np.float64).tolist()),
+           tuple(np.asarray(hi, dtype=np.float64).tolist()), float(w_bar), float(dt))  # fmt: skip
+    report = tube.info.get(key)
+    if not isinstance(report, ViabilityReport):
+        report = check_braking(tube, rho=rho, lo=lo, hi=hi, w_bar=w_bar, dt=dt)
+        tube.info[key] = report
+    return report
 
 
 def check_start_braking(

@@ -17,6 +17,7 @@ from sttcbf_gym.barrier import barrier_of_error
 from sttcbf_gym.envs.omni_robot import OmniRobotPTRASEnv, default_spec
 from sttcbf_gym.envs.omni_robot_vector import OmniRobotPTRASVectorEnv
 from sttcbf_gym.envs.point_mass import PointMassEnv
+from sttcbf_gym.envs.point_mass_vector import PointMassVectorEnv
 from sttcbf_gym.shields import STTCBFShield
 from sttcbf_gym.shields.batched import BatchedSTTCBFShield
 from sttcbf_gym.spec import Box, ReachWindow, Spec
@@ -622,3 +623,43 @@ def test_rd2_shield_refuses_a_doomed_candidate() -> None:
     env.v[:] = (0.999 * math.sqrt(2.0 * kappa * d), 0.0)
     assert shield.verify_input(np.zeros(2)) < 0.0
     assert shield.verify_input(shield.backup_input()) >= 0.0
+
+
+def test_batched_shield_checks_theorem_v2_as_the_single_shield_does() -> None:
+    """Relative degree 2: a tube that fails braking_width (docs/theory.md §10.6) is refused by
+    the batched shield as by the single one (not only flagged step by step), and a start
+    outside the braking set K(0) is refused by name; viability=False runs the same set-up."""
+    spec = default_spec()
+    tube = synthesize_tube(spec, max_rate=1.5, max_accel=1.5)
+    single = STTCBFShield(PointMassEnv(spec, 2, 0.05, 3.0, 0.0, tube=tube))
+    with pytest.raises(ViabilityError, match="braking_width"):
+        single.reset(seed=0)
+
+    def vector(**kw: Any) -> BatchedSTTCBFShield:
+        venv = PointMassVectorEnv(spec, 3, relative_degree=2, control_period=0.05, u_max=3.0,
+                                  tube=kw.pop("tube", tube), x0=kw.pop("x0", None))
+        sh = BatchedSTTCBFShield(venv, **kw)
+        sh.reset(seed=0)
+        return sh
+
+    with pytest.raises(ViabilityError, match="braking_width"):
+        vector().step(np.zeros((3, 2)))
+    vector(viability=False).step(np.zeros((3, 2)))  # the check refuses, not the env
+    # finding 3's moving tube leaves a mass at rest behind: both shields refuse the start
+    # (the single one first by the necessary start_velocity condition); a slower, wider one
+    # is admitted by both
+    for speed, half, refused in ((1.0, 0.2, True), (0.6, 0.3, False)):
+        moving = _moving_tube(speed, half)
+        single = STTCBFShield(PointMassEnv(moving.spec, relative_degree=2, u_max=2.0,
+                                           tube=moving))  # fmt: skip
+        sh = BatchedSTTCBFShield(PointMassVectorEnv(moving.spec, 2, relative_degree=2,
+                                                    u_max=2.0, tube=moving))  # fmt: skip
+        sh.reset(seed=0)
+        if refused:
+            with pytest.raises(ViabilityError, match=r"start_velocity|braking_start"):
+                single.reset(seed=0)
+            with pytest.raises(ViabilityError, match="sub-env 0: braking_start"):
+                sh.step(np.zeros((2, 2)))
+        else:
+            single.reset(seed=0)
+            sh.step(np.zeros((2, 2)))

@@ -22,6 +22,7 @@ is a deterministic function of seeds and actions.
 
 from __future__ import annotations
 
+import math
 import time
 import warnings
 from collections.abc import Sequence
@@ -43,8 +44,11 @@ from sttcbf_gym.tube import Tube
 from sttcbf_gym.viability import (
     UnverifiedStepError,
     UnverifiedStepWarning,
+    ViabilityError,
+    cached_braking_check,
     cached_check,
     check_max_b,
+    check_start_braking,
 )
 
 __all__ = ["BatchDecision", "BatchedSTTCBFShield"]
@@ -244,9 +248,13 @@ class BatchedSTTCBFShield(VectorWrapper):
         tubes, slot = self._base.shield_tubes()
         first = next(t for t in tubes if t is not None)
         packed = [first if t is None else t for t in tubes]  # (free slots: any valid tube)
-        check = (self.viability and self.verify and self.relative_degree == 1
-                 and self.velocity_authority is not None)  # fmt: skip
-        self._rf.set_tubes(packed, self._check_tube if check else None)
+        check = None
+        if self.viability and self.verify:
+            if self.relative_degree == 1 and self.velocity_authority is not None:
+                check = self._check_tube
+            elif self._braking_rho() is not None:
+                check = self._check_braking_tube
+        self._rf.set_tubes(packed, check)
         self._rf.slot = np.ascontiguousarray(slot, dtype=np.int64)
 
     def _check_tube(self, tube: Tube) -> None:
@@ -256,20 +264,51 @@ class BatchedSTTCBFShield(VectorWrapper):
         )  # fmt: skip
         report.raise_if_failed("batched shield")
 
+    def _braking_rho(self) -> float | None:
+        """The inner-box radius of the braking certificate (relative degree 2, a double
+        integrator; docs/theory.md §10.6), None where it is off."""
+        rho = float(self._rf.cf[core.C_BRHO])
+        return rho if math.isfinite(rho) else None
+
+    def _check_braking_tube(self, tube: Tube) -> None:
+        """Theorem V2's conditions on a tube the env offers (as the single shield's reset)."""
+        box = self._rf.box
+        report = cached_braking_check(tube, rho=float(self._rf.cf[core.C_BRHO]),
+                                      lo=box[core.BOX_LO], hi=box[core.BOX_HI], w_bar=self.wbar,
+                                      dt=self.dt)  # fmt: skip
+        report.raise_if_failed("batched shield (relative degree 2)")
+
+    def _check_braking_starts(self, rows: IntArray, ys: FloatArray, vs: FloatArray) -> None:
+        """Theorem V2's start condition, (x0, v0) in K(0), for the sub-envs ``rows`` that
+        start an episode (outputs ``ys``, velocities ``vs``)."""
+        rho = self._braking_rho()
+        if rho is None or not (self.viability and self.verify):
+            return
+        tubes, _ = self._base.shield_tubes()
+        box = self._rf.box
+        for i, y, v in zip(rows.tolist(), ys, vs, strict=True):
+            cond = check_start_braking(tubes[self._rf.slot[i]], y, v, rho=rho,
+                                       lo=box[core.BOX_LO], hi=box[core.BOX_HI],
+                                       w_bar=self.wbar)  # fmt: skip
+            if not cond.holds:
+                raise ViabilityError(f"relative degree 2 start of sub-env {i}: {cond.describe()}")
+
     def _start_gains(self, rows: IntArray) -> None:
         """Relative degree 2: k1 per sub-env at the start of its episode (t = 0), raised as
         the single shield does so that psi_1(0) = b_dot(0) + k1 b(0) >= 0."""
         rf = self._rf
         tubes, _ = self._base.shield_tubes()
         n = self.plant.n
-        for i in rows.tolist():
+        ys, vs = np.zeros((rows.size, n)), np.zeros((rows.size, n))
+        for r, i in enumerate(rows.tolist()):
             rf.rowf[i, core.R_K1] = k1 = self.k1_default
-            y, ydot = np.zeros(n), np.zeros(n)
+            y, ydot = ys[r], vs[r]
             self.plant.output(rf.X[i], rf.P[i], y, ydot)
             d = STTBarrier(tubes[rf.slot[i]], self.a1, self.a2).derivatives(0.0, y, order=1)
             b0, bdot0 = float(d.b), float(d.b_t + d.b_x @ ydot)
             if b0 > 0 and bdot0 + k1 * b0 < 0:
                 rf.rowf[i, core.R_K1] = -bdot0 / b0 * 1.05
+        self._check_braking_starts(rows, ys, vs)
 
     def reset(
         self, *, seed: int | list[int | None] | None = None, options: dict[str, Any] | None = None

@@ -112,8 +112,8 @@ from sttcbf_gym.viability import (
     UnverifiedStepWarning,
     ViabilityError,
     ViabilityReport,
+    cached_braking_check,
     cached_check,
-    check_braking,
     check_max_b,
     check_start,
     check_start_braking,
@@ -488,12 +488,8 @@ class STTCBFShield(gym.Wrapper, gym.utils.RecordConstructorArgs):
         if not math.isfinite(rho):
             return
         assert self._tube is not None
-        key = ("braking", rho, tuple(self.lo), tuple(self.hi), w_bar, self.dt)
-        report = self._tube.info.get(key)
-        if not isinstance(report, ViabilityReport):
-            report = check_braking(self._tube, rho=rho, lo=self.lo, hi=self.hi, w_bar=w_bar,
-                                   dt=self.dt)  # fmt: skip
-            self._tube.info[key] = report
+        report = cached_braking_check(self._tube, rho=rho, lo=self.lo, hi=self.hi, w_bar=w_bar,
+                                      dt=self.dt)  # fmt: skip
         self.viability_report = report
         report.raise_if_failed("reset (relative degree 2)")
         cond = check_start_braking(self._tube, y, ydot, rho=rho, lo=self.lo, hi=self.hi,
