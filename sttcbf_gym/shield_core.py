@@ -897,7 +897,7 @@ def take(w, o: int, shape: tuple, measure: bool):  # type: ignore[no-untyped-def
     return v.reshape(shape), end
 
 
-@njit(cache=True, nogil=True, inline="always")
+@njit(cache=True, nogil=True)
 def workspaces(wf: F1, wi: I1, n: int, m: int, N: int, nlevels: int, pmax: int, t0: int,
                measure: bool) -> tuple:  # fmt: skip
     """The layout of :func:`filter_rows`' workspaces for n outputs, m inputs, N rows and

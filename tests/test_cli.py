@@ -100,6 +100,7 @@ def test_argparse_errors_are_one_line(tmp_path: Path) -> None:
     assert "invalid choice: 'bogus'" in line and "machine" in line
 
 
+@pytest.mark.slow  # (about 17 s)
 def test_interrupt_leaves_no_output(tmp_path: Path) -> None:
     proc = subprocess.Popen(
         [sys.executable, str(SCRIPTS / "evaluate.py"), "--policy", "zero", "--episodes", "100",

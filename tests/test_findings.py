@@ -70,7 +70,9 @@ def _shielded_episode(env: PointMassEnv, policy: str, seed: int) -> tuple[str, f
             return ("safe" if info["is_success"] else "not_success"), b_min
 
 
-@pytest.mark.parametrize("mode", ["random", "worst", "callable"])
+@pytest.mark.parametrize(
+    "mode", [pytest.param("random", marks=pytest.mark.slow), "worst", "callable"]
+)  # (random: about 40 s; the other two modes keep the finding in the fast suite)
 def test_finding_5_shielded_disturbance_sweep_on_a_narrow_window(mode: str) -> None:
     """Finding 5: on a 0.16 m window the shield let b < 0 from a disturbance of 0.15 u_max
     and missed the window at 0.4 u_max, silently. Now each disturbance level is refused by

@@ -36,6 +36,7 @@ def bench(tmp_path_factory: pytest.TempPathFactory) -> dict[str, Any]:
     return printed
 
 
+@pytest.mark.slow  # (the quick benchmark run behind them takes about a minute)
 def test_benchmark_sections_and_machine(bench: dict[str, Any]) -> None:
     for key in (
         "machine",
@@ -57,6 +58,7 @@ def test_benchmark_sections_and_machine(bench: dict[str, Any]) -> None:
         assert bench["multi_uav"]["skipped"] is True
 
 
+@pytest.mark.slow  # (the quick benchmark run behind them takes about a minute)
 def test_benchmark_synthesis(bench: dict[str, Any]) -> None:
     syn = bench["synthesis"]
     for dim in ("2d", "3d"):
@@ -71,6 +73,7 @@ def test_benchmark_synthesis(bench: dict[str, Any]) -> None:
     assert set(syn["targets_3d_met"]) == {"p90", "max"}
 
 
+@pytest.mark.slow  # (the quick benchmark run behind them takes about a minute)
 def test_benchmark_sweep(bench: dict[str, Any]) -> None:
     sw = bench["sweep"]
     if sw.get("skipped"):

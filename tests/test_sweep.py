@@ -181,6 +181,7 @@ def test_failed_chunk_is_reported_and_the_run_is_incomplete(tmp_path: Path) -> N
 # ------------------------------------------------------------------------------------------
 # Ray
 # ------------------------------------------------------------------------------------------
+@pytest.mark.slow  # (about 10 s: starts a local Ray cluster)
 def test_ray_two_workers_equals_serial(serial_small: Path, tmp_path: Path) -> None:
     res = run_sweep(SweepConfig.from_dict(SMALL), tmp_path, workers=2, log=None)
     assert res.complete and res.summary["workers"] == 2 and res.summary["executor"] == "ray"
