@@ -2,8 +2,8 @@
 
 The vector env (:mod:`sttcbf_gym.envs.omni_robot_vector`), the batched shield
 (:mod:`sttcbf_gym.shield_core`, :mod:`sttcbf_gym.plants`) and the corridor search of tube synthesis
-(:mod:`sttcbf_gym.tube`) are numba functions with ``cache=True``: the first call
-after an install or an upgrade compiles them (about 30 s on 2 cores), every later process loads
+(:mod:`sttcbf_gym.tube`) are numba functions with ``cache=True``: the first call after an
+install or an upgrade compiles them (about 1-2 minutes on 2 cores), every later process loads
 them from the on-disk cache (well under a second). The notice is logged (logger ``sttcbf_gym``,
 level WARNING, so Python prints it on stderr when logging is not configured) once per process,
 and only when numba really compiles one of them: it listens to numba's ``"numba:compile"``
@@ -23,7 +23,7 @@ __all__ = ["MESSAGE", "announced", "install"]
 LOGGER = logging.getLogger("sttcbf_gym")
 MESSAGE = (
     "sttcbf_gym: compiling the numba kernels of the shield core, vector env and tube synthesis "
-    "(first use after install or upgrade, about 30 s; cached on disk afterwards)"
+    "(first use after install or upgrade, about 1-2 minutes; cached on disk afterwards)"
 )
 
 
