@@ -179,6 +179,8 @@ class RowFilter:
         # replaces the heuristic error-rate box unless a max_error_rate is given
         brho = braking_radius(plant, options.a1, options.a2, options.b_margin,
                               verify=options.verify, rate_limit=rate_limit)  # fmt: skip
+        #: the braking certificate's inner-box radius, None where it is off (cf packs it as NaN)
+        self.braking_rho: float | None = brho
         self.cf[core.C_BRHO] = math.nan if brho is None else brho
         if brho is not None and rate is None:
             self.cf[core.C_MAXRATE] = 0.0

@@ -22,7 +22,6 @@ is a deterministic function of seeds and actions.
 
 from __future__ import annotations
 
-import math
 import time
 import warnings
 from collections.abc import Sequence
@@ -252,7 +251,7 @@ class BatchedSTTCBFShield(VectorWrapper):
         if self.viability and self.verify:
             if self.relative_degree == 1 and self.velocity_authority is not None:
                 check = self._check_tube
-            elif self._braking_rho() is not None:
+            elif self._rf.braking_rho is not None:
                 check = self._check_braking_tube
         self._rf.set_tubes(packed, check)
         self._rf.slot = np.ascontiguousarray(slot, dtype=np.int64)
@@ -264,16 +263,11 @@ class BatchedSTTCBFShield(VectorWrapper):
         )  # fmt: skip
         report.raise_if_failed("batched shield")
 
-    def _braking_rho(self) -> float | None:
-        """The inner-box radius of the braking certificate (relative degree 2, a double
-        integrator; docs/theory.md §10.6), None where it is off."""
-        rho = float(self._rf.cf[core.C_BRHO])
-        return rho if math.isfinite(rho) else None
-
     def _check_braking_tube(self, tube: Tube) -> None:
         """Theorem V2's conditions on a tube the env offers (as the single shield's reset)."""
         box = self._rf.box
-        report = cached_braking_check(tube, rho=float(self._rf.cf[core.C_BRHO]),
+        assert self._rf.braking_rho is not None  # (checked by _sync_tubes)
+        report = cached_braking_check(tube, rho=self._rf.braking_rho,
                                       lo=box[core.BOX_LO], hi=box[core.BOX_HI], w_bar=self.wbar,
                                       dt=self.dt)  # fmt: skip
         report.raise_if_failed("batched shield (relative degree 2)")
@@ -281,7 +275,7 @@ class BatchedSTTCBFShield(VectorWrapper):
     def _check_braking_starts(self, rows: IntArray, ys: FloatArray, vs: FloatArray) -> None:
         """Theorem V2's start condition, (x0, v0) in K(0), for the sub-envs ``rows`` that
         start an episode (outputs ``ys``, velocities ``vs``)."""
-        rho = self._braking_rho()
+        rho = self._rf.braking_rho
         if rho is None or not (self.viability and self.verify):
             return
         tubes, _ = self._base.shield_tubes()

@@ -484,8 +484,8 @@ class STTCBFShield(gym.Wrapper, gym.utils.RecordConstructorArgs):
     def _check_braking(self, y: FloatArray, ydot: FloatArray, w_bar: float) -> None:
         """Relative degree 2 with the braking certificate (docs/theory.md §10.6, Theorem V2):
         the tube's conditions (per tube, cached) and the start in the braking set K(0)."""
-        rho = float(self._rf.cf[core.C_BRHO])
-        if not math.isfinite(rho):
+        rho = self._rf.braking_rho
+        if rho is None:
             return
         assert self._tube is not None
         report = cached_braking_check(self._tube, rho=rho, lo=self.lo, hi=self.hi, w_bar=w_bar,
