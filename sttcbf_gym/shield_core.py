@@ -169,6 +169,18 @@ def borrowed(typingctx, arr):  # type: ignore[no-untyped-def]
     return arr(arr), codegen
 
 
+@intrinsic
+def unliteral(typingctx, x):  # type: ignore[no-untyped-def]
+    """x with its literal type dropped: a constant passed to a compiled step would compile a
+    specialization of the step for that literal, beside the one Python's calls use."""
+    ty = types.unliteral(x)
+
+    def codegen(context, builder, sig, args):  # type: ignore[no-untyped-def]
+        return context.cast(builder, args[0], sig.args[0], sig.return_type)
+
+    return ty(x), codegen
+
+
 # --------------------------------------------------------------------------------------------
 # the CBF row (docs/theory.md §4)
 # --------------------------------------------------------------------------------------------
@@ -413,7 +425,7 @@ def verify_input(predict, x: F1, p: F1, u: F1, t: float, tube: tuple, levels: F2
     ``tab``, whose sub-samples contain theirs."""
     Y, G, _, V, A, scratch, have = ws
     margin = -np.inf
-    first = 0
+    first = unliteral(0)  # (a literal 0 would first type verify_level for it)
     ntab = nlev[tab]
     for lev in range(nlev.size):
         npts = nlev[lev]
@@ -585,14 +597,15 @@ def verify_candidate(predict, x: F1, p: F1, u: F1, t: float, tube: tuple, levels
     "stay" holds: in every case a lower bound of what (7.7) bounds, and >= 0 iff verified.
     bk: (y, y_dot, f, g, tube at t, tube at t + dt, kappa)."""
     rd, tab = ci[I_RD], ci[I_TABLEV]
-    if not braking_on(cf, rd):
-        return verify_input(predict, x, p, u, t, tube, levels, nlev, per, cf, rd, tab, ws)
-    stay, end = braking_margin(u, bk[4], bk[5], bk[0], bk[1], per[1], bk[6], cf[C_BRHO],
-                               cf[C_WBAR], cf[C_DT])  # fmt: skip
-    if not braking_end_needed(t, cf[C_DT], tube[3]):
-        end = np.inf
+    stay, end = -np.inf, np.inf  # without braking: the margin of verify_input alone
+    if braking_on(cf, rd):
+        stay, end = braking_margin(u, bk[4], bk[5], bk[0], bk[1], per[1], bk[6], cf[C_BRHO],
+                                   cf[C_WBAR], cf[C_DT])  # fmt: skip
+        if not braking_end_needed(t, cf[C_DT], tube[3]):
+            end = np.inf
     if stay >= 0.0:
         return min(0.0, end)  # = min(max(margin, 0), end): no verification needed
+    # the only call site of the verification: every site is a copy in each plant's entry
     margin = verify_input(predict, x, p, u, t, tube, levels, nlev, per, cf, rd, tab, ws,
                           min(0.0, end))  # fmt: skip
     return min(margin, end)
@@ -644,45 +657,50 @@ def solve_qp(ur: F1, a_s: F1, beta_s: float, lo: F1, hi: F1, box: F2, cf: F1, u:
 @njit(cache=True, nogil=True, inline="always")
 def search(predict, x: F1, p: F1, t: float, ur: F1, a_s: F1, beta0: float, scale: float,
            relaxed: bool, slack: float, lo: F1, hi: F1, bk: tuple, tube: tuple, per: F2,
-           cf: F1, ci: I1, box: F2, levels: F2, nlev: I1, ws: tuple, u: F1,
-           u_best: F1, qpw: F2) -> tuple[int, float, float, int, bool, float]:  # fmt: skip
+           cf: F1, ci: I1, box: F2, levels: F2, nlev: I1, ws: tuple, u: F1, uws: tuple,
+           qpw: F2, only_first: bool) -> tuple[int, float, float, int, bool, float]:  # fmt: skip
     """Search the candidates for one that verifies: the QP solution ``u``, the QP with the
     row tightened by nu (``max_tightening`` rounds), then blends towards the backup input
     (:func:`backup_input` of ``bk`` = (y, y_dot, f, g, tube at t, tube at t + dt)). Leaves
     the executed input in ``u``; returns (status, slack, nu, rounds, verified, margin).
     When none verifies: the candidate with the largest finite certified bound, or the backup
-    input itself if every bound is -inf (never an uncertified input)."""
+    input itself if every bound is -inf (never an uncertified input). ``only_first``: verify
+    ``u`` alone (:data:`MODE_VERIFY`). ``uws``: work inputs (best, last QP candidate,
+    backup). One loop verifies every candidate: each call site of the verification would be
+    another copy of it in every plant's compiled entry."""
     rd, dt = ci[I_RD], cf[C_DT]
+    u_best, u_last, u_bk = uws
     status = RELAXED if relaxed else OPTIMAL
     best_m, best_st, best_sl, best_nu = -np.inf, BACKUP, 0.0, 0.0
     nu, rounds = 0.0, 0
-    have_best = False
+    blend = 0  # 0: the QP's candidates; q = 1..4: (1 - q / 4) u_last + (q / 4) u_bk
     while True:
         margin = verify_candidate(predict, x, p, u, t, tube, levels, nlev, per, cf, ci, ws, bk)
-        if not have_best or margin > best_m:
-            best_m, best_st, best_sl, best_nu, have_best = margin, status, slack, nu, True
+        if only_first:
+            return status, slack, nu, rounds, margin >= 0.0, margin
+        st, sl = (status, slack) if blend == 0 else (BACKUP, 0.0)
+        # the first QP candidate is kept even at -inf: the blends start from it
+        if margin > best_m or (blend == 0 and rounds == 0):
+            best_m, best_st, best_sl, best_nu = margin, st, sl, nu
             u_best[:] = u
         if margin >= 0.0:
-            return status, slack, nu, rounds, True, margin
-        if rounds >= ci[I_MAXT] or status == RELAXED or not np.isfinite(margin):
+            return st, sl, nu, rounds, True, margin
+        if (blend == 0 and rounds < ci[I_MAXT] and status != RELAXED
+                and np.isfinite(margin)):  # fmt: skip
+            rounds += 1
+            nu += max(2.0 * (-margin) / dt, 1e-3 * (1.0 + abs(beta0)))
+            relaxed, slack = solve_qp(ur, a_s, (beta0 + nu) / scale, lo, hi, box, cf, u, qpw)
+            status = RELAXED if relaxed else OPTIMAL
+            continue
+        if blend == 4:
             break
-        rounds += 1
-        nu += max(2.0 * (-margin) / dt, 1e-3 * (1.0 + abs(beta0)))
-        relaxed, slack = solve_qp(ur, a_s, (beta0 + nu) / scale, lo, hi, box, cf, u, qpw)
-        status = RELAXED if relaxed else OPTIMAL
-    u_last = u_best.copy()
-    u_bk = np.empty(u.size)
-    backup_candidate(bk, t, tube[3], per, cf, rd, box, lo, hi, u_bk)
-    for q in range(1, 5):
-        theta = 0.25 * q
+        if blend == 0:
+            u_last[:] = u_best
+            backup_candidate(bk, t, tube[3], per, cf, rd, box, lo, hi, u_bk)
+        blend += 1
+        theta = 0.25 * blend
         for j in range(u.size):
-            u[j] = (1.0 - theta) * u_last[j] + theta * u_bk[j] if q < 4 else u_bk[j]
-        margin = verify_candidate(predict, x, p, u, t, tube, levels, nlev, per, cf, ci, ws, bk)
-        if margin > best_m:
-            best_m, best_st, best_sl, best_nu = margin, BACKUP, 0.0, nu
-            u_best[:] = u
-        if margin >= 0.0:
-            return BACKUP, 0.0, nu, rounds, True, margin
+            u[j] = (1.0 - theta) * u_last[j] + theta * u_bk[j] if blend < 4 else u_bk[j]
     if best_m > -np.inf:
         u[:] = u_best
         return best_st, best_sl, best_nu, rounds, False, best_m
@@ -703,31 +721,18 @@ def step_box(gam0: F2, gam_end: F2, y: F1, ydot: F1, f: F1, g: F2, rowf: F1, u_p
 
 
 @njit(cache=True, nogil=True, inline="always")
-def inspect(predict, x: F1, p: F1, t: float, ur: F1, a: F1, lo: F1, hi: F1, bk: tuple,
-            tube: tuple, per: F2, cf: F1, ci: I1, box: F2, levels: F2, nlev: I1, vws: tuple,
-            u: F1, outf: F1) -> None:  # fmt: skip
-    """The modes other than :data:`MODE_FILTER` (module constants)."""
-    mode, rd = ci[I_MODE], ci[I_RD]
-    if mode == MODE_ROW:
-        u[:] = a
-    elif mode == MODE_BACKUP:
-        backup_candidate(bk, t, tube[3], per, cf, rd, box, lo, hi, u)
-    else:
-        u[:] = ur
-        outf[O_MARGIN] = verify_candidate(predict, x, p, u, t, tube, levels, nlev, per, cf, ci,
-                                          vws, bk)  # fmt: skip
-
-
-@njit(cache=True, nogil=True, inline="always")
 def filter_one(dynamics, output, predict, x: F1, p: F1, rowf: F1, ur: F1, u_prev: F1,
                tube: tuple, cf: F1, ci: I1, box: F2, levels: F2, nlev: I1, ws: tuple,
                uo: F2, outf: F1, outi: I1) -> None:  # fmt: skip
     """The shield's decision for one row (module docstring): the executed input and the
     step's input box into ``uo`` (3, m) = (u, lo, hi), b, slack, margin, nu, rounds, beta
-    into ``outf`` and status, verified into ``outi``."""
-    (y, ydot, f, g, a, a_s, u_best, qpw, roww, kappa, vws) = ws
+    into ``outf`` and status, verified into ``outi``. The inspection modes (module
+    constants): the row a into u (:data:`MODE_ROW`), the backup input (:data:`MODE_BACKUP`),
+    or the certified margin of holding ``ur`` (:data:`MODE_VERIFY`, through the search's one
+    verification site)."""
+    (y, ydot, f, g, a, a_s, u_best, u_last, u_bk, qpw, roww, kappa, vws) = ws
     u, lo, hi = uo[0], uo[1], uo[2]
-    rd, t, dt, t_c = ci[I_RD], rowf[R_T], cf[C_DT], tube[3]
+    rd, t, dt, t_c, mode = ci[I_RD], rowf[R_T], cf[C_DT], tube[3], ci[I_MODE]
     gam0, gam_end, per = tube[T_GAM0], tube[T_GAMEND], tube[T_PER]
     output(x, p, y, ydot)
     dynamics(x, p, f, g)
@@ -736,28 +741,38 @@ def filter_one(dynamics, output, predict, x: F1, p: F1, rowf: F1, ur: F1, u_prev
     outf[O_B], outf[O_BETA] = b, beta0
     braking_kappa_row(tube, box, cf, rd, kappa)
     bk = (y, ydot, f, g, gam0, gam_end, kappa)
-    if ci[I_MODE] != MODE_FILTER:
-        inspect(predict, x, p, t, ur, a, lo, hi, bk, tube, per, cf, ci, box, levels, nlev, vws,
-                u, outf)  # fmt: skip
+    if mode == MODE_ROW:
+        u[:] = a
         return
+    if mode == MODE_BACKUP:
+        backup_candidate(bk, t, t_c, per, cf, rd, box, lo, hi, u)
+        return
+    only = mode == MODE_VERIFY
     scale = 1e-12
     for j in range(a.size):
         scale = max(scale, abs(a[j]))
     for j in range(a.size):
         a_s[j] = a[j] / scale
-    relaxed, slack = solve_qp(ur, a_s, beta0 / scale, lo, hi, box, cf, u, qpw)
+    relaxed, slack = False, 0.0
+    if only:
+        u[:] = ur
+    else:
+        relaxed, slack = solve_qp(ur, a_s, beta0 / scale, lo, hi, box, cf, u, qpw)
     status, nu, rounds, verified, margin = RELAXED if relaxed else OPTIMAL, 0.0, 0, True, np.inf
-    if ci[I_VERIFY] != 0:
-        V, A = vws[3], vws[4]
-        predict(x, p, u, dt, levels[0, :1], vws[0], V, A)
-        skip = cannot_fail(b, V, gam0[1], per, cf, rd) and skip_end_ok(u, t, t_c, per, cf, rd,
-                                                                        bk)  # fmt: skip
+    if ci[I_VERIFY] != 0 or only:
+        skip = False
+        if not only:
+            predict(x, p, u, dt, levels[0, :1], vws[0], vws[3], vws[4])
+            skip = cannot_fail(b, vws[3], gam0[1], per, cf, rd) and skip_end_ok(
+                u, t, t_c, per, cf, rd, bk)  # fmt: skip
         if not skip:
             status, slack, nu, rounds, verified, margin = search(
                 predict, x, p, t, ur, a_s, beta0, scale, relaxed, slack, lo, hi, bk, tube,
-                per, cf, ci, box, levels, nlev, (vws[0], vws[1], vws[2], V, A, vws[5], vws[6]),
-                u, u_best, qpw,
+                per, cf, ci, box, levels, nlev, vws, u, (u_best, u_last, u_bk), qpw, only,
             )
+    if only:
+        outf[O_MARGIN] = margin
+        return
     for j in range(u.size):  # rounding only
         u[j] = min(max(u[j], lo[j]), hi[j])
     outf[O_B], outf[O_SLACK], outf[O_MARGIN] = b, slack * scale, margin
@@ -782,7 +797,7 @@ def filter_rows(dynamics, output, predict, rows: I1, X: F2, P: F2, rowf: F2, UR:
     # carved from the borrowed workspaces, the views have no owner to count references of
     par, own_v, own_w, own_g, own_i, _ = workspaces(borrowed(wf), borrowed(wi), n, m,
                                                     slot.size, wi[W_NLEV], wi[W_PMAX],
-                                                    wi[W_T0], False)  # fmt: skip
+                                                    wi[W_T0], unliteral(False))  # fmt: skip
     have, grp, table, first = own_i
     # as the fresh arrays of a call were: no verification stamp yet, y_dot = 0 unless the
     # plant's output fills it (relative degree 2), gamma_ddot at t + dt zero
@@ -794,7 +809,8 @@ def filter_rows(dynamics, output, predict, rows: I1, X: F2, P: F2, rowf: F2, UR:
            borrowed(own_v[4]), borrowed(own_v[5]), borrowed(have))  # fmt: skip
     ws = (borrowed(own_w[0]), borrowed(own_w[1]), borrowed(own_w[2]), borrowed(own_w[3]),
           borrowed(own_w[4]), borrowed(own_w[5]), borrowed(own_w[6]), borrowed(own_w[7]),
-          borrowed(own_w[8]), borrowed(own_w[9]), vws)  # fmt: skip
+          borrowed(own_w[8]), borrowed(own_w[9]), borrowed(own_w[10]), borrowed(own_w[11]),
+          vws)  # fmt: skip
     tb = (borrowed(tubes[0]), borrowed(tubes[1]), borrowed(tubes[2]), borrowed(tubes[3]),
           borrowed(tubes[4]), borrowed(tubes[5]), borrowed(tubes[6]))  # fmt: skip
     Xb, Pb, rowfb, URb, UPb = borrowed(X), borrowed(P), borrowed(rowf), borrowed(UR), borrowed(UP)
@@ -921,6 +937,8 @@ def workspaces(wf: F1, wi: I1, n: int, m: int, N: int, nlevels: int, pmax: int, 
     a, o = take1(wf, o, m, measure)
     a_s, o = take1(wf, o, m, measure)
     u_best, o = take1(wf, o, m, measure)
+    u_last, o = take1(wf, o, m, measure)
+    u_bk, o = take1(wf, o, m, measure)
     qpw, o = take(wf, o, (3, 2 * m), measure)
     roww, o = take(wf, o, (10 + n, n), measure)
     kappa, o = take1(wf, o, n, measure)
@@ -936,7 +954,8 @@ def workspaces(wf: F1, wi: I1, n: int, m: int, N: int, nlevels: int, pmax: int, 
     table, oi = take1(wi, oi, table_size(N), measure)
     first, oi = take1(wi, oi, N, measure)
     return ((cf, box, levels, ci, nlev), (Y, G2, w2, V, A, scratch),
-            (y, ydot, f, g, a, a_s, u_best, qpw, roww, kappa), (gam0, gam_end, per, samples),
+            (y, ydot, f, g, a, a_s, u_best, u_last, u_bk, qpw, roww, kappa),
+            (gam0, gam_end, per, samples),
             (have, grp, table, first), (o, oi))  # fmt: skip
 
 
