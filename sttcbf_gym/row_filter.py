@@ -11,6 +11,7 @@ from __future__ import annotations
 import math
 import operator
 from collections.abc import Callable, Sequence
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
 from typing import Any
 
@@ -23,15 +24,19 @@ from sttcbf_gym.plant import Plant
 from sttcbf_gym.tube import Tube
 from sttcbf_gym.viability import SpanTables, braking_radius
 
-__all__ = ["STATUS_NAMES", "FilterOptions", "RowFilter", "TubeTables", "pack_tubes"]
+__all__ = [
+    "STATUS_NAMES", "FilterOptions", "RowFilter", "TubeTables", "check_threads", "pack_tubes",
+]  # fmt: skip
 
 FloatArray = NDArray[np.float64]
 IntArray = NDArray[np.int64]
 
 #: names of the status codes of :mod:`sttcbf_gym.shield_core`
 STATUS_NAMES: tuple[str, ...] = ("optimal", "relaxed", "backup")
-#: RowFilter's views of its workspaces (carved again in a copy)
-_VIEWS = ("cf", "box", "levels", "ci", "nlev")
+#: RowFilter's views of its workspaces and its thread pool (made again in a copy)
+_VIEWS = ("cf", "box", "levels", "ci", "nlev", "_spare_par", "_pool")
+#: fewest rows per thread: below, a thread's start-up costs more than its rows
+MIN_ROWS_PER_THREAD = 64
 
 
 @dataclass(frozen=True)
@@ -148,13 +153,18 @@ class RowFilter:
         lo, hi: physical input bounds (m,); k_diag: diagonal of the QP weight K (m,).
         rate_limit: per-axis bound on input changes between steps (m,) or None.
         n_rows: number of rows.
+        threads: threads that share the rows of a :meth:`run` (the compiled entry releases
+            the GIL; each thread has its own workspaces; a row's decision does not depend on
+            the split). 1: the calling thread alone.
     """
 
     def __init__(self, plant: Plant, options: FilterOptions, *, dt: float, w_bar: float,
                  lo: ArrayLike, hi: ArrayLike, k_diag: ArrayLike,
-                 rate_limit: ArrayLike | None = None, n_rows: int = 1) -> None:  # fmt: skip
+                 rate_limit: ArrayLike | None = None, n_rows: int = 1,
+                 threads: int = 1) -> None:  # fmt: skip
         m = plant.m
         self.plant, self.options, self.n_rows = plant, options, int(n_rows)
+        self.threads = check_threads(threads)
         levels, nlev, table_level = _levels(dt, options.n_verify)
         # W_T0: the sub-samples of the level the core tabulates per group of rows
         head = (levels.shape[0], levels.shape[1], int(nlev[table_level]))
@@ -162,6 +172,8 @@ class RowFilter:
         # the core's parameters and work arrays: allocated once, carved by core.workspaces
         self.wf, self.wi = np.zeros(nf), np.zeros(ni, dtype=np.int64)
         self.wi[[core.W_NLEV, core.W_PMAX, core.W_T0]] = head
+        # the other threads' workspaces: their parameter heads are copied from these per run
+        self._spares = [(np.zeros(nf), self.wi.copy()) for _ in range(self.threads - 1)]
         self._carve()
         self.levels[:], self.nlev[:] = levels, nlev
         self.cf[[core.C_A1, core.C_A2, core.C_ALPHA, core.C_K2]] = (
@@ -210,11 +222,15 @@ class RowFilter:
     def _carve(self) -> None:
         """``cf``, ``box``, ``levels``, ``ci``, ``nlev``: views of the workspaces' heads (what
         the core reads; writing them sets its parameters)."""
-        wi = self.wi
-        par = core.workspaces(self.wf, wi, self.plant.n, self.plant.m, self.n_rows,
-                              int(wi[core.W_NLEV]), int(wi[core.W_PMAX]), int(wi[core.W_T0]),
-                              False)[0]  # fmt: skip
-        self.cf, self.box, self.levels, self.ci, self.nlev = par
+        self.cf, self.box, self.levels, self.ci, self.nlev = self._params(self.wf, self.wi)
+        self._spare_par = [self._params(wf, wi) for wf, wi in self._spares]
+        self._pool: ThreadPoolExecutor | None = None
+
+    def _params(self, wf: FloatArray, wi: IntArray) -> tuple[NDArray[Any], ...]:
+        """The parameter views (cf, box, levels, ci, nlev) of the workspaces wf, wi."""
+        return core.workspaces(wf, wi, self.plant.n, self.plant.m, self.n_rows,
+                               int(wi[core.W_NLEV]), int(wi[core.W_PMAX]),
+                               int(wi[core.W_T0]), False)[0]  # fmt: skip
 
     def __getstate__(self) -> dict[str, Any]:
         # the heads are views of the workspaces: a copy carves its own from its copies
@@ -240,10 +256,37 @@ class RowFilter:
                 self._tubes, self.wf, self.wi, self.U, self.outf, self.outi)  # fmt: skip
 
     def run(self, rows: IntArray | None = None, mode: int = core.MODE_FILTER) -> None:
-        """Run the compiled entry on ``rows`` (default: all) with the current inputs."""
+        """Run the compiled entry on ``rows`` (default: all) with the current inputs, split
+        over :attr:`threads` threads where each gets at least ``MIN_ROWS_PER_THREAD`` rows."""
         if self._tubes is None:
             raise RuntimeError("no tube: call set_tubes() first")
         self.ci[core.I_MODE] = mode
-        self.plant.entry(self.all_rows if rows is None else rows, self.X, self.P, self.rowf,
-                         self.UR, self.UP, self.slot, self._tubes, self.wf, self.wi, self.U,
-                         self.outf, self.outi)  # fmt: skip
+        rows = self.all_rows if rows is None else rows
+        k = min(self.threads, rows.size // MIN_ROWS_PER_THREAD)
+        if k <= 1:
+            self._run_chunk(rows, self.wf, self.wi)
+            return
+        if self._pool is None:
+            self._pool = ThreadPoolExecutor(self.threads - 1, thread_name_prefix="sttcbf-rows")
+        chunks = np.array_split(rows, k)
+        own = (self.cf, self.box, self.levels, self.ci, self.nlev)
+        futures = []
+        # k - 1 <= threads - 1 chunks for the spare workspaces
+        for chunk, (wf, wi), par in zip(chunks[1:], self._spares, self._spare_par, strict=False):
+            for dst, src in zip(par, own, strict=True):
+                dst[...] = src  # the parameters as set on this filter's own workspaces
+            futures.append(self._pool.submit(self._run_chunk, chunk, wf, wi))
+        self._run_chunk(chunks[0], self.wf, self.wi)
+        for fut in futures:
+            fut.result()  # (re-raises a chunk's error)
+
+    def _run_chunk(self, rows: IntArray, wf: FloatArray, wi: IntArray) -> None:
+        self.plant.entry(rows, self.X, self.P, self.rowf, self.UR, self.UP, self.slot,
+                         self._tubes, wf, wi, self.U, self.outf, self.outi)  # fmt: skip
+
+
+def check_threads(threads: object) -> int:
+    """``threads`` as an int >= 1, or a ValueError that says what is valid."""
+    if isinstance(threads, bool) or not isinstance(threads, int | np.integer) or threads < 1:
+        raise ValueError(f"threads must be an int >= 1 (1: no extra thread), got {threads!r}")
+    return int(threads)

@@ -136,6 +136,8 @@ OI_STATUS, OI_VERIFIED = range(2)
 N_OUTI = 2
 #: status codes
 OPTIMAL, RELAXED, BACKUP = 0, 1, 2
+#: rows per block of :func:`filter_rows` (its groups' tube tables are evaluated per block)
+ROW_BLOCK = 256
 #: box rows: lower bound, upper bound, K's diagonal, input-rate limit (NaN: none)
 BOX_LO, BOX_HI, BOX_K, BOX_RATE = range(4)
 #: a row's ``tube`` tuple: its slot's span tables (starts, taylor, n_spans, t_c, rate, accel,
@@ -803,7 +805,7 @@ def filter_rows(dynamics, output, predict, rows: I1, X: F2, P: F2, rowf: F2, UR:
     # plant's output fills it (relative degree 2), gamma_ddot at t + dt zero
     have[:] = 0
     own_w[1][:] = 0.0
-    own_g[1][: rows.size, 2] = 0.0
+    own_g[1][: min(rows.size, ROW_BLOCK), 2] = 0.0
     # the arguments are held by the caller for the whole call: the loop uses borrowed views
     vws = (borrowed(own_v[0]), borrowed(own_v[1]), borrowed(own_v[2]), borrowed(own_v[3]),
            borrowed(own_v[4]), borrowed(own_v[5]), borrowed(have))  # fmt: skip
@@ -818,15 +820,19 @@ def filter_rows(dynamics, output, predict, rows: I1, X: F2, P: F2, rowf: F2, UR:
     cfb, boxb, levb, cib, nlevb = (borrowed(par[0]), borrowed(par[1]), borrowed(par[2]),
                                    borrowed(par[3]), borrowed(par[4]))  # fmt: skip
     tab = cib[I_TABLEV]
-    tube_groups(rows, slot, rowf, tubes, cfb[C_DT], levb[tab, : nlevb[tab]], grp, table, first,
-                own_g)  # fmt: skip
     gb = (borrowed(own_g[0]), borrowed(own_g[1]), borrowed(own_g[2]), borrowed(own_g[3]))
-    for i in rows:
-        s, q = slot[i], grp[i]
-        tube = (tb[0][s], tb[1][s], tb[2][s], tb[3][s], tb[4][s], tb[5][s], tb[6][s], gb[0][q],
-                gb[1][q], gb[2][q], gb[3][q])  # fmt: skip
-        filter_one(dynamics, output, predict, Xb[i], Pb[i], rowfb[i], URb[i], UPb[i], tube, cfb,
-                   cib, boxb, levb, nlevb, ws, Ub[i], outfb[i], outib[i])  # fmt: skip
+    # blocks of rows: a block's group tables stay in the cache while its rows use them (on
+    # 4096 robot rows at once they did not: 1.01 against 0.73 us per row in two halves)
+    for b0 in range(0, rows.size, ROW_BLOCK):
+        block = rows[b0 : b0 + ROW_BLOCK]
+        tube_groups(block, slot, rowf, tubes, cfb[C_DT], levb[tab, : nlevb[tab]], grp, table,
+                    first, own_g)  # fmt: skip
+        for i in block:
+            s, q = slot[i], grp[i]
+            tube = (tb[0][s], tb[1][s], tb[2][s], tb[3][s], tb[4][s], tb[5][s], tb[6][s],
+                    gb[0][q], gb[1][q], gb[2][q], gb[3][q])  # fmt: skip
+            filter_one(dynamics, output, predict, Xb[i], Pb[i], rowfb[i], URb[i], UPb[i], tube,
+                       cfb, cib, boxb, levb, nlevb, ws, Ub[i], outfb[i], outib[i])  # fmt: skip
 
 
 @njit(cache=True, nogil=True)

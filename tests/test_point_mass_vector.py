@@ -328,3 +328,24 @@ def test_disturbance_draws_are_the_uniform_draws() -> None:
         np.testing.assert_array_equal(om, g2.uniform(0.5, 3.0, 2))
         np.testing.assert_array_equal(ph, g2.uniform(0.0, 2 * np.pi, 2))
         assert g1.random() == g2.random()
+
+
+def test_threads_do_not_change_a_degree_2_decision() -> None:
+    """Relative degree 2 (braking certificate, error-rate box): 300 sub-envs on 1 and on 2
+    threads decide bit for bit the same."""
+    from sttcbf_gym.shields.batched import BatchedSTTCBFShield
+
+    spec, tube = _tubes(2)
+    runs = []
+    for threads in (1, 2):
+        venv = PointMassVectorEnv(spec, 300, relative_degree=2, u_max=2.0, tube=tube)
+        shield = BatchedSTTCBFShield(venv, threads=threads)
+        shield.reset(seed=4)
+        rng = np.random.default_rng(4)
+        out = []
+        for _ in range(20):
+            _, _, _, _, info = shield.step(rng.uniform(-1.0, 1.0, (300, 2)))
+            out += [info["shield"]["executed_action"], info["shield"]["verified_margin"]]
+        runs.append(out)
+    for a, b in zip(*runs, strict=True):
+        np.testing.assert_array_equal(a, b)

@@ -609,3 +609,50 @@ def test_sb3_ppo_smoke_with_batched_shield() -> None:
     shield = env.venv.venv
     assert shield.stats["steps"] >= 2048 - 8 and shield.stats["unverified"] == 0
     env.close()
+
+
+def _shielded_run(venv: Any, threads: int, steps: int, seed: int) -> list[np.ndarray]:
+    """The executed actions, b and certified margins of a random policy's run."""
+    shield = BatchedSTTCBFShield(venv, threads=threads)
+    shield.reset(seed=seed)
+    rng = np.random.default_rng(seed)
+    out = []
+    for _ in range(steps):
+        a = rng.uniform(-1.0, 1.0, size=shield.action_space.shape)
+        _, _, _, _, info = shield.step(a)
+        s = info["shield"]
+        out += [s["executed_action"], s["b"], s["verified_margin"], s["status"]]
+    return out
+
+
+@pytest.mark.parametrize("threads", [2, 3])
+def test_threads_do_not_change_a_decision(threads: int) -> None:
+    """700 sub-envs: three of the core's row blocks and 2-3 threads of >= 64 rows each. Every
+    decision, bit for bit, is the one-thread run's (rows are independent: each thread has its
+    own workspaces and evaluates its own groups' tubes)."""
+    one = _shielded_run(OmniRobotPTRASVectorEnv(700), 1, 12, seed=3)
+    many = _shielded_run(OmniRobotPTRASVectorEnv(700), threads, 12, seed=3)
+    for a, b in zip(one, many, strict=True):
+        np.testing.assert_array_equal(a, b)
+
+
+def test_a_row_decides_the_same_in_any_block_or_subset() -> None:
+    """The core evaluates each block's (slot, t) groups of tubes on its own: a row's decision
+    in a run of all 600 rows equals the one in a run of a random subset of 90 rows."""
+    shield = BatchedSTTCBFShield(OmniRobotPTRASVectorEnv(600))
+    shield.reset(seed=1)
+    rng = np.random.default_rng(1)
+    for _ in range(6):
+        shield.step(rng.uniform(-1.0, 1.0, (600, 3)))
+    a = rng.uniform(-1.0, 1.0, (600, 3))
+    full = shield.filter(a)
+    rows = np.sort(rng.choice(600, 90, replace=False))
+    part = shield.filter(a, rows)
+    np.testing.assert_array_equal(part.executed_action, full.executed_action[rows])
+    np.testing.assert_array_equal(part.verified_margin, full.verified_margin[rows])
+
+
+@pytest.mark.parametrize("threads", [0, -1, 1.5, True, "2"])
+def test_bad_threads_is_a_clear_error(threads: Any) -> None:
+    with pytest.raises(ValueError, match=r"threads must be an int >= 1"):
+        BatchedSTTCBFShield(OmniRobotPTRASVectorEnv(2), threads=threads)

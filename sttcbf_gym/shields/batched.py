@@ -36,7 +36,7 @@ from numpy.typing import ArrayLike, NDArray
 from sttcbf_gym import shield_core as core
 from sttcbf_gym.barrier import STTBarrier
 from sttcbf_gym.protocol import VECTOR_MEMBERS, check_protocol
-from sttcbf_gym.row_filter import FilterOptions, RowFilter
+from sttcbf_gym.row_filter import FilterOptions, RowFilter, check_threads
 from sttcbf_gym.shields.stt_cbf import validate_shield_options
 from sttcbf_gym.shields.wrapper_order import check_action_path
 from sttcbf_gym.tube import Tube
@@ -135,7 +135,10 @@ class BatchedSTTCBFShield(VectorWrapper):
     ``backend``, ``rho``, ``a1``, ``a2``, ``verify``, ``n_verify``, ``b_margin``,
     ``max_tightening``, ``correction_penalty``, ``max_error_rate``, ``allow_wrappers``,
     ``on_unverified``, ``viability``; the viability check runs on every tube the env offers).
-    ``backend`` must be ``"fast"`` (the core's exact solver) and ``K`` diagonal.
+    ``backend`` must be ``"fast"`` (the core's exact solver) and ``K`` diagonal. ``threads``:
+    threads that share the sub-envs of a filter call (the compiled core releases the GIL; each
+    thread gets at least 64 sub-envs; decisions are the same for every value; default 1, as
+    a sweep's workers or torch may already use the other cores).
 
     ``step(actions)`` filters the sub-envs that are not being autoreset (NEXT_STEP: their
     actions are ignored by the env) and adds ``info["shield"]`` (dict of arrays with the single
@@ -170,6 +173,7 @@ class BatchedSTTCBFShield(VectorWrapper):
         allow_wrappers: Sequence[type] = (),
         on_unverified: str = "terminate",
         viability: bool = True,
+        threads: int = 1,
     ) -> None:
         super().__init__(env)
         base = env.unwrapped
@@ -198,6 +202,7 @@ class BatchedSTTCBFShield(VectorWrapper):
             n_verify=n_verify, b_margin=b_margin, max_tightening=max_tightening,
             max_error_rate=max_error_rate,
         )  # fmt: skip
+        self.threads = check_threads(threads)
         self._set_parameters(K, backend)
         self.correction_penalty = float(correction_penalty)
         self.on_unverified = on_unverified
@@ -235,7 +240,8 @@ class BatchedSTTCBFShield(VectorWrapper):
         self._scale = np.asarray(base.action_to_input(np.ones((1, m))), dtype=np.float64)[0]
         limit = getattr(base, "input_rate_limit", None)
         self._rf = RowFilter(self.plant, o, dt=self.dt, w_bar=self.wbar, lo=self.lo, hi=self.hi,
-                             k_diag=kd, rate_limit=limit, n_rows=self.num_envs)  # fmt: skip
+                             k_diag=kd, rate_limit=limit, n_rows=self.num_envs,
+                             threads=self.threads)  # fmt: skip
         start = getattr(base, "initial_input", None)
         self._u_start = None if start is None else np.asarray(start(), dtype=np.float64)
         if limit is not None:
