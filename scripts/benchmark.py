@@ -1144,23 +1144,24 @@ def section_point_mass_vector(cfg: Config) -> dict[str, Any]:
 
     out: dict[str, Any] = {}
     for N in (64,) if cfg.quick else (64, 1024, 4096):
-        venv = PointMassVectorEnv(default_spec(), N, relative_degree=2, u_max=4.0)
-        shield = BatchedSTTCBFShield(venv)
-        shield.reset(seed=cfg.seed)
-        acts = np.random.default_rng(cfg.seed).uniform(-1, 1, (64, N, 2))
-        for k in range(5):
-            shield.step(acts[k])
-        n_steps = 10 if cfg.quick else 40
-        f0 = shield.timing["filter_s"]
-        t0 = time.perf_counter()
-        for k in range(n_steps):
-            shield.step(acts[k % 64])
-        wall = time.perf_counter() - t0
-        out[str(N)] = {
-            "shielded_steps_per_s": n_steps * N / wall,
-            "shield_us_per_env": (shield.timing["filter_s"] - f0) / (n_steps * N) * 1e6,
-            "unverified": shield.stats["unverified"], "steps": shield.stats["steps"],
-        }
+        for threads in (1, 2) if N >= 1024 else (1,):
+            venv = PointMassVectorEnv(default_spec(), N, relative_degree=2, u_max=4.0)
+            shield = BatchedSTTCBFShield(venv, threads=threads)
+            shield.reset(seed=cfg.seed)
+            acts = np.random.default_rng(cfg.seed).uniform(-1, 1, (64, N, 2))
+            for k in range(5):
+                shield.step(acts[k])
+            n_steps = 10 if cfg.quick else 40
+            f0 = shield.timing["filter_s"]
+            t0 = time.perf_counter()
+            for k in range(n_steps):
+                shield.step(acts[k % 64])
+            wall = time.perf_counter() - t0
+            out[str(N) if threads == 1 else f"{N}_threads_2"] = {
+                "shielded_steps_per_s": n_steps * N / wall,
+                "shield_us_per_env": (shield.timing["filter_s"] - f0) / (n_steps * N) * 1e6,
+                "unverified": shield.stats["unverified"], "steps": shield.stats["steps"],
+            }
     return out
 
 
@@ -1308,16 +1309,22 @@ def core_targets(res: dict[str, Any]) -> dict[str, Any]:
         "single_filter_median_us": _target(
             _get(res, "shield_us_per_step", "fast", "filter_us", "median"),
             "single_filter_median_us", "median us of STTCBFShield.filter, random actions"),
+        # judged on one thread; the two-thread figure of the same run is shown beside it
         "batched_robot_shielded_steps_per_s_at_4096": _target(
             _get(top, "shielded", "wall"), "batched_robot_shielded_steps_per_s_at_4096",
-            "env-steps/s (wall) with BatchedSTTCBFShield, N = 4096"),
+            "env-steps/s (wall) with BatchedSTTCBFShield, N = 4096, threads=1",
+            with_threads_2=_get(top, "shielded_threads_2", "wall")),
         "batched_robot_shield_us_per_env_at_4096": _target(
             _get(top, "shield_us_per_env"), "batched_robot_shield_us_per_env_at_4096",
-            "us of the batched shield per sub-env and step, N = 4096"),
+            "us of the batched shield per sub-env and step, N = 4096, threads=1",
+            with_threads_2=_get(top, "shield_us_per_env_threads_2")),
         "batched_point_mass_rd2_shielded_steps_per_s_at_4096": _target(
             None if pm is None else pm["shielded_steps_per_s"],
             "batched_point_mass_rd2_shielded_steps_per_s_at_4096",
-            "PointMassVectorEnv (degree 2) + BatchedSTTCBFShield, env-steps/s, N = 4096"),
+            "PointMassVectorEnv (degree 2) + BatchedSTTCBFShield, env-steps/s, N = 4096, "
+            "threads=1",
+            with_threads_2=_get(res, "point_mass_vector", "4096_threads_2",
+                                "shielded_steps_per_s")),
         "uav_shielded_real_time_factor": _target(
             _get(res, "multi_uav", "step_rate", "shield_random", "real_time_factor"),
             "uav_shielded_real_time_factor", "MultiUAVPayload-v0 + STTCBFShield, sim s / wall s"),

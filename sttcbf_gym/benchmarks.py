@@ -17,6 +17,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from sttcbf_gym.envs.omni_robot_vector import OmniRobotPTRASVectorEnv
+from sttcbf_gym.row_filter import MIN_ROWS_PER_THREAD
 from sttcbf_gym.shields.batched import BatchedSTTCBFShield
 
 __all__ = ["benchmark_vector"]
@@ -68,7 +69,9 @@ def benchmark_vector(
     "cartpole": {"single": {...}, "vector_N": {...}}}``; ``shield_us_per_env`` is the wall
     time spent in ``BatchedSTTCBFShield.filter`` (row, QP, verification) per filtered
     sub-env step, measured during the shielded runs; ``shielded_no_verify`` and
-    ``row_qp_us_per_env`` the same with ``verify=False`` (CBF row and exact QP only).
+    ``row_qp_us_per_env`` the same with ``verify=False`` (CBF row and exact QP only);
+    ``shielded_threads_2`` and ``shield_us_per_env_threads_2`` the shield with ``threads=2``
+    (N >= 128; the env itself steps on one core).
     """
     out: dict[str, Any] = {
         "machine": {
@@ -144,6 +147,12 @@ def _shield_rates(
     res["shield_us_per_env"] = _filter_us_per_env(senv.timing)
     res["shield_stats"] = dict(senv.stats)
     senv.close()
+    if N >= 2 * MIN_ROWS_PER_THREAD:  # the same on the machine's two cores (threads=2)
+        tenv = BatchedSTTCBFShield(OmniRobotPTRASVectorEnv(N, **kw), threads=2)
+        res["shielded_threads_2"] = _warm_rate(tenv, N, acts, seed, n_warm, min_time,
+                                               _restart(tenv))  # fmt: skip
+        res["shield_us_per_env_threads_2"] = _filter_us_per_env(tenv.timing)
+        tenv.close()
     # the row and the exact QP alone (no sampled-data verification)
     qenv = BatchedSTTCBFShield(OmniRobotPTRASVectorEnv(N, **kw), verify=False)
     n_warm_q = min(n_warm, qenv.unwrapped.max_steps)
