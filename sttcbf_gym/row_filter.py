@@ -276,9 +276,13 @@ class RowFilter:
             for dst, src in zip(par, own, strict=True):
                 dst[...] = src  # the parameters as set on this filter's own workspaces
             futures.append(self._pool.submit(self._run_chunk, chunk, wf, wi))
-        self._run_chunk(chunks[0], self.wf, self.wi)
-        for fut in futures:
-            fut.result()  # (re-raises a chunk's error)
+        try:
+            self._run_chunk(chunks[0], self.wf, self.wi)
+        finally:  # every chunk ends before run returns, also when this thread's chunk raised
+            errors = [fut.exception() for fut in futures]
+        for err in errors:
+            if err is not None:
+                raise err
 
     def _run_chunk(self, rows: IntArray, wf: FloatArray, wi: IntArray) -> None:
         self.plant.entry(rows, self.X, self.P, self.rowf, self.UR, self.UP, self.slot,

@@ -656,3 +656,15 @@ def test_a_row_decides_the_same_in_any_block_or_subset() -> None:
 def test_bad_threads_is_a_clear_error(threads: Any) -> None:
     with pytest.raises(ValueError, match=r"threads must be an int >= 1"):
         BatchedSTTCBFShield(OmniRobotPTRASVectorEnv(2), threads=threads)
+
+
+def test_an_error_in_another_threads_rows_reaches_the_caller() -> None:
+    """A row of the second thread's chunk with a non-finite state: the core's error is raised
+    by the call, not lost in the thread."""
+    shield = BatchedSTTCBFShield(OmniRobotPTRASVectorEnv(256), threads=2)
+    shield.reset(seed=0)
+    shield.filter(np.zeros((256, 3)))
+    rf = shield._rf
+    rf.X[200] = np.nan
+    with pytest.raises(ValueError, match="non-finite QP data"):
+        rf.run()
