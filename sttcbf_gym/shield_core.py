@@ -793,9 +793,10 @@ def filter_rows(dynamics, output, predict, rows: I1, X: F2, P: F2, rowf: F2, UR:
     r_low (S, K, n)): row i uses tube ``slot[i]`` (span tables of
     :class:`sttcbf_gym.viability.SpanTables`, padded to the largest K). ``wf``, ``wi``: the
     float and integer workspaces of :func:`workspaces` (the parameters cf, box, levels and
-    ci, nlev at their heads), allocated once by the caller: only the candidate search's
-    blends towards the backup input allocate (two inputs)."""
+    ci, nlev at their heads), allocated once by the caller: a call allocates nothing."""
     n, m = tubes[6].shape[2], UR.shape[1]
+    if rows.size > slot.size:  # (the group tables hold at most min(N, ROW_BLOCK) groups)
+        raise ValueError("shield core: more rows than the workspace's N")
     # carved from the borrowed workspaces, the views have no owner to count references of
     par, own_v, own_w, own_g, own_i, _ = workspaces(borrowed(wf), borrowed(wi), n, m,
                                                     slot.size, wi[W_NLEV], wi[W_PMAX],
@@ -821,8 +822,9 @@ def filter_rows(dynamics, output, predict, rows: I1, X: F2, P: F2, rowf: F2, UR:
                                    borrowed(par[3]), borrowed(par[4]))  # fmt: skip
     tab = cib[I_TABLEV]
     gb = (borrowed(own_g[0]), borrowed(own_g[1]), borrowed(own_g[2]), borrowed(own_g[3]))
-    # blocks of rows: a block's group tables stay in the cache while its rows use them (on
-    # 4096 robot rows at once they did not: 1.01 against 0.73 us per row in two halves)
+    # blocks of rows: a block's group tables stay in the cache while its rows use them (at
+    # N = 4096 the tables of all rows did not fit: the batched robot shield's filter took 1.95
+    # us per env with them, 1.74 in blocks; the degree-2 point mass's 1.32 and 1.06)
     for b0 in range(0, rows.size, ROW_BLOCK):
         block = rows[b0 : b0 + ROW_BLOCK]
         tube_groups(block, slot, rowf, tubes, cfb[C_DT], levb[tab, : nlevb[tab]], grp, table,
@@ -924,8 +926,9 @@ def workspaces(wf: F1, wi: I1, n: int, m: int, N: int, nlevels: int, pmax: int, 
                measure: bool) -> tuple:  # fmt: skip
     """The layout of :func:`filter_rows`' workspaces for n outputs, m inputs, N rows and
     ``nlevels`` verification levels of at most ``pmax`` sub-samples (the first: ``t0``):
-    (parameters (cf, box, levels, ci, nlev), verification scratch, row scratch, group tables,
-    integer scratch (have, grp, table, first), (length of wf, length of wi)). ``wi`` starts
+    (parameters (cf, box, levels, ci, nlev), verification scratch, row scratch, group tables
+    (for the groups of one block of at most ``ROW_BLOCK`` rows), integer scratch (have, grp,
+    table, first), (length of wf, length of wi)). ``wi`` starts
     with the header ``W_NLEV``, ``W_PMAX``, ``W_T0``."""
     cf, o = take1(wf, 0, N_CF, measure)
     box, o = take(wf, o, (4, m), measure)
@@ -948,17 +951,18 @@ def workspaces(wf: F1, wi: I1, n: int, m: int, N: int, nlevels: int, pmax: int, 
     qpw, o = take(wf, o, (3, 2 * m), measure)
     roww, o = take(wf, o, (10 + n, n), measure)
     kappa, o = take1(wf, o, n, measure)
-    gam0, o = take(wf, o, (N, 3, 2 * n), measure)
-    gam_end, o = take(wf, o, (N, 3, 2 * n), measure)
-    per, o = take(wf, o, (N, 3, n), measure)
-    samples, o = take(wf, o, (N, t0, 2 * n), measure)
+    G = min(N, ROW_BLOCK)  # groups of one block of rows (filter_rows)
+    gam0, o = take(wf, o, (G, 3, 2 * n), measure)
+    gam_end, o = take(wf, o, (G, 3, 2 * n), measure)
+    per, o = take(wf, o, (G, 3, n), measure)
+    samples, o = take(wf, o, (G, t0, 2 * n), measure)
     _, oi = take1(wi, 0, N_WHEAD, measure)
     ci, oi = take1(wi, oi, N_CI, measure)
     nlev, oi = take1(wi, oi, nlevels, measure)
     have, oi = take1(wi, oi, pmax + 1, measure)
     grp, oi = take1(wi, oi, N, measure)
-    table, oi = take1(wi, oi, table_size(N), measure)
-    first, oi = take1(wi, oi, N, measure)
+    table, oi = take1(wi, oi, table_size(G), measure)
+    first, oi = take1(wi, oi, G, measure)
     return ((cf, box, levels, ci, nlev), (Y, G2, w2, V, A, scratch),
             (y, ydot, f, g, a, a_s, u_best, u_last, u_bk, qpw, roww, kappa),
             (gam0, gam_end, per, samples),

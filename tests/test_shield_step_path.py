@@ -115,3 +115,15 @@ def test_short_workspace_is_a_clear_error():
     with pytest.raises(ValueError, match="workspace too short"):
         env._entry(*args)
     env.close()
+
+
+def test_more_rows_than_the_workspace_holds_is_a_clear_error():
+    """rows with repeats beyond N would overrun the group tables (numba does not check bounds):
+    the core refuses them."""
+    env = STTCBFShield(gym.make(ROBOT_ID))
+    env.reset(seed=0)
+    args = list(env._entry_args)
+    args[0] = np.zeros(2, dtype=np.int64)  # row 0 twice, N = 1
+    with pytest.raises(ValueError, match="more rows than the workspace"):
+        env._entry(*args)
+    env.close()
