@@ -10,6 +10,7 @@ own, outside the package, to see that it needs no other module of it at run time
 from __future__ import annotations
 
 import ast
+import os
 import subprocess
 import sys
 import warnings
@@ -186,9 +187,12 @@ def test_import_graph_has_no_cycle_or_upward_import() -> None:
     assert f"{PACKAGE}.tube" not in graph[f"{PACKAGE}.barrier"]
 
 
-def test_barrier_module_runs_without_the_rest_of_the_package() -> None:
+def test_barrier_module_runs_without_the_rest_of_the_package(tmp_path: Path) -> None:
     """barrier.py executed on its own, outside the package, needs no module of it but the
-    tube evaluator below it (a bare package stub keeps the package's __init__ from running)."""
+    tube evaluator below it (a bare package stub keeps the package's __init__ from running).
+    Its compiled functions (the radii call b_of_error) compile into a cache of their own: the
+    package's cache would name the module they were compiled in and import it, and this
+    module's entries must not enter the package's cache."""
     code = (
         "import importlib.util, sys, types\n"
         f"pkg = sys.modules[{PACKAGE!r}] = types.ModuleType({PACKAGE!r})\n"
@@ -199,8 +203,10 @@ def test_barrier_module_runs_without_the_rest_of_the_package() -> None:
         "assert mod.phi_prime_sup(2.0) > 1.0 and mod.initial_radius(2.0, 2.0, 2) > 0.0\n"
         f"print(sorted(m for m in sys.modules if m.split('.')[0] == {PACKAGE!r}))\n"
     )
+    env = {**os.environ, "NUMBA_CACHE_DIR": str(tmp_path / "numba")}
     proc = subprocess.run(
-        [sys.executable, "-c", code], capture_output=True, text=True, timeout=120, check=False
+        [sys.executable, "-c", code], capture_output=True, text=True, timeout=300, check=False,
+        env=env,
     )
     assert proc.returncode == 0, proc.stderr
     assert proc.stdout.strip() == f"[{PACKAGE!r}, '{PACKAGE}.tube_eval']"
