@@ -49,7 +49,6 @@ __all__ = [
     "min_a2",
     "phi_prime_sup",
     "phi_second_sup",
-    "radius_along",
     "validate_parameters",
 ]
 
@@ -227,35 +226,25 @@ def validate_parameters(a1: float, a2: float, n: int) -> None:
         )
 
 
-def radius_along(direction: ArrayLike, a1: float, a2: float, level: float) -> tuple[float, float]:
-    """A bracket (lo, hi), hi - lo <= 2^-80, of the largest rho in [0, 1] with
-    b(rho * direction) >= level, where direction is a normalized error (n,) of |entries| <= 1
-    and b (:func:`b_of_error`, its one home) is non-increasing in rho (each phi(rho |d_i|)
-    increases); (1, 1) if b(direction) >= level. b(lo d) >= level holds as evaluated."""
-    d = np.asarray(direction, dtype=np.float64)
-    n = d.size
-    tmp, de, dee = np.empty((2, n)), np.empty(n), np.empty((1, 1))
+def inner_box_radius(a1: float, a2: float, n: int, level: float = 0.0) -> float:
+    """Largest rho with b >= level whenever every |e_i| <= rho.
 
-    def b(rho: float) -> float:
-        return b_of_error(rho * d, a1, a2, 0, de, dee, tmp)
-
-    bmax = 1.0 - math.log(n) / a1  # b at e = 0 (a level set of one point is no radius)
-    if not level < bmax:
-        raise ValueError(f"level {level} is not below the maximum of b, {bmax}")
+    On the cube |e_i| <= rho the minimum of b is at the corners (phi is increasing in |e|),
+    where b = 1 - ln(n)/a1 - rho tanh(a2 rho). Solved by bisection (monotone in rho).
+    """
+    target = 1.0 - math.log(n) / a1 - level
+    if target <= 0.0:
+        raise ValueError(f"level {level} is not below the maximum of b, {1 - math.log(n) / a1}")
     lo, hi = 0.0, 1.0
-    if b(hi) >= level:
-        return 1.0, 1.0
+    if hi * math.tanh(a2 * hi) <= target:
+        return 1.0
     for _ in range(80):
         mid = 0.5 * (lo + hi)
-        lo, hi = (mid, hi) if b(mid) >= level else (lo, mid)
-    return lo, hi
-
-
-def inner_box_radius(a1: float, a2: float, n: int, level: float = 0.0) -> float:
-    """Largest rho with b >= level whenever every |e_i| <= rho: on the cube the minimum of b
-    is at the corners (phi is increasing in |e|), so rho is :func:`radius_along` the corner
-    (1, ..., 1), from below."""
-    return radius_along(np.ones(n), a1, a2, level)[0]
+        if mid * math.tanh(a2 * mid) <= target:
+            lo = mid
+        else:
+            hi = mid
+    return lo
 
 
 def barrier_of_error(

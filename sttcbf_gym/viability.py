@@ -36,7 +36,6 @@ from sttcbf_gym.barrier import (
     inner_box_radius,
     phi_prime_sup,
     phi_second_sup,
-    radius_along,
     validate_parameters,
 )
 from sttcbf_gym.braking import braking_kappa, braking_slack, width_need
@@ -177,11 +176,21 @@ def backup_velocity(
 # the conditions
 # --------------------------------------------------------------------------------------------
 def error_bound(a1: float, a2: float, n: int, level: float) -> float:
-    """Largest |e_i| on {b >= level}, from above: b's largest value at |e_i| = r is at e_j = 0
-    for j != i (z_j >= 0), so it is :func:`~sttcbf_gym.barrier.radius_along` the axis e_1."""
-    axis = np.zeros(n)
-    axis[0] = 1.0
-    return radius_along(axis, a1, a2, level)[1]
+    """Largest |e_i| on {b >= level}: phi(e_bar) = ln(exp(a1 (1 - level)) - (n - 1)) / a1.
+
+    (b >= level and z_j >= 0 for j != i give exp(a1 phi(e_i)) + n - 1 <= exp(a1 (1 - level)).)
+    """
+    x = a1 * (1.0 - level)
+    if not x > math.log(n):
+        raise ValueError(f"level {level} is not below the maximum of b, {1 - math.log(n) / a1}")
+    target = (x + (math.log1p(-(n - 1) * math.exp(-x)) if n > 1 else 0.0)) / a1
+    lo, hi = 0.0, 1.0
+    if hi * math.tanh(a2 * hi) <= target:
+        return 1.0
+    for _ in range(80):  # phi is increasing on [0, inf)
+        mid = 0.5 * (lo + hi)
+        lo, hi = (mid, hi) if mid * math.tanh(a2 * mid) <= target else (lo, mid)
+    return hi
 
 
 def finest_subintervals(n_verify: int) -> int:
