@@ -190,8 +190,8 @@ def test_import_graph_has_no_cycle_or_upward_import() -> None:
 def test_barrier_module_runs_without_the_rest_of_the_package(tmp_path: Path) -> None:
     """barrier.py executed on its own, outside the package, needs no module of it but the
     tube evaluator below it (a bare package stub keeps the package's __init__ from running).
-    Its compiled functions (the radii call b_of_error) compile into a cache of their own: the
-    package's cache would name the module they were compiled in and import it, and this
+    Should it call one of its compiled functions, that compiles into a cache of its own: the
+    package's cache would name the module it was compiled in and import it, and this
     module's entries must not enter the package's cache."""
     code = (
         "import importlib.util, sys, types\n"
