@@ -142,26 +142,30 @@ def _shield_rates(
     """Rates under the batched shield, with and without the sampled-data verification, and
     the wall time of its ``filter`` per filtered sub-env step (the warm-up not counted)."""
     res: dict[str, Any] = {}
-    senv = BatchedSTTCBFShield(OmniRobotPTRASVectorEnv(N, **kw))
-    res["shielded"] = _warm_rate(senv, N, acts, seed, n_warm, min_time, _restart(senv))
-    res["shield_us_per_env"] = _filter_us_per_env(senv.timing)
-    res["shield_stats"] = dict(senv.stats)
-    senv.close()
+    res["shielded"], res["shield_us_per_env"], res["shield_stats"] = _timed_shield(
+        N, kw, acts, seed, n_warm, min_time)  # fmt: skip
     if N >= 2 * MIN_ROWS_PER_THREAD:  # the same on the machine's two cores (threads=2)
-        tenv = BatchedSTTCBFShield(OmniRobotPTRASVectorEnv(N, **kw), threads=2)
-        res["shielded_threads_2"] = _warm_rate(tenv, N, acts, seed, n_warm, min_time,
-                                               _restart(tenv))  # fmt: skip
-        res["shield_us_per_env_threads_2"] = _filter_us_per_env(tenv.timing)
-        tenv.close()
+        res["shielded_threads_2"], res["shield_us_per_env_threads_2"], _ = _timed_shield(
+            N, kw, acts, seed, n_warm, min_time, threads=2)  # fmt: skip
     # the row and the exact QP alone (no sampled-data verification)
-    qenv = BatchedSTTCBFShield(OmniRobotPTRASVectorEnv(N, **kw), verify=False)
-    n_warm_q = min(n_warm, qenv.unwrapped.max_steps)
-    res["shielded_no_verify"] = _warm_rate(
-        qenv, N, acts, seed, n_warm_q, min_time, _restart(qenv)
-    )
-    res["row_qp_us_per_env"] = _filter_us_per_env(qenv.timing)
-    qenv.close()
+    res["shielded_no_verify"], res["row_qp_us_per_env"], _ = _timed_shield(
+        N, kw, acts, seed, n_warm, min_time, verify=False)  # fmt: skip
     return res
+
+
+def _timed_shield(
+    N: int, kw: dict[str, Any], acts: _Actions, seed: int, n_warm: int, min_time: float,
+    **shield_kw: Any,
+) -> tuple[dict[str, float], float, dict[str, Any]]:  # fmt: skip
+    """(rates, filter us per env, stats) of a batched shield with ``shield_kw`` on a fresh
+    vector env (without verification the warm-up is at most one episode)."""
+    env = BatchedSTTCBFShield(OmniRobotPTRASVectorEnv(N, **kw), **shield_kw)
+    if shield_kw.get("verify", True) is False:
+        n_warm = min(n_warm, env.unwrapped.max_steps)
+    rate = _warm_rate(env, N, acts, seed, n_warm, min_time, _restart(env))
+    out = rate, _filter_us_per_env(env.timing), dict(env.stats)
+    env.close()
+    return out
 
 
 def _restart(shield: BatchedSTTCBFShield) -> Callable[[], None]:

@@ -278,13 +278,13 @@ class BatchedSTTCBFShield(VectorWrapper):
                                       dt=self.dt)  # fmt: skip
         report.raise_if_failed("batched shield (relative degree 2)")
 
-    def _check_braking_starts(self, rows: IntArray, ys: FloatArray, vs: FloatArray) -> None:
+    def _check_braking_starts(self, rows: IntArray, ys: FloatArray, vs: FloatArray,
+                              tubes: Sequence[Tube | None]) -> None:  # fmt: skip
         """Theorem V2's start condition, (x0, v0) in K(0), for the sub-envs ``rows`` that
-        start an episode (outputs ``ys``, velocities ``vs``)."""
+        start an episode (outputs ``ys``, velocities ``vs``; ``tubes`` by slot)."""
         rho = self._rf.braking_rho
         if rho is None or not (self.viability and self.verify):
             return
-        tubes, _ = self._base.shield_tubes()
         box = self._rf.box
         for i, y, v in zip(rows.tolist(), ys, vs, strict=True):
             cond = check_start_braking(tubes[self._rf.slot[i]], y, v, rho=rho,
@@ -308,7 +308,7 @@ class BatchedSTTCBFShield(VectorWrapper):
             b0, bdot0 = float(d.b), float(d.b_t + d.b_x @ ydot)
             if b0 > 0 and bdot0 + k1 * b0 < 0:
                 rf.rowf[i, core.R_K1] = -bdot0 / b0 * 1.05
-        self._check_braking_starts(rows, ys, vs)
+        self._check_braking_starts(rows, ys, vs, tubes)
 
     def reset(
         self, *, seed: int | list[int | None] | None = None, options: dict[str, Any] | None = None
