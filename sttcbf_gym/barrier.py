@@ -47,6 +47,8 @@ __all__ = [
     "initial_radius",
     "inner_box_radius",
     "min_a2",
+    "phi",
+    "phi_inverse",
     "phi_prime_sup",
     "phi_second_sup",
     "validate_parameters",
@@ -226,25 +228,37 @@ def validate_parameters(a1: float, a2: float, n: int) -> None:
         )
 
 
+def phi(e: float, a2: float) -> float:
+    """phi(e) = e tanh(a2 e), the shaping of one normalized error in b (module docstring).
+
+    The scalar form the radii below invert; :func:`b_of_error` evaluates the same phi with its
+    derivatives through one exp (docs/theory.md §2)."""
+    return e * math.tanh(a2 * e)
+
+
+def phi_inverse(a2: float, target: float) -> tuple[float, float]:
+    """A bracket (lo, hi), hi - lo <= 2^-80, of the rho in [0, 1] with phi(rho) = target:
+    phi(lo) <= target < phi(hi) (phi increases on [0, inf)); (1, 1) if phi(1) <= target."""
+    lo, hi = 0.0, 1.0
+    if phi(hi, a2) <= target:
+        return 1.0, 1.0
+    for _ in range(80):
+        mid = 0.5 * (lo + hi)
+        lo, hi = (mid, hi) if phi(mid, a2) <= target else (lo, mid)
+    return lo, hi
+
+
 def inner_box_radius(a1: float, a2: float, n: int, level: float = 0.0) -> float:
     """Largest rho with b >= level whenever every |e_i| <= rho.
 
     On the cube |e_i| <= rho the minimum of b is at the corners (phi is increasing in |e|),
-    where b = 1 - ln(n)/a1 - rho tanh(a2 rho). Solved by bisection (monotone in rho).
+    where b = 1 - ln(n)/a1 - phi(rho): rho is :func:`phi_inverse` of 1 - ln(n)/a1 - level, from
+    below.
     """
     target = 1.0 - math.log(n) / a1 - level
     if target <= 0.0:
         raise ValueError(f"level {level} is not below the maximum of b, {1 - math.log(n) / a1}")
-    lo, hi = 0.0, 1.0
-    if hi * math.tanh(a2 * hi) <= target:
-        return 1.0
-    for _ in range(80):
-        mid = 0.5 * (lo + hi)
-        if mid * math.tanh(a2 * mid) <= target:
-            lo = mid
-        else:
-            hi = mid
-    return lo
+    return phi_inverse(a2, target)[0]
 
 
 def barrier_of_error(

@@ -34,6 +34,7 @@ from numpy.typing import ArrayLike, NDArray
 from sttcbf_gym.barrier import (
     barrier_of_error,
     inner_box_radius,
+    phi_inverse,
     phi_prime_sup,
     phi_second_sup,
     validate_parameters,
@@ -184,13 +185,7 @@ def error_bound(a1: float, a2: float, n: int, level: float) -> float:
     if not x > math.log(n):
         raise ValueError(f"level {level} is not below the maximum of b, {1 - math.log(n) / a1}")
     target = (x + (math.log1p(-(n - 1) * math.exp(-x)) if n > 1 else 0.0)) / a1
-    lo, hi = 0.0, 1.0
-    if hi * math.tanh(a2 * hi) <= target:
-        return 1.0
-    for _ in range(80):  # phi is increasing on [0, inf)
-        mid = 0.5 * (lo + hi)
-        lo, hi = (mid, hi) if mid * math.tanh(a2 * mid) <= target else (lo, mid)
-    return hi
+    return phi_inverse(a2, target)[1]  # from above: the bound must not be too small
 
 
 def finest_subintervals(n_verify: int) -> int:
