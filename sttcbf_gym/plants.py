@@ -140,12 +140,15 @@ def omni_robot_predict(x: F1, p: F1, u: F1, dt: float, taus: F1, Y: F2, V: F1, A
     e^{i(theta + omega tau / 2)} (exact and well conditioned as omega -> 0);
     |x_i_dot| <= |(v1, v2)|, |x_i_ddot| <= |omega| |(v1, v2)|."""
     v1, v2, om = u[0], u[1], u[2]
-    c0, s0 = math.cos(x[2]), math.sin(x[2])
+    c0 = s0 = 0.0
+    heading = False  # c0, s0 are taken at the first tau > 0 (the shield's pre-test has none)
     for k in range(taus.size):
         tau = taus[k]
         if tau == 0.0:  # (no motion yet: no trigonometry)
             Y[k, 0], Y[k, 1] = x[0], x[1]
             continue
+        if not heading:
+            c0, s0, heading = math.cos(x[2]), math.sin(x[2]), True
         half = 0.5 * om * tau
         sh, ch = math.sin(half), math.cos(half)
         mag = tau * (sh / half if half != 0.0 else 1.0)
