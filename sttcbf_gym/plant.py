@@ -13,6 +13,9 @@ In the spirit of cbfpy's config (the user writes f, g and h and gets a filter), 
     the nominal (w = 0) motion under u held for dt: ``Y[j] = y(t + taus[j])``, V (n,) a
     per-axis bound on |y_dot| over the whole hold, A (n,) one on |y_ddot|; return whether A
     is a valid bound (False: none). The verification's soundness rests on these bounds.
+    ``Y[j]`` is the output at ``taus[j]`` alone (not a step of an integration over the
+    ``taus``): the core keeps a sample it has for one offset when a finer level of the same
+    input needs it again, and ``Y`` at tau = 0 is the current output y for every u.
 
 x is a float64 state row and p a float64 parameter row (length 0 if unused); every function is
 ``numba.njit``-compiled. :func:`compile_filter` builds the compiled entry of a plant; the
