@@ -955,12 +955,15 @@ def _sides(
     spec, n, M = prob.spec, prob.spec.n, prob.M
     lbL = np.tile(spec.X.lower, (M, 1))
     ubU = np.tile(spec.X.upper, (M, 1))
+    # a point window bounds the tube's value at its instant, not the control points (the LP
+    # constrains that value), yet it limits the room there as much: the ties below count it
+    pt_lo, pt_hi = lbL.copy(), ubU.copy()
     for k, ms in enumerate(_tied_windows(prob)):
         for m in ms:
             w = spec.windows[m]
-            if w.t_start != w.t_end:
-                lbL[k] = np.maximum(lbL[k], w.box.lower)
-                ubU[k] = np.minimum(ubU[k], w.box.upper)
+            lo_k, hi_k = (lbL, ubU) if w.t_start != w.t_end else (pt_lo, pt_hi)
+            lo_k[k] = np.maximum(lo_k[k], w.box.lower)
+            hi_k[k] = np.minimum(hi_k[k], w.box.upper)
 
     def apply(blk: slice, lo: FloatArray, hi: FloatArray, j: int) -> None:
         if j < n:
@@ -999,11 +1002,12 @@ def _sides(
             blk = slice(s, s + DEGREE + 1)
             pending.append((blk, lo[s], hi[s], gaps[s], np.flatnonzero(valid[s])))
     for blk, lo, hi, gaps, valid in pending:
+        lb_r, ub_r = np.maximum(lbL[blk], pt_lo[blk]), np.minimum(ubU[blk], pt_hi[blk])
         room = np.array(
             [
-                float((np.minimum(ubU[blk, j], lo[j]) - lbL[blk, j]).min())
+                float((np.minimum(ub_r[:, j], lo[j]) - lb_r[:, j]).min())
                 if j < n
-                else float((ubU[blk, j - n] - np.maximum(lbL[blk, j - n], hi[j - n])).min())
+                else float((ub_r[:, j - n] - np.maximum(lb_r[:, j - n], hi[j - n])).min())
                 for j in valid
             ]
         )

@@ -480,6 +480,28 @@ def test_property_feasible_specs_slow(case):
     _synthesize_and_check(case)
 
 
+def test_point_window_counts_in_the_side_ties():
+    """Found by test_property_feasible_specs_slow: the corridor passes the point window
+    [2.54, 3.29] x [0, 1] at t = 4.62 through its sliver left of an obstacle above it
+    ([2.625, 3.625] x [1, 2]). Both "left of it" and "below it" separate the two there; the
+    tie went to "left" (x <= 2.625, most room in X), which leaves the window 0.086 < min_width
+    in x, and every knot density then failed ("the corridor is narrower than min_width").
+    The ties now count the point window's room (tube._sides)."""
+    spec = Spec(
+        Box([0, 0], [4, 4]),
+        (
+            ReachWindow(Box([0, 0], [1, 1]), 0.0, 0.0),
+            ReachWindow(Box([2.5390625, 0.0], [3.2890625, 1.0]), 4.62109375, 4.62109375),
+            ReachWindow(Box([0, 0], [1, 1]), 9.2421875, 10.2421875),
+            ReachWindow(Box([0, 0], [1, 1]), 11.2421875, 12.2421875),
+        ),
+        (UnsafeBox(Box([0.0, 3.9], [1.0, 4.0])), UnsafeBox(Box([2.625, 1.0], [3.625, 2.0]))),
+    )
+    tube = synthesize_tube(spec, max_rate=1.0)
+    assert tube.info["attempt"] == 0
+    dense_check(tube)  # every constraint on a dense grid, the declared min_width included
+
+
 @pytest.mark.slow
 @settings(max_examples=200, deadline=None, suppress_health_check=[HealthCheck.too_slow])
 @given(feasible_specs(dims=(3,), max_obstacles=6, max_windows=4))
