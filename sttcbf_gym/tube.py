@@ -950,7 +950,10 @@ def _sides(
     first; where several are possible (cells cut at obstacle faces often touch an obstacle
     diagonally, a tie), the choice keeps at least ``min_width`` of room in its dimension if
     it can (largest gap among those), else the one with the most room: a tie broken towards
-    the wrong dimension can pinch the corridor between two obstacles.
+    the wrong dimension can pinch the corridor between two obstacles. The room counts the
+    point windows and what the rate bound lets the other control points' bounds reach
+    (:func:`_reach_bounds`): a side that a window shortly after (or before) excludes has
+    no room.
     """
     spec, n, M = prob.spec, prob.spec.n, prob.M
     lbL = np.tile(spec.X.lower, (M, 1))
@@ -1001,8 +1004,10 @@ def _sides(
         for s in np.flatnonzero(~single):
             blk = slice(s, s + DEGREE + 1)
             pending.append((blk, lo[s], hi[s], gaps[s], np.flatnonzero(valid[s])))
+    grev = _greville(prob.knots, M)
     for blk, lo, hi, gaps, valid in pending:
-        lb_r, ub_r = np.maximum(lbL[blk], pt_lo[blk]), np.minimum(ubU[blk], pt_hi[blk])
+        lb_r, ub_r = _reach_bounds(np.maximum(lbL, pt_lo), np.minimum(ubU, pt_hi), grev, blk,
+                                   prob.max_rate)  # fmt: skip
         room = np.array(
             [
                 float((np.minimum(ub_r[:, j], lo[j]) - lb_r[:, j]).min())
@@ -1018,6 +1023,20 @@ def _sides(
             j = int(valid[np.argmax(room)])
         apply(blk, lo, hi, j)
     return lbL, ubU
+
+
+def _reach_bounds(
+    lo: FloatArray, hi: FloatArray, grev: FloatArray, blk: slice, max_rate: float | None
+) -> tuple[FloatArray, FloatArray]:
+    """The bounds (lo, hi) of the control points ``blk``, tightened by those of every other
+    control point through the rate bound: the LP's |gamma_dot| <= max_rate holds on the
+    derivative's control points, so consecutive control points differ by at most max_rate
+    times their Greville spacing, and control point k lies within max_rate |g_k - g_j| of
+    the bounds of control point j."""
+    if max_rate is None:
+        return lo[blk], hi[blk]
+    dist = max_rate * np.abs(grev[blk, None] - grev[None, :])[:, :, None]  # (block, M, 1)
+    return (lo[None] - dist).max(axis=1), (hi[None] + dist).min(axis=1)
 
 
 def _fewest_switches(

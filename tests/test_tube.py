@@ -502,6 +502,27 @@ def test_point_window_counts_in_the_side_ties():
     dense_check(tube)  # every constraint on a dense grid, the declared min_width included
 
 
+def test_side_ties_count_what_the_rate_bound_lets_a_window_reach():
+    """Found by test_property_feasible_specs_slow: from S = [3, 4] x [0, 1] the corridor
+    passes above-right of the obstacle [0, 1]^2 into T = [0, 1] x [1.5, 2.5] (from t = 7.75).
+    On the spans before T both "right of it" (x >= 1) and "above it" (y >= 1) separate the
+    corridor from it; the tie went to "right" up to three control points before T's first,
+    where x <= 1 holds, and the tube cannot leave x >= 1 + min_width that fast at
+    |gamma_dot| <= 1 ("the rate bound cannot be met along the corridor" at every density).
+    The ties now count the room that the rate bound leaves (tube._reach_bounds)."""
+    spec = Spec(
+        Box([0, 0], [4, 4]),
+        (
+            ReachWindow(Box([3, 0], [4, 1]), 0.0, 0.0),
+            ReachWindow(Box([0.0, 1.5], [1.0, 2.5]), 7.75, 9.75),
+        ),
+        (UnsafeBox(Box([0, 0], [1, 1])),),
+    )
+    tube = synthesize_tube(spec, max_rate=1.0)
+    assert tube.info["attempt"] == 0
+    dense_check(tube)
+
+
 @pytest.mark.slow
 @settings(max_examples=200, deadline=None, suppress_health_check=[HealthCheck.too_slow])
 @given(feasible_specs(dims=(3,), max_obstacles=6, max_windows=4))
