@@ -1008,21 +1008,31 @@ def _sides(
     for blk, lo, hi, gaps, valid in pending:
         lb_r, ub_r = _reach_bounds(np.maximum(lbL, pt_lo), np.minimum(ubU, pt_hi), grev, blk,
                                    prob.max_rate)  # fmt: skip
-        room = np.array(
-            [
-                float((np.minimum(ub_r[:, j], lo[j]) - lb_r[:, j]).min())
-                if j < n
-                else float((ub_r[:, j - n] - np.maximum(lb_r[:, j - n], hi[j - n])).min())
-                for j in valid
-            ]
-        )
-        roomy = room >= prob.min_width + 1e-6
-        if roomy.any():
-            j = int(valid[roomy][np.argmax(gaps[valid][roomy])])
-        else:
-            j = int(valid[np.argmax(room)])
-        apply(blk, lo, hi, j)
+        apply(blk, lo, hi, _tie_choice(lb_r, ub_r, lo, hi, gaps, valid, prob.min_width))
     return lbL, ubU
+
+
+def _tie_choice(
+    lb_r: FloatArray, ub_r: FloatArray, lo: FloatArray, hi: FloatArray, gaps: FloatArray,
+    valid: NDArray[np.int64], min_width: float,
+) -> int:  # fmt: skip
+    """Of the valid separating sides ``valid`` (j < n: below the swept box [lo, hi] on axis
+    j, else above it on axis j - n) of one span, the one with the largest gap among those
+    that keep min_width of room within the bounds (lb_r, ub_r) of its control points, else
+    the one with the most room (:func:`_sides`)."""
+    n = lo.size
+    room = np.array(
+        [
+            float((np.minimum(ub_r[:, j], lo[j]) - lb_r[:, j]).min())
+            if j < n
+            else float((ub_r[:, j - n] - np.maximum(lb_r[:, j - n], hi[j - n])).min())
+            for j in valid
+        ]
+    )
+    roomy = room >= min_width + 1e-6
+    if roomy.any():
+        return int(valid[roomy][np.argmax(gaps[valid][roomy])])
+    return int(valid[np.argmax(room)])
 
 
 def _reach_bounds(

@@ -534,8 +534,9 @@ def test_property_feasible_specs_3d_slow(case):
 def test_default_spec_low_rate_feasible_but_not_synthesized(v, phases):
     """Known incompleteness (reported): the default spec at max_rate = 1.0 and 0.8 has a
     certified tube (built here: obstacle sides fixed on a time line by hand, then the
-    module's own LP), yet synthesize_tube raises InfeasibleSpecError below about 1.05 (its
-    corridor search times each cell move centre to centre). The lower bound for any tube of
+    module's own LP), yet synthesize_tube raises InfeasibleSpecError below about 0.835 (its
+    corridor search times each cell move centre to centre; it was 1.05 before the side ties
+    counted the rate bound's reach, and 1.0 passes since). The lower bound for any tube of
     width 0.2 is about 0.64 (see test_infeasible_tiny_rate_names_the_bound). xfails while
     synthesis fails; passes (with a dense check) once it succeeds."""
     from sttcbf_gym import tube as tm
