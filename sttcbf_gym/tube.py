@@ -1006,8 +1006,7 @@ def _sides(
             pending.append((blk, lo[s], hi[s], gaps[s], np.flatnonzero(valid[s])))
     grev = _greville(prob.knots, M)
     for blk, lo, hi, gaps, valid in pending:
-        lb_r, ub_r = _reach_bounds(np.maximum(lbL, pt_lo), np.minimum(ubU, pt_hi), grev, blk,
-                                   prob.max_rate)  # fmt: skip
+        lb_r, ub_r = _reach_bounds(lbL, ubU, pt_lo, pt_hi, grev, blk, prob.max_rate)
         apply(blk, lo, hi, _tie_choice(lb_r, ub_r, lo, hi, gaps, valid, prob.min_width))
     return lbL, ubU
 
@@ -1035,18 +1034,26 @@ def _tie_choice(
     return int(valid[np.argmax(room)])
 
 
+#: control points on either side of a span whose bounds its side ties look at (_reach_bounds)
+REACH = 4 * (DEGREE + 1)
+
+
 def _reach_bounds(
-    lo: FloatArray, hi: FloatArray, grev: FloatArray, blk: slice, max_rate: float | None
-) -> tuple[FloatArray, FloatArray]:
-    """The bounds (lo, hi) of the control points ``blk``, tightened by those of every other
-    control point through the rate bound: the LP's |gamma_dot| <= max_rate holds on the
-    derivative's control points, so consecutive control points differ by at most max_rate
-    times their Greville spacing, and control point k lies within max_rate |g_k - g_j| of
-    the bounds of control point j."""
+    lbL: FloatArray, ubU: FloatArray, pt_lo: FloatArray, pt_hi: FloatArray, grev: FloatArray,
+    blk: slice, max_rate: float | None,
+) -> tuple[FloatArray, FloatArray]:  # fmt: skip
+    """The bounds of the control points ``blk`` (the larger of lbL, pt_lo; the smaller of ubU,
+    pt_hi), tightened by those of the ``REACH`` control points on either side through the
+    rate bound: the LP's |gamma_dot| <= max_rate holds on the derivative's control points, so
+    consecutive control points differ by at most max_rate times their Greville spacing, and
+    control point k lies within max_rate |g_k - g_j| of the bounds of control point j. (A
+    tie-break, not a certificate: nearby windows and faces are what a wrong tie runs into.)"""
     if max_rate is None:
-        return lo[blk], hi[blk]
-    dist = max_rate * np.abs(grev[blk, None] - grev[None, :])[:, :, None]  # (block, M, 1)
-    return (lo[None] - dist).max(axis=1), (hi[None] + dist).min(axis=1)
+        return np.maximum(lbL[blk], pt_lo[blk]), np.minimum(ubU[blk], pt_hi[blk])
+    w = slice(max(blk.start - REACH, 0), blk.stop + REACH)
+    lo_w, hi_w = np.maximum(lbL[w], pt_lo[w]), np.minimum(ubU[w], pt_hi[w])
+    dist = max_rate * np.abs(grev[blk, None] - grev[None, w])[:, :, None]  # (block, window, 1)
+    return (lo_w[None] - dist).max(axis=1), (hi_w[None] + dist).min(axis=1)
 
 
 def _fewest_switches(
