@@ -952,7 +952,7 @@ def _sides(
     it can (largest gap among those), else the one with the most room: a tie broken towards
     the wrong dimension can pinch the corridor between two obstacles. The room counts the
     point windows and what the rate bound lets the other control points' bounds reach
-    (:func:`_reach_bounds`): a side that a window shortly after (or before) excludes has
+    (:func:`_resolve_ties`): a side that a window shortly after (or before) excludes has
     no room.
     """
     spec, n, M = prob.spec, prob.spec.n, prob.M
@@ -1001,59 +1001,63 @@ def _sides(
                     ubU[dk : dk + K, j] = np.minimum(ubU[dk : dk + K, j], face)
                 else:
                     lbL[dk : dk + K, j - n] = np.maximum(lbL[dk : dk + K, j - n], face)
-        for s in np.flatnonzero(~single):
-            blk = slice(s, s + DEGREE + 1)
-            pending.append((blk, lo[s], hi[s], gaps[s], np.flatnonzero(valid[s])))
-    grev = _greville(prob.knots, M)
-    for blk, lo, hi, gaps, valid in pending:
-        lb_r, ub_r = _reach_bounds(lbL, ubU, pt_lo, pt_hi, grev, blk, prob.max_rate)
-        apply(blk, lo, hi, _tie_choice(lb_r, ub_r, lo, hi, gaps, valid, prob.min_width))
+        tie = np.flatnonzero(~single)
+        pending.append((tie, lo[tie], hi[tie], gaps[tie], valid[tie]))
+    if pending:  # the ties, in order, each seeing the choices before it
+        spans, lo, hi, gaps, valid = (np.concatenate(a) for a in zip(*pending))  # noqa: B905
+        rate = -1.0 if prob.max_rate is None else float(prob.max_rate)
+        _resolve_ties(lbL, ubU, pt_lo, pt_hi, _greville(prob.knots, M), spans, lo, hi, gaps,
+                      valid, float(prob.min_width), rate, REACH)  # fmt: skip
     return lbL, ubU
 
 
-def _tie_choice(
-    lb_r: FloatArray, ub_r: FloatArray, lo: FloatArray, hi: FloatArray, gaps: FloatArray,
-    valid: NDArray[np.int64], min_width: float,
-) -> int:  # fmt: skip
-    """Of the valid separating sides ``valid`` (j < n: below the swept box [lo, hi] on axis
-    j, else above it on axis j - n) of one span, the one with the largest gap among those
-    that keep min_width of room within the bounds (lb_r, ub_r) of its control points, else
-    the one with the most room (:func:`_sides`)."""
-    n = lo.size
-    room = np.array(
-        [
-            float((np.minimum(ub_r[:, j], lo[j]) - lb_r[:, j]).min())
-            if j < n
-            else float((ub_r[:, j - n] - np.maximum(lb_r[:, j - n], hi[j - n])).min())
-            for j in valid
-        ]
-    )
-    roomy = room >= min_width + 1e-6
-    if roomy.any():
-        return int(valid[roomy][np.argmax(gaps[valid][roomy])])
-    return int(valid[np.argmax(room)])
-
-
-#: control points on either side of a span whose bounds its side ties look at (_reach_bounds)
+#: control points on either side of a span whose bounds its side tie looks at (_resolve_ties)
 REACH = 4 * (DEGREE + 1)
 
 
-def _reach_bounds(
-    lbL: FloatArray, ubU: FloatArray, pt_lo: FloatArray, pt_hi: FloatArray, grev: FloatArray,
-    blk: slice, max_rate: float | None,
-) -> tuple[FloatArray, FloatArray]:  # fmt: skip
-    """The bounds of the control points ``blk`` (the larger of lbL, pt_lo; the smaller of ubU,
-    pt_hi), tightened by those of the ``REACH`` control points on either side through the
-    rate bound: the LP's |gamma_dot| <= max_rate holds on the derivative's control points, so
-    consecutive control points differ by at most max_rate times their Greville spacing, and
-    control point k lies within max_rate |g_k - g_j| of the bounds of control point j. (A
-    tie-break, not a certificate: nearby windows and faces are what a wrong tie runs into.)"""
-    if max_rate is None:
-        return np.maximum(lbL[blk], pt_lo[blk]), np.minimum(ubU[blk], pt_hi[blk])
-    w = slice(max(blk.start - REACH, 0), blk.stop + REACH)
-    lo_w, hi_w = np.maximum(lbL[w], pt_lo[w]), np.minimum(ubU[w], pt_hi[w])
-    dist = max_rate * np.abs(grev[blk, None] - grev[None, w])[:, :, None]  # (block, window, 1)
-    return (lo_w[None] - dist).max(axis=1), (hi_w[None] + dist).min(axis=1)
+@njit(cache=True, nogil=True)
+def _resolve_ties(lbL: FloatArray, ubU: FloatArray, pt_lo: FloatArray, pt_hi: FloatArray,
+                  grev: FloatArray, spans: NDArray[np.int64], lo: FloatArray, hi: FloatArray,
+                  gaps: FloatArray, valid: NDArray[np.bool_], min_width: float, max_rate: float,
+                  reach: int) -> None:  # fmt: skip
+    """The side of each tie (:func:`_sides`; span ``spans[q]``, swept box [lo[q], hi[q]],
+    ``gaps[q]`` and ``valid[q]`` per side: j < n below it on axis j, else above it on axis
+    j - n), in order, each applied to lbL, ubU before the next: of the valid sides that keep
+    min_width of room on the span's control points, the one with the largest gap, else the
+    one with the most room. The room is taken within the control points' bounds (the larger
+    of lbL, pt_lo; the smaller of ubU, pt_hi), tightened by those of the ``reach`` control
+    points on either side through the rate bound (max_rate < 0: none): the LP's
+    |gamma_dot| <= max_rate holds on the derivative's control points, so control point k
+    lies within max_rate |g_k - g_j| of the bounds of control point j (Greville abscissae
+    ``grev``). A tie-break, not a certificate: the LP certifies whatever is chosen."""
+    M, n = lbL.shape
+    for q in range(spans.size):
+        b0, b1 = spans[q], spans[q] + DEGREE + 1
+        w0, w1 = (max(b0 - reach, 0), min(b1 + reach, M)) if max_rate >= 0.0 else (b0, b0)
+        pick, pick_gap, most, most_room = -1, -np.inf, -1, -np.inf
+        for j in range(2 * n):
+            if not valid[q, j]:
+                continue
+            i = j % n
+            room = np.inf
+            for k in range(b0, b1):
+                lo_k, hi_k = max(lbL[k, i], pt_lo[k, i]), min(ubU[k, i], pt_hi[k, i])
+                for jj in range(w0, w1):
+                    d = max_rate * abs(grev[k] - grev[jj])
+                    lo_k = max(lo_k, max(lbL[jj, i], pt_lo[jj, i]) - d)
+                    hi_k = min(hi_k, min(ubU[jj, i], pt_hi[jj, i]) + d)
+                r = min(hi_k, lo[q, i]) - lo_k if j < n else hi_k - max(lo_k, hi[q, i])
+                room = min(room, r)
+            if room >= min_width + 1e-6 and (pick < 0 or gaps[q, j] > pick_gap):
+                pick, pick_gap = j, gaps[q, j]
+            if most < 0 or room > most_room:
+                most, most_room = j, room
+        j = pick if pick >= 0 else most
+        for k in range(b0, b1):
+            if j < n:
+                ubU[k, j] = min(ubU[k, j], lo[q, j])
+            else:
+                lbL[k, j - n] = max(lbL[k, j - n], hi[q, j - n])
 
 
 def _fewest_switches(
