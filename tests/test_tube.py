@@ -509,7 +509,7 @@ def test_side_ties_count_what_the_rate_bound_lets_a_window_reach():
     corridor from it; the tie went to "right" up to three control points before T's first,
     where x <= 1 holds, and the tube cannot leave x >= 1 + min_width that fast at
     |gamma_dot| <= 1 ("the rate bound cannot be met along the corridor" at every density).
-    The ties now count the room that the rate bound leaves (tube._reach_bounds)."""
+    The ties now count the room that the rate bound leaves (tube._resolve_ties)."""
     spec = Spec(
         Box([0, 0], [4, 4]),
         (
