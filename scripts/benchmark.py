@@ -1136,32 +1136,42 @@ def section_ppo(cfg: Config) -> dict[str, Any]:
 def section_point_mass_vector(cfg: Config) -> dict[str, Any]:
     """Point mass, relative degree 2, native vector env with the batched shield (N rows)."""
     try:
-        from sttcbf_gym.envs.point_mass_vector import PointMassVectorEnv
+        from sttcbf_gym.envs import point_mass_vector  # noqa: F401
     except ImportError as exc:  # pragma: no cover - the module is part of the package
         return _skipped(f"no point-mass vector env: {exc}")
-    from sttcbf_gym.envs.layouts import default_spec
-    from sttcbf_gym.shields.batched import BatchedSTTCBFShield
-
     out: dict[str, Any] = {}
     for N in (64,) if cfg.quick else (64, 1024, 4096):
         for threads in (1, 2) if N >= 1024 else (1,):
-            venv = PointMassVectorEnv(default_spec(), N, relative_degree=2, u_max=4.0)
-            shield = BatchedSTTCBFShield(venv, threads=threads)
-            shield.reset(seed=cfg.seed)
-            acts = np.random.default_rng(cfg.seed).uniform(-1, 1, (64, N, 2))
-            for k in range(5):
-                shield.step(acts[k])
-            n_steps = 10 if cfg.quick else 40
-            f0 = shield.timing["filter_s"]
-            t0 = time.perf_counter()
-            for k in range(n_steps):
-                shield.step(acts[k % 64])
-            wall = time.perf_counter() - t0
-            out[str(N) if threads == 1 else f"{N}_threads_2"] = {
-                "shielded_steps_per_s": n_steps * N / wall,
-                "shield_us_per_env": (shield.timing["filter_s"] - f0) / (n_steps * N) * 1e6,
-                "unverified": shield.stats["unverified"], "steps": shield.stats["steps"],
-            }
+            key = str(N) if threads == 1 else f"{N}_threads_2"
+            out[key] = _point_mass_run(cfg, N, threads)
+    return out
+
+
+def _point_mass_run(cfg: Config, N: int, threads: int) -> dict[str, Any]:
+    """One timed run of :func:`section_point_mass_vector`: 5 untimed steps, then 40 (10 with
+    ``--quick``) of random actions."""
+    from sttcbf_gym.envs.layouts import default_spec
+    from sttcbf_gym.envs.point_mass_vector import PointMassVectorEnv
+    from sttcbf_gym.shields.batched import BatchedSTTCBFShield
+
+    venv = PointMassVectorEnv(default_spec(), N, relative_degree=2, u_max=4.0)
+    shield = BatchedSTTCBFShield(venv, threads=threads)
+    shield.reset(seed=cfg.seed)
+    acts = np.random.default_rng(cfg.seed).uniform(-1, 1, (64, N, 2))
+    for k in range(5):
+        shield.step(acts[k])
+    n_steps = 10 if cfg.quick else 40
+    f0 = shield.timing["filter_s"]
+    t0 = time.perf_counter()
+    for k in range(n_steps):
+        shield.step(acts[k % 64])
+    wall = time.perf_counter() - t0
+    out = {
+        "shielded_steps_per_s": n_steps * N / wall,
+        "shield_us_per_env": (shield.timing["filter_s"] - f0) / (n_steps * N) * 1e6,
+        "unverified": shield.stats["unverified"], "steps": shield.stats["steps"],
+    }
+    shield.close()
     return out
 
 

@@ -284,6 +284,12 @@ class RowFilter:
             if err is not None:
                 raise err
 
+    def close(self) -> None:
+        """Stop the threads of threaded runs (a later :meth:`run` starts them again)."""
+        if self._pool is not None:
+            self._pool.shutdown()
+            self._pool = None
+
     def _run_chunk(self, rows: IntArray, wf: FloatArray, wi: IntArray) -> None:
         self.plant.entry(rows, self.X, self.P, self.rowf, self.UR, self.UP, self.slot,
                          self._tubes, wf, wi, self.U, self.outf, self.outi)  # fmt: skip

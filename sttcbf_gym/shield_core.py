@@ -377,13 +377,14 @@ def ensure_sample(Y: F2, k: int, t: float, taus: F1, tube: tuple, cf: F1, ws: F2
 def reuse_samples(ws: F2, have: I1, prev: int, npts: int) -> None:
     """Mark as computed, for the level of ``npts`` samples that starts (stamp ``have[-1]``),
     the samples it shares with what this row has computed: tau = 0 (the current output and
-    tube, the same for every candidate input) once ``have[-2]`` says column 0 holds it, and,
-    when the same input's previous level had ``prev`` > 0 samples whose sub-intervals split
-    this level's evenly, every one of them it computed (moved to its column here).
-    Every level's offsets are k (dt / J) with 0 and dt exact (``row_filter``), so a shared
-    offset has the same bits at both levels, and so has its sample."""
+    tube, the same for every candidate input) once column 0 holds it (its stamp is later than
+    ``have[-2]``, the stamp at the row's start), and, when the same input's previous level
+    had ``prev`` > 0 samples whose sub-intervals split this level's evenly, every one of them
+    it computed (moved to its column here). Every level's offsets are k (dt / J) with 0 and
+    dt exact (``row_filter``), so a shared offset has the same bits at both levels, and so
+    has its sample."""
     n = (ws.shape[0] - 5) // 2
-    if have[-2] != 0:
+    if have[0] > have[-2]:
         have[0] = have[-1]
     if prev < 2 or (npts - 1) % (prev - 1) != 0:
         return
@@ -467,8 +468,6 @@ def verify_input(predict, x: F1, p: F1, u: F1, t: float, tube: tuple, levels: F2
         # the finer level's sub-intervals inside this level's lowest one
         nxt = nlev[min(lev + 1, nlev.size - 1)] - 1
         first = arg * nxt // (npts - 1)
-        if have[0] == have[-1]:
-            have[-2] = 1  # this row's sample at tau = 0 is in column 0 (reuse_samples)
         margin = max(margin, m_lev)
         if margin >= cap or (margin == -np.inf and lev > tab):
             break
@@ -761,7 +760,7 @@ def filter_one(dynamics, output, predict, x: F1, p: F1, rowf: F1, ur: F1, u_prev
     or the certified margin of holding ``ur`` (:data:`MODE_VERIFY`, through the search's one
     verification site)."""
     (y, ydot, f, g, a, a_s, u_best, u_last, u_bk, qpw, roww, kappa, vws) = ws
-    vws[6][-2] = 0  # no sample of this row yet (reuse_samples)
+    vws[6][-2] = vws[6][-1]  # the stamp at this row's start: no sample of it yet (reuse_samples)
     u, lo, hi = uo[0], uo[1], uo[2]
     rd, t, dt, t_c, mode = ci[I_RD], rowf[R_T], cf[C_DT], tube[3], ci[I_MODE]
     gam0, gam_end, per = tube[T_GAM0], tube[T_GAMEND], tube[T_PER]
@@ -988,7 +987,7 @@ def workspaces(wf: F1, wi: I1, n: int, m: int, N: int, nlevels: int, pmax: int, 
     _, oi = take1(wi, 0, N_WHEAD, measure)
     ci, oi = take1(wi, oi, N_CI, measure)
     nlev, oi = take1(wi, oi, nlevels, measure)
-    have, oi = take1(wi, oi, pmax + 2, measure)  # (stamps, row flag, counter)
+    have, oi = take1(wi, oi, pmax + 2, measure)  # (stamps, the row's first stamp, counter)
     grp, oi = take1(wi, oi, N, measure)
     table, oi = take1(wi, oi, table_size(G), measure)
     first, oi = take1(wi, oi, G, measure)

@@ -668,3 +668,17 @@ def test_an_error_in_another_threads_rows_reaches_the_caller() -> None:
     rf.X[200] = np.nan
     with pytest.raises(ValueError, match="non-finite QP data"):
         rf.run()
+
+
+def test_close_stops_the_threads_of_a_threaded_shield() -> None:
+    """close() shuts the pool that threads=2 started (its worker would idle until exit)."""
+    import threading
+
+    before = set(threading.enumerate())
+    shield = BatchedSTTCBFShield(OmniRobotPTRASVectorEnv(256), threads=2)
+    shield.reset(seed=0)
+    shield.step(np.zeros((256, 3)))
+    mine = [t for t in set(threading.enumerate()) - before if t.name.startswith("sttcbf-rows")]
+    assert len(mine) == 1 and mine[0].is_alive()
+    shield.close()
+    assert not mine[0].is_alive()

@@ -315,6 +315,10 @@ class BatchedSTTCBFShield(VectorWrapper):
     ) -> tuple[Any, dict[str, Any]]:
         return self.env.reset(seed=seed, options=options)
 
+    def close(self, **kwargs: Any) -> None:
+        self._rf.close()  # the threads of threads > 1 would otherwise idle until exit
+        self.env.close(**kwargs)
+
     def step(self, actions: Any) -> tuple[Any, Any, Any, Any, dict[str, Any]]:
         N = self.num_envs
         act = self._check_actions(actions)
