@@ -32,14 +32,19 @@ from numpy.typing import NDArray
 
 __all__ = [
     "BACKUP_GRID",
+    "RAMP_BISECTIONS",
     "braking_backup",
     "braking_kappa",
     "braking_margin",
     "braking_slack",
     "edge_margins",
     "edge_rate",
+    "end_state",
     "hold_minimum",
     "leave_input",
+    "ramp_bound",
+    "ramp_end_slack",
+    "ramp_slack",
     "width_need",
 ]
 
@@ -53,6 +58,88 @@ def braking_slack(d: float, s: float, kappa: float) -> float:
     if s >= 0.0:
         return d
     return d - s * s / (2.0 * kappa)
+
+
+@njit(cache=True, nogil=True, _nrt=False)
+def ramp_slack(d: float, s: float, sgn: float, u_i: float, kappa_i: float, lo_i: float,
+               hi_i: float, rate_i: float, w_bar: float, dt: float) -> float:  # fmt: skip
+    """:func:`braking_slack` of edge sgn when the input moves by at most ``rate_i`` per
+    period (docs/theory.md §7.11): the periods after this one ramp the input from the held
+    u_i to the brake (lo_i for sgn = +1, hi_i for sgn = -1; lo_i, hi_i the physical box), on
+    each of them the distance's lower bound (10.1) with that input, Q_i the whole tube's
+    max |gamma_ddot_i| = min(-lo_i, hi_i) - w_bar - kappa_i, must stay >= 0
+    (:func:`hold_minimum`), and the state where the brake is reached must be in the braking
+    set. ``rate_i`` not finite: :func:`braking_slack` itself; not > 0: -inf unless u_i is
+    the brake."""
+    brake = lo_i if sgn > 0.0 else hi_i
+    if not np.isfinite(rate_i):
+        return braking_slack(d, s, kappa_i)
+    if not rate_i > 0.0:
+        return braking_slack(d, s, kappa_i) if u_i == brake else -np.inf
+    Q_i = min(-lo_i, hi_i) - w_bar - kappa_i
+    low, u = np.inf, u_i
+    while True:
+        u = max(brake, u - rate_i) if sgn > 0.0 else min(brake, u + rate_i)
+        if u == brake:
+            return min(low, braking_slack(d, s, kappa_i))
+        m = -Q_i - sgn * u - w_bar
+        low = min(low, hold_minimum(d, s, m, dt))
+        d, s = d + s * dt + 0.5 * m * dt * dt, s + m * dt
+
+
+@njit(cache=True, nogil=True, _nrt=False)
+def end_state(i: int, sgn: float, u_i: float, gam1: F2, y: F1, ydot: F1, radius: float,
+              w_bar: float, dt: float) -> tuple[float, float]:  # fmt: skip
+    """Lower bounds (d1, s1) of the distance to edge sgn of the box c +- radius r at t + dt
+    and of its rate after holding u_i on axis i (§10.6, "end"): the nominal end (w = 0)
+    against the exact tube at t + dt (gam1: rows value, rate; columns gamma_L, gamma_U),
+    minus the disturbance's w_bar dt^2 / 2 and w_bar dt."""
+    n = y.size
+    # the edge c + sgn radius r = ((1 + sgn radius) gamma_U + (1 - sgn radius) gamma_L) / 2
+    a, b = 0.5 * (1.0 + sgn * radius), 0.5 * (1.0 - sgn * radius)
+    y1 = y[i] + dt * ydot[i] + 0.5 * dt * dt * u_i
+    v1 = ydot[i] + dt * u_i
+    d1 = sgn * (a * gam1[0, n + i] + b * gam1[0, i] - y1) - 0.5 * w_bar * dt * dt
+    s1 = sgn * (a * gam1[1, n + i] + b * gam1[1, i] - v1) - w_bar * dt
+    return d1, s1
+
+
+@njit(cache=True, nogil=True, _nrt=False)
+def ramp_end_slack(i: int, sgn: float, u_i: float, gam1: F2, y: F1, ydot: F1, kappa_i: float,
+                   radius: float, lo_i: float, hi_i: float, rate_i: float, w_bar: float,
+                   dt: float) -> float:  # fmt: skip
+    """:func:`ramp_slack` of the worst-case end state (:func:`end_state`) of holding u_i on
+    axis i, for edge sgn of the box c +- radius r at t + dt."""
+    d1, s1 = end_state(i, sgn, u_i, gam1, y, ydot, radius, w_bar, dt)
+    return ramp_slack(d1, s1, sgn, u_i, kappa_i, lo_i, hi_i, rate_i, w_bar, dt)
+
+
+#: bisection steps of :func:`ramp_bound` (the input box's width / 2^24: below 1e-6 m/s^2 for
+#: the UAV's 4 m/s^2)
+RAMP_BISECTIONS = 24
+
+
+@njit(cache=True, nogil=True, _nrt=False)
+def ramp_bound(i: int, sgn: float, gam1: F2, y: F1, ydot: F1, kappa_i: float, radius: float,
+               lo_i: float, hi_i: float, rate_i: float, w_bar: float,
+               dt: float) -> float:  # fmt: skip
+    """For edge sgn = +1 the largest held u_i in [lo_i, hi_i] whose :func:`ramp_end_slack`
+    is >= 0 (the slack does not increase with u_i: a smaller input ends farther from the
+    upper edge, slower towards it and nearer its brake), lo_i if none; for sgn = -1 the
+    smallest, hi_i if none. By bisection."""
+    worst, best = (hi_i, lo_i) if sgn > 0.0 else (lo_i, hi_i)
+    args = (gam1, y, ydot, kappa_i, radius, lo_i, hi_i, rate_i, w_bar, dt)
+    if ramp_end_slack(i, sgn, worst, *args) >= 0.0:
+        return worst
+    if ramp_end_slack(i, sgn, best, *args) < 0.0:
+        return best
+    for _ in range(RAMP_BISECTIONS):  # invariant: slack(best) >= 0 > slack(worst)
+        mid = 0.5 * (worst + best)
+        if ramp_end_slack(i, sgn, mid, *args) >= 0.0:
+            best = mid
+        else:
+            worst = mid
+    return best
 
 
 @njit(cache=True, nogil=True, _nrt=False)
@@ -87,8 +174,6 @@ def edge_margins(i: int, u_i: float, gam0: F2, gam1: F2, y: F1, ydot: F1, Q_i: f
     n = y.size
     lo0, hi0, lo1, hi1 = gam0[0, i], gam0[0, n + i], gam1[0, i], gam1[0, n + i]
     scale = rho * 0.5 * (hi1 - lo1)
-    y1 = y[i] + dt * ydot[i] + 0.5 * dt * dt * u_i  # nominal end (w = 0)
-    v1 = ydot[i] + dt * u_i
     stay, end = np.inf, np.inf
     for sgn in (1.0, -1.0):
         # the edge c + sgn rho r = ((1 + sgn rho) gamma_U + (1 - sgn rho) gamma_L) / 2
@@ -97,8 +182,7 @@ def edge_margins(i: int, u_i: float, gam0: F2, gam1: F2, y: F1, ydot: F1, Q_i: f
         s0 = sgn * (a * gam0[1, n + i] + b * gam0[1, i] - ydot[i])
         m = -Q_i - sgn * u_i - w_bar
         stay = min(stay, hold_minimum(d0, s0, m, dt))
-        d1 = sgn * (a * hi1 + b * lo1 - y1) - 0.5 * w_bar * dt * dt
-        s1 = sgn * (a * gam1[1, n + i] + b * gam1[1, i] - v1) - w_bar * dt
+        d1, s1 = end_state(i, sgn, u_i, gam1, y, ydot, rho, w_bar, dt)
         end = min(end, braking_slack(d1, s1, kappa_i))
     return stay / scale, end / scale
 

@@ -19,13 +19,15 @@ import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
 from sttcbf_gym import shield_core as core
-from sttcbf_gym.barrier import phi_prime_sup, phi_second_sup
+from sttcbf_gym.barrier import inner_box_radius, phi_prime_sup, phi_second_sup
 from sttcbf_gym.plant import Plant
+from sttcbf_gym.plants import double_integrator_dynamics
 from sttcbf_gym.tube import Tube
 from sttcbf_gym.viability import SpanTables, braking_radius
 
 __all__ = [
     "STATUS_NAMES", "FilterOptions", "RowFilter", "TubeTables", "check_threads", "pack_tubes",
+    "ramp_radius",
 ]  # fmt: skip
 
 FloatArray = NDArray[np.float64]
@@ -54,11 +56,13 @@ class FilterOptions:
     b_margin: float = 0.02
     max_tightening: int = 8
     max_error_rate: float | None = None
+    ramp_box: bool = True
 
     @classmethod
     def of_env(cls, base: object, *, alpha: float, k1: float, k2: float, a1: float | None,
                a2: float | None, rho: float, verify: bool, n_verify: int, b_margin: float,
-               max_tightening: int, max_error_rate: float | None) -> FilterOptions:  # fmt: skip
+               max_tightening: int, max_error_rate: float | None,
+               ramp_box: bool = True) -> FilterOptions:  # fmt: skip
         """The shields' options; a1, a2 not given: the env's barrier's, else the env's own,
         else 2."""
         src = getattr(base, "barrier", None) or base
@@ -68,6 +72,7 @@ class FilterOptions:
             a2=float(a2 if a2 is not None else getattr(src, "a2", 2.0)),
             rho=float(rho), verify=bool(verify), n_verify=n_verify, b_margin=float(b_margin),
             max_tightening=max_tightening, max_error_rate=max_error_rate,
+            ramp_box=bool(ramp_box),
         )  # fmt: skip
 
 
@@ -143,6 +148,21 @@ def pack_tubes(tubes: Sequence[Tube]) -> tuple[FloatArray, ...]:
     return TubeTables().update(tubes)
 
 
+def ramp_radius(plant: Plant, options: FilterOptions, rate_limit: object) -> float | None:
+    """The radius of the ramp box (docs/theory.md §7.11): the inner-box radius of
+    {b >= b_margin} where the plant is the shipped double integrator at relative degree 2
+    with an input-rate limit (which keeps the braking certificate off,
+    :func:`sttcbf_gym.viability.braking_radius`), verification and ``options.ramp_box`` on;
+    ``None`` otherwise."""
+    if not options.ramp_box or rate_limit is None or not options.verify:
+        return None
+    if plant.relative_degree != 2 or plant.dynamics is not double_integrator_dynamics:
+        return None
+    if not 1.0 - math.log(plant.n) / options.a1 > options.b_margin:
+        return None  # check_max_b refuses the shield
+    return inner_box_radius(options.a1, options.a2, plant.n, options.b_margin)
+
+
 class RowFilter:
     """The shield core for one plant, its options and N rows (module docstring).
 
@@ -196,6 +216,9 @@ class RowFilter:
         self.cf[core.C_BRHO] = math.nan if brho is None else brho
         if brho is not None and rate is None:
             self.cf[core.C_MAXRATE] = 0.0
+        #: the ramp box's radius (docs/theory.md §7.11), None where it is off (cf: NaN)
+        self.ramp_radius: float | None = ramp_radius(plant, options, rate_limit)
+        self.cf[core.C_RAMP] = math.nan if self.ramp_radius is None else self.ramp_radius
         self.ci[:] = (plant.relative_degree, int(options.verify), options.max_tightening,
                       core.MODE_FILTER, table_level)  # fmt: skip
         self.box[:] = math.nan

@@ -43,7 +43,7 @@ from numpy.typing import NDArray
 
 from sttcbf_gym import compile_notice
 from sttcbf_gym.barrier import b_of_error, barrier_at
-from sttcbf_gym.braking import braking_backup, braking_kappa, braking_margin
+from sttcbf_gym.braking import braking_backup, braking_kappa, braking_margin, ramp_bound
 from sttcbf_gym.qp import row_box_exact
 from sttcbf_gym.tube_eval import span_at, tube_eval
 
@@ -61,6 +61,7 @@ __all__ = [
     "C_K2",
     "C_L",
     "C_MAXRATE",
+    "C_RAMP",
     "C_RHO",
     "C_VAUTH",
     "C_WBAR",
@@ -110,10 +111,11 @@ I1 = NDArray[np.int64]
 #: float parameters (cf): barrier a1, a2; alpha (rd 1); k2 (rd 2); disturbance bound w_bar;
 #: L = sup |phi'|, H = sup |phi''| + a1 L^2 (§2.6); control period; b_margin; slack weight;
 #: velocity authority (NaN: none); max error rate (rd 2; NaN: from the inputs, 0: off);
-#: rd 2: inner-box radius of the braking certificate (NaN: off; docs/theory.md §10.6)
+#: rd 2: inner-box radius of the braking certificate (NaN: off; docs/theory.md §10.6); rd 2
+#: with an input-rate limit: radius of the ramp box (NaN: off; §7.11)
 (C_A1, C_A2, C_ALPHA, C_K2, C_WBAR, C_L, C_H, C_DT, C_BMARGIN, C_RHO, C_VAUTH,
- C_MAXRATE, C_BRHO) = range(13)  # fmt: skip
-N_CF = 13
+ C_MAXRATE, C_BRHO, C_RAMP) = range(14)  # fmt: skip
+N_CF = 14
 #: integer parameters (ci): relative degree, verify (0/1), tightening rounds, mode, the
 #: verification level whose sub-samples the group table holds (the user's first level; the
 #: one-interval level before it reads the same table, docs/theory.md §7.6)
@@ -290,6 +292,26 @@ def error_rate_box(gam0: F2, gam1: F2, y: F1, ydot: F1, f: F1, g: F2, cf: F1, bo
         hi_i = min(box[BOX_HI, i], max(u1, u2))
         if lo_i > hi_i:  # already too fast: brake as hard as the bounds allow
             lo_i = hi_i = min(max(0.5 * (u1 + u2), box[BOX_LO, i]), box[BOX_HI, i])
+        lo[i], hi[i] = lo_i, hi_i
+
+
+@njit(cache=True, nogil=True, inline="always")
+def ramp_box(gam1: F2, y: F1, ydot: F1, kappa: F1, cf: F1, box: F2, lo: F1, hi: F1) -> None:
+    """Relative degree 2 with an input-rate limit: the held input must leave the worst-case
+    end state from which the ramp to full braking keeps y inside the box c +- cf[C_RAMP] r
+    on both edges of every axis (:func:`sttcbf_gym.braking.ramp_bound`), a heuristic
+    tightening of the input box (docs/theory.md §7.11). Where the two edges' bounds cross,
+    the box collapses to their midpoint clipped to it (as :func:`error_rate_box`)."""
+    radius, wbar, dt = cf[C_RAMP], cf[C_WBAR], cf[C_DT]
+    for i in range(y.size):
+        if not kappa[i] > 0.0:
+            continue  # (full braking cannot beat the disturbance and the tube: no ramp)
+        lo_p, hi_p, rate = box[BOX_LO, i], box[BOX_HI, i], box[BOX_RATE, i]
+        u_up = ramp_bound(i, 1.0, gam1, y, ydot, kappa[i], radius, lo_p, hi_p, rate, wbar, dt)
+        u_dn = ramp_bound(i, -1.0, gam1, y, ydot, kappa[i], radius, lo_p, hi_p, rate, wbar, dt)
+        lo_i, hi_i = max(lo[i], u_dn), min(hi[i], u_up)
+        if lo_i > hi_i:
+            lo_i = hi_i = min(max(0.5 * (u_dn + u_up), lo[i]), hi[i])
         lo[i], hi[i] = lo_i, hi_i
 
 
@@ -664,8 +686,9 @@ def skip_end_ok(u: F1, t: float, t_c: float, per: F2, cf: F1, rd: int, bk: tuple
 
 @njit(cache=True, nogil=True, inline="always")
 def braking_kappa_row(tube: tuple, box: F2, cf: F1, rd: int, out: F1) -> None:
-    """kappa of :mod:`sttcbf_gym.braking` for this row's tube (only where braking is on)."""
-    if braking_on(cf, rd):
+    """kappa of :mod:`sttcbf_gym.braking` for this row's tube (only where braking or the
+    ramp box is on)."""
+    if braking_on(cf, rd) or (rd == 2 and np.isfinite(cf[C_RAMP])):
         braking_kappa(tube[5], tube[2], box[BOX_LO], box[BOX_HI], cf[C_WBAR], out)
 
 
@@ -738,13 +761,15 @@ def search(predict, x: F1, p: F1, t: float, ur: F1, a_s: F1, beta0: float, scale
 
 @njit(cache=True, nogil=True, _nrt=False)
 def step_box(gam0: F2, gam_end: F2, y: F1, ydot: F1, f: F1, g: F2, rowf: F1, u_prev: F1,
-             cf: F1, rd: int, box: F2, lo: F1, hi: F1) -> None:  # fmt: skip
-    """The input box of this step into lo, hi: physical bounds, the error-rate box (rd 2)
-    and the rate limit around the previous input (when one is held)."""
+             cf: F1, rd: int, box: F2, kappa: F1, lo: F1, hi: F1) -> None:  # fmt: skip
+    """The input box of this step into lo, hi: physical bounds, the error-rate box and the
+    ramp box (rd 2) and the rate limit around the previous input (when one is held)."""
     for j in range(lo.size):  # (element loops: this step runs without the NRT)
         lo[j], hi[j] = box[BOX_LO, j], box[BOX_HI, j]
     if rd == 2:
         error_rate_box(gam0, gam_end, y, ydot, f, g, cf, box, lo, hi)
+        if np.isfinite(cf[C_RAMP]):
+            ramp_box(gam_end, y, ydot, kappa, cf, box, lo, hi)
     if rowf[R_HASPREV] != 0.0:
         rate_limit_box(box, u_prev, lo, hi)
 
@@ -767,9 +792,9 @@ def filter_one(dynamics, output, predict, x: F1, p: F1, rowf: F1, ur: F1, u_prev
     output(x, p, y, ydot)
     dynamics(x, p, f, g)
     beta0, b = cbf_row(gam0, y, ydot, f, g, cf, rd, rowf[R_K1], roww, a)
-    step_box(gam0, gam_end, y, ydot, f, g, rowf, u_prev, cf, rd, box, lo, hi)
-    outf[O_B], outf[O_BETA] = b, beta0
     braking_kappa_row(tube, box, cf, rd, kappa)
+    step_box(gam0, gam_end, y, ydot, f, g, rowf, u_prev, cf, rd, box, kappa, lo, hi)
+    outf[O_B], outf[O_BETA] = b, beta0
     bk = (y, ydot, f, g, gam0, gam_end, kappa)
     if mode == MODE_ROW:
         u[:] = a

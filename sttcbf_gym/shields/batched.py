@@ -133,8 +133,9 @@ class BatchedSTTCBFShield(VectorWrapper):
 
     Args: as :class:`~sttcbf_gym.shields.STTCBFShield` (``alpha``, ``k1``, ``k2``, ``K``,
     ``backend``, ``rho``, ``a1``, ``a2``, ``verify``, ``n_verify``, ``b_margin``,
-    ``max_tightening``, ``correction_penalty``, ``max_error_rate``, ``allow_wrappers``,
-    ``on_unverified``, ``viability``; the viability check runs on every tube the env offers).
+    ``max_tightening``, ``correction_penalty``, ``max_error_rate``, ``ramp_box``,
+    ``allow_wrappers``, ``on_unverified``, ``viability``; the viability check runs on every tube
+    the env offers).
     ``backend`` must be ``"fast"`` (the core's exact solver) and ``K`` diagonal. ``threads``:
     threads that share the sub-envs of a filter call (the compiled core releases the GIL; each
     thread gets at least 64 sub-envs; decisions are the same for every value; default 1, as
@@ -170,6 +171,7 @@ class BatchedSTTCBFShield(VectorWrapper):
         max_tightening: int = 8,
         correction_penalty: float = 0.0,
         max_error_rate: float | None = None,
+        ramp_box: bool = True,
         allow_wrappers: Sequence[type] = (),
         on_unverified: str = "terminate",
         viability: bool = True,
@@ -190,7 +192,7 @@ class BatchedSTTCBFShield(VectorWrapper):
             alpha=alpha, k1=k1, k2=k2, rho=rho, dt=dt, relative_degree=self.relative_degree,
             n_verify=n_verify, b_margin=b_margin, max_tightening=max_tightening,
             correction_penalty=correction_penalty, max_error_rate=max_error_rate,
-            on_unverified=on_unverified,
+            on_unverified=on_unverified, ramp_box=ramp_box,
         )  # fmt: skip
         if backend != "fast":
             raise ValueError(
@@ -200,7 +202,7 @@ class BatchedSTTCBFShield(VectorWrapper):
         self.options = FilterOptions.of_env(
             base, alpha=alpha, k1=k1, k2=k2, a1=a1, a2=a2, rho=rho, verify=verify,
             n_verify=n_verify, b_margin=b_margin, max_tightening=max_tightening,
-            max_error_rate=max_error_rate,
+            max_error_rate=max_error_rate, ramp_box=ramp_box,
         )  # fmt: skip
         self.threads = check_threads(threads)
         self._set_parameters(K, backend)
@@ -242,6 +244,8 @@ class BatchedSTTCBFShield(VectorWrapper):
         self._rf = RowFilter(self.plant, o, dt=self.dt, w_bar=self.wbar, lo=self.lo, hi=self.hi,
                              k_diag=kd, rate_limit=limit, n_rows=self.num_envs,
                              threads=self.threads)  # fmt: skip
+        #: the ramp box's radius (docs/theory.md §7.11), None where it is off
+        self.ramp_radius: float | None = self._rf.ramp_radius
         start = getattr(base, "initial_input", None)
         self._u_start = None if start is None else np.asarray(start(), dtype=np.float64)
         if limit is not None:

@@ -149,6 +149,7 @@ def validate_shield_options(
     correction_penalty: float,
     max_error_rate: float | None,
     on_unverified: str = "terminate",
+    ramp_box: bool = True,
 ) -> None:
     """Raise ``ValueError`` naming the first invalid shield option (shared by all shields)."""
     if on_unverified not in ON_UNVERIFIED:
@@ -173,6 +174,8 @@ def validate_shield_options(
         )
     if max_error_rate is not None and not (math.isfinite(max_error_rate) and max_error_rate >= 0):
         raise ValueError(f"max_error_rate must be None or >= 0, got {max_error_rate!r}")
+    if not isinstance(ramp_box, (bool, np.bool_)):
+        raise ValueError(f"ramp_box must be True or False, got {ramp_box!r}")
 
 
 @dataclass(frozen=True)
@@ -252,6 +255,10 @@ class STTCBFShield(gym.Wrapper, gym.utils.RecordConstructorArgs):
         max_tightening: tightening rounds before falling back to the best candidate.
         max_error_rate: relative degree 2: bound on |e_i_dot| enforced through the input box
             (``None``: from the input bounds and the tube width; ``0``: off).
+        ramp_box: relative degree 2, the shipped double integrator with an input-rate limit
+            (the UAV payload): also keep, through the input box, the worst-case end state
+            from which the ramp to full braking stays in the inner box of {b >= b_margin}
+            (docs/theory.md §7.11; a heuristic that makes verifiable inputs likelier).
         correction_penalty: reward -= correction_penalty * ||a_exec - a_policy||^2, added
             here so that a Monitor wrapped *around* the shield records the penalized return.
         allow_wrappers: wrapper classes allowed between the shield and the base env besides
@@ -294,6 +301,7 @@ class STTCBFShield(gym.Wrapper, gym.utils.RecordConstructorArgs):
         max_tightening: int = 8,
         correction_penalty: float = 0.0,
         max_error_rate: float | None = None,
+        ramp_box: bool = True,
         allow_wrappers: Sequence[type] = (),
         on_unverified: str = "terminate",
         viability: bool = True,
@@ -303,7 +311,8 @@ class STTCBFShield(gym.Wrapper, gym.utils.RecordConstructorArgs):
             self, alpha=alpha, k1=k1, k2=k2, K=K, backend=backend, rho=rho, a1=a1, a2=a2,
             verify=verify, n_verify=n_verify, b_margin=b_margin, max_tightening=max_tightening,
             correction_penalty=correction_penalty, max_error_rate=max_error_rate,
-            allow_wrappers=allow_wrappers, on_unverified=on_unverified, viability=viability,
+            ramp_box=ramp_box, allow_wrappers=allow_wrappers, on_unverified=on_unverified,
+            viability=viability,
         )  # fmt: skip
         gym.Wrapper.__init__(self, env)
         base = env.unwrapped
@@ -318,12 +327,12 @@ class STTCBFShield(gym.Wrapper, gym.utils.RecordConstructorArgs):
             alpha=alpha, k1=k1, k2=k2, rho=rho, dt=dt, relative_degree=self.relative_degree,
             n_verify=n_verify, b_margin=b_margin, max_tightening=max_tightening,
             correction_penalty=correction_penalty, max_error_rate=max_error_rate,
-            on_unverified=on_unverified,
+            on_unverified=on_unverified, ramp_box=ramp_box,
         )
         self.options = FilterOptions.of_env(
             base, alpha=alpha, k1=k1, k2=k2, a1=a1, a2=a2, rho=rho, verify=verify,
             n_verify=n_verify, b_margin=b_margin, max_tightening=max_tightening,
-            max_error_rate=max_error_rate,
+            max_error_rate=max_error_rate, ramp_box=ramp_box,
         )  # fmt: skip
         self._set_parameters(backend, K, dt)
         self.correction_penalty = float(correction_penalty)
@@ -375,6 +384,8 @@ class STTCBFShield(gym.Wrapper, gym.utils.RecordConstructorArgs):
             self.plant, o, dt=dt, w_bar=float(base.disturbance_bound), lo=self.lo, hi=self.hi,
             k_diag=np.diag(self.K), rate_limit=self._rate_limit, n_rows=1,
         )  # fmt: skip
+        #: the ramp box's radius (docs/theory.md §7.11), None where it is off
+        self.ramp_radius: float | None = self._rf.ramp_radius
         self._bind_row()
 
     # -- tube bookkeeping ---------------------------------------------------------------------
