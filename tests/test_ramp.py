@@ -92,8 +92,8 @@ def _tube_at(c: float, r: float, cd: float, rd: float) -> np.ndarray:
 @pytest.mark.parametrize("seed", range(40))
 def test_ramp_bound_is_the_edge_of_the_admissible_inputs(seed: int) -> None:
     """ramp_bound against a dense grid of 4,001 held inputs: every input on its side of the
-    bound keeps the end state's ramp slack >= 0, and the grid's first input past it does
-    not (unless the bound is an end of the box)."""
+    bound keeps the end state's ramp slack >= 0, and none more than one grid step past it
+    does; where no input keeps it, the bound is that edge's brake."""
     rng = np.random.default_rng(seed)
     U, w, Q, dt, rate, radius = 2.0, 0.6, 0.6, 0.1, 0.5, 0.54
     kappa = U - w - Q
@@ -107,7 +107,6 @@ def test_ramp_bound_is_the_edge_of_the_admissible_inputs(seed: int) -> None:
         bound = ramp_bound(0, sgn, *args)
         ok = np.array([ramp_end_slack(0, sgn, float(u), *args) >= 0.0 for u in grid])
         inside = grid <= bound if sgn > 0 else grid >= bound
-        outside = ~inside
         if ok.any():
             assert ok[inside].all()
             step = grid[1] - grid[0]
@@ -115,7 +114,6 @@ def test_ramp_bound_is_the_edge_of_the_admissible_inputs(seed: int) -> None:
             assert not ok[past].any()
         else:  # nothing keeps the edge: the bound is that edge's brake
             assert bound == (-U if sgn > 0 else U)
-        assert outside.sum() + inside.sum() == grid.size
 
 
 _UAV_FAILED_AT_01 = (1000015, 1000079, 1000101)  # seed 0: flagged unverified without it
