@@ -1135,10 +1135,6 @@ def section_ppo(cfg: Config) -> dict[str, Any]:
 
 def section_point_mass_vector(cfg: Config) -> dict[str, Any]:
     """Point mass, relative degree 2, native vector env with the batched shield (N rows)."""
-    try:
-        from sttcbf_gym.envs import point_mass_vector  # noqa: F401
-    except ImportError as exc:  # pragma: no cover - the module is part of the package
-        return _skipped(f"no point-mass vector env: {exc}")
     out: dict[str, Any] = {}
     for N in (64,) if cfg.quick else (64, 1024, 4096):
         for threads in (1, 2) if N >= 1024 else (1,):

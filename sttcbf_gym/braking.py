@@ -153,14 +153,12 @@ def hold_minimum(d0: float, s0: float, m: float, dt: float) -> float:
 
 
 @njit(cache=True, nogil=True, _nrt=False)
-def braking_kappa(accel: F2, n_spans: int, lo: F1, hi: F1, w_bar: float, out: F1) -> None:
-    """kappa_i = min(-lo_i, hi_i) - w_bar - max over the spans of |gamma_ddot_i| into out
-    (accel: the span table (K, n) of ``viability.SpanTables``)."""
+def braking_kappa(Q: F1, lo: F1, hi: F1, w_bar: float, out: F1) -> None:
+    """kappa_i = min(-lo_i, hi_i) - w_bar - Q_i into out, Q_i the whole tube's max
+    |gamma_ddot_i| (``viability.SpanTables.accel_sup``: a per-tube constant, tabulated once
+    per tube, not per step)."""
     for i in range(out.size):
-        Q = 0.0
-        for s in range(n_spans):
-            Q = max(Q, accel[s, i])
-        out[i] = min(-lo[i], hi[i]) - w_bar - Q
+        out[i] = min(-lo[i], hi[i]) - w_bar - Q[i]
 
 
 @njit(cache=True, nogil=True, _nrt=False)

@@ -129,17 +129,18 @@ class TubeTables:
         K2 = max(K, 0 if a is None else a[0].shape[1])
         self.arrays = (np.zeros((S2, K2)), np.zeros((S2, K2, 4, 2 * n)),
                        np.ones(S2, dtype=np.int64), np.ones(S2), np.zeros((S2, K2, n)),
-                       np.zeros((S2, K2, n)), np.ones((S2, K2, n)))  # fmt: skip
+                       np.zeros((S2, K2, n)), np.ones((S2, K2, n)), np.zeros((S2, n)))  # fmt: skip
         self.refs = [None] * S
 
     def _fill(self, s: int, tube: Tube) -> None:
         assert self.arrays is not None
-        starts, taylor, n_spans, t_c, rate, accel, r_low = self.arrays
+        starts, taylor, n_spans, t_c, rate, accel, r_low, accel_sup = self.arrays
         k = tube.n_spans
         tab = SpanTables.of(tube)
         starts[s, :k], taylor[s, :k] = tube.span_starts, tube.span_taylor
         n_spans[s], t_c[s] = k, tube.t_c
         rate[s, :k], accel[s, :k], r_low[s, :k] = tab.rate, tab.accel, tab.r_low
+        accel_sup[s] = tab.accel_sup()
         self.refs[s] = tube
 
 

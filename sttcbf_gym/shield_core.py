@@ -143,10 +143,10 @@ ROW_BLOCK = 256
 #: box rows: lower bound, upper bound, K's diagonal, input-rate limit (NaN: none)
 BOX_LO, BOX_HI, BOX_K, BOX_RATE = range(4)
 #: a row's ``tube`` tuple: its slot's span tables (starts, taylor, n_spans, t_c, rate, accel,
-#: r_low), then its group's tables (:func:`tube_groups`): gamma at t (order 2), at t + dt
-#: (order 1), :func:`period_bounds`, gamma at the sub-samples t + taus[k] of level
-#: ``ci[I_TABLEV]``
-T_GAM0, T_GAMEND, T_PER, T_SAMPLES = 7, 8, 9, 10
+#: r_low) and the whole tube's max |gamma_ddot| per axis (T_QSUP), then its group's tables
+#: (:func:`tube_groups`): gamma at t (order 2), at t + dt (order 1), :func:`period_bounds`,
+#: gamma at the sub-samples t + taus[k] of level ``ci[I_TABLEV]``
+T_QSUP, T_GAM0, T_GAMEND, T_PER, T_SAMPLES = 7, 8, 9, 10, 11
 
 
 # --------------------------------------------------------------------------------------------
@@ -689,7 +689,7 @@ def braking_kappa_row(tube: tuple, box: F2, cf: F1, rd: int, out: F1) -> None:
     """kappa of :mod:`sttcbf_gym.braking` for this row's tube (only where braking or the
     ramp box is on)."""
     if braking_on(cf, rd) or (rd == 2 and np.isfinite(cf[C_RAMP])):
-        braking_kappa(tube[5], tube[2], box[BOX_LO], box[BOX_HI], cf[C_WBAR], out)
+        braking_kappa(tube[T_QSUP], box[BOX_LO], box[BOX_HI], cf[C_WBAR], out)
 
 
 # --------------------------------------------------------------------------------------------
@@ -843,8 +843,9 @@ def filter_rows(dynamics, output, predict, rows: I1, X: F2, P: F2, rowf: F2, UR:
     the outputs U (N, 3, m): executed input and step box, outf (N, N_OUTF), outi (N, N_OUTI)).
 
     ``tubes`` = (starts (S, K), taylor (S, K, 4, 2n), n_spans (S,), t_c (S,), rate, accel,
-    r_low (S, K, n)): row i uses tube ``slot[i]`` (span tables of
-    :class:`sttcbf_gym.viability.SpanTables`, padded to the largest K). ``wf``, ``wi``: the
+    r_low (S, K, n), accel_sup (S, n)): row i uses tube ``slot[i]`` (span tables of
+    :class:`sttcbf_gym.viability.SpanTables`, padded to the largest K, and its
+    ``accel_sup``). ``wf``, ``wi``: the
     float and integer workspaces of :func:`workspaces` (the parameters cf, box, levels and
     ci, nlev at their heads), allocated once by the caller: a call allocates nothing."""
     n, m = tubes[6].shape[2], UR.shape[1]
@@ -868,7 +869,8 @@ def filter_rows(dynamics, output, predict, rows: I1, X: F2, P: F2, rowf: F2, UR:
           borrowed(own_w[8]), borrowed(own_w[9]), borrowed(own_w[10]), borrowed(own_w[11]),
           vws)  # fmt: skip
     tb = (borrowed(tubes[0]), borrowed(tubes[1]), borrowed(tubes[2]), borrowed(tubes[3]),
-          borrowed(tubes[4]), borrowed(tubes[5]), borrowed(tubes[6]))  # fmt: skip
+          borrowed(tubes[4]), borrowed(tubes[5]), borrowed(tubes[6]),
+          borrowed(tubes[7]))  # fmt: skip
     Xb, Pb, rowfb, URb, UPb = borrowed(X), borrowed(P), borrowed(rowf), borrowed(UR), borrowed(UP)
     Ub, outfb, outib = borrowed(U), borrowed(outf), borrowed(outi)
     cfb, boxb, levb, cib, nlevb = (borrowed(par[0]), borrowed(par[1]), borrowed(par[2]),
@@ -885,7 +887,7 @@ def filter_rows(dynamics, output, predict, rows: I1, X: F2, P: F2, rowf: F2, UR:
         for i in block:
             s, q = slot[i], grp[i]
             tube = (tb[0][s], tb[1][s], tb[2][s], tb[3][s], tb[4][s], tb[5][s], tb[6][s],
-                    gb[0][q], gb[1][q], gb[2][q], gb[3][q])  # fmt: skip
+                    tb[7][s], gb[0][q], gb[1][q], gb[2][q], gb[3][q])  # fmt: skip
             filter_one(dynamics, output, predict, Xb[i], Pb[i], rowfb[i], URb[i], UPb[i], tube,
                        cfb, cib, boxb, levb, nlevb, ws, Ub[i], outfb[i], outib[i])  # fmt: skip
 

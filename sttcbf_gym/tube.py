@@ -968,12 +968,6 @@ def _sides(
             lo_k[k] = np.maximum(lo_k[k], w.box.lower)
             hi_k[k] = np.minimum(hi_k[k], w.box.upper)
 
-    def apply(blk: slice, lo: FloatArray, hi: FloatArray, j: int) -> None:
-        if j < n:
-            ubU[blk, j] = np.minimum(ubU[blk, j], lo[j])
-        else:
-            lbL[blk, j - n] = np.maximum(lbL[blk, j - n], hi[j - n])
-
     K = prob.K
     # bounding box of the path's cells over each span (control points s .. s + 3)
     box_lo = np.lib.stride_tricks.sliding_window_view(cp_lo, DEGREE + 1, axis=0).min(axis=-1)
@@ -982,7 +976,7 @@ def _sides(
     for u in spec.unsafe:
         if fewest_switches:
             for blk, lo, hi, j in _fewest_switches(prob, u, cp_lo, cp_hi):
-                apply(blk, lo, hi, j)
+                _apply_side(lbL, ubU, blk.start, blk.stop, lo, hi, j)
             continue
         lo, hi = u.swept(prob.taus[:-1], prob.taus[1:])  # (K, n)
         lo, hi = lo - prob.clearance, hi + prob.clearance
@@ -1052,12 +1046,20 @@ def _resolve_ties(lbL: FloatArray, ubU: FloatArray, pt_lo: FloatArray, pt_hi: Fl
                 pick, pick_gap = j, gaps[q, j]
             if most < 0 or room > most_room:
                 most, most_room = j, room
-        j = pick if pick >= 0 else most
-        for k in range(b0, b1):
-            if j < n:
-                ubU[k, j] = min(ubU[k, j], lo[q, j])
-            else:
-                lbL[k, j - n] = max(lbL[k, j - n], hi[q, j - n])
+        _apply_side(lbL, ubU, b0, b1, lo[q], hi[q], pick if pick >= 0 else most)
+
+
+@njit(cache=True, nogil=True)
+def _apply_side(lbL: FloatArray, ubU: FloatArray, k0: int, k1: int, lo: FloatArray,
+                hi: FloatArray, j: int) -> None:
+    """Keep control points k0 .. k1 - 1 on side j of the swept box [lo, hi] (j < n: below
+    it on axis j, else above it on axis j - n)."""
+    n = lo.size
+    for k in range(k0, k1):
+        if j < n:
+            ubU[k, j] = min(ubU[k, j], lo[j])
+        else:
+            lbL[k, j - n] = max(lbL[k, j - n], hi[j - n])
 
 
 def _fewest_switches(

@@ -138,6 +138,11 @@ class SpanTables:
         s1 = max(s0, bisect_right(self.starts, t1) - 1)
         return slice(s0, s1 + 1)
 
+    def accel_sup(self) -> FloatArray:
+        """The whole tube's max |gamma_ddot| per axis (>= 0): Q of the braking certificate
+        (docs/theory.md §10.6)."""
+        return np.max(self.accel, axis=0, initial=0.0)
+
     def over(self, t0: float, t1: float) -> tuple[FloatArray, FloatArray, FloatArray]:
         """(R, Q, r_low) per axis on [t0, t1]: max rate, max acceleration, min half-width."""
         sl = self.spans(t0, t1)
@@ -612,9 +617,8 @@ def braking_radius(
 
 def _kappa(tube: Tube, lo: FloatArray, hi: FloatArray, w_bar: float) -> FloatArray:
     """kappa per axis, through the kernel's own function (its one home)."""
-    tables = SpanTables.of(tube)
     out = np.empty(tube.n)
-    braking_kappa(np.ascontiguousarray(tables.accel), tube.n_spans, lo, hi, float(w_bar), out)
+    braking_kappa(SpanTables.of(tube).accel_sup(), lo, hi, float(w_bar), out)
     return out
 
 
